@@ -1,0 +1,81 @@
+# KURL: `just hil` runs software-in-the-loop episodes, `just test` runs the test suite.
+# The first use of any recipe creates .venv and installs what that recipe needs (pinned in constraints.txt).
+
+set shell := ["bash", "-euo", "pipefail", "-c"]
+
+python := ".venv/bin/python"
+
+# list the recipes
+default:
+    @just --list
+
+# create .venv with the runtime packages (simulator, controller, ground station)
+setup:
+    #!/usr/bin/env bash
+    set -euo pipefail
+    if [ ! -x {{python}} ]; then python3 -m venv .venv; fi
+    stamp=.venv/.kurl-runtime
+    if [ ! -f $stamp ] || [ constraints.txt -nt $stamp ] || [ pyproject.toml -nt $stamp ]; then
+        {{python}} -m pip install --quiet --upgrade pip
+        {{python}} -m pip install --quiet -c constraints.txt -e .
+        touch $stamp
+    fi
+
+# add the training and test packages (torch CPU build, onnx, pytest, MAVProxy) to .venv
+setup-dev: setup
+    #!/usr/bin/env bash
+    set -euo pipefail
+    stamp=.venv/.kurl-dev
+    if [ ! -f $stamp ] || [ constraints.txt -nt $stamp ] || [ pyproject.toml -nt $stamp ]; then
+        {{python}} -m pip install --quiet -c constraints.txt -e '.[train,dev]'
+        # MAVProxy is the interoperability peer of the tests; run headless it needs none of its GUI deps
+        # (vtk, full opencv), so it goes in without them.
+        {{python}} -m pip install --quiet --no-deps -c constraints.txt MAVProxy
+        touch $stamp
+    fi
+
+# software-in-the-loop: simulator and onboard controller as separate processes over Zenoh
+hil *ARGS: setup
+    {{python}} -m sim_bridge.hil {{ARGS}}
+
+# run the onboard controller alone (connects to a simulator over Zenoh)
+firmware *ARGS: setup
+    {{python}} -m firmware_sim {{ARGS}}
+
+# run the simulator alone (waits for a controller over Zenoh)
+sim *ARGS: setup
+    {{python}} -m sim_bridge {{ARGS}}
+
+# ground station: monitor | record | replay | summary | cmd
+gs *ARGS: setup
+    {{python}} -m ground_station {{ARGS}}
+
+# the whole training chain: data -> SRM -> correction model -> PPO -> ONNX export -> quick evaluation
+train *ARGS: setup-dev
+    {{python}} -m policy_export.train {{ARGS}}
+
+# export a checkpoint to ONNX (with parity checks)
+export *ARGS: setup-dev
+    {{python}} -m policy_export.export {{ARGS}}
+
+# the paper's experiments, in the world model and in the full simulator
+eval *ARGS: setup-dev
+    {{python}} -m policy_export.evaluate {{ARGS}}
+
+# benchmarks: one table, reports/bench.json
+bench *ARGS: setup-dev
+    {{python}} -m benchmarks {{ARGS}}
+
+# fast test suite (CI)
+test *ARGS: setup-dev
+    {{python}} -m ruff check .
+    {{python}} -m pytest -q {{ARGS}}
+
+# long tests: soak, 100k-case fuzzing, full-size runs
+test-slow *ARGS: setup-dev
+    {{python}} -m pytest -q -m slow {{ARGS}}
+
+# lint and format check
+lint: setup-dev
+    {{python}} -m ruff check .
+    {{python}} -m ruff format --check .

@@ -1,0 +1,197 @@
+"""Camera geometry of the paper's world-model section, vectorised with the batch axis first.
+
+One implementation serves the simulator (batch of 1), the world model (batch of thousands) and the
+onboard Kalman baseline, so the three agree to the last bit.
+
+Frames
+  world   local NED: x north, y east, z down, metres; the ground is the plane z = 0.
+  body    the UAV's FRD frame (x forward, y right, z down); `euler_to_matrix` gives body → world.
+  camera  x right, y down, z along the optical axis (the pinhole convention behind K).
+
+The gimbal is earth-stabilised: its angles are in the local-level frame. With P the fixed permutation
+that takes camera axes to body axes (optical axis forward), the camera → world rotation is
+    R = Rz(yaw) · Ry(pitch) · Rx(roll) · P
+which is the paper's R_c^u = P · Ry(θ) · Rx(ψ) · Rz(φ) rewritten about the level axes (P·Ry = Rz·P
+and so on); the names follow the axis each angle turns about: pitch < 0 looks down, yaw is the bearing
+from north, roll turns the image about the optical axis.
+
+Angles are in degrees in every public signature that takes gimbal angles (as on the wire), radians for
+UAV attitude (as JSBSim and MAVLink ATTITUDE give it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kurl_msgs.config import CameraConfig
+
+# Camera axes (right, down, forward) expressed in body/level axes (forward, right, down).
+CAM_TO_BODY = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+# The paper's pixel area: four points 2 m ahead, behind, left and right of the vehicle.
+AREA_POINT_OFFSET_M = 2.0
+MIN_DEPTH_M = 1e-5
+
+
+def _rot_x(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([o, z, z, z, c, -s, z, s, c], axis=-1).reshape(*a.shape, 3, 3)
+
+
+def _rot_y(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(*a.shape, 3, 3)
+
+
+def _rot_z(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    return np.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(*a.shape, 3, 3)
+
+
+def euler_to_matrix(roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Body → world rotation [N, 3, 3] from aerospace ZYX Euler angles (the paper's R_u^w)."""
+    roll, pitch, yaw = (np.asarray(a, dtype=np.float64) for a in (roll_rad, pitch_rad, yaw_rad))
+    return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+
+
+def camera_to_world(pitch_deg: np.ndarray, yaw_deg: np.ndarray, roll_deg: np.ndarray) -> np.ndarray:
+    """Camera → world rotation [N, 3, 3] of the earth-stabilised gimbal."""
+    p, y, r = (np.radians(np.asarray(a, dtype=np.float64)) for a in (pitch_deg, yaw_deg, roll_deg))
+    return _rot_z(y) @ _rot_y(p) @ _rot_x(r) @ CAM_TO_BODY
+
+
+def hfov_deg(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """Horizontal field of view: HFOV(z) = 2·atan(tan(10°)·50/z)."""
+    z = np.asarray(zoom, dtype=np.float64)
+    return np.degrees(2.0 * np.arctan(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref / z))
+
+
+def focal_px(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """Focal length in pixels (square pixels): (w/2) / tan(HFOV/2), linear in zoom."""
+    z = np.asarray(zoom, dtype=np.float64)
+    return (cam.image_width_px / 2.0) * z / (np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref)
+
+
+def intrinsics(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """Intrinsic matrix K [N, 3, 3]; the principal point is the image centre."""
+    f = focal_px(zoom, cam)
+    k = np.zeros((*f.shape, 3, 3))
+    k[..., 0, 0] = f
+    k[..., 1, 1] = f
+    k[..., 0, 2] = cam.image_width_px / 2.0
+    k[..., 1, 2] = cam.image_height_px / 2.0
+    k[..., 2, 2] = 1.0
+    return k
+
+
+def camera_position(uav_pos: np.ndarray, uav_body_to_world: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """World position [N, 3] of the camera: UAV position plus the body-frame mount offset."""
+    offset = np.asarray(cam.mount_offset_body_m, dtype=np.float64)
+    return np.asarray(uav_pos, dtype=np.float64) + uav_body_to_world @ offset
+
+
+def world_to_camera(points: np.ndarray, camera_pos: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+    """Points [N, ..., 3] in world → camera frame: P_c = R^T (P_v − P_cam)."""
+    rel = np.asarray(points, dtype=np.float64) - _expand(camera_pos, points)
+    rot = cam_to_world.reshape(cam_to_world.shape[0], *([1] * (rel.ndim - 2)), 3, 3)
+    return np.einsum("...ji,...j->...i", rot, rel)
+
+
+def _expand(x: np.ndarray, like: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x.reshape(x.shape[0], *([1] * (np.ndim(like) - 2)), 3)
+
+
+def project(points_cam: np.ndarray, zoom: np.ndarray, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection P_p = K·P_c / max(P_c[2], 1e-5).
+
+    Returns (offset_px [N, ..., 2], in_front [N, ...]): pixel offsets from the image centre (x right,
+    y down) and whether the point is in front of the camera.
+    """
+    depth = points_cam[..., 2]
+    f = focal_px(zoom, cam).reshape(-1, *([1] * (depth.ndim - 1)))
+    safe = np.maximum(depth, MIN_DEPTH_M)
+    offset = np.stack([f * points_cam[..., 0] / safe, f * points_cam[..., 1] / safe], axis=-1)
+    return offset, depth > MIN_DEPTH_M
+
+
+def in_image(offset_px: np.ndarray, in_front: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """True where a projected point lies inside the image and in front of the camera."""
+    return (
+        in_front
+        & (np.abs(offset_px[..., 0]) <= cam.image_width_px / 2.0)
+        & (np.abs(offset_px[..., 1]) <= cam.image_height_px / 2.0)
+    )
+
+
+def area_points(target_pos: np.ndarray, target_heading_rad: np.ndarray) -> np.ndarray:
+    """The four points [N, 4, 3] 2 m ahead, right, behind and left of the vehicle (in that order)."""
+    h = np.asarray(target_heading_rad, dtype=np.float64)
+    fwd = np.stack([np.cos(h), np.sin(h), np.zeros_like(h)], axis=-1)
+    right = np.stack([-np.sin(h), np.cos(h), np.zeros_like(h)], axis=-1)
+    d = AREA_POINT_OFFSET_M
+    offsets = np.stack([d * fwd, d * right, -d * fwd, -d * right], axis=1)
+    return np.asarray(target_pos, dtype=np.float64)[:, None, :] + offsets
+
+
+def polygon_area(corners_px: np.ndarray) -> np.ndarray:
+    """Shoelace area [N] of polygons [N, K, 2] given in order."""
+    x, y = corners_px[..., 0], corners_px[..., 1]
+    return 0.5 * np.abs(np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1))
+
+
+def target_in_image(
+    target_pos: np.ndarray,
+    target_heading_rad: np.ndarray,
+    camera_pos: np.ndarray,
+    cam_to_world: np.ndarray,
+    zoom: np.ndarray,
+    cam: CameraConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The target as the camera sees it.
+
+    Returns (offset_px [N, 2] of the centroid from the image centre, area_px [N] of the four-point
+    region, visible [N]: centroid in front of the camera and inside the image).
+    """
+    target_pos = np.asarray(target_pos, dtype=np.float64)
+    centre_cam = world_to_camera(target_pos, camera_pos, cam_to_world)
+    offset, front = project(centre_cam, zoom, cam)
+    visible = in_image(offset, front, cam)
+    corners_cam = world_to_camera(area_points(target_pos, target_heading_rad), camera_pos, cam_to_world)
+    corners, corners_front = project(corners_cam, zoom, cam)
+    area = np.where(corners_front.all(axis=-1), polygon_area(corners), 0.0)
+    return offset, area, visible
+
+
+def look_angles(direction_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gimbal (pitch_deg, yaw_deg) that put a world direction [N, 3] on the optical axis (roll 0)."""
+    d = np.asarray(direction_world, dtype=np.float64)
+    horizontal = np.hypot(d[..., 0], d[..., 1])
+    pitch = np.degrees(np.arctan2(-d[..., 2], horizontal))
+    yaw = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    return pitch, yaw
+
+
+def pixel_ray(offset_px: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """Unit world direction [N, 3] of the ray through a pixel offset [N, 2] from the image centre."""
+    f = focal_px(zoom, cam)
+    ray_cam = np.stack([offset_px[..., 0] / f, offset_px[..., 1] / f, np.ones_like(f)], axis=-1)
+    ray = np.einsum("nij,nj->ni", cam_to_world, ray_cam)
+    return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+
+
+def ground_intersection(origin: np.ndarray, ray: np.ndarray, ground_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Where rays [N, 3] from origins [N, 3] meet the ground plane; (points [N, 3], valid [N])."""
+    dz = ray[..., 2]
+    valid = dz > 1e-6  # the ray must point down (NED z grows downwards)
+    t = np.where(valid, (ground_z - origin[..., 2]) / np.where(valid, dz, 1.0), 0.0)
+    valid &= t > 0
+    return origin + t[..., None] * ray, valid
+
+
+def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:
+    """Wrap angles to [-180, 180)."""
+    return (np.asarray(angle_deg) + 180.0) % 360.0 - 180.0

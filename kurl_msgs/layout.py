@@ -1,0 +1,82 @@
+"""Observation and action layout of the policy (DESIGN §6); shared by the simulator, the world model,
+the exported ONNX policy and the onboard controller. LAYOUT_VERSION is written into every exported
+model and checked by the controller."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kurl_msgs.config import CameraConfig, GimbalConfig, KurlConfig
+from kurl_msgs.geometry import wrap_deg
+
+LAYOUT_VERSION = 1
+OBS_NAMES = ("x_over_w", "y_over_h", "zoom_over_zmax", "area_over_wh", "visible")
+OBS_DIM = len(OBS_NAMES)
+ACTION_AXES = ("pitch", "yaw", "roll", "zoom")
+ACTION_HEADS = len(ACTION_AXES)
+ACTION_LEVELS = 5  # indices 0..4 map to the paper's integers -2..2
+GIMBAL_AXES = ("pitch_deg", "yaw_deg", "roll_deg", "zoom")
+
+
+def make_observation(
+    offset_px: np.ndarray, area_px: np.ndarray, visible: np.ndarray, zoom: np.ndarray, cam: CameraConfig
+) -> np.ndarray:
+    """s_t = [x/w, y/h, z/zmax, px/(w·h), f] [N, 5] float32; a target not seen gives [0, 0, z/zmax, 0, 0]."""
+    vis = np.asarray(visible, dtype=bool)
+    w, h = cam.image_width_px, cam.image_height_px
+    obs = np.zeros((vis.shape[0], OBS_DIM), dtype=np.float32)
+    obs[:, 0] = np.where(vis, offset_px[:, 0] / w, 0.0)
+    obs[:, 1] = np.where(vis, offset_px[:, 1] / h, 0.0)
+    obs[:, 2] = np.asarray(zoom) / cam.zoom_max
+    obs[:, 3] = np.where(vis, np.asarray(area_px) / (w * h), 0.0)
+    obs[:, 4] = vis
+    return obs
+
+
+def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) -> np.ndarray:
+    """Gimbal increment [N, 4] for action indices [N, 4] in 0..4.
+
+    Angles move α·a/z degrees, a constant fraction of the field of view; zoom moves β·a per step.
+    α applies to the angles only: α·β·a would be ±500x per step, which contradicts the paper's zoom-in
+    from 50x to about 400x in about 40 steps (README, "Deviations").
+    """
+    a = np.asarray(action_idx, dtype=np.float64) - (ACTION_LEVELS // 2)
+    z = np.asarray(zoom, dtype=np.float64)[:, None]
+    inc = np.empty_like(a)
+    inc[:, :3] = cfg.action.alpha * a[:, :3] / z
+    inc[:, 3] = cfg.action.beta * a[:, 3]
+    return inc
+
+
+def clamp_gimbal(setpoint: np.ndarray, gimbal: GimbalConfig, cam: CameraConfig) -> np.ndarray:
+    """Gimbal setpoints [N, 4] within the mechanical limits (yaw wraps, it pans continuously)."""
+    out = np.array(setpoint, dtype=np.float64, copy=True)
+    out[:, 0] = np.clip(out[:, 0], *gimbal.pitch_limits_deg)
+    out[:, 1] = wrap_deg(out[:, 1])
+    out[:, 2] = np.clip(out[:, 2], *gimbal.roll_limits_deg)
+    out[:, 3] = np.clip(out[:, 3], cam.zoom_min, cam.zoom_max)
+    return out
+
+
+def apply_action(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: KurlConfig) -> np.ndarray:
+    """The paper's update: new camera state = old + increment, clamped to the gimbal's limits."""
+    state = np.asarray(gimbal_state, dtype=np.float64)
+    return clamp_gimbal(state + action_increment(action_idx, state[:, 3], cfg), cfg.gimbal, cfg.camera)
+
+
+# ONNX policy contract (written by policy_export.export, checked by firmware_sim's onnx controller).
+ONNX_INPUT_OBS = "obs"  # float32 [B, OBS_DIM]
+ONNX_INPUT_HIDDEN = "h_in"  # float32 [num_layers, B, hidden]
+ONNX_OUTPUT_LOGITS = "logits"  # float32 [B, ACTION_HEADS, ACTION_LEVELS]
+ONNX_OUTPUT_HIDDEN = "h_out"  # float32 [num_layers, B, hidden]
+# metadata_props keys every exported policy carries
+ONNX_META_KEYS = (
+    "kurl_layout_version",  # str(LAYOUT_VERSION)
+    "obs_names",  # ",".join(OBS_NAMES)
+    "action_axes",  # ",".join(ACTION_AXES)
+    "action_levels",  # str(ACTION_LEVELS)
+    "alpha", "beta", "zoom_max", "control_period_s",
+    "train_config",  # JSON of the training dataclass
+    "source_revision",  # git revision of the code that trained it
+    "weights_sha256",  # SHA-256 of the exported weights
+)
