@@ -66,6 +66,9 @@ def apply_action(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: KurlConf
 
 # ONNX policy contract (written by policy_export.export, checked by firmware_sim's onnx controller).
 ONNX_INPUT_OBS = "obs"  # float32 [B, OBS_DIM]
+# The previous action as the paper's integers -2..2 (zeros at the first step). During training actions are sampled,
+# so the memory cannot infer them from its own state: it needs them to integrate where the camera went.
+ONNX_INPUT_PREV_ACTION = "prev_action"  # float32 [B, ACTION_HEADS]
 ONNX_INPUT_HIDDEN = "h_in"  # float32 [num_layers, B, hidden]
 ONNX_OUTPUT_LOGITS = "logits"  # float32 [B, ACTION_HEADS, ACTION_LEVELS]
 ONNX_OUTPUT_HIDDEN = "h_out"  # float32 [num_layers, B, hidden]
