@@ -26,3 +26,49 @@ def zenoh_config(endpoint: str, *, listen: bool, mode: str = "peer", extra: dict
     for key, value in (extra or {}).items():
         cfg.insert_json5(key, json.dumps(value))
     return cfg
+
+
+class Inbox:
+    """A subscriber callback that only queues raw payloads, so no Zenoh call or blocking happens inside it.
+
+    The owner's main loop takes them with `get(timeout)`; the queue is bounded and drops the oldest payload
+    when full (a stalled consumer must not grow memory without bound), counting what it dropped.
+    """
+
+    def __init__(self, maxsize: int = 1024) -> None:
+        import collections
+        import threading
+
+        self._items: collections.deque[bytes] = collections.deque()
+        self._maxsize = maxsize
+        self._cond = threading.Condition()
+        self.dropped = 0
+
+    def __call__(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        with self._cond:
+            if len(self._items) >= self._maxsize:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(payload)
+            self._cond.notify()
+
+    def put(self, payload: bytes) -> None:
+        """Queue a payload directly (tests, local loopback)."""
+        with self._cond:
+            self._items.append(payload)
+            self._cond.notify()
+
+    def get(self, timeout: float | None) -> bytes | None:
+        """The oldest payload, waiting up to `timeout` seconds; None on timeout."""
+        with self._cond:
+            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout):
+                return None
+            return self._items.popleft()
+
+    def drain(self) -> list[bytes]:
+        """Every queued payload, oldest first, without waiting."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            return items

@@ -167,10 +167,10 @@ def _build(cls: type, raw: dict[str, Any], section: str) -> Any:
     for name, value in raw.items():
         default = getattr(cls(), name)
         if isinstance(default, tuple):
-            if not isinstance(value, (list, tuple)) or len(value) != len(default) and name != "levels":
+            if not isinstance(value, (list, tuple)) or (len(value) != len(default) and name != "levels"):
                 raise ConfigError(f"[{section}] {name}: expected a list like {list(default)}, got {value!r}")
             value = tuple(type(default[0])(v) for v in value)
-        elif isinstance(default, bool) or isinstance(default, str):
+        elif isinstance(default, (bool, str)):
             if not isinstance(value, type(default)):
                 raise ConfigError(f"[{section}] {name}: expected {type(default).__name__}, got {value!r}")
         elif isinstance(default, (int, float)):
@@ -205,9 +205,8 @@ def _validate(obj: Any, section: str) -> None:
     elif isinstance(obj, UavConfig):
         if obj.altitude_agl_m <= 0 or obj.slant_range_m <= obj.altitude_agl_m:
             bad = "need 0 < altitude_agl_m < slant_range_m"
-    elif isinstance(obj, LossConfig):
-        if obj.steps < 0:
-            bad = "steps must be >= 0"
+    elif isinstance(obj, LossConfig) and obj.steps < 0:
+        bad = "steps must be >= 0"
     if bad:
         raise ConfigError(f"[{section}]: {bad}")
 

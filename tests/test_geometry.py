@@ -1,0 +1,132 @@
+"""Camera geometry against hand-computed cases."""
+
+import math
+
+import numpy as np
+import pytest
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import CameraConfig
+
+CAM = CameraConfig()
+
+
+def _f(zoom: float) -> float:
+    # (w/2)/tan(HFOV/2) with tan(HFOV/2) = tan(10°)·50/z
+    return 512.0 / (math.tan(math.radians(10.0)) * 50.0 / zoom)
+
+
+def test_hfov_calibration_matches_design():
+    assert geo.hfov_deg(np.array([50.0]), CAM)[0] == pytest.approx(20.0)
+    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.0 * math.degrees(math.atan(math.tan(math.radians(10)) / 8)))
+    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.5, abs=0.03)  # "2.5° at 400x" in DESIGN
+    assert geo.focal_px(np.array([50.0]), CAM)[0] == pytest.approx(2903.70, abs=0.01)
+
+
+def test_intrinsics_principal_point_is_image_centre():
+    k = geo.intrinsics(np.array([50.0, 400.0]), CAM)
+    assert k.shape == (2, 3, 3)
+    np.testing.assert_allclose(k[:, 0, 2], 512.0)
+    np.testing.assert_allclose(k[:, 1, 2], 384.0)
+    np.testing.assert_allclose(k[1, 0, 0], _f(400.0))
+
+
+@pytest.mark.parametrize("angles", [(0, 0, 0), (-30, 45, 5), (-90, 170, -20), (20, -135, 40)])
+def test_rotations_are_orthonormal(angles):
+    r = geo.camera_to_world(*(np.array([a], dtype=float) for a in angles))[0]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    b = geo.euler_to_matrix(np.array([0.3]), np.array([-0.2]), np.array([2.0]))[0]
+    np.testing.assert_allclose(b @ b.T, np.eye(3), atol=1e-12)
+
+
+def test_zero_angles_look_north_with_image_right_east():
+    r = geo.camera_to_world(np.zeros(1), np.zeros(1), np.zeros(1))[0]
+    np.testing.assert_allclose(r @ [0, 0, 1], [1, 0, 0], atol=1e-12)  # optical axis -> north
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-12)  # image right -> east
+    np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, 1], atol=1e-12)  # image down -> down
+
+
+def test_target_on_optical_axis_projects_to_centre():
+    cam_pos = np.array([[0.0, 0.0, -300.0]])
+    target = np.array([[1000.0, 500.0, 0.0]])
+    pitch, yaw = geo.look_angles(target - cam_pos)
+    assert pitch[0] == pytest.approx(-math.degrees(math.atan2(300.0, math.hypot(1000.0, 500.0))))
+    assert yaw[0] == pytest.approx(math.degrees(math.atan2(500.0, 1000.0)))
+    r = geo.camera_to_world(pitch, yaw, np.zeros(1))
+    offset, area, visible = geo.target_in_image(target, np.zeros(1), cam_pos, r, np.array([50.0]), CAM)
+    np.testing.assert_allclose(offset, 0.0, atol=1e-9)
+    assert visible[0]
+    assert area[0] > 0
+
+
+@pytest.mark.parametrize("zoom", [50.0, 400.0])
+def test_known_yaw_offset_gives_expected_pixels(zoom):
+    # Level camera, target straight north at the camera's height: a camera yawed 0.5° east of it sees the target
+    # left of centre by f·tan(0.5°).
+    cam_pos = np.array([[0.0, 0.0, -300.0]])
+    target = np.array([[1500.0, 0.0, -300.0]])
+    r = geo.camera_to_world(np.zeros(1), np.array([0.5]), np.zeros(1))
+    offset, _, visible = geo.target_in_image(target, np.zeros(1), cam_pos, r, np.array([zoom]), CAM)
+    assert offset[0, 0] == pytest.approx(-_f(zoom) * math.tan(math.radians(0.5)), rel=1e-9)
+    assert offset[0, 1] == pytest.approx(0.0, abs=1e-9)
+    assert visible[0]
+
+
+def test_known_pitch_offset_moves_target_down():
+    cam_pos = np.array([[0.0, 0.0, 0.0]])
+    target = np.array([[1000.0, 0.0, 0.0]])
+    r = geo.camera_to_world(np.array([1.0]), np.zeros(1), np.zeros(1))  # camera tilted 1° up
+    offset, _, _ = geo.target_in_image(target, np.zeros(1), cam_pos, r, np.array([50.0]), CAM)
+    assert offset[0, 1] == pytest.approx(_f(50.0) * math.tan(math.radians(1.0)), rel=1e-9)
+
+
+def test_behind_and_outside_are_not_visible():
+    cam_pos = np.zeros((3, 3))
+    targets = np.array([[-1000.0, 0.0, 0.0], [1000.0, 300.0, 0.0], [1000.0, 10.0, 0.0]])
+    r = geo.camera_to_world(np.zeros(3), np.zeros(3), np.zeros(3))
+    _, _, visible = geo.target_in_image(targets, np.zeros(3), cam_pos, r, np.full(3, 50.0), CAM)
+    # behind; 16.7° right (outside ±10°); 0.57° right (inside)
+    assert visible.tolist() == [False, False, True]
+
+
+def test_pixel_area_of_nadir_view_is_the_diamond():
+    # Looking straight down from H: the four points 2 m out make a diamond with half-diagonals f·2/H.
+    h = 1500.0
+    cam_pos = np.array([[0.0, 0.0, -h]])
+    r = geo.camera_to_world(np.array([-90.0]), np.zeros(1), np.zeros(1))
+    _, area, visible = geo.target_in_image(np.zeros((1, 3)), np.array([0.3]), cam_pos, r, np.array([400.0]), CAM)
+    half = _f(400.0) * 2.0 / h
+    assert area[0] == pytest.approx(2.0 * half**2, rel=1e-9)
+    assert visible[0]
+
+
+def test_pixel_ray_inverts_projection_and_hits_the_ground():
+    cam_pos = np.array([[10.0, -20.0, -300.0]])
+    target = np.array([[900.0, 700.0, 0.0]])
+    r = geo.camera_to_world(np.array([-12.0]), np.array([40.0]), np.array([3.0]))
+    offset, _, _ = geo.target_in_image(target, np.zeros(1), cam_pos, r, np.array([80.0]), CAM)
+    ray = geo.pixel_ray(offset, np.array([80.0]), r, CAM)
+    ground, valid = geo.ground_intersection(cam_pos, ray)
+    assert valid[0]
+    np.testing.assert_allclose(ground, target, atol=1e-6)
+
+
+def test_batch_equals_single():
+    rng = np.random.default_rng(0)
+    n = 64
+    cam_pos = rng.normal(0, 50, (n, 3)) + np.array([0.0, 0.0, -300.0])
+    targets = np.c_[rng.normal(1200, 200, (n, 2)), np.zeros(n)]
+    ang = rng.uniform(-30, 30, (3, n)) + np.array([[-12], [30], [0]])
+    zoom = rng.uniform(10, 400, n)
+    heading = rng.uniform(-3, 3, n)
+    r = geo.camera_to_world(*ang)
+    batch = geo.target_in_image(targets, heading, cam_pos, r, zoom, CAM)
+    for i in (0, 17, 63):
+        single = geo.target_in_image(targets[i : i + 1], heading[i : i + 1], cam_pos[i : i + 1], r[i : i + 1], zoom[i : i + 1], CAM)
+        for b, s in zip(batch, single):
+            np.testing.assert_allclose(b[i], s[0])
+
+
+def test_wrap_deg():
+    np.testing.assert_allclose(geo.wrap_deg(np.array([180.0, -180.0, 190.0, -190.0, 359.0])), [-180, -180, -170, 170, -1])

@@ -1,0 +1,102 @@
+"""Wire structs: round trips and a clear WireError for everything malformed."""
+
+import contextlib
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from kurl_msgs import keys
+from kurl_msgs.wire import (
+    HEADER,
+    MESSAGES,
+    CameraFlags,
+    CameraState,
+    ControllerStatus,
+    GimbalCmd,
+    GimbalMode,
+    StepGate,
+    UavState,
+    WireError,
+)
+
+SAMPLES = [
+    CameraState(7, 700_000, episode=2, flags=CameraFlags.TARGET_VALID, pitch_deg=-11.5, yaw_deg=120.25, zoom=50.0,
+                target_x_px=3.5, target_y_px=-2.0, target_area_px=6.0, recognition_prob=0.125),
+    UavState(7, 700_000, north_m=1469.5, east_m=-3.25, down_m=-300.0, vn_mps=1.0, ve_mps=45.0, yaw_rad=1.5,
+             airspeed_mps=45.0, alt_agl_m=300.0),
+    GimbalCmd(7, 700_000, mode=GimbalMode.TRACK, pitch_deg=-11.0, yaw_deg=121.0, roll_deg=0.0, zoom=60.0),
+    ControllerStatus(7, 700_000, tracking=1, recognition_prob=0.5, cle_px=3.0, decision_time_us=40.0, cmds_sent=8),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    data = msg.encode()
+    assert len(data) == type(msg).size()
+    assert type(msg).decode(data) == msg
+    assert MESSAGES[data[1]] is type(msg)
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_wrong_length_version_and_type_are_rejected(msg):
+    data = msg.encode()
+    with pytest.raises(WireError, match="bytes"):
+        type(msg).decode(data[:-1])
+    with pytest.raises(WireError, match="bytes"):
+        type(msg).decode(data + b"\0")
+    with pytest.raises(WireError, match="version"):
+        type(msg).decode(bytes([99]) + data[1:])
+    other = next(m for m in MESSAGES.values() if m is not type(msg) and m.size() == len(data)) if any(
+        m is not type(msg) and m.size() == len(data) for m in MESSAGES.values()) else None
+    if other is not None:
+        with pytest.raises(WireError, match="type"):
+            other.decode(data)
+
+
+def test_nan_inf_and_out_of_range_are_rejected():
+    good = SAMPLES[2].encode()
+    body_at = HEADER.size
+    for bad in (math.nan, math.inf, -math.inf):
+        data = bytearray(good)
+        struct.pack_into("<f", data, body_at + 4 + 12, bad)  # zoom
+        with pytest.raises(WireError, match="finite"):
+            GimbalCmd.decode(bytes(data))
+    data = bytearray(good)
+    struct.pack_into("<f", data, body_at + 4, 1e4)  # pitch 10000°
+    with pytest.raises(WireError, match="outside"):
+        GimbalCmd.decode(bytes(data))
+    data = bytearray(good)
+    data[body_at] = 200  # unknown mode
+    with pytest.raises(WireError, match="mode"):
+        GimbalCmd.decode(bytes(data))
+    with pytest.raises(WireError):
+        CameraState(1, 1, recognition_prob=1.5).encode()
+
+
+def test_step_gate_rejects_stale_and_repeated_steps():
+    gate = StepGate()
+    gate.admit(CameraState(5, 0, episode=0))
+    with pytest.raises(WireError, match="stale or repeated"):
+        gate.admit(CameraState(5, 0, episode=0))
+    with pytest.raises(WireError, match="stale or repeated"):
+        gate.admit(CameraState(4, 0, episode=0))
+    gate.admit(CameraState(6, 0, episode=0))
+    gate.admit(CameraState(0, 0, episode=1))  # a new episode restarts the step count
+
+
+def test_keys_are_namespaced_per_uav_and_process():
+    assert keys.camera_state("uav1") == "kurl/uav1/sim/camera_state"
+    assert keys.gimbal_cmd("uav1") == "kurl/uav1/fw/gimbal_cmd"
+    with pytest.raises(ValueError):
+        keys.camera_state("uav/1")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(min_size=0, max_size=96))
+def test_random_bytes_never_escape_as_other_errors(data):
+    for cls in MESSAGES.values():
+        with contextlib.suppress(WireError):
+            cls.decode(data)
