@@ -83,3 +83,12 @@ ONNX_META_KEYS = (
     "source_revision",  # git revision of the code that trained it
     "weights_sha256",  # SHA-256 of the exported weights
 )
+
+
+def tracking_reward(obs: np.ndarray, recognition_prob: np.ndarray, m: float, n: float) -> np.ndarray:
+    """The paper's r = m·r_k + n·r_v [N]: r_k = p and r_v = −sqrt((x/w)² + (y/h)²) while the target is seen (f = 1),
+    r_k = 0 and r_v = −1 otherwise. The ablation without the SRM passes m = 0."""
+    seen = obs[:, 4] > 0.5
+    r_k = np.where(seen, recognition_prob, 0.0)
+    r_v = np.where(seen, -np.hypot(obs[:, 0], obs[:, 1]), -1.0)
+    return m * r_k + n * r_v
