@@ -75,7 +75,7 @@ class ActionConfig:
 class RewardConfig:
     m: float = 0.1
     n: float = 0.1
-    terminate_below: float = -20.0
+    terminate_below: float = -3.0
     terminate_window: int = 50
 
 
