@@ -1,0 +1,279 @@
+"""The trained KURL policy, run with ONNX Runtime, with its recurrent state kept on board.
+
+Contract (kurl_msgs.layout): inputs obs [B, 5], prev_action [B, 4] (the previous action as -2..2, zeros after a
+reset) and h_in [layers, B, hidden]; outputs logits [B, 4, 5] and h_out. Each step feeds h_out back as the
+next h_in, takes the argmax of every head (deterministic), and adds the increments to the MEASURED gimbal
+state, as the paper does ("the camera state at time t-1 is added with increments").
+
+Everything that can be wrong with a model file is found when it is loaded and raised as `ModelError`: a missing
+or unreadable file, metadata that does not match this configuration, inputs or outputs of the wrong names,
+types or shapes, and a model that fails on a probe step. At run time a non-finite output (or a failing run)
+does not reach the gimbal: the Kalman controller, which observes every frame in the background, commands that
+step instead, and the event is counted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from firmware_sim.controllers.base import (
+    Decision,
+    centre_location_error,
+    measured_gimbal,
+    target_offset_px,
+    tracking_state,
+)
+from firmware_sim.controllers.kalman import KalmanController
+from kurl_msgs.config import KurlConfig
+from kurl_msgs.layout import (
+    ACTION_AXES,
+    ACTION_HEADS,
+    ACTION_LEVELS,
+    LAYOUT_VERSION,
+    OBS_DIM,
+    OBS_NAMES,
+    ONNX_INPUT_HIDDEN,
+    ONNX_INPUT_OBS,
+    ONNX_INPUT_PREV_ACTION,
+    ONNX_META_KEYS,
+    ONNX_OUTPUT_HIDDEN,
+    ONNX_OUTPUT_LOGITS,
+    apply_action,
+    make_observation,
+)
+from kurl_msgs.wire import CameraState, ControllerId, UavState
+
+_FLOAT = "tensor(float)"
+
+
+class ModelError(RuntimeError):
+    """A policy file that cannot be used by this build and configuration; the message says why."""
+
+
+def expected_metadata(cfg: KurlConfig) -> dict[str, object]:
+    """What the model's metadata must say for this build and configuration (floats compared as numbers)."""
+    return {
+        "kurl_layout_version": LAYOUT_VERSION,
+        "obs_names": ",".join(OBS_NAMES),
+        "action_axes": ",".join(ACTION_AXES),
+        "action_levels": ACTION_LEVELS,
+        "alpha": cfg.action.alpha,
+        "beta": cfg.action.beta,
+        "zoom_max": cfg.camera.zoom_max,
+        "control_period_s": cfg.time.control_period_s,
+    }
+
+
+def metadata_mismatches(metadata: dict[str, str], cfg: KurlConfig) -> list[str]:
+    """Every way `metadata` disagrees with this build and configuration; empty when it fits."""
+    problems = [f"metadata key {key!r} is missing" for key in ONNX_META_KEYS if key not in metadata]
+    for key, want in expected_metadata(cfg).items():
+        if key not in metadata:
+            continue
+        have = metadata[key]
+        if isinstance(want, str):
+            ok = have == want
+        else:
+            try:
+                ok = math.isclose(float(have), float(want), rel_tol=1e-9, abs_tol=1e-12)
+            except ValueError:
+                ok = False
+        if not ok:
+            problems.append(f"{key} is {have!r} in the model but {want!r} here")
+    return problems
+
+
+def _static(dim: object) -> int | None:
+    """A dimension's size if the model fixes it, None when it is symbolic."""
+    return dim if isinstance(dim, int) and dim > 0 else None
+
+
+def _check_batch(name: str, dim: object, problems: list[str]) -> None:
+    if _static(dim) not in (None, 1):
+        problems.append(f"{name}: batch dimension is fixed at {dim}, the controller runs batch 1")
+
+
+def io_mismatches(inputs: list, outputs: list) -> tuple[list[str], tuple[int, int] | None]:
+    """Check the graph's inputs and outputs (onnxruntime NodeArg lists) against the contract.
+
+    Returns (problems, (layers, hidden) of the recurrent state, or None if it could not be determined).
+    """
+    problems: list[str] = []
+    by_name_in = {a.name: a for a in inputs}
+    by_name_out = {a.name: a for a in outputs}
+    want_in = (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN)
+    missing = [n for n in want_in if n not in by_name_in]
+    extra = [n for n in by_name_in if n not in want_in]
+    if missing or extra:
+        problems.append(f"inputs are {sorted(by_name_in)}, the contract wants {list(want_in)}")
+    for name in (ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN):
+        if name not in by_name_out:
+            problems.append(f"output {name!r} is missing (outputs: {sorted(by_name_out)})")
+    for arg in [*inputs, *outputs]:
+        if arg.name in (*want_in, ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN) and arg.type != _FLOAT:
+            problems.append(f"{arg.name}: type {arg.type}, the contract wants {_FLOAT}")
+
+    def expect(arg, tail: tuple[int, ...]) -> None:
+        shape = list(arg.shape)
+        if len(shape) != 1 + len(tail):
+            problems.append(f"{arg.name}: shape {shape}, the contract wants [batch, {', '.join(map(str, tail))}]")
+            return
+        _check_batch(arg.name, shape[0], problems)
+        for dim, want in zip(shape[1:], tail):
+            if _static(dim) is not None and dim != want:
+                problems.append(f"{arg.name}: shape {shape}, the contract wants [batch, {', '.join(map(str, tail))}]")
+                return
+
+    if ONNX_INPUT_OBS in by_name_in:
+        expect(by_name_in[ONNX_INPUT_OBS], (OBS_DIM,))
+    if ONNX_INPUT_PREV_ACTION in by_name_in:
+        expect(by_name_in[ONNX_INPUT_PREV_ACTION], (ACTION_HEADS,))
+    if ONNX_OUTPUT_LOGITS in by_name_out:
+        expect(by_name_out[ONNX_OUTPUT_LOGITS], (ACTION_HEADS, ACTION_LEVELS))
+
+    hidden_shape = None
+    if ONNX_INPUT_HIDDEN in by_name_in:
+        shape = list(by_name_in[ONNX_INPUT_HIDDEN].shape)
+        if len(shape) != 3 or _static(shape[0]) is None or _static(shape[2]) is None:
+            problems.append(f"{ONNX_INPUT_HIDDEN}: shape {shape}, the contract wants [layers, batch, hidden] "
+                            "with layers and hidden fixed")
+        else:
+            _check_batch(ONNX_INPUT_HIDDEN, shape[1], problems)
+            hidden_shape = (shape[0], shape[2])
+            if ONNX_OUTPUT_HIDDEN in by_name_out:
+                out = list(by_name_out[ONNX_OUTPUT_HIDDEN].shape)
+                pairs = ((out[0], shape[0]), (out[2], shape[2])) if len(out) == 3 else ()
+                if len(out) != 3 or any(_static(o) not in (None, i) for o, i in pairs):
+                    problems.append(f"{ONNX_OUTPUT_HIDDEN}: shape {out} does not match {ONNX_INPUT_HIDDEN} {shape}")
+    return problems, hidden_shape
+
+
+def open_session(path: Path) -> ort.InferenceSession:
+    """A single-threaded, sequential CPU session: for a model this small, threads only add jitter."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3  # errors only: ModelError carries the reason
+    return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlConfig) -> np.ndarray:
+    """A setpoint change expressed in the policy's action units (-2..2 per head), the inverse of
+    kurl_msgs.layout.action_increment, rounded and clipped. Lets the policy's memory know where a fallback
+    step moved the camera."""
+    half = ACTION_LEVELS // 2
+    delta = np.asarray(setpoint, dtype=np.float64) - gimbal
+    delta[1] = (delta[1] + 180.0) % 360.0 - 180.0
+    units = np.empty(ACTION_HEADS)
+    units[:3] = delta[:3] * gimbal[3] / cfg.action.alpha
+    units[3] = delta[3] / cfg.action.beta
+    return np.clip(np.round(units), -half, half)
+
+
+class OnnxPolicyController:
+    """The KURL policy on board, with the Kalman controller as its fallback for non-finite outputs."""
+
+    controller_id = ControllerId.ONNX
+    name = "onnx"
+
+    def __init__(self, cfg: KurlConfig, model_path: str | Path, fallback: KalmanController | None = None) -> None:
+        self.cfg = cfg
+        self.model_path = Path(model_path)
+        if not self.model_path.is_file():
+            raise ModelError(f"policy file not found: {self.model_path}")
+        try:
+            self._session = open_session(self.model_path)
+        except Exception as exc:  # onnxruntime raises its own types for unreadable, truncated or invalid files
+            raise ModelError(f"cannot load policy {self.model_path}: {exc}") from exc
+        self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
+        problems = metadata_mismatches(self.metadata, cfg)
+        io_problems, hidden_shape = io_mismatches(self._session.get_inputs(), self._session.get_outputs())
+        problems += io_problems
+        if problems:
+            raise ModelError(f"policy {self.model_path} does not fit this controller: " + "; ".join(problems))
+        assert hidden_shape is not None  # io_mismatches reports a problem whenever it cannot tell
+        self.hidden_shape = (hidden_shape[0], 1, hidden_shape[1])
+        self.fallback = fallback or KalmanController(cfg)
+        self.fallbacks = 0  # steps commanded by the fallback, in total
+        self.fallback_active = False  # the last step was commanded by the fallback
+        self.last_fallback_reason = ""
+        self.inference_time_s = 0.0  # wall time of the last sess.run (latency is measured, dynamics never are)
+        self.last_logits = np.zeros((ACTION_HEADS, ACTION_LEVELS), dtype=np.float32)
+        self.last_action = np.full(ACTION_HEADS, ACTION_LEVELS // 2)  # indices 0..4 of the last policy step
+        self._h = np.zeros(self.hidden_shape, dtype=np.float32)
+        self._prev_action = np.zeros((1, ACTION_HEADS), dtype=np.float32)
+        self._probe()
+
+    def _probe(self) -> None:
+        """One step on zeros, to catch a model that loads but cannot run or returns other shapes."""
+        try:
+            logits, h_out = self._run(np.zeros((1, OBS_DIM), dtype=np.float32))
+        except Exception as exc:
+            raise ModelError(f"policy {self.model_path} fails on a probe step: {exc}") from exc
+        if logits.shape != (1, ACTION_HEADS, ACTION_LEVELS) or h_out.shape != self.hidden_shape:
+            raise ModelError(
+                f"policy {self.model_path} returns logits {list(logits.shape)} and h_out {list(h_out.shape)}, "
+                f"the contract wants [1, {ACTION_HEADS}, {ACTION_LEVELS}] and {list(self.hidden_shape)}"
+            )
+
+    def _run(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        feeds = {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: self._prev_action, ONNX_INPUT_HIDDEN: self._h}
+        start = time.perf_counter()
+        try:
+            logits, h_out = self._session.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN], feeds)
+        finally:
+            self.inference_time_s = time.perf_counter() - start
+        return logits, h_out
+
+    def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
+        self._h = np.zeros(self.hidden_shape, dtype=np.float32)
+        self._prev_action = np.zeros((1, ACTION_HEADS), dtype=np.float32)
+        self.last_action = np.full(ACTION_HEADS, ACTION_LEVELS // 2)
+        self.fallback_active = False
+        self.fallback.reset(camera_state, uav_state)
+
+    def observation(self, camera_state: CameraState) -> np.ndarray:
+        """The policy's input s_t [1, 5] for this frame."""
+        return make_observation(
+            target_offset_px(camera_state)[None],
+            np.array([camera_state.target_area_px]),
+            np.array([camera_state.target_valid]),
+            np.array([camera_state.zoom]),
+            self.cfg.camera,
+        )
+
+    def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
+        # The fallback must know the target's track the moment it is needed, so it watches every frame.
+        self.fallback.observe(camera_state, uav_state)
+        gimbal = measured_gimbal(camera_state)
+        try:
+            logits, h_out = self._run(self.observation(camera_state))
+            finite = bool(np.isfinite(logits).all() and np.isfinite(h_out).all())
+            reason = "" if finite else "non-finite policy output"
+        except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
+            finite, reason = False, f"policy run failed: {exc}"
+        if finite:
+            self.fallback_active = False
+            self.last_logits = logits[0]
+            self.last_action = np.argmax(logits[0], axis=-1)
+            self._h = h_out.astype(np.float32, copy=False)
+            self._prev_action = (self.last_action - ACTION_LEVELS // 2).astype(np.float32)[None]
+            setpoint = apply_action(gimbal[None], self.last_action[None], self.cfg)[0]
+            return Decision(setpoint, tracking_state(camera_state), centre_location_error(camera_state))
+        # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
+        # told the fallback's move in action units so it still knows where the camera went.
+        self.fallbacks += 1
+        self.last_fallback_reason = reason
+        if not self.fallback_active:
+            self.fallback.reset_pointing(camera_state)
+        self.fallback_active = True
+        decision = self.fallback.command(camera_state, uav_state)
+        self._prev_action = increments_as_actions(gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
+        return decision
