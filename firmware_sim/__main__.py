@@ -58,10 +58,9 @@ class Counters:
 class OnboardController:
     """Transport-free control logic: the operator's mode, the active controller, the watchdog's failsafe."""
 
-    def __init__(self, cfg: KurlConfig, controller: Controller, failsafe: Controller | None = None) -> None:
+    def __init__(self, cfg: KurlConfig, controller: Controller) -> None:
         self.cfg = cfg
         self.controller = controller
-        self.failsafe = failsafe  # predicts the target while states are missing (kalman)
         self.mode = GimbalMode.TRACK
         self.manual_setpoint: np.ndarray | None = None
         self.counters = Counters()
@@ -100,8 +99,6 @@ class OnboardController:
         if camera.episode_start or self._episode != camera.episode:
             self._episode = camera.episode
             self.controller.reset(camera, uav)
-            if self.failsafe is not None:
-                self.failsafe.reset(camera, uav)
         self.in_failsafe = False
         self._last_camera = camera
         t0 = time.perf_counter()
@@ -120,8 +117,6 @@ class OnboardController:
         measured = np.array([camera.pitch_deg, camera.yaw_deg, camera.roll_deg, camera.zoom])
         if self.mode == GimbalMode.TRACK:
             decision = self.controller.step(camera, uav)
-            if self.failsafe is not None:
-                self.failsafe.step(camera, uav)  # keep its prediction current for a failsafe
             self.cle_px = decision.cle_px
             return np.asarray(decision.setpoint, dtype=np.float64), decision.tracking
         self.cle_px = None
@@ -163,14 +158,13 @@ def run(args: argparse.Namespace) -> int:
         cfg = cfg.with_overrides(network=overrides)
         kind, model = resolve_controller(args.controller, args.model)
         controller = make_controller(kind, cfg, model)
-        failsafe = make_controller("kalman", cfg) if kind != "kalman" else None
     except (ConfigError, ModelError) as exc:
         print(f"firmware: {exc}", file=sys.stderr)
         return 2
 
     import zenoh
 
-    onboard = OnboardController(cfg, controller, failsafe)
+    onboard = OnboardController(cfg, controller)
     uav = cfg.network.uav_id
     camera_inbox, uav_inbox = Inbox(), Inbox()
     stop = False
@@ -203,6 +197,8 @@ def run(args: argparse.Namespace) -> int:
                 cmd = onboard.on_camera_state(payload)
                 if cmd is None:
                     continue
+                if args.inject_delay_ms:
+                    time.sleep(args.inject_delay_ms / 1000.0)  # fault injection: a slow onboard computer
                 cmd_pub.put(cmd.encode())
                 status_pub.put(onboard.status().encode())
         finally:
@@ -220,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rtf", type=float, default=None, help="real-time factor (scales the watchdog)")
     p.add_argument("--watchdog-s", type=float, default=1.0, help="failsafe after this long without camera states (lockstep)")
     p.add_argument("--mavlink-out", default=None)
+    p.add_argument("--inject-delay-ms", type=float, default=0.0, help="fault injection: delay every command")
     return p
 
 

@@ -124,6 +124,12 @@ class SimNode:
 def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
+        timeouts = {}
+        if args.peer_timeout is not None:
+            timeouts["peer_wait_timeout_s"] = args.peer_timeout
+        if args.lockstep_timeout is not None:
+            timeouts["lockstep_timeout_s"] = args.lockstep_timeout
+        cfg = cfg.with_overrides(network=timeouts)
     except ConfigError as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 2
@@ -239,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--out", default=None, help="write episodes.csv and summary.json here")
     p.add_argument("--label", default="unknown", help="controller name recorded in summary.json")
+    p.add_argument("--peer-timeout", type=float, default=None, help="seconds to wait for the controller before step 0")
+    p.add_argument("--lockstep-timeout", type=float, default=None, help="seconds to wait for each command in lockstep")
     return p
 
 

@@ -1,0 +1,76 @@
+"""The simulator and the controller as separate processes over Zenoh: lockstep determinism and peer errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim_bridge.hil import free_port
+
+PY = sys.executable
+STEPS = 60
+
+
+def _run_pair(tmp: Path, name: str, sim_extra: list[str] = (), fw_extra: list[str] = (), controller: str = "kalman"):
+    out = tmp / name
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", controller, "--endpoint", endpoint,
+                           "--mavlink-out", "none", *fw_extra])
+    try:
+        sim = subprocess.run(
+            [PY, "-m", "sim_bridge", "--episodes", "2", "--steps", str(STEPS), "--motion", "random", "--seed", "7",
+             "--disturbance", "both", "--endpoint", endpoint, "--out", str(out), "--mavlink-out", "none", *sim_extra],
+            capture_output=True, text=True, timeout=120,
+        )
+    finally:
+        fw.terminate()
+        fw.wait(10)
+    assert sim.returncode == 0, sim.stderr
+    with open(out / "episodes.csv") as f:
+        rows = list(csv.reader(f))
+    return rows, json.loads((out / "summary.json").read_text())
+
+
+def test_same_seed_same_trajectory_full_speed_paced_and_slow_controller(tmp_path):
+    full, summary = _run_pair(tmp_path, "full")
+    paced, _ = _run_pair(tmp_path, "paced", sim_extra=["--rtf", "40"])
+    slow, _ = _run_pair(tmp_path, "slow", fw_extra=["--inject-delay-ms", "4"])
+    assert len(full) == 1 + 2 * STEPS
+    assert full == paced  # bit-identical: every column as written
+    assert full == slow
+    assert summary["episodes"] == 2 and summary["steps"] == 2 * STEPS
+    assert summary["commands_missed"] == 0
+
+
+def test_missing_controller_is_a_clear_error(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sim = subprocess.run(
+        [PY, "-m", "sim_bridge", "--steps", "10", "--endpoint", endpoint, "--peer-timeout", "1.5", "--mavlink-out", "none"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert sim.returncode == 3
+    assert "no controller on kurl/uav1/fw/alive" in sim.stderr
+
+
+@pytest.mark.timeout(120)
+def test_controller_dying_mid_run_is_a_clear_error(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kalman", "--endpoint", endpoint,
+                           "--mavlink-out", "none", "--inject-delay-ms", "20"])
+    sim = subprocess.Popen(
+        [PY, "-m", "sim_bridge", "--steps", "400", "--endpoint", endpoint, "--lockstep-timeout", "2",
+         "--mavlink-out", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    import time
+
+    time.sleep(3.0)
+    fw.kill()
+    fw.wait()
+    _, err = sim.communicate(timeout=60)
+    assert sim.returncode == 3
+    assert "no gimbal command" in err and "liveliness token is gone" in err
