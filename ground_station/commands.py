@@ -1,0 +1,176 @@
+"""Operator commands: build the MAVLink message, send it to the camera component, wait for its acknowledgement.
+
+  track [X Y]         MAV_CMD_CAMERA_TRACK_POINT (normalised image point, default the centre) -> COMMAND_ACK
+  stop                MAV_CMD_CAMERA_STOP_TRACKING -> COMMAND_ACK
+  zoom PERCENT        MAV_CMD_SET_CAMERA_ZOOM, ZOOM_TYPE_RANGE (0-100 % of the zoom range) -> COMMAND_ACK
+  point PITCH YAW     GIMBAL_MANAGER_SET_PITCHYAW, earth-frame yaw (YAW_LOCK), degrees -> COMMAND_ACK of
+                      MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (the camera acknowledges the message form too)
+  controller NAME     PARAM_SET KURL_CTRL (pid 0, kalman 1, onnx 2) -> PARAM_VALUE KURL_CTRL echoing the value
+Commands are re-sent every `retry_s` until acknowledged or `timeout_s` passes (COMMAND_LONG with an increasing
+`confirmation`, as the command protocol asks).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ground_station.link import GroundLink, NoRouteError, mavlink
+from ground_station.telemetry import CONTROLLER_NAMES, CONTROLLER_PARAM
+
+CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA
+RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+    mavlink.MAV_RESULT_DENIED: "DENIED",
+    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+    mavlink.MAV_RESULT_FAILED: "FAILED",
+    mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
+}
+
+
+@dataclass(frozen=True)
+class OperatorRequest:
+    """A command ready to send: `build(confirmation)` gives the message, `answer(msg)` recognises the reply."""
+
+    description: str
+    build: Callable[[int], mavlink.MAVLink_message]
+    answer: Callable[[mavlink.MAVLink_message], bool]
+    accepted: Callable[[mavlink.MAVLink_message], bool]
+    describe_answer: Callable[[mavlink.MAVLink_message], str]
+
+
+@dataclass(frozen=True)
+class CommandOutcome:
+    ok: bool
+    message: str
+    reply: mavlink.MAVLink_message | None = None
+    attempts: int = 0
+
+
+def _command_long(system: int, component: int, command: int, *params: float) -> OperatorRequest:
+    padded = (*params, *([0.0] * (7 - len(params))))
+    name = mavlink.enums["MAV_CMD"][command].name
+    return OperatorRequest(
+        description=name,
+        build=lambda confirmation: mavlink.MAVLink_command_long_message(
+            system, component, command, min(confirmation, 255), *padded
+        ),
+        answer=lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command,
+        accepted=lambda msg: msg.result == mavlink.MAV_RESULT_ACCEPTED,
+        describe_answer=lambda msg: f"{name}: {RESULT_NAMES.get(msg.result, str(msg.result))}",
+    )
+
+
+def track_point(x: float = 0.5, y: float = 0.5, radius: float = 0.0, system: int = 1) -> OperatorRequest:
+    return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_CAMERA_TRACK_POINT, x, y, radius)
+
+
+def stop_tracking(system: int = 1) -> OperatorRequest:
+    return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_CAMERA_STOP_TRACKING)
+
+
+def set_zoom(percent: float, system: int = 1) -> OperatorRequest:
+    return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_SET_CAMERA_ZOOM, mavlink.ZOOM_TYPE_RANGE, percent)
+
+
+def request_camera_information(system: int = 1) -> OperatorRequest:
+    return _command_long(
+        system,
+        CAMERA_COMPONENT_ID,
+        mavlink.MAV_CMD_REQUEST_MESSAGE,
+        float(mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION),
+    )
+
+
+def point_gimbal(pitch_deg: float, yaw_deg: float, system: int = 1) -> OperatorRequest:
+    """Manual pointing, yaw as a bearing from north (the gimbal is earth-stabilised)."""
+    command = mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW
+    return OperatorRequest(
+        description="GIMBAL_MANAGER_SET_PITCHYAW",
+        build=lambda _confirmation: mavlink.MAVLink_gimbal_manager_set_pitchyaw_message(
+            system,
+            CAMERA_COMPONENT_ID,
+            mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+            0,
+            math.radians(pitch_deg),
+            math.radians(yaw_deg),
+            math.nan,
+            math.nan,
+        ),
+        answer=lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command,
+        accepted=lambda msg: msg.result == mavlink.MAV_RESULT_ACCEPTED,
+        describe_answer=lambda msg: f"GIMBAL_MANAGER_SET_PITCHYAW: {RESULT_NAMES.get(msg.result, str(msg.result))}",
+    )
+
+
+def select_controller(name: str, system: int = 1) -> OperatorRequest:
+    """PARAM_SET KURL_CTRL; the camera echoes the parameter: the new value if accepted, the old one if not."""
+    if name.lower() not in CONTROLLER_NAMES:
+        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
+    value = float(CONTROLLER_NAMES.index(name.lower()))
+
+    def is_echo(msg: mavlink.MAVLink_message) -> bool:
+        return msg.get_type() == "PARAM_VALUE" and msg.param_id.rstrip("\x00") == CONTROLLER_PARAM
+
+    def describe(msg: mavlink.MAVLink_message) -> str:
+        index = round(msg.param_value)
+        now = CONTROLLER_NAMES[index] if 0 <= index < len(CONTROLLER_NAMES) else f"unknown ({index})"
+        return f"{CONTROLLER_PARAM} = {msg.param_value:g} ({now})"
+
+    return OperatorRequest(
+        description=f"PARAM_SET {CONTROLLER_PARAM}={value:g} ({name.lower()})",
+        build=lambda _confirmation: mavlink.MAVLink_param_set_message(
+            system, CAMERA_COMPONENT_ID, CONTROLLER_PARAM.encode(), value, mavlink.MAV_PARAM_TYPE_INT8
+        ),
+        answer=is_echo,
+        accepted=lambda msg: msg.param_value == value,
+        describe_answer=describe,
+    )
+
+
+def run_command(
+    link: GroundLink,
+    request: OperatorRequest,
+    system: int = 1,
+    component: int = CAMERA_COMPONENT_ID,
+    timeout_s: float = 3.0,
+    retry_s: float = 1.0,
+    on_packet: Callable[[mavlink.MAVLink_message, float], None] | None = None,
+) -> CommandOutcome:
+    """Send `request` to system:component and wait for its answer; never raises for a silent vehicle.
+
+    Without a route yet (nothing heard from the component), waits for it to speak first: a listening
+    ground station learns the component's address from its heartbeat.
+    """
+    deadline = time.monotonic() + timeout_s
+    attempts, next_send = 0, time.monotonic()
+    while (now := time.monotonic()) < deadline:
+        if now >= next_send:
+            try:
+                link.send(request.build(attempts), system, component)
+                attempts += 1
+                next_send = now + retry_s
+            except NoRouteError:
+                next_send = now + 0.05  # keep listening for the component's first packet
+        for packet in link.receive(min(0.05, max(0.0, deadline - time.monotonic()))):
+            if on_packet is not None:
+                on_packet(packet.msg, packet.wall_us / 1e6)
+            msg = packet.msg
+            from_target = (msg.get_srcSystem(), msg.get_srcComponent()) == (system, component)
+            # before the first send, a matching message is someone else's answer (or a spontaneous PARAM_VALUE)
+            if attempts and from_target and request.answer(msg):
+                return CommandOutcome(request.accepted(msg), request.describe_answer(msg), msg, attempts)
+    if attempts == 0:
+        heard = ", ".join(f"{s}:{c}" for s, c in sorted(link.routes)) or "nothing"
+        return CommandOutcome(
+            False, f"timeout: component {system}:{component} not heard within {timeout_s:g} s (heard: {heard})"
+        )
+    return CommandOutcome(
+        False,
+        f"timeout: no answer to {request.description} from {system}:{component} within {timeout_s:g} s "
+        f"after {attempts} attempt(s) (vehicle down, or signing key missing or wrong?)",
+        attempts=attempts,
+    )

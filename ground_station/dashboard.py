@@ -1,0 +1,136 @@
+"""The operator's dashboard: a pure function of a TelemetryState and the time, drawn with rich.
+
+`render_dashboard` gives a rich renderable for `rich.live.Live`; `dashboard_text` renders the same to plain text,
+which is how the tests read it (no terminal needed).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+
+from rich.console import Console, Group, RenderableType
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
+
+from ground_station.telemetry import LINK_TIMEOUT_S, SEVERITY_NAMES, TelemetryState, alerts
+
+DASH = "—"
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS"}
+TRACKING_STYLES = {"TRACKING": "bold green", "COASTING": "bold yellow", "FAILSAFE": "bold red", "IDLE": "cyan"}
+
+
+def _fmt(value: float | None, spec: str, unit: str = "") -> str:
+    if value is None or not math.isfinite(value):
+        return DASH
+    return f"{value:{spec}}{unit}"
+
+
+def _kv_table(title: str, rows: list[tuple[str, str]]) -> Table:
+    table = Table(title=title, show_header=False, box=None, padding=(0, 1), title_justify="left")
+    table.add_column(style="dim", no_wrap=True)
+    table.add_column(justify="right", no_wrap=True)
+    for name, value in rows:
+        table.add_row(name, value)
+    return table
+
+
+def _vehicle(state: TelemetryState) -> Table:
+    return _kv_table(
+        "Vehicle 1:1",
+        [
+            ("position", f"{_fmt(state.lat_deg, '.6f')}, {_fmt(state.lon_deg, '.6f')}"),
+            ("alt MSL", _fmt(state.alt_msl_m, ".1f", " m")),
+            ("alt AGL", _fmt(state.alt_agl_m, ".1f", " m")),
+            ("airspeed", _fmt(state.airspeed_mps, ".1f", " m/s")),
+            ("groundspeed", _fmt(state.groundspeed_mps, ".1f", " m/s")),
+            ("heading", _fmt(state.heading_deg, ".0f", "°")),
+            ("climb", _fmt(state.climb_mps, "+.1f", " m/s")),
+            ("roll / pitch", f"{_fmt(state.roll_deg, '+.1f', '°')} / {_fmt(state.pitch_deg, '+.1f', '°')}"),
+            ("throttle", _fmt(state.throttle_pct, ".0f", " %")),
+        ],
+    )
+
+
+def _camera(state: TelemetryState) -> Table:
+    point = DASH
+    if state.target_x is not None and state.target_y is not None:
+        point = f"{state.target_x:.3f}, {state.target_y:.3f}"
+    ack = DASH
+    if state.last_ack is not None:
+        command, result = state.last_ack
+        ack = f"{command}: {RESULT_NAMES.get(result, str(result))}"
+    table = _kv_table(
+        "Gimbal / camera 1:100",
+        [
+            ("gimbal pitch", _fmt(state.gimbal_pitch_deg, "+.2f", "°")),
+            ("gimbal yaw", _fmt(state.gimbal_yaw_deg, "+.2f", "°")),
+            ("gimbal roll", _fmt(state.gimbal_roll_deg, "+.2f", "°")),
+            ("zoom", _fmt(state.zoom_percent, ".1f", " % of range")),
+            ("target (x, y)", point),
+            ("p (recognition)", _fmt(state.recognition_prob, ".3f")),
+            ("CLE", _fmt(state.cle_px, ".1f", " px")),
+            ("loop time", _fmt(state.loop_us, ".0f", " µs")),
+            ("controller", state.controller or DASH),
+            ("last ACK", ack),
+        ],
+    )
+    label = state.tracking
+    table.add_row("tracking", Text(label, style=TRACKING_STYLES.get(label, "")))
+    return table
+
+
+def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
+    table = Table(title="Links", title_justify="left", box=None, padding=(0, 1))
+    for header in ("component", "type", "heartbeat age", "received", "lost", "loss", "link losses"):
+        table.add_column(header, justify="right" if header != "component" else "left", no_wrap=True)
+    for (system, component), link in sorted(state.components.items()):
+        age = link.heartbeat_age_s(now_s)
+        stale = age is None or age > link_timeout_s
+        table.add_row(
+            f"{system}:{component} {link.name}",
+            DASH if link.mav_type is None else str(link.mav_type),
+            Text(_fmt(age, ".1f", " s"), style="bold red" if stale else "green"),
+            str(link.received),
+            str(link.lost),
+            f"{100.0 * link.loss_fraction:.1f} %",
+            str(link.link_losses),
+        )
+    return table
+
+
+def render_dashboard(
+    state: TelemetryState, now_s: float, *, title: str = "KURL ground station", link_timeout_s: float = LINK_TIMEOUT_S
+) -> RenderableType:
+    """The whole screen for `state` as it stands at `now_s` (same clock as the arrival times applied)."""
+    header = Text.assemble(
+        (title, "bold"),
+        f"   sim time {_fmt(state.sim_time_s, '.1f', ' s')}",
+        f"   messages {sum(state.message_counts.values())}",
+    )
+    side_by_side = Table.grid(padding=(0, 4))
+    side_by_side.add_row(_vehicle(state), _camera(state))
+    current = alerts(state, now_s, link_timeout_s)
+    alert_text = Text("\n".join(current) if current else "none", style="bold red" if current else "green")
+    events = Text("\n".join(
+        f"[{SEVERITY_NAMES[severity] if 0 <= severity < len(SEVERITY_NAMES) else severity}] {text}"
+        for _, severity, text in state.statustexts
+    ) or DASH)  # fmt: skip
+    return Group(
+        header,
+        side_by_side,
+        _links(state, now_s, link_timeout_s),
+        Panel(alert_text, title="Alerts", title_align="left"),
+        Panel(events, title="Events (STATUSTEXT)", title_align="left"),
+    )
+
+
+def dashboard_text(
+    state: TelemetryState, now_s: float, width: int = 110, *, link_timeout_s: float = LINK_TIMEOUT_S
+) -> str:
+    """The dashboard as plain text (no colours, no terminal)."""
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=width, color_system=None, force_terminal=False)
+    console.print(render_dashboard(state, now_s, link_timeout_s=link_timeout_s))
+    return buffer.getvalue()

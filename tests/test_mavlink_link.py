@@ -1,0 +1,423 @@
+"""The vehicle's MAVLink components (autopilot, camera) against the ground station's link: telemetry, commands,
+routing, signing, malformed input. Everything on 127.0.0.1 with OS-chosen ports."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import threading
+import time
+from collections import Counter
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from firmware_sim.mavlink_camera import (
+    CONTROLLER_PARAM,
+    CameraComponent,
+    OperatorCommand,
+    Periodic,
+    zoom_to_percent,
+)
+from ground_station import commands
+from ground_station.link import GroundLink, Packet, mavlink
+from ground_station.telemetry import TelemetryState, quaternion_to_euler_deg
+from sim_bridge.mavlink_autopilot import AutopilotLink, body_rates
+from tests.mavproxy_helper import AIRSPEED_MPS, ORBIT_RADIUS_M, camera_sample, drive_vehicle, fake_uav
+
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(1, 33))
+
+
+@pytest.fixture
+def ground():
+    link = GroundLink("udpin:127.0.0.1:0")
+    yield link
+    link.close()
+
+
+def url_of(link: GroundLink) -> str:
+    return f"udpout:127.0.0.1:{link.local_address[1]}"
+
+
+def collect(link: GroundLink, quiet_s: float = 0.15, limit_s: float = 3.0) -> list[Packet]:
+    """Everything that arrives until the link has been quiet for `quiet_s`."""
+    packets: list[Packet] = []
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        got = link.receive(quiet_s)
+        if not got:
+            break
+        packets.extend(got)
+    return packets
+
+
+def of_type(packets: list[Packet], kind: str) -> list:
+    return [p.msg for p in packets if p.msg.get_type() == kind]
+
+
+def announce(camera: CameraComponent, sim_time_us: int = 0, tracking: str = "idle") -> None:
+    """One control step of camera telemetry (its heartbeat teaches the ground station the camera's address)."""
+    camera.update(
+        sim_time_us, pitch_deg=-12.0, yaw_deg=40.0, roll_deg=0.0, zoom=50.0, tracking=tracking, target_x_norm=0.5,
+        target_y_norm=0.5, recognition_prob=0.2, cle_px=3.0, loop_time_us=150.0, controller="pid",
+    )  # fmt: skip
+
+
+class CameraLoop:
+    """Drives a CameraComponent from a thread the way the onboard control loop would (update, then poll)."""
+
+    def __init__(self, camera: CameraComponent, tracking: str = "idle") -> None:
+        self.camera, self.tracking = camera, tracking
+        self.commands: list[OperatorCommand] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        step = 0
+        while not self._stop.is_set():
+            announce(self.camera, step * 100_000, self.tracking)
+            self.commands.extend(self.camera.poll())
+            step += 1
+            time.sleep(0.01)
+
+    def __enter__(self) -> CameraLoop:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+# ---- rate limiting on simulation time ---------------------------------------------------------------------------
+def test_periodic_is_due_once_per_period_of_sim_time():
+    ticks = Periodic(100_000)
+    assert ticks.due(0)
+    assert not ticks.due(50_000)
+    assert ticks.due(99_999)  # a rounding shortfall of a microsecond does not skip a slot
+    assert not ticks.due(150_000)
+    assert ticks.due(200_000)
+    assert ticks.due(0)  # time went back: a new episode restarts the schedule
+    assert ticks.due(10_000_000) and not ticks.due(10_050_000)  # after a gap: restart, no burst
+    one_hz = Periodic(1_000_000)
+    assert sum(one_hz.due(k * 100_000) for k in range(100)) == 10  # 10 s of 0.1 s steps
+    fast = Periodic(100_000)
+    assert sum(fast.due(k * 25_000) for k in range(400)) == 100  # a caller at 40 Hz still gets 10 Hz
+
+
+# ---- autopilot telemetry ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dt_s", [0.1, 0.05])
+def test_autopilot_sends_a_real_autopilots_stream_on_sim_time(ground, dt_s):
+    autopilot = AutopilotLink(url_of(ground))
+    steps = round(10.0 / dt_s)
+    for k in range(steps):  # 10 s of simulation, in a few milliseconds of wall time
+        autopilot.update(round(k * dt_s * 1e6), fake_uav(k * dt_s))
+    packets = collect(ground)
+    autopilot.close()
+    counts = Counter(p.msg.get_type() for p in packets)
+    assert counts == {"HEARTBEAT": 10, "SYS_STATUS": 10, "GLOBAL_POSITION_INT": 100, "ATTITUDE": 100, "VFR_HUD": 100}
+    assert {(p.msg.get_srcSystem(), p.msg.get_srcComponent()) for p in packets} == {(1, 1)}
+    heartbeat = of_type(packets, "HEARTBEAT")[0]
+    assert heartbeat.type == mavlink.MAV_TYPE_FIXED_WING and heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    position = of_type(packets, "GLOBAL_POSITION_INT")[-1]
+    t_last = position.time_boot_ms / 1000.0
+    assert t_last == pytest.approx(9.9, abs=dt_s)  # time fields are simulation time
+    uav = fake_uav(t_last)
+    assert position.lat == round(uav.lat_deg * 1e7) and position.lon == round(uav.lon_deg * 1e7)
+    assert position.relative_alt == 300_000 and position.alt == round(uav.alt_msl_m * 1000)
+    assert position.hdg == round(uav.heading_deg * 100) % 36000
+    assert math.hypot(position.vx, position.vy) == pytest.approx(AIRSPEED_MPS * 100, abs=2)
+    hud = of_type(packets, "VFR_HUD")[-1]
+    assert (
+        hud.airspeed == pytest.approx(45.0) and hud.throttle == 62 and hud.groundspeed == pytest.approx(45.0, rel=1e-3)
+    )
+    attitude = of_type(packets, "ATTITUDE")[-1]
+    # a steady coordinated turn: body rates q = ω sin φ, r = ω cos φ from the Euler-rate kinematics
+    omega, roll = AIRSPEED_MPS / ORBIT_RADIUS_M, uav.roll_rad
+    assert attitude.rollspeed == pytest.approx(0.0, abs=1e-3)
+    assert attitude.yawspeed == pytest.approx(omega * math.cos(roll), rel=1e-2)
+    assert attitude.pitchspeed == pytest.approx(omega * math.sin(roll), rel=1e-2)
+    state = TelemetryState()
+    for p in packets:
+        state.apply(p.msg, p.wall_us / 1e6)
+    assert state.components[(1, 1)].lost == 0 and state.components[(1, 1)].received == 320
+
+
+def test_body_rates_kinematics():
+    assert body_rates((0.0, 0.0, 0.0), (0.1, 0.2, 0.3)) == pytest.approx((0.1, 0.2, 0.3))
+    p, q, r = body_rates((0.0, math.radians(90.0), 0.0), (0.0, 0.0, 1.0))
+    assert (p, q, r) == pytest.approx((-1.0, 0.0, 0.0), abs=1e-12)  # at 90° pitch yawing is rolling
+
+
+# ---- camera telemetry ----------------------------------------------------------------------------------------------
+def test_camera_reports_gimbal_tracking_zoom_and_values(ground):
+    camera = CameraComponent(url_of(ground))
+    autopilot = AutopilotLink(url_of(ground))
+    drive_vehicle(autopilot, camera, 50, coasting=range(20, 30))
+    for tracking in ("failsafe", "idle"):
+        camera.update(
+            5_000_000 if tracking == "failsafe" else 5_100_000, pitch_deg=-5.0, yaw_deg=170.0, roll_deg=1.0,
+            zoom=10.0, tracking=tracking, target_x_norm=None, target_y_norm=None, recognition_prob=None,
+            cle_px=None, loop_time_us=90.0, controller="kalman",
+        )  # fmt: skip
+    packets = [p for p in collect(ground) if p.msg.get_srcComponent() == 100]
+    camera.close()
+    autopilot.close()
+    counts = Counter(p.msg.get_type() for p in packets)
+    assert counts["HEARTBEAT"] == 6 and counts["GIMBAL_DEVICE_ATTITUDE_STATUS"] == 52
+    assert counts["CAMERA_TRACKING_IMAGE_STATUS"] == 52 and counts["NAMED_VALUE_FLOAT"] == 3 * 52
+    flags = [m.tracking_status for m in of_type(packets, "CAMERA_TRACKING_IMAGE_STATUS")]
+    active, coasting = mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING
+    assert flags[:20] == [active] * 20 and flags[20:30] == [active | coasting] * 10 and flags[30:50] == [active] * 20
+    assert (
+        flags[50] & mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR
+        and flags[51] == mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+    )
+    # gimbal attitude: the quaternion decodes to the angles reported
+    gimbal = of_type(packets, "GIMBAL_DEVICE_ATTITUDE_STATUS")
+    sample = camera_sample(7, 0.7)
+    roll, pitch, yaw = quaternion_to_euler_deg(gimbal[7].q)
+    assert (pitch, yaw, roll) == pytest.approx((sample.pitch_deg, sample.yaw_deg, 0.0), abs=1e-6)
+    assert gimbal[7].time_boot_ms == 700 and gimbal[7].flags & mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
+    # named values: p, CLE, loop time; unknown while coasting (NaN)
+    values = of_type(packets, "NAMED_VALUE_FLOAT")
+    by_name = {name: [m.value for m in values if m.name == name] for name in ("p", "cle_px", "loop_us")}
+    assert by_name["cle_px"][16] == 16.0 and math.isnan(by_name["cle_px"][25]) and math.isnan(by_name["p"][25])
+    assert by_name["p"][10] == pytest.approx(0.11) and by_name["loop_us"][0] == 180.0
+    # zoom as percent of the range, sent when it moves
+    settings = of_type(packets, "CAMERA_SETTINGS")
+    assert settings[1].zoomLevel == pytest.approx(zoom_to_percent(50.5, (10.0, 400.0)), abs=1e-4)
+    assert settings[-1].zoomLevel == 0.0
+    # the active controller, as the KURL_CTRL parameter, when it changes
+    params = [(m.param_id, m.param_value) for m in of_type(packets, "PARAM_VALUE")]
+    assert params == [(CONTROLLER_PARAM, 2.0), (CONTROLLER_PARAM, 1.0)]
+
+
+def test_long_statustext_is_chunked_and_reassembled(ground):
+    camera = CameraComponent(url_of(ground))
+    text = "failsafe entered: no camera state for 0.5 s, pointing at the Kalman prediction and zooming out"
+    camera.statustext("controller switched to kalman")
+    camera.statustext(text, severity=mavlink.MAV_SEVERITY_WARNING)
+    packets = collect(ground)
+    camera.close()
+    assert len(of_type(packets, "STATUSTEXT")) == 3
+    state = TelemetryState()
+    for p in packets:
+        state.apply(p.msg, p.wall_us / 1e6)
+    assert [(sev, t) for _, sev, t in state.statustexts] == [(6, "controller switched to kalman"), (4, text)]
+
+
+# ---- routing -----------------------------------------------------------------------------------------------------
+def test_ground_station_routes_each_command_to_the_component_it_targets(ground):
+    autopilot, camera = AutopilotLink(url_of(ground)), CameraComponent(url_of(ground))
+    drive_vehicle(autopilot, camera, 3)
+    collect(ground)
+    assert set(ground.routes) == {(1, 1), (1, 100)}
+    assert ground.routes[(1, 1)] != ground.routes[(1, 100)]  # two sockets, two addresses
+    stop = commands.stop_tracking().build(0)
+    ground.send(stop, 1, 100)
+    time.sleep(0.05)
+    polled = drive_vehicle(autopilot, camera, 1, start_step=3)
+    assert polled == [OperatorCommand("stop_tracking", {})] and autopilot.dropped_inbound == 0
+    ground.send(stop, 1, 1)  # for the autopilot: the camera must not see it
+    time.sleep(0.05)
+    assert drive_vehicle(autopilot, camera, 1, start_step=4) == [] and autopilot.dropped_inbound == 1
+    acks = of_type(collect(ground), "COMMAND_ACK")
+    assert [(a.command, a.result, a.target_system, a.target_component) for a in acks] == [
+        (mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
+    ]
+    autopilot.close()
+    camera.close()
+
+
+def test_relay_out_link_routes_a_second_ground_station_to_the_vehicle():
+    second = GroundLink("udpin:127.0.0.1:0")
+    first = GroundLink("udpin:127.0.0.1:0", outs=[f"udpout:127.0.0.1:{second.local_address[1]}"])
+    camera = CameraComponent(url_of(first))
+    relaying = threading.Event()
+    relaying.set()
+
+    def relay() -> None:
+        while relaying.is_set():
+            first.receive(0.02)
+
+    with CameraLoop(camera) as loop:
+        relay_thread = threading.Thread(target=relay, daemon=True)
+        relay_thread.start()
+        outcome = commands.run_command(second, commands.set_zoom(25.0), timeout_s=3.0)
+        time.sleep(0.05)
+        relaying.clear()
+        relay_thread.join(2.0)
+    camera.close()
+    first.close()
+    second.close()
+    assert outcome.ok, outcome.message
+    assert loop.commands == [OperatorCommand("set_zoom", {"zoom_percent": 25.0, "zoom": pytest.approx(107.5)})]
+    assert first.relayed >= 1
+
+
+# ---- every command, with its acknowledgement -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("request_", "expected"),
+    [
+        (commands.track_point(0.25, 0.75), OperatorCommand("track_point", {"x": 0.25, "y": 0.75, "radius": 0.0})),
+        (commands.stop_tracking(), OperatorCommand("stop_tracking", {})),
+        (commands.set_zoom(40.0), OperatorCommand("set_zoom", {"zoom_percent": 40.0, "zoom": 166.0})),
+        (
+            commands.point_gimbal(-10.0, 30.0),
+            OperatorCommand("set_pitch_yaw", {"pitch_deg": -10.0, "yaw_deg": 30.0, "frame": "earth"}),
+        ),
+        (commands.select_controller("kalman"), OperatorCommand("select_controller", {"controller": "kalman"})),
+        (commands.request_camera_information(), None),
+    ],
+    ids=["track", "stop", "zoom", "point", "controller", "camera_information"],
+)
+def test_command_round_trip_with_ack(ground, request_, expected):
+    camera = CameraComponent(url_of(ground))
+    received: list[Packet] = []
+    with CameraLoop(camera) as loop:
+        outcome = commands.run_command(ground, request_, timeout_s=3.0, on_packet=lambda m, t: received.append(m))
+        time.sleep(0.05)
+    camera.close()
+    assert outcome.ok, outcome.message
+    assert outcome.attempts == 1
+    if expected is None:
+        info = [m for m in received if m.get_type() == "CAMERA_INFORMATION"]
+        assert info and (info[0].resolution_h, info[0].resolution_v) == (1024, 768)
+        assert info[0].flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
+        assert loop.commands == []
+    else:
+        assert len(loop.commands) == 1 and loop.commands[0].kind == expected.kind
+        for key, value in expected.values.items():
+            got = loop.commands[0].values[key]
+            assert got == (pytest.approx(value, abs=1e-5) if isinstance(value, float) else value), key
+    assert camera.commands_accepted == 1 and camera.commands_refused == 0 and camera.rejected_unsigned == 0
+
+
+@pytest.mark.parametrize(
+    ("request_", "tracking", "result"),
+    [
+        (commands.point_gimbal(-10.0, 30.0), "tracking", mavlink.MAV_RESULT_TEMPORARILY_REJECTED),
+        (commands.set_zoom(150.0), "idle", mavlink.MAV_RESULT_DENIED),
+        (commands.track_point(1.5, 0.5), "idle", mavlink.MAV_RESULT_DENIED),
+        (commands._command_long(1, 100, mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500), "idle", mavlink.MAV_RESULT_UNSUPPORTED),
+    ],
+    ids=["point_while_tracking", "zoom_out_of_range", "track_outside_image", "unsupported"],
+)
+def test_refused_commands_are_acknowledged_with_the_reason(ground, request_, tracking, result):
+    camera = CameraComponent(url_of(ground))
+    with CameraLoop(camera, tracking=tracking) as loop:
+        outcome = commands.run_command(ground, request_, timeout_s=3.0)
+    camera.close()
+    assert not outcome.ok and outcome.reply is not None and outcome.reply.result == result
+    assert loop.commands == [] and camera.commands_refused == 1
+
+
+def test_refused_controller_choice_echoes_the_current_value(ground):
+    camera = CameraComponent(url_of(ground))
+    bad = commands.select_controller("pid")
+    bad = commands.OperatorRequest(
+        "PARAM_SET KURL_CTRL=7",
+        lambda _c: mavlink.MAVLink_param_set_message(
+            1, 100, CONTROLLER_PARAM.encode(), 7.0, mavlink.MAV_PARAM_TYPE_INT8
+        ),
+        bad.answer,
+        lambda msg: msg.param_value == 7.0,
+        bad.describe_answer,
+    )
+    with CameraLoop(camera) as loop:
+        outcome = commands.run_command(ground, bad, timeout_s=3.0)
+    camera.close()
+    assert not outcome.ok and outcome.reply.param_value == 0.0 and "pid" in outcome.message
+    assert loop.commands == []
+
+
+def test_timeout_gives_a_clear_error_when_no_vehicle_answers(ground):
+    started = time.monotonic()
+    outcome = commands.run_command(ground, commands.stop_tracking(), timeout_s=0.4)
+    assert not outcome.ok and outcome.reply is None and time.monotonic() - started < 1.0
+    assert "timeout" in outcome.message and "1:100 not heard" in outcome.message
+
+
+# ---- signing ------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("camera_key", "gs_key", "accepted", "wrong_signature"),
+    [
+        (KEY, KEY, True, False),
+        (KEY, None, False, False),
+        (KEY, OTHER_KEY, False, True),
+        (None, KEY, True, False),  # signing off on the vehicle: signed commands are simply accepted
+        (None, None, True, False),
+    ],
+    ids=["signed", "unsigned_refused", "wrong_key_refused", "vehicle_signing_off", "all_off"],
+)
+def test_signing(camera_key, gs_key, accepted, wrong_signature):
+    link = GroundLink("udpin:127.0.0.1:0", signing_key=gs_key)
+    camera = CameraComponent(url_of(link), signing_key=camera_key)
+    with CameraLoop(camera) as loop:
+        # two attempts (retry after 0.4 s) reach the camera before the 0.7 s timeout
+        outcome = commands.run_command(link, commands.set_zoom(60.0), timeout_s=0.7, retry_s=0.4)
+        time.sleep(0.05)
+    telemetry = collect(link)
+    link.close()
+    camera.close()
+    assert outcome.ok is accepted, outcome.message
+    refused = 0 if accepted else outcome.attempts  # every attempt refused and counted
+    assert outcome.attempts >= 1 and camera.rejected_unsigned == refused
+    assert camera.rejected_bad_signature == (refused if wrong_signature else 0)
+    assert [c.kind for c in loop.commands] == (["set_zoom"] if accepted else [])
+    if not accepted:
+        assert "signing key" in outcome.message
+    # a vehicle with a key signs its telemetry too (incompat_flags bit 0)
+    signed = {bool(p.raw[2] & mavlink.MAVLINK_IFLAG_SIGNED) for p in telemetry}
+    assert signed == {camera_key is not None}
+
+
+def test_a_replayed_signed_command_is_refused():
+    signed_link = GroundLink("udpin:127.0.0.1:0", signing_key=KEY)
+    camera = CameraComponent(url_of(signed_link), signing_key=KEY)
+    announce(camera)
+    collect(signed_link)
+    sniffer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sniffer.bind(("127.0.0.1", 0))
+    camera_address = signed_link.routes[(1, 100)]
+    signed_link.routes[(1, 100)] = sniffer.getsockname()  # capture the signed packet on its way
+    signed_link.send(commands.stop_tracking().build(0), 1, 100)
+    captured, _ = sniffer.recvfrom(512)
+    for _ in range(2):  # the genuine packet, then the same bytes again
+        sniffer.sendto(captured, camera_address)
+    time.sleep(0.05)
+    polled = camera.poll()
+    sniffer.close()
+    signed_link.close()
+    camera.close()
+    assert polled == [OperatorCommand("stop_tracking", {})]
+    assert camera.rejected_unsigned == 1 and camera.rejected_bad_signature == 1
+
+
+# ---- malformed input -------------------------------------------------------------------------------------------------
+def test_camera_counts_malformed_packets_and_keeps_working(ground):
+    import random
+
+    camera = CameraComponent(url_of(ground))
+    announce(camera)
+    collect(ground)
+    rng = random.Random(4)
+    good = bytes(commands.stop_tracking().build(0).pack(mavlink.MAVLink(None, 255, 190)))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+        address = ground.routes[(1, 100)]
+        for _ in range(200):
+            attacker.sendto(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))), address)
+        attacker.sendto(good[: len(good) // 2], address)  # cut short: must not swallow the next datagram
+        attacker.sendto(good, address)
+        corrupted = bytearray(good)
+        corrupted[-1] ^= 0xFF  # bad CRC
+        attacker.sendto(bytes(corrupted), address)
+        time.sleep(0.1)
+    polled = camera.poll()
+    camera.close()
+    assert polled == [OperatorCommand("stop_tracking", {})]
+    assert camera.malformed >= 2
