@@ -100,7 +100,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             receive_loop(link, writer, state, stopped)
         finally:
             writer.close()
-    print(f"recorded {writer.records} messages to {args.file}", file=sys.stderr)
+    if not args.quiet:
+        print(f"recorded {writer.records} messages to {args.file}", file=sys.stderr)
     return 0
 
 
@@ -191,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--listen", default=DEFAULT_LISTEN, help=f"where the vehicle sends to (default {DEFAULT_LISTEN})"
     )
     listen.add_argument(
-        "--out", action="append", default=[], metavar="udpout:HOST:PORT",
+        "--out", "--forward", dest="out", action="append", default=[], metavar="udpout:HOST:PORT",
         help="relay telemetry to another ground station and route its commands to the vehicle (repeatable)",
     )  # fmt: skip
     timeout = argparse.ArgumentParser(add_help=False)
@@ -206,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record", parents=[listen], help="record a .tlog until Ctrl-C / SIGTERM")
     p.add_argument("file")
+    p.add_argument("--quiet", action="store_true", help="no closing line on stderr")
     p.set_defaults(run=cmd_record)
 
     p = sub.add_parser("replay", parents=[timeout], help="a .tlog through the dashboard")

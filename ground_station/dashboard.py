@@ -14,6 +14,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from ground_station.link import mavlink
 from ground_station.telemetry import LINK_TIMEOUT_S, SEVERITY_NAMES, TelemetryState, alerts
 
 DASH = "—"
@@ -90,7 +91,7 @@ def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
         stale = age is None or age > link_timeout_s
         table.add_row(
             f"{system}:{component} {link.name}",
-            DASH if link.mav_type is None else str(link.mav_type),
+            _mav_type_name(link.mav_type),
             Text(_fmt(age, ".1f", " s"), style="bold red" if stale else "green"),
             str(link.received),
             str(link.lost),
@@ -98,6 +99,13 @@ def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
             str(link.link_losses),
         )
     return table
+
+
+def _mav_type_name(mav_type: int | None) -> str:
+    if mav_type is None:
+        return DASH
+    entry = mavlink.enums["MAV_TYPE"].get(mav_type)
+    return entry.name.removeprefix("MAV_TYPE_") if entry is not None else str(mav_type)
 
 
 def render_dashboard(

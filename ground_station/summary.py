@@ -223,7 +223,7 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
     if series.cle or series.tracking:
         fig, ax = plt.subplots(figsize=(9, 3.8))
         if series.cle:
-            t, v = zip(*series.cle)
+            t, v = _with_gaps(series.cle)
             ax.plot(t, v, lw=1.0, label="CLE")
         _shade_states(ax, series)
         ax.set(xlabel="simulation time [s]", ylabel="CLE [px]", title="Centre location error")
@@ -234,11 +234,11 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
     if series.zoom or series.prob:
         fig, (ax_zoom, ax_p) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
         if series.zoom:
-            t, v = zip(*series.zoom)
+            t, v = _with_gaps(series.zoom)
             ax_zoom.plot(t, v, lw=1.0, color="C2")
         ax_zoom.set(ylabel="zoom [% of range]", title="Zoom and recognition probability")
         if series.prob:
-            t, v = zip(*series.prob)
+            t, v = _with_gaps(series.prob)
             ax_p.plot(t, v, lw=1.0, color="C1")
         ax_p.set(xlabel="simulation time [s]", ylabel="p", ylim=(0.0, 1.0))
         for ax in (ax_zoom, ax_p):
@@ -246,6 +246,15 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
             ax.grid(alpha=0.3)
         save(fig, "zoom_p.png")
     return written
+
+
+def _with_gaps(samples: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """(t, value) with NaN inserted where samples are missing, so a plot breaks the line instead of bridging a gap."""
+    t, v = (np.array(c, dtype=float) for c in zip(*samples))
+    if len(t) < 3:
+        return t, v
+    gap = np.diff(t) > 1.5 * np.median(np.diff(t))
+    return np.insert(t, np.flatnonzero(gap) + 1, np.nan), np.insert(v, np.flatnonzero(gap) + 1, np.nan)
 
 
 def _shade_states(ax: object, series: Series) -> None:

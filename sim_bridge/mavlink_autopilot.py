@@ -21,7 +21,7 @@ HEARTBEAT_PERIOD_US = 1_000_000
 SYS_STATUS_PERIOD_US = 1_000_000
 POSITION_PERIOD_US = 100_000
 
-# What a small fixed-wing autopilot flying an orbit has on board and in use; all reported healthy.
+# What a small fixed-wing autopilot flying an orbit has on board and in use.
 SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
     | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
@@ -30,6 +30,9 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
 )  # fmt: skip
+# Health bit 0 means "error"; an absent sensor has none, and ground stations (MAVProxy's fence module) read a
+# cleared bit of an absent subsystem as a fault, so every bit is set.
+HEALTH_ALL_OK = 0xFFFFFFFF
 BASE_MODE = (
     mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
     | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
@@ -90,7 +93,7 @@ class AutopilotLink:
             )
         if self._sys_status.due(sim_time_us):
             # voltage UINT16_MAX, current -1, remaining -1: the simulated aircraft has no battery model
-            mav.sys_status_send(SENSORS, SENSORS, SENSORS, 0, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0)
+            mav.sys_status_send(SENSORS, SENSORS, HEALTH_ALL_OK, 0, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0)
         if self._position.due(sim_time_us):
             self._send_position(time_boot_ms, uav)
             self._send_attitude(sim_time_us, time_boot_ms, uav)
