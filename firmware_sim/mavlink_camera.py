@@ -38,6 +38,7 @@ CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA  # 100
 GIMBAL_DEVICE_ID = 1  # the gimbal built into this component (1..6 per the gimbal protocol)
 CONTROLLER_PARAM = "KURL_CTRL"
 CONTROLLER_NAMES: tuple[str, ...] = tuple(c.name.lower() for c in sorted(ControllerId))
+CONTROLLER_ALIASES = {"kurl": "onnx"}  # `just hil --controller kurl` runs the ONNX policy
 TRACKING_STATES = ("idle", "tracking", "coasting", "failsafe")
 
 # Messages that make the vehicle do something: with signing on they must carry a valid signature.
@@ -195,8 +196,8 @@ def tracking_status_flags(tracking: str) -> int:
 
 
 def controller_param_value(controller: str) -> float:
-    """KURL_CTRL value of a controller name; -1 for a name this build does not know."""
-    name = controller.lower()
+    """KURL_CTRL value of a controller name ("kurl" is the ONNX policy); -1 for a name this build does not know."""
+    name = CONTROLLER_ALIASES.get(controller.lower(), controller.lower())
     return float(CONTROLLER_NAMES.index(name)) if name in CONTROLLER_NAMES else -1.0
 
 

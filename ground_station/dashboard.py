@@ -29,7 +29,7 @@ def _fmt(value: float | None, spec: str, unit: str = "") -> str:
 
 
 def _kv_table(title: str, rows: list[tuple[str, str]]) -> Table:
-    table = Table(title=title, show_header=False, box=None, padding=(0, 1), title_justify="left")
+    table = Table(title=title, show_header=False, box=None, padding=(0, 1), title_justify="left", min_width=40)
     table.add_column(style="dim", no_wrap=True)
     table.add_column(justify="right", no_wrap=True)
     for name, value in rows:

@@ -17,9 +17,11 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: gimbal/camera ids >
 from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.quaternion import QuaternionBase
 
+from kurl_msgs.wire import ControllerId
+
 LINK_TIMEOUT_S = 5.0  # a component is lost after ~5 missed 1 Hz heartbeats
 CONTROLLER_PARAM = "KURL_CTRL"
-CONTROLLER_NAMES = ("pid", "kalman", "onnx")  # KURL_CTRL values 0, 1, 2 (kurl_msgs.wire.ControllerId)
+CONTROLLER_NAMES: tuple[str, ...] = tuple(c.name.lower() for c in sorted(ControllerId))  # KURL_CTRL 0, 1, 2
 STATUSTEXTS_KEPT = 6
 
 COMPONENT_NAMES = {

@@ -18,6 +18,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from firmware_sim.mavlink_camera import CameraComponent
+from ground_station.__main__ import main as gs_main
 from ground_station.dashboard import dashboard_text
 from ground_station.link import GroundLink, mavlink
 from ground_station.summary import estimate_target_track, extract_series, summarize
@@ -292,15 +293,18 @@ def test_random_bytes_on_the_ground_station_port_do_not_crash_it(tmp_path):
 
 
 # ---- summary -----------------------------------------------------------------------------------------------------
-def test_summary_of_a_recorded_flight_writes_metrics_and_plots(tmp_path):
+def test_summary_of_a_recorded_flight_writes_metrics_and_plots(tmp_path, capsys):
     path = tmp_path / "flight.tlog"
     record_link(300, coasting=range(100, 120), path=path)
-    metrics, plots = summarize(path, tmp_path / "out")
-    assert sorted(p.name for p in plots) == ["cle.png", "ground_track.png", "zoom_p.png"]
+    assert gs_main(["summary", str(path), "--out", str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr().out
+    assert "CLE median / p90" in printed and "wrote" in printed
+    plots = sorted((tmp_path / "out").glob("*.png"))
+    assert [p.name for p in plots] == ["cle.png", "ground_track.png", "zoom_p.png"]
     for plot in plots:
         data = plot.read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 20_000
-    assert json.loads((tmp_path / "out" / "gs_summary.json").read_text())["records"] == metrics["records"]
+    metrics = json.loads((tmp_path / "out" / "gs_summary.json").read_text())
     # the statistics of exactly the values the camera sent (CLE = step % 17 while tracking, p = 0.1 + step/1000)
     sent_cle = np.array([k % 17 for k in range(300) if k not in range(100, 120)], dtype=float)
     assert metrics["cle_px_median"] == pytest.approx(np.median(sent_cle))

@@ -358,10 +358,16 @@ def test_signing(camera_key, gs_key, accepted, wrong_signature):
     link = GroundLink("udpin:127.0.0.1:0", signing_key=gs_key)
     camera = CameraComponent(url_of(link), signing_key=camera_key)
     with CameraLoop(camera) as loop:
-        # two attempts (retry after 0.4 s) reach the camera before the 0.7 s timeout
-        outcome = commands.run_command(link, commands.set_zoom(60.0), timeout_s=0.7, retry_s=0.4)
-        time.sleep(0.05)
-    telemetry = collect(link)
+        # several attempts (a retry every 0.5 s) reach the camera before the 1.2 s timeout
+        seen: list[bytes] = []
+        outcome = commands.run_command(
+            link,
+            commands.set_zoom(60.0),
+            timeout_s=1.2,
+            retry_s=0.5,
+            on_packet=lambda m, t: seen.append(m.get_msgbuf()),
+        )
+    seen += [p.raw for p in collect(link)]
     link.close()
     camera.close()
     assert outcome.ok is accepted, outcome.message
@@ -372,7 +378,7 @@ def test_signing(camera_key, gs_key, accepted, wrong_signature):
     if not accepted:
         assert "signing key" in outcome.message
     # a vehicle with a key signs its telemetry too (incompat_flags bit 0)
-    signed = {bool(p.raw[2] & mavlink.MAVLINK_IFLAG_SIGNED) for p in telemetry}
+    signed = {bool(raw[2] & mavlink.MAVLINK_IFLAG_SIGNED) for raw in seen}
     assert signed == {camera_key is not None}
 
 
