@@ -13,13 +13,18 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ground_station.telemetry import LINK_TIMEOUT_S, TelemetryState, quaternion_to_euler_deg, tracking_label
+from ground_station.telemetry import TelemetryState, quaternion_to_euler_deg, tracking_label
 from ground_station.tlog import TlogContents, read_tlog
 from kurl_msgs import geometry
 from kurl_msgs.config import CameraConfig, load_config
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from rich.table import Table
 
 EARTH_RADIUS_M = 6_378_137.0
 EPISODE_RESET_S = 1.0  # simulation time going back by more than this starts a new episode
@@ -138,7 +143,7 @@ def _time_in(series: Series, label: str) -> float:
     return total
 
 
-def compute_metrics(contents: TlogContents, series: Series, link_timeout_s: float = LINK_TIMEOUT_S) -> dict:
+def compute_metrics(contents: TlogContents, series: Series) -> dict[str, Any]:
     """The summary's numbers, JSON-ready."""
     state = TelemetryState()
     for record in contents.records:
@@ -257,7 +262,7 @@ def _with_gaps(samples: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarr
     return np.insert(t, np.flatnonzero(gap) + 1, np.nan), np.insert(v, np.flatnonzero(gap) + 1, np.nan)
 
 
-def _shade_states(ax: object, series: Series) -> None:
+def _shade_states(ax: Axes, series: Series) -> None:
     """Background bands where the target was lost (coasting) or the controller in failsafe."""
     colours = {"COASTING": ("gold", "coasting"), "FAILSAFE": ("tomato", "failsafe")}
     labelled: set[str] = set()
@@ -265,11 +270,11 @@ def _shade_states(ax: object, series: Series) -> None:
         label = tracking_label(flags)
         if label in colours and t1 - t0 <= HOLD_MAX_S:
             colour, name = colours[label]
-            ax.axvspan(t0, t1, color=colour, alpha=0.3, lw=0, label=None if label in labelled else name)  # type: ignore[attr-defined]
+            ax.axvspan(t0, t1, color=colour, alpha=0.3, lw=0, label=None if label in labelled else name)
             labelled.add(label)
 
 
-def summarize(tlog: str | Path, out_dir: str | Path | None = None) -> tuple[dict, list[Path]]:
+def summarize(tlog: str | Path, out_dir: str | Path | None = None) -> tuple[dict[str, Any], list[Path]]:
     """Metrics and plots of a tlog; writes gs_summary.json and the PNGs into out_dir (default: <tlog>_summary/)."""
     tlog = Path(tlog)
     out = Path(out_dir) if out_dir is not None else tlog.with_name(f"{tlog.stem}_summary")
@@ -285,7 +290,7 @@ def summarize(tlog: str | Path, out_dir: str | Path | None = None) -> tuple[dict
     return metrics, plots
 
 
-def metrics_table(metrics: dict) -> object:
+def metrics_table(metrics: dict[str, Any]) -> Table:
     """A rich Table of the headline metrics."""
     from rich.table import Table
 
