@@ -87,10 +87,23 @@ class GimbalPlant:
         self.servo_rate_limit = np.array([*gimbal.rate_limit_deg_s, zoom_rate], dtype=np.float64)
         yaw_lo, yaw_hi = gimbal.yaw_limits_deg
         self.continuous_yaw = yaw_hi - yaw_lo >= 360.0
-        self.state = np.zeros((n, 4))
-        self.state[:, ZOOM] = cam.zoom_start
-        self.rate = np.zeros((n, 4))
+        # limits in servo coordinates as [N, 4] arrays (one clip per step; yaw's are open when it pans freely)
+        lo = [gimbal.pitch_limits_deg[0], -math.inf if self.continuous_yaw else yaw_lo, gimbal.roll_limits_deg[0],
+              math.log(cam.zoom_min) if log_zoom else cam.zoom_min]
+        hi = [gimbal.pitch_limits_deg[1], math.inf if self.continuous_yaw else yaw_hi, gimbal.roll_limits_deg[1],
+              math.log(cam.zoom_max) if log_zoom else cam.zoom_max]  # fmt: skip
+        self._servo_lo = np.broadcast_to(np.array(lo), (n, 4)).copy()
+        self._servo_hi = np.broadcast_to(np.array(hi), (n, 4)).copy()
         self._servo_cache_tick = math.nan
+        self._servo = np.zeros((n, 4))  # the state in servo coordinates (ln z), kept so a step needs no log
+        self._state = np.zeros((n, 4))
+        self.rate = np.zeros((n, 4))
+        self.reset(np.tile([0.0, 0.0, 0.0, cam.zoom_start], (n, 1)))
+
+    @property
+    def state(self) -> np.ndarray:
+        """[N, 4] pitch_deg, yaw_deg, roll_deg, zoom (set it with `reset`)."""
+        return self._state
 
     def _servo_constants(self, tick: float) -> _ServoConstants:
         """The servo's per-axis constants for one tick length, broadcast to [N, 4] (cached)."""
@@ -115,36 +128,35 @@ class GimbalPlant:
     def reset(self, state: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Set the state [N, 4] (clamped to the limits) of the masked gimbals, at rest."""
         idx = slice(None) if mask is None else np.flatnonzero(mask)
-        self.state[idx] = self.clamp(state)[idx]
+        clamped = self.clamp(state)[idx]
+        self._state[idx] = clamped
+        self._servo[idx] = clamped
+        if self.log_zoom:
+            self._servo[idx, ZOOM] = np.log(clamped[..., ZOOM])
         self.rate[idx] = 0.0
-
-    def _to_servo(self, state: np.ndarray) -> np.ndarray:
-        if not self.log_zoom:
-            return state
-        out = state.copy()
-        out[:, ZOOM] = np.log(state[:, ZOOM])
-        return out
 
     def step(self, setpoint: np.ndarray, dt: float, substeps: int) -> np.ndarray:
         """Track the setpoints [N, 4] for dt seconds as `substeps` servo ticks of dt/substeps; returns the state."""
         tick = dt / substeps
-        target = self._to_servo(self.clamp(setpoint))
-        current = self._to_servo(self.state)
+        current = self._servo
+        target = np.array(setpoint, dtype=np.float64)
+        if self.log_zoom:
+            target[:, ZOOM] = np.log(np.maximum(target[:, ZOOM], self.cam.zoom_min))
+        target = np.clip(target, self._servo_lo, self._servo_hi)
         if self.continuous_yaw:
             # the short way: aim at the copy of the setpoint nearest the current yaw
             target[:, YAW] = current[:, YAW] + _wrap_deg(target[:, YAW] - current[:, YAW])
         error, last_move = _servo_ticks(target - current, self._servo_constants(tick), substeps)
         servo = target - error
-        state = servo.copy()
         if self.continuous_yaw:
-            state[:, YAW] = _wrap_deg(servo[:, YAW])
-        rate = last_move / tick
+            servo[:, YAW] = _wrap_deg(servo[:, YAW])
+        state = servo.copy()
+        rate = last_move * (1.0 / tick)
         if self.log_zoom:
             state[:, ZOOM] = np.exp(servo[:, ZOOM])
             # the last tick's mean zoom rate: z_end·(1 − e^(−Δln z))/h
-            rate[:, ZOOM] = state[:, ZOOM] * -np.expm1(-last_move[:, ZOOM]) / tick
-        self.state = state
-        self.rate = rate
+            rate[:, ZOOM] = state[:, ZOOM] * -np.expm1(-last_move[:, ZOOM]) * (1.0 / tick)
+        self._servo, self._state, self.rate = servo, state, rate
         return state
 
 

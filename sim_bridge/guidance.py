@@ -268,7 +268,9 @@ class KinematicUav:
         self._update_velocity(idx)
 
     def _update_velocity(self, idx: np.ndarray | slice = slice(None)) -> None:
-        psi = self.yaw_rad[idx]
+        # float32 cos/sin: numpy's float64 ones are scalar loops, ~6× slower at N = 4096; the direction is good
+        # to ~1e-7 rad (micrometres of track over an episode) and the heading itself stays float64
+        psi = self.yaw_rad[idx].astype(np.float32)
         self.vel[idx, 0] = self.airspeed_mps * np.cos(psi) + self.wind_north_mps[idx]
         self.vel[idx, 1] = self.airspeed_mps * np.sin(psi) + self.wind_east_mps[idx]
 

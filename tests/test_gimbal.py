@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -184,3 +185,13 @@ def test_vibration_is_deterministic_and_mask_keeps_streams() -> None:
     out_a, out_b = a.step(DT), b.step(DT)
     np.testing.assert_array_equal(out_a[1:], out_b[1:])
     assert not np.array_equal(out_a[0], out_b[0])
+
+
+def test_a_yaw_with_end_stops_clamps_instead_of_wrapping() -> None:
+    limited = dataclasses.replace(G, yaw_limits_deg=(-120.0, 120.0))
+    p = GimbalPlant(1, limited, CAM)
+    p.reset(np.array([[-11.0, 110.0, 0.0, 50.0]]))
+    for _ in range(50):
+        yaw = p.step(np.array([[-11.0, -170.0, 0.0, 50.0]]), DT, SUBSTEPS)[0, YAW]
+        assert -120.0 <= yaw <= 110.0  # the long way round, through 0, to the end stop
+    assert yaw == pytest.approx(-120.0, abs=1e-6)
