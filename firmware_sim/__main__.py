@@ -8,6 +8,8 @@ target, zoom out to search) and leaves it by itself when they return.
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import signal
 import sys
 import time
@@ -70,18 +72,18 @@ class OnboardController:
         self.tracking = TrackingState.IDLE
         self.cle_px: float | None = None
         self._camera_gate = StepGate()
-        self._last_camera: CameraState | None = None
-        self._last_uav: UavState | None = None
+        self.last_camera: CameraState | None = None
+        self.last_uav: UavState | None = None
         self._episode: int | None = None
 
     def set_controller(self, controller: Controller) -> None:
         self.controller = controller
-        if self._last_camera is not None:
-            controller.reset(self._last_camera, self._last_uav)
+        if self.last_camera is not None:
+            controller.reset(self.last_camera, self.last_uav)
 
     def on_uav_state(self, payload: bytes) -> None:
         try:
-            self._last_uav = UavState.decode(payload)
+            self.last_uav = UavState.decode(payload)
         except WireError:
             self.counters.rx_rejected += 1
 
@@ -95,12 +97,12 @@ class OnboardController:
         except WireError:
             self.counters.rx_rejected += 1
             return None
-        uav = self._last_uav if self._last_uav is not None and self._last_uav.step_id == camera.step_id else None
+        uav = self.last_uav if self.last_uav is not None and self.last_uav.step_id == camera.step_id else None
         if camera.episode_start or self._episode != camera.episode:
             self._episode = camera.episode
             self.controller.reset(camera, uav)
         self.in_failsafe = False
-        self._last_camera = camera
+        self.last_camera = camera
         t0 = time.perf_counter()
         setpoint, tracking = self._decide(camera, uav)
         self.last_decision_us = (time.perf_counter() - t0) * 1e6
@@ -124,6 +126,37 @@ class OnboardController:
         setpoint = clamp_gimbal(target[None], self.cfg.gimbal, self.cfg.camera)[0]
         return setpoint, TrackingState.IDLE
 
+    def apply_operator(self, kind: str, values: dict, uav_yaw_deg: float | None) -> str | None:
+        """Apply a ground-station command (already acknowledged by the MAVLink component); returns an event text."""
+        measured = self.last_setpoint if self.last_setpoint is not None else None
+        if kind == "track_point":
+            self.mode = GimbalMode.TRACK
+            self.manual_setpoint = None
+            if self.last_camera is not None:
+                self.controller.reset(self.last_camera, self.last_uav)
+            return "tracking started"
+        if kind == "stop_tracking":
+            self.mode = GimbalMode.HOLD
+            self.manual_setpoint = measured
+            return "tracking stopped, holding"
+        if kind == "set_zoom":
+            if self.mode == GimbalMode.TRACK:
+                return "zoom request ignored: the tracker owns the zoom while tracking"
+            base = self.manual_setpoint if self.manual_setpoint is not None else measured
+            if base is not None:
+                self.manual_setpoint = np.array([base[0], base[1], base[2], float(values["zoom"])])
+            return f"zoom {float(values['zoom']):.0f}x"
+        if kind == "set_pitch_yaw":
+            yaw = float(values["yaw_deg"])
+            if values.get("frame") == "vehicle" and uav_yaw_deg is not None:
+                yaw += uav_yaw_deg
+            base = self.manual_setpoint if self.manual_setpoint is not None else measured
+            zoom = float(base[3]) if base is not None else self.cfg.camera.zoom_start
+            self.mode = GimbalMode.MANUAL
+            self.manual_setpoint = np.array([float(values["pitch_deg"]), yaw, 0.0, zoom])
+            return f"manual pointing pitch {values['pitch_deg']:.1f} yaw {yaw:.1f}"
+        return None
+
     def enter_failsafe(self) -> None:
         """Watchdog: camera states stopped. Zoom out to search; the next camera state resumes normal control."""
         if not self.in_failsafe:
@@ -132,7 +165,7 @@ class OnboardController:
             self.tracking = TrackingState.FAILSAFE
 
     def status(self) -> ControllerStatus:
-        cam = self._last_camera
+        cam = self.last_camera
         return ControllerStatus(
             cam.step_id if cam else 0, cam.sim_time_us if cam else 0, episode=cam.episode if cam else 0,
             tracking=self.tracking, controller=self.controller.controller_id,
@@ -165,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     onboard = OnboardController(cfg, controller)
+    camera_link = _camera_component(cfg, args)
     uav = cfg.network.uav_id
     camera_inbox, uav_inbox = Inbox(), Inbox()
     stop = False
@@ -190,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 for p in uav_inbox.drain():
                     onboard.on_uav_state(p)
                 if payload is None:
-                    if time.monotonic() - last_rx > watchdog_s and onboard._last_camera is not None:
+                    if time.monotonic() - last_rx > watchdog_s and onboard.last_camera is not None:
                         onboard.enter_failsafe()
                     continue
                 last_rx = time.monotonic()
@@ -200,10 +234,62 @@ def run(args: argparse.Namespace) -> int:
                 if args.inject_delay_ms:
                     time.sleep(args.inject_delay_ms / 1000.0)  # fault injection: a slow onboard computer
                 cmd_pub.put(cmd.encode())
-                status_pub.put(onboard.status().encode())
+                status = onboard.status()
+                status_pub.put(status.encode())
+                if camera_link is not None:
+                    _mavlink_step(camera_link, onboard, cfg, args)
         finally:
             token.undeclare()
+            if camera_link is not None:
+                camera_link.close()
     return 0
+
+
+def _camera_component(cfg: KurlConfig, args: argparse.Namespace):
+    url = cfg.network.mavlink_out
+    if not url or url == "none":
+        return None
+    from firmware_sim.mavlink_camera import CameraComponent, parse_signing_key
+
+    key_text = args.signing_key or os.environ.get("KURL_MAVLINK_KEY")
+    key = parse_signing_key(key_text) if key_text else None
+    cam = cfg.camera
+    return CameraComponent(url, signing_key=key, zoom_range=(cam.zoom_min, cam.zoom_max),
+                           image_size=(cam.image_width_px, cam.image_height_px))
+
+
+_TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking",
+                   TrackingState.COASTING: "coasting", TrackingState.FAILSAFE: "failsafe"}
+
+
+def _mavlink_step(link, onboard: OnboardController, cfg: KurlConfig, args: argparse.Namespace) -> None:
+    """Telemetry of this step to the ground station, then its commands."""
+    camera = onboard.last_camera
+    w, h = cfg.camera.image_width_px, cfg.camera.image_height_px
+    seen = camera.target_valid
+    link.update(
+        camera.sim_time_us, pitch_deg=camera.pitch_deg, yaw_deg=camera.yaw_deg, roll_deg=camera.roll_deg,
+        zoom=camera.zoom, tracking=_TRACKING_NAMES[onboard.tracking],
+        target_x_norm=0.5 + camera.target_x_px / w if seen else None,
+        target_y_norm=0.5 + camera.target_y_px / h if seen else None,
+        recognition_prob=camera.recognition_prob if seen else None, cle_px=onboard.cle_px,
+        loop_time_us=onboard.last_decision_us, controller=onboard.controller.name,
+    )
+    uav = onboard.last_uav
+    uav_yaw = math.degrees(uav.yaw_rad) if uav is not None else None
+    for command in link.poll():
+        if command.kind == "select_controller":
+            name = str(command.values["controller"])
+            try:
+                kind, model = resolve_controller(name, args.model)
+                onboard.set_controller(make_controller(kind, cfg, model))
+                event = f"controller {name}"
+            except (ModelError, ValueError) as exc:
+                event = f"controller {name} refused: {exc}"
+        else:
+            event = onboard.apply_operator(command.kind, command.values, uav_yaw)
+        if event:
+            link.statustext(event)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -216,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rtf", type=float, default=None, help="real-time factor (scales the watchdog)")
     p.add_argument("--watchdog-s", type=float, default=1.0, help="failsafe after this long without camera states (lockstep)")
     p.add_argument("--mavlink-out", default=None)
+    p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex digits (or KURL_MAVLINK_KEY)")
     p.add_argument("--inject-delay-ms", type=float, default=0.0, help="fault injection: delay every command")
     return p
 

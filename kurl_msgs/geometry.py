@@ -33,34 +33,35 @@ AREA_POINT_OFFSET_M = 2.0
 MIN_DEPTH_M = 1e-5
 
 
-def _rot_x(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([o, z, z, z, c, -s, z, s, c], axis=-1).reshape(*a.shape, 3, 3)
-
-
-def _rot_y(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(*a.shape, 3, 3)
-
-
-def _rot_z(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(*a.shape, 3, 3)
+def _zyx(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Rz(yaw)·Ry(pitch)·Rx(roll) [N, 3, 3] in closed form (one allocation: this runs every physics step)."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = np.empty((*np.shape(roll), 3, 3))
+    r[..., 0, 0] = cy * cp
+    r[..., 0, 1] = cy * sp * sr - sy * cr
+    r[..., 0, 2] = cy * sp * cr + sy * sr
+    r[..., 1, 0] = sy * cp
+    r[..., 1, 1] = sy * sp * sr + cy * cr
+    r[..., 1, 2] = sy * sp * cr - cy * sr
+    r[..., 2, 0] = -sp
+    r[..., 2, 1] = cp * sr
+    r[..., 2, 2] = cp * cr
+    return r
 
 
 def euler_to_matrix(roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Body → world rotation [N, 3, 3] from aerospace ZYX Euler angles (the paper's R_u^w)."""
     roll, pitch, yaw = (np.asarray(a, dtype=np.float64) for a in (roll_rad, pitch_rad, yaw_rad))
-    return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+    return _zyx(roll, pitch, yaw)
 
 
 def camera_to_world(pitch_deg: np.ndarray, yaw_deg: np.ndarray, roll_deg: np.ndarray) -> np.ndarray:
-    """Camera → world rotation [N, 3, 3] of the earth-stabilised gimbal."""
+    """Camera → world rotation [N, 3, 3] of the earth-stabilised gimbal: Rz(yaw)·Ry(pitch)·Rx(roll)·P."""
     p, y, r = (np.radians(np.asarray(a, dtype=np.float64)) for a in (pitch_deg, yaw_deg, roll_deg))
-    return _rot_z(y) @ _rot_y(p) @ _rot_x(r) @ CAM_TO_BODY
+    # right-multiplying by P permutes columns: camera x, y, z are level y, z, x
+    return _zyx(r, p, y)[..., [1, 2, 0]]
 
 
 def hfov_deg(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
