@@ -143,9 +143,10 @@ def run(args: argparse.Namespace) -> int:
     dt = cfg.time.control_period_s
     steps = cfg.time.episode_steps
     missed_total = 0
-    wall_start = time.perf_counter()
+    wall_start = loop_start = time.perf_counter()
     try:
         node.wait_for_controller(cfg.network.peer_wait_timeout_s)
+        loop_start = time.perf_counter()
         for ep in range(args.episodes):
             sim.reset(seed=args.seed + ep, episode=ep)
             pace_start = time.perf_counter()
@@ -193,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "sim_seconds": round(sum(e.steps for e in recorder.episodes) * dt, 3),
             "wall_seconds": round(wall, 3),
+            "loop_wall_seconds": round(time.perf_counter() - loop_start, 3),  # from step 0, without the peer wait
             "commands_missed": missed_total,
             "commands_rejected": node.rejected,
             "commands_stale": node.stale,
