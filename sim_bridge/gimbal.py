@@ -88,8 +88,12 @@ class GimbalPlant:
         yaw_lo, yaw_hi = gimbal.yaw_limits_deg
         self.continuous_yaw = yaw_hi - yaw_lo >= 360.0
         # limits in servo coordinates as [N, 4] arrays (one clip per step; yaw's are open when it pans freely)
-        lo = [gimbal.pitch_limits_deg[0], -math.inf if self.continuous_yaw else yaw_lo, gimbal.roll_limits_deg[0],
-              math.log(cam.zoom_min) if log_zoom else cam.zoom_min]
+        lo = [
+            gimbal.pitch_limits_deg[0],
+            -math.inf if self.continuous_yaw else yaw_lo,
+            gimbal.roll_limits_deg[0],
+            math.log(cam.zoom_min) if log_zoom else cam.zoom_min,
+        ]
         hi = [gimbal.pitch_limits_deg[1], math.inf if self.continuous_yaw else yaw_hi, gimbal.roll_limits_deg[1],
               math.log(cam.zoom_max) if log_zoom else cam.zoom_max]  # fmt: skip
         self._servo_lo = np.broadcast_to(np.array(lo), (n, 4)).copy()

@@ -36,7 +36,9 @@ def wrap_rad(angle_rad: np.ndarray) -> np.ndarray:
     return a - _TWO_PI * np.floor((a + np.pi) * (1.0 / _TWO_PI))
 
 
-def _unit_field(x: np.ndarray, y: np.ndarray, radius_m: float, clockwise: bool) -> tuple[np.ndarray, np.ndarray]:
+def _unit_field(
+    x: np.ndarray, y: np.ndarray, radius_m: float | np.ndarray, clockwise: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit field (north, east components) at relative position (x, y); column arrays keep it fast at large N.
 
     Written as f̂ = a·(x, y) + b·(y, −x) with a = −(d² − r²)/(d·(d² + r²)) and b = ∓2r/(d² + r²), which is
@@ -54,7 +56,7 @@ def _course(
     y: np.ndarray,
     vtx: np.ndarray,
     vty: np.ndarray,
-    radius_m: float,
+    radius_m: float | np.ndarray,
     speed: np.ndarray,
     clockwise: bool,
     excess_speed2: np.ndarray | None = None,
@@ -71,7 +73,9 @@ def _course(
     return vtx + k * fx, vty + k * fy
 
 
-def standoff_field(rel_pos_ne: np.ndarray, radius_m: float, speed_mps: float, clockwise: bool = False) -> np.ndarray:
+def standoff_field(
+    rel_pos_ne: np.ndarray, radius_m: float | np.ndarray, speed_mps: float, clockwise: bool = False
+) -> np.ndarray:
     """The Lyapunov guidance vector field [N, 2] (north, east) at positions [N, 2] relative to the target; |f| = speed."""
     rel = np.asarray(rel_pos_ne, dtype=np.float64)
     fx, fy = _unit_field(rel[..., 0], rel[..., 1], radius_m, clockwise)
@@ -79,7 +83,11 @@ def standoff_field(rel_pos_ne: np.ndarray, radius_m: float, speed_mps: float, cl
 
 
 def standoff_velocity(
-    rel_pos_ne: np.ndarray, target_vel_ne: np.ndarray, radius_m: float, speed_mps: np.ndarray, clockwise: bool = False
+    rel_pos_ne: np.ndarray,
+    target_vel_ne: np.ndarray,
+    radius_m: float | np.ndarray,
+    speed_mps: np.ndarray,
+    clockwise: bool = False,
 ) -> np.ndarray:
     """Desired ground velocity [N, 2]: target velocity + the field direction, scaled so that |v| = speed_mps.
 
@@ -94,7 +102,11 @@ def standoff_velocity(
 
 
 def standoff_course(
-    rel_pos_ne: np.ndarray, target_vel_ne: np.ndarray, radius_m: float, speed_mps: np.ndarray, clockwise: bool = False
+    rel_pos_ne: np.ndarray,
+    target_vel_ne: np.ndarray,
+    radius_m: float | np.ndarray,
+    speed_mps: np.ndarray,
+    clockwise: bool = False,
 ) -> np.ndarray:
     """Desired ground course [N] rad (from north towards east) to converge on and hold the standoff circle."""
     rel = np.asarray(rel_pos_ne, dtype=np.float64)
@@ -107,7 +119,7 @@ def standoff_guidance(
     rel_pos_ne: np.ndarray,
     rel_vel_ne: np.ndarray,
     target_vel_ne: np.ndarray,
-    radius_m: float,
+    radius_m: float | np.ndarray,
     speed_mps: np.ndarray,
     clockwise: bool = False,
     horizon_s: float = 0.25,
@@ -135,7 +147,7 @@ def _guidance(
     rvy: np.ndarray,
     vtx: np.ndarray,
     vty: np.ndarray,
-    radius_m: float,
+    radius_m: float | np.ndarray,
     speed: np.ndarray,
     clockwise: bool,
     horizon_s: float,
@@ -154,7 +166,7 @@ def course_rate_feedforward(
     rel_pos_ne: np.ndarray,
     rel_vel_ne: np.ndarray,
     target_vel_ne: np.ndarray,
-    radius_m: float,
+    radius_m: float | np.ndarray,
     speed_mps: np.ndarray,
     clockwise: bool = False,
     horizon_s: float = 0.25,
@@ -198,19 +210,22 @@ def bank_command_scalar(
     return min(max(bank, -max_bank_rad), max_bank_rad)
 
 
-def orbit_bank_rad(speed_mps: float, radius_m: float, clockwise: bool = False) -> float:
+def orbit_bank_rad(speed_mps: np.ndarray, radius_m: np.ndarray, clockwise: bool = False) -> np.ndarray:
     """Steady bank of a coordinated turn on a circle (still air): tan φ = V²/(g·r); right turn (clockwise) > 0."""
-    bank = math.atan(speed_mps**2 / (GRAVITY_MPS2 * radius_m))
+    bank = np.arctan(np.square(speed_mps) / (GRAVITY_MPS2 * np.asarray(radius_m)))
     return bank if clockwise else -bank
 
 
 def orbit_start(
-    target_pos: np.ndarray, bearing_rad: np.ndarray, radius_m: float, clockwise: bool = False
+    target_pos: np.ndarray, bearing_rad: np.ndarray, radius_m: float | np.ndarray, clockwise: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A point on the standoff circle [N, 2] (north, east) at a bearing from the target, and the tangent heading [N]."""
+    """A point on the standoff circle [N, 2] (north, east) at a bearing from the target, and the tangent heading [N].
+
+    radius_m: one radius or one per UAV [N].
+    """
     b = np.asarray(bearing_rad, dtype=np.float64)
     centre = np.asarray(target_pos, dtype=np.float64)[..., :2]
-    pos = centre + radius_m * np.stack([np.cos(b), np.sin(b)], axis=-1)
+    pos = centre + np.asarray(radius_m, dtype=np.float64)[..., None] * np.stack([np.cos(b), np.sin(b)], axis=-1)
     heading = wrap_rad(b + (0.5 * np.pi if clockwise else -0.5 * np.pi))
     return pos, heading
 
@@ -222,6 +237,8 @@ class KinematicUav:
     (a roll loop's response), turn rate is the coordinated g·tan φ / V, and the heading is integrated with
     the mean turn rate of the step. An optional constant wind [2] or [N, 2] (north, east, m/s) drifts the
     ground track; the guidance works on ground course, as the JSBSim aircraft's does.
+
+    `airspeed_mps` and `radius_m` are per-UAV arrays [N] (from the config; a world model may randomise them).
     """
 
     def __init__(
@@ -239,9 +256,9 @@ class KinematicUav:
         self.n = n
         self.rng = rng
         self.clockwise = clockwise
-        self.airspeed_mps = cfg.uav.airspeed_mps
+        self.airspeed_mps = np.full(n, cfg.uav.airspeed_mps)
         self.altitude_m = cfg.uav.altitude_agl_m
-        self.radius_m = cfg.uav.standoff_radius_m
+        self.radius_m = np.full(n, cfg.uav.standoff_radius_m)
         self.max_bank_rad = math.radians(cfg.uav.max_bank_deg)
         self.roll_time_constant_s = roll_time_constant_s
         self.course_gain = course_gain
@@ -260,19 +277,20 @@ class KinematicUav:
         idx = np.arange(self.n) if mask is None else np.flatnonzero(mask)
         # draw for every UAV so that which ones reset never shifts the random stream of the others
         bearing = self.rng.uniform(-np.pi, np.pi, self.n)[idx]
-        pos_ne, heading = orbit_start(np.asarray(target_pos)[idx], bearing, self.radius_m, self.clockwise)
+        pos_ne, heading = orbit_start(np.asarray(target_pos)[idx], bearing, self.radius_m[idx], self.clockwise)
         self.pos[idx, :2] = pos_ne
         self.pos[idx, 2] = -self.altitude_m
         self.yaw_rad[idx] = heading
-        self.roll_rad[idx] = orbit_bank_rad(self.airspeed_mps, self.radius_m, self.clockwise)
+        self.roll_rad[idx] = orbit_bank_rad(self.airspeed_mps[idx], self.radius_m[idx], self.clockwise)
         self._update_velocity(idx)
 
     def _update_velocity(self, idx: np.ndarray | slice = slice(None)) -> None:
         # float32 cos/sin: numpy's float64 ones are scalar loops, ~6× slower at N = 4096; the direction is good
         # to ~1e-7 rad (micrometres of track over an episode) and the heading itself stays float64
         psi = self.yaw_rad[idx].astype(np.float32)
-        self.vel[idx, 0] = self.airspeed_mps * np.cos(psi) + self.wind_north_mps[idx]
-        self.vel[idx, 1] = self.airspeed_mps * np.sin(psi) + self.wind_east_mps[idx]
+        speed = self.airspeed_mps[idx]
+        self.vel[idx, 0] = speed * np.cos(psi) + self.wind_north_mps[idx]
+        self.vel[idx, 1] = speed * np.sin(psi) + self.wind_east_mps[idx]
 
     def step(self, target_pos: np.ndarray, target_vel: np.ndarray, dt: float) -> None:
         """Advance dt seconds: guidance → bank command → roll lag → coordinated turn → position."""

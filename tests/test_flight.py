@@ -287,3 +287,19 @@ def test_bad_aircraft_and_untrimmable_flight_fail_clearly() -> None:
         JsbsimUav(CFG, "no-such-plane")
     with JsbsimUav(CFG, "c310") as uav, pytest.raises(RuntimeError, match="cannot trim c310"):
         uav.reset(np.zeros(3), np.zeros(3), np.random.default_rng(0))  # 45 m/s is below a c310's stall
+
+
+def test_kinematic_uav_takes_per_uav_airspeed_and_radius() -> None:
+    n = 64
+    rng = np.random.default_rng(6)
+    uav = KinematicUav(n, CFG, rng)
+    uav.airspeed_mps = rng.uniform(35.0, 55.0, n)
+    uav.radius_m = rng.uniform(900.0, 2000.0, n)
+    targets = np.zeros((n, 3))
+    uav.reset(targets)
+    np.testing.assert_allclose(np.hypot(uav.pos[:, 0], uav.pos[:, 1]), uav.radius_m)
+    for _ in range(STEPS):
+        uav.step(targets, np.zeros((n, 3)), DT)
+    np.testing.assert_allclose(np.hypot(uav.pos[:, 0], uav.pos[:, 1]), uav.radius_m, rtol=0.01)
+    np.testing.assert_allclose(np.linalg.norm(uav.vel, axis=1), uav.airspeed_mps)
+    np.testing.assert_allclose(uav.roll_rad, orbit_bank_rad(uav.airspeed_mps, uav.radius_m), atol=math.radians(0.5))

@@ -60,7 +60,9 @@ def test_small_step_is_a_first_order_lag() -> None:
     np.testing.assert_allclose(p.state[0, [YAW, ROLL, ZOOM]], START[[YAW, ROLL, ZOOM]])
 
 
-@pytest.mark.parametrize(("axis", "limit", "delta"), [(PITCH, G.rate_limit_deg_s[0], -60.0), (YAW, G.rate_limit_deg_s[1], 60.0)])
+@pytest.mark.parametrize(
+    ("axis", "limit", "delta"), [(PITCH, G.rate_limit_deg_s[0], -60.0), (YAW, G.rate_limit_deg_s[1], 60.0)]
+)
 def test_large_step_slews_at_the_rate_limit(axis: int, limit: float, delta: float) -> None:
     p = plant()
     setpoint = START.copy()
