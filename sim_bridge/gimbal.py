@@ -16,7 +16,8 @@ Zoom: a motorised zoom lens moves its focal length by a ratio per unit time, not
 reference zoom (`camera.zoom_ref`): 150 /s at 50x is 3 /s in ln z, i.e. 30 /s at 10x and 1200 /s at 400x.
 Zoom's time constant applies to ln z too. (`log_zoom=False` gives a linear zoom axis instead.)
 
-For speed the `substeps` servo ticks of one call are evaluated in closed form: the error shrinks by R·h per
+The setpoint is held over one call (a command arrives once per control period). For speed the `substeps`
+servo ticks of one call are evaluated in closed form: the error shrinks by R·h per
 tick while it is larger than R·h/(1 − e^(−h/τ)), then by the factor e^(−h/τ) per tick, so the count of
 slewing ticks and the final error follow directly (one pass over the batch instead of `substeps`; the test
 suite checks it against the tick-by-tick loop).
