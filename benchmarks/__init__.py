@@ -1,0 +1,1 @@
+"""`just bench`: speed and memory figures measured side by side in one run (medians and ratios)."""

@@ -1,0 +1,307 @@
+"""`just bench`: one table of speed and memory figures, each with its target, written to reports/bench.json.
+
+Everything is measured in this run, on this machine, side by side (the machines are shared and noisy: medians of
+repeats and ratios of things measured together). Sections that need an artefact that does not exist yet (a trained
+policy) say so instead of printing a number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+POLICY = REPO / "models" / "kurl_policy.onnx"
+
+
+@dataclass
+class Row:
+    section: str
+    name: str
+    value: float | None
+    unit: str
+    target: str = ""
+    note: str = ""
+
+    def met(self) -> str:
+        """'yes'/'no' against a target of the form '>= X' or '<= X'; '' when there is none."""
+        m = re.match(r"^(>=|<=)\s*([0-9.e+-]+)", self.target)
+        if not m or self.value is None:
+            return ""
+        bound = float(m.group(2))
+        return "yes" if (self.value >= bound if m.group(1) == ">=" else self.value <= bound) else "no"
+
+
+def _median(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+# -- lockstep over Zenoh --------------------------------------------------------------------------------------------
+def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
+    rows = []
+    controllers = ["kalman", "pid"] + (["kurl"] if POLICY.exists() else [])
+    for controller in controllers:
+        rtfs, per_episode = [], []
+        for _ in range(repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                subprocess.run(
+                    [PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes), "--out", tmp,
+                     "--no-tlog", "--quiet", "--mavlink-out", "none"],
+                    check=True, capture_output=True, text=True, timeout=600,
+                )
+                s = json.loads((Path(tmp) / "summary.json").read_text())
+            rtfs.append(s["sim_seconds"] / s["loop_wall_seconds"])
+            per_episode.append(s["loop_wall_seconds"] / s["episodes"])
+        rows.append(Row("lockstep over Zenoh", f"real-time factor ({controller})", _median(rtfs), "x", ">= 100",
+                        f"{episodes} x 400 steps, median of {repeats}"))
+        rows.append(Row("lockstep over Zenoh", f"wall time per 400-step episode ({controller})", _median(per_episode),
+                        "s", "<= 0.4"))
+    return rows
+
+
+# -- the controller, in-process ---------------------------------------------------------------------------------------
+def bench_decision_time(steps: int) -> list[Row]:
+    from firmware_sim.__main__ import resolve_controller
+    from firmware_sim.controllers import make_controller
+    from kurl_msgs.config import load_config
+    from sim_bridge.simulator import Simulator
+
+    cfg = load_config()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        sim = Simulator(cfg, output_dir=tmp)
+        sim_step = []
+        names = ["pid", "kalman"] + (["kurl"] if POLICY.exists() else [])
+        for name in names:
+            kind, model = resolve_controller(name, None)
+            controller = make_controller(kind, cfg, model)
+            sim.reset(seed=3)
+            camera, uav = sim.camera_state(), sim.uav_state()
+            controller.reset(camera, uav)
+            times = []
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                decision = controller.step(camera, uav)
+                times.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                sim.step(decision.setpoint)
+                sim_step.append(time.perf_counter() - t0)
+                camera, uav = sim.camera_state(), sim.uav_state()
+            us = np.array(times) * 1e6
+            rows.append(Row("controller", f"decision time p50 ({name})", float(np.percentile(us, 50)), "us"))
+            rows.append(Row("controller", f"decision time p99 ({name})", float(np.percentile(us, 99)), "us"))
+        rows.append(Row("simulator", "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
+                        float(np.percentile(np.array(sim_step) * 1e6, 50)), "us"))
+    return rows
+
+
+def bench_startup(repeats: int) -> list[Row]:
+    from sim_bridge.hil import free_port
+
+    import_s, up_s, rss_mb = [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([PY, "-c", "import firmware_sim.__main__, firmware_sim.controllers"], check=True)
+        import_s.append(time.perf_counter() - t0)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kurl" if POLICY.exists() else "kalman",
+                                 "--endpoint", endpoint, "--mavlink-out", "none"], stdout=subprocess.PIPE, text=True)
+        try:
+            line = proc.stdout.readline()
+            up_s.append(time.perf_counter() - t0)
+            if "up on" not in line:
+                raise RuntimeError(f"controller did not start: {line!r}")
+            time.sleep(0.3)
+            status = Path(f"/proc/{proc.pid}/status").read_text()
+            rss_mb.append(int(re.search(r"VmRSS:\s+(\d+) kB", status).group(1)) / 1024)
+        finally:
+            proc.terminate()
+            proc.wait(10)
+    return [
+        Row("controller", "interpreter start + import of the onboard process", _median(import_s), "s", "<= 1.0"),
+        Row("controller", "process start to ready on the bus", _median(up_s), "s", "<= 1.0"),
+        Row("controller", "resident memory when ready", _median(rss_mb), "MiB", "<= 200"),
+    ]
+
+
+# -- world model against the full simulator ---------------------------------------------------------------------------
+def bench_world_model(seconds: float) -> list[Row]:
+    try:
+        from policy_export.world_model import WorldModel
+    except ImportError as exc:
+        return [Row("world model", "world model", None, "", note=f"not available: {exc}")]
+    from kurl_msgs.config import load_config
+    from sim_bridge.env import TrackingEnv
+
+    cfg = load_config()
+    rows = []
+    rng = np.random.default_rng(0)
+
+    def rate(step: Callable[[], None], n_envs: int) -> float:
+        step()
+        count, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            step()
+            count += 1
+        return count * n_envs / (time.perf_counter() - t0)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = TrackingEnv(cfg, output_dir=tmp)
+        env.reset(seed=0)
+
+        def full_step() -> None:
+            _, _, term, trunc, _ = env.step(rng.integers(0, 5, 4))
+            if term or trunc:
+                env.reset()
+
+        full = rate(full_step, 1)
+    rows.append(Row("world model", "full simulator (gymnasium env, N = 1)", full, "steps/s"))
+    for n in (1, 256, 4096):
+        wm = WorldModel(n, cfg, seed=0)
+        wm.reset(seed=0)
+        actions = rng.integers(0, 5, (n, 4))
+        wm_rate = rate(lambda wm=wm, actions=actions: wm.step(actions), n)
+        target = ">= 2000000" if n == 4096 else ""
+        rows.append(Row("world model", f"world model steps/s (N = {n})", wm_rate, "steps/s", target))
+        if n == 4096:
+            rows.append(Row("world model", "world model / full simulator, per env step", wm_rate / full, "x", ">= 1000",
+                            "the paper's world model: ~10x its simulator"))
+    return rows
+
+
+# -- policy inference --------------------------------------------------------------------------------------------------
+def bench_inference(steps: int) -> list[Row]:
+    if not POLICY.exists():
+        return [Row("policy", "ONNX Runtime vs torch eager", None, "", note="no models/kurl_policy.onnx yet")]
+    import onnxruntime as ort
+
+    from kurl_msgs.layout import ONNX_INPUT_HIDDEN, ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    sess = ort.InferenceSession(str(POLICY), opts, providers=["CPUExecutionProvider"])
+    h_shape = [d if isinstance(d, int) else 1 for d in sess.get_inputs()[2].shape]
+    feeds = {ONNX_INPUT_OBS: np.zeros((1, 5), np.float32), ONNX_INPUT_PREV_ACTION: np.zeros((1, 4), np.float32),
+             ONNX_INPUT_HIDDEN: np.zeros(h_shape, np.float32)}
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        _, h = sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+        feeds[ONNX_INPUT_HIDDEN] = h
+    ort_us = float(np.median(times) * 1e6)
+    rows = [Row("policy", "ONNX Runtime per policy step (batch 1)", ort_us, "us")]
+    checkpoint = REPO / "models" / "kurl_policy.pt"
+    if checkpoint.exists():
+        import torch
+
+        from policy_export.export import actor_for_export
+
+        torch.set_num_threads(1)
+        actor = actor_for_export(checkpoint)
+        obs, prev, h = (torch.from_numpy(feeds[k]) for k in (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN))
+        times = []
+        with torch.inference_mode():
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                _, h = actor(obs, prev, h)
+                times.append(time.perf_counter() - t0)
+        torch_us = float(np.median(times) * 1e6)
+        rows.append(Row("policy", "torch eager per policy step (batch 1)", torch_us, "us"))
+        rows.append(Row("policy", "torch eager / ONNX Runtime", torch_us / ort_us, "x", ">= 2"))
+    else:
+        rows.append(Row("policy", "torch eager per policy step", None, "", note="no models/kurl_policy.pt checkpoint"))
+    return rows
+
+
+# -- training ----------------------------------------------------------------------------------------------------------
+def bench_training() -> list[Row]:
+    report = REPO / "models" / "train_report.json"
+    if not report.exists():
+        return [Row("training", "just train", None, "", note="no models/train_report.json: run `just train`")]
+    r = json.loads(report.read_text())
+    return [
+        Row("training", "PPO training steps/s (world model)", r.get("ppo_steps_per_s"), "steps/s"),
+        Row("training", "`just train` wall time", r.get("wall_seconds"), "s", "<= 600", "from models/train_report.json"),
+    ]
+
+
+# -- tlog --------------------------------------------------------------------------------------------------------------
+def bench_tlog(records: int) -> list[Row]:
+    from ground_station.tlog import TlogWriter
+
+    packet = bytes(range(40))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.tlog"
+        stamp = int(time.time() * 1e6)
+        t0 = time.perf_counter()
+        with TlogWriter(path) as writer:
+            for i in range(records):
+                writer.write([(stamp + i, packet)])  # one flush per message, as the recorder does
+        per_message = (time.perf_counter() - t0) / records
+    return [Row("ground station", "tlog write, flushed per message", 1.0 / per_message, "msg/s", ">= 10000",
+                "a vehicle sends ~60 msg/s")]
+
+
+def print_table(rows: list[Row]) -> None:
+    width = max(len(r.name) for r in rows)
+    section = None
+    for r in rows:
+        if r.section != section:
+            section = r.section
+            print(f"\n{section}")
+        value = "-" if r.value is None else (f"{r.value:,.0f}" if abs(r.value) >= 100 else f"{r.value:.3g}")
+        met = r.met()
+        print(f"  {r.name:<{width}}  {value:>12} {r.unit:<8} {r.target:<12} {met:<4} {r.note}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="just bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="short measurements (a smoke test)")
+    p.add_argument("--soak", type=float, default=0.0, help="also run a lockstep soak of this many simulated seconds")
+    p.add_argument("--out", type=Path, default=REPO / "reports" / "bench.json")
+    args = p.parse_args(argv)
+    quick = args.quick
+    rows: list[Row] = []
+    rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
+    rows += bench_decision_time(steps=100 if quick else 400)
+    rows += bench_startup(repeats=1 if quick else 5)
+    rows += bench_world_model(seconds=0.3 if quick else 2.0)
+    rows += bench_inference(steps=200 if quick else 2000)
+    rows += bench_training()
+    rows += bench_tlog(records=2000 if quick else 20000)
+    if args.soak:
+        from benchmarks.soak import soak
+
+        s = soak(args.soak)
+        rows += [Row("soak", k, float(v), "") for k, v in s.items() if isinstance(v, (int, float))]
+    print_table(rows)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "quick": quick,
+        "rows": [asdict(r) | {"met": r.met()} for r in rows],
+    }, indent=2) + "\n")
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
