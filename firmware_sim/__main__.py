@@ -24,6 +24,7 @@ from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError, KurlConfig, load_config
 from kurl_msgs.layout import clamp_gimbal
 from kurl_msgs.wire import (
+    HEADER,
     CameraState,
     ControllerStatus,
     GimbalCmd,
@@ -37,6 +38,7 @@ from kurl_msgs.wire import (
 REPO = Path(__file__).resolve().parent.parent
 POLICIES = {"kurl": REPO / "models" / "kurl_policy.onnx", "kurl_nosrm": REPO / "models" / "kurl_nosrm.onnx"}
 CONTROLLERS = ("kurl", "kurl_nosrm", "onnx", "kalman", "pid")
+UAV_STATE_WAIT_S = 0.05
 
 
 def resolve_controller(name: str, model: str | None) -> tuple[str, Path | None]:
@@ -228,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
                         onboard.enter_failsafe()
                     continue
                 last_rx = time.monotonic()
+                _await_uav_state(onboard, uav_inbox, payload, UAV_STATE_WAIT_S)
                 cmd = onboard.on_camera_state(payload)
                 if cmd is None:
                     continue
@@ -243,6 +246,26 @@ def run(args: argparse.Namespace) -> int:
             if camera_link is not None:
                 camera_link.close()
     return 0
+
+
+def _await_uav_state(onboard: OnboardController, uav_inbox: Inbox, camera_payload: bytes, timeout_s: float) -> None:
+    """Take the UAV state of the camera state's step before deciding.
+
+    Both are published for every step, on two keys, so they may arrive in either order; pairing them by step id keeps
+    the controller's inputs, and so the whole run, independent of timing (lockstep determinism).
+    """
+    if len(camera_payload) < HEADER.size:
+        return
+    _, _, _, step, episode, _ = HEADER.unpack_from(camera_payload)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        last = onboard.last_uav
+        if last is not None and (last.episode, last.step_id) >= (episode, step):
+            return
+        payload = uav_inbox.get(timeout=max(deadline - time.monotonic(), 0.0))
+        if payload is None:
+            return  # decide without it: the Kalman baseline degrades to image-space prediction
+        onboard.on_uav_state(payload)
 
 
 def _camera_component(cfg: KurlConfig, args: argparse.Namespace):
