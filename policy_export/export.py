@@ -1,0 +1,275 @@
+"""Export the trained actor to ONNX for the onboard controller, with metadata and parity checks.
+
+    python -m policy_export.export --checkpoint models/checkpoints/kurl/checkpoint.pt --out models/kurl_policy.onnx
+
+The graph follows kurl_msgs.layout: inputs "obs" [B, 5], "prev_action" [B, 4] (the previous action as the paper's
+integers -2..2, zeros at reset) and "h_in" [layers, B, hidden]; outputs "logits" [B, 4, 5] and "h_out". Actor only.
+The legacy TorchScript exporter (dynamo=False) writes one native GRU op with explicit state and embeds the
+weights (NOTES.md: the dynamo exporter fixes a batch-1 example's batch and writes a sidecar .onnx.data).
+
+metadata_props carry every key of kurl_msgs.layout.ONNX_META_KEYS; `weights_sha256` is the SHA-256 of the
+graph's initializers, sorted by name, each as name bytes followed by its little-endian array bytes
+(`weights_sha256(model)` recomputes it).
+
+Parity, at export and in tests: single steps of random inputs within rtol 1e-3 / atol 1e-5 of torch, and a full
+400-step closed loop in the world model (the paper's signal-loss protocol) in which torch and ONNX Runtime, each
+feeding its own hidden state back every call, choose identical argmax actions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import numpy_helper
+from torch import nn
+
+from kurl_msgs.config import KurlConfig, load_config
+from kurl_msgs.layout import (
+    ACTION_AXES,
+    ACTION_HEADS,
+    ACTION_LEVELS,
+    LAYOUT_VERSION,
+    OBS_DIM,
+    OBS_NAMES,
+    ONNX_INPUT_HIDDEN,
+    ONNX_INPUT_OBS,
+    ONNX_INPUT_PREV_ACTION,
+    ONNX_META_KEYS,
+    ONNX_OUTPUT_HIDDEN,
+    ONNX_OUTPUT_LOGITS,
+)
+from policy_export.ppo import LEVEL_OFFSET, ActorCritic, load_model, policy_input
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+OPSET = 17
+SINGLE_STEP_RTOL, SINGLE_STEP_ATOL = 1e-3, 1e-5
+
+
+class OnnxActor(nn.Module):
+    """The actor as one step of the onboard contract: (obs, prev_action, h_in) → (logits [B, 4, 5], h_out)."""
+
+    def __init__(self, model: ActorCritic) -> None:
+        super().__init__()
+        self.actor = model.actor
+
+    def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, h_in: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        out, h_out = self.actor(policy_input(obs, prev_action)[None], h_in)
+        return out[0].reshape(-1, ACTION_HEADS, ACTION_LEVELS), h_out
+
+
+@dataclass(frozen=True)
+class ParityReport:
+    single_step_max_abs_logits: float
+    single_step_max_abs_hidden: float
+    closed_loop_steps: int
+    closed_loop_episodes: int
+    closed_loop_action_mismatches: int
+
+    @property
+    def ok(self) -> bool:
+        return self.closed_loop_action_mismatches == 0
+
+
+def source_revision(repo: Path = REPO_ROOT) -> str:
+    """git revision of the training code, "+dirty" when policy_export/, kurl_msgs/ or config/ has local changes."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "policy_export", "kurl_msgs", "config"], cwd=repo,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
+
+
+def weights_sha256(model: onnx.ModelProto) -> str:
+    """SHA-256 of the initializers (sorted by name: name bytes, then the array's little-endian bytes)."""
+    digest = hashlib.sha256()
+    for init in sorted(model.graph.initializer, key=lambda t: t.name):
+        array = numpy_helper.to_array(init)
+        digest.update(init.name.encode())
+        digest.update(np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<")).tobytes())
+    return digest.hexdigest()
+
+
+def policy_metadata(cfg: KurlConfig, train_config: dict[str, Any], revision: str, sha256: str) -> dict[str, str]:
+    """Every key of kurl_msgs.layout.ONNX_META_KEYS as strings."""
+    meta = {
+        "kurl_layout_version": str(LAYOUT_VERSION),
+        "obs_names": ",".join(OBS_NAMES),
+        "action_axes": ",".join(ACTION_AXES),
+        "action_levels": str(ACTION_LEVELS),
+        "alpha": repr(float(cfg.action.alpha)),
+        "beta": repr(float(cfg.action.beta)),
+        "zoom_max": repr(float(cfg.camera.zoom_max)),
+        "control_period_s": repr(float(cfg.time.control_period_s)),
+        "train_config": json.dumps(train_config, sort_keys=True, default=str),
+        "source_revision": revision,
+        "weights_sha256": sha256,
+    }
+    missing = set(ONNX_META_KEYS) - set(meta)
+    assert not missing, f"metadata lacks {missing}"
+    return meta
+
+
+def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -> onnx.ModelProto:
+    """The actor as an ONNX model (weights embedded, dynamic batch) with the contract's metadata."""
+    actor = OnnxActor(model).eval()
+    batch = 2  # not 1: a batch-1 example invites exporters to fix the batch
+    example = (torch.zeros(batch, OBS_DIM), torch.zeros(batch, ACTION_HEADS), model.initial_state(batch))
+    buffer = io.BytesIO()
+    with torch.no_grad():
+        torch.onnx.export(
+            actor, example, buffer, dynamo=False, opset_version=OPSET,
+            input_names=[ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN],
+            output_names=[ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
+            dynamic_axes={ONNX_INPUT_OBS: {0: "batch"}, ONNX_INPUT_PREV_ACTION: {0: "batch"},
+                          ONNX_INPUT_HIDDEN: {1: "batch"}, ONNX_OUTPUT_LOGITS: {0: "batch"},
+                          ONNX_OUTPUT_HIDDEN: {1: "batch"}},
+        )
+    proto = onnx.load_from_string(buffer.getvalue())
+    onnx.checker.check_model(proto)
+    meta = policy_metadata(cfg, train_config, source_revision(), weights_sha256(proto))
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        proto.metadata_props.add(key=key, value=value)
+    proto.doc_string = "KURL gimbal tracking policy (actor): argmax per head, feed h_out back as h_in"
+    return proto
+
+
+def session(model_bytes: bytes) -> ort.InferenceSession:
+    """An ONNX Runtime session configured as the onboard controller's (one thread, sequential)."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+
+
+def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: int = 64, seed: int = 0
+                       ) -> tuple[float, float]:
+    """Random inputs through torch and ONNX Runtime; raises if they differ beyond rtol 1e-3 / atol 1e-5.
+
+    Returns the largest absolute differences (logits, hidden).
+    """
+    rng = np.random.default_rng(seed)
+    obs = np.stack([rng.uniform(-0.5, 0.5, batch), rng.uniform(-0.5, 0.5, batch), rng.uniform(0.025, 1.0, batch),
+                    rng.uniform(0.0, 1e-3, batch), rng.integers(0, 2, batch)], axis=-1).astype(np.float32)
+    obs[obs[:, 4] == 0, :2] = 0.0
+    prev = rng.integers(-2, 3, (batch, ACTION_HEADS)).astype(np.float32)
+    h = rng.uniform(-1.0, 1.0, (model.layers, batch, model.hidden)).astype(np.float32)
+    actor = OnnxActor(model).eval()
+    with torch.no_grad():
+        logits_t, h_t = (x.numpy() for x in actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h)))
+    logits_o, h_o = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
+                             {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
+    np.testing.assert_allclose(logits_o, logits_t, rtol=SINGLE_STEP_RTOL, atol=SINGLE_STEP_ATOL)
+    np.testing.assert_allclose(h_o, h_t, rtol=SINGLE_STEP_RTOL, atol=SINGLE_STEP_ATOL)
+    return float(np.abs(logits_o - logits_t).max()), float(np.abs(h_o - h_t).max())
+
+
+def closed_loop_actions(policy_step, env: Any, steps: int, hidden_shape: tuple[int, int, int]) -> np.ndarray:
+    """Run a greedy policy closed-loop for `steps` in a fresh world model; returns the actions [steps, B, 4].
+
+    `policy_step(obs, prev_action, h) -> (logits, h_out)` in numpy; the hidden state and the previous action are
+    fed back every call and reset where an episode ends.
+    """
+    obs, _ = env.reset()
+    h = np.zeros(hidden_shape, dtype=np.float32)
+    prev = np.zeros((env.num_envs, ACTION_HEADS), dtype=np.float32)
+    actions = np.zeros((steps, env.num_envs, ACTION_HEADS), dtype=np.int64)
+    for t in range(steps):
+        logits, h = policy_step(obs.astype(np.float32), prev, h)
+        actions[t] = np.argmax(logits, axis=-1)
+        obs, _, terminated, truncated, _ = env.step(actions[t])
+        done = terminated | truncated
+        prev = (actions[t] - LEVEL_OFFSET).astype(np.float32)
+        prev[done] = 0.0
+        h[:, done] = 0.0
+    return actions
+
+
+def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
+                       steps: int | None = None, seed: int = 0, srm: Any = None, correction: Any = None) -> int:
+    """Torch and ONNX Runtime each fly the paper's signal-loss protocol in their own copy of the world model (same
+    seed); returns how many of the chosen actions differ (0 for an export that is good)."""
+    from policy_export.world_model import WorldModel, evaluation_scenario
+
+    steps = steps or cfg.time.episode_steps
+    scenario = evaluation_scenario("random", "both", loss_start=100, loss_steps=20)
+    actor = OnnxActor(model).eval()
+
+    def torch_step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            logits, h_out = actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h))
+        return logits.numpy(), h_out.numpy().copy()
+
+    def onnx_step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_out = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
+                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
+        return logits, h_out.copy()
+
+    shape = (model.layers, episodes, model.hidden)
+    runs = []
+    for step_fn in (torch_step, onnx_step):
+        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, seed=seed)
+        runs.append(closed_loop_actions(step_fn, env, steps, shape))
+    return int(np.sum(np.any(runs[0] != runs[1], axis=-1)))
+
+
+def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, train_config: dict[str, Any],
+                  check: bool = True, srm: Any = None, correction: Any = None) -> ParityReport | None:
+    """Write the ONNX policy to `out_path`; with `check`, run the parity checks first and refuse on failure."""
+    proto = to_onnx(model, cfg, train_config)
+    data = proto.SerializeToString()
+    report = None
+    if check:
+        sess = session(data)
+        d_logits, d_hidden = single_step_parity(model, sess)
+        episodes = 4
+        mismatches = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction)
+        report = ParityReport(d_logits, d_hidden, cfg.time.episode_steps, episodes, mismatches)
+        if not report.ok:
+            raise RuntimeError(f"ONNX closed-loop parity failed: {mismatches} of {episodes} x {cfg.time.episode_steps} "
+                               "steps chose other actions than torch")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_suffix(".onnx.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(out_path)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "checkpoints" / "kurl" / "checkpoint.pt"))
+    parser.add_argument("--out", default=str(REPO_ROOT / "models" / "kurl_policy.onnx"))
+    parser.add_argument("--config", default=None, help="KURL configuration file (default config/kurl.toml)")
+    parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config)
+    model, ppo_cfg, train_config = load_model(args.checkpoint)
+    train_config = {"ppo": json.loads(ppo_cfg.to_json()), **train_config}
+    report = export_policy(model, args.out, cfg, train_config, check=not args.no_check)
+    print(f"wrote {args.out} ({Path(args.out).stat().st_size} bytes)")
+    if report:
+        print(f"parity: single step max |Δlogits| {report.single_step_max_abs_logits:.2e}, max |Δh| "
+              f"{report.single_step_max_abs_hidden:.2e}; closed loop {report.closed_loop_episodes} x "
+              f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} action mismatches")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,459 @@
+"""The batched world model of paper §3.4: N gimbal-tracking environments advanced by ONE `step(actions[N, 4])`.
+
+Interior function: the ground vehicles (sim_bridge.target.GroundVehicles), the UAVs flying the standoff orbit
+(sim_bridge.guidance.KinematicUav, the guidance the JSBSim aircraft flies), the camera vibration of the `uav`
+disturbance (sim_bridge.gimbal.CameraVibration) and the camera geometry of kurl_msgs.geometry. Correction model:
+next gimbal state = CorrectionNumpy(gimbal_state, action) (without one, the interior update
+kurl_msgs.layout.apply_action). SRM: p = SrmNumpy(srm_features(...)).
+
+One step, in the simulator's order (sim_bridge.simulator.Simulator.step): the action moves the gimbal, the UAV
+flies towards where the vehicle is, the vehicle drives, the camera vibrates, then the camera looks:
+offset, area and visibility of the target, p, the reward and the next observation.
+
+Reward (paper §3.3, kurl_msgs.layout.tracking_reward): r = m·r_k + n·r_v with r_k = p if the target is in the
+image else 0 and r_v = -sqrt((x/w)² + (y/h)²) if in the image else -1. Reward and termination use the true image,
+not the tracker's report: the target is physically there during a signal loss, so a policy that keeps slewing
+through a loss is paid for it at once. The "no SRM" ablation sets m = 0 (`use_srm=False`).
+
+Early termination: the running sum is Σ r over the last `cfg.reward.terminate_window` steps of the episode
+(fewer at its start); the episode terminates when it falls below `cfg.reward.terminate_below`. With r ≥ -0.1 per
+step, the defaults (-3 over 50 steps) end an episode once the target has been out of the image for most of the
+last 50 steps.
+
+Truncation at `cfg.time.episode_steps`. Finished environments reset in the same step (gymnasium's SAME_STEP
+autoreset): the returned observation is the new episode's first, `info["final_obs"]` holds the last one.
+Start state as the paper: 50x, aimed at the target (plus an optional aim error for training).
+
+Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` fixes a loss window (the paper's
+protocol: step 100 for 20 steps) and/or draws random windows per episode, so that the memory learns to carry
+the target through them.
+
+Scenarios: every environment has a fixed (motion, disturbance) pair for the model's lifetime, assigned
+round-robin over the scenario's lists, so a training batch holds every combination in equal shares. The
+`vehicle` disturbance changes how the vehicle drives; `uav` enables the camera vibration. Domain randomisation
+(per episode): UAV airspeed, orbit radius and direction; the `vehicle` disturbance varies the vehicle's speed
+(0-20 m/s) and heading.
+
+Speed: the camera is observed by `observe_target`, the closed form of kurl_msgs.geometry.target_in_image for the
+earth-stabilised gimbal (tests check it against geometry to 1e-6 px); the general function builds and
+multiplies [N, 3, 3] matrices and costs ~3 ms at N = 4096, the closed form ~0.4 ms. `geometry="reference"`
+uses kurl_msgs.geometry itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig
+from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM, apply_action, clamp_gimbal, tracking_reward
+from sim_bridge.gimbal import CameraVibration
+from sim_bridge.guidance import KinematicUav
+from sim_bridge.target import GroundVehicles
+
+_LOSS_MASK = np.array([0.0, 0.0, 1.0, 0.0, 0.0], dtype=np.float32)  # what survives of the observation in a loss
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What the environments fly: scenario lists, signal loss, domain randomisation, start error."""
+
+    motions: tuple[str, ...] = ("random",)
+    disturbances: tuple[str, ...] = ("none",)
+    loss_start: int = -1  # fixed loss window (the paper's protocol: 100); -1 for none
+    loss_steps: int = 20
+    random_loss_prob: float = 0.0  # per episode: probability of a random loss window (training)
+    random_loss_start: tuple[int, int] = (20, 340)  # uniform, inclusive
+    random_loss_steps: tuple[int, int] = (5, 30)
+    uav_speed_mps: tuple[float, float] | None = None  # uniform per episode; None: the configured airspeed
+    radius_scale: tuple[float, float] = (1.0, 1.0)  # orbit radius × uniform per episode
+    clockwise_fraction: float = 0.0  # share of environments orbiting clockwise (KinematicUav's default is anticlockwise)
+    aim_error_deg: float = 0.0  # 1-sigma pointing error of the start state (pitch and yaw)
+
+    def __post_init__(self) -> None:
+        for m in self.motions:
+            if m not in MOTIONS:
+                raise ValueError(f"unknown motion {m!r}; expected one of {MOTIONS}")
+        for d in self.disturbances:
+            if d not in DISTURBANCES:
+                raise ValueError(f"unknown disturbance {d!r}; expected one of {DISTURBANCES}")
+        if not self.motions or not self.disturbances:
+            raise ValueError("a scenario needs at least one motion and one disturbance")
+
+
+def _runs(keys: list[Any], bounds: np.ndarray) -> list[tuple[slice, Any]]:
+    """Merge consecutive blocks [bounds[i], bounds[i+1]) with equal keys into (slice, key) runs (empty ones dropped)."""
+    runs: list[tuple[slice, Any]] = []
+    for key, lo, hi in zip(keys, bounds[:-1], bounds[1:]):
+        if runs and runs[-1][1] == key:
+            runs[-1] = (slice(runs[-1][0].start, int(hi)), key)
+        else:
+            runs.append((slice(int(lo), int(hi)), key))
+    return [(sl, key) for sl, key in runs if sl.stop > sl.start]
+
+
+def training_scenario() -> Scenario:
+    """Every motion × disturbance, random loss windows and what the full simulator will differ in."""
+    return Scenario(
+        motions=MOTIONS, disturbances=DISTURBANCES, loss_start=-1, random_loss_prob=0.5,
+        uav_speed_mps=(40.0, 55.0), radius_scale=(0.9, 1.1), clockwise_fraction=0.5,
+        aim_error_deg=0.3,
+    )
+
+
+def evaluation_scenario(motion: str = "random", disturbance: str = "none", loss_start: int = -1,
+                        loss_steps: int = 20) -> Scenario:
+    """One scenario of the paper's experiments, as the simulator flies it (no randomisation)."""
+    return Scenario(motions=(motion,), disturbances=(disturbance,), loss_start=loss_start, loss_steps=loss_steps)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the camera, in closed form
+# ----------------------------------------------------------------------------------------------------------------
+def _zyx_columns(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
+    """Columns (c0, c1, c2), each (x, y, z), of Rz(yaw)·Ry(pitch)·Rx(roll); angles in radians."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    spcy, spsy = sp * cy, sp * sy
+    c0 = (cp * cy, cp * sy, -sp)
+    c1 = (sr * spcy - cr * sy, sr * spsy + cr * cy, sr * cp)
+    c2 = (cr * spcy + sr * sy, cr * spsy - sr * cy, cr * cp)
+    return c0, c1, c2
+
+
+def camera_position_fast(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offset_body_m: tuple[float, float, float]
+                         ) -> np.ndarray:
+    """geometry.camera_position(uav_pos, euler_to_matrix(roll, pitch, yaw), cam) in closed form [N, 3].
+
+    `uav_att_rad` [N, 3] is (roll, pitch, yaw). The rotation is evaluated in float32 (numpy's float64 sin/cos is
+    ~8x slower); on a 0.5 m lever arm that is an error of ~1e-7 m.
+    """
+    att = uav_att_rad.astype(np.float32)
+    c0, c1, c2 = _zyx_columns(att[:, 0], att[:, 1], att[:, 2])
+    ox, oy, oz = mount_offset_body_m
+    out = np.array(uav_pos, dtype=np.float64, copy=True)
+    for axis in range(3):
+        out[:, axis] += ox * c0[axis] + oy * c1[axis] + oz * c2[axis]
+    return out
+
+
+def observe_target(target_pos: np.ndarray, target_heading_rad: np.ndarray, camera_pos: np.ndarray,
+                   pointing_deg: np.ndarray, zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """geometry.target_in_image for the earth-stabilised camera at `pointing_deg` [N, 3] (pitch, yaw, roll).
+
+    The camera axes are columns of R = Rz(yaw)·Ry(pitch)·Rx(roll)·P: right = c1, down = c2, optical axis = c0,
+    so a world vector d has camera coordinates (c1·d, c2·d, c0·d). The four area points ±2 m along the vehicle's
+    heading h and its right are corners pc ± 2·Rᵀ(cos h, sin h, 0) and pc ± 2·Rᵀ(-sin h, cos h, 0); the
+    shoelace area of a quadrilateral is half the cross product of its diagonals. The relative position is formed
+    in float64, everything after it in float32 (errors ~1e-3 px at 400x, far below a pixel).
+    Returns (offset_px [N, 2] float32, area_px [N] float32, visible [N]).
+    """
+    f32 = np.float32
+    rad = np.radians(pointing_deg.astype(f32))
+    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    rel = (target_pos - camera_pos).astype(f32)
+    dx, dy, dz = rel[:, 0], rel[:, 1], rel[:, 2]
+    px = c1[0] * dx + c1[1] * dy + c1[2] * dz
+    py = c2[0] * dx + c2[1] * dy + c2[2] * dz
+    pz = c0[0] * dx + c0[1] * dy + c0[2] * dz
+    f = (focal_per_zoom * zoom).astype(f32)
+    min_depth = f32(geo.MIN_DEPTH_M)
+    inv = f / np.maximum(pz, min_depth)
+    offset = np.empty((target_pos.shape[0], 2), dtype=f32)
+    offset[:, 0] = px * inv
+    offset[:, 1] = py * inv
+    visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)
+    # corner offsets in camera axes: a = Rᵀ·fwd, b = Rᵀ·right (both horizontal: only the x, y rows of R count)
+    heading = target_heading_rad.astype(f32)
+    d = f32(geo.AREA_POINT_OFFSET_M)
+    ch, sh = d * np.cos(heading), d * np.sin(heading)
+    ax, ay, az = c1[0] * ch + c1[1] * sh, c2[0] * ch + c2[1] * sh, c0[0] * ch + c0[1] * sh
+    bx, by, bz = c1[1] * ch - c1[0] * sh, c2[1] * ch - c2[0] * sh, c0[1] * ch - c0[0] * sh
+    z0, z1, z2, z3 = pz + az, pz + bz, pz - az, pz - bz
+    i0, i1 = 1.0 / np.maximum(z0, min_depth), 1.0 / np.maximum(z1, min_depth)
+    i2, i3 = 1.0 / np.maximum(z2, min_depth), 1.0 / np.maximum(z3, min_depth)
+    u0, v0, u1, v1 = (px + ax) * i0, (py + ay) * i0, (px + bx) * i1, (py + by) * i1
+    u2, v2, u3, v3 = (px - ax) * i2, (py - ay) * i2, (px - bx) * i3, (py - by) * i3
+    area = (0.5 * f * f) * np.abs((u0 - u2) * (v1 - v3) - (u1 - u3) * (v0 - v2))
+    corners_front = np.minimum(np.minimum(z0, z1), np.minimum(z2, z3)) > min_depth
+    return offset, np.where(corners_front, area, f32(0.0)), visible
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the environments
+# ----------------------------------------------------------------------------------------------------------------
+class WorldModel(VectorEnv):
+    """N environments of the KURL tracking task, batched; a gymnasium VectorEnv with same-step autoreset."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        cfg: KurlConfig,
+        scenario: Scenario | None = None,
+        *,
+        srm: Any = None,
+        correction: Any = None,
+        use_srm: bool = True,
+        early_termination: bool = True,
+        seed: int = 0,
+        geometry: str = "fast",
+    ) -> None:
+        """`srm`: callable features [N, 5] → p [N] (policy_export.srm.SrmNumpy); `correction`: callable
+        (gimbal_state [N, 4], action_idx [N, 4]) → next state [N, 4] (policy_export.correction.CorrectionNumpy).
+        `early_termination=False` flies every episode to the time limit (evaluation, as the simulator does)."""
+        if geometry not in ("fast", "reference"):
+            raise ValueError("geometry must be 'fast' or 'reference'")
+        self.num_envs = num_envs
+        self.cfg = cfg
+        self.scenario = scenario or evaluation_scenario()
+        self.srm = srm
+        self.correction = correction
+        self.use_srm = use_srm
+        self.early_termination = early_termination
+        self.geometry = geometry
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([ACTION_LEVELS] * ACTION_HEADS)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, OBS_DIM), np.float32)
+        self.action_space = gym.spaces.MultiDiscrete(np.full((num_envs, ACTION_HEADS), ACTION_LEVELS))
+        cam = cfg.camera
+        self._focal_per_zoom = float(geo.focal_px(1.0, cam))
+        self._half_w, self._half_h = cam.image_width_px / 2.0, cam.image_height_px / 2.0
+        self._dt = cfg.time.control_period_s
+        self._m = cfg.reward.m if use_srm else 0.0
+        self._n = cfg.reward.n
+        self._build(seed)
+
+    # -- construction and resets ---------------------------------------------------------------------------------
+    def _build(self, seed: int) -> None:
+        n, cfg, sc = self.num_envs, self.cfg, self.scenario
+        self.rng = np.random.default_rng(seed)
+        # (motion, disturbance) blocks of contiguous environments, ordered none | uav | both | vehicle within a
+        # motion so that one GroundVehicles serves each (motion, vehicle-disturbed) run of blocks and one
+        # CameraVibration each uav-disturbed run: few objects to step, and slices rather than gathers
+        order = {"none": 0, "uav": 1, "both": 2, "vehicle": 3}
+        combos = [(m, d) for m in sc.motions for d in sorted(sc.disturbances, key=order.__getitem__)]
+        bounds = np.linspace(0, n, len(combos) + 1).round().astype(int)
+        self.motion = np.empty(n, dtype=object)
+        self.disturbance = np.empty(n, dtype=object)
+        for (motion, disturbance), lo, hi in zip(combos, bounds[:-1], bounds[1:]):
+            self.motion[lo:hi], self.disturbance[lo:hi] = motion, disturbance
+        self._groups: list[tuple[slice, GroundVehicles]] = []
+        for sl, (motion, disturbed) in _runs([(m, d in ("vehicle", "both")) for m, d in combos], bounds):
+            target_cfg = cfg.with_overrides(target={"motion": motion, "disturbance": "vehicle" if disturbed else "none"})
+            self._groups.append((sl, GroundVehicles(sl.stop - sl.start, target_cfg.target, self.rng)))
+        self._vibrations: list[tuple[slice, CameraVibration]] = [
+            (sl, CameraVibration(sl.stop - sl.start, cfg.gimbal, self.rng, True))
+            for sl, shaking in _runs([d in ("uav", "both") for _, d in combos], bounds) if shaking
+        ]
+        # One anticlockwise fleet flies every UAV. A clockwise orbit is the mirror image (east → -east) of an
+        # anticlockwise one, and the guidance and the turn dynamics are mirror-symmetric, so clockwise UAVs fly
+        # in a mirrored frame: their target is mirrored in, their position and attitude mirrored out.
+        self.fleet = KinematicUav(n, cfg, self.rng, clockwise=False)
+        self.clockwise = np.zeros(n, dtype=bool)
+        self._mirror = np.ones((n, 3))
+        self.target_pos = np.zeros((n, 3))
+        self.target_vel = np.zeros((n, 3))
+        self.target_heading = np.zeros(n)
+        self.uav_pos = np.zeros((n, 3))
+        self.uav_att = np.zeros((n, 3))  # roll, pitch, yaw rad
+        self.gimbal = np.zeros((n, 4))
+        self.vib = np.zeros((n, 3))
+        self.t = np.zeros(n, dtype=np.int64)
+        self.loss_start = np.full(n, -1, dtype=np.int64)
+        self.loss_end = np.full(n, -1, dtype=np.int64)
+        self._r_buffer = np.zeros((max(1, cfg.reward.terminate_window), n))
+        self._r_sum = np.zeros(n)
+        self._slot = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start every environment (re-seeded when `seed` is given); returns (obs [N, 5], info)."""
+        if seed is not None:
+            self._build(seed)
+        self._reset_envs(np.ones(self.num_envs, dtype=bool))
+        offset, area, visible, p = self._look(slice(None))
+        obs = self._withhold(self._observation(offset, area, visible, self.gimbal[:, 3]), self._lost())
+        return obs, self._info(p, visible, offset, np.zeros(self.num_envs, dtype=bool))
+
+    def _reset_envs(self, mask: np.ndarray) -> None:
+        """New episodes for the environments in `mask` [N] bool."""
+        cfg, sc, rng = self.cfg, self.scenario, self.rng
+        idx = np.flatnonzero(mask)
+        k = idx.size
+        for sl, vehicles in self._groups:
+            sub = mask[sl]
+            if sub.any():
+                vehicles.reset(sub)
+        self._gather_targets()
+        # the orbit, domain-randomised per episode
+        fleet = self.fleet
+        speed = rng.uniform(*sc.uav_speed_mps, k) if sc.uav_speed_mps else np.full(k, cfg.uav.airspeed_mps)
+        radius = cfg.uav.standoff_radius_m * rng.uniform(*sc.radius_scale, k)
+        clockwise = rng.random(k) < sc.clockwise_fraction
+        sign = np.where(clockwise, -1.0, 1.0)
+        self.clockwise[idx] = clockwise
+        self._mirror[idx, 1] = sign
+        fleet.airspeed_mps[idx] = speed
+        fleet.radius_m[idx] = radius
+        fleet.reset(self.target_pos * self._mirror, mask)
+        self._gather_uavs()
+        # signal loss: the fixed protocol window, or a random one with the scenario's probability
+        start = np.full(k, sc.loss_start if sc.loss_start >= 0 and sc.loss_steps > 0 else -1, dtype=np.int64)
+        length = np.full(k, sc.loss_steps, dtype=np.int64)
+        if sc.random_loss_prob > 0:
+            draw = rng.random(k) < sc.random_loss_prob
+            start = np.where(draw, rng.integers(sc.random_loss_start[0], sc.random_loss_start[1] + 1, k), start)
+            length = np.where(draw, rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, k), length)
+        self.loss_start[idx] = start
+        self.loss_end[idx] = np.where(start >= 0, start + length, -1)
+        # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
+        pitch, yaw = geo.look_angles(self.target_pos[idx] - self._camera_pos(idx))
+        if sc.aim_error_deg > 0:
+            error = rng.normal(0.0, sc.aim_error_deg, (k, 2))
+            pitch, yaw = pitch + error[:, 0], yaw + error[:, 1]
+        start_state = np.stack([pitch, yaw, np.zeros(k), np.full(k, cfg.camera.zoom_start)], axis=-1)
+        self.gimbal[idx] = clamp_gimbal(start_state, cfg.gimbal, cfg.camera)
+        for sl, vibration in self._vibrations:
+            vibration.reset(mask[sl])
+        self.vib[idx] = 0.0
+        self.t[idx] = 0
+        self._r_buffer[:, idx] = 0.0
+        self._r_sum[idx] = 0.0
+
+    def _gather_targets(self) -> None:
+        for sl, vehicles in self._groups:
+            self.target_pos[sl] = vehicles.pos
+            self.target_vel[sl] = vehicles.vel
+            self.target_heading[sl] = vehicles.heading_rad
+
+    def _gather_uavs(self) -> None:
+        """The fleet's state, mirrored back to the world for clockwise orbits."""
+        fleet, sign = self.fleet, self._mirror[:, 1]
+        np.multiply(fleet.pos, self._mirror, out=self.uav_pos)
+        np.multiply(fleet.roll_rad, sign, out=self.uav_att[:, 0])
+        self.uav_att[:, 1] = fleet.pitch_rad
+        np.multiply(fleet.yaw_rad, sign, out=self.uav_att[:, 2])
+
+    # -- sensing -------------------------------------------------------------------------------------------------
+    def _camera_pos(self, idx: np.ndarray | slice) -> np.ndarray:
+        return camera_position_fast(self.uav_pos[idx], self.uav_att[idx], self.cfg.camera.mount_offset_body_m)
+
+    def _look(self, idx: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What the camera sees in environments `idx`: (offset_px, area_px, visible, p)."""
+        cam = self.cfg.camera
+        gimbal = self.gimbal[idx]
+        pointing = gimbal[:, :3] + self.vib[idx]
+        cam_pos = self._camera_pos(idx)
+        target_pos = self.target_pos[idx]
+        if self.geometry == "fast":
+            offset, area, visible = observe_target(target_pos, self.target_heading[idx], cam_pos, pointing,
+                                                   gimbal[:, 3], self._focal_per_zoom, self._half_w, self._half_h)
+        else:
+            cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
+            offset, area, visible = geo.target_in_image(target_pos, self.target_heading[idx], cam_pos, cam_to_world,
+                                                        gimbal[:, 3], cam)
+        p = self._recognition(target_pos, gimbal, visible, idx)
+        return offset, area, visible, p
+
+    def _recognition(self, target_pos: np.ndarray, gimbal: np.ndarray, visible: np.ndarray,
+                     idx: np.ndarray | slice) -> np.ndarray:
+        if self.srm is None:
+            return np.zeros(visible.shape[0])
+        from policy_export.srm import srm_features
+
+        features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
+        return np.where(visible, self.srm(features), 0.0)
+
+    def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        t = self.t[idx]
+        return (t >= self.loss_start[idx]) & (t < self.loss_end[idx])
+
+    def _observation(self, offset: np.ndarray, area: np.ndarray, visible: np.ndarray, zoom: np.ndarray) -> np.ndarray:
+        """kurl_msgs.layout.make_observation of the true image [N, 5] float32 (without its per-call conversions)."""
+        cam = self.cfg.camera
+        obs = np.empty((visible.shape[0], OBS_DIM), dtype=np.float32)
+        obs[:, 0] = np.where(visible, offset[:, 0] * np.float32(1.0 / cam.image_width_px), 0.0)
+        obs[:, 1] = np.where(visible, offset[:, 1] * np.float32(1.0 / cam.image_height_px), 0.0)
+        obs[:, 2] = zoom * (1.0 / cam.zoom_max)
+        obs[:, 3] = np.where(visible, area * np.float32(1.0 / (cam.image_width_px * cam.image_height_px)), 0.0)
+        obs[:, 4] = visible
+        return obs
+
+    @staticmethod
+    def _withhold(true_obs: np.ndarray, lost: np.ndarray) -> np.ndarray:
+        """The tracker's report: [0, 0, z/zmax, 0, 0] where the signal is lost (a copy only when needed)."""
+        if not lost.any():
+            return true_obs
+        obs = true_obs.copy()
+        obs[lost] *= _LOSS_MASK
+        return obs
+
+    # -- stepping ------------------------------------------------------------------------------------------------
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Advance every environment by one control period with action indices [N, 4] in 0..4.
+
+        Returns (obs [N, 5] float32, reward [N], terminated [N], truncated [N], info); finished environments are
+        already reset (info["final_obs"] holds their last observation).
+        """
+        cfg, n = self.cfg, self.num_envs
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs, ACTION_HEADS):
+            raise ValueError(f"actions must be [{self.num_envs}, {ACTION_HEADS}], got {actions.shape}")
+        dt = self._dt
+        # the gimbal moves; then the UAV flies towards where the vehicle is, the vehicle drives, the camera shakes
+        if self.correction is not None:
+            self.gimbal = clamp_gimbal(self.correction(self.gimbal, actions), cfg.gimbal, cfg.camera)
+        else:
+            self.gimbal = apply_action(self.gimbal, actions, cfg)
+        self.fleet.step(self.target_pos * self._mirror, self.target_vel * self._mirror, dt)
+        self._gather_uavs()
+        for _, vehicles in self._groups:
+            vehicles.step(dt)
+        self._gather_targets()
+        for sl, vibration in self._vibrations:
+            self.vib[sl] = vibration.step(dt)
+        self.t += 1
+        offset, area, visible, p = self._look(slice(None))
+        # the paper's reward on the true image (module docstring), its running sum over the last window of steps
+        true_obs = self._observation(offset, area, visible, self.gimbal[:, 3])
+        reward = tracking_reward(true_obs, p, self._m, self._n)
+        self._r_sum += reward - self._r_buffer[self._slot]
+        self._r_buffer[self._slot] = reward
+        self._slot = (self._slot + 1) % self._r_buffer.shape[0]
+        terminated = (self._r_sum < cfg.reward.terminate_below) if self.early_termination else np.zeros(n, dtype=bool)
+        truncated = (self.t >= cfg.time.episode_steps) & ~terminated
+        obs = self._withhold(true_obs, self._lost())
+        done = terminated | truncated
+        info_p, info_visible, info_offset = p, visible, offset
+        if done.any():
+            final_obs = obs.copy()
+            self._reset_envs(done)
+            idx = np.flatnonzero(done)
+            offset0, area0, visible0, p0 = self._look(idx)
+            obs[idx] = self._withhold(self._observation(offset0, area0, visible0, self.gimbal[idx, 3]), self._lost(idx))
+            info_p, info_visible, info_offset = p.copy(), visible.copy(), offset.copy()
+            info_p[idx], info_visible[idx], info_offset[idx] = p0, visible0, offset0
+            info = self._info(info_p, info_visible, info_offset, done)
+            info["final_obs"] = final_obs
+            info["_final_obs"] = done
+            info["final_p"], info["final_visible"], info["final_cle_px"] = p, visible, np.hypot(offset[:, 0], offset[:, 1])
+        else:
+            info = self._info(info_p, info_visible, info_offset, done)
+        return obs, reward, terminated, truncated, info
+
+    def _info(self, p: np.ndarray, visible: np.ndarray, offset: np.ndarray, done: np.ndarray) -> dict[str, Any]:
+        """Truth of the returned observation (a new episode's first where `done`)."""
+        return {
+            "p": p, "visible": visible, "cle_px": np.hypot(offset[:, 0], offset[:, 1]), "zoom": self.gimbal[:, 3].copy(),
+            "lost": self._lost(), "step": self.t.copy(), "done": done,
+        }
+
+    def close_extras(self, **kwargs: Any) -> None:
+        pass
