@@ -24,6 +24,7 @@ import io
 import json
 import subprocess
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -130,7 +131,13 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
     batch = 2  # not 1: a batch-1 example invites exporters to fix the batch
     example = (torch.zeros(batch, OBS_DIM), torch.zeros(batch, ACTION_HEADS), model.initial_state(batch))
     buffer = io.BytesIO()
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # Known and harmless here: the legacy exporter is chosen on purpose (module docstring); the GRU batch warning
+        # is about implicit initial states, and h_in is an explicit input; the tracer warnings are nn.GRU's shape
+        # checks, constant for a fixed hidden size.
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
         torch.onnx.export(
             actor, example, buffer, dynamo=False, opset_version=OPSET,
             input_names=[ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN],

@@ -1,0 +1,131 @@
+"""ONNX export: the contract's inputs, outputs and metadata, single-step parity, a 400-step closed loop with
+identical actions in torch and ONNX Runtime, and the onboard controller accepting the file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from kurl_msgs.config import load_config
+from kurl_msgs.layout import (
+    ONNX_INPUT_HIDDEN,
+    ONNX_INPUT_OBS,
+    ONNX_INPUT_PREV_ACTION,
+    ONNX_META_KEYS,
+    ONNX_OUTPUT_HIDDEN,
+    ONNX_OUTPUT_LOGITS,
+)
+from policy_export.export import (
+    closed_loop_parity,
+    export_policy,
+    main,
+    session,
+    single_step_parity,
+    to_onnx,
+    weights_sha256,
+)
+from policy_export.ppo import ActorCritic
+
+CFG = load_config()
+
+
+def trained_looking_model(seed: int = 0, hidden: int = 24) -> ActorCritic:
+    """A network with weights far from the near-uniform initial policy, so parity is tested on real decisions."""
+    torch.manual_seed(seed)
+    model = ActorCritic(hidden=hidden)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.4)
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    path = tmp_path_factory.mktemp("onnx") / "policy.onnx"
+    model = trained_looking_model()
+    report = export_policy(model, path, CFG, {"ppo": {"hidden": 24}, "note": "test"})
+    return model, path, report
+
+
+def test_export_writes_one_self_contained_file(exported):
+    _, path, report = exported
+    assert path.is_file()
+    assert not list(path.parent.glob("*.data"))  # weights embedded, no sidecar
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto)
+    assert [i.name for i in proto.graph.input] == [ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN]
+    assert [o.name for o in proto.graph.output] == [ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN]
+    assert "GRU" in {n.op_type for n in proto.graph.node}  # one native recurrent op with explicit state
+    assert report.ok and report.closed_loop_steps == 400
+
+
+def test_metadata_has_every_contract_key(exported):
+    _, path, _ = exported
+    proto = onnx.load(str(path))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert set(ONNX_META_KEYS) <= set(meta)
+    assert meta["kurl_layout_version"] == "1"
+    assert meta["obs_names"] == "x_over_w,y_over_h,zoom_over_zmax,area_over_wh,visible"
+    assert meta["action_axes"] == "pitch,yaw,roll,zoom"
+    assert float(meta["alpha"]) == 50.0 and float(meta["beta"]) == 5.0
+    assert float(meta["zoom_max"]) == 400.0 and float(meta["control_period_s"]) == 0.1
+    assert json.loads(meta["train_config"])["note"] == "test"
+    assert meta["weights_sha256"] == weights_sha256(proto) and len(meta["weights_sha256"]) == 64
+    assert meta["source_revision"]
+
+
+def test_weights_hash_changes_with_the_weights():
+    a = to_onnx(trained_looking_model(0), CFG, {})
+    b = to_onnx(trained_looking_model(1), CFG, {})
+    assert weights_sha256(a) != weights_sha256(b)
+    assert weights_sha256(a) == weights_sha256(to_onnx(trained_looking_model(0), CFG, {}))
+
+
+def test_single_step_parity_and_dynamic_batch(exported):
+    model, path, _ = exported
+    sess = session(path.read_bytes())
+    for batch in (1, 3, 64):
+        d_logits, d_hidden = single_step_parity(model, sess, batch=batch, seed=batch)
+        assert d_logits < 1e-4 and d_hidden < 1e-4
+
+
+def test_closed_loop_400_steps_choose_identical_actions(exported):
+    model, path, _ = exported
+    sess = session(path.read_bytes())
+    assert closed_loop_parity(model, sess, CFG, episodes=3, steps=400, seed=3) == 0
+
+
+def test_closed_loop_parity_detects_a_different_policy(exported):
+    _, path, _ = exported
+    other = trained_looking_model(seed=5)
+    assert closed_loop_parity(other, session(path.read_bytes()), CFG, episodes=2, steps=50) > 0
+
+
+def test_the_onboard_controller_accepts_the_export(exported):
+    from firmware_sim.controllers.onnx_policy import OnnxPolicyController
+
+    _, path, _ = exported
+    controller = OnnxPolicyController(CFG, path)
+    assert controller.hidden_shape == (1, 1, 24)
+    assert controller.metadata["kurl_layout_version"] == "1"
+
+
+def test_export_cli_from_a_checkpoint(tmp_path, capsys):
+    from policy_export.ppo import PPOConfig
+
+    model = trained_looking_model(hidden=16)
+    cfg = PPOConfig(hidden=16)
+    ckpt = tmp_path / "checkpoint.pt"
+    torch.save({"ppo_config": json.loads(cfg.to_json()), "train_config": {"use_srm": True}, "model": model.state_dict()},
+               ckpt)
+    out = tmp_path / "out.onnx"
+    assert main(["--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    assert "0 action mismatches" in capsys.readouterr().out
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    train_config = json.loads(meta["train_config"])
+    assert train_config["ppo"]["hidden"] == 16 and train_config["use_srm"] is True
+    np.testing.assert_equal(len(meta["weights_sha256"]), 64)
