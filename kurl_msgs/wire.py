@@ -12,7 +12,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from dataclasses import astuple, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import ClassVar, TypeVar
 
 WIRE_VERSION = 1
@@ -77,7 +77,7 @@ class Message:
 
     @classmethod
     def body_fields(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls) if f.name not in cls._HEADER_FIELDS)
+        return _layout(cls)[0]
 
     @classmethod
     def size(cls) -> int:
@@ -106,10 +106,10 @@ class Message:
 
     def _check(self) -> None:
         name = type(self).__name__
-        for key, value in zip(self.body_fields(), astuple(self)[len(self._HEADER_FIELDS) :]):
-            if isinstance(value, float) and not math.isfinite(value):
+        for key, low, high in _layout(type(self))[1]:
+            value = getattr(self, key)
+            if value != value or value in (math.inf, -math.inf):  # NaN or inf, without a call per field
                 raise WireError(f"{name}.{key} is not finite ({value})")
-            low, high = self.RANGES.get(key, (-math.inf, math.inf))
             if not low <= value <= high:
                 raise WireError(f"{name}.{key} = {value} is outside [{low}, {high}]")
         for key in ("step_id", "episode"):
@@ -119,6 +119,19 @@ class Message:
             raise WireError(f"{name}.sim_time_us out of range")
         if not 0 <= self.flags < 2**16:
             raise WireError(f"{name}.flags out of range")
+
+
+_LAYOUTS: dict[type, tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]] = {}
+
+
+def _layout(cls: type[Message]) -> tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]:
+    """Body field names and (name, low, high) checks of a message class, computed once (this is the hot path)."""
+    found = _LAYOUTS.get(cls)
+    if found is None:
+        names = tuple(f.name for f in fields(cls) if f.name not in cls._HEADER_FIELDS)
+        checks = tuple((n, *cls.RANGES.get(n, (-math.inf, math.inf))) for n in names)
+        found = _LAYOUTS[cls] = (names, checks)
+    return found
 
 
 _ANGLE = (-360.0, 360.0)

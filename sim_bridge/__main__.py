@@ -154,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
             missed = 0
             for k in range(steps):
                 node.publish(sim, last_step=k == steps - 1)
+                sim.prefetch()  # overlaps the controller's decision
                 if autopilot is not None:
                     autopilot.update(sim.truth.sim_time_us, sim.truth.uav)
                 deadline = pace_start + (k + 1) * dt / rtf if rtf else None

@@ -50,7 +50,9 @@ class TrackingEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         measured = self.sim.truth.gimbal_state[None]
         setpoint = apply_action(measured, np.asarray(action, dtype=np.int64).reshape(1, ACTION_HEADS), self.cfg)[0]
-        truth = self.sim.step(setpoint)
+        self.sim.step(setpoint)
+        self.sim.recognize()  # the reward needs p̄ of the new frame
+        truth = self.sim.truth
         obs = observation(self.sim)
         p = np.array([truth.recognition_prob if obs[4] > 0.5 else 0.0])
         reward = float(tracking_reward(obs[None], p, self.m, self.cfg.reward.n)[0])

@@ -4,10 +4,17 @@
 (sim_bridge.env) both drive it, so they fly the same world. One call to `step` is one control period: the command
 for step k is applied for 0.1 s (JSBSim and the gimbal plant integrate at 120 Hz underneath), which yields the
 camera state of step k + 1.
+
+A period has two phases. `prefetch` runs the image recognizer on frame k and advances everything the gimbal command
+cannot change (the aircraft, the vehicle, the vibration); `step` then moves the gimbal and looks again. The simulator
+process calls `prefetch` right after publishing state k, so that work overlaps the controller's decision instead of
+adding to it; the order of every random draw is the same either way, so runs stay bit-identical. For the same reason
+the recognizer's p̄ reaches the controller one frame late, as a real detector pipeline's would.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +45,7 @@ class Truth:
     area_px: float
     in_image: bool  # target centroid inside the image
     signal_lost: bool  # the tracker's report is withheld (signal-loss protocol)
-    recognition_prob: float  # p̄ of the image-based recognizer on this frame (0 when not in the image)
+    recognition_prob: float | None  # p̄ of the image recognizer on this frame (0 when not in the image); None until run
     pointing_error_deg: float  # angle between the optical axis and the line of sight
     slant_range_m: float
 
@@ -65,6 +72,10 @@ class Simulator:
         self.episode = -1
         self._vib = np.zeros((1, 3))
         self._last_offset: np.ndarray | None = None
+        self._pending_uav: UavKinematics | None = None  # the aircraft after the current period (prefetch)
+        self._last_p = 0.0  # p̄ of the previous frame: what the camera reports now
+        self._image_rate_deg_s = 0.0
+        self._view: CameraView | None = None
         self.truth: Truth | None = None
 
     # -- episode -------------------------------------------------------------------------------------------------
@@ -84,21 +95,40 @@ class Simulator:
         self.step_id = 0
         self.episode = episode
         self._last_offset = None
+        self._pending_uav = None
+        self._last_p = 0.0
         self.truth = self._observe(uav)
         return self.truth
 
+    def recognize(self) -> float:
+        """Run the image recognizer on the current frame (once); p̄ is also stored in `truth`."""
+        t = self._require_truth()
+        if t.recognition_prob is None:
+            p = 0.0
+            if self._view is not None:
+                p = float(recognition_prob(self._view, self.cfg.camera, self._rng, self.recognizer))
+            self.truth = t = dataclasses.replace(t, recognition_prob=p)
+        return t.recognition_prob
+
+    def prefetch(self) -> None:
+        """The part of the period the gimbal command cannot change: recognizer, aircraft, vehicle, vibration."""
+        self._require_truth()
+        if self._pending_uav is not None:
+            return
+        self.recognize()
+        dt = self.cfg.time.control_period_s
+        target_pos, target_vel = self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy()
+        self._pending_uav = self.uav.step(target_pos, target_vel)
+        self.vehicle.step(dt)
+        self._vib = self.vibration.step(dt)
+
     def step(self, setpoint: np.ndarray) -> Truth:
         """Apply a gimbal setpoint [4] for one control period; returns the truth of the next step."""
-        if self.truth is None:
-            raise RuntimeError("Simulator.step before reset")
-        dt = self.cfg.time.control_period_s
-        substeps = self.cfg.time.substeps
+        self.prefetch()
         setpoint = clamp_gimbal(np.asarray(setpoint, dtype=np.float64).reshape(1, 4), self.cfg.gimbal, self.cfg.camera)
-        target_pos, target_vel = self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy()
-        uav = self.uav.step(target_pos, target_vel)
-        self.vehicle.step(dt)
-        self.plant.step(setpoint, dt, substeps)
-        self._vib = self.vibration.step(dt)
+        self.plant.step(setpoint, self.cfg.time.control_period_s, self.cfg.time.substeps)
+        uav, self._pending_uav = self._pending_uav, None
+        self._last_p = self.truth.recognition_prob
         self.step_id += 1
         self.truth = self._observe(uav)
         return self.truth
@@ -130,11 +160,11 @@ class Simulator:
             shift_px = float(np.hypot(*(offset - self._last_offset)))
             image_rate_deg_s = math.degrees(math.atan(shift_px / geo.focal_px(state[3], cam))) / self.cfg.time.control_period_s
         self._last_offset = offset
-        p = 0.0
+        self._view = None
         if in_image:
-            view = CameraView(camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
-                              angular_rate_deg_s=image_rate_deg_s, target_pos=target_pos, target_heading_rad=heading)
-            p = float(recognition_prob(view, cam, self._rng, self.recognizer))
+            self._view = CameraView(camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
+                                    angular_rate_deg_s=image_rate_deg_s, target_pos=target_pos,
+                                    target_heading_rad=heading)
         return Truth(
             step=self.step_id,
             sim_time_us=round(self.step_id * self.cfg.time.control_period_s * 1e6),
@@ -146,7 +176,7 @@ class Simulator:
             area_px=area_px,
             in_image=in_image,
             signal_lost=self.cfg.loss.lost(self.step_id),
-            recognition_prob=p,
+            recognition_prob=None if in_image else 0.0,
             pointing_error_deg=pointing_error,
             slant_range_m=float(np.linalg.norm(los)),
         )
@@ -170,7 +200,7 @@ class Simulator:
             target_x_px=float(t.offset_px[0]) if reported else 0.0,
             target_y_px=float(t.offset_px[1]) if reported else 0.0,
             target_area_px=t.area_px if reported else 0.0,
-            recognition_prob=t.recognition_prob if reported else 0.0,
+            recognition_prob=self._last_p if reported else 0.0,
         )
 
     def uav_state(self) -> UavState:
