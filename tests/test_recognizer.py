@@ -1,0 +1,196 @@
+"""Rendered frames and the image-based recognizer: geometry, window = full frame, and p̄'s physical trends."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import load_config
+from sim_bridge.recognizer import (
+    Recognizer,
+    johnson_ttpf,
+    proposal_region,
+    recognition_prob,
+)
+from sim_bridge.render import (
+    PixelRegion,
+    RenderConfig,
+    psf,
+    render_frame,
+    render_radiance,
+    render_region,
+    save_frames,
+    standoff_view,
+    vehicle_image,
+)
+
+CFG = load_config()
+CAM = CFG.camera
+HEADINGS = (0.0, 35.0, 70.0, 110.0, 150.0, 200.0, 250.0, 310.0)
+
+
+def mean_p(zoom: float, seed: int = 0, **view_fields: float) -> float:
+    """p̄ averaged over vehicle headings and viewing bearings (the aspect changes what is seen)."""
+    recognizer = Recognizer(CAM)
+    rng = np.random.default_rng(seed)
+    ps = [recognition_prob(standoff_view(CFG, zoom, bearing_deg=37.0 * i, target_heading_deg=h, **view_fields),
+                           CAM, rng, recognizer) for i, h in enumerate(HEADINGS)]
+    return float(np.mean(ps))
+
+
+# -- the renderer -------------------------------------------------------------------------------------------------
+def test_vehicle_is_drawn_where_the_geometry_projects_it() -> None:
+    view = standoff_view(CFG, 300.0, target_heading_deg=40.0, aim_offset_deg=(0.3, -0.5))
+    rc = RenderConfig(sun_elevation_deg=90.0)  # shadow straight down, hidden under the vehicle
+    region = PixelRegion.full(CAM)
+    with_vehicle = render_radiance(view, CAM, region, rc)
+    # the same ground with the vehicle 5 km away (the ground texture is fixed in the world)
+    away = standoff_view(CFG, 300.0, target_heading_deg=40.0, aim_offset_deg=(0.3, -0.5))
+    away = type(away)(**{**away.__dict__, "target_pos": np.array([5000.0, 5000.0, 0.0])})
+    ground_only = render_radiance(away, CAM, region, rc)
+    rows, cols = np.nonzero(np.abs(with_vehicle - ground_only) > 0.02)
+    # box corners projected with kurl_msgs.geometry
+    corners = np.array([[x, y, z] for x in (-2.25, 2.25) for y in (-0.9, 0.9) for z in (0.0, -rc.vehicle_height_m)])
+    h = view.target_heading_rad
+    rot = np.array([[math.cos(h), -math.sin(h), 0.0], [math.sin(h), math.cos(h), 0.0], [0.0, 0.0, 1.0]])
+    pc = geo.world_to_camera((corners @ rot.T)[None], view.camera_pos[None], view.cam_to_world[None])
+    offset, _ = geo.project(pc, np.array([view.zoom]), CAM)
+    px = offset[0] + (CAM.image_width_px / 2, CAM.image_height_px / 2)
+    assert abs(cols.min() - px[:, 0].min()) <= 1.5 and abs(cols.max() + 1 - px[:, 0].max()) <= 1.5
+    assert abs(rows.min() - px[:, 1].min()) <= 1.5 and abs(rows.max() + 1 - px[:, 1].max()) <= 1.5
+    # and the centroid of kurl_msgs.geometry.target_in_image lies on the drawn vehicle's base
+    centre, _, visible = geo.target_in_image(view.target_pos[None], np.array([h]), view.camera_pos[None],
+                                             view.cam_to_world[None], np.array([view.zoom]), CAM)
+    cx, cy = centre[0] + (CAM.image_width_px / 2, CAM.image_height_px / 2)
+    assert visible[0] and cols.min() <= cx <= cols.max() + 1 and rows.min() <= cy <= rows.max() + 1
+
+
+@pytest.mark.parametrize(("zoom", "fields"), [
+    (50.0, {}),
+    (400.0, {}),
+    (150.0, {"angular_rate_deg_s": 4.0, "blur_direction_deg": 30.0}),
+    (150.0, {"defocus_px": 1.5, "visibility_m": 4000.0}),
+    (10.0, {"aim_offset_deg": (6.0, 0.0)}),  # the horizon in view
+])
+def test_window_pixels_equal_the_full_frame(zoom: float, fields: dict) -> None:
+    view = standoff_view(CFG, zoom, target_heading_deg=20.0, **fields)
+    full = render_frame(view, CAM, np.random.default_rng(3))
+    region = proposal_region(view, CAM)
+    window = render_region(view, CAM, np.random.default_rng(3), region)
+    crop = full[region.y0:region.y1, region.x0:region.x1]
+    assert window.shape == crop.shape and window.dtype == np.uint8
+    assert np.abs(window.astype(int) - crop).max() <= 1
+
+
+def test_frames_are_deterministic_given_the_rng_and_noisy_across_draws() -> None:
+    view = standoff_view(CFG, 100.0)
+    a = render_frame(view, CAM, np.random.default_rng(1), window=64)
+    b = render_frame(view, CAM, np.random.default_rng(1), window=64)
+    rng = np.random.default_rng(1)
+    c, d = render_frame(view, CAM, rng, window=64), render_frame(view, CAM, rng, window=64)
+    assert a.shape == (64, 64) and np.array_equal(a, b)
+    noise = (c.astype(float) - d) / math.sqrt(2.0)
+    assert 1.5 < noise.std() < 5.0  # read + shot noise of a few DN
+
+
+def test_full_frame_has_sky_above_the_horizon_and_ground_below() -> None:
+    view = standoff_view(CFG, 10.0, aim_offset_deg=(6.0, 0.0))
+    frame = render_frame(view, CAM, np.random.default_rng(0))
+    assert frame.shape == (CAM.image_height_px, CAM.image_width_px)
+    top, bottom = frame[:40].astype(float), frame[-40:].astype(float)
+    assert top.mean() > bottom.mean() + 20  # bright haze/sky above, textured sand below
+    assert bottom.std() > top.std()
+
+
+def test_motion_blur_length_is_rate_times_exposure_times_focal() -> None:
+    rc = RenderConfig()
+    view = standoff_view(CFG, 400.0, angular_rate_deg_s=5.0, blur_direction_deg=0.0)
+    streak = math.radians(5.0) * rc.exposure_s * float(geo.focal_px(400.0, CAM))
+    kernel = psf(view, CAM, rc).kernel
+    profile = kernel.sum(axis=0)
+    x = np.arange(len(profile)) - len(profile) // 2
+    second_moment = float((profile * x**2).sum())
+    # a uniform streak of length L has variance L²/12; the optics Gaussian adds σ²
+    assert second_moment == pytest.approx(streak**2 / 12 + rc.optics_sigma_px**2, rel=0.15)
+    assert kernel.sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_save_frames_writes_pngs(tmp_path) -> None:
+    views = [standoff_view(CFG, 50.0), standoff_view(CFG, 400.0, visibility_m=3000.0)]
+    paths = save_frames(views, tmp_path, CAM, np.random.default_rng(0))
+    assert len(paths) == 2
+    for path in paths:
+        image = cv2.imread(str(path))
+        assert image is not None and image.shape == (CAM.image_height_px, CAM.image_width_px, 3)
+
+
+# -- the recognizer ----------------------------------------------------------------------------------------------
+def test_ttpf_is_the_johnson_transfer_function() -> None:
+    assert johnson_ttpf(4.0, 4.0) == pytest.approx(0.5)
+    assert johnson_ttpf(8.0, 4.0) == pytest.approx(2.0**4.1 / (1 + 2.0**4.1))
+    assert johnson_ttpf(0.0, 4.0) == 0.0
+
+
+def test_default_start_is_about_the_papers_probability() -> None:
+    p = mean_p(CAM.zoom_start)  # 50x, aimed at the vehicle, 1.5 km
+    assert 0.1 <= p <= 0.2  # the paper reports 0.124
+
+
+def test_400x_centred_is_recognised() -> None:
+    recognizer = Recognizer(CAM)
+    rng = np.random.default_rng(0)
+    for i, heading in enumerate(HEADINGS):
+        view = standoff_view(CFG, 400.0, bearing_deg=37.0 * i, target_heading_deg=heading)
+        assert recognition_prob(view, CAM, rng, recognizer) >= 0.9
+
+
+def test_more_pixels_on_target_raise_p() -> None:
+    ps = [mean_p(z) for z in (25.0, 50.0, 100.0, 200.0)]
+    assert all(a < b for a, b in itertools.pairwise(ps)), ps
+    # the same pixels from farther away and closer in: range matters as zoom does
+    assert mean_p(100.0, slant_range_m=2200.0) < mean_p(100.0) < mean_p(100.0, slant_range_m=1000.0)
+
+
+def test_blur_lowers_p() -> None:
+    sharp = mean_p(150.0)
+    assert mean_p(150.0, angular_rate_deg_s=6.0) < sharp - 0.1  # motion blur during the exposure
+    assert mean_p(150.0, defocus_px=2.0) < sharp - 0.1
+
+
+def test_haze_lowers_p() -> None:
+    assert mean_p(100.0, visibility_m=3000.0) < mean_p(100.0, visibility_m=20000.0) - 0.1
+
+
+def test_target_not_in_the_image_gives_zero() -> None:
+    rng = np.random.default_rng(0)
+    off = standoff_view(CFG, 50.0, aim_offset_deg=(0.0, 15.0))  # 15° away, the half field of view is 10°
+    assert vehicle_image(off, CAM) is not None and not vehicle_image(off, CAM).centre_in_image(CAM)
+    assert proposal_region(off, CAM) is None
+    assert recognition_prob(off, CAM, rng) == 0.0
+    behind = standoff_view(CFG, 50.0, aim_offset_deg=(0.0, 180.0))
+    assert recognition_prob(behind, CAM, rng) == 0.0
+
+
+def test_the_recognizer_reads_pixels() -> None:
+    recognizer = Recognizer(CAM)
+    view = standoff_view(CFG, 150.0)
+    region = proposal_region(view, CAM)
+    crop = render_region(view, CAM, np.random.default_rng(0), region)
+    p = recognizer.probability(crop)
+    assert p > 0.5
+    # the same pixels blurred, or with their contrast crushed under fresh sensor noise, or noise alone: changes the
+    # state vector would not show
+    assert recognizer.probability(cv2.GaussianBlur(crop, (0, 0), 2.0)) < p - 0.3
+    sensor = np.random.default_rng(1).normal(0.0, 3.0, crop.shape)
+    flat = (128 + (crop.astype(float) - crop.mean()) * 0.1 + sensor).clip(0, 255).astype(np.uint8)
+    assert recognizer.probability(flat) < p - 0.3
+    noise = (128 + sensor).clip(0, 255).astype(np.uint8)
+    assert recognizer.probability(noise) < 0.05
+    # a BGR frame reads like its gray version
+    bgr = cv2.cvtColor(crop, cv2.COLOR_GRAY2BGR)
+    assert recognizer.probability(bgr) == pytest.approx(p, abs=1e-6)
