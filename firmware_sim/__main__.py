@@ -509,8 +509,9 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    # In real time a UAV state that is late must not eat the period: wait at most a quarter of it.
-    uav_wait_s = min(UAV_STATE_WAIT_S, 0.25 * cfg.time.control_period_s / args.rtf) if args.rtf else UAV_STATE_WAIT_S
+    # In real time a missing UAV state is most likely lost (it is published just before its camera state, on the same
+    # link): waiting for it must not make the command late, so wait at most a tenth of the period.
+    uav_wait_s = min(UAV_STATE_WAIT_S, 0.1 * cfg.time.control_period_s / args.rtf) if args.rtf else UAV_STATE_WAIT_S
     try:
         session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, extra=settings.zenoh_extra))
     except zenoh.ZError as exc:
@@ -539,9 +540,9 @@ def run(args: argparse.Namespace) -> int:
                 if cmd is not None:
                     cmd_pub.put(cmd.encode())
                     status_pub.put(onboard.status().encode())
-                    if camera_link is not None:
-                        _mavlink_step(camera_link, onboard, cfg, args)
-                _report_events(onboard, camera_link)
+                _report_events(onboard, camera_link)  # the reason first, then the telemetry that shows it
+                if cmd is not None and camera_link is not None:
+                    _mavlink_step(camera_link, onboard, cfg, args)
         finally:
             token.undeclare()
             c = onboard.counters

@@ -24,6 +24,7 @@ from ground_station.telemetry import TelemetryState
 from kurl_msgs.config import load_config
 from kurl_msgs.wire import HEADER, CameraState, GimbalMode, TrackingState
 from sim_bridge.hil import free_port
+from tests.mavproxy_helper import free_udp_port
 from tests.onnx_fixtures import build_gru_policy
 
 KEY = bytes(range(32))
@@ -161,7 +162,7 @@ def _texts(packets) -> list[tuple[int, str]]:
 
 def test_garbage_is_counted_never_answered_and_failsafe_shows_on_mavlink(tmp_path):
     """One controller process: malformed and stale camera/UAV payloads between good ones, then an outage."""
-    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_udp_port()
     rtf = 2.0
     period = 0.1 / rtf
     good = CameraState(0, 0).encode()
@@ -227,7 +228,7 @@ def test_policy_nan_falls_back_to_kalman_through_the_process(tmp_path, cfg):
     hold = np.zeros((4, 5))
     hold[:, 2] = 50.0  # the policy always holds: the target stays in view but for the loss window
     model = build_gru_policy(tmp_path / "nan_when_lost.onnx", cfg, nan_output="when_lost", logit_bias=hold).path
-    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_udp_port()
     loss_cfg = cfg.with_overrides(loss={"start_step": 6, "steps": 8})
     statuses = []
     with processes() as children, _mavlink_ground(gcs_port) as ground:
@@ -253,7 +254,7 @@ def test_policy_nan_falls_back_to_kalman_through_the_process(tmp_path, cfg):
 
 
 def test_only_signed_commands_move_the_real_firmware(tmp_path):
-    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    endpoint, gcs_port = f"tcp/127.0.0.1:{free_port()}", free_udp_port()
     modes: list[int] = []
     done = threading.Event()
     with processes() as children, GroundLink(f"udpin:127.0.0.1:{gcs_port}", signing_key=KEY) as ground:
