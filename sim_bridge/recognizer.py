@@ -11,20 +11,22 @@ measures, from the pixels alone, the quantities that decide recognisability in e
    peak contrast (and above the clutter); its matched-filter SNR = Σ contrast / (σ_clutter·√n) over the n pixels
    of the blob. P_detect = Φ(SNR − τ_d): a Neyman-Pearson threshold test in unit-variance noise.
 3. Resolution: edge sharpness gives the blur. For a Gaussian PSF of σ, an edge of contrast C peaks at a gradient
-   C/(√(2π)·σ) (in sampled form C·erf(1/(√2·σ))/2), so σ follows from the steepest gradient per contrast,
-   measured along the two orthogonal directions best aligned with the target's edges (motion blur smears one
-   direction only), less the recognizer's own prefilter, and less what noise adds to the largest of n gradients
-   (σ_g·√(2·ln k) for the k ≈ √n pixels of the steepest edge: without it, noise would look like sharp detail). The highest resolved spatial frequency is where the
-   blurred target modulation C·exp(−2π²σ²ξ²) falls to τ_r times the clutter σ, capped at the Nyquist frequency
-   (0.5 cycles/px: Johnson's two pixels per cycle). τ_r applies to the pixel-to-pixel noise (sensor noise and
-   the finest texture), the contrast threshold that limits fine detail; haze lowers C but not the sensor noise.
+   C/(√(2π)·σ) (sampled: C·erf(1/(√2·σ))/2), so σ follows from the steepest gradient per contrast, measured along
+   the two orthogonal directions best aligned with the target's edges (motion blur smears one direction only),
+   less the recognizer's own prefilter, and less what noise adds to the steepest of k noisy gradients
+   (σ_g·√(2·ln k), k ≈ √n edge pixels: without it, noise would look like sharp detail). The highest resolved
+   spatial frequency ξ is where the blurred modulation C·exp(−2π²σ²ξ²) falls to τ_r times the pixel-to-pixel noise
+   (sensor noise and the finest texture: what masks fine detail; haze lowers C, not this noise), capped at the
+   Nyquist frequency 0.5 cycles/px (Johnson's two pixels per cycle).
 4. Resolved cycles across the target N = √(blob area) · ξ (geometric mean over the two directions), and
    P_recognise = TTPF(N / N50) = x^E / (1 + x^E), E = 2.7 + 0.7·x, with N50 = 4 cycles (Johnson's recognition
    criterion). p̄ = P_detect · P_recognise: recognition presupposes detection.
 
 So p̄ rises with pixels on target (N ∝ size) and falls with blur (ξ ∝ 1/σ), with haze (lower C against the same
-sensor noise and clutter) and with noise. With the camera calibration of DESIGN §5 (50x, 1.5 km) the vehicle spans
-about 5 px and p̄ ≈ 0.1–0.2; at 400x (≈ 40 px) p̄ → 1. tests/test_recognizer.py checks these trends.
+sensor noise) and with noise. N50 = 4 is Johnson's; τ_r = 1 is the one calibrated constant: with the camera of
+DESIGN §5 (50x, 1.5 km) the vehicle's blob spans about 6 px, N ≈ 1.9 and p̄ ≈ 0.13 (the paper: 0.124; an ideal
+camera resolving 2 px per cycle would give N ≈ 2.9, TTPF 0.25). At 400x (≈ 45 px) p̄ → 1.
+tests/test_recognizer.py checks these trends.
 
 Region proposal: like the second stage of a two-stage detector, the recognizer scores a region (the window around
 where the target is expected: the tracker's gate onboard, the simulator's projection here) and reads nothing but the
@@ -65,7 +67,7 @@ class RecognizerConfig:
     ring_px: int = 4  # width of the background ring at the proposal's border
     n50_cycles: float = 4.0  # Johnson criterion for recognition (1 detect, 4 recognise, 6.4 identify)
     detect_snr: float = 5.0  # matched-filter threshold τ_d (a false-alarm rate of ~3e-7 per cell)
-    resolve_ratio: float = 1.0  # τ_r: a frequency is resolved while the target modulation exceeds τ_r·σ_noise
+    resolve_ratio: float = 1.0  # τ_r: a frequency is resolved while the target's modulation exceeds τ_r·σ_noise
     prefilter_sigma_px: float = 0.7  # the recognizer's own smoothing before measuring contrast and edges
     noise_floor_dn: float = 0.5  # below the 8-bit quantisation noise σ is not measurable
 
@@ -230,7 +232,9 @@ class Recognizer:
         # 4. resolved cycles across the target → Johnson
         size = math.sqrt(n)
         cycles = size * cutoff
-        p_recognise = float(johnson_ttpf(cycles, cfg.n50_cycles))
+        x = cycles / cfg.n50_cycles
+        xe = x ** (2.7 + 0.7 * x)
+        p_recognise = xe / (1.0 + xe)  # johnson_ttpf, in scalar arithmetic
         return Measurement(True, snr, peak_contrast, clutter, noise, size, (blur[0], blur[1]), cutoff, cycles,
                            p_detect, p_recognise)
 

@@ -9,8 +9,9 @@ The image formation chain, in physical order:
    `cv2.warpPerspective`), at the mipmap level that matches the pixel's ground footprint, blended between levels
    per pixel (trilinear): a large pixel averages the fine detail away instead of aliasing it.
 2. The vehicle: a 4.5 × 1.8 × 1.5 m box at the target's pose and heading with shaded faces, windscreen, rear and
-   side windows, and its shadow on the ground; polygons from kurl_msgs.geometry's projection, rasterised at 4×4
-   supersampling so partial pixels get their true coverage.
+   side windows, and its shadow on the ground; polygons from kurl_msgs.geometry's projection, rasterised
+   supersampled (4×4 while the vehicle spans a few pixels, 2×2 or 1 when it is large) so that partial pixels get
+   their true coverage.
 3. Atmosphere (Koschmieder): L·t + A·(1 − t) with t = exp(−3.912·range/visibility) per pixel, A the airlight.
 4. Optics and motion: PSF = diffraction/aberration Gaussian ⊗ defocus disk ⊗ motion streak of length
    angular_rate · exposure · focal_px along the image-motion direction.
@@ -18,7 +19,7 @@ The image formation chain, in physical order:
 
 Per-step path: only a window of the frame is rendered (the recognizer's region around the target). Every stage is
 a function of absolute pixel coordinates (the texture sampling, the supersampling grid, the per-pixel haze and
-fade, the noise field drawn at a per-frame offset of a fixed noise tile), and the window is padded by the PSF
+mipmap level, the noise field read at a per-frame offset of a fixed noise tile), and the window is padded by the PSF
 radius before blurring, so a window's pixels equal the same pixels of the full frame (tests check it).
 """
 
@@ -322,8 +323,7 @@ def vehicle_image(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAUL
                   for face, first, glass in model.polygons if facing[face])
     outline = cv2.convexHull(px[:8].astype(np.float32))[:, 0, :].astype(np.float64)
     shadow = cv2.convexHull(np.concatenate([px[:4], px[n:n + 4]]).astype(np.float32))[:, 0, :].astype(np.float64)
-    lo = np.minimum(px[:n + 4].min(axis=0), shadow.min(axis=0))
-    hi = np.maximum(px[:n + 4].max(axis=0), shadow.max(axis=0))
+    lo, hi = px[:n + 4].min(axis=0), px[:n + 4].max(axis=0)  # every point drawn, the shadow's included
     return VehicleImage(polys, outline, shadow, px[n + 4], (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
 
 
@@ -480,7 +480,7 @@ def _supersampling(vehicle: VehicleImage, rc: RenderConfig) -> int:
     decide what is seen), less for a large one (whose edges are a small part of it). Depends on the view only."""
     x0, y0, x1, y1 = vehicle.bbox
     extent = max(x1 - x0, y1 - y0)
-    return rc.supersample if extent <= 32 else max(1, rc.supersample // 2) if extent <= 128 else 1
+    return rc.supersample if extent <= 24 else max(1, rc.supersample // 2) if extent <= 64 else 1
 
 
 def _composite_vehicle(radiance: np.ndarray, region: PixelRegion, vehicle: VehicleImage, rc: RenderConfig) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -50,8 +51,7 @@ def test_vehicle_is_drawn_where_the_geometry_projects_it() -> None:
     region = PixelRegion.full(CAM)
     with_vehicle = render_radiance(view, CAM, region, rc)
     # the same ground with the vehicle 5 km away (the ground texture is fixed in the world)
-    away = standoff_view(CFG, 300.0, target_heading_deg=40.0, aim_offset_deg=(0.3, -0.5))
-    away = type(away)(**{**away.__dict__, "target_pos": np.array([5000.0, 5000.0, 0.0])})
+    away = dataclasses.replace(view, target_pos=np.array([5000.0, 5000.0, 0.0]))
     ground_only = render_radiance(away, CAM, region, rc)
     rows, cols = np.nonzero(np.abs(with_vehicle - ground_only) > 0.02)
     # box corners projected with kurl_msgs.geometry
