@@ -16,47 +16,42 @@ Commands (`poll`): COMMAND_LONG / COMMAND_INT with MAV_CMD_CAMERA_TRACK_POINT, M
   answered with PARAM_VALUE (the protocol's acknowledgement).
 Signing: with a key, outgoing messages are signed and command-carrying messages must carry a valid
   signature; the others are dropped and counted in `rejected_unsigned`. See docs/mavlink.md.
+What the autopilot and the ground station share with this component (ids, signing, the UDP endpoint, datagram
+parsing, zoom and controller encodings) is in kurl_msgs.mavlink.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: gimbal/camera ids > 255 need MAVLink 2
-
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import common as mavlink
-from pymavlink.quaternion import QuaternionBase
-
-from kurl_msgs.wire import ControllerId
-
-CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA  # 100
-GIMBAL_DEVICE_ID = 1  # the gimbal built into this component (1..6 per the gimbal protocol)
-CONTROLLER_PARAM = "KURL_CTRL"
-CONTROLLER_NAMES: tuple[str, ...] = tuple(c.name.lower() for c in sorted(ControllerId))
-CONTROLLER_ALIASES = {"kurl": "onnx"}  # `just hil --controller kurl` runs the ONNX policy
-TRACKING_STATES = ("idle", "tracking", "coasting", "failsafe")
-
-# Messages that make the vehicle do something: with signing on they must carry a valid signature.
-COMMAND_MESSAGE_IDS = frozenset(
-    {
-        mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
-        mavlink.MAVLINK_MSG_ID_COMMAND_INT,
-        mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_SET_PITCHYAW,
-        mavlink.MAVLINK_MSG_ID_PARAM_SET,
-        mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
-    }
+from kurl_msgs.mavlink import (
+    CAMERA_COMPONENT_ID,
+    CONTROLLER_NAMES,
+    CONTROLLER_PARAM,
+    STATUSTEXT_LEN,
+    TRACKING_STATES,
+    VEHICLE_SYSTEM_ID,
+    DatagramParser,
+    Periodic,
+    VehicleEndpoint,
+    char_field,
+    controller_param_value,
+    euler_deg_to_quaternion,
+    mavlink,
+    percent_to_zoom,
+    tracking_status_flags,
+    zoom_to_percent,
 )
-SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units since 2015-01-01
+
+# Re-exported for firmware_sim/__main__.py, which imports it from here (its owner moves it to kurl_msgs.mavlink).
+from kurl_msgs.mavlink import parse_signing_key as parse_signing_key
+
+GIMBAL_DEVICE_ID = 1  # the gimbal built into this component (1..6 per the gimbal protocol)
 HEARTBEAT_PERIOD_US = 1_000_000
 STATUS_PERIOD_US = 100_000
 SETTINGS_PERIOD_US = 1_000_000
 ZOOM_CHANGE_PERCENT = 0.1  # CAMERA_SETTINGS goes out early when the zoom moved at least this much
-STATUSTEXT_LEN = 50
 
 
 @dataclass(frozen=True)
@@ -75,138 +70,8 @@ class OperatorCommand:
     values: dict[str, float | str]
 
 
-class Periodic:
-    """Rate limiter on simulation time: due once per period, without drift, restarting if time goes back."""
-
-    JITTER_US = 1_000  # sim times are rounded to µs; don't skip a slot for a 1 µs shortfall
-
-    def __init__(self, period_us: int) -> None:
-        self.period_us = period_us
-        self._next_us: int | None = None
-
-    def due(self, sim_time_us: int) -> bool:
-        if self._next_us is None or not self._next_us - self.period_us <= sim_time_us < self._next_us + self.period_us:
-            # first call, time went back (a new episode) or a gap of over a period: restart the schedule here
-            self._next_us = sim_time_us + self.period_us
-            return True
-        if sim_time_us < self._next_us - self.JITTER_US:
-            return False
-        self._next_us += self.period_us
-        return True
-
-
-def parse_signing_key(text: str) -> bytes:
-    """A MAVLink 2 signing key from 64 hex digits (32 bytes)."""
-    key = bytes.fromhex(text.strip())
-    if len(key) != 32:
-        raise ValueError(f"a MAVLink signing key is 32 bytes (64 hex digits), got {len(key)} bytes")
-    return key
-
-
-def setup_signing(mav: mavlink.MAVLink, key: bytes, link_id: int, allow_unsigned: Callable[[int], bool]) -> None:
-    """Sign outgoing messages with `key` and accept unsigned or badly signed ones only where `allow_unsigned(msg_id)`."""
-    mav.signing.secret_key = key
-    mav.signing.sign_outgoing = True
-    mav.signing.link_id = link_id
-    # The signing timestamp is wall-clock time by the standard (it guards against replay), not sim time.
-    mav.signing.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
-    mav.signing.allow_unsigned_callback = lambda _mav, msg_id: allow_unsigned(msg_id)
-
-
-def udp_connection(url: str, system_id: int, component_id: int) -> mavutil.mavudp:
-    """A MAVLink UDP endpoint: `udpout:HOST:PORT` sends to a ground station, `udpin:HOST:PORT` waits for one."""
-    if not url.startswith(("udpout:", "udpin:")):
-        raise ValueError(f"MAVLink url must be udpout:HOST:PORT or udpin:HOST:PORT, got {url!r}")
-    return mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id, dialect="common")
-
-
-class BatchWriter:
-    """Collects the packets of one control step so they leave as one UDP datagram (MAVLink allows several per datagram)."""
-
-    def __init__(self, connection: mavutil.mavudp) -> None:
-        self._connection = connection
-        self._pending = bytearray()
-
-    def write(self, buf: bytes) -> None:
-        self._pending.extend(buf)
-
-    def flush(self) -> None:
-        if self._pending:
-            self._connection.write(bytes(self._pending))
-            self._pending.clear()
-
-
-class DatagramParser:
-    """Parses one UDP datagram at a time; a truncated packet never spills into the next datagram."""
-
-    def __init__(self, signing: mavlink.MAVLinkSigning | None = None) -> None:
-        self._signing = signing
-        self._parser = self._new_parser()
-
-    def _new_parser(self) -> mavlink.MAVLink:
-        parser = mavlink.MAVLink(None)
-        parser.robust_parsing = True  # garbage becomes BAD_DATA instead of an exception
-        if self._signing is not None:
-            parser.signing = self._signing  # shared with the sender: one stream-timestamp table per link
-        return parser
-
-    def parse(self, datagram: bytes) -> tuple[list[mavlink.MAVLink_message], list[mavlink.MAVLink_bad_data]]:
-        """(decoded messages, bad packets) of one datagram; a trailing partial packet counts as one bad packet."""
-        try:
-            decoded = self._parser.parse_buffer(datagram) or []
-        except Exception as error:  # a network boundary: nothing a peer sends may raise here
-            decoded = [mavlink.MAVLink_bad_data(bytearray(datagram), f"parser error: {error}")]
-            self._parser = self._new_parser()
-        if self._parser.buf_len() > 0:
-            decoded.append(mavlink.MAVLink_bad_data(bytearray(), "truncated packet"))
-            self._parser = self._new_parser()
-        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
-        bad = [m for m in decoded if m.get_type() == "BAD_DATA"]
-        return good, bad
-
-
-def euler_deg_to_quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
-    """[w, x, y, z] of the aerospace ZYX rotation, the order of both MAVLink and kurl_msgs.geometry."""
-    return [
-        float(v) for v in QuaternionBase([math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg)]).q
-    ]
-
-
-def zoom_to_percent(zoom: float, zoom_range: tuple[float, float]) -> float:
-    """CAMERA_SETTINGS.zoomLevel: the zoom as 0-100 % of the camera's range."""
-    low, high = zoom_range
-    return min(100.0, max(0.0, 100.0 * (zoom - low) / (high - low)))
-
-
-def percent_to_zoom(percent: float, zoom_range: tuple[float, float]) -> float:
-    low, high = zoom_range
-    return low + (high - low) * percent / 100.0
-
-
-def tracking_status_flags(tracking: str) -> int:
-    """CAMERA_TRACKING_STATUS_FLAGS for the controller's tracking state."""
-    return {
-        "idle": mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE,
-        "tracking": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
-        # the tracker is still on, the target is obscured and its position predicted
-        "coasting": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE | mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING,
-        # watchdog: no camera states; the gimbal points at the prediction, zoomed out
-        "failsafe": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR | mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING,
-    }[tracking]
-
-
-def controller_param_value(controller: str) -> float:
-    """KURL_CTRL value of a controller name ("kurl" is the ONNX policy); -1 for a name this build does not know."""
-    name = CONTROLLER_ALIASES.get(controller.lower(), controller.lower())
-    return float(CONTROLLER_NAMES.index(name)) if name in CONTROLLER_NAMES else -1.0
-
-
 def _nan_if_none(value: float | None) -> float:
     return math.nan if value is None else float(value)
-
-
-def _param_name(param_id: str | bytes) -> str:
-    return (param_id.decode("ascii", "replace") if isinstance(param_id, bytes) else param_id).rstrip("\x00")
 
 
 class CameraComponent:
@@ -215,7 +80,7 @@ class CameraComponent:
     def __init__(
         self,
         url: str = "udpout:127.0.0.1:14550",
-        system_id: int = 1,
+        system_id: int = VEHICLE_SYSTEM_ID,
         signing_key: bytes | None = None,
         zoom_range: tuple[float, float] = (10.0, 400.0),
         image_size: tuple[int, int] = (1024, 768),
@@ -225,16 +90,10 @@ class CameraComponent:
         self.system_id = system_id
         self.zoom_range = zoom_range
         self.image_size = image_size
-        self._connection = udp_connection(url, system_id, CAMERA_COMPONENT_ID)
-        self._batch = BatchWriter(self._connection)
-        self._mav: mavlink.MAVLink = self._connection.mav
-        self._mav.file = self._batch
-        self.signed = signing_key is not None
-        if signing_key is not None:
-            setup_signing(
-                self._mav, signing_key, link_id=0, allow_unsigned=lambda msg_id: msg_id not in COMMAND_MESSAGE_IDS
-            )
-        self._parser = DatagramParser(self._mav.signing)
+        self._endpoint = VehicleEndpoint(url, system_id, CAMERA_COMPONENT_ID, signing_key)
+        self._mav = self._endpoint.mav
+        self.signed = self._endpoint.signed
+        self._parser = DatagramParser(self._mav.signing)  # checks signatures with the sender's key and streams
         self._heartbeat = Periodic(HEARTBEAT_PERIOD_US)
         self._status = Periodic(STATUS_PERIOD_US)
         self._settings = Periodic(SETTINGS_PERIOD_US)
@@ -258,7 +117,7 @@ class CameraComponent:
     @property
     def local_address(self) -> tuple[str, int]:
         """The (host, port) this component sends from: where a ground station's replies arrive."""
-        return self._connection.port.getsockname()
+        return self._endpoint.local_address
 
     # ---- telemetry -------------------------------------------------------------------------------------------
     def update(
@@ -302,7 +161,7 @@ class CameraComponent:
             self._send_camera_settings()
         if controller != self._controller_sent:
             self._send_controller_param()
-        self._batch.flush()
+        self._endpoint.flush()
 
     def _send_gimbal_attitude(self, sim_time_us: int, pitch_deg: float, yaw_deg: float, roll_deg: float) -> None:
         rates = [math.nan] * 3  # unknown on the first sample
@@ -363,27 +222,21 @@ class CameraComponent:
             # a final empty chunk terminates a text whose length is a multiple of 50
             for seq, start in enumerate(range(0, len(data) + 1, STATUSTEXT_LEN)):
                 self._mav.statustext_send(severity, data[start : start + STATUSTEXT_LEN], self._statustext_id, seq)
-        self._batch.flush()
+        self._endpoint.flush()
 
     # ---- commands --------------------------------------------------------------------------------------------
     def poll(self) -> list[OperatorCommand]:
         """Operator commands received since the last call (non-blocking); each one has been acknowledged."""
         commands: list[OperatorCommand] = []
-        while True:
-            try:
-                datagram = self._connection.recv()
-            except OSError:
-                break  # e.g. ICMP port unreachable surfacing as an error: nothing to read
-            if not datagram:
-                break
-            good, bad = self._parser.parse(bytes(datagram))
+        for datagram in self._endpoint.datagrams():
+            good, bad = self._parser.parse(datagram)
             for packet in bad:
                 self._count_bad(packet)
             for msg in good:
                 command = self._handle(msg)
                 if command is not None:
                     commands.append(command)
-        self._batch.flush()
+        self._endpoint.flush()
         return commands
 
     def _count_bad(self, packet: mavlink.MAVLink_bad_data) -> None:
@@ -421,13 +274,13 @@ class CameraComponent:
                 math.degrees(msg.pitch), math.degrees(msg.yaw), yaw_frame, msg.get_srcSystem(), msg.get_srcComponent()
             )
         if kind == "PARAM_SET":
-            if self._addressed_to_me(msg)[0] and _param_name(msg.param_id) == CONTROLLER_PARAM:
+            if self._addressed_to_me(msg)[0] and char_field(msg.param_id) == CONTROLLER_PARAM:
                 return self._set_controller(msg.param_value)
             return None
         if kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"):
             _, explicit = self._addressed_to_me(msg)
             wanted = (
-                kind == "PARAM_REQUEST_LIST" or _param_name(msg.param_id) == CONTROLLER_PARAM or msg.param_index == 0
+                kind == "PARAM_REQUEST_LIST" or char_field(msg.param_id) == CONTROLLER_PARAM or msg.param_index == 0
             )
             if explicit and wanted:
                 self._send_controller_param()
@@ -518,5 +371,4 @@ class CameraComponent:
         return None
 
     def close(self) -> None:
-        self._batch.flush()
-        self._connection.close()
+        self._endpoint.close()

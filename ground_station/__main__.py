@@ -11,9 +11,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ground_station import commands
-from ground_station.link import DEFAULT_LISTEN, GroundLink, signing_key_from
+from ground_station.link import DEFAULT_LISTEN, GroundLink
 from ground_station.telemetry import LINK_TIMEOUT_S, TelemetryState
 from ground_station.tlog import TlogWriter, read_tlog
+from kurl_msgs.mavlink import SIGNING_KEY_ENV, VEHICLE_SYSTEM_ID, signing_key_from
 
 DEFAULT_RECORD_DIR = Path("runs/gs")
 REFRESH_HZ = 4.0
@@ -226,9 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the acknowledgement")
     common.add_argument(
-        "--signing-key", metavar="HEX", help="32-byte MAVLink 2 signing key (default $KURL_MAVLINK_KEY)"
+        "--signing-key", metavar="HEX", help=f"32-byte MAVLink 2 signing key (default ${SIGNING_KEY_ENV})"
     )
-    common.add_argument("--system", type=int, default=1, help="target system id")
+    common.add_argument("--system", type=int, default=VEHICLE_SYSTEM_ID, help="target system id")
     p = sub.add_parser("cmd", help="send a command to the camera and wait for its ACK")
     actions = p.add_subparsers(dest="action", required=True)
     a = actions.add_parser("track", parents=[common], help="start tracking at an image point (default centre)")
@@ -240,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     a = actions.add_parser("point", parents=[common], help="manual pointing (not while tracking)")
     a.add_argument("pitch", type=float, help="degrees, negative looks down")
     a.add_argument("yaw", type=float, help="degrees, bearing from north")
-    a = actions.add_parser("controller", parents=[common], help="choose the controller: pid, kalman, onnx")
+    a = actions.add_parser("controller", parents=[common], help="choose the controller: pid, kalman, onnx (alias kurl)")
     a.add_argument("name")
     actions.add_parser("info", parents=[common], help="request CAMERA_INFORMATION")
     p.set_defaults(run=cmd_command)

@@ -5,7 +5,8 @@
   zoom PERCENT        MAV_CMD_SET_CAMERA_ZOOM, ZOOM_TYPE_RANGE (0-100 % of the zoom range) -> COMMAND_ACK
   point PITCH YAW     GIMBAL_MANAGER_SET_PITCHYAW, earth-frame yaw (YAW_LOCK), degrees -> COMMAND_ACK of
                       MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (the camera acknowledges the message form too)
-  controller NAME     PARAM_SET KURL_CTRL (pid 0, kalman 1, onnx 2) -> PARAM_VALUE KURL_CTRL echoing the value
+  controller NAME     PARAM_SET KURL_CTRL (pid 0, kalman 1, onnx 2; kurl = onnx) -> PARAM_VALUE KURL_CTRL echoing
+                      the value
 Commands are re-sent every `retry_s` until acknowledged or `timeout_s` passes (COMMAND_LONG with an increasing
 `confirmation`, as the command protocol asks).
 """
@@ -17,18 +18,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ground_station.link import GroundLink, NoRouteError, mavlink
-from ground_station.telemetry import CONTROLLER_NAMES, CONTROLLER_PARAM
-
-CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA
-RESULT_NAMES = {
-    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
-    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
-    mavlink.MAV_RESULT_DENIED: "DENIED",
-    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
-    mavlink.MAV_RESULT_FAILED: "FAILED",
-    mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
-}
+from ground_station.link import GroundLink, NoRouteError
+from kurl_msgs.mavlink import (
+    CAMERA_COMPONENT_ID,
+    CONTROLLER_NAMES,
+    CONTROLLER_PARAM,
+    VEHICLE_SYSTEM_ID,
+    char_field,
+    controller_label,
+    controller_param_value,
+    enum_name,
+    mavlink,
+)
 
 
 @dataclass(frozen=True)
@@ -50,33 +51,43 @@ class CommandOutcome:
     attempts: int = 0
 
 
-def _command_long(system: int, component: int, command: int, *params: float) -> OperatorRequest:
-    padded = (*params, *([0.0] * (7 - len(params))))
-    name = mavlink.enums["MAV_CMD"][command].name
+def _acknowledged(description: str, command: int, build: Callable[[int], mavlink.MAVLink_message]) -> OperatorRequest:
+    """A request the camera answers with COMMAND_ACK of `command`."""
     return OperatorRequest(
-        description=name,
-        build=lambda confirmation: mavlink.MAVLink_command_long_message(
-            system, component, command, min(confirmation, 255), *padded
-        ),
+        description=description,
+        build=build,
         answer=lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command,
         accepted=lambda msg: msg.result == mavlink.MAV_RESULT_ACCEPTED,
-        describe_answer=lambda msg: f"{name}: {RESULT_NAMES.get(msg.result, str(msg.result))}",
+        describe_answer=lambda msg: f"{description}: {enum_name('MAV_RESULT', msg.result)}",
     )
 
 
-def track_point(x: float = 0.5, y: float = 0.5, radius: float = 0.0, system: int = 1) -> OperatorRequest:
+def _command_long(system: int, component: int, command: int, *params: float) -> OperatorRequest:
+    padded = (*params, *([0.0] * (7 - len(params))))
+    return _acknowledged(
+        mavlink.enums["MAV_CMD"][command].name,
+        command,
+        lambda confirmation: mavlink.MAVLink_command_long_message(
+            system, component, command, min(confirmation, 255), *padded
+        ),
+    )
+
+
+def track_point(
+    x: float = 0.5, y: float = 0.5, radius: float = 0.0, system: int = VEHICLE_SYSTEM_ID
+) -> OperatorRequest:
     return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_CAMERA_TRACK_POINT, x, y, radius)
 
 
-def stop_tracking(system: int = 1) -> OperatorRequest:
+def stop_tracking(system: int = VEHICLE_SYSTEM_ID) -> OperatorRequest:
     return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_CAMERA_STOP_TRACKING)
 
 
-def set_zoom(percent: float, system: int = 1) -> OperatorRequest:
+def set_zoom(percent: float, system: int = VEHICLE_SYSTEM_ID) -> OperatorRequest:
     return _command_long(system, CAMERA_COMPONENT_ID, mavlink.MAV_CMD_SET_CAMERA_ZOOM, mavlink.ZOOM_TYPE_RANGE, percent)
 
 
-def request_camera_information(system: int = 1) -> OperatorRequest:
+def request_camera_information(system: int = VEHICLE_SYSTEM_ID) -> OperatorRequest:
     return _command_long(
         system,
         CAMERA_COMPONENT_ID,
@@ -85,12 +96,13 @@ def request_camera_information(system: int = 1) -> OperatorRequest:
     )
 
 
-def point_gimbal(pitch_deg: float, yaw_deg: float, system: int = 1) -> OperatorRequest:
+def point_gimbal(pitch_deg: float, yaw_deg: float, system: int = VEHICLE_SYSTEM_ID) -> OperatorRequest:
     """Manual pointing, yaw as a bearing from north (the gimbal is earth-stabilised)."""
-    command = mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW
-    return OperatorRequest(
-        description="GIMBAL_MANAGER_SET_PITCHYAW",
-        build=lambda _confirmation: mavlink.MAVLink_gimbal_manager_set_pitchyaw_message(
+    # the message form: the camera acknowledges it as the command, so the operator knows it arrived
+    return _acknowledged(
+        "GIMBAL_MANAGER_SET_PITCHYAW",
+        mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+        lambda _confirmation: mavlink.MAVLink_gimbal_manager_set_pitchyaw_message(
             system,
             CAMERA_COMPONENT_ID,
             mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK,
@@ -100,28 +112,23 @@ def point_gimbal(pitch_deg: float, yaw_deg: float, system: int = 1) -> OperatorR
             math.nan,
             math.nan,
         ),
-        answer=lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command,
-        accepted=lambda msg: msg.result == mavlink.MAV_RESULT_ACCEPTED,
-        describe_answer=lambda msg: f"GIMBAL_MANAGER_SET_PITCHYAW: {RESULT_NAMES.get(msg.result, str(msg.result))}",
     )
 
 
-def select_controller(name: str, system: int = 1) -> OperatorRequest:
+def select_controller(name: str, system: int = VEHICLE_SYSTEM_ID) -> OperatorRequest:
     """PARAM_SET KURL_CTRL; the camera echoes the parameter: the new value if accepted, the old one if not."""
-    if name.lower() not in CONTROLLER_NAMES:
+    value = controller_param_value(name)
+    if value < 0:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
-    value = float(CONTROLLER_NAMES.index(name.lower()))
 
     def is_echo(msg: mavlink.MAVLink_message) -> bool:
-        return msg.get_type() == "PARAM_VALUE" and msg.param_id.rstrip("\x00") == CONTROLLER_PARAM
+        return msg.get_type() == "PARAM_VALUE" and char_field(msg.param_id) == CONTROLLER_PARAM
 
     def describe(msg: mavlink.MAVLink_message) -> str:
-        index = round(msg.param_value)
-        now = CONTROLLER_NAMES[index] if 0 <= index < len(CONTROLLER_NAMES) else f"unknown ({index})"
-        return f"{CONTROLLER_PARAM} = {msg.param_value:g} ({now})"
+        return f"{CONTROLLER_PARAM} = {msg.param_value:g} ({controller_label(msg.param_value)})"
 
     return OperatorRequest(
-        description=f"PARAM_SET {CONTROLLER_PARAM}={value:g} ({name.lower()})",
+        description=f"PARAM_SET {CONTROLLER_PARAM}={value:g} ({controller_label(value)})",
         build=lambda _confirmation: mavlink.MAVLink_param_set_message(
             system, CAMERA_COMPONENT_ID, CONTROLLER_PARAM.encode(), value, mavlink.MAV_PARAM_TYPE_INT8
         ),
@@ -134,7 +141,7 @@ def select_controller(name: str, system: int = 1) -> OperatorRequest:
 def run_command(
     link: GroundLink,
     request: OperatorRequest,
-    system: int = 1,
+    system: int = VEHICLE_SYSTEM_ID,
     component: int = CAMERA_COMPONENT_ID,
     timeout_s: float = 3.0,
     retry_s: float = 1.0,

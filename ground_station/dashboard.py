@@ -14,11 +14,10 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from ground_station.link import mavlink
 from ground_station.telemetry import LINK_TIMEOUT_S, SEVERITY_NAMES, TelemetryState, alerts
+from kurl_msgs.mavlink import enum_name
 
 DASH = "—"
-RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS"}
 TRACKING_STYLES = {"TRACKING": "bold green", "COASTING": "bold yellow", "FAILSAFE": "bold red", "IDLE": "cyan"}
 
 
@@ -61,7 +60,7 @@ def _camera(state: TelemetryState) -> Table:
     ack = DASH
     if state.last_ack is not None:
         command, result = state.last_ack
-        ack = f"{command}: {RESULT_NAMES.get(result, str(result))}"
+        ack = f"{command}: {enum_name('MAV_RESULT', result)}"
     table = _kv_table(
         "Gimbal / camera 1:100",
         [
@@ -91,7 +90,7 @@ def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
         stale = age is None or age > link_timeout_s
         table.add_row(
             f"{system}:{component} {link.name}",
-            _mav_type_name(link.mav_type),
+            DASH if link.mav_type is None else enum_name("MAV_TYPE", link.mav_type),
             Text(_fmt(age, ".1f", " s"), style="bold red" if stale else "green"),
             str(link.received),
             str(link.lost),
@@ -99,13 +98,6 @@ def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
             str(link.link_losses),
         )
     return table
-
-
-def _mav_type_name(mav_type: int | None) -> str:
-    if mav_type is None:
-        return DASH
-    entry = mavlink.enums["MAV_TYPE"].get(mav_type)
-    return entry.name.removeprefix("MAV_TYPE_") if entry is not None else str(mav_type)
 
 
 def render_dashboard(

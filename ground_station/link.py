@@ -12,22 +12,15 @@ what it receives is not checked (the vehicle checks the commands; telemetry is o
 from __future__ import annotations
 
 import contextlib
-import os
 import select
 import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: gimbal/camera ids > 255 need MAVLink 2
+from kurl_msgs.mavlink import GCS_COMPONENT_ID, GCS_SYSTEM_ID, DatagramParser, mavlink, setup_signing
 
-from pymavlink.dialects.v20 import common as mavlink
-
-GCS_SYSTEM_ID = 255
-GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
-SIGNING_KEY_ENV = "KURL_MAVLINK_KEY"
-SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units since 2015-01-01
 MAX_DATAGRAM = 65535
 MAX_DATAGRAMS_PER_RECEIVE = 2000  # keeps a dashboard responsive under a flood
 
@@ -66,44 +59,6 @@ def parse_udp_url(url: str) -> tuple[str, Address]:
     return mode, (host, int(port))
 
 
-def parse_signing_key(text: str) -> bytes:
-    """A MAVLink 2 signing key from 64 hex digits (32 bytes)."""
-    try:
-        key = bytes.fromhex(text.strip())
-    except ValueError as error:
-        raise ValueError(f"signing key is not hex: {error}") from None
-    if len(key) != 32:
-        raise ValueError(f"a MAVLink signing key is 32 bytes (64 hex digits), got {len(key)} bytes")
-    return key
-
-
-def signing_key_from(option: str | None, environ: dict[str, str] | os._Environ[str] = os.environ) -> bytes | None:
-    """The key from `--signing-key HEX`, else from $KURL_MAVLINK_KEY, else None (signing off)."""
-    text = option if option is not None else environ.get(SIGNING_KEY_ENV)
-    return parse_signing_key(text) if text else None
-
-
-def parse_datagram(parser: mavlink.MAVLink, datagram: bytes) -> tuple[list[mavlink.MAVLink_message], int, bool]:
-    """(messages, bad packets, parser must be replaced) for one UDP datagram; never raises.
-
-    A packet cut short leaves bytes in the parser: they would be glued to the next datagram, so the caller
-    starts a fresh parser instead.
-    """
-    try:
-        decoded = parser.parse_buffer(datagram) or []
-    except Exception:  # a network boundary: nothing a peer sends may raise here
-        return [], 1, True
-    good = [m for m in decoded if m.get_type() != "BAD_DATA"]
-    leftover = parser.buf_len() > 0
-    return good, len(decoded) - len(good) + int(leftover), leftover
-
-
-def new_parser() -> mavlink.MAVLink:
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
-    return parser
-
-
 class GroundLink:
     """A UDP MAVLink endpoint for the ground station: receive everything, send to the component targeted."""
 
@@ -132,14 +87,10 @@ class GroundLink:
         self.routes: dict[tuple[int, int], Address] = {}
         self.malformed = 0
         self.relayed = 0  # packets from out links routed to the vehicle
-        self._parser = new_parser()
+        self._parser = DatagramParser()  # no key: what arrives is displayed, not trusted (the vehicle checks)
         self._packer = mavlink.MAVLink(None, system_id, component_id)
         if signing_key is not None:
-            self._packer.signing.secret_key = signing_key
-            self._packer.signing.sign_outgoing = True
-            self._packer.signing.link_id = 1
-            # wall-clock time by the standard: the vehicle rejects timestamps that do not increase
-            self._packer.signing.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
+            setup_signing(self._packer, signing_key, link_id=1)
 
     @property
     def local_address(self) -> Address:
@@ -159,10 +110,8 @@ class GroundLink:
             except OSError:
                 continue  # ICMP errors from an earlier send surface here; the next datagram may be fine
             wall_us = time.time_ns() // 1000
-            messages, bad, replace = parse_datagram(self._parser, datagram)
-            self.malformed += bad
-            if replace:
-                self._parser = new_parser()
+            messages, bad = self._parser.parse(datagram)
+            self.malformed += len(bad)
             if source in self._outs:
                 self._relay_to_vehicle(messages)
                 continue

@@ -17,10 +17,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ground_station.telemetry import TelemetryState, quaternion_to_euler_deg, tracking_label
+from ground_station.telemetry import TelemetryState, tracking_label
 from ground_station.tlog import TlogContents, read_tlog
 from kurl_msgs import geometry
 from kurl_msgs.config import CameraConfig, load_config
+from kurl_msgs.mavlink import quaternion_to_euler_deg
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -8,25 +8,28 @@ here draws: the dashboard is a pure function of this state.
 from __future__ import annotations
 
 import math
-import os
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: gimbal/camera ids > 255 need MAVLink 2
-
-from pymavlink.dialects.v20 import common as mavlink
-from pymavlink.quaternion import QuaternionBase
-
-from kurl_msgs.wire import ControllerId
+from kurl_msgs.mavlink import (
+    AUTOPILOT_COMPONENT_ID,
+    CAMERA_COMPONENT_ID,
+    CONTROLLER_PARAM,
+    STATUSTEXT_LEN,
+    VEHICLE_SYSTEM_ID,
+    char_field,
+    controller_label,
+    mavlink,
+    quaternion_to_euler_deg,
+    tracking_state,
+)
 
 LINK_TIMEOUT_S = 5.0  # a component is lost after ~5 missed 1 Hz heartbeats
-CONTROLLER_PARAM = "KURL_CTRL"
-CONTROLLER_NAMES: tuple[str, ...] = tuple(c.name.lower() for c in sorted(ControllerId))  # KURL_CTRL 0, 1, 2
 STATUSTEXTS_KEPT = 6
 
 COMPONENT_NAMES = {
-    mavlink.MAV_COMP_ID_AUTOPILOT1: "autopilot",
-    mavlink.MAV_COMP_ID_CAMERA: "camera",
+    AUTOPILOT_COMPONENT_ID: "autopilot",
+    CAMERA_COMPONENT_ID: "camera",
     mavlink.MAV_COMP_ID_GIMBAL: "gimbal",
     mavlink.MAV_COMP_ID_ONBOARD_COMPUTER: "onboard computer",
 }
@@ -35,21 +38,7 @@ SEVERITY_NAMES = ("EMERG", "ALERT", "CRIT", "ERROR", "WARN", "NOTICE", "INFO", "
 
 def tracking_label(flags: int | None) -> str:
     """IDLE / TRACKING / COASTING / FAILSAFE from CAMERA_TRACKING_STATUS_FLAGS (None: nothing heard yet)."""
-    if flags is None:
-        return "—"
-    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR:
-        return "FAILSAFE"
-    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING:
-        return "COASTING"
-    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE:
-        return "TRACKING"
-    return "IDLE"
-
-
-def quaternion_to_euler_deg(q: list[float]) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in degrees of a [w, x, y, z] quaternion, aerospace ZYX order."""
-    roll, pitch, yaw = QuaternionBase([float(v) for v in q]).euler
-    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+    return "—" if flags is None else tracking_state(flags).upper()
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -95,7 +84,7 @@ class ComponentLink:
 class TelemetryState:
     """The latest telemetry of one vehicle (system 1 by default) and the health of its links."""
 
-    system_id: int = 1
+    system_id: int = VEHICLE_SYSTEM_ID
     components: dict[tuple[int, int], ComponentLink] = field(default_factory=dict)
     message_counts: Counter[str] = field(default_factory=Counter)
     first_s: float | None = None
@@ -191,7 +180,7 @@ class TelemetryState:
 
     def _on_named_value_float(self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now_s: float) -> None:
         value = _finite_or_none(msg.value)
-        name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name.decode("ascii", "replace")
+        name = char_field(msg.name)
         if name == "p":
             self.recognition_prob = value
         elif name == "cle_px":
@@ -200,16 +189,14 @@ class TelemetryState:
             self.loop_us = value
 
     def _on_param_value(self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now_s: float) -> None:
-        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
-        if name == CONTROLLER_PARAM:
-            index = round(msg.param_value)
-            self.controller = CONTROLLER_NAMES[index] if 0 <= index < len(CONTROLLER_NAMES) else f"unknown ({index})"
+        if char_field(msg.param_id) == CONTROLLER_PARAM:
+            self.controller = controller_label(msg.param_value)
 
     def _on_command_ack(self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now_s: float) -> None:
         self.last_ack = (msg.command, msg.result)
 
     def _on_statustext(self, msg: mavlink.MAVLink_message, _link: ComponentLink, now_s: float) -> None:
-        text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
+        text = char_field(msg.text)
         if msg.id == 0:
             self.statustexts.append((now_s, msg.severity, text))
             return
@@ -217,7 +204,7 @@ class TelemetryState:
         key = (msg.get_srcComponent(), msg.id)
         parts = self._chunks.setdefault(key, [])
         parts.append(text)
-        if len(text.encode("utf-8")) < 50:
+        if len(text.encode("utf-8")) < STATUSTEXT_LEN:
             self.statustexts.append((now_s, msg.severity, "".join(self._chunks.pop(key))))
 
 

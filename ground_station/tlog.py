@@ -15,9 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink: gimbal/camera ids > 255 need MAVLink 2
-
-from pymavlink.dialects.v20 import common as mavlink
+from kurl_msgs.mavlink import mavlink
 
 STAMP = struct.Struct(">Q")
 MARKER_V1, MARKER_V2 = 0xFE, 0xFD

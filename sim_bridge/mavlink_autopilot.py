@@ -5,18 +5,20 @@ Dialect `common`, MAVLink 2. Rates like a real autopilot's telemetry stream, by 
   HEARTBEAT (MAV_TYPE_FIXED_WING, auto mode, armed) and SYS_STATUS at 1 Hz;
   GLOBAL_POSITION_INT, ATTITUDE and VFR_HUD at 10 Hz.
 The autopilot takes no commands here: what arrives on its socket is read and dropped so it cannot pile up.
-The MAVLink plumbing (UDP endpoint, signing, sim-time rate limiter, one datagram per step) is the vehicle
-side's, shared with the camera component in firmware_sim.mavlink_camera.
+The MAVLink plumbing (UDP endpoint, signing, sim-time rate limiter, one datagram per step) is kurl_msgs.mavlink,
+shared with the onboard controller's camera component and the ground station.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING
 
-from firmware_sim.mavlink_camera import BatchWriter, Periodic, mavlink, setup_signing, udp_connection
+from kurl_msgs.mavlink import AUTOPILOT_COMPONENT_ID, VEHICLE_SYSTEM_ID, Periodic, VehicleEndpoint, mavlink
 
-AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
+if TYPE_CHECKING:
+    from sim_bridge.flight import UavKinematics
+
 HEARTBEAT_PERIOD_US = 1_000_000
 SYS_STATUS_PERIOD_US = 1_000_000
 POSITION_PERIOD_US = 100_000
@@ -63,15 +65,10 @@ class AutopilotLink:
     """The autopilot's telemetry; call `update` once per control step with the UAV's kinematics."""
 
     def __init__(
-        self, url: str = "udpout:127.0.0.1:14550", system_id: int = 1, signing_key: bytes | None = None
+        self, url: str = "udpout:127.0.0.1:14550", system_id: int = VEHICLE_SYSTEM_ID, signing_key: bytes | None = None
     ) -> None:
-        self._connection = udp_connection(url, system_id, AUTOPILOT_COMPONENT_ID)
-        self._batch = BatchWriter(self._connection)
-        self._mav: mavlink.MAVLink = self._connection.mav
-        self._mav.file = self._batch
-        if signing_key is not None:
-            # nothing is accepted here anyway; signing matters for what goes out
-            setup_signing(self._mav, signing_key, link_id=0, allow_unsigned=lambda _msg_id: True)
+        self._endpoint = VehicleEndpoint(url, system_id, AUTOPILOT_COMPONENT_ID, signing_key)
+        self._mav = self._endpoint.mav
         self._heartbeat = Periodic(HEARTBEAT_PERIOD_US)
         self._sys_status = Periodic(SYS_STATUS_PERIOD_US)
         self._position = Periodic(POSITION_PERIOD_US)
@@ -81,10 +78,10 @@ class AutopilotLink:
     @property
     def local_address(self) -> tuple[str, int]:
         """The (host, port) this component sends from: where a ground station's replies arrive."""
-        return self._connection.port.getsockname()
+        return self._endpoint.local_address
 
-    def update(self, sim_time_us: int, uav: Any) -> None:
-        """Send what is due at this simulation time. `uav` is a sim_bridge.flight.UavKinematics (read by attribute)."""
+    def update(self, sim_time_us: int, uav: UavKinematics) -> None:
+        """Send what is due at this simulation time."""
         mav = self._mav
         time_boot_ms = (sim_time_us // 1000) % 2**32
         if self._heartbeat.due(sim_time_us):
@@ -102,10 +99,11 @@ class AutopilotLink:
                 float(uav.airspeed_mps), math.hypot(vel_n, vel_e), round(float(uav.heading_deg)) % 360,
                 max(0, min(100, round(100.0 * float(uav.throttle)))), float(uav.alt_msl_m), float(uav.climb_mps),
             )  # fmt: skip
-        self._batch.flush()
-        self._drain()
+        self._endpoint.flush()
+        # nothing is accepted here: what a ground station sends (requests) is dropped so it cannot pile up
+        self.dropped_inbound += sum(1 for _ in self._endpoint.datagrams())
 
-    def _send_position(self, time_boot_ms: int, uav: Any) -> None:
+    def _send_position(self, time_boot_ms: int, uav: UavKinematics) -> None:
         vel_n, vel_e, vel_d = (float(v) for v in uav.vel_ned)
         # relative_alt is "above home"; over the simulator's flat ground that is the height above ground
         self._mav.global_position_int_send(
@@ -115,7 +113,7 @@ class AutopilotLink:
             round(float(uav.heading_deg) * 100.0) % 36000,
         )  # fmt: skip
 
-    def _send_attitude(self, sim_time_us: int, time_boot_ms: int, uav: Any) -> None:
+    def _send_attitude(self, sim_time_us: int, time_boot_ms: int, uav: UavKinematics) -> None:
         euler = (float(uav.roll_rad), float(uav.pitch_rad), float(uav.yaw_rad))
         rates = (0.0, 0.0, 0.0)
         if self._last_attitude is not None and sim_time_us > self._last_attitude[0]:
@@ -126,16 +124,5 @@ class AutopilotLink:
         self._last_attitude = (sim_time_us, euler)
         self._mav.attitude_send(time_boot_ms, euler[0], euler[1], _wrap_pi(euler[2]), *rates)
 
-    def _drain(self) -> None:
-        while True:
-            try:
-                datagram = self._connection.recv()
-            except OSError:
-                return
-            if not datagram:
-                return
-            self.dropped_inbound += 1
-
     def close(self) -> None:
-        self._batch.flush()
-        self._connection.close()
+        self._endpoint.close()

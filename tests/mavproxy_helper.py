@@ -22,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-
 from kurl_msgs import geometry
+from sim_bridge.flight import UavKinematics
 
 REPO = Path(__file__).resolve().parents[1]
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
@@ -42,32 +41,13 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-@dataclass(frozen=True)
-class FakeUav:
-    """Duck-typed like sim_bridge.flight.UavKinematics."""
-
-    pos_ned: tuple[float, float, float]
-    vel_ned: tuple[float, float, float]
-    roll_rad: float
-    pitch_rad: float
-    yaw_rad: float
-    airspeed_mps: float
-    alt_agl_m: float
-    lat_deg: float
-    lon_deg: float
-    alt_msl_m: float
-    throttle: float
-    heading_deg: float
-    climb_mps: float
-
-
 def target_position(t_s: float) -> np.ndarray:
     """The ground vehicle: driving north-east at constant speed from the origin (NED, z = 0 on the ground)."""
     s = TARGET_SPEED_MPS * t_s / math.sqrt(2.0)
     return np.array([s, s, 0.0])
 
 
-def fake_uav(t_s: float) -> FakeUav:
+def fake_uav(t_s: float) -> UavKinematics:
     """A clockwise orbit (seen from above) at 45 m/s, 1.5 km radius, 300 m AGL around the moving target."""
     omega = AIRSPEED_MPS / ORBIT_RADIUS_M
     angle = omega * t_s
@@ -77,9 +57,9 @@ def fake_uav(t_s: float) -> FakeUav:
     vel_n, vel_e = AIRSPEED_MPS * math.cos(course), AIRSPEED_MPS * math.sin(course)
     lat = LAT0_DEG + math.degrees(north / 6_378_137.0)
     lon = LON0_DEG + math.degrees(east / (6_378_137.0 * math.cos(math.radians(LAT0_DEG))))
-    return FakeUav(
-        pos_ned=(north, east, -ALT_AGL_M),
-        vel_ned=(vel_n, vel_e, 0.0),
+    return UavKinematics(
+        pos_ned=np.array([north, east, -ALT_AGL_M]),
+        vel_ned=np.array([vel_n, vel_e, 0.0]),
         roll_rad=math.atan(AIRSPEED_MPS**2 / (9.81 * ORBIT_RADIUS_M)),
         pitch_rad=0.03,
         yaw_rad=(course + math.pi) % (2 * math.pi) - math.pi,
@@ -184,7 +164,7 @@ class Mavproxy:
 
     def tlog_messages(self) -> list:
         """Every message of MAVProxy's own tlog, decoded by pymavlink's tlog reader."""
-        from pymavlink import mavutil
+        from kurl_msgs.mavlink import mavutil  # through kurl_msgs.mavlink: MAVLINK20 is set, ids > 255 decode
 
         log = mavutil.mavlink_connection(str(self.tlog), dialect="common")
         messages = []

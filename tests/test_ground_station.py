@@ -15,16 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-
 from firmware_sim.mavlink_camera import CameraComponent
 from ground_station.__main__ import main as gs_main
 from ground_station.dashboard import dashboard_text
-from ground_station.link import GroundLink, mavlink
+from ground_station.link import GroundLink
 from ground_station.summary import estimate_target_track, extract_series, summarize
 from ground_station.telemetry import TelemetryState, alerts
 from ground_station.tlog import STAMP, TlogWriter, parse_tlog, read_tlog
 from kurl_msgs.config import load_config
+from kurl_msgs.mavlink import mavlink, mavutil
 from sim_bridge.mavlink_autopilot import AutopilotLink
 from tests.mavproxy_helper import REPO, drive_vehicle, fake_uav, free_udp_port, target_position
 
@@ -88,6 +87,23 @@ def wait_for(predicate, timeout_s: float, poll=None) -> bool:
 
 def records_in(path: Path) -> int:
     return len(read_tlog(path).records) if path.exists() else 0
+
+
+class Flight:
+    """Both vehicle components sending fake flight to `url`, `steps` control steps per `fly` (commands not read)."""
+
+    def __init__(self, url: str) -> None:
+        self.autopilot, self.camera = AutopilotLink(url), CameraComponent(url)
+        self.step = 0  # the next step to fly
+
+    def fly(self, steps: int = 1, pace_s: float = 0.01) -> None:
+        drive_vehicle(self.autopilot, self.camera, steps, start_step=self.step, poll=False)
+        self.step += steps
+        time.sleep(pace_s)
+
+    def close(self) -> None:
+        self.autopilot.close()
+        self.camera.close()
 
 
 # ---- dashboard -----------------------------------------------------------------------------------------------------
@@ -183,8 +199,6 @@ def test_record_replay_round_trip_is_identical(tmp_path):
     now = contents.records[-1].stamp_us / 1e6
     assert dashboard_text(replayed, now) == dashboard_text(live, now)
     # pymavlink's own tlog reader agrees
-    from pymavlink import mavutil
-
     log = mavutil.mavlink_connection(str(path), dialect="common")
     types = []
     while (msg := log.recv_match()) is not None:
@@ -226,20 +240,11 @@ def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
     port, path = free_udp_port(), tmp_path / "rec.tlog"
     recorder = subprocess.Popen(gs_cli("record", str(path), "--listen", f"udpin:127.0.0.1:{port}"), cwd=REPO,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    url = f"udpout:127.0.0.1:{port}"
-    autopilot, camera = AutopilotLink(url), CameraComponent(url)
+    flight = Flight(f"udpout:127.0.0.1:{port}")
     try:
-        step = 0
-
-        def fly() -> None:
-            nonlocal step
-            drive_vehicle(autopilot, camera, 1, start_step=step, poll=False)
-            step += 1
-            time.sleep(0.01)
-
-        assert wait_for(lambda: records_in(path) > 0, 20.0, poll=fly), "recorder did not start"
-        drive_vehicle(autopilot, camera, 100, start_step=step, poll=False)
-        last_step = step + 99
+        assert wait_for(lambda: records_in(path) > 0, 20.0, poll=flight.fly), "recorder did not start"
+        flight.fly(100, pace_s=0.0)
+        last_step = flight.step - 1
         # everything sent is in the file before the signal: flushed per datagram, readable while recording
         assert wait_for(lambda: _settled(path), 10.0)
         before = read_tlog(path)
@@ -248,8 +253,7 @@ def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
     finally:
         if recorder.poll() is None:
             recorder.kill()
-        autopilot.close()
-        camera.close()
+        flight.close()
     after = read_tlog(path)
     assert [r.raw for r in after.records] == [r.raw for r in before.records]
     assert after.truncated_bytes == 0 and after.bad_records == 0
@@ -376,25 +380,15 @@ def test_cli_monitor_shows_the_dashboard_and_records(tmp_path):
         gs_cli("monitor", "--listen", f"udpin:127.0.0.1:{port}", "--record", str(path)), cwd=REPO,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "120"},
     )  # fmt: skip
-    url = f"udpout:127.0.0.1:{port}"
-    autopilot, camera = AutopilotLink(url), CameraComponent(url)
+    flight = Flight(f"udpout:127.0.0.1:{port}")
     try:
-        step = 0
-
-        def fly() -> None:
-            nonlocal step
-            drive_vehicle(autopilot, camera, 1, start_step=step, poll=False)
-            step += 1
-            time.sleep(0.01)
-
-        assert wait_for(lambda: records_in(path) > 50, 20.0, poll=fly)
+        assert wait_for(lambda: records_in(path) > 50, 20.0, poll=flight.fly)
         monitor.send_signal(signal.SIGTERM)
         stdout, stderr = monitor.communicate(timeout=10)
     finally:
         if monitor.poll() is None:
             monitor.kill()
-        autopilot.close()
-        camera.close()
+        flight.close()
     assert monitor.returncode == 0, stderr
     assert "1:100 camera" in stdout and "TRACKING" in stdout and "Vehicle 1:1" in stdout
     assert f"recorded {records_in(path)} messages to {path}" in stdout

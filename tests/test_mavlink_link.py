@@ -1,31 +1,52 @@
 """The vehicle's MAVLink components (autopilot, camera) against the ground station's link: telemetry, commands,
-routing, signing, malformed input. Everything on 127.0.0.1 with OS-chosen ports."""
+routing, signing, malformed input; and the shared kurl_msgs.mavlink. Everything on 127.0.0.1 with OS-chosen ports."""
 
 from __future__ import annotations
 
 import math
 import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections import Counter
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-os.environ.setdefault("MAVLINK20", "1")
-
-from firmware_sim.mavlink_camera import (
+from firmware_sim.mavlink_camera import CameraComponent, OperatorCommand
+from ground_station import commands
+from ground_station.link import GroundLink, Packet
+from ground_station.telemetry import TelemetryState
+from kurl_msgs.mavlink import (
+    CONTROLLER_ALIASES,
+    CONTROLLER_NAMES,
     CONTROLLER_PARAM,
-    CameraComponent,
-    OperatorCommand,
+    SIGNING_EPOCH_S,
+    SIGNING_KEY_ENV,
+    TRACKING_STATES,
+    DatagramParser,
     Periodic,
+    VehicleEndpoint,
+    char_field,
+    controller_label,
+    controller_param_value,
+    enum_name,
+    euler_deg_to_quaternion,
+    mavlink,
+    parse_signing_key,
+    percent_to_zoom,
+    quaternion_to_euler_deg,
+    signing_key_from,
+    signing_timestamp,
+    tracking_state,
+    tracking_status_flags,
     zoom_to_percent,
 )
-from ground_station import commands
-from ground_station.link import GroundLink, Packet, mavlink
-from ground_station.telemetry import TelemetryState, quaternion_to_euler_deg
 from sim_bridge.mavlink_autopilot import AutopilotLink, body_rates
-from tests.mavproxy_helper import AIRSPEED_MPS, ORBIT_RADIUS_M, camera_sample, drive_vehicle, fake_uav
+from tests.mavproxy_helper import AIRSPEED_MPS, ORBIT_RADIUS_M, REPO, camera_sample, drive_vehicle, fake_uav
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -106,6 +127,114 @@ def test_periodic_is_due_once_per_period_of_sim_time():
     assert sum(one_hz.due(k * 100_000) for k in range(100)) == 10  # 10 s of 0.1 s steps
     fast = Periodic(100_000)
     assert sum(fast.due(k * 25_000) for k in range(400)) == 100  # a caller at 40 Hz still gets 10 Hz
+
+
+# ---- the shared module: kurl_msgs.mavlink --------------------------------------------------------------------------
+def test_only_kurl_msgs_mavlink_needs_pymavlink_and_the_simulator_needs_no_onboard_code():
+    probe = (
+        "import sys, os\n"
+        "import kurl_msgs, kurl_msgs.bus, kurl_msgs.config, kurl_msgs.geometry, kurl_msgs.keys, kurl_msgs.layout\n"
+        "import kurl_msgs.wire\n"
+        "assert 'pymavlink' not in sys.modules and 'MAVLINK20' not in os.environ\n"
+        "import sim_bridge.mavlink_autopilot\n"
+        "assert os.environ['MAVLINK20'] == '1'\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'firmware_sim', 'ground_station'}))\n"
+        "import ground_station.__main__\n"
+        "assert 'pymavlink.mavutil' not in sys.modules  # loaded by the first connection, not by an import\n"
+        "from kurl_msgs.mavlink import mavlink, mavutil\n"
+        "mavutil.set_dialect('common')\n"
+        "assert mavutil.mavlink is mavlink and mavlink.WIRE_PROTOCOL_VERSION == '2.0'\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
+    result = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
+
+
+def test_signing_key_from_option_then_environment():
+    hex_key = KEY.hex()
+    assert parse_signing_key(f" {hex_key.upper()}\n") == KEY
+    assert signing_key_from(hex_key, {}) == KEY
+    assert signing_key_from(None, {SIGNING_KEY_ENV: OTHER_KEY.hex()}) == OTHER_KEY
+    assert signing_key_from(hex_key, {SIGNING_KEY_ENV: OTHER_KEY.hex()}) == KEY  # the option wins
+    assert signing_key_from(None, {}) is None and signing_key_from("", {SIGNING_KEY_ENV: hex_key}) is None
+    with pytest.raises(ValueError, match="not hex"):
+        parse_signing_key("zz" * 32)
+    with pytest.raises(ValueError, match="32 bytes"):
+        signing_key_from(None, {SIGNING_KEY_ENV: "abcd"})
+    # 10 µs units of wall-clock time since 2015-01-01; a clock before that epoch does not go negative
+    assert signing_timestamp(SIGNING_EPOCH_S + 1.5) == 150_000 and signing_timestamp(0.0) == 0
+    assert abs(signing_timestamp() - (time.time() - SIGNING_EPOCH_S) * 1e5) < 1e5
+
+
+def test_datagram_parser_counts_truncated_and_damaged_packets_and_recovers():
+    sender = mavlink.MAVLink(None, 1, 100)
+    first = bytes(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3).pack(sender))
+    second = bytes(mavlink.MAVLink_named_value_float_message(700, b"p", 0.5).pack(sender))
+    parser = DatagramParser()
+    good, bad = parser.parse(first + second)  # two packets in one datagram
+    assert [m.get_type() for m in good] == ["HEARTBEAT", "NAMED_VALUE_FLOAT"] and bad == []
+    good, bad = parser.parse(first[:-3])  # cut short: one bad packet, nothing decoded
+    assert good == [] and [b.reason for b in bad] == ["truncated packet"]
+    good, bad = parser.parse(second)  # the leftover did not glue onto the next datagram
+    assert [m.get_type() for m in good] == ["NAMED_VALUE_FLOAT"] and bad == []
+    corrupted = bytearray(first)
+    corrupted[-1] ^= 0xFF
+    good, bad = parser.parse(bytes(corrupted) + second)  # bad CRC: counted, the next packet still decodes
+    assert [m.get_type() for m in good] == ["NAMED_VALUE_FLOAT"] and len(bad) == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_datagram_parser_never_raises_and_leaves_nothing_behind(noise):
+    parser = DatagramParser()
+    good, bad = parser.parse(noise)
+    assert all(m.get_type() != "BAD_DATA" for m in good) and all(b.get_type() == "BAD_DATA" for b in bad)
+    packet = bytes(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3).pack(mavlink.MAVLink(None, 1, 100)))
+    assert [m.get_type() for m in parser.parse(packet)[0]] == ["HEARTBEAT"]
+
+
+def test_vehicle_endpoint_sends_a_step_as_one_datagram():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ground_socket:
+        ground_socket.bind(("127.0.0.1", 0))
+        ground_socket.settimeout(2.0)
+        endpoint = VehicleEndpoint(f"udpout:127.0.0.1:{ground_socket.getsockname()[1]}", 1, 100, signing_key=KEY)
+        endpoint.mav.heartbeat_send(30, 8, 0, 0, 4)
+        endpoint.mav.named_value_float_send(0, b"p", 0.25)
+        endpoint.flush()
+        endpoint.flush()  # nothing pending: nothing sent
+        datagram, source = ground_socket.recvfrom(65535)
+        ground_socket.settimeout(0.1)
+        with pytest.raises(TimeoutError):
+            ground_socket.recvfrom(65535)
+        ground_socket.sendto(b"request", source)
+        time.sleep(0.05)
+        inbound = list(endpoint.datagrams())
+        sent_from = endpoint.local_address
+        endpoint.close()
+    assert source[1] == sent_from[1] and endpoint.signed and inbound == [b"request"]
+    good, bad = DatagramParser().parse(datagram)
+    assert [m.get_type() for m in good] == ["HEARTBEAT", "NAMED_VALUE_FLOAT"] and bad == []
+    assert all(m.get_msgbuf()[2] & mavlink.MAVLINK_IFLAG_SIGNED for m in good)  # incompat_flags: signed
+
+
+def test_encodings_round_trip():
+    for state in TRACKING_STATES:
+        assert tracking_state(tracking_status_flags(state)) == state
+    for name in (*CONTROLLER_NAMES, "KURL", "Kalman"):
+        assert controller_label(controller_param_value(name)) == CONTROLLER_ALIASES.get(name.lower(), name.lower())
+    assert controller_param_value("mpc") == -1.0 and controller_label(-1.0) == "unknown (-1)"
+    assert controller_label(math.nan) == "unknown (nan)"  # garbage from a peer, not an exception
+    assert percent_to_zoom(zoom_to_percent(123.0, (10.0, 400.0)), (10.0, 400.0)) == pytest.approx(123.0)
+    assert zoom_to_percent(1000.0, (10.0, 400.0)) == 100.0 and zoom_to_percent(1.0, (10.0, 400.0)) == 0.0
+    q = euler_deg_to_quaternion(2.0, -35.0, 120.0)
+    assert quaternion_to_euler_deg(q) == pytest.approx((2.0, -35.0, 120.0))
+    assert sum(v * v for v in q) == pytest.approx(1.0)
+    assert char_field(b"KURL_CTRL\x00\x00\x00") == "KURL_CTRL" == char_field("KURL_CTRL")
+    assert enum_name("MAV_RESULT", mavlink.MAV_RESULT_DENIED) == "DENIED" and enum_name("MAV_TYPE", 30) == "CAMERA"
+    assert enum_name("MAV_RESULT", mavlink.MAV_RESULT_ENUM_END) == str(mavlink.MAV_RESULT_ENUM_END)
 
 
 # ---- autopilot telemetry ------------------------------------------------------------------------------------------
@@ -271,9 +400,10 @@ def test_relay_out_link_routes_a_second_ground_station_to_the_vehicle():
             OperatorCommand("set_pitch_yaw", {"pitch_deg": -10.0, "yaw_deg": 30.0, "frame": "earth"}),
         ),
         (commands.select_controller("kalman"), OperatorCommand("select_controller", {"controller": "kalman"})),
+        (commands.select_controller("KURL"), OperatorCommand("select_controller", {"controller": "onnx"})),
         (commands.request_camera_information(), None),
     ],
-    ids=["track", "stop", "zoom", "point", "controller", "camera_information"],
+    ids=["track", "stop", "zoom", "point", "controller", "controller_alias", "camera_information"],
 )
 def test_command_round_trip_with_ack(ground, request_, expected):
     camera = CameraComponent(url_of(ground))

@@ -1,0 +1,298 @@
+"""What every MAVLink speaker of KURL shares: dialect, ids, signing, UDP plumbing, parsing, unit conversions.
+
+Three processes speak MAVLink 2 (dialect `common`): the simulator as the autopilot (sim_bridge, 1:1), the
+onboard controller as the gimbal/camera (firmware_sim, 1:100) and the ground station (255:190). They must agree
+on ids, on the signing rule and on how values are encoded, and the simulator may not import the onboard
+computer's package (nor either of them the ground station's), so the common part lives here, in the contract
+package. Like kurl_msgs/bus.py with zenoh, this is the only kurl_msgs module that needs pymavlink: `import
+kurl_msgs` and its other modules stay numpy-only; import this one explicitly. See docs/mavlink.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any
+
+# Before pymavlink: without it mavutil speaks MAVLink 1, where the gimbal/camera messages (ids > 255) do not
+# exist and arrive as UNKNOWN_285.
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.quaternion import QuaternionBase
+
+from kurl_msgs.wire import ControllerId
+
+if TYPE_CHECKING:
+    from pymavlink import mavutil
+
+
+def __getattr__(name: str) -> Any:
+    """`mavutil` (connections, log readers) loads on first use: the ground station does without its 13 MiB."""
+    if name == "mavutil":
+        from pymavlink import mavutil
+
+        return mavutil
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+# ---- who is who ------------------------------------------------------------------------------------------------
+VEHICLE_SYSTEM_ID = 1
+AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1: the simulator
+CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA  # 100: the onboard controller's gimbal + camera
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
+
+# ---- the controller choice: parameter KURL_CTRL ------------------------------------------------------------------
+CONTROLLER_PARAM = "KURL_CTRL"
+CONTROLLER_NAMES: tuple[str, ...] = tuple(c.name.lower() for c in sorted(ControllerId))  # KURL_CTRL 0, 1, 2
+CONTROLLER_ALIASES = {"kurl": "onnx"}  # `just hil --controller kurl` runs the ONNX policy
+
+TRACKING_STATES = ("idle", "tracking", "coasting", "failsafe")
+STATUSTEXT_LEN = 50  # STATUSTEXT.text: longer texts go in chunks, a shorter chunk ends one
+
+# ---- signing -----------------------------------------------------------------------------------------------------
+SIGNING_KEY_ENV = "KURL_MAVLINK_KEY"
+SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units since 2015-01-01
+# Messages that make the vehicle do something: a vehicle with a key accepts them only with a valid signature.
+COMMAND_MESSAGE_IDS = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
+        mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+        mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_SET_PITCHYAW,
+        mavlink.MAVLINK_MSG_ID_PARAM_SET,
+        mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
+    }
+)
+
+
+def parse_signing_key(text: str) -> bytes:
+    """A MAVLink 2 signing key from 64 hex digits (32 bytes); ValueError says what is wrong with `text`."""
+    try:
+        key = bytes.fromhex(text.strip())
+    except ValueError as error:
+        raise ValueError(f"signing key is not hex: {error}") from None
+    if len(key) != 32:
+        raise ValueError(f"a MAVLink signing key is 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def signing_key_from(option: str | None, environ: Mapping[str, str] = os.environ) -> bytes | None:
+    """The key from a `--signing-key HEX` option, else from $KURL_MAVLINK_KEY, else None (signing off)."""
+    text = option if option is not None else environ.get(SIGNING_KEY_ENV)
+    return parse_signing_key(text) if text else None
+
+
+def signing_timestamp(wall_time_s: float | None = None) -> int:
+    """The signing timestamp for now: wall-clock time by the standard (it guards against replay), never sim time."""
+    now_s = time.time() if wall_time_s is None else wall_time_s
+    return int((max(now_s, SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
+
+
+def setup_signing(
+    mav: mavlink.MAVLink, key: bytes, link_id: int, allow_unsigned: Callable[[int], bool] | None = None
+) -> None:
+    """Sign what `mav` sends with `key`; what it parses unsigned or badly signed passes only where
+    `allow_unsigned(msg_id)` (without one: nothing; right for an object that only packs)."""
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = link_id
+    # receivers refuse a stream whose timestamps do not increase: start from the wall clock, not from 0
+    mav.signing.timestamp = signing_timestamp()
+    if allow_unsigned is not None:
+        mav.signing.allow_unsigned_callback = lambda _mav, msg_id: allow_unsigned(msg_id)
+
+
+# ---- transport -----------------------------------------------------------------------------------------------------
+def udp_connection(url: str, system_id: int, component_id: int) -> mavutil.mavudp:
+    """A MAVLink UDP endpoint: `udpout:HOST:PORT` sends to a ground station, `udpin:HOST:PORT` waits for one."""
+    from pymavlink import mavutil
+
+    if not url.startswith(("udpout:", "udpin:")):
+        raise ValueError(f"MAVLink url must be udpout:HOST:PORT or udpin:HOST:PORT, got {url!r}")
+    return mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id, dialect="common")
+
+
+class BatchWriter:
+    """Collects the packets of one control step so they leave as one UDP datagram (MAVLink allows several per datagram)."""
+
+    def __init__(self, connection: mavutil.mavudp) -> None:
+        self._connection = connection
+        self._pending = bytearray()
+
+    def write(self, buf: bytes) -> None:
+        self._pending.extend(buf)
+
+    def flush(self) -> None:
+        if self._pending:
+            self._connection.write(bytes(self._pending))
+            self._pending.clear()
+
+
+class VehicleEndpoint:
+    """The UDP endpoint of one vehicle component (own socket, own address, as a ground station routes them).
+
+    `mav` packs into a BatchWriter: what is sent between two `flush` calls leaves as one datagram. With a key,
+    everything sent is signed and a command-carrying message (COMMAND_MESSAGE_IDS) is only accepted signed.
+    """
+
+    def __init__(self, url: str, system_id: int, component_id: int, signing_key: bytes | None = None) -> None:
+        self._connection = udp_connection(url, system_id, component_id)
+        self._batch = BatchWriter(self._connection)
+        self.mav: mavlink.MAVLink = self._connection.mav
+        self.mav.file = self._batch
+        self.signed = signing_key is not None  # what this component sends is signed
+        if signing_key is not None:
+            setup_signing(self.mav, signing_key, 0, allow_unsigned=lambda msg_id: msg_id not in COMMAND_MESSAGE_IDS)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The (host, port) this component sends from: where a ground station's replies arrive."""
+        return self._connection.port.getsockname()
+
+    def flush(self) -> None:
+        self._batch.flush()
+
+    def datagrams(self) -> Iterator[bytes]:
+        """The datagrams waiting on the socket, without blocking."""
+        while True:
+            try:
+                datagram = self._connection.recv()
+            except OSError:
+                return  # e.g. ICMP port unreachable surfacing as an error: nothing to read
+            if not datagram:
+                return
+            yield bytes(datagram)
+
+    def close(self) -> None:
+        self._batch.flush()
+        self._connection.close()
+
+
+class DatagramParser:
+    """Parses one UDP datagram at a time; never raises, and a truncated packet never spills into the next datagram."""
+
+    def __init__(self, signing: mavlink.MAVLinkSigning | None = None) -> None:
+        self._signing = signing
+        self._parser = self._new_parser()
+
+    def _new_parser(self) -> mavlink.MAVLink:
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True  # garbage becomes BAD_DATA instead of an exception
+        if self._signing is not None:
+            parser.signing = self._signing  # shared with the sender: one stream-timestamp table per link
+        return parser
+
+    def parse(self, datagram: bytes) -> tuple[list[mavlink.MAVLink_message], list[mavlink.MAVLink_bad_data]]:
+        """(decoded messages, bad packets) of one datagram; a trailing partial packet counts as one bad packet."""
+        try:
+            decoded = self._parser.parse_buffer(datagram) or []
+        except Exception as error:  # a network boundary: nothing a peer sends may raise here
+            decoded = [mavlink.MAVLink_bad_data(bytearray(datagram), f"parser error: {error}")]
+            self._parser = self._new_parser()
+        if self._parser.buf_len() > 0:
+            # the rest of that packet is not coming (UDP): a fresh parser, or it would be glued to the next datagram
+            decoded.append(mavlink.MAVLink_bad_data(bytearray(), "truncated packet"))
+            self._parser = self._new_parser()
+        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
+        bad = [m for m in decoded if m.get_type() == "BAD_DATA"]
+        return good, bad
+
+
+class Periodic:
+    """Rate limiter on simulation time: due once per period, without drift, restarting if time goes back."""
+
+    JITTER_US = 1_000  # sim times are rounded to µs; don't skip a slot for a 1 µs shortfall
+
+    def __init__(self, period_us: int) -> None:
+        self.period_us = period_us
+        self._next_us: int | None = None
+
+    def due(self, sim_time_us: int) -> bool:
+        if self._next_us is None or not self._next_us - self.period_us <= sim_time_us < self._next_us + self.period_us:
+            # first call, time went back (a new episode) or a gap of over a period: restart the schedule here
+            self._next_us = sim_time_us + self.period_us
+            return True
+        if sim_time_us < self._next_us - self.JITTER_US:
+            return False
+        self._next_us += self.period_us
+        return True
+
+
+# ---- encodings -----------------------------------------------------------------------------------------------------
+def euler_deg_to_quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[float]:
+    """[w, x, y, z] of the aerospace ZYX rotation, the order of both MAVLink and kurl_msgs.geometry."""
+    return [
+        float(v) for v in QuaternionBase([math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg)]).q
+    ]
+
+
+def quaternion_to_euler_deg(q: list[float]) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in degrees of a [w, x, y, z] quaternion, aerospace ZYX order."""
+    roll, pitch, yaw = QuaternionBase([float(v) for v in q]).euler
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+def zoom_to_percent(zoom: float, zoom_range: tuple[float, float]) -> float:
+    """CAMERA_SETTINGS.zoomLevel: the zoom as 0-100 % of the camera's range."""
+    low, high = zoom_range
+    return min(100.0, max(0.0, 100.0 * (zoom - low) / (high - low)))
+
+
+def percent_to_zoom(percent: float, zoom_range: tuple[float, float]) -> float:
+    """The absolute zoom at `percent` of the camera's range (MAV_CMD_SET_CAMERA_ZOOM, ZOOM_TYPE_RANGE)."""
+    low, high = zoom_range
+    return low + (high - low) * percent / 100.0
+
+
+def tracking_status_flags(tracking: str) -> int:
+    """CAMERA_TRACKING_STATUS_FLAGS for one of TRACKING_STATES."""
+    return {
+        "idle": mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE,
+        "tracking": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
+        # the tracker is still on, the target is obscured and its position predicted
+        "coasting": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE | mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING,
+        # watchdog: no camera states; the gimbal points at the prediction, zoomed out
+        "failsafe": mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR | mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING,
+    }[tracking]
+
+
+def tracking_state(flags: int) -> str:
+    """The inverse of tracking_status_flags, for any flags a camera may send: the most serious condition wins."""
+    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR:
+        return "failsafe"
+    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_COASTING:
+        return "coasting"
+    if flags & mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE:
+        return "tracking"
+    return "idle"
+
+
+def controller_param_value(controller: str) -> float:
+    """KURL_CTRL value of a controller name or alias; -1 for a name this build does not know."""
+    name = CONTROLLER_ALIASES.get(controller.lower(), controller.lower())
+    return float(CONTROLLER_NAMES.index(name)) if name in CONTROLLER_NAMES else -1.0
+
+
+def controller_label(param_value: float) -> str:
+    """The controller a KURL_CTRL value names, or "unknown (VALUE)" (a newer build's choice, -1, NaN)."""
+    if not math.isfinite(param_value):
+        return f"unknown ({param_value})"  # round() would raise: a peer's garbage must not stop a ground station
+    index = round(param_value)
+    return CONTROLLER_NAMES[index] if 0 <= index < len(CONTROLLER_NAMES) else f"unknown ({index})"
+
+
+def char_field(value: str | bytes) -> str:
+    """A MAVLink char[] field (param_id, name, text) as text: pymavlink gives str or bytes, NUL-padded or not."""
+    text = value.decode("utf-8", "replace") if isinstance(value, bytes) else value
+    return text.rstrip("\x00")
+
+
+def enum_name(enum: str, value: int) -> str:
+    """A value's name in a `common` enum without the enum's prefix (enum_name("MAV_RESULT", 2) == "DENIED")."""
+    entry = mavlink.enums[enum].get(value)
+    if entry is None or entry.name.endswith("_ENUM_END"):
+        return str(value)
+    return entry.name.removeprefix(f"{enum}_")
