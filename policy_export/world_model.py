@@ -25,8 +25,8 @@ autoreset): the returned observation is the new episode's first, `info["final_ob
 Start state as the paper: 50x, aimed at the target (plus an optional aim error for training).
 
 Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` fixes a loss window (the paper's
-protocol: step 100 for 20 steps) and/or draws random windows per episode, so that the memory learns to carry
-the target through them.
+protocol: step 100 for 20 steps) and/or draws random windows per episode (training: up to two, 5-30 steps each),
+so that the memory learns to carry the target through them.
 
 Scenarios: every environment has a fixed (motion, disturbance) pair for the model's lifetime, assigned
 round-robin over the scenario's lists, so a training batch holds every combination in equal shares. The
@@ -52,6 +52,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig
 from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM, apply_action, clamp_gimbal, tracking_reward
+from policy_export.srm import srm_features
 from sim_bridge.gimbal import CameraVibration
 from sim_bridge.guidance import KinematicUav
 from sim_bridge.target import GroundVehicles
@@ -67,7 +68,8 @@ class Scenario:
     disturbances: tuple[str, ...] = ("none",)
     loss_start: int = -1  # fixed loss window (the paper's protocol: 100); -1 for none
     loss_steps: int = 20
-    random_loss_prob: float = 0.0  # per episode: probability of a random loss window (training)
+    random_loss_windows: int = 0  # random loss windows per episode (training), each drawn with random_loss_prob
+    random_loss_prob: float = 0.0
     random_loss_start: tuple[int, int] = (20, 340)  # uniform, inclusive
     random_loss_steps: tuple[int, int] = (5, 30)
     uav_speed_mps: tuple[float, float] | None = None  # uniform per episode; None: the configured airspeed
@@ -100,7 +102,7 @@ def _runs(keys: list[Any], bounds: np.ndarray) -> list[tuple[slice, Any]]:
 def training_scenario() -> Scenario:
     """Every motion × disturbance, random loss windows and what the full simulator will differ in."""
     return Scenario(
-        motions=MOTIONS, disturbances=DISTURBANCES, loss_start=-1, random_loss_prob=0.5,
+        motions=MOTIONS, disturbances=DISTURBANCES, loss_start=-1, random_loss_windows=2, random_loss_prob=0.6,
         uav_speed_mps=(40.0, 55.0), radius_scale=(0.9, 1.1), clockwise_fraction=0.5,
         aim_error_deg=0.3,
     )
@@ -266,8 +268,10 @@ class WorldModel(VectorEnv):
         self.gimbal = np.zeros((n, 4))
         self.vib = np.zeros((n, 3))
         self.t = np.zeros(n, dtype=np.int64)
-        self.loss_start = np.full(n, -1, dtype=np.int64)
-        self.loss_end = np.full(n, -1, dtype=np.int64)
+        # loss windows [N, W]: the fixed one, then the random ones; -1 where a window is unused
+        windows = 1 + sc.random_loss_windows
+        self.loss_start = np.full((n, windows), -1, dtype=np.int64)
+        self.loss_end = np.full((n, windows), -1, dtype=np.int64)
         self._r_buffer = np.zeros((max(1, cfg.reward.terminate_window), n))
         self._r_sum = np.zeros(n)
         self._slot = 0
@@ -305,12 +309,16 @@ class WorldModel(VectorEnv):
         fleet.reset(self.target_pos * self._mirror, mask)
         self._gather_uavs()
         # signal loss: the fixed protocol window, or a random one with the scenario's probability
-        start = np.full(k, sc.loss_start if sc.loss_start >= 0 and sc.loss_steps > 0 else -1, dtype=np.int64)
-        length = np.full(k, sc.loss_steps, dtype=np.int64)
-        if sc.random_loss_prob > 0:
-            draw = rng.random(k) < sc.random_loss_prob
-            start = np.where(draw, rng.integers(sc.random_loss_start[0], sc.random_loss_start[1] + 1, k), start)
-            length = np.where(draw, rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, k), length)
+        windows = self.loss_start.shape[1]
+        start = np.full((k, windows), -1, dtype=np.int64)
+        length = np.zeros((k, windows), dtype=np.int64)
+        if sc.loss_start >= 0 and sc.loss_steps > 0:
+            start[:, 0], length[:, 0] = sc.loss_start, sc.loss_steps
+        if windows > 1:
+            drawn = rng.random((k, windows - 1)) < sc.random_loss_prob
+            lo, hi = sc.random_loss_start
+            start[:, 1:] = np.where(drawn, rng.integers(lo, hi + 1, (k, windows - 1)), -1)
+            length[:, 1:] = rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, (k, windows - 1))
         self.loss_start[idx] = start
         self.loss_end[idx] = np.where(start >= 0, start + length, -1)
         # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
@@ -366,14 +374,12 @@ class WorldModel(VectorEnv):
                      idx: np.ndarray | slice) -> np.ndarray:
         if self.srm is None:
             return np.zeros(visible.shape[0])
-        from policy_export.srm import srm_features
-
         features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
         return np.where(visible, self.srm(features), 0.0)
 
     def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         t = self.t[idx]
-        return (t >= self.loss_start[idx]) & (t < self.loss_end[idx])
+        return ((t[:, None] >= self.loss_start[idx]) & (t[:, None] < self.loss_end[idx])).any(axis=1)
 
     def _observation(self, offset: np.ndarray, area: np.ndarray, visible: np.ndarray, zoom: np.ndarray) -> np.ndarray:
         """kurl_msgs.layout.make_observation of the true image [N, 5] float32 (without its per-call conversions)."""

@@ -129,3 +129,32 @@ def test_export_cli_from_a_checkpoint(tmp_path, capsys):
     train_config = json.loads(meta["train_config"])
     assert train_config["ppo"]["hidden"] == 16 and train_config["use_srm"] is True
     np.testing.assert_equal(len(meta["weights_sha256"]), 64)
+
+
+def test_tiny_training_chain_end_to_end(tmp_path):
+    from firmware_sim.controllers.onnx_policy import OnnxPolicyController
+    from policy_export.train import PRESETS, Chain
+
+    results = Chain(PRESETS["tiny"], tmp_path, seed=0, resume=False, progress=False).run()
+    for name in ("srm.npz", "correction.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "train_report.json",
+                 "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv", "checkpoints/nosrm/checkpoint.pt"):
+        assert (tmp_path / name).is_file(), name
+    assert set(results) == {"kurl", "kurl_nosrm"}
+    for result in results.values():
+        assert 0.0 <= result.ro_percent <= 100.0 and result.infov + result.outfov == result.episodes
+        assert len(result.p_by_step) == 160
+    report = json.loads((tmp_path / "train_report.json").read_text())
+    assert {"srm", "correction"} <= set(report["metrics"])
+    assert report["metrics"]["srm"]["n_train"] + report["metrics"]["srm"]["n_holdout"] == 400
+    kurl = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_policy.onnx")).metadata_props}
+    nosrm = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_nosrm.onnx")).metadata_props}
+    assert json.loads(kurl["train_config"])["use_srm"] is True
+    assert json.loads(nosrm["train_config"])["use_srm"] is False
+    OnnxPolicyController(load_config().with_overrides(time={"episode_steps": 160}), tmp_path / "kurl_policy.onnx")
+
+    # --resume reuses the finished stages and the finished PPO runs: nothing is trained again
+    log = (tmp_path / "checkpoints/kurl/train_log.csv").read_text()
+    srm_bytes = (tmp_path / "srm.npz").read_bytes()
+    Chain(PRESETS["tiny"], tmp_path, seed=0, resume=True, progress=False).run()
+    assert (tmp_path / "checkpoints/kurl/train_log.csv").read_text() == log
+    assert (tmp_path / "srm.npz").read_bytes() == srm_bytes

@@ -1,0 +1,382 @@
+"""`just train`: the whole KURL chain in one command.
+
+    python -m policy_export.train [--preset default|tiny] [--out DIR] [--seed N] [--resume]
+
+SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → PPO with the SRM reward → export
+DIR/kurl_policy.onnx → PPO without the SRM reward → DIR/kurl_nosrm.onnx → a quick evaluation in the world
+model, printed as a table (Ro on the paper's signal-loss protocol, mean p over time, CLE).
+Artefacts under DIR (default models/): srm.npz, correction.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt,
+train_log.csv), eval.json. `--resume` reuses finished stages and continues PPO from its checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from kurl_msgs.config import KurlConfig, load_config
+from kurl_msgs.layout import (
+    ACTION_HEADS,
+    ONNX_INPUT_HIDDEN,
+    ONNX_INPUT_OBS,
+    ONNX_INPUT_PREV_ACTION,
+    ONNX_OUTPUT_HIDDEN,
+    ONNX_OUTPUT_LOGITS,
+)
+from policy_export.ppo import LEVEL_OFFSET, PPO, ActorCritic, PPOConfig
+from policy_export.world_model import WorldModel, evaluation_scenario, training_scenario
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# evaluation in the world model
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvalResult:
+    """A greedy policy's figures in the world model (DESIGN §7 definitions, as sim_bridge.metrics computes them)."""
+
+    episodes: int
+    ro_percent: float  # frames lost after the signal returns (loss protocol)
+    infov: int  # target in the image when the signal returns
+    outfov: int
+    zoom_at_loss: float  # mean zoom when the loss began
+    lost_frames_percent: float  # normal scenario
+    cle_px_median: float  # normal scenario, visible frames
+    cle_px_p90: float
+    p_start: float  # mean p at step 0 of the normal scenario
+    p_step_reaching_0_9: int | None  # first step at which the mean p is at least 0.9
+    p_by_step: list[float] = field(repr=False)  # mean p per step (normal scenario)
+    zoom_by_step: list[float] = field(repr=False)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def greedy_rollout(policy_step: PolicyStep, env: WorldModel, steps: int, hidden_shape: tuple[int, int]
+                   ) -> dict[str, np.ndarray]:
+    """Fly a greedy policy for `steps` observations from a reset; returns per-step truth [steps, N] (no resets:
+    the environment must fly without early termination and `steps` must not exceed the time limit)."""
+    layers, hidden = hidden_shape
+    obs, info = env.reset()
+    n = env.num_envs
+    h = np.zeros((layers, n, hidden), dtype=np.float32)
+    prev = np.zeros((n, ACTION_HEADS), dtype=np.float32)
+    record = {key: np.zeros((steps, n)) for key in ("p", "visible", "cle_px", "zoom", "lost")}
+    for t in range(steps):
+        for key in record:
+            record[key][t] = info[key]
+        if t == steps - 1:
+            break
+        logits, h = policy_step(obs.astype(np.float32), prev, h)
+        action = np.argmax(logits, axis=-1)
+        obs, _, terminated, truncated, info = env.step(action)
+        assert not (terminated | truncated).any(), "greedy_rollout needs episodes that fly to the end"
+        prev = (action - LEVEL_OFFSET).astype(np.float32)
+    record["visible"] = record["visible"].astype(bool)
+    record["lost"] = record["lost"].astype(bool)
+    return record
+
+
+def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlConfig, srm: Any, correction: Any,
+             episodes: int = 200, seed: int = 10_000) -> EvalResult:
+    """The paper's experiments, in the world model: the loss protocol (random motion, loss at step 100 for 20
+    steps) for Ro, inFoV/outFoV and the zoom at the loss; the normal scenario (random motion) for p and CLE."""
+    steps = cfg.time.episode_steps
+    loss_start, loss_steps = 100, 20
+    loss_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none", loss_start, loss_steps), srm=srm,
+                          correction=correction, early_termination=False, seed=seed)
+    loss = greedy_rollout(policy_step, loss_env, steps, hidden_shape)
+    end = loss_start + loss_steps
+    normal_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
+                            early_termination=False, seed=seed + 1)
+    normal = greedy_rollout(policy_step, normal_env, steps, hidden_shape)
+    p_by_step = normal["p"].mean(axis=1)
+    reached = np.flatnonzero(p_by_step >= 0.9)
+    cle = normal["cle_px"][normal["visible"]]
+    return EvalResult(
+        episodes=episodes,
+        ro_percent=100.0 * float(np.mean(~loss["visible"][end:])),
+        infov=int(loss["visible"][end].sum()),
+        outfov=int((~loss["visible"][end]).sum()),
+        zoom_at_loss=float(loss["zoom"][loss_start].mean()),
+        lost_frames_percent=100.0 * float(np.mean(~normal["visible"])),
+        cle_px_median=float(np.median(cle)) if cle.size else math.nan,
+        cle_px_p90=float(np.percentile(cle, 90)) if cle.size else math.nan,
+        p_start=float(p_by_step[0]),
+        p_step_reaching_0_9=int(reached[0]) if reached.size else None,
+        p_by_step=p_by_step.round(4).tolist(),
+        zoom_by_step=normal["zoom"].mean(axis=1).round(2).tolist(),
+    )
+
+
+def torch_policy(model: ActorCritic) -> PolicyStep:
+    """The actor as a numpy step function (batched, greedy decisions are taken by the caller)."""
+    from policy_export.export import OnnxActor
+
+    actor = OnnxActor(model).eval()
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            logits, h_out = actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h))
+        return logits.numpy(), h_out.numpy().copy()
+
+    return step
+
+
+def onnx_policy(path: str | Path) -> tuple[PolicyStep, tuple[int, int]]:
+    """An exported policy as a numpy step function, and its (layers, hidden)."""
+    from policy_export.export import session
+
+    sess = session(Path(path).read_bytes())
+    shape = sess.get_inputs()[2].shape
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_out = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
+                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
+        return logits, h_out.copy()
+
+    return step, (int(shape[0]), int(shape[2]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the chain
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of one run of the chain. `default` is the committed policy's; `tiny` runs in seconds (tests)."""
+
+    srm_samples: int
+    correction_samples: int
+    ppo: PPOConfig
+    nosrm_steps: int  # the ablation's PPO budget
+    eval_episodes: int
+    srm_epochs: int = 40
+    correction_epochs: int = 60
+    dataset_workers: int = 2
+    episode_steps: int | None = None  # override of cfg.time.episode_steps (tiny only)
+
+
+PRESETS = {
+    "default": Preset(
+        srm_samples=24_000, correction_samples=8_000,
+        ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3),
+        nosrm_steps=3_000_000, eval_episodes=200,
+    ),
+    "tiny": Preset(
+        srm_samples=400, correction_samples=200,
+        ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
+                      epochs=1, hidden=16, checkpoint_every=1),
+        nosrm_steps=16 * 32, eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
+        episode_steps=160,  # still past the loss protocol's step 120
+    ),
+}
+
+
+def _srm_dataset_part(n: int, seed: int) -> dict[str, np.ndarray]:
+    """One worker's share of the SRM dataset (a top-level function: it runs in a spawned process)."""
+    from policy_export.datasets import make_srm_dataset
+
+    data = make_srm_dataset(n, load_config(), np.random.default_rng(seed))
+    return {"features": data["features"], "labels": data["labels"]}
+
+
+def build_srm_dataset(n: int, seed: int, workers: int) -> dict[str, np.ndarray]:
+    """The recognizer-labelled SRM dataset; rendering is the slow part, so it is split over processes.
+
+    Each worker draws from its own seed (seed·1000 + worker), so the dataset depends on the worker count.
+    """
+    shares = [n // workers + (1 if w < n % workers else 0) for w in range(workers)]
+    if workers == 1:
+        parts = [_srm_dataset_part(shares[0], seed * 1000)]
+    else:
+        # spawn, not fork: this process may already hold onnxruntime or torch threads (NOTES.md)
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            parts = list(pool.map(_srm_dataset_part, shares, [seed * 1000 + w for w in range(workers)]))
+    return {key: np.concatenate([p[key] for p in parts]) for key in ("features", "labels")}
+
+
+@dataclass
+class Stage:
+    name: str
+    wall_s: float
+    note: str = ""
+
+
+class Chain:
+    """The stages of `just train`, each writing its artefact under `out`; `resume` reuses finished ones."""
+
+    def __init__(self, preset: Preset, out: Path, seed: int, resume: bool, progress: bool = True,
+                 cfg: KurlConfig | None = None) -> None:
+        self.preset, self.out, self.seed, self.resume, self.progress = preset, out, seed, resume, progress
+        cfg = cfg or load_config()
+        if preset.episode_steps is not None:
+            cfg = cfg.with_overrides(time={"episode_steps": preset.episode_steps})
+        self.cfg = cfg
+        self.stages: list[Stage] = []
+        self.metrics: dict[str, Any] = {}
+        out.mkdir(parents=True, exist_ok=True)
+
+    def _stage(self, name: str, start: float, note: str = "") -> None:
+        self.stages.append(Stage(name, time.perf_counter() - start, note))
+        if self.progress:
+            print(f"[{name}] {self.stages[-1].wall_s:.1f} s  {note}", flush=True)
+
+    def srm(self) -> Any:
+        from policy_export.srm import SrmNumpy, SrmTrainConfig, train_srm
+
+        path = self.out / "srm.npz"
+        start = time.perf_counter()
+        if self.resume and path.exists():
+            self._stage("srm", start, f"reused {path}")
+            return SrmNumpy.load(path)
+        data = build_srm_dataset(self.preset.srm_samples, self.seed, self.preset.dataset_workers)
+        self._stage("srm dataset", start, f"{len(data['labels'])} recognizer-labelled frames, mean p̄ "
+                    f"{float(np.mean(data['labels'])):.3f}")
+        start = time.perf_counter()
+        model, metrics = train_srm(data["features"], data["labels"], SrmTrainConfig(epochs=self.preset.srm_epochs),
+                                   seed=self.seed)
+        srm = SrmNumpy.from_torch(model)
+        srm.save(path)
+        self.metrics["srm"] = {k: v for k, v in metrics.items() if k != "train_mae_history"}
+        self._stage("srm", start, f"held-out MAE {metrics['holdout_mae']:.4f} (a constant: {metrics['constant_mae']:.4f})")
+        return srm
+
+    def correction(self) -> Any:
+        from policy_export.correction import (
+            CorrectionNumpy,
+            CorrectionTrainConfig,
+            collect_gimbal_samples,
+            train_correction,
+        )
+
+        path = self.out / "correction.npz"
+        start = time.perf_counter()
+        if self.resume and path.exists():
+            self._stage("correction", start, f"reused {path}")
+            return CorrectionNumpy.load(path)
+        samples = collect_gimbal_samples(self.preset.correction_samples, self.cfg, np.random.default_rng(self.seed + 1))
+        model, metrics = train_correction(samples, CorrectionTrainConfig(epochs=self.preset.correction_epochs),
+                                          seed=self.seed, config=self.cfg)
+        correction = CorrectionNumpy.from_torch(model)
+        correction.save(path)
+        self.metrics["correction"] = {k: v for k, v in metrics.items() if k != "train_loss_history"}
+        interior, corrected = metrics["holdout_mae_interior"], metrics["holdout_mae_corrected"]
+        self._stage("correction", start, "held-out MAE yaw {:.3f}° → {:.3f}°, zoom {:.2f}x → {:.2f}x".format(
+            interior["yaw_deg"], corrected["yaw_deg"], interior["zoom"], corrected["zoom"]))
+        return correction
+
+    def policy(self, name: str, use_srm: bool, total_steps: int, srm: Any, correction: Any, onnx_path: Path) -> Path:
+        """Train PPO in the world model (resuming its checkpoint with --resume) and export it to `onnx_path`."""
+        from policy_export.export import export_policy
+
+        start = time.perf_counter()
+        ppo_cfg = dataclasses.replace(self.preset.ppo, seed=self.seed, total_steps=total_steps)
+        scenario = training_scenario()
+        train_config = {"ppo": dataclasses.asdict(ppo_cfg), "scenario": dataclasses.asdict(scenario),
+                        "use_srm": use_srm, "reward": dataclasses.asdict(self.cfg.reward),
+                        "correction_model": correction is not None, "seed": self.seed}
+        env = WorldModel(ppo_cfg.num_envs, self.cfg, scenario, srm=srm, correction=correction, use_srm=use_srm,
+                         seed=self.seed + 7)
+        run_dir = self.out / "checkpoints" / name
+        ppo = PPO(env, ppo_cfg, out_dir=run_dir, train_config=train_config)
+        checkpoint = run_dir / "checkpoint.pt"
+        if self.resume and checkpoint.exists():
+            ppo.load(checkpoint)
+        elif (run_dir / "train_log.csv").exists():
+            (run_dir / "train_log.csv").unlink()  # a fresh run starts a fresh curve
+        history = ppo.train(progress=self.progress)
+        last = history[-1] if history else None
+        self._stage(f"ppo {name}", start, f"{ppo.global_step:,} steps" + (
+            f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
+            f"p {last.env.get('p', math.nan):.2f}" if last else ""))
+        start = time.perf_counter()
+        report = export_policy(ppo.model, onnx_path, self.cfg, train_config, srm=srm, correction=correction)
+        assert report is not None
+        self._stage(f"export {name}", start, f"{onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
+                    f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches, "
+                    f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}")
+        return onnx_path
+
+    def run(self) -> dict[str, EvalResult]:
+        t0 = time.perf_counter()
+        srm = self.srm()
+        correction = self.correction()
+        policies = {
+            "kurl": self.policy("kurl", True, self.preset.ppo.total_steps, srm, correction,
+                                self.out / "kurl_policy.onnx"),
+            "kurl_nosrm": self.policy("nosrm", False, self.preset.nosrm_steps, srm, correction,
+                                      self.out / "kurl_nosrm.onnx"),
+        }
+        start = time.perf_counter()
+        results = {}
+        for name, path in policies.items():
+            step, shape = onnx_policy(path)
+            results[name] = evaluate(step, shape, self.cfg, srm, correction, self.preset.eval_episodes, self.seed + 10_000)
+        self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
+        total = time.perf_counter() - t0
+        report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
+                  "evaluation": {k: v.as_dict() for k, v in results.items()}}
+        (self.out / "train_report.json").write_text(json.dumps(report, indent=1, default=str))
+        if self.progress:
+            print_table(results, total)
+        return results
+
+
+def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
+    """The quick evaluation as a table (rich)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="world-model evaluation (greedy policy, ONNX Runtime)")
+    table.add_column("figure")
+    for name in results:
+        table.add_column(name, justify="right")
+    marks = (0, 20, 40, 60, 100, 200, 399)
+    rows = [
+        ("Ro % (loss at 100 for 20 steps)", lambda r: f"{r.ro_percent:.2f}"),
+        ("inFoV / outFoV at step 120", lambda r: f"{r.infov} / {r.outfov}"),
+        ("zoom when the loss began", lambda r: f"{r.zoom_at_loss:.0f}x"),
+        ("lost frames % (normal)", lambda r: f"{r.lost_frames_percent:.2f}"),
+        ("CLE px median / p90 (normal)", lambda r: f"{r.cle_px_median:.1f} / {r.cle_px_p90:.1f}"),
+        ("first step with mean p >= 0.9", lambda r: str(r.p_step_reaching_0_9)),
+        *[(f"mean p at step {k}", lambda r, k=k: f"{r.p_by_step[k]:.3f}") for k in marks],
+        *[(f"mean zoom at step {k}", lambda r, k=k: f"{r.zoom_by_step[k]:.0f}x") for k in marks[1:4]],
+    ]
+    for label, cell in rows:
+        table.add_row(label, *[cell(r) for r in results.values()])
+    console = Console()
+    console.print(table)
+    console.print(f"just train: {wall_s / 60:.1f} min wall time")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    parser.add_argument("--out", default=str(REPO_ROOT / "models"), help="artefact directory (default models/)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or table")
+    args = parser.parse_args(argv)
+    Chain(PRESETS[args.preset], Path(args.out), args.seed, args.resume, progress=not args.quiet).run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
