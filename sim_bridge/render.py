@@ -40,6 +40,9 @@ from kurl_msgs.config import CameraConfig, KurlConfig, TargetConfig, load_config
 
 KOSCHMIEDER = 3.912  # ln(1/0.02): the visibility is the range at which contrast falls to 2 %
 NOISE_TILE_PX = 1024
+# wrap-around margin of the texture tiles: a window whose texels lie within it is warped without border handling
+# (a wrapping border doubles the warp's cost); windows span about as many texels as pixels at their mipmap level
+TEXTURE_MARGIN = 192
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,7 @@ class GroundTexture:
     angle_rad: float  # placement in the world, so the two layers' grids don't align
     offset_texels: tuple[float, float]
     to_texel: tuple[np.ndarray, ...]  # per level: ground (north, east, 1) → texel coordinates (x, y, 1)
+    padded: tuple[np.ndarray, ...]  # each level with TEXTURE_MARGIN texels of its own wrap-around on every side
 
     @classmethod
     def from_values(cls, values: np.ndarray, texel_m: float, scale: float, angle_rad: float,
@@ -169,7 +173,10 @@ class GroundTexture:
             to_texel.append(np.array([[c * k, s * k, (offset_texels[0] + 0.5) * k - 0.5],
                                       [-s * k, c * k, (offset_texels[1] + 0.5) * k - 0.5],
                                       [0.0, 0.0, 1.0]]))
-        return cls(texel_m, tuple(levels), scale, angle_rad, offset_texels, tuple(to_texel))
+        padded = tuple(np.pad(level, TEXTURE_MARGIN, mode="wrap") for level in levels)
+        for level in padded:
+            level.setflags(write=False)
+        return cls(texel_m, tuple(levels), scale, angle_rad, offset_texels, tuple(to_texel), padded)
 
 
 @lru_cache(maxsize=2)
@@ -422,17 +429,35 @@ def _psf(streak_px: float, direction_deg: float, defocus_px: float, sigma_px: fl
 def _warp_level(texture: GroundTexture, level: int, h_ground: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Mip level `level` sampled at every pixel's ground point (bilinear, wrapped): uint8 texel values as float32."""
     tile = texture.levels[level]
+    period = float(tile.shape[0])
     h = texture.to_texel[level] @ h_ground
-    # keep texel coordinates small (the warp works in 16-bit fixed point): shift by whole periods of the tile
-    cx, cy = shape[1] / 2.0, shape[0] / 2.0
-    w = float(h[2, 0] * cx + h[2, 1] * cy + h[2, 2])
-    if abs(w) > 1e-12:
-        period = float(tile.shape[0])
-        for row in (0, 1):
-            u = float(h[row, 0] * cx + h[row, 1] * cy + h[row, 2]) / w
-            h[row] -= math.floor(u / period) * period * h[2]
-    out = cv2.warpPerspective(tile, h, (shape[1], shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_WRAP)
+    (a, b, c), (d, e, f), (g, k, m) = h.tolist()
+    rows, cols = shape
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    cx, cy = cols / 2.0, rows / 2.0
+    w = g * cx + k * cy + m
+    if w > 1e-12:
+        # keep texel coordinates small (the warp works in 16-bit fixed point): shift by whole periods of the tile,
+        # so that the region's centre falls in [0, period)
+        su = math.floor((a * cx + b * cy + c) / w / period) * period
+        sv = math.floor((d * cx + e * cy + f) / w / period) * period
+        inside = True
+        for x, y in ((0.0, 0.0), (cols - 1.0, 0.0), (0.0, rows - 1.0), (cols - 1.0, rows - 1.0)):
+            wc = g * x + k * y + m
+            if wc <= 1e-12:
+                inside = False
+                break
+            u, v = (a * x + b * y + c) / wc - su, (d * x + e * y + f) / wc - sv
+            inside = inside and min(u, v) > 1.0 - TEXTURE_MARGIN and max(u, v) < period + TEXTURE_MARGIN - 2.0
+        if inside:  # the region's texels lie within the wrap-padded copy: no border handling, twice as fast
+            h[0] += (TEXTURE_MARGIN - su) * h[2]
+            h[1] += (TEXTURE_MARGIN - sv) * h[2]
+            out = cv2.warpPerspective(texture.padded[level], h, (cols, rows), flags=flags,
+                                      borderMode=cv2.BORDER_REPLICATE)
+            return out.astype(np.float32)
+        h[0] -= su * h[2]
+        h[1] -= sv * h[2]
+    out = cv2.warpPerspective(tile, h, (cols, rows), flags=flags, borderMode=cv2.BORDER_WRAP)
     return out.astype(np.float32)
 
 
