@@ -129,13 +129,20 @@ def _edge_sigma(gradient_per_contrast: float, prefilter_sigma_px: float) -> floa
 _SQRT_HALF = np.float32(math.sqrt(0.5))
 
 
+def _prefilter_size(sigma_px: float) -> tuple[int, int]:
+    """The prefilter's kernel: ±3σ rounded up (OpenCV's default for float images, ±4σ, costs more for nothing)."""
+    r = max(1, math.ceil(3.0 * sigma_px))
+    return (2 * r + 1, 2 * r + 1)
+
+
 def _gradient_noise_gain(prefilter_sigma_px: float) -> float:
     """σ of the prefiltered Sobel gradient per unit σ of white pixel noise: the root sum of squares of the
     combined kernel (prefilter, then the Sobel derivative scaled to DN per pixel)."""
     r = math.ceil(4 * prefilter_sigma_px) + 2
     delta = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
     delta[r, r] = 1.0
-    smooth = cv2.GaussianBlur(delta, (0, 0), prefilter_sigma_px, borderType=cv2.BORDER_CONSTANT)
+    smooth = cv2.GaussianBlur(delta, _prefilter_size(prefilter_sigma_px), prefilter_sigma_px,
+                              borderType=cv2.BORDER_CONSTANT)
     kernel = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_CONSTANT)
     return float(np.sqrt((kernel.astype(np.float64) ** 2).sum()))
 
@@ -182,14 +189,16 @@ class Recognizer:
         r = cfg.ring_px
         if min(gray.shape) < 2 * r + 3:
             return NOT_DETECTED
-        smooth = cv2.GaussianBlur(gray, (0, 0), cfg.prefilter_sigma_px, borderType=cv2.BORDER_REPLICATE)
+        smooth = cv2.GaussianBlur(gray, _prefilter_size(cfg.prefilter_sigma_px), cfg.prefilter_sigma_px,
+                                  borderType=cv2.BORDER_REPLICATE)
         # 1. background level and clutter (variation at the target's scale) from the ring
         background, clutter = _robust_stats(_ring(smooth, r))
         clutter = max(clutter, cfg.noise_floor_dn)
         # pixel-to-pixel variation (sensor noise and texture finer than the target's detail): what masks detail.
         # Mean |difference| (E|d| = σ_d·√(2/π)): a median of 8-bit differences is too coarsely quantised.
         rows = np.concatenate([gray[:r], gray[-r:]])
-        noise = max(float(np.abs(rows[:, 1:] - rows[:, :-1]).mean()) * math.sqrt(math.pi) / 2.0, cfg.noise_floor_dn)
+        mean_abs_diff = cv2.norm(rows[:, 1:], rows[:, :-1], cv2.NORM_L1) / (rows.shape[0] * (rows.shape[1] - 1))
+        noise = max(mean_abs_diff * math.sqrt(math.pi) / 2.0, cfg.noise_floor_dn)
         # 2. the target: the strongest contrast in the proposal, segmented at half its peak and clear of the clutter
         inner = smooth[r:-r, r:-r] - np.float32(background)
         lo_val, hi_val, lo_loc, hi_loc = cv2.minMaxLoc(inner)
