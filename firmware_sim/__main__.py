@@ -15,6 +15,7 @@ counted (`rx_rejected`) and never feed the watchdog nor reach a controller.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import math
@@ -33,7 +34,7 @@ from kurl_msgs import keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError, KurlConfig, load_config
 from kurl_msgs.layout import clamp_gimbal
-from kurl_msgs.security import SecurityError, TlsIdentity, endpoint_protocol, security_config
+from kurl_msgs.security import SecurityError, TlsIdentity, check_mavlink_url, endpoint_protocol, security_config
 from kurl_msgs.wire import (
     HEADER,
     CameraFlags,
@@ -222,6 +223,7 @@ class OnboardController:
             if camera.episode_start:
                 self._camera_gate.reset()
             self._camera_gate.admit(camera)
+            self._check_time(camera)
         except WireError as exc:
             self._reject(exc)
             return None
@@ -239,6 +241,20 @@ class OnboardController:
         self._report_fallback()
         self.counters.cmds_sent += 1
         return self._command(camera.step_id, camera.sim_time_us, camera.episode, self.mode, setpoint)
+
+    def _check_time(self, camera: CameraState) -> None:
+        """Within an episode simulation time moves with the step count: a state whose time goes back or leaps (a
+        corrupted or forged timestamp) would fly the estimators' predictions into nonsense, so it is refused."""
+        last = self.last_camera
+        if last is None or camera.episode_start or camera.episode != last.episode:
+            return
+        dt_us = camera.sim_time_us - last.sim_time_us
+        most_us = 2 * (camera.step_id - last.step_id) * self.cfg.time.control_period_s * 1e6
+        if not 0 < dt_us <= most_us:
+            raise WireError(
+                f"CameraState: sim_time_us {camera.sim_time_us} at step {camera.step_id} does not follow "
+                f"{last.sim_time_us} at step {last.step_id}"
+            )
 
     def _reject(self, exc: WireError) -> None:
         self.counters.rx_rejected += 1
@@ -274,6 +290,9 @@ class OnboardController:
             self.counters.controller_faults += 1
             if self.counters.controller_faults <= REJECTIONS_LOGGED:
                 self.events.append(("warning", f"controller fault, holding: {type(exc).__name__}: {exc}"[:200]))
+            # Its memory may hold what made it fail (a NaN in a filter): start it afresh from this frame.
+            with contextlib.suppress(Exception):
+                self.controller.reset(camera, uav)
             self.cle_px = None
             return (self.last_setpoint if self.last_setpoint is not None else hold), TrackingState.COASTING
         self.cle_px = decision.cle_px
@@ -404,6 +423,19 @@ def _u32(n: int) -> int:
 
 
 # ---- command line ------------------------------------------------------------------------------------------------
+def check_usable(cfg: KurlConfig) -> None:
+    """What the loop needs of a configuration beyond what kurl_msgs.config checks (it accepts a control period
+    shorter than one physics step, i.e. zero substeps)."""
+    if cfg.time.substeps < 1:
+        raise ConfigError(f"[time]: control_period_s = {cfg.time.control_period_s} is shorter than one physics step")
+
+
+def as_config_error(exc: Exception) -> ConfigError:
+    """kurl_msgs.config lets a few malformed values escape as TypeError, OverflowError or a plain ValueError (a table
+    where a number belongs, an integer too large for a float): the same clear configuration error as the rest."""
+    return exc if isinstance(exc, ConfigError) else ConfigError(f"configuration: {type(exc).__name__}: {exc}")
+
+
 def _finite(low_exclusive: bool):
     def parse(text: str) -> float:
         try:
@@ -458,7 +490,6 @@ class Settings:
 def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._Environ[str] = os.environ) -> Settings:
     """Validate the command line, the configuration file, the policy and the keys; raises ConfigError, ModelError,
     SecurityError or ValueError with the reason."""
-    cfg = load_config(args.config)
     overrides = {}
     if args.uav_id:
         overrides["uav_id"] = args.uav_id
@@ -466,8 +497,13 @@ def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._E
         overrides["zenoh_endpoint"] = args.endpoint
     if args.mavlink_out:
         overrides["mavlink_out"] = args.mavlink_out
-    cfg = cfg.with_overrides(network=overrides)
+    try:
+        cfg = load_config(args.config).with_overrides(network=overrides)
+    except (TypeError, OverflowError, ValueError) as exc:
+        raise as_config_error(exc) from None
+    check_usable(cfg)
     keys.controller_alive(cfg.network.uav_id)  # a bad id in the file is as bad as one on the command line
+    check_mavlink_url(cfg.network.mavlink_out)
     extra = security_config(cfg.network.zenoh_endpoint, tls_identity(args), uav_id=cfg.network.uav_id)
     key_text = args.signing_key or environ.get("KURL_MAVLINK_KEY")
     signing_key = None
@@ -476,7 +512,10 @@ def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._E
 
         signing_key = parse_signing_key(key_text)
     kind, model = resolve_controller(args.controller, args.model)
-    controller = make_controller(kind, cfg, model)
+    try:
+        controller = make_controller(kind, cfg, model)
+    except ArithmeticError as exc:  # a configuration the controller's design equations cannot use
+        raise ConfigError(f"configuration unusable by the {kind} controller: {type(exc).__name__}: {exc}") from None
     time_scale = args.rtf if args.rtf else 1.0
     watchdog_s = WATCHDOG_PERIODS * cfg.time.control_period_s / args.rtf if args.rtf else args.watchdog_s
     return Settings(cfg, controller, watchdog_s, time_scale, extra, signing_key)

@@ -74,6 +74,12 @@ def _nan_if_none(value: float | None) -> float:
     return math.nan if value is None else float(value)
 
 
+def _whole(value: float, invalid: int = -1) -> int:
+    """A float parameter that carries an integer (an enum, flags, an id); `invalid` for NaN or ±inf, which int() would
+    raise on: a peer's packet must never raise out of `poll`."""
+    return int(value) if math.isfinite(value) else invalid
+
+
 class CameraComponent:
     """The gimbal/camera component of the onboard controller; call `update` once per control step and `poll` for commands."""
 
@@ -307,7 +313,7 @@ class CameraComponent:
         elif command == mavlink.MAV_CMD_CAMERA_STOP_TRACKING:
             operator_command = OperatorCommand("stop_tracking", {})
         elif command == mavlink.MAV_CMD_SET_CAMERA_ZOOM:
-            if int(p1) != mavlink.ZOOM_TYPE_RANGE:
+            if _whole(p1) != mavlink.ZOOM_TYPE_RANGE:
                 result = mavlink.MAV_RESULT_UNSUPPORTED  # step/continuous/focal length/FOV zoom are not offered
             elif 0.0 <= p2 <= 100.0:
                 zoom = percent_to_zoom(p2, self.zoom_range)
@@ -315,14 +321,14 @@ class CameraComponent:
             else:
                 result = mavlink.MAV_RESULT_DENIED
         elif command == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW:
-            if int(p7) not in (0, GIMBAL_DEVICE_ID):
+            if _whole(p7) not in (0, GIMBAL_DEVICE_ID):
                 result = mavlink.MAV_RESULT_DENIED  # another gimbal device of this component: there is none
             else:
-                frame = "earth" if int(p5) & mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK else "vehicle"
+                frame = "earth" if _whole(p5, 0) & mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK else "vehicle"
                 return self._point(p1, p2, frame, system, component)
         elif command in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION):
             wanted = (
-                mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION if command != mavlink.MAV_CMD_REQUEST_MESSAGE else int(p1)
+                mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION if command != mavlink.MAV_CMD_REQUEST_MESSAGE else _whole(p1)
             )
             if wanted == mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION:
                 self._send_camera_information()

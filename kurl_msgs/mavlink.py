@@ -10,6 +10,8 @@ kurl_msgs` and its other modules stay numpy-only; import this one explicitly. Se
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import os
 import time
@@ -171,6 +173,34 @@ class VehicleEndpoint:
         self._connection.close()
 
 
+def _verify_then_check_timestamp(parser: mavlink.MAVLink) -> Callable[[bytearray, int, int], bool]:
+    """A `check_signature` for `parser` that verifies the signature before it looks at, or records, the timestamp.
+
+    pymavlink's own records a stream's timestamp before it checks the signature, so one forged packet with a far-future
+    timestamp and the ground station's (link, system, component) makes every genuine command after it a "replay": a
+    denial of service by anyone on the link, without the key (found by tests/test_fuzz.py). The rules are the
+    standard's: timestamps increase per stream; a new stream may be at most a minute behind our clock.
+    """
+    unpack = parser.mav_sign_unpacker.unpack
+
+    def check_signature(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        signing = parser.signing
+        expected = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            return False
+        low, high = unpack(msgbuf[-12:-6])
+        timestamp = low + (high << 32)
+        stream = (msgbuf[-13], src_system, src_component)
+        last = signing.stream_timestamps.get(stream)
+        if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < signing.timestamp):
+            return False
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+    return check_signature
+
+
 class DatagramParser:
     """Parses one UDP datagram at a time; never raises, and a truncated packet never spills into the next datagram."""
 
@@ -183,6 +213,7 @@ class DatagramParser:
         parser.robust_parsing = True  # garbage becomes BAD_DATA instead of an exception
         if self._signing is not None:
             parser.signing = self._signing  # shared with the sender: one stream-timestamp table per link
+            parser.check_signature = _verify_then_check_timestamp(parser)
         return parser
 
     def parse(self, datagram: bytes) -> tuple[list[mavlink.MAVLink_message], list[mavlink.MAVLink_bad_data]]:

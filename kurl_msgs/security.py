@@ -7,6 +7,9 @@ Mutual TLS: every process holds one certificate, signed by the project's CA, and
 and when it connects; each side verifies the other's against the CA. The endpoint must then be `tls/HOST:PORT`, and
 HOST must be a name or address in the listener's certificate (subjectAltName).
 
+Endpoints are checked here too (`endpoint_protocol`, `check_mavlink_url`), so a process refuses a malformed one
+before it opens anything.
+
 Access control: the simulator's session admits a gimbal command, and the controller's liveliness token, only from a
 peer whose certificate's common name is the controller's. Everyone who passed the TLS handshake may still subscribe
 to what the simulator publishes (a ground station, a logger). Zenoh filters on ingress, in the simulator's own
@@ -63,6 +66,16 @@ def endpoint_protocol(endpoint: str) -> str:
     if match is None or not 0 < int(match["port"]) < 65536:
         raise SecurityError(f"endpoint {endpoint!r} is not of the form proto/host:port (e.g. tcp/127.0.0.1:7447)")
     return match["proto"]
+
+
+def check_mavlink_url(url: str) -> None:
+    """`none`, or udpout:HOST:PORT / udpin:HOST:PORT with a port in 1..65535 (0 for udpin: any free port)."""
+    if not url or url == "none":
+        return
+    mode, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if mode not in ("udpout", "udpin") or not host or not (port.isascii() and port.isdigit()) or not int(mode == "udpout") <= int(port) < 65536:
+        raise SecurityError(f"MAVLink url must be none, udpout:HOST:PORT or udpin:HOST:PORT, got {url!r}")
 
 
 def tls_config(identity: TlsIdentity, *, mutual: bool = True) -> dict[str, Any]:

@@ -27,7 +27,7 @@ import numpy as np
 from kurl_msgs import keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError, KurlConfig
-from kurl_msgs.security import SecurityError, TlsIdentity, security_config
+from kurl_msgs.security import SecurityError, TlsIdentity, check_mavlink_url, security_config
 from kurl_msgs.wire import GimbalCmd, GimbalMode, WireError
 from sim_bridge.cli import add_scenario_args, config_from_args
 from sim_bridge.recorder import RunRecorder
@@ -186,17 +186,26 @@ def tls_identity(args: argparse.Namespace) -> TlsIdentity | None:
 
 def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, Any]]:
     """The configuration and the Zenoh security fragment; raises ConfigError, SecurityError or ValueError."""
-    cfg = config_from_args(args)
     timeouts = {}
     if args.peer_timeout is not None:
         timeouts["peer_wait_timeout_s"] = args.peer_timeout
     if args.lockstep_timeout is not None:
         timeouts["lockstep_timeout_s"] = args.lockstep_timeout
-    cfg = cfg.with_overrides(network=timeouts)
+    try:
+        cfg = config_from_args(args).with_overrides(network=timeouts)
+    except (TypeError, OverflowError, ValueError) as exc:
+        # kurl_msgs.config lets a few malformed values escape as TypeError, OverflowError or a plain ValueError (a
+        # table where a number belongs, an integer too large for a float): the same clear configuration error
+        raise exc if isinstance(exc, ConfigError) else ConfigError(f"configuration: {type(exc).__name__}: {exc}") from None
+    if cfg.time.substeps < 1:  # kurl_msgs.config accepts it; the physics cannot step zero times a period
+        raise ConfigError(f"[time]: control_period_s = {cfg.time.control_period_s} is shorter than one physics step")
     net = cfg.network
     for name, value in (("peer-timeout", net.peer_wait_timeout_s), ("lockstep-timeout", net.lockstep_timeout_s)):
         if not value > 0:
             raise ValueError(f"--{name} must be > 0 seconds, got {value}")
+    if rtf_of(args) is not None and not math.isfinite(rtf_of(args)):
+        raise ValueError(f"--rtf must be a finite real-time factor, got {args.rtf}")
+    check_mavlink_url(net.mavlink_out)
     _finite_number("wind", args.wind)
     _finite_number("wind-from", args.wind_from)
     if args.seed < 0:
@@ -204,6 +213,11 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
     keys.controller_alive(net.uav_id)  # the id must make valid key expressions
     extra = security_config(net.zenoh_endpoint, tls_identity(args), args.acl_controller_cn or (), net.uav_id)
     return cfg, extra
+
+
+def rtf_of(args: argparse.Namespace) -> float | None:
+    """The pacing: --rtf, else 1 in real-time mode, else None (as fast as lockstep goes)."""
+    return args.rtf if args.rtf is not None else (1.0 if args.realtime else None)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import zenoh
 
-    rtf = args.rtf if args.rtf is not None else (1.0 if args.realtime else None)
+    rtf = rtf_of(args)
     out_dir = Path(args.out) if args.out else None
     try:
         node = SimNode(cfg, zenoh_extra)

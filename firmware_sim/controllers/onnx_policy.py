@@ -190,9 +190,10 @@ class OnnxPolicyController:
             raise ModelError(f"policy file not found: {self.model_path}")
         try:
             self._session = open_session(self.model_path)
+            # inside the try: metadata that is not UTF-8 raises UnicodeDecodeError here (found by tests/test_fuzz.py)
+            self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         except Exception as exc:  # onnxruntime raises its own types for unreadable, truncated or invalid files
             raise ModelError(f"cannot load policy {self.model_path}: {exc}") from exc
-        self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         problems = metadata_mismatches(self.metadata, cfg)
         io_problems, hidden_shape = io_mismatches(self._session.get_inputs(), self._session.get_outputs())
         problems += io_problems
