@@ -1,0 +1,232 @@
+"""`just eval` (policy_export.evaluate) and its report (policy_export.report).
+
+The end-to-end test runs the `--quick --episodes 2` path on two protocols in both backends, with torch-free fixture
+policies standing in for the trained ones, and then reruns it from the cache. The unit tests check the world-model
+adapter against the geometry, the classical controllers in the world model, the statistics and the cache.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kurl_msgs.config import load_config
+from kurl_msgs.wire import CameraState, UavState
+from policy_export import evaluate as ev
+from policy_export.report import binned_curve, first_step_reaching
+from tests.onnx_fixtures import build_gru_policy
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory, cfg) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("policies")
+    hold = np.zeros((4, 5))
+    hold[:, 2] = 4.0  # pins every head at the paper's 0: a camera that never moves
+    return {"kurl": build_gru_policy(root / "kurl.onnx", cfg, seed=1).path,
+            "kurl_nosrm": build_gru_policy(root / "hold.onnx", cfg, weight_scale=0.05, logit_bias=hold).path}
+
+
+# -- the world-model backend ----------------------------------------------------------------------------------------
+def test_pointing_error_is_zero_when_aimed_and_matches_the_image_offset(cfg):
+    from policy_export.world_model import WorldModel, evaluation_scenario
+
+    wm = WorldModel(4, cfg, evaluation_scenario("random", "none"), early_termination=False, seed=3)
+    wm.reset()
+    # the start state aims at the vehicle, as the simulator's
+    assert np.all(ev.world_model_pointing_error(wm) < 1e-3)
+    wm.gimbal[:, 1] += 0.5  # half a degree of yaw error, at a depression of ~11.5°
+    error = ev.world_model_pointing_error(wm)
+    assert np.allclose(error, 0.5 * np.cos(np.radians(wm.gimbal[:, 0])), rtol=0.02)
+
+
+def test_messages_carry_the_tracker_report_and_withhold_it_during_a_loss(cfg):
+    from policy_export.world_model import WorldModel, evaluation_scenario
+
+    wm = WorldModel(3, cfg, evaluation_scenario("random", "none", loss_start=2, loss_steps=2), early_termination=False,
+                    seed=1)
+    obs, info = wm.reset()
+    hold = np.full((3, 4), ev.HOLD_ACTION)
+    for step in range(4):
+        cameras, uavs = ev.world_model_messages(wm, obs, info, step)
+        for i, (c, u) in enumerate(zip(map(CameraState.decode, cameras), map(UavState.decode, uavs))):
+            assert c.step_id == step and c.episode_start == (step == 0)
+            assert c.zoom == pytest.approx(wm.gimbal[i, 3], rel=1e-6)
+            assert u.alt_agl_m == pytest.approx(-wm.uav_pos[i, 2], abs=1e-3)
+            assert np.hypot(u.vn_mps, u.ve_mps) == pytest.approx(wm.fleet.airspeed_mps[i], rel=1e-3)
+            if step < 2:
+                assert c.target_valid
+                assert np.hypot(c.target_x_px, c.target_y_px) == pytest.approx(info["cle_px"][i], abs=1e-2)
+            else:
+                assert not c.target_valid and c.target_x_px == 0.0 and c.target_area_px == 0.0
+        obs, _, _, _, info = wm.step(hold)
+
+
+def test_classical_controllers_fly_the_world_model_through_the_firmware_loop(cfg):
+    protocol = ev.Protocol("stability/rectilinear/none", "stability", "rectilinear", "none")
+    models = ev.ModelFiles({}, None, None)
+    pid = ev.run_world_model("pid", protocol, 3, cfg, models, steps=80)
+    kalman = ev.run_world_model("kalman", protocol, 3, cfg, models, steps=80)
+    assert pid.visible.shape == (3, 80)
+    # PID keeps the target centred at a fixed 50x; Kalman-PID zooms in as its track settles
+    assert pid.visible.all() and np.allclose(pid.zoom, cfg.camera.zoom_start)
+    assert np.median(pid.pointing_error_deg[:, 20:]) < 0.05
+    assert kalman.visible.all() and np.all(kalman.zoom[:, -1] > 300)
+
+
+def test_plant_gimbal_lags_the_setpoint(cfg):
+    gimbal = ev.PlantGimbal(1, cfg)
+    gimbal.reset(np.array([[-10.0, 0.0, 0.0, 50.0]]))
+    gimbal.setpoint = np.array([[-10.0, 1.0, 0.0, 50.0]])
+    after = gimbal(gimbal.plant.state, np.zeros((1, 4), int))
+    # first-order lag, τ = 0.06 s over a 0.1 s period: ~81 % of the step
+    assert 0.7 < after[0, 1] < 0.9
+
+
+def test_a_policy_that_holds_never_moves_the_camera(cfg, policies):
+    protocol = ev.ROBUSTNESS[0]
+    models = ev.ModelFiles(policies, None, None)
+    held = ev.run_world_model("kurl_nosrm", protocol, 2, cfg, models, steps=60)
+    assert np.allclose(held.zoom, cfg.camera.zoom_start)
+
+
+# -- statistics ------------------------------------------------------------------------------------------------------
+def test_paired_wilcoxon_ties_shifts_and_missing_pairs():
+    tied = ev.paired_wilcoxon([1.0, 2.0, 3.0], [1.0, 2.0, 3.0], lower_is_better=True)
+    assert tied["p_value"] == 1.0 and tied["kurl_better"] is None
+    rng = np.random.default_rng(0)
+    other = rng.uniform(5, 10, 30).tolist()
+    kurl = [x - 1.0 + rng.normal(0, 0.1) for x in other]
+    lower = ev.paired_wilcoxon(kurl, other, lower_is_better=True)
+    assert lower["p_value"] < 1e-4 and lower["kurl_better"] is True and lower["n"] == 30
+    assert ev.paired_wilcoxon(kurl, other, lower_is_better=False)["kurl_better"] is False
+    gaps = ev.paired_wilcoxon([None, 1.0, 2.0], [3.0, None, 2.5], lower_is_better=True)
+    assert gaps["n"] == 1
+    assert ev.paired_wilcoxon([None], [None], lower_is_better=True)["p_value"] is None
+
+
+def test_sim_to_sim_gap_is_relative_with_a_floor():
+    assert ev.sim_to_sim_gap(0.9, 1.0)["rel"] == pytest.approx(0.1)
+    assert ev.sim_to_sim_gap(0.0, 0.1, floor=1.0)["rel"] == pytest.approx(0.1)
+    assert ev.sim_to_sim_gap(None, 1.0)["rel"] is None
+
+
+def test_box_stats_and_curves():
+    stats = ev.box_stats(np.arange(101.0))
+    assert (stats["whislo"], stats["q1"], stats["med"], stats["q3"], stats["whishi"]) == (5, 25, 50, 75, 95)
+    assert ev.box_stats(np.array([np.nan])) is None
+    assert first_step_reaching([0.1, 0.5, 0.95, 0.99], 0.9) == 2
+    assert first_step_reaching([0.1, 0.5], 0.9) is None
+    centre, mean, std = binned_curve([{"wall_s": t, "reward_mean": -t} for t in np.linspace(0.1, 10, 50)], bins=5)
+    assert len(centre) == 5 and np.all(np.diff(mean) < 0) and np.all(std > 0)
+
+
+# -- plan and cache --------------------------------------------------------------------------------------------------
+def test_plan_counts():
+    full = ev.make_plan()
+    assert len(full.protocols) == 12 + len(ev.ROBUSTNESS)
+    paper = ev.ROBUSTNESS[0]
+    assert full.episodes_for("world_model", paper) == 50 and full.episodes_for("full_sim", paper) == 50
+    assert full.episodes_for("world_model", full.protocols[0]) == 30
+    assert full.episodes_for("full_sim", ev.ROBUSTNESS[1]) == 30  # an extension
+    quick = ev.make_plan(quick=True, episodes=2)
+    assert {p.name for p in quick.protocols} == set(ev.QUICK_PROTOCOLS)
+    assert set(quick.episodes.values()) == {2}
+    with pytest.raises(ValueError):
+        ev.make_plan(methods=["aot"])
+
+
+def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
+    plan = ev.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"])
+    models = ev.ModelFiles({}, None, None)
+    (job,), _ = ev.make_jobs(plan, cfg, models)
+    records = ev.EpisodeRecords(np.arange(2), np.ones((2, 5), bool), np.zeros((2, 5)), np.zeros((2, 5)),
+                                np.full((2, 5), 50.0), np.zeros((2, 5)), wall_s=1.0)
+    ev.store(job, tmp_path, records)
+    assert ev.cached(job, tmp_path) is not None
+    (other,), _ = ev.make_jobs(ev.make_plan(episodes=3, methods=["pid"], backends=["world_model"],
+                                            protocol_prefixes=["loss/paper"]), cfg, models)
+    assert other.path(tmp_path) == job.path(tmp_path) and ev.cached(other, tmp_path) is None
+
+
+def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, cfg):
+    short = cfg.with_overrides(time={"episode_steps": 3})
+    env = ev.SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)
+    try:
+        obs, info = env.reset(seed=0)
+        assert obs.shape == (2, 5) and np.all(info["p"] >= 0)
+        hold = np.full((2, 4), ev.HOLD_ACTION)
+        for _ in range(2):
+            _, _, terminated, truncated, info = env.step(hold)
+            assert not (terminated | truncated).any()
+        obs, reward, terminated, truncated, info = env.step(hold)
+        assert truncated.all() and info["_final_obs"].all() and reward.shape == (2,)
+        assert all(e.sim.truth.step == 0 for e in env.envs)  # already the next episode's first frame
+    finally:
+        env.close()
+
+
+# -- end to end ------------------------------------------------------------------------------------------------------
+def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
+    cache, out = tmp_path / "cache", tmp_path / "report"
+    argv = ["--quick", "--episodes", "2", "--protocols", "loss/paper", "--train-budget", "2", "--cache", str(cache),
+            "--out", str(out), "--model", f"kurl={policies['kurl']}", "--model", f"kurl_nosrm={policies['kurl_nosrm']}"]
+    assert ev.main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    for backend in ev.BACKENDS:
+        assert set(results["runs"][backend]["loss/paper"]) == set(ev.METHODS)
+    # the numbers come from the per-step records: recompute Ro of one full-simulator run from its cached arrays
+    records = ev.EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "kalman.npz")
+    assert records.visible.shape == (2, 400)
+    ro = 100 * np.mean(~records.visible[:, 120:])
+    fs = results["runs"]["full_sim"]["loss/paper"]
+    assert fs["kalman"]["summary"]["ro_percent"] == pytest.approx(ro)
+    # physics the report must show: Kalman-PID zooms in and sees the target better than PID at its fixed 50x
+    assert fs["kalman"]["summary"]["zoom_mean"] > 200 and fs["pid"]["summary"]["zoom_mean"] == pytest.approx(50.0)
+    assert fs["kalman"]["summary"]["recognition_p_mean"] > fs["pid"]["summary"]["recognition_p_mean"]
+    assert fs["kurl_nosrm"]["summary"]["zoom_mean"] == pytest.approx(50.0)  # the fixture that holds still
+    assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent"}
+    assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "pid", "kalman"}
+    assert set(results["gap"]["loss/paper"]) == set(ev.METHODS)
+    assert results["training_speed"]["runs"]["world_model"]["steps"] > 0
+    assert results["training_speed"]["runs"]["full_sim"]["steps"] > 0
+    # the report: every figure it links exists and is a PNG
+    md = (out / "paper_comparison.md").read_text()
+    figures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert {"fig7_p_over_time.png", "fig8_training_speed.png", "fig6_ro_full_sim.png"} <= set(figures)
+    for name in figures:
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    assert "Table 1" in md and "Where KURL loses" in md
+    # resume: everything is cached, nothing runs again
+    t0 = time.perf_counter()
+    assert ev.main([*argv, "--no-report"]) == 0
+    assert time.perf_counter() - t0 < 20
+    again = json.loads((out / "results.json").read_text())
+    assert again["runs"] == results["runs"] and again["training_speed"] == results["training_speed"]
+
+
+def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
+    from policy_export.report import write_report
+
+    plan = ev.make_plan(episodes=2, methods=["kurl", "pid", "kalman"], backends=["world_model"],
+                        protocol_prefixes=["stability/random/none", "stability/s_curve/uav"], train_budget_s=0)
+    models = ev.ModelFiles({"kurl": policies["kurl"]}, None, None)
+    jobs, notes = ev.make_jobs(plan, cfg, models)
+    records = ev.run_jobs(jobs, tmp_path / "cache", None, models, workers=1, log=lambda _: None)
+    results = ev.build_results(plan, jobs, records, notes, None, {
+        "command": "test", "created": "now", "revision": "x", "machine": {"cpus": 2}, "workers": 1,
+        "wall_s_this_run": 0.0})
+    assert set(results["wilcoxon"]["world_model"]["stability/random/none"]) == {"pid", "kalman"}
+    md = write_report(results, tmp_path / "report").read_text()
+    assert "## Stability (Fig. 5)" in md and "S-curve, uav" in md
+    for name in ("fig5_cle_world_model.png", "fig5_pointing_world_model.png", "fig7_p_over_time.png"):
+        assert (tmp_path / "report" / name).read_bytes()[:4] == b"\x89PNG"
