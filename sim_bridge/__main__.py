@@ -242,7 +242,10 @@ def run(args: argparse.Namespace) -> int:
     dt = cfg.time.control_period_s
     steps = cfg.time.episode_steps
     counts = RealtimeCounts()
-    step_times: list[tuple[float, float]] = []  # (step wall time, wait for the command) per step, seconds
+    # (step wall time, wait for the command) per step, seconds; allocated up front so that measuring a soak does not
+    # itself grow the resident memory it measures
+    step_times = np.full((args.episodes * steps, 2), np.nan) if args.step_times else None
+    done = 0
     wall_start = loop_start = time.perf_counter()
     # The first frame pays one-time initialisation (the recognizer's, ~1 s): spend it before step 0, while the
     # controller connects, not inside a real-time period. reset() reseeds everything, so runs stay bit-identical.
@@ -292,7 +295,9 @@ def run(args: argparse.Namespace) -> int:
                 if node.controller_lost != controller_lost_seen:
                     controller_lost_seen = node.controller_lost
                     print(f"sim: controller gone at episode {ep} step {k}; holding the last command", file=sys.stderr)
-                step_times.append((time.perf_counter() - step_start, waited))
+                if step_times is not None:
+                    step_times[done] = (time.perf_counter() - step_start, waited)
+                done += 1
             m = recorder.end_episode(ep)
             counts.missed += missed
             print(_episode_line(m, missed if args.realtime else None), flush=True)
@@ -329,8 +334,8 @@ def run(args: argparse.Namespace) -> int:
         })  # fmt: skip
         recorder.write_summary(summary)
         recorder.close()
-        if args.step_times:
-            np.save(args.step_times, np.array(step_times, dtype=np.float64).reshape(-1, 2))
+        if step_times is not None:
+            np.save(args.step_times, step_times[:done])
         if autopilot is not None:
             autopilot.close()
         node.close()
