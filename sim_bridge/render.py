@@ -163,12 +163,11 @@ class GroundTexture:
     def from_values(cls, values: np.ndarray, texel_m: float, scale: float, angle_rad: float,
                     offset_texels: tuple[float, float]) -> GroundTexture:
         levels = [np.clip(np.rint(values / scale), 0, 255).astype(np.uint8)]
-        while levels[-1].shape[0] > 4:
+        while levels[-1].shape[0] > 4:  # (4 texels: the coarsest level, a near-uniform average)
             levels.append(cv2.resize(levels[-1], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
         c, s = math.cos(angle_rad) / texel_m, math.sin(angle_rad) / texel_m
         to_texel = []
-        for i, level in enumerate(levels):
-            level.setflags(write=False)
+        for i in range(len(levels)):
             k = 0.5**i  # level-0 texel coordinate u ↦ (u + 0.5)·2^−l − 0.5 at level l
             to_texel.append(np.array([[c * k, s * k, (offset_texels[0] + 0.5) * k - 0.5],
                                       [-s * k, c * k, (offset_texels[1] + 0.5) * k - 0.5],
@@ -176,7 +175,9 @@ class GroundTexture:
         padded = tuple(np.pad(level, TEXTURE_MARGIN, mode="wrap") for level in levels)
         for level in padded:
             level.setflags(write=False)
-        return cls(texel_m, tuple(levels), scale, angle_rad, offset_texels, tuple(to_texel), padded)
+        # the tiles themselves are views into their padded copies (one copy of the texels in memory)
+        tiles = tuple(level[TEXTURE_MARGIN:-TEXTURE_MARGIN, TEXTURE_MARGIN:-TEXTURE_MARGIN] for level in padded)
+        return cls(texel_m, tiles, scale, angle_rad, offset_texels, tuple(to_texel), padded)
 
 
 @lru_cache(maxsize=2)
