@@ -1,8 +1,14 @@
-"""`just bench`: one table of speed and memory figures, each with its target, written to reports/bench.json.
+"""`just bench`: one table of every speed, memory and tracking figure of the project, each with its target, written to
+reports/bench.json.
 
-Everything is measured in this run, on this machine, side by side (the machines are shared and noisy: medians of
-repeats and ratios of things measured together). Sections that need an artefact that does not exist yet (a trained
-policy) say so instead of printing a number.
+    python -m benchmarks [--quick] [--soak SIM_SECONDS] [--faults] [--out reports/bench.json]
+
+Speed and memory are measured in this run, on this machine, side by side (the machines are shared and noisy: medians
+of repeats and ratios of things measured together): lockstep over Zenoh, the controller's decision time, start-up
+and memory, the world model against the full simulator, PPO training, ONNX Runtime against torch eager, tlog writes.
+Figures that take longer than a benchmark should are read from the artefacts that measured them, and the row says
+so: `just train`'s wall time (models/train_report.json) and the tracking targets of `just eval`
+(reports/results.json). Rows whose artefact does not exist yet say so instead of printing a number.
 """
 
 from __future__ import annotations
@@ -26,6 +32,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 POLICY = REPO / "models" / "kurl_policy.onnx"
+CHECKPOINT = REPO / "models" / "checkpoints" / "kurl" / "checkpoint.pt"  # policy_export.train writes it (not in git)
+TRAIN_REPORT = REPO / "models" / "train_report.json"
+EVAL_RESULTS = REPO / "reports" / "results.json"
 
 
 @dataclass
@@ -36,9 +45,12 @@ class Row:
     unit: str
     target: str = ""
     note: str = ""
+    passed: bool | None = None  # for targets that are not a bound on the value (set by the row's maker)
 
     def met(self) -> str:
-        """'yes'/'no' against a target of the form '>= X' or '<= X'; '' when there is none."""
+        """'yes'/'no' against a target of the form '>= X' or '<= X' (or `passed`); '' when there is none."""
+        if self.passed is not None:
+            return "yes" if self.passed else "no"
         m = re.match(r"^(>=|<=)\s*([0-9.e+-]+)", self.target)
         if not m or self.value is None:
             return ""
@@ -59,17 +71,48 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
         for _ in range(repeats):
             with tempfile.TemporaryDirectory() as tmp:
                 subprocess.run(
-                    [PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes), "--out", tmp,
-                     "--no-tlog", "--quiet", "--mavlink-out", "none"],
-                    check=True, capture_output=True, text=True, timeout=600,
+                    [
+                        PY,
+                        "-m",
+                        "sim_bridge.hil",
+                        "--controller",
+                        controller,
+                        "--episodes",
+                        str(episodes),
+                        "--out",
+                        tmp,
+                        "--no-tlog",
+                        "--quiet",
+                        "--mavlink-out",
+                        "none",
+                    ],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                    timeout=600,
                 )
                 s = json.loads((Path(tmp) / "summary.json").read_text())
             rtfs.append(s["sim_seconds"] / s["loop_wall_seconds"])
             per_episode.append(s["loop_wall_seconds"] / s["episodes"])
-        rows.append(Row("lockstep over Zenoh", f"real-time factor ({controller})", _median(rtfs), "x", ">= 100",
-                        f"{episodes} x 400 steps, median of {repeats}"))
-        rows.append(Row("lockstep over Zenoh", f"wall time per 400-step episode ({controller})", _median(per_episode),
-                        "s", "<= 0.4"))
+        rows.append(
+            Row(
+                "lockstep over Zenoh",
+                f"real-time factor ({controller})",
+                _median(rtfs),
+                "x",
+                ">= 100",
+                f"{episodes} x 400 steps, median of {repeats}",
+            )
+        )
+        rows.append(
+            Row(
+                "lockstep over Zenoh",
+                f"wall time per 400-step episode ({controller})",
+                _median(per_episode),
+                "s",
+                "<= 0.4",
+            )
+        )
     return rows
 
 
@@ -104,8 +147,14 @@ def bench_decision_time(steps: int) -> list[Row]:
             us = np.array(times) * 1e6
             rows.append(Row("controller", f"decision time p50 ({name})", float(np.percentile(us, 50)), "us"))
             rows.append(Row("controller", f"decision time p99 ({name})", float(np.percentile(us, 99)), "us"))
-        rows.append(Row("simulator", "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
-                        float(np.percentile(np.array(sim_step) * 1e6, 50)), "us"))
+        rows.append(
+            Row(
+                "simulator",
+                "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
+                float(np.percentile(np.array(sim_step) * 1e6, 50)),
+                "us",
+            )
+        )
     return rows
 
 
@@ -119,8 +168,21 @@ def bench_startup(repeats: int) -> list[Row]:
         import_s.append(time.perf_counter() - t0)
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         t0 = time.perf_counter()
-        proc = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kurl" if POLICY.exists() else "kalman",
-                                 "--endpoint", endpoint, "--mavlink-out", "none"], stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                PY,
+                "-m",
+                "firmware_sim",
+                "--controller",
+                "kurl" if POLICY.exists() else "kalman",
+                "--endpoint",
+                endpoint,
+                "--mavlink-out",
+                "none",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         try:
             line = proc.stdout.readline()
             up_s.append(time.perf_counter() - t0)
@@ -179,27 +241,34 @@ def bench_world_model(seconds: float) -> list[Row]:
         target = ">= 2000000" if n == 4096 else ""
         rows.append(Row("world model", f"world model steps/s (N = {n})", wm_rate, "steps/s", target))
         if n == 4096:
-            rows.append(Row("world model", "world model / full simulator, per env step", wm_rate / full, "x", ">= 1000",
-                            "the paper's world model: ~10x its simulator"))
+            rows.append(
+                Row(
+                    "world model",
+                    "world model / full simulator, per env step",
+                    wm_rate / full,
+                    "x",
+                    ">= 1000",
+                    "the paper's world model: ~10x its simulator",
+                )
+            )
     return rows
 
 
 # -- policy inference --------------------------------------------------------------------------------------------------
 def bench_inference(steps: int) -> list[Row]:
+    """One policy step at batch 1: ONNX Runtime as the controller runs it, against the same actor in torch eager."""
     if not POLICY.exists():
         return [Row("policy", "ONNX Runtime vs torch eager", None, "", note="no models/kurl_policy.onnx yet")]
-    import onnxruntime as ort
-
+    from firmware_sim.controllers.onnx_policy import open_session
     from kurl_msgs.layout import ONNX_INPUT_HIDDEN, ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    sess = ort.InferenceSession(str(POLICY), opts, providers=["CPUExecutionProvider"])
+    sess = open_session(POLICY)
     h_shape = [d if isinstance(d, int) else 1 for d in sess.get_inputs()[2].shape]
-    feeds = {ONNX_INPUT_OBS: np.zeros((1, 5), np.float32), ONNX_INPUT_PREV_ACTION: np.zeros((1, 4), np.float32),
-             ONNX_INPUT_HIDDEN: np.zeros(h_shape, np.float32)}
+    feeds = {
+        ONNX_INPUT_OBS: np.zeros((1, 5), np.float32),
+        ONNX_INPUT_PREV_ACTION: np.zeros((1, 4), np.float32),
+        ONNX_INPUT_HIDDEN: np.zeros(h_shape, np.float32),
+    }
     times = []
     for _ in range(steps):
         t0 = time.perf_counter()
@@ -208,38 +277,244 @@ def bench_inference(steps: int) -> list[Row]:
         feeds[ONNX_INPUT_HIDDEN] = h
     ort_us = float(np.median(times) * 1e6)
     rows = [Row("policy", "ONNX Runtime per policy step (batch 1)", ort_us, "us")]
-    checkpoint = REPO / "models" / "kurl_policy.pt"
-    if checkpoint.exists():
-        import torch
+    if not CHECKPOINT.exists():
+        return [
+            *rows,
+            Row(
+                "policy",
+                "torch eager per policy step",
+                None,
+                "",
+                note=f"no {CHECKPOINT.relative_to(REPO)} (run `just train`)",
+            ),
+        ]
+    import torch
 
-        from policy_export.export import actor_for_export
+    from policy_export.export import OnnxActor
+    from policy_export.ppo import load_model
 
-        torch.set_num_threads(1)
-        actor = actor_for_export(checkpoint)
-        obs, prev, h = (torch.from_numpy(feeds[k]) for k in (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN))
-        times = []
-        with torch.inference_mode():
-            for _ in range(steps):
-                t0 = time.perf_counter()
-                _, h = actor(obs, prev, h)
-                times.append(time.perf_counter() - t0)
-        torch_us = float(np.median(times) * 1e6)
-        rows.append(Row("policy", "torch eager per policy step (batch 1)", torch_us, "us"))
-        rows.append(Row("policy", "torch eager / ONNX Runtime", torch_us / ort_us, "x", ">= 2"))
-    else:
-        rows.append(Row("policy", "torch eager per policy step", None, "", note="no models/kurl_policy.pt checkpoint"))
-    return rows
+    torch.set_num_threads(1)
+    model, _, _ = load_model(CHECKPOINT)
+    actor = OnnxActor(model).eval()  # the module that was exported: same inputs, same outputs
+    obs, prev, h = (torch.from_numpy(feeds[k]) for k in (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN))
+    h = torch.zeros_like(h)
+    times = []
+    with torch.inference_mode():
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            _, h = actor(obs, prev, h)
+            times.append(time.perf_counter() - t0)
+    torch_us = float(np.median(times) * 1e6)
+    note = (
+        "same actor; the checkpoint may be newer than the ONNX file"
+        if CHECKPOINT.stat().st_mtime > POLICY.stat().st_mtime + 60
+        else ""
+    )
+    return [
+        *rows,
+        Row("policy", "torch eager per policy step (batch 1)", torch_us, "us", note=note),
+        Row("policy", "torch eager / ONNX Runtime", torch_us / ort_us, "x", ">= 2"),
+    ]
 
 
 # -- training ----------------------------------------------------------------------------------------------------------
-def bench_training() -> list[Row]:
-    report = REPO / "models" / "train_report.json"
-    if not report.exists():
-        return [Row("training", "just train", None, "", note="no models/train_report.json: run `just train`")]
-    r = json.loads(report.read_text())
+def bench_training(iterations: int) -> list[Row]:
+    """PPO training steps/s in the world model, measured here with `just train`'s configuration, and `just train`'s
+    wall time from its report."""
+    import dataclasses
+
+    from kurl_msgs.config import load_config
+    from policy_export.ppo import PPO
+    from policy_export.train import PRESETS
+    from policy_export.world_model import WorldModel, training_scenario
+
+    cfg = load_config()
+    srm = correction = None
+    if (REPO / "models" / "srm.npz").exists():
+        from policy_export.srm import SrmNumpy
+
+        srm = SrmNumpy.load(REPO / "models" / "srm.npz")
+    if (REPO / "models" / "correction.npz").exists():
+        from policy_export.correction import CorrectionNumpy
+
+        correction = CorrectionNumpy.load(REPO / "models" / "correction.npz", cfg)
+    ppo_cfg = dataclasses.replace(PRESETS["default"].ppo, total_steps=10**12)
+    ppo = PPO(WorldModel(ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, seed=0), ppo_cfg)
+    ppo.update(ppo.collect()[0])  # warm-up: allocations, first-call overheads
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        ppo.update(ppo.collect()[0])
+    rate = iterations * ppo_cfg.num_envs * ppo_cfg.rollout_steps / (time.perf_counter() - t0)
+    rows = [
+        Row(
+            "training",
+            "PPO training steps/s (world model, collect + update)",
+            rate,
+            "steps/s",
+            "",
+            f"{ppo_cfg.num_envs} envs x {ppo_cfg.rollout_steps} steps, {ppo_cfg.torch_threads} torch threads, "
+            f"{iterations} iterations",
+        )
+    ]
+    if not TRAIN_REPORT.exists():
+        return [*rows, Row("training", "`just train` wall time", None, "", note="no models/train_report.json")]
+    report = json.loads(TRAIN_REPORT.read_text())
+    stages = {s["name"]: s["wall_s"] for s in report.get("stages", [])}
+    rows.append(
+        Row(
+            "training",
+            "`just train` wall time (whole chain, two policies)",
+            report.get("wall_s"),
+            "s",
+            "<= 600",
+            "from models/train_report.json",
+        )
+    )
+    to_kurl = sum(t for name, t in stages.items() if not name.endswith("nosrm") and name != "evaluation")
+    if to_kurl:
+        rows.append(
+            Row(
+                "training",
+                "`just train` wall time to the KURL policy (SRM, correction, PPO, export)",
+                to_kurl,
+                "s",
+                "<= 600",
+                "the quality bar is checked in the tracking section",
+            )
+        )
+    return rows
+
+
+# -- tracking targets, from `just eval` --------------------------------------------------------------------------------
+def _eval_summary(results: dict, backend: str, protocol: str, method: str) -> dict | None:
+    run = results["runs"].get(backend, {}).get(protocol, {}).get(method)
+    return None if run is None else run["summary"]
+
+
+def bench_tracking() -> list[Row]:
+    """The tracking targets of issues 2, 3 and 5, as measured by the last full `just eval` (reports/results.json)."""
+    if not EVAL_RESULTS.exists():
+        return [Row("tracking (just eval)", "tracking targets", None, "", note="no reports/results.json: `just eval`")]
+    results = json.loads(EVAL_RESULTS.read_text())
+    section, fs = "tracking (just eval, full simulator)", "full_sim"
+    note = f"reports/results.json of {results['meta']['created'][:10]}{' (quick)' if results['plan']['quick'] else ''}"
+    rows = []
+    kurl, kalman, pid = (_eval_summary(results, fs, "loss/paper", m) for m in ("kurl", "kalman", "pid"))
+    if kalman and pid:
+        rows.append(
+            Row(
+                section,
+                "loss/paper Ro: kalman (issue 2: below pid's)",
+                kalman["ro_percent"],
+                "%",
+                f"< pid {pid['ro_percent']:.2f}",
+                note,
+                passed=kalman["ro_percent"] < pid["ro_percent"],
+            )
+        )
+    if kurl:
+        rows.append(
+            Row(
+                section,
+                "loss/paper Ro: KURL (issue 3 quality bar)",
+                kurl["ro_percent"],
+                "%",
+                "<= 2.5",
+                "the paper's KURL: 2.51 %",
+            )
+        )
+        if kalman:
+            rows.append(
+                Row(
+                    section,
+                    "loss/paper Ro: KURL below kalman (issue 3 quality bar)",
+                    kurl["ro_percent"],
+                    "%",
+                    f"< kalman {kalman['ro_percent']:.2f}",
+                    passed=kurl["ro_percent"] < kalman["ro_percent"],
+                )
+            )
+        rows.append(Row(section, "loss/paper Ro: KURL (issue 5)", kurl["ro_percent"], "%", "<= 1.0"))
+        outfov = kurl["ro_outfov_percent"]
+        rows.append(
+            Row(
+                section,
+                "loss/paper outFoV Ro: KURL (issue 5)",
+                outfov,
+                "%",
+                "<= 1.5",
+                f"{kurl['outfov']} outFoV episodes; the paper's KURL: 2.84 %",
+            )
+        )
+    normal = results["runs"].get(fs, {}).get("stability/random/none", {}).get("kurl")
+    if normal:
+        hits = np.flatnonzero(np.asarray(normal["p_by_step"], dtype=float) >= 0.9)
+        first = int(hits[0]) if hits.size else None
+        rows.append(
+            Row(
+                section,
+                "normal scenario: first step mean p >= 0.9, KURL (issue 3)",
+                first,
+                "step",
+                "<= 60",
+                "the paper: ~40" if first is not None else "never reached",
+            )
+        )
+    for kind in ("KURL beats kalman on ro_percent", "KURL beats kalman on recognition_p_mean"):
+        checks = [c for c in results["checks"] if c["kind"] == kind]
+        for backend in ("full_sim", "world_model"):
+            mine = [c for c in checks if c["backend"] == backend]
+            if mine:
+                met = sum(bool(c["met"]) for c in mine)
+                rows.append(
+                    Row(
+                        f"tracking (just eval, {backend.replace('_', ' ')})",
+                        f"{kind} (Wilcoxon p < 0.05)",
+                        met,
+                        "protocols",
+                        f"all {len(mine)}",
+                        note,
+                        passed=met == len(mine),
+                    )
+                )
+    gaps = [c for c in results["checks"] if c["kind"].startswith("sim-to-sim gap")]
+    if gaps:
+        met = sum(bool(c["met"]) for c in gaps)
+        rows.append(
+            Row(
+                "tracking (just eval)",
+                "sim-to-sim gap of KURL's Ro and mean p <= 10 %",
+                met,
+                "checks",
+                f"all {len(gaps)}",
+                note,
+                passed=met == len(gaps),
+            )
+        )
+    return rows
+
+
+def bench_faults(trials: int) -> list[Row]:
+    from benchmarks.faults import failsafe_detection_latency
+
+    latency = failsafe_detection_latency(trials)
+    watchdog_ms = latency["watchdog_s"] * 1e3
     return [
-        Row("training", "PPO training steps/s (world model)", r.get("ppo_steps_per_s"), "steps/s"),
-        Row("training", "`just train` wall time", r.get("wall_seconds"), "s", "<= 600", "from models/train_report.json"),
+        Row(
+            "faults",
+            "failsafe detection latency, median (rtf 1)",
+            latency["median_s"] * 1e3,
+            "ms",
+            f"<= {watchdog_ms + 100:.0f}",
+            f"watchdog {watchdog_ms:.0f} ms + one period; {trials} trips",
+        ),
+        Row(
+            "faults",
+            "failsafe detection latency, max (rtf 1)",
+            latency["max_s"] * 1e3,
+            "ms",
+            f"<= {watchdog_ms + 100:.0f}",
+        ),
     ]
 
 
@@ -256,8 +531,16 @@ def bench_tlog(records: int) -> list[Row]:
             for i in range(records):
                 writer.write([(stamp + i, packet)])  # one flush per message, as the recorder does
         per_message = (time.perf_counter() - t0) / records
-    return [Row("ground station", "tlog write, flushed per message", 1.0 / per_message, "msg/s", ">= 10000",
-                "a vehicle sends ~60 msg/s")]
+    return [
+        Row(
+            "ground station",
+            "tlog write, flushed per message",
+            1.0 / per_message,
+            "msg/s",
+            ">= 10000",
+            "a vehicle sends ~60 msg/s",
+        )
+    ]
 
 
 def print_table(rows: list[Row]) -> None:
@@ -276,6 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="just bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="short measurements (a smoke test)")
     p.add_argument("--soak", type=float, default=0.0, help="also run a lockstep soak of this many simulated seconds")
+    p.add_argument("--faults", action="store_true", help="also time the watchdog's failsafe detection (issue 6)")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "bench.json")
     args = p.parse_args(argv)
     quick = args.quick
@@ -285,8 +569,11 @@ def main(argv: list[str] | None = None) -> int:
     rows += bench_startup(repeats=1 if quick else 5)
     rows += bench_world_model(seconds=0.3 if quick else 2.0)
     rows += bench_inference(steps=200 if quick else 2000)
-    rows += bench_training()
+    rows += bench_training(iterations=1 if quick else 3)
     rows += bench_tlog(records=2000 if quick else 20000)
+    rows += bench_tracking()
+    if args.faults:
+        rows += bench_faults(trials=3 if quick else 5)
     if args.soak:
         from benchmarks.soak import soak
 
@@ -294,11 +581,21 @@ def main(argv: list[str] | None = None) -> int:
         rows += [Row("soak", k, float(v), "") for k, v in s.items() if isinstance(v, (int, float))]
     print_table(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "quick": quick,
-        "rows": [asdict(r) | {"met": r.met()} for r in rows],
-    }, indent=2) + "\n")
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": {
+                    "platform": platform.platform(),
+                    "cpus": os.cpu_count(),
+                    "python": platform.python_version(),
+                },
+                "quick": quick,
+                "rows": [asdict(r) | {"met": r.met()} for r in rows],
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {args.out}")
     return 0
 

@@ -110,8 +110,11 @@ class Protocol:
 
 
 def stability_protocols() -> list[Protocol]:
-    return [Protocol(f"stability/{m}/{d}", "stability", m, d, description=f"{m}, disturbance {d}")
-            for m in MOTIONS for d in DISTURBANCES]
+    return [
+        Protocol(f"stability/{m}/{d}", "stability", m, d, description=f"{m}, disturbance {d}")
+        for m in MOTIONS
+        for d in DISTURBANCES
+    ]
 
 
 ROBUSTNESS = (
@@ -150,9 +153,14 @@ class Plan:
 QUICK_PROTOCOLS = ("stability/random/none", "stability/s_curve/both", "loss/paper", "loss/long60")
 
 
-def make_plan(quick: bool = False, episodes: int | None = None, methods: Iterable[str] = METHODS,
-              backends: Iterable[str] = BACKENDS, protocol_prefixes: Iterable[str] | None = None,
-              train_budget_s: float | None = None) -> Plan:
+def make_plan(
+    quick: bool = False,
+    episodes: int | None = None,
+    methods: Iterable[str] = METHODS,
+    backends: Iterable[str] = BACKENDS,
+    protocol_prefixes: Iterable[str] | None = None,
+    train_budget_s: float | None = None,
+) -> Plan:
     """The default plan (the paper's 30/50 episodes in the world model, what fits in well under an hour in the full
     simulator) or the quick one; `episodes` overrides every count."""
     protocols = all_protocols()
@@ -164,13 +172,22 @@ def make_plan(quick: bool = False, episodes: int | None = None, methods: Iterabl
         if not protocols:
             raise ValueError(f"no protocol starts with any of {prefixes}")
     if quick:
-        counts = {("world_model", "stability"): 10, ("world_model", "robustness"): 20,
-                  ("full_sim", "stability"): 3, ("full_sim", "robustness"): 5}
+        counts = {
+            ("world_model", "stability"): 10,
+            ("world_model", "robustness"): 20,
+            ("full_sim", "stability"): 3,
+            ("full_sim", "robustness"): 5,
+        }
     else:
         # the paper's counts in the world model; in the full simulator (~1.6 s per episode per pair of processes,
         # two pairs at a time) ~1000 episodes: 10 per stability scenario, the paper's 50 for its loss protocol
-        counts = {("world_model", "stability"): 30, ("world_model", "robustness"): 50,
-                  ("full_sim", "stability"): 10, ("full_sim", "robustness"): 50, ("full_sim", "extension"): 30}
+        counts = {
+            ("world_model", "stability"): 30,
+            ("world_model", "robustness"): 50,
+            ("full_sim", "stability"): 10,
+            ("full_sim", "robustness"): 50,
+            ("full_sim", "extension"): 30,
+        }
     if episodes is not None:
         counts = {key: episodes for key in counts}
     methods = tuple(methods)
@@ -306,11 +323,22 @@ def world_model_messages(wm: Any, obs: np.ndarray, info: dict[str, Any], step: i
         flags = CameraFlags.RECOGNITION_VALID | (CameraFlags.TARGET_VALID if valid else 0)
         flags |= CameraFlags.EPISODE_START if step == 0 else 0
         g = wm.gimbal[i]
-        cameras.append(CameraState(
-            step, sim_time_us, episode=0, flags=int(flags), pitch_deg=float(g[0]), yaw_deg=float(g[1]),
-            roll_deg=float(g[2]), zoom=float(g[3]), target_x_px=float(obs[i, 0]) * w, target_y_px=float(obs[i, 1]) * h,
-            target_area_px=float(obs[i, 3]) * w * h, recognition_prob=float(info["p"][i]) if valid else 0.0,
-        ).encode())
+        cameras.append(
+            CameraState(
+                step,
+                sim_time_us,
+                episode=0,
+                flags=int(flags),
+                pitch_deg=float(g[0]),
+                yaw_deg=float(g[1]),
+                roll_deg=float(g[2]),
+                zoom=float(g[3]),
+                target_x_px=float(obs[i, 0]) * w,
+                target_y_px=float(obs[i, 1]) * h,
+                target_area_px=float(obs[i, 3]) * w * h,
+                recognition_prob=float(info["p"][i]) if valid else 0.0,
+            ).encode()
+        )
         pos, att = wm.uav_pos[i], wm.uav_att[i]
         uavs.append(UavState(
             step, sim_time_us, episode=0, north_m=float(pos[0]), east_m=float(pos[1]), down_m=float(pos[2]),
@@ -343,7 +371,9 @@ class FirmwareDriver:
             onboard.on_uav_state(uav)
             cmd = onboard.on_camera_state(camera, now=now)
             if cmd is None:
-                raise RuntimeError(f"the onboard controller rejected a world-model camera state: {onboard.last_rejection}")
+                raise RuntimeError(
+                    f"the onboard controller rejected a world-model camera state: {onboard.last_rejection}"
+                )
             setpoint[i] = (cmd.pitch_deg, cmd.yaw_deg, cmd.roll_deg, cmd.zoom)
         self.gimbal.setpoint = setpoint
         return np.full((wm.num_envs, ACTION_HEADS), HOLD_ACTION)
@@ -371,16 +401,20 @@ class PolicyDriver:
         self.prev[:] = 0.0
 
     def act(self, wm: Any, obs: np.ndarray, info: dict[str, Any], step: int) -> np.ndarray:
-        feeds = {ONNX_INPUT_OBS: np.asarray(obs, dtype=np.float32), ONNX_INPUT_PREV_ACTION: self.prev,
-                 ONNX_INPUT_HIDDEN: self.h}
+        feeds = {
+            ONNX_INPUT_OBS: np.asarray(obs, dtype=np.float32),
+            ONNX_INPUT_PREV_ACTION: self.prev,
+            ONNX_INPUT_HIDDEN: self.h,
+        }
         logits, self.h = self.session.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN], feeds)
         action = np.argmax(logits, axis=-1)
         self.prev = (action - LEVEL_OFFSET).astype(np.float32)
         return action
 
 
-def run_world_model(method: str, protocol: Protocol, episodes: int, cfg: KurlConfig, models: ModelFiles,
-                    steps: int | None = None) -> EpisodeRecords:
+def run_world_model(
+    method: str, protocol: Protocol, episodes: int, cfg: KurlConfig, models: ModelFiles, steps: int | None = None
+) -> EpisodeRecords:
     """`episodes` episodes of one method in the world model, as one batch, without early termination."""
     from policy_export.world_model import WorldModel, evaluation_scenario
 
@@ -403,8 +437,9 @@ def run_world_model(method: str, protocol: Protocol, episodes: int, cfg: KurlCon
     else:
         correction = PlantGimbal(episodes, cfg)
         driver = FirmwareDriver(method, cfg, episodes, correction)
-    wm = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, early_termination=False,
-                    seed=protocol.seed)
+    wm = WorldModel(
+        episodes, cfg, scenario, srm=srm, correction=correction, early_termination=False, seed=protocol.seed
+    )
     obs, info = wm.reset()
     driver.reset(wm)
     shape = (steps, episodes)
@@ -429,12 +464,32 @@ def run_world_model(method: str, protocol: Protocol, episodes: int, cfg: KurlCon
 # ----------------------------------------------------------------------------------------------------------------
 # the full-simulator backend
 # ----------------------------------------------------------------------------------------------------------------
-def hil_command(method: str, protocol: Protocol, episodes: int, out_dir: Path, model: Path | None,
-                steps: int | None = None) -> list[str]:
+def hil_command(
+    method: str, protocol: Protocol, episodes: int, out_dir: Path, model: Path | None, steps: int | None = None
+) -> list[str]:
     """`python -m sim_bridge.hil` for one job: lockstep, no tlog and no MAVLink (nothing listens)."""
-    cmd = [sys.executable, "-m", "sim_bridge.hil", "--controller", method, "--episodes", str(episodes),
-           "--seed", str(protocol.seed), "--motion", protocol.motion, "--disturbance", protocol.disturbance,
-           "--out", str(out_dir), "--no-tlog", "--mavlink-out", "none", "--gcs", "none"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim_bridge.hil",
+        "--controller",
+        method,
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(protocol.seed),
+        "--motion",
+        protocol.motion,
+        "--disturbance",
+        protocol.disturbance,
+        "--out",
+        str(out_dir),
+        "--no-tlog",
+        "--mavlink-out",
+        "none",
+        "--gcs",
+        "none",
+    ]
     if model is not None:
         cmd += ["--model", str(model)]
     if protocol.loss_start >= 0:
@@ -457,12 +512,25 @@ def read_episodes_csv(path: Path, episodes: int, seed: int) -> EpisodeRecords:
     arrays = [np.full((episodes, steps), np.nan) for _ in cols[2:]]
     for a, column in zip(arrays, data[:, 2:].T):
         a[ep, step] = column
-    return EpisodeRecords(seeds=seed + np.arange(episodes), visible=arrays[0] > 0.5, cle_px=arrays[1],
-                          pointing_error_deg=arrays[2], zoom=arrays[3], recognition_p=arrays[4])
+    return EpisodeRecords(
+        seeds=seed + np.arange(episodes),
+        visible=arrays[0] > 0.5,
+        cle_px=arrays[1],
+        pointing_error_deg=arrays[2],
+        zoom=arrays[3],
+        recognition_p=arrays[4],
+    )
 
 
-def run_full_sim(method: str, protocol: Protocol, episodes: int, run_dir: Path, model: Path | None,
-                 on_episode: Callable[[], None] = lambda: None, steps: int | None = None) -> EpisodeRecords:
+def run_full_sim(
+    method: str,
+    protocol: Protocol,
+    episodes: int,
+    run_dir: Path,
+    model: Path | None,
+    on_episode: Callable[[], None] = lambda: None,
+    steps: int | None = None,
+) -> EpisodeRecords:
     """One `sim_bridge.hil` run; its output goes to run_dir/hil.log, `on_episode` is called per finished episode."""
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = hil_command(method, protocol, episodes, run_dir, model, steps)
@@ -522,10 +590,17 @@ def make_jobs(plan: Plan, cfg: KurlConfig, models: ModelFiles) -> tuple[list[Job
                 if method in POLICY_METHODS and method not in models.policies:
                     continue
                 episodes = plan.episodes_for(backend, protocol)
-                spec = {"version": EVAL_VERSION, "backend": backend, "method": method,
-                        "protocol": dataclasses.asdict(protocol), "episodes": episodes, "seed": protocol.seed,
-                        "steps": cfg.time.episode_steps, "config": config_digest,
-                        "policy": file_digest(models.policies.get(method))}
+                spec = {
+                    "version": EVAL_VERSION,
+                    "backend": backend,
+                    "method": method,
+                    "protocol": dataclasses.asdict(protocol),
+                    "episodes": episodes,
+                    "seed": protocol.seed,
+                    "steps": cfg.time.episode_steps,
+                    "config": config_digest,
+                    "policy": file_digest(models.policies.get(method)),
+                }
                 if backend == "world_model":
                     spec["srm"] = file_digest(models.srm)
                     if method in POLICY_METHODS:
@@ -571,8 +646,9 @@ class ProgressLog:
         if sys.stdout.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self._bar = Progress(TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
-                                 TimeElapsedColumn())
+            self._bar = Progress(
+                TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"), TimeElapsedColumn()
+            )
             self._task = self._bar.add_task("eval", total=total_episodes)
             self._bar.start()
 
@@ -601,8 +677,14 @@ class ProgressLog:
             self._bar.stop()
 
 
-def run_jobs(jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFiles, workers: int,
-             log: Callable[[str], None] = print) -> dict[Job, EpisodeRecords]:
+def run_jobs(
+    jobs: list[Job],
+    cache: Path,
+    cfg_path: str | None,
+    models: ModelFiles,
+    workers: int,
+    log: Callable[[str], None] = print,
+) -> dict[Job, EpisodeRecords]:
     """Run what is not cached (world-model jobs in `workers` processes, then full-simulator jobs `workers` hil runs at
     a time); returns the records of every job."""
     results: dict[Job, EpisodeRecords] = {}
@@ -613,8 +695,10 @@ def run_jobs(jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFi
             results[job] = hit
         else:
             todo.append(job)
-    log(f"eval: {len(jobs)} runs, {len(jobs) - len(todo)} cached, {len(todo)} to run "
-        f"({sum(j.episodes for j in todo)} episodes, {workers} at a time)")
+    log(
+        f"eval: {len(jobs)} runs, {len(jobs) - len(todo)} cached, {len(todo)} to run "
+        f"({sum(j.episodes for j in todo)} episodes, {workers} at a time)"
+    )
     if not todo:
         return results
     progress = ProgressLog(sum(j.episodes for j in todo), len(todo))
@@ -628,8 +712,10 @@ def run_jobs(jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFi
                     job = futures[future]
                     _, wall = future.result()
                     results[job] = EpisodeRecords.load(job.path(cache))
-                    progress.job(f"{job.label}: {job.episodes} episodes in {wall:.1f} s{_headline(job, results[job])}",
-                                 job.episodes)
+                    progress.job(
+                        f"{job.label}: {job.episodes} episodes in {wall:.1f} s{_headline(job, results[job])}",
+                        job.episodes,
+                    )
         fs_jobs = [j for j in todo if j.backend == "full_sim"]
         if fs_jobs:
             # longest first, so the last runs to finish are short ones and both workers stay busy to the end
@@ -637,8 +723,14 @@ def run_jobs(jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFi
 
             def run(job: Job) -> EpisodeRecords:
                 run_dir = job.path(cache).with_suffix("")
-                records = run_full_sim(job.method, job.protocol, job.episodes, run_dir, models.policies.get(job.method),
-                                       on_episode=progress.episode)
+                records = run_full_sim(
+                    job.method,
+                    job.protocol,
+                    job.episodes,
+                    run_dir,
+                    models.policies.get(job.method),
+                    on_episode=progress.episode,
+                )
                 store(job, cache, records)
                 return records
 
@@ -647,8 +739,10 @@ def run_jobs(jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFi
                 for future in as_completed(futures):
                     job = futures[future]
                     results[job] = future.result()
-                    progress.job(f"{job.label}: {job.episodes} episodes in {results[job].wall_s:.1f} s"
-                                 f"{_headline(job, results[job])}")
+                    progress.job(
+                        f"{job.label}: {job.episodes} episodes in {results[job].wall_s:.1f} s"
+                        f"{_headline(job, results[job])}"
+                    )
     finally:
         progress.close()
     return results
@@ -670,8 +764,9 @@ class SimulatorVecEnv:
     interface PPO trains on (policy_export.ppo.BatchedEnv). Environment i flies the i-th (motion, disturbance)
     pair, round-robin."""
 
-    def __init__(self, num_envs: int, cfg: KurlConfig, use_srm_reward: bool = True, work_dir: Path | None = None,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, num_envs: int, cfg: KurlConfig, use_srm_reward: bool = True, work_dir: Path | None = None, seed: int = 0
+    ) -> None:
         import tempfile
 
         from sim_bridge.env import TrackingEnv
@@ -732,8 +827,14 @@ class SimulatorVecEnv:
 TRAIN_SPEED_ENVS = {"world_model": 256, "full_sim": 12}  # each environment's efficient batch: see `training_curve`
 
 
-def training_curve(env_kind: str, budget_s: float, seed: int = 0, config_path: str | None = None,
-                   srm_path: str | None = None, correction_path: str | None = None) -> dict[str, Any]:
+def training_curve(
+    env_kind: str,
+    budget_s: float,
+    seed: int = 0,
+    config_path: str | None = None,
+    srm_path: str | None = None,
+    correction_path: str | None = None,
+) -> dict[str, Any]:
     """PPO (policy_export.ppo, one thread) for `budget_s` of wall-clock time; reward per iteration against time.
 
     The task is the same in both environments: every motion × disturbance, no signal loss, the paper's reward with
@@ -762,15 +863,17 @@ def training_curve(env_kind: str, budget_s: float, seed: int = 0, config_path: s
             from policy_export.correction import CorrectionNumpy
 
             correction = CorrectionNumpy.load(correction_path, cfg)
-        env: Any = WorldModel(n, cfg, Scenario(motions=MOTIONS, disturbances=DISTURBANCES), srm=srm,
-                              correction=correction, seed=seed)
+        env: Any = WorldModel(
+            n, cfg, Scenario(motions=MOTIONS, disturbances=DISTURBANCES), srm=srm, correction=correction, seed=seed
+        )
         rollout = 64
     else:
         with _stdout_silenced():  # JSBSim prints a banner per instance from C++, to file descriptor 1
             env = SimulatorVecEnv(n, cfg, seed=seed)
         rollout = 32
-    ppo_cfg = dataclasses.replace(PRESETS["default"].ppo, seed=seed, num_envs=n, rollout_steps=rollout,
-                                  total_steps=10**12, torch_threads=1)
+    ppo_cfg = dataclasses.replace(
+        PRESETS["default"].ppo, seed=seed, num_envs=n, rollout_steps=rollout, total_steps=10**12, torch_threads=1
+    )
     ppo = PPO(env, ppo_cfg)
     setup_s = time.perf_counter() - t_setup
     curve = []
@@ -778,14 +881,28 @@ def training_curve(env_kind: str, budget_s: float, seed: int = 0, config_path: s
     while time.perf_counter() - t0 < budget_s:
         ro, stats = ppo.collect()
         ppo.update(ro)
-        curve.append({"wall_s": round(time.perf_counter() - t0, 3), "steps": ppo.global_step,
-                      "reward_mean": stats["reward_mean"], "p": stats.get("env/p", math.nan),
-                      "episode_return": stats["episode_return"]})
+        curve.append(
+            {
+                "wall_s": round(time.perf_counter() - t0, 3),
+                "steps": ppo.global_step,
+                "reward_mean": stats["reward_mean"],
+                "p": stats.get("env/p", math.nan),
+                "episode_return": stats["episode_return"],
+            }
+        )
     if env_kind == "full_sim":
         env.close()
     steps = curve[-1]["steps"] if curve else 0
-    return {"env": env_kind, "num_envs": n, "rollout_steps": rollout, "budget_s": budget_s, "setup_s": setup_s,
-            "steps": steps, "steps_per_s": steps / max(curve[-1]["wall_s"], 1e-9) if curve else 0.0, "curve": curve}
+    return {
+        "env": env_kind,
+        "num_envs": n,
+        "rollout_steps": rollout,
+        "budget_s": budget_s,
+        "setup_s": setup_s,
+        "steps": steps,
+        "steps_per_s": steps / max(curve[-1]["wall_s"], 1e-9) if curve else 0.0,
+        "curve": curve,
+    }
 
 
 @contextlib.contextmanager
@@ -802,11 +919,17 @@ def _stdout_silenced() -> Iterator[None]:
         os.close(devnull)
 
 
-def run_training_speed(budget_s: float, cache: Path, config_path: str | None, models: ModelFiles,
-                       log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_training_speed(
+    budget_s: float, cache: Path, config_path: str | None, models: ModelFiles, log: Callable[[str], None] = print
+) -> dict[str, Any]:
     """Both training runs side by side (one core each), cached."""
-    spec = {"version": EVAL_VERSION, "budget_s": budget_s, "srm": file_digest(models.srm),
-            "correction": file_digest(models.correction), "envs": TRAIN_SPEED_ENVS}
+    spec = {
+        "version": EVAL_VERSION,
+        "budget_s": budget_s,
+        "srm": file_digest(models.srm),
+        "correction": file_digest(models.correction),
+        "envs": TRAIN_SPEED_ENVS,
+    }
     path = cache / "training_speed.json"
     if path.exists():
         stored = json.loads(path.read_text())
@@ -815,36 +938,59 @@ def run_training_speed(budget_s: float, cache: Path, config_path: str | None, mo
             return stored
     log(f"eval: training speed, PPO for {budget_s:.0f} s in the world model and in the full simulator, side by side")
     with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
-        futures = {kind: pool.submit(training_curve, kind, budget_s, 0, config_path,
-                                     str(models.srm) if models.srm else None,
-                                     str(models.correction) if models.correction else None)
-                   for kind in ("world_model", "full_sim")}
+        futures = {
+            kind: pool.submit(
+                training_curve,
+                kind,
+                budget_s,
+                0,
+                config_path,
+                str(models.srm) if models.srm else None,
+                str(models.correction) if models.correction else None,
+            )
+            for kind in ("world_model", "full_sim")
+        }
         runs = {kind: f.result() for kind, f in futures.items()}
     result = {"spec": spec, "runs": runs}
     cache.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=1) + "\n")
     for kind, r in runs.items():
-        log(f"eval: training in {kind}: {r['steps']} steps in {budget_s:.0f} s ({r['steps_per_s']:.0f} steps/s), "
-            f"final reward {r['curve'][-1]['reward_mean']:+.4f}" if r["curve"] else f"eval: {kind}: no iteration")
+        log(
+            f"eval: training in {kind}: {r['steps']} steps in {budget_s:.0f} s ({r['steps_per_s']:.0f} steps/s), "
+            f"final reward {r['curve'][-1]['reward_mean']:+.4f}"
+            if r["curve"]
+            else f"eval: {kind}: no iteration"
+        )
     return result
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # statistics
 # ----------------------------------------------------------------------------------------------------------------
-LOWER_IS_BETTER = {"cle_px_median": True, "pointing_error_deg_median": True, "lost_frames_percent": True,
-                   "ro_percent": True, "recognition_p_mean": False}
-WILCOXON_METRICS = {"stability": ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent",
-                                  "recognition_p_mean"),
-                    "robustness": ("ro_percent", "recognition_p_mean", "pointing_error_deg_median")}
+LOWER_IS_BETTER = {
+    "cle_px_median": True,
+    "pointing_error_deg_median": True,
+    "lost_frames_percent": True,
+    "ro_percent": True,
+    "recognition_p_mean": False,
+}
+WILCOXON_METRICS = {
+    "stability": ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent", "recognition_p_mean"),
+    "robustness": ("ro_percent", "recognition_p_mean", "pointing_error_deg_median"),
+}
 PAPER_TABLE1 = {  # the paper's Table 1: Ro % (episodes)
     "KURL": {"infov": (0.12, 6), "outfov": (2.84, 44), "total": 2.51},
     "AOT": {"infov": (0.15, 9), "outfov": (11.2, 41), "total": 9.25},
     "C3Net": {"infov": (0.26, 8), "outfov": (48.49, 42), "total": 40.77},
     "PID": {"infov": (0.20, 9), "outfov": (95.69, 41), "total": 78.50},
 }
-TARGETS = {"ro_total_percent": 1.0, "ro_outfov_percent": 1.5, "wilcoxon_p": 0.05, "gap_relative": 0.10,
-           "gap_ro_floor_pp": 1.0}
+TARGETS = {
+    "ro_total_percent": 1.0,
+    "ro_outfov_percent": 1.5,
+    "wilcoxon_p": 0.05,
+    "gap_relative": 0.10,
+    "gap_ro_floor_pp": 1.0,
+}
 
 
 def box_stats(values: np.ndarray) -> dict[str, float] | None:
@@ -854,8 +1000,15 @@ def box_stats(values: np.ndarray) -> dict[str, float] | None:
     if v.size == 0:
         return None
     q = np.percentile(v, [5, 25, 50, 75, 95])
-    return {"whislo": float(q[0]), "q1": float(q[1]), "med": float(q[2]), "q3": float(q[3]), "whishi": float(q[4]),
-            "mean": float(v.mean()), "n": int(v.size)}
+    return {
+        "whislo": float(q[0]),
+        "q1": float(q[1]),
+        "med": float(q[2]),
+        "q3": float(q[3]),
+        "whishi": float(q[4]),
+        "mean": float(v.mean()),
+        "n": int(v.size),
+    }
 
 
 def paired_wilcoxon(kurl: list[float | None], other: list[float | None], lower_is_better: bool) -> dict[str, Any]:
@@ -866,8 +1019,9 @@ def paired_wilcoxon(kurl: list[float | None], other: list[float | None], lower_i
     which also decides when the median is 0)."""
     from scipy.stats import wilcoxon
 
-    pairs = [(k, o) for k, o in zip(kurl, other) if k is not None and o is not None
-             and math.isfinite(k) and math.isfinite(o)]
+    pairs = [
+        (k, o) for k, o in zip(kurl, other) if k is not None and o is not None and math.isfinite(k) and math.isfinite(o)
+    ]
     if not pairs:
         return {"p_value": None, "n": 0, "median_diff": None, "mean_diff": None, "kurl_better": None}
     d = np.array([k - o for k, o in pairs])
@@ -881,9 +1035,19 @@ def summarise_records(records: EpisodeRecords, protocol: Protocol) -> dict[str, 
     """Everything the report needs of one (backend, method, protocol), JSON-ready."""
     episodes = records.metrics(protocol)
     summary = summarise(episodes, records.cle_px[records.visible])
-    per_episode = {k: [_round(getattr(e, k)) for e in episodes] for k in
-                   ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent", "ro_percent", "infov",
-                    "zoom_at_loss", "recognition_p_mean", "zoom_mean")}
+    per_episode = {
+        k: [_round(getattr(e, k)) for e in episodes]
+        for k in (
+            "cle_px_median",
+            "pointing_error_deg_median",
+            "lost_frames_percent",
+            "ro_percent",
+            "infov",
+            "zoom_at_loss",
+            "recognition_p_mean",
+            "zoom_mean",
+        )
+    }
     out: dict[str, Any] = {
         "summary": summary,
         "seeds": records.seeds.astype(int).tolist(),
@@ -919,18 +1083,29 @@ def sim_to_sim_gap(world_model: float | None, full_sim: float | None, floor: flo
         return {"world_model": world_model, "full_sim": full_sim, "abs": None, "rel": None}
     diff = abs(world_model - full_sim)
     scale = max(abs(full_sim), floor)
-    return {"world_model": world_model, "full_sim": full_sim, "abs": diff,
-            "rel": diff / scale if scale > 0 else (0.0 if diff == 0 else math.inf)}
+    return {
+        "world_model": world_model,
+        "full_sim": full_sim,
+        "abs": diff,
+        "rel": diff / scale if scale > 0 else (0.0 if diff == 0 else math.inf),
+    }
 
 
-def build_results(plan: Plan, jobs: list[Job], records: dict[Job, EpisodeRecords], notes: list[str],
-                  training: dict[str, Any] | None, meta: dict[str, Any]) -> dict[str, Any]:
+def build_results(
+    plan: Plan,
+    jobs: list[Job],
+    records: dict[Job, EpisodeRecords],
+    notes: list[str],
+    training: dict[str, Any] | None,
+    meta: dict[str, Any],
+) -> dict[str, Any]:
     """results.json: every figure of the report."""
     runs: dict[str, dict[str, dict[str, Any]]] = {}
     for job in jobs:
         if job in records:
-            runs.setdefault(job.backend, {}).setdefault(job.protocol.name, {})[job.method] = \
-                summarise_records(records[job], job.protocol)
+            runs.setdefault(job.backend, {}).setdefault(job.protocol.name, {})[job.method] = summarise_records(
+                records[job], job.protocol
+            )
     protocols = [p for p in plan.protocols if any(p.name in runs.get(b, {}) for b in plan.backends)]
     wilcoxon: dict[str, Any] = {}
     for backend, by_protocol in runs.items():
@@ -943,9 +1118,13 @@ def build_results(plan: Plan, jobs: list[Job], records: dict[Job, EpisodeRecords
                     continue
                 for metric in WILCOXON_METRICS[protocol.family]:
                     assert methods["kurl"]["seeds"] == methods[other]["seeds"], "episodes must pair by seed"
-                    wilcoxon.setdefault(backend, {}).setdefault(protocol.name, {}).setdefault(other, {})[metric] = \
-                        paired_wilcoxon(methods["kurl"]["per_episode"][metric], methods[other]["per_episode"][metric],
-                                        LOWER_IS_BETTER[metric])
+                    wilcoxon.setdefault(backend, {}).setdefault(protocol.name, {}).setdefault(other, {})[metric] = (
+                        paired_wilcoxon(
+                            methods["kurl"]["per_episode"][metric],
+                            methods[other]["per_episode"][metric],
+                            LOWER_IS_BETTER[metric],
+                        )
+                    )
     gap: dict[str, Any] = {}
     if {"world_model", "full_sim"} <= set(runs):
         for protocol in protocols:
@@ -963,8 +1142,12 @@ def build_results(plan: Plan, jobs: list[Job], records: dict[Job, EpisodeRecords
     results = {
         "meta": meta,
         "notes": notes,
-        "plan": {"methods": list(plan.methods), "backends": list(plan.backends), "quick": plan.quick,
-                 "episodes": {f"{b}/{f}": n for (b, f), n in plan.episodes.items()}},
+        "plan": {
+            "methods": list(plan.methods),
+            "backends": list(plan.backends),
+            "quick": plan.quick,
+            "episodes": {f"{b}/{f}": n for (b, f), n in plan.episodes.items()},
+        },
         "protocols": [dataclasses.asdict(p) | {"seed": p.seed} for p in protocols],
         "runs": runs,
         "wilcoxon": wilcoxon,
@@ -984,21 +1167,53 @@ def target_checks(results: dict[str, Any]) -> list[dict[str, Any]]:
     them, and its `backend`, `protocol` and `metric`."""
     checks: list[dict[str, Any]] = []
 
-    def add(kind: str, backend: str | None, protocol: str, metric: str, value: float | None, target: str,
-            met: bool | None, note: str = "") -> None:
-        checks.append({"kind": kind, "backend": backend, "protocol": protocol, "metric": metric, "value": value,
-                       "target": target, "met": met, "note": note})
+    def add(
+        kind: str,
+        backend: str | None,
+        protocol: str,
+        metric: str,
+        value: float | None,
+        target: str,
+        met: bool | None,
+        note: str = "",
+    ) -> None:
+        checks.append(
+            {
+                "kind": kind,
+                "backend": backend,
+                "protocol": protocol,
+                "metric": metric,
+                "value": value,
+                "target": target,
+                "met": met,
+                "note": note,
+            }
+        )
 
     for backend, by_protocol in results["runs"].items():
         kurl = by_protocol.get("loss/paper", {}).get("kurl")
         if kurl is not None:
             s = kurl["summary"]
-            add("KURL's Ro total", backend, "loss/paper", "ro_percent", s["ro_percent"],
-                f"<= {TARGETS['ro_total_percent']} %", s["ro_percent"] <= TARGETS["ro_total_percent"])
+            add(
+                "KURL's Ro total",
+                backend,
+                "loss/paper",
+                "ro_percent",
+                s["ro_percent"],
+                f"<= {TARGETS['ro_total_percent']} %",
+                s["ro_percent"] <= TARGETS["ro_total_percent"],
+            )
             outfov = s["ro_outfov_percent"]
-            add("KURL's outFoV Ro", backend, "loss/paper", "ro_outfov_percent", outfov,
-                f"<= {TARGETS['ro_outfov_percent']} %", None if outfov is None else outfov <= TARGETS["ro_outfov_percent"],
-                "no outFoV episode" if outfov is None else f"{s['outfov']} outFoV episodes")
+            add(
+                "KURL's outFoV Ro",
+                backend,
+                "loss/paper",
+                "ro_outfov_percent",
+                outfov,
+                f"<= {TARGETS['ro_outfov_percent']} %",
+                None if outfov is None else outfov <= TARGETS["ro_outfov_percent"],
+                "no outFoV episode" if outfov is None else f"{s['outfov']} outFoV episodes",
+            )
         for protocol, by_method in results["wilcoxon"].get(backend, {}).items():
             metrics = ("ro_percent", "recognition_p_mean") if protocol.startswith("loss/") else ("recognition_p_mean",)
             for metric in metrics:
@@ -1007,15 +1222,30 @@ def target_checks(results: dict[str, Any]) -> list[dict[str, Any]]:
                     continue
                 met = bool(w["kurl_better"]) and w["p_value"] is not None and w["p_value"] < TARGETS["wilcoxon_p"]
                 note = f"mean difference {w['mean_diff']:+.4g} over {w['n']} pairs" if w["n"] else "no pairs"
-                add(f"KURL beats kalman on {metric}", backend, protocol, metric, w["p_value"],
-                    "better, Wilcoxon p < 0.05", met, note)
+                add(
+                    f"KURL beats kalman on {metric}",
+                    backend,
+                    protocol,
+                    metric,
+                    w["p_value"],
+                    "better, Wilcoxon p < 0.05",
+                    met,
+                    note,
+                )
     for protocol, by_method in results["gap"].items():
         for metric in ("ro_percent", "recognition_p_mean"):
             g = by_method.get("kurl", {}).get(metric)
             if g is not None:
-                add(f"sim-to-sim gap of KURL's {metric}", None, protocol, metric, g["rel"],
-                    "<= 10 % (Ro: of at least 1 pp)", g["met"],
-                    f"world model {g['world_model']:.4g}, full simulator {g['full_sim']:.4g}")
+                add(
+                    f"sim-to-sim gap of KURL's {metric}",
+                    None,
+                    protocol,
+                    metric,
+                    g["rel"],
+                    "<= 10 % (Ro: of at least 1 pp)",
+                    g["met"],
+                    f"world model {g['world_model']:.4g}, full simulator {g['full_sim']:.4g}",
+                )
     return checks
 
 
@@ -1049,15 +1279,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", type=_csv(METHODS), default=METHODS)
     p.add_argument("--backends", type=_csv(BACKENDS), default=BACKENDS)
     p.add_argument("--protocols", type=_csv(), default=None, help="protocol name prefixes, e.g. loss/,stability/random")
-    p.add_argument("--model", type=_model_override, action="append", default=[], metavar="NAME=PATH",
-                   help="policy file for kurl or kurl_nosrm (default models/kurl_policy.onnx, models/kurl_nosrm.onnx)")
+    p.add_argument(
+        "--model",
+        type=_model_override,
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="policy file for kurl or kurl_nosrm (default models/kurl_policy.onnx, models/kurl_nosrm.onnx)",
+    )
     p.add_argument("--workers", type=int, default=2, help="runs at a time (processes / hil pairs)")
-    p.add_argument("--train-budget", type=float, default=None,
-                   help="seconds of PPO per environment for the training-speed figure (0 skips it)")
+    p.add_argument(
+        "--train-budget",
+        type=float,
+        default=None,
+        help="seconds of PPO per environment for the training-speed figure (0 skips it)",
+    )
     p.add_argument("--config", default=None, help="configuration file (default config/kurl.toml)")
     p.add_argument("--cache", type=Path, default=None, help="finished runs (default runs/eval-cache[-quick])")
-    p.add_argument("--out", type=Path, default=None,
-                   help="report folder (default reports/, --quick: runs/eval-quick)")
+    p.add_argument("--out", type=Path, default=None, help="report folder (default reports/, --quick: runs/eval-quick)")
     p.add_argument("--no-report", action="store_true", help="write results.json only")
     return p
 
@@ -1090,9 +1329,15 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s_this_run": round(time.perf_counter() - t0, 1),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
         "revision": _revision(),
-        "models": {name: {"path": str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path),
-                          "sha256_16": file_digest(path)} for name, path in models.policies.items()},
-        "srm": file_digest(models.srm), "correction": file_digest(models.correction),
+        "models": {
+            name: {
+                "path": str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path),
+                "sha256_16": file_digest(path),
+            }
+            for name, path in models.policies.items()
+        },
+        "srm": file_digest(models.srm),
+        "correction": file_digest(models.correction),
         "workers": args.workers,
     }
     results = build_results(plan, jobs, records, notes, training, meta)
@@ -1135,8 +1380,9 @@ def _json_default(value: Any) -> Any:
 
 def _revision() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 

@@ -99,8 +99,13 @@ def plot_boxes(results: dict[str, Any], backend: str, key: str, ylabel: str, tit
     motions = list(dict.fromkeys(p["motion"] for p in protocols))
     disturbances = list(dict.fromkeys(p["disturbance"] for p in protocols))
     methods = _methods(results)
-    fig, axes = plt.subplots(len(motions), len(disturbances), figsize=(3.2 * len(disturbances), 2.7 * len(motions)),
-                             squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        len(motions),
+        len(disturbances),
+        figsize=(3.2 * len(disturbances), 2.7 * len(motions)),
+        squeeze=False,
+        sharey=True,
+    )
     for p in protocols:
         ax = axes[motions.index(p["motion"])][disturbances.index(p["disturbance"])]
         stats, colors = [], []
@@ -128,8 +133,11 @@ def plot_boxes(results: dict[str, Any], backend: str, key: str, ylabel: str, tit
             if (i, j) not in used:
                 ax.set_axis_off()
     n = _episodes(results, backend, "stability")
-    fig.suptitle(f"{title}, {BACKEND_LABELS[backend]}: {n} episodes × 400 steps per box "
-                 "(box: quartiles, whiskers: 5th-95th percentile)", fontsize=10)
+    fig.suptitle(
+        f"{title}, {BACKEND_LABELS[backend]}: {n} episodes × 400 steps per box "
+        "(box: quartiles, whiskers: 5th-95th percentile)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -180,8 +188,9 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
         ax.set_ylim(-5, 105)
         ax.set_ylabel("Ro (% of frames after the loss)")
         tag = " (extension)" if p["extension"] else ""
-        ax.set_title(f"{p['name']}{tag}\nloss at {p['loss_start']} for {p['loss_steps']} steps, {p['disturbance']}",
-                     fontsize=9)
+        ax.set_title(
+            f"{p['name']}{tag}\nloss at {p['loss_start']} for {p['loss_steps']} steps, {p['disturbance']}", fontsize=9
+        )
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(f"Robustness (Fig. 6), {BACKEND_LABELS[backend]}: per-episode Ro; (n) = episodes", fontsize=10)
     fig.tight_layout()
@@ -193,9 +202,11 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
 def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
     """Fig. 7: mean p per step in the normal case (stability random/none) and in the paper protocol's inFoV and
     outFoV episodes; solid lines the full simulator, dashed the world model."""
-    cases = [("Normal (random motion, no loss)", "stability/random/none", "p_by_step"),
-             ("inFoV (loss/paper)", "loss/paper", "p_by_step_infov"),
-             ("outFoV (loss/paper)", "loss/paper", "p_by_step_outfov")]
+    cases = [
+        ("Normal (random motion, no loss)", "stability/random/none", "p_by_step"),
+        ("inFoV (loss/paper)", "loss/paper", "p_by_step_infov"),
+        ("outFoV (loss/paper)", "loss/paper", "p_by_step_outfov"),
+    ]
     if not any(_run(results, b, c[1], m) for b in _backends(results) for c in cases for m in _methods(results)):
         return None
     plt = _figure()
@@ -207,8 +218,13 @@ def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
                 run = _run(results, backend, protocol, m)
                 series = run.get(key) if run else None
                 if series:
-                    ax.plot(series, BACKEND_STYLES[backend], color=METHOD_COLORS[m], linewidth=1.2,
-                            label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}")
+                    ax.plot(
+                        series,
+                        BACKEND_STYLES[backend],
+                        color=METHOD_COLORS[m],
+                        linewidth=1.2,
+                        label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}",
+                    )
         if loss and protocol == "loss/paper":
             start, end = loss["loss_start"], loss["loss_start"] + loss["loss_steps"]
             ax.axvspan(start, end, color="grey", alpha=0.2)
@@ -220,13 +236,18 @@ def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
         ax.set_ylim(-0.02, 1.08)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean recognition probability p")
-    axes[0].text(0.99, 0.14, "paper's 50x start: 0.124", ha="right", fontsize=7, transform=axes[0].get_yaxis_transform())
+    axes[0].text(
+        0.99, 0.14, "paper's 50x start: 0.124", ha="right", fontsize=7, transform=axes[0].get_yaxis_transform()
+    )
     handles, labels = axes[0].get_legend_handles_labels()
     if not handles:
         handles, labels = axes[1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.suptitle("Image quality (Fig. 7): solid = full simulator (recognizer's p̄ of the rendered frame), "
-                 "dashed = world model (the SRM's p)", fontsize=10)
+    fig.suptitle(
+        "Image quality (Fig. 7): solid = full simulator (recognizer's p̄ of the rendered frame), "
+        "dashed = world model (the SRM's p)",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -235,8 +256,11 @@ def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
 
 def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
     """Mean zoom per step, normal case and loss/paper: what each method does with the lens."""
-    protocols = [name for name in ("stability/random/none", "loss/paper", "loss/long60")
-                 if any(_run(results, b, name, m) for b in _backends(results) for m in _methods(results))]
+    protocols = [
+        name
+        for name in ("stability/random/none", "loss/paper", "loss/long60")
+        if any(_run(results, b, name, m) for b in _backends(results) for m in _methods(results))
+    ]
     if not protocols:
         return None
     plt = _figure()
@@ -246,8 +270,13 @@ def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
             for m in _methods(results):
                 run = _run(results, backend, name, m)
                 if run:
-                    ax.plot(run["zoom_by_step"], BACKEND_STYLES[backend], color=METHOD_COLORS[m], linewidth=1.2,
-                            label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}")
+                    ax.plot(
+                        run["zoom_by_step"],
+                        BACKEND_STYLES[backend],
+                        color=METHOD_COLORS[m],
+                        linewidth=1.2,
+                        label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}",
+                    )
         p = next(p for p in results["protocols"] if p["name"] == name)
         if p["loss_start"] >= 0:
             ax.axvspan(p["loss_start"], p["loss_start"] + p["loss_steps"], color="grey", alpha=0.15)
@@ -302,8 +331,11 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
         ax.set_ylabel("mean reward per step (m·r_k + n·r_v)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Training speed (Fig. 8): PPO from scratch, same hyperparameters, same wall-clock budget "
-                 "(shaded: ±1 std within each time bin)", fontsize=10)
+    fig.suptitle(
+        "Training speed (Fig. 8): PPO from scratch, same hyperparameters, same wall-clock budget "
+        "(shaded: ±1 std within each time bin)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -314,8 +346,12 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
 # the markdown
 # ----------------------------------------------------------------------------------------------------------------
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "|".join(" --- " for _ in header) + "|",
-            *("| " + " | ".join(r) + " |" for r in rows), ""]
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(" --- " for _ in header) + "|",
+        *("| " + " | ".join(r) + " |" for r in rows),
+        "",
+    ]
 
 
 def _ro_cell(results: dict[str, Any], backend: str, protocol: str, method: str, case: str) -> str:
@@ -335,28 +371,41 @@ def table1_section(results: dict[str, Any]) -> list[str]:
     methods = _methods(results)
     for backend in _backends(results):
         if _run(results, backend, "loss/paper", methods[0]) is None and not any(
-                _run(results, backend, "loss/paper", m) for m in methods):
+            _run(results, backend, "loss/paper", m) for m in methods
+        ):
             continue
         n = _episodes(results, backend, "robustness")
-        lines.append(f"**{BACKEND_LABELS[backend]}**, random motion, loss at step 100 for 20 steps, {n} runs per "
-                     "method: Ro = % of frames after step 120 without the target in the image, (n) = episodes.")
+        lines.append(
+            f"**{BACKEND_LABELS[backend]}**, random motion, loss at step 100 for 20 steps, {n} runs per "
+            "method: Ro = % of frames after step 120 without the target in the image, (n) = episodes."
+        )
         lines.append("")
         header = ["", *(f"{METHOD_LABELS[m]} (ours)" for m in methods), *(f"{k} (paper)" for k in paper)]
         rows = []
         for case, name in (("infov", "inFoV"), ("outfov", "outFoV"), ("total", "Total")):
             ours = [_ro_cell(results, backend, "loss/paper", m, case) for m in methods]
-            theirs = [f"{v['total']:.2f} %" if case == "total" else f"{v[case][0]:.2f} % ({v[case][1]})"
-                      for v in paper.values()]
+            theirs = [
+                f"{v['total']:.2f} %" if case == "total" else f"{v[case][0]:.2f} % ({v[case][1]})"
+                for v in paper.values()
+            ]
             rows.append([name, *ours, *theirs])
-        rows.append(["zoom at loss start", *(_fmt(_summary(results, backend, "loss/paper", m, "zoom_at_loss_mean"),
-                                                 ".0f", "x") for m in methods), *("50x" if k != "KURL" else "~400x"
-                                                                                   for k in paper)])
+        rows.append(
+            [
+                "zoom at loss start",
+                *(_fmt(_summary(results, backend, "loss/paper", m, "zoom_at_loss_mean"), ".0f", "x") for m in methods),
+                *("50x" if k != "KURL" else "~400x" for k in paper),
+            ]
+        )
         lines += _table(header, rows)
     ext = [p for p in _protocols(results, "robustness") if p["extension"]]
     if ext:
-        lines += ["### Our harder loss protocols (extension, not in the paper)", "",
-                  "Where the paper's 20-step loss does not separate the methods (see the note above), these variants lengthen "
-                  "the loss and/or let the vehicle manoeuvre during it.", ""]
+        lines += [
+            "### Our harder loss protocols (extension, not in the paper)",
+            "",
+            "Where the paper's 20-step loss does not separate the methods (see the note above), these variants lengthen "
+            "the loss and/or let the vehicle manoeuvre during it.",
+            "",
+        ]
         header = ["protocol", "backend", *(METHOD_LABELS[m] for m in methods)]
         rows = []
         for p in ext:
@@ -368,29 +417,41 @@ def table1_section(results: dict[str, Any]) -> list[str]:
                         cells.append("–")
                         continue
                     s = s["summary"]
-                    cells.append(f"Ro {_fmt(s['ro_percent'], '.1f', ' %')}, outFoV {s['outfov']}/{s['episodes']}, "
-                                 f"p {_fmt(s['recognition_p_mean'], '.2f')}")
-                rows.append([f"{p['name']}: {p['description'].removeprefix('extension: ')}",
-                             f"{BACKEND_LABELS[backend].split(' (')[0]} ({_episodes(results, backend, 'robustness', True)})",
-                             *cells])
+                    cells.append(
+                        f"Ro {_fmt(s['ro_percent'], '.1f', ' %')}, outFoV {s['outfov']}/{s['episodes']}, "
+                        f"p {_fmt(s['recognition_p_mean'], '.2f')}"
+                    )
+                rows.append(
+                    [
+                        f"{p['name']}: {p['description'].removeprefix('extension: ')}",
+                        f"{BACKEND_LABELS[backend].split(' (')[0]} ({_episodes(results, backend, 'robustness', True)})",
+                        *cells,
+                    ]
+                )
         lines += _table(header, rows)
     return lines
 
 
 def stability_section(results: dict[str, Any]) -> list[str]:
-    lines = ["## Stability (Fig. 5)", "",
-             "CLE is the paper's pixel distance of the target centroid from the image centre, over the frames in which "
-             "the target is in the image (pooled over episodes, as the paper's box plots). A pixel at 400x is an "
-             "eighth of the angle of a pixel at 50x, so a zoomed-in method pays up to 8× in CLE for the same pointing: "
-             "the pointing error (angle between optical axis and line of sight, every frame, median per episode) is "
-             "the fair comparison across zoom levels.", ""]
+    lines = [
+        "## Stability (Fig. 5)",
+        "",
+        "CLE is the paper's pixel distance of the target centroid from the image centre, over the frames in which "
+        "the target is in the image (pooled over episodes, as the paper's box plots). A pixel at 400x is an "
+        "eighth of the angle of a pixel at 50x, so a zoomed-in method pays up to 8× in CLE for the same pointing: "
+        "the pointing error (angle between optical axis and line of sight, every frame, median per episode) is "
+        "the fair comparison across zoom levels.",
+        "",
+    ]
     methods = _methods(results)
     for backend in _backends(results):
         if not any(_run(results, backend, p["name"], m) for p in _protocols(results, "stability") for m in methods):
             continue
-        lines.append(f"**{BACKEND_LABELS[backend]}**, {_episodes(results, backend, 'stability')} episodes × 400 steps "
-                     "per scenario: CLE median (px) / pointing error (deg, mean of episode medians) / lost frames (%) / "
-                     "mean p")
+        lines.append(
+            f"**{BACKEND_LABELS[backend]}**, {_episodes(results, backend, 'stability')} episodes × 400 steps "
+            "per scenario: CLE median (px) / pointing error (deg, mean of episode medians) / lost frames (%) / "
+            "mean p"
+        )
         lines.append("")
         rows = []
         for p in _protocols(results, "stability"):
@@ -401,20 +462,30 @@ def stability_section(results: dict[str, Any]) -> list[str]:
                     cells.append("–")
                     continue
                 s = s["summary"]
-                cells.append(f"{_fmt(s['cle_px_median'], '.1f')} / {_fmt(s['pointing_error_deg_median'], '.3f')} / "
-                             f"{_fmt(s['lost_frames_percent'], '.1f')} / {_fmt(s['recognition_p_mean'], '.2f')}")
+                cells.append(
+                    f"{_fmt(s['cle_px_median'], '.1f')} / {_fmt(s['pointing_error_deg_median'], '.3f')} / "
+                    f"{_fmt(s['lost_frames_percent'], '.1f')} / {_fmt(s['recognition_p_mean'], '.2f')}"
+                )
             rows.append([f"{MOTION_LABELS[p['motion']]}, {p['disturbance']}", *cells])
         lines += _table(["scenario", *(METHOD_LABELS[m] for m in methods)], rows)
-        lines += [f"![CLE box plots, {backend}](fig5_cle_{backend}.png)", "",
-                  f"![pointing error box plots, {backend}](fig5_pointing_{backend}.png)", ""]
+        lines += [
+            f"![CLE box plots, {backend}](fig5_cle_{backend}.png)",
+            "",
+            f"![pointing error box plots, {backend}](fig5_pointing_{backend}.png)",
+            "",
+        ]
     return lines
 
 
 def image_quality_section(results: dict[str, Any]) -> list[str]:
-    lines = ["## Image quality (Fig. 7)", "",
-             "Mean recognition probability p per step. Full simulator: the pixel-reading recognizer's p̄ of the "
-             "rendered frame (0 when the target is outside the image); world model: the SRM's p. The paper: ~0.124 at "
-             "50x, KURL reaches nearly 1 within about 40 steps.", ""]
+    lines = [
+        "## Image quality (Fig. 7)",
+        "",
+        "Mean recognition probability p per step. Full simulator: the pixel-reading recognizer's p̄ of the "
+        "rendered frame (0 when the target is outside the image); world model: the SRM's p. The paper: ~0.124 at "
+        "50x, KURL reaches nearly 1 within about 40 steps.",
+        "",
+    ]
     methods = _methods(results)
     rows = []
     for backend in _backends(results):
@@ -434,21 +505,41 @@ def image_quality_section(results: dict[str, Any]) -> list[str]:
                 _fmt(float(np.mean(outfov)) if outfov else None, ".3f"),
                 _fmt(float(np.mean(outfov[120:])) if outfov else None, ".3f"),
             ])  # fmt: skip
-    lines += _table(["backend", "method", "p at step 0", "mean p, normal", "first step mean p ≥ 0.9",
-                     "mean p, inFoV", "mean p, outFoV", "outFoV after step 120"], rows)
+    lines += _table(
+        [
+            "backend",
+            "method",
+            "p at step 0",
+            "mean p, normal",
+            "first step mean p ≥ 0.9",
+            "mean p, inFoV",
+            "mean p, outFoV",
+            "outFoV after step 120",
+        ],
+        rows,
+    )
     lines += ["![p over time](fig7_p_over_time.png)", "", "![zoom over time](zoom_over_time.png)", ""]
     return lines
 
 
-WILCOXON_NAMES = {"cle_px_median": "CLE", "pointing_error_deg_median": "pointing", "lost_frames_percent": "lost frames",
-                  "ro_percent": "Ro", "recognition_p_mean": "mean p"}
+WILCOXON_NAMES = {
+    "cle_px_median": "CLE",
+    "pointing_error_deg_median": "pointing",
+    "lost_frames_percent": "lost frames",
+    "ro_percent": "Ro",
+    "recognition_p_mean": "mean p",
+}
 
 
 def wilcoxon_section(results: dict[str, Any]) -> list[str]:
-    lines = ["## Wilcoxon signed-rank tests: KURL against each method", "",
-             "Two-sided p-values (scipy.stats.wilcoxon), episodes paired by seed; per episode the metric is the "
-             "episode's median CLE / median pointing error / lost frames / mean p / Ro. A cell reads `p-value "
-             "(KURL better|worse)`; `tie` where every pair is equal. Significant at p < 0.05 in bold.", ""]
+    lines = [
+        "## Wilcoxon signed-rank tests: KURL against each method",
+        "",
+        "Two-sided p-values (scipy.stats.wilcoxon), episodes paired by seed; per episode the metric is the "
+        "episode's median CLE / median pointing error / lost frames / mean p / Ro. A cell reads `p-value "
+        "(KURL better|worse)`; `tie` where every pair is equal. Significant at p < 0.05 in bold.",
+        "",
+    ]
     for backend in _backends(results):
         by_protocol = results["wilcoxon"].get(backend, {})
         if not by_protocol:
@@ -484,11 +575,15 @@ def _by_metric(by_other: dict[str, dict[str, Any]], others: list[str]) -> dict[s
 def gap_section(results: dict[str, Any]) -> list[str]:
     if not results["gap"]:
         return []
-    lines = ["## Sim-to-sim gap: world model against the full simulator", "",
-             "|world model − full simulator| relative to the full simulator's value (Ro: relative to at least 1 "
-             "percentage point, so that 0.0 % against 0.1 % is not a 100 % gap). Target for KURL: at most 10 % on Ro "
-             "and on mean p. The world model's p is the SRM's and the full simulator's the recognizer's, so the p gap "
-             "includes the SRM's error; the episode counts differ (see the sections above).", ""]
+    lines = [
+        "## Sim-to-sim gap: world model against the full simulator",
+        "",
+        "|world model − full simulator| relative to the full simulator's value (Ro: relative to at least 1 "
+        "percentage point, so that 0.0 % against 0.1 % is not a 100 % gap). Target for KURL: at most 10 % on Ro "
+        "and on mean p. The world model's p is the SRM's and the full simulator's the recognizer's, so the p gap "
+        "includes the SRM's error; the episode counts differ (see the sections above).",
+        "",
+    ]
     rows = []
     for p in results["protocols"]:
         for method, by_metric in results["gap"].get(p["name"], {}).items():
@@ -497,9 +592,17 @@ def gap_section(results: dict[str, Any]) -> list[str]:
                 if g is None:
                     continue
                 met = "" if g["met"] is None else ("yes" if g["met"] else "**no**")
-                rows.append([p["name"], METHOD_LABELS[method], WILCOXON_NAMES[metric], _fmt(g["world_model"], ".3g"),
-                             _fmt(g["full_sim"], ".3g"), _fmt(None if g["rel"] is None else 100 * g["rel"], ".1f", " %"),
-                             met])
+                rows.append(
+                    [
+                        p["name"],
+                        METHOD_LABELS[method],
+                        WILCOXON_NAMES[metric],
+                        _fmt(g["world_model"], ".3g"),
+                        _fmt(g["full_sim"], ".3g"),
+                        _fmt(None if g["rel"] is None else 100 * g["rel"], ".1f", " %"),
+                        met,
+                    ]
+                )
     lines += _table(["protocol", "method", "metric", "world model", "full simulator", "gap", "≤ 10 %"], rows)
     return lines
 
@@ -509,33 +612,49 @@ def training_section(results: dict[str, Any]) -> list[str]:
     if not training:
         return []
     runs = training["runs"]
-    lines = ["## Training speed (Fig. 8)", "",
-             f"PPO (policy_export.ppo with `just train`'s hyperparameters, one torch thread) trained from scratch for "
-             f"{training['spec']['budget_s']:.0f} s of wall-clock time in each environment, both at once on the two "
-             "cores: the world model (one batched step for all environments, SRM and correction model) and the full "
-             "simulator's gymnasium environment (JSBSim, gimbal plant, rendered-frame recognizer; sim_bridge.env, "
-             "batched by policy_export.evaluate.SimulatorVecEnv). Same task: every motion × disturbance, no loss, "
-             "the paper's reward with early termination (the world model's p is the SRM's, the simulator's the "
-             "recognizer's).", ""]
+    lines = [
+        "## Training speed (Fig. 8)",
+        "",
+        f"PPO (policy_export.ppo with `just train`'s hyperparameters, one torch thread) trained from scratch for "
+        f"{training['spec']['budget_s']:.0f} s of wall-clock time in each environment, both at once on the two "
+        "cores: the world model (one batched step for all environments, SRM and correction model) and the full "
+        "simulator's gymnasium environment (JSBSim, gimbal plant, rendered-frame recognizer; sim_bridge.env, "
+        "batched by policy_export.evaluate.SimulatorVecEnv). Same task: every motion × disturbance, no loss, "
+        "the paper's reward with early termination (the world model's p is the SRM's, the simulator's the "
+        "recognizer's).",
+        "",
+    ]
     rows = []
     for kind, r in runs.items():
         curve = r["curve"]
         if not curve:
             continue
-        tail = curve[max(0, len(curve) - max(1, len(curve) // 5)):]
-        rows.append([TRAINING_LABELS[kind], str(r["num_envs"]), f"{r['setup_s']:.1f}",
-                     f"{r['steps']:,}", f"{r['steps_per_s']:,.0f}", f"{curve[0]['reward_mean']:+.4f}",
-                     f"{np.mean([c['reward_mean'] for c in tail]):+.4f}"])
-    lines += _table(["environment", "envs", "set-up (s)", "steps in the budget", "steps/s", "first reward",
-                     "reward, last fifth"], rows)
+        tail = curve[max(0, len(curve) - max(1, len(curve) // 5)) :]
+        rows.append(
+            [
+                TRAINING_LABELS[kind],
+                str(r["num_envs"]),
+                f"{r['setup_s']:.1f}",
+                f"{r['steps']:,}",
+                f"{r['steps_per_s']:,.0f}",
+                f"{curve[0]['reward_mean']:+.4f}",
+                f"{np.mean([c['reward_mean'] for c in tail]):+.4f}",
+            ]
+        )
+    lines += _table(
+        ["environment", "envs", "set-up (s)", "steps in the budget", "steps/s", "first reward", "reward, last fifth"],
+        rows,
+    )
     wm, fs = runs.get("world_model"), runs.get("full_sim")
     if wm and fs and wm["curve"] and fs["curve"]:
         ratio = wm["steps_per_s"] / max(fs["steps_per_s"], 1e-9)
-        target = np.mean([c["reward_mean"] for c in fs["curve"][-max(1, len(fs["curve"]) // 5):]])
+        target = np.mean([c["reward_mean"] for c in fs["curve"][-max(1, len(fs["curve"]) // 5) :]])
         reach = next((c["wall_s"] for c in wm["curve"] if c["reward_mean"] >= target), None)
-        lines.append(f"PPO trains {ratio:,.0f}× more environment steps per second in the world model (the paper: ~10× "
-                     f"faster, 4.5 h against 45 h). The world model's reward passes the full simulator's final one "
-                     f"({target:+.4f}) after {_fmt(reach, '.1f', ' s')} of its {training['spec']['budget_s']:.0f} s.")
+        lines.append(
+            f"PPO trains {ratio:,.0f}× more environment steps per second in the world model (the paper: ~10× "
+            f"faster, 4.5 h against 45 h). The world model's reward passes the full simulator's final one "
+            f"({target:+.4f}) after {_fmt(reach, '.1f', ' s')} of its {training['spec']['budget_s']:.0f} s."
+        )
         lines.append("")
     train_log = results.get("train_log")
     if train_log:
@@ -562,13 +681,18 @@ def losses_section(results: dict[str, Any]) -> list[str]:
             where = f" ({BACKEND_LABELS[backend].split(' (')[0]})" if backend else ""
             if len(group) == 1:
                 c = failed[0]
-                lines.append(f"* {kind}{where}, {c['protocol']}: {_check_value(c)} (target {c['target']})"
-                             f"{'; ' + c['note'] if c['note'] else ''}")
+                lines.append(
+                    f"* {kind}{where}, {c['protocol']}: {_check_value(c)} (target {c['target']})"
+                    f"{'; ' + c['note'] if c['note'] else ''}"
+                )
             else:
-                listed = "; ".join(f"{c['protocol']}: {_check_value(c)}" + (f" ({c['note']})" if c["note"] else "")
-                                   for c in failed)
-                lines.append(f"* {kind}{where} (target {group[0]['target']}): not met in {len(failed)} of "
-                             f"{len(group)} protocols. {listed}")
+                listed = "; ".join(
+                    f"{c['protocol']}: {_check_value(c)}" + (f" ({c['note']})" if c["note"] else "") for c in failed
+                )
+                lines.append(
+                    f"* {kind}{where} (target {group[0]['target']}): not met in {len(failed)} of "
+                    f"{len(group)} protocols. {listed}"
+                )
         lines.append("")
     tally: dict[tuple[str, str, str], list[int]] = {}
     for backend, by_protocol in results["wilcoxon"].items():
@@ -583,8 +707,10 @@ def losses_section(results: dict[str, Any]) -> list[str]:
         lines.append("Significantly worse than another method (Wilcoxon p < 0.05), in how many protocols:")
         lines.append("")
         for (backend, other, metric), (w, b, n) in sorted(worse, key=lambda kv: -kv[1][0]):
-            lines.append(f"* {BACKEND_LABELS[backend].split(' (')[0]}: worse than {METHOD_LABELS[other]} on "
-                         f"{WILCOXON_NAMES[metric]} in {w} of {w + b + n} protocols (better in {b})")
+            lines.append(
+                f"* {BACKEND_LABELS[backend].split(' (')[0]}: worse than {METHOD_LABELS[other]} on "
+                f"{WILCOXON_NAMES[metric]} in {w} of {w + b + n} protocols (better in {b})"
+            )
         lines.append("")
     if not missed and not worse:
         lines += ["Nowhere in these experiments: every target is met and no method is significantly better.", ""]
@@ -610,45 +736,74 @@ def paper_pid_note(results: dict[str, Any]) -> list[str]:
     if not figures or any(ro >= 10 for _, ro, _ in figures):
         return []
     paper = ", ".join(f"{_fmt(ro, '.2f', ' %')} in the {BACKEND_LABELS[b].split(' (')[0]}" for b, ro, _ in figures)
-    text = (f"**The paper's PID collapse (Ro 78.50 %) does not happen here**: pid (fixed 50x) has Ro {paper} on the "
-            "paper's protocol. The line of sight from the orbit turns ~1.75°/s, so during the 2 s loss a frozen camera "
-            "drifts ~3.5°, well inside the ±10° view at 50x: the target is still in the image when the signal returns "
-            "and PID re-centres it.")
+    text = (
+        f"**The paper's PID collapse (Ro 78.50 %) does not happen here**: pid (fixed 50x) has Ro {paper} on the "
+        "paper's protocol. The line of sight from the orbit turns ~1.75°/s, so during the 2 s loss a frozen camera "
+        "drifts ~3.5°, well inside the ±10° view at 50x: the target is still in the image when the signal returns "
+        "and PID re-centres it."
+    )
     long = [(b, r) for b, _, r in figures if r is not None]
     if long:
-        text += (" A 6 s loss drifts ~10°, the edge of the view: there pid has Ro "
-                 + ", ".join(f"{_fmt(r, '.1f', ' %')} in the {BACKEND_LABELS[b].split(' (')[0]}" for b, r in long)
-                 + " (loss/long60, our extension).")
+        text += (
+            " A 6 s loss drifts ~10°, the edge of the view: there pid has Ro "
+            + ", ".join(f"{_fmt(r, '.1f', ' %')} in the {BACKEND_LABELS[b].split(' (')[0]}" for b, r in long)
+            + " (loss/long60, our extension)."
+        )
     return [text, ""]
 
 
-def _headline_row(results: dict[str, Any], backend: str, name: str, protocol: str, key: str, spec: str, paper: str,
-                  unit: str = "") -> list[str]:
-    return [name, BACKEND_LABELS[backend].split(" (")[0],
-            *(_fmt(_summary(results, backend, protocol, m, key), spec, unit) for m in _methods(results)), paper]
+def _headline_row(
+    results: dict[str, Any], backend: str, name: str, protocol: str, key: str, spec: str, paper: str, unit: str = ""
+) -> list[str]:
+    return [
+        name,
+        BACKEND_LABELS[backend].split(" (")[0],
+        *(_fmt(_summary(results, backend, protocol, m, key), spec, unit) for m in _methods(results)),
+        paper,
+    ]
 
 
 def headline_section(results: dict[str, Any]) -> list[str]:
     methods = _methods(results)
     rows = []
     for b in _backends(results):
-        rows.append(_headline_row(results, b, "Ro total, loss/paper", "loss/paper", "ro_percent", ".2f", "2.51 %", " %"))
-        rows.append(_headline_row(results, b, "Ro outFoV, loss/paper", "loss/paper", "ro_outfov_percent", ".2f",
-                                  "2.84 %", " %"))
+        rows.append(
+            _headline_row(results, b, "Ro total, loss/paper", "loss/paper", "ro_percent", ".2f", "2.51 %", " %")
+        )
+        rows.append(
+            _headline_row(results, b, "Ro outFoV, loss/paper", "loss/paper", "ro_outfov_percent", ".2f", "2.84 %", " %")
+        )
         rows.append(_headline_row(results, b, "outFoV episodes, loss/paper", "loss/paper", "outfov", "d", "44 of 50"))
         if any(p["name"] == "loss/long60" for p in results["protocols"]):
-            rows.append(_headline_row(results, b, "Ro total, loss/long60 (ext.)", "loss/long60", "ro_percent", ".2f",
-                                      "–", " %"))
-        rows.append(_headline_row(results, b, "mean p, normal", "stability/random/none", "recognition_p_mean", ".3f",
-                                  "→ ~1"))
-        reach = [first_step_reaching((_run(results, b, "stability/random/none", m) or {}).get("p_by_step"), 0.9)
-                 for m in methods]
-        rows.append(["first step mean p ≥ 0.9, normal", BACKEND_LABELS[b].split(" (")[0],
-                     *(_fmt(r, "d") for r in reach), "~40"])
-        rows.append(_headline_row(results, b, "pointing error, normal (deg)", "stability/random/none",
-                                  "pointing_error_deg_median", ".3f", "–"))
-    return ["## Headline", "", *_table(["figure", "backend", *(METHOD_LABELS[m] for m in methods), "paper (KURL)"],
-                                        rows)]
+            rows.append(
+                _headline_row(results, b, "Ro total, loss/long60 (ext.)", "loss/long60", "ro_percent", ".2f", "–", " %")
+            )
+        rows.append(
+            _headline_row(results, b, "mean p, normal", "stability/random/none", "recognition_p_mean", ".3f", "→ ~1")
+        )
+        reach = [
+            first_step_reaching((_run(results, b, "stability/random/none", m) or {}).get("p_by_step"), 0.9)
+            for m in methods
+        ]
+        rows.append(
+            ["first step mean p ≥ 0.9, normal", BACKEND_LABELS[b].split(" (")[0], *(_fmt(r, "d") for r in reach), "~40"]
+        )
+        rows.append(
+            _headline_row(
+                results,
+                b,
+                "pointing error, normal (deg)",
+                "stability/random/none",
+                "pointing_error_deg_median",
+                ".3f",
+                "–",
+            )
+        )
+    return [
+        "## Headline",
+        "",
+        *_table(["figure", "backend", *(METHOD_LABELS[m] for m in methods), "paper (KURL)"], rows),
+    ]
 
 
 def write_markdown(results: dict[str, Any], path: Path) -> Path:
@@ -680,8 +835,9 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
         lines.append("")
     models = meta.get("models", {})
     if models:
-        lines.append("Policy files: " + ", ".join(f"{k} = `{v['path']}` (sha256 {v['sha256_16']}…)"
-                                                  for k, v in models.items()))
+        lines.append(
+            "Policy files: " + ", ".join(f"{k} = `{v['path']}` (sha256 {v['sha256_16']}…)" for k, v in models.items())
+        )
         lines.append("")
     lines += headline_section(results)
     lines += losses_section(results)
@@ -696,9 +852,19 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
     checks = results["checks"]
     if checks:
         lines += ["## Every target check", ""]
-        lines += _table(["check", "value", "target", "met", "note"],
-                        [[_check_name(c), _check_value(c), c["target"], {True: "yes", False: "**no**", None: "–"}[c["met"]],
-                          c["note"]] for c in checks])
+        lines += _table(
+            ["check", "value", "target", "met", "note"],
+            [
+                [
+                    _check_name(c),
+                    _check_value(c),
+                    c["target"],
+                    {True: "yes", False: "**no**", None: "–"}[c["met"]],
+                    c["note"],
+                ]
+                for c in checks
+            ],
+        )
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -708,10 +874,22 @@ def write_report(results: dict[str, Any], out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for backend in _backends(results):
-        plot_boxes(results, backend, "cle_px_box", "CLE (px, log scale)", "Stability (Fig. 5): centre location error",
-                   out_dir / f"fig5_cle_{backend}.png")
-        plot_boxes(results, backend, "pointing_error_deg_box", "pointing error (deg, log scale)",
-                   "Stability: pointing error", out_dir / f"fig5_pointing_{backend}.png")
+        plot_boxes(
+            results,
+            backend,
+            "cle_px_box",
+            "CLE (px, log scale)",
+            "Stability (Fig. 5): centre location error",
+            out_dir / f"fig5_cle_{backend}.png",
+        )
+        plot_boxes(
+            results,
+            backend,
+            "pointing_error_deg_box",
+            "pointing error (deg, log scale)",
+            "Stability: pointing error",
+            out_dir / f"fig5_pointing_{backend}.png",
+        )
         plot_ro_violins(results, backend, out_dir / f"fig6_ro_{backend}.png")
     plot_p_over_time(results, out_dir / "fig7_p_over_time.png")
     plot_zoom_over_time(results, out_dir / "zoom_over_time.png")
@@ -723,10 +901,12 @@ def main(argv: list[str] | None = None) -> int:
     import json
 
     p = argparse.ArgumentParser(prog="python -m policy_export.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("results", nargs="?", type=Path, default=Path(__file__).resolve().parent.parent / "reports" /
-                   "results.json")
-    p.add_argument("--out", type=Path, default=None, help="folder for the figures and the markdown (default: beside "
-                   "results.json)")
+    p.add_argument(
+        "results", nargs="?", type=Path, default=Path(__file__).resolve().parent.parent / "reports" / "results.json"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="folder for the figures and the markdown (default: beside results.json)"
+    )
     args = p.parse_args(argv)
     results = json.loads(args.results.read_text())
     print(f"wrote {write_report(results, args.out or args.results.parent)}")

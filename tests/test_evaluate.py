@@ -32,8 +32,10 @@ def policies(tmp_path_factory, cfg) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("policies")
     hold = np.zeros((4, 5))
     hold[:, 2] = 4.0  # pins every head at the paper's 0: a camera that never moves
-    return {"kurl": build_gru_policy(root / "kurl.onnx", cfg, seed=1).path,
-            "kurl_nosrm": build_gru_policy(root / "hold.onnx", cfg, weight_scale=0.05, logit_bias=hold).path}
+    return {
+        "kurl": build_gru_policy(root / "kurl.onnx", cfg, seed=1).path,
+        "kurl_nosrm": build_gru_policy(root / "hold.onnx", cfg, weight_scale=0.05, logit_bias=hold).path,
+    }
 
 
 # -- the world-model backend ----------------------------------------------------------------------------------------
@@ -52,8 +54,9 @@ def test_pointing_error_is_zero_when_aimed_and_matches_the_image_offset(cfg):
 def test_messages_carry_the_tracker_report_and_withhold_it_during_a_loss(cfg):
     from policy_export.world_model import WorldModel, evaluation_scenario
 
-    wm = WorldModel(3, cfg, evaluation_scenario("random", "none", loss_start=2, loss_steps=2), early_termination=False,
-                    seed=1)
+    wm = WorldModel(
+        3, cfg, evaluation_scenario("random", "none", loss_start=2, loss_steps=2), early_termination=False, seed=1
+    )
     obs, info = wm.reset()
     hold = np.full((3, 4), ev.HOLD_ACTION)
     for step in range(4):
@@ -149,12 +152,22 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
     plan = ev.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"])
     models = ev.ModelFiles({}, None, None)
     (job,), _ = ev.make_jobs(plan, cfg, models)
-    records = ev.EpisodeRecords(np.arange(2), np.ones((2, 5), bool), np.zeros((2, 5)), np.zeros((2, 5)),
-                                np.full((2, 5), 50.0), np.zeros((2, 5)), wall_s=1.0)
+    records = ev.EpisodeRecords(
+        np.arange(2),
+        np.ones((2, 5), bool),
+        np.zeros((2, 5)),
+        np.zeros((2, 5)),
+        np.full((2, 5), 50.0),
+        np.zeros((2, 5)),
+        wall_s=1.0,
+    )
     ev.store(job, tmp_path, records)
     assert ev.cached(job, tmp_path) is not None
-    (other,), _ = ev.make_jobs(ev.make_plan(episodes=3, methods=["pid"], backends=["world_model"],
-                                            protocol_prefixes=["loss/paper"]), cfg, models)
+    (other,), _ = ev.make_jobs(
+        ev.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"]),
+        cfg,
+        models,
+    )
     assert other.path(tmp_path) == job.path(tmp_path) and ev.cached(other, tmp_path) is None
 
 
@@ -178,8 +191,23 @@ def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, c
 # -- end to end ------------------------------------------------------------------------------------------------------
 def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     cache, out = tmp_path / "cache", tmp_path / "report"
-    argv = ["--quick", "--episodes", "2", "--protocols", "loss/paper", "--train-budget", "2", "--cache", str(cache),
-            "--out", str(out), "--model", f"kurl={policies['kurl']}", "--model", f"kurl_nosrm={policies['kurl_nosrm']}"]
+    argv = [
+        "--quick",
+        "--episodes",
+        "2",
+        "--protocols",
+        "loss/paper",
+        "--train-budget",
+        "2",
+        "--cache",
+        str(cache),
+        "--out",
+        str(out),
+        "--model",
+        f"kurl={policies['kurl']}",
+        "--model",
+        f"kurl_nosrm={policies['kurl_nosrm']}",
+    ]
     assert ev.main(argv) == 0
     results = json.loads((out / "results.json").read_text())
     for backend in ev.BACKENDS:
@@ -217,14 +245,31 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
 def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
     from policy_export.report import write_report
 
-    plan = ev.make_plan(episodes=2, methods=["kurl", "pid", "kalman"], backends=["world_model"],
-                        protocol_prefixes=["stability/random/none", "stability/s_curve/uav"], train_budget_s=0)
+    plan = ev.make_plan(
+        episodes=2,
+        methods=["kurl", "pid", "kalman"],
+        backends=["world_model"],
+        protocol_prefixes=["stability/random/none", "stability/s_curve/uav"],
+        train_budget_s=0,
+    )
     models = ev.ModelFiles({"kurl": policies["kurl"]}, None, None)
     jobs, notes = ev.make_jobs(plan, cfg, models)
     records = ev.run_jobs(jobs, tmp_path / "cache", None, models, workers=1, log=lambda _: None)
-    results = ev.build_results(plan, jobs, records, notes, None, {
-        "command": "test", "created": "now", "revision": "x", "machine": {"cpus": 2}, "workers": 1,
-        "wall_s_this_run": 0.0})
+    results = ev.build_results(
+        plan,
+        jobs,
+        records,
+        notes,
+        None,
+        {
+            "command": "test",
+            "created": "now",
+            "revision": "x",
+            "machine": {"cpus": 2},
+            "workers": 1,
+            "wall_s_this_run": 0.0,
+        },
+    )
     assert set(results["wilcoxon"]["world_model"]["stability/random/none"]) == {"pid", "kalman"}
     md = write_report(results, tmp_path / "report").read_text()
     assert "## Stability (Fig. 5)" in md and "S-curve, uav" in md
