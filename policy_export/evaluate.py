@@ -2,8 +2,8 @@
 simulator over Zenoh, with the report (policy_export.report) and reports/results.json.
 
     python -m policy_export.evaluate [--quick] [--episodes N] [--methods kurl,pid,...] [--backends world_model,full_sim]
-                                     [--protocols PREFIX,...] [--model NAME=PATH] [--workers 2] [--train-budget S]
-                                     [--cache DIR] [--out DIR]
+                                     [--protocols PREFIX,...] [--model NAME=PATH] [--workers 2] [--hil-workers 3]
+                                     [--train-budget S] [--cache DIR] [--out DIR] [--no-report]
 
 Protocols (DESIGN §7; the definitions of every metric are sim_bridge.metrics'):
   stability       3 motions × 4 disturbances, 400 steps: CLE in pixels (as the paper), pointing error in degrees (fair
@@ -24,7 +24,7 @@ Backends:
                (a function of actions) cannot take, so their setpoints drive the simulator's gimbal plant, the
                plant the correction model was fitted to.
   full_sim     `python -m sim_bridge.hil`: the simulator (JSBSim, rendered-frame recognizer) and the firmware as separate
-               processes over Zenoh, lockstep; `--workers` hil runs at a time.
+               processes over Zenoh, lockstep; `--hil-workers` hil runs at a time.
 
 Pairing: for each protocol every method flies the same seeds (world model: one seed for the batch, and nothing the
 world draws depends on the actions; full simulator: episode i has seed s + i), so Wilcoxon signed-rank tests pair
@@ -179,12 +179,13 @@ def make_plan(
             ("full_sim", "robustness"): 5,
         }
     else:
-        # the paper's counts in the world model; in the full simulator (~1.6 s per episode per pair of processes,
-        # two pairs at a time) ~1000 episodes: 10 per stability scenario, the paper's 50 for its loss protocol
+        # the paper's counts in the world model; in the full simulator (~2.2 s per episode per pair of processes,
+        # three pairs at a time: ~0.75 s per episode) ~1500 episodes, ~20 min: 20 per stability scenario, the
+        # paper's 50 for its loss protocol, 30 for each of our harder variants
         counts = {
             ("world_model", "stability"): 30,
             ("world_model", "robustness"): 50,
-            ("full_sim", "stability"): 10,
+            ("full_sim", "stability"): 20,
             ("full_sim", "robustness"): 50,
             ("full_sim", "extension"): 30,
         }
@@ -684,9 +685,10 @@ def run_jobs(
     models: ModelFiles,
     workers: int,
     log: Callable[[str], None] = print,
+    hil_workers: int | None = None,
 ) -> dict[Job, EpisodeRecords]:
-    """Run what is not cached (world-model jobs in `workers` processes, then full-simulator jobs `workers` hil runs at
-    a time); returns the records of every job."""
+    """Run what is not cached (world-model jobs in `workers` processes, then full-simulator jobs `hil_workers` hil
+    runs at a time, default `workers`); returns the records of every job."""
     results: dict[Job, EpisodeRecords] = {}
     todo = []
     for job in jobs:
@@ -697,7 +699,7 @@ def run_jobs(
             todo.append(job)
     log(
         f"eval: {len(jobs)} runs, {len(jobs) - len(todo)} cached, {len(todo)} to run "
-        f"({sum(j.episodes for j in todo)} episodes, {workers} at a time)"
+        f"({sum(j.episodes for j in todo)} episodes)"
     )
     if not todo:
         return results
@@ -718,7 +720,7 @@ def run_jobs(
                     )
         fs_jobs = [j for j in todo if j.backend == "full_sim"]
         if fs_jobs:
-            # longest first, so the last runs to finish are short ones and both workers stay busy to the end
+            # longest first, so the last runs to finish are short ones and every worker stays busy to the end
             fs_jobs.sort(key=lambda j: -j.episodes)
 
             def run(job: Job) -> EpisodeRecords:
@@ -734,7 +736,7 @@ def run_jobs(
                 store(job, cache, records)
                 return records
 
-            with ThreadPoolExecutor(max_workers=workers) as pool:
+            with ThreadPoolExecutor(max_workers=hil_workers or workers) as pool:
                 futures = {pool.submit(run, j): j for j in fs_jobs}
                 for future in as_completed(futures):
                     job = futures[future]
@@ -962,6 +964,26 @@ def run_training_speed(
             else f"eval: {kind}: no iteration"
         )
     return result
+
+
+def just_train_curve(models_dir: Path = MODELS) -> dict[str, Any] | None:
+    """The reward curve of `just train`'s KURL run (checkpoints/kurl/train_log.csv, policy_export.ppo's log), if any."""
+    log_path = models_dir / "checkpoints" / "kurl" / "train_log.csv"
+    if not log_path.exists():
+        return None
+    import csv
+
+    with log_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    curve = [{"wall_s": float(r["wall_s"]), "steps": int(float(r["steps"])), "reward_mean": float(r["reward_mean"]),
+              "p": float(r.get("env_p") or "nan")} for r in rows]  # fmt: skip
+    report_path = models_dir / "train_report.json"
+    wall = json.loads(report_path.read_text()).get("wall_s") if report_path.exists() else None
+    return {"source": str(log_path.relative_to(REPO)) if log_path.is_relative_to(REPO) else str(log_path),
+            "steps": curve[-1]["steps"], "steps_per_s": curve[-1]["steps"] / max(curve[-1]["wall_s"], 1e-9),
+            "chain_wall_s": wall, "curve": curve}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -1287,7 +1309,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=PATH",
         help="policy file for kurl or kurl_nosrm (default models/kurl_policy.onnx, models/kurl_nosrm.onnx)",
     )
-    p.add_argument("--workers", type=int, default=2, help="runs at a time (processes / hil pairs)")
+    p.add_argument("--workers", type=int, default=2, help="world-model runs at a time (processes)")
+    p.add_argument(
+        "--hil-workers",
+        type=int,
+        default=3,
+        help="full-simulator runs at a time (each a simulator and a firmware process; in lockstep each "
+        "waits for the other half the time, so on two cores three pairs ran ~15 %% faster than two)",
+    )
     p.add_argument(
         "--train-budget",
         type=float,
@@ -1319,10 +1348,11 @@ def main(argv: list[str] | None = None) -> int:
     for note in notes:
         print(f"eval: {note}")
     t0 = time.perf_counter()
-    records = run_jobs(jobs, cache, args.config, models, max(1, args.workers))
+    records = run_jobs(jobs, cache, args.config, models, max(1, args.workers), hil_workers=max(1, args.hil_workers))
     training = None
     if plan.train_budget_s > 0:
         training = run_training_speed(plan.train_budget_s, cache, args.config, models)
+        training["just_train"] = just_train_curve()
     meta = {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": "python -m policy_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -1338,7 +1368,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),
-        "workers": args.workers,
+        "workers": {"world_model": args.workers, "full_sim": args.hil_workers},
     }
     results = build_results(plan, jobs, records, notes, training, meta)
     out.mkdir(parents=True, exist_ok=True)

@@ -90,8 +90,12 @@ def _figure():
 # ----------------------------------------------------------------------------------------------------------------
 # figures
 # ----------------------------------------------------------------------------------------------------------------
-def plot_boxes(results: dict[str, Any], backend: str, key: str, ylabel: str, title: str, path: Path) -> Path | None:
-    """Fig. 5: one panel per (motion, disturbance), one box per method (whiskers at the 5th/95th percentiles)."""
+def plot_boxes(
+    results: dict[str, Any], backend: str, key: str, ylabel: str, title: str, path: Path, floor: float
+) -> Path | None:
+    """Fig. 5: one panel per (motion, disturbance), one box per method (whiskers at the 5th/95th percentiles).
+
+    The axis is logarithmic; values below `floor` (the resolution episodes.csv records them at) are drawn at it."""
     protocols = _protocols(results, "stability")
     if not protocols or backend not in results["runs"]:
         return None
@@ -113,7 +117,8 @@ def plot_boxes(results: dict[str, Any], backend: str, key: str, ylabel: str, tit
             run = _run(results, backend, p["name"], m)
             box = run.get(key) if run else None
             if box:
-                stats.append({**box, "label": METHOD_LABELS[m].replace(" ", "\n", 1)})
+                floored = {k: max(v, floor) for k, v in box.items() if k in ("whislo", "q1", "med", "q3", "whishi")}
+                stats.append({**box, **floored, "label": METHOD_LABELS[m].replace(" ", "\n", 1)})
                 colors.append(METHOD_COLORS[m])
         if stats:
             artists = ax.bxp(stats, showfliers=False, patch_artist=True, widths=0.6)
@@ -135,7 +140,7 @@ def plot_boxes(results: dict[str, Any], backend: str, key: str, ylabel: str, tit
     n = _episodes(results, backend, "stability")
     fig.suptitle(
         f"{title}, {BACKEND_LABELS[backend]}: {n} episodes × 400 steps per box "
-        "(box: quartiles, whiskers: 5th-95th percentile)",
+        "(box: quartiles, whiskers: 5th-95th percentile; floored at the record's resolution)",
         fontsize=10,
     )
     fig.tight_layout()
@@ -170,8 +175,12 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
         return None
     plt = _figure()
     methods = _methods(results)
-    fig, axes = plt.subplots(1, len(protocols), figsize=(4.2 * len(protocols), 3.8), squeeze=False)
-    for ax, p in zip(axes[0], protocols):
+    cols = min(2, len(protocols))
+    rows = math.ceil(len(protocols) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.5 * cols, 4.2 * rows), squeeze=False)
+    for ax in axes.flat[len(protocols) :]:
+        ax.set_axis_off()
+    for ax, p in zip(axes.flat, protocols):
         ticks, labels = [], []
         for i, m in enumerate(methods):
             run = _run(results, backend, p["name"], m)
@@ -184,7 +193,7 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
                 _violin(ax, values, pos, METHOD_COLORS[m])
                 ticks.append(pos)
                 labels.append(f"{METHOD_LABELS[m]}\n{case} ({len(values)})")
-        ax.set_xticks(ticks, labels, fontsize=6, rotation=90)
+        ax.set_xticks(ticks, labels, fontsize=7, rotation=90)
         ax.set_ylim(-5, 105)
         ax.set_ylabel("Ro (% of frames after the loss)")
         tag = " (extension)" if p["extension"] else ""
@@ -284,8 +293,10 @@ def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("mean zoom (x)")
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle("Zoom over time (shaded: the signal loss); solid = full simulator, dashed = world model", fontsize=10)
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -310,7 +321,8 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
     if not training or not any(r["curve"] for r in training["runs"].values()):
         return None
     plt = _figure()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    just_train = training.get("just_train")
+    fig, axes = plt.subplots(1, 3 if just_train else 2, figsize=(18 if just_train else 12, 4))
     colors = {"world_model": "#d62728", "full_sim": "#1f77b4"}
     for kind, run in training["runs"].items():
         if not run["curve"]:
@@ -327,6 +339,17 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
     axes[0].set_xlabel("wall-clock time (s), one CPU core each, run side by side")
     axes[1].set_xlabel("environment steps")
     axes[1].set_xscale("log")
+    if just_train:
+        centre, mean, std = binned_curve(just_train["curve"], bins=40)
+        axes[2].plot(
+            centre / 60,
+            mean,
+            ".-",
+            color="#9467bd",
+            label=f"KURL, `just train` ({just_train['steps']:,} steps, {just_train['steps_per_s']:,.0f} steps/s)",
+        )
+        axes[2].fill_between(centre / 60, mean - std, mean + std, color="#9467bd", alpha=0.25)
+        axes[2].set_xlabel("wall-clock time (min), `just train`'s PPO stage, two threads")
     for ax in axes:
         ax.set_ylabel("mean reward per step (m·r_k + n·r_v)")
         ax.grid(alpha=0.3)
@@ -806,6 +829,12 @@ def headline_section(results: dict[str, Any]) -> list[str]:
     ]
 
 
+def _workers(workers: Any) -> str:
+    if isinstance(workers, dict):
+        return f"{workers['world_model']} world-model runs and {workers['full_sim']} hil runs at a time"
+    return f"{workers} runs at a time"
+
+
 def write_markdown(results: dict[str, Any], path: Path) -> Path:
     meta = results["meta"]
     plan = results["plan"]
@@ -814,7 +843,7 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
         "# KURL against the paper's experiments",
         "",
         f"Generated by `{meta['command']}` on {meta['created']} (revision {meta['revision']}, "
-        f"{meta['machine']['cpus']} CPUs, {meta['workers']} runs at a time, {meta['wall_s_this_run'] / 60:.1f} min "
+        f"{meta['machine']['cpus']} CPUs, {_workers(meta['workers'])}, {meta['wall_s_this_run'] / 60:.1f} min "
         f"for what was not cached). Episodes per run: {counts}.{' **Quick run.**' if plan['quick'] else ''}",
         "",
         "Methods: KURL (models/kurl_policy.onnx), KURL without the SRM reward (models/kurl_nosrm.onnx), PID at a "
@@ -881,6 +910,7 @@ def write_report(results: dict[str, Any], out_dir: Path) -> Path:
             "CLE (px, log scale)",
             "Stability (Fig. 5): centre location error",
             out_dir / f"fig5_cle_{backend}.png",
+            floor=1e-3,
         )
         plot_boxes(
             results,
@@ -889,6 +919,7 @@ def write_report(results: dict[str, Any], out_dir: Path) -> Path:
             "pointing error (deg, log scale)",
             "Stability: pointing error",
             out_dir / f"fig5_pointing_{backend}.png",
+            floor=1e-4,
         )
         plot_ro_violins(results, backend, out_dir / f"fig6_ro_{backend}.png")
     plot_p_over_time(results, out_dir / "fig7_p_over_time.png")
