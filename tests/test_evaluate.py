@@ -199,7 +199,9 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         "--protocols",
         "loss/paper",
         "--train-budget",
-        "2",
+        "0",  # test_training_speed_curves_and_figure covers it, without two more spawned processes
+        "--hil-workers",
+        "4",  # the four full-simulator runs at once
         "--cache",
         str(cache),
         "--out",
@@ -226,12 +228,11 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent"}
     assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "pid", "kalman"}
     assert set(results["gap"]["loss/paper"]) == set(ev.METHODS)
-    assert results["training_speed"]["runs"]["world_model"]["steps"] > 0
-    assert results["training_speed"]["runs"]["full_sim"]["steps"] > 0
+    assert results["training_speed"] is None
     # the report: every figure it links exists and is a PNG
     md = (out / "paper_comparison.md").read_text()
     figures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
-    assert {"fig7_p_over_time.png", "fig8_training_speed.png", "fig6_ro_full_sim.png"} <= set(figures)
+    assert {"fig7_p_over_time.png", "fig6_ro_full_sim.png", "zoom_over_time.png"} <= set(figures)
     for name in figures:
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     assert "Table 1" in md and "Where KURL loses" in md
@@ -240,7 +241,22 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     assert ev.main([*argv, "--no-report"]) == 0
     assert time.perf_counter() - t0 < 20
     again = json.loads((out / "results.json").read_text())
-    assert again["runs"] == results["runs"] and again["training_speed"] == results["training_speed"]
+    assert again["runs"] == results["runs"] and again["checks"] == results["checks"]
+
+
+def test_training_speed_curves_and_figure(tmp_path):
+    from policy_export.report import plot_training_speed, training_section
+
+    runs = {kind: ev.training_curve(kind, budget_s=0.2) for kind in ("world_model", "full_sim")}
+    for kind, run in runs.items():
+        assert run["curve"] and run["steps"] == run["curve"][-1]["steps"] > 0, kind
+        assert run["num_envs"] == ev.TRAIN_SPEED_ENVS[kind]
+        assert all(-0.1 - 1e-6 <= c["reward_mean"] <= 0.1 for c in run["curve"])  # r = m·r_k + n·r_v, m = n = 0.1
+    # the world model's batched step outruns in-process JSBSim and rendered frames, even for one iteration
+    assert runs["world_model"]["steps_per_s"] > 3 * runs["full_sim"]["steps_per_s"]
+    results = {"training_speed": {"spec": {"budget_s": 0.2}, "runs": runs, "just_train": None}}
+    assert plot_training_speed(results, tmp_path / "fig8.png").read_bytes()[:4] == b"\x89PNG"
+    assert "more environment steps per second in the world model" in "\n".join(training_section(results))
 
 
 def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
@@ -255,7 +271,8 @@ def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
     )
     models = ev.ModelFiles({"kurl": policies["kurl"]}, None, None)
     jobs, notes = ev.make_jobs(plan, cfg, models)
-    records = ev.run_jobs(jobs, tmp_path / "cache", None, models, workers=1, log=lambda _: None)
+    # in this process (run_jobs would spawn workers; the end-to-end test covers that path)
+    records = {job: ev.run_world_model(job.method, job.protocol, job.episodes, cfg, models) for job in jobs}
     results = ev.build_results(
         plan,
         jobs,
