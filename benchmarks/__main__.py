@@ -412,6 +412,19 @@ def bench_tracking() -> list[Row]:
                 passed=kalman["ro_percent"] < pid["ro_percent"],
             )
         )
+    kalman60, pid60 = (_eval_summary(results, fs, "loss/long60", m) for m in ("kalman", "pid"))
+    if kalman60 and pid60:
+        rows.append(
+            Row(
+                section,
+                "loss/long60 Ro (extension): kalman, below pid's",
+                kalman60["ro_percent"],
+                "%",
+                f"< pid {pid60['ro_percent']:.2f}",
+                note,
+                passed=kalman60["ro_percent"] < pid60["ro_percent"],
+            )
+        )
     if kurl:
         rows.append(
             Row(
