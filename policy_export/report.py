@@ -601,33 +601,64 @@ def gap_section(results: dict[str, Any]) -> list[str]:
     lines = [
         "## Sim-to-sim gap: world model against the full simulator",
         "",
-        "|world model − full simulator| relative to the full simulator's value (Ro: relative to at least 1 "
+        "The gap is |world model − full simulator| relative to the full simulator's value (Ro: relative to at least 1 "
         "percentage point, so that 0.0 % against 0.1 % is not a 100 % gap). Target for KURL: at most 10 % on Ro "
         "and on mean p. The world model's p is the SRM's and the full simulator's the recognizer's, so the p gap "
         "includes the SRM's error; the episode counts differ (see the sections above).",
         "",
     ]
+    # the robustness protocols one by one (Ro lives there), the twelve stability scenarios summarised
     rows = []
-    for p in results["protocols"]:
-        for method, by_metric in results["gap"].get(p["name"], {}).items():
-            for metric in ("ro_percent", "recognition_p_mean", "pointing_error_deg_median", "lost_frames_percent"):
+    methods = _methods(results)
+    for p in _protocols(results, "robustness"):
+        for method in methods:
+            by_metric = results["gap"].get(p["name"], {}).get(method, {})
+            for metric in ("ro_percent", "recognition_p_mean"):
                 g = by_metric.get(metric)
-                if g is None:
+                if g is not None:
+                    rows.append(
+                        [
+                            p["name"],
+                            METHOD_LABELS[method],
+                            WILCOXON_NAMES[metric],
+                            _fmt(g["world_model"], ".3g"),
+                            _fmt(g["full_sim"], ".3g"),
+                            _gap_cell(g),
+                        ]
+                    )
+    lines += _table(["protocol", "method", "metric", "world model", "full simulator", "gap (≤ 10 %?)"], rows)
+    stability = [p["name"] for p in _protocols(results, "stability") if p["name"] in results["gap"]]
+    if stability:
+        lines += [
+            f"Stability, {len(stability)} scenarios: median and largest gap over the scenarios (per scenario in "
+            "results.json, `gap`).",
+            "",
+        ]
+        rows = []
+        for method in methods:
+            for metric in ("recognition_p_mean", "pointing_error_deg_median", "lost_frames_percent", "cle_px_median"):
+                gaps = [results["gap"][name].get(method, {}).get(metric) for name in stability]
+                rel = [g["rel"] for g in gaps if g is not None and g["rel"] is not None]
+                if not rel:
                     continue
-                met = "" if g["met"] is None else ("yes" if g["met"] else "**no**")
+                worst = stability[int(np.argmax([g["rel"] if g and g["rel"] is not None else -1 for g in gaps]))]
                 rows.append(
                     [
-                        p["name"],
                         METHOD_LABELS[method],
                         WILCOXON_NAMES[metric],
-                        _fmt(g["world_model"], ".3g"),
-                        _fmt(g["full_sim"], ".3g"),
-                        _fmt(None if g["rel"] is None else 100 * g["rel"], ".1f", " %"),
-                        met,
+                        _fmt(100 * float(np.median(rel)), ".1f", " %"),
+                        f"{_fmt(100 * max(rel), '.1f', ' %')} ({worst.removeprefix('stability/')})",
                     ]
                 )
-    lines += _table(["protocol", "method", "metric", "world model", "full simulator", "gap", "≤ 10 %"], rows)
+        lines += _table(["method", "metric", "median gap", "largest gap (scenario)"], rows)
     return lines
+
+
+def _gap_cell(g: dict[str, Any]) -> str:
+    cell = _fmt(None if g["rel"] is None else 100 * g["rel"], ".1f", " %")
+    if g["met"] is None:
+        return cell
+    return f"{cell} (yes)" if g["met"] else f"**{cell} (no)**"
 
 
 def training_section(results: dict[str, Any]) -> list[str]:
