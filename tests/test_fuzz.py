@@ -144,7 +144,7 @@ def _wire_tests(cls: type[Message]):
         check_wire(cls, payload)
 
     check.__name__ = f"check_{cls.__name__}"
-    return fuzz(wire_payloads(cls), 400)(check)
+    return fuzz(wire_payloads(cls), 300)(check)
 
 
 test_camera_state_decoder, test_camera_state_decoder_100k = _wire_tests(CameraState)

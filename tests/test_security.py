@@ -238,7 +238,7 @@ def test_a_controller_with_the_wrong_certificate_is_not_a_controller(tmp_path, p
             ))  # fmt: skip
         sim = subprocess.run(
             [PY, "-m", "sim_bridge", "--steps", "5", "--endpoint", endpoint, "--mavlink-out", "none",
-             "--peer-timeout", "4", *tls_flags(pki["simulator"]), "--acl-controller-cn", CONTROLLER_CN],
+             "--peer-timeout", "3", *tls_flags(pki["simulator"]), "--acl-controller-cn", CONTROLLER_CN],
             cwd=REPO, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
     assert sim.returncode == 3 and "no controller on kurl/uav1/fw/alive" in sim.stderr
