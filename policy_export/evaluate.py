@@ -1084,7 +1084,6 @@ def summarise_records(records: EpisodeRecords, protocol: Protocol) -> dict[str, 
         infov = np.array([bool(x) for x in per_episode["infov"]])
         out["p_by_step_infov"] = _mean_by_step(records.recognition_p[infov]) if infov.any() else None
         out["p_by_step_outfov"] = _mean_by_step(records.recognition_p[~infov]) if (~infov).any() else None
-        out["visible_by_step"] = _mean_by_step(records.visible.astype(float))
     return out
 
 
