@@ -177,9 +177,13 @@ def test_lossy_link_table(capsys):
     with capsys.disabled():
         print("\n" + format_table(rows))
     by = {(r["drop_percent"], r["delay_ms"]): r for r in rows}
-    assert by[(0.0, 0.0)]["commands_missed"] <= 0.02 * by[(0.0, 0.0)]["steps"]
-    for delay in (0.0, 20.0, 50.0):
-        assert by[(20.0, delay)]["commands_missed"] > by[(0.0, delay)]["commands_missed"]
+    steps = by[(0.0, 0.0)]["steps"]
+    assert by[(0.0, 0.0)]["commands_missed"] <= 0.02 * steps
+    for delay in (0.0, 20.0):  # the round trip fits the 100 ms period: only losses cost steps
+        assert by[(20.0, delay)]["commands_missed"] > by[(5.0, delay)]["commands_missed"] > by[(0.0, delay)]["commands_missed"]
+    # 2 x 50 ms cannot fit a 100 ms period: every command is a step late, and applied as such unless lost
+    assert all(by[(drop, 50.0)]["commands_missed"] >= 0.95 * steps for drop in (0.0, 5.0, 20.0))
+    assert by[(20.0, 50.0)]["commands_late"] < by[(0.0, 50.0)]["commands_late"]
     assert all(r["lost_frames_percent"] < 50.0 for r in rows)
 
 
