@@ -136,9 +136,10 @@ def test_the_failsafe_dead_reckons_the_uav(simulator):
 def test_failsafe_detection_latency_through_the_process():
     result = failsafe_detection_latency(trials=3, rtf=1.0, steps_between=5)
     print(f"\nfailsafe detection latency (watchdog 300 ms): {[round(x * 1e3, 1) for x in result['latencies_s']]} ms")
-    # never early; on time up to the scheduler: a few milliseconds on an idle machine, tens on a loaded shared one
+    # never early (the send time is read after put() returns, when the state may already be in: 2 ms of slack); on
+    # time up to the scheduler: a few milliseconds on an idle machine, tens on a loaded shared one
     latencies = sorted(result["latencies_s"])
-    assert latencies[0] >= 0.3 and latencies[1] < 0.34 and latencies[-1] < 0.6, result
+    assert latencies[0] >= 0.298 and latencies[1] < 0.34 and latencies[-1] < 0.6, result
     assert result["watchdog_trips"] == [1, 2, 3] and result["resumed"] == 3
     assert result["failsafe_commands"] >= 3 * 3 and result["failsafe_zoom_max"] == 10.0
 
