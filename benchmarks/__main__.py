@@ -337,7 +337,7 @@ def bench_training(iterations: int) -> list[Row]:
     if (REPO / "models" / "correction.npz").exists():
         from policy_export.correction import CorrectionNumpy
 
-        correction = CorrectionNumpy.load(REPO / "models" / "correction.npz", cfg)
+        correction = CorrectionNumpy.load(REPO / "models" / "correction.npz")
     ppo_cfg = dataclasses.replace(PRESETS["default"].ppo, total_steps=10**12)
     ppo = PPO(WorldModel(ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, seed=0), ppo_cfg)
     ppo.update(ppo.collect()[0])  # warm-up: allocations, first-call overheads

@@ -251,10 +251,14 @@ class ModelFiles:
     correction: Path | None
 
     @classmethod
-    def discover(cls, overrides: dict[str, Path] | None = None) -> ModelFiles:
+    def discover(
+        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None
+    ) -> ModelFiles:
+        """models/'s files (what `just train` writes), with any given paths instead."""
         policies = {name: path for name, path in DEFAULT_POLICIES.items() if path.exists()}
         policies.update(overrides or {})
-        srm, correction = MODELS / "srm.npz", MODELS / "correction.npz"
+        srm = srm or MODELS / "srm.npz"
+        correction = correction or MODELS / "correction.npz"
         return cls(policies, srm if srm.exists() else None, correction if correction.exists() else None)
 
 
@@ -433,7 +437,7 @@ def run_world_model(
         if models.correction is not None:
             from policy_export.correction import CorrectionNumpy
 
-            correction = CorrectionNumpy.load(models.correction, cfg)
+            correction = CorrectionNumpy.load(models.correction)
         driver: FirmwareDriver | PolicyDriver = PolicyDriver(models.policies[method], cfg, episodes)
     else:
         correction = PlantGimbal(episodes, cfg)
@@ -864,7 +868,7 @@ def training_curve(
         if correction_path:
             from policy_export.correction import CorrectionNumpy
 
-            correction = CorrectionNumpy.load(correction_path, cfg)
+            correction = CorrectionNumpy.load(correction_path)
         env: Any = WorldModel(
             n, cfg, Scenario(motions=MOTIONS, disturbances=DISTURBANCES), srm=srm, correction=correction, seed=seed
         )
@@ -1308,6 +1312,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=PATH",
         help="policy file for kurl or kurl_nosrm (default models/kurl_policy.onnx, models/kurl_nosrm.onnx)",
     )
+    p.add_argument("--srm", type=Path, default=None, help="the world model's SRM (default models/srm.npz)")
+    p.add_argument(
+        "--correction",
+        type=Path,
+        default=None,
+        help="the world model's correction model (default models/correction.npz)",
+    )
     p.add_argument("--workers", type=int, default=2, help="world-model runs at a time (processes)")
     p.add_argument(
         "--hil-workers",
@@ -1336,7 +1347,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
     cfg = load_config(args.config)
-    models = ModelFiles.discover(dict(args.model))
+    models = ModelFiles.discover(dict(args.model), args.srm, args.correction)
     cache = args.cache or REPO / "runs" / ("eval-cache-quick" if args.quick else "eval-cache")
     out = args.out or (REPO / "runs" / "eval-quick" if args.quick else REPO / "reports")
     jobs, notes = make_jobs(plan, cfg, models)
