@@ -242,16 +242,20 @@ def failsafe_detection_latency(trials: int = 5, rtf: float = 1.0, steps_between:
 
 # ---- tracking over a lossy, slow link ---------------------------------------------------------------------------------
 def lossy_link_run(
-    out: Path, drop: float, delay_ms: float, steps: int = 200, rtf: float = 1.0, seed: int = 7, controller: str = "kalman"
-) -> dict[str, Any]:
-    """One real-time run with the relay between the simulator and the controller; summary and relay counters."""
+    out: Path, drop: float, delay_ms: float, steps: int = 200, rtf: float = 1.0, seed: int = 7,
+    controller: str = "kalman", blackout: tuple[float, float] | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """One real-time run with the relay between the simulator and the controller; summary and relay counters.
+
+    `blackout` (start, duration), wall seconds: a one-way outage of the simulator-to-controller direction."""
     out.mkdir(parents=True, exist_ok=True)
     upstream, downstream = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     with processes() as children:
         with open(out / "relay.log", "w") as relay_log:
             children.append(subprocess.Popen(
                 [PY, "-m", "sim_bridge.relay", "--upstream", upstream, "--listen", downstream, "--drop", str(drop),
-                 "--delay-ms", str(delay_ms), "--seed", str(seed), "--stats", str(out / "relay.json")],
+                 "--delay-ms", str(delay_ms), "--seed", str(seed), "--stats", str(out / "relay.json"),
+                 *(["--blackout", *map(str, blackout)] if blackout else [])],
                 stdout=relay_log, stderr=subprocess.STDOUT, cwd=REPO,
             ))  # fmt: skip
         fw = start_firmware(downstream, out / "fw.log", "--rtf", str(rtf), "--mavlink-out", "none", controller=controller)
@@ -281,6 +285,7 @@ def lossy_link_run(
         "watchdog_trips": counters.get("watchdog_trips"),
         "relay_dropped": relay["sim_to_fw"]["dropped"] + relay["fw_to_sim"]["dropped"],
         "relay_received": relay["sim_to_fw"]["received"] + relay["fw_to_sim"]["received"],
+        "relay_blacked_out": relay["sim_to_fw"]["blacked_out"],
     }
 
 

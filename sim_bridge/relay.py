@@ -4,7 +4,9 @@ It sits between the simulator and the controller as a process of its own, with t
 each other: one connects to the simulator's endpoint A, the other listens on B, where the controller connects. It
 forwards the simulator's publications (`kurl/<uav>/sim/**`) from A to B and the controller's (`kurl/<uav>/fw/**`) from
 B to A, dropping each message independently with probability `--drop` and delaying every other one by `--delay-ms`
-(a constant delay keeps the order, as a real link with latency does). Liveliness tokens are mirrored at once and never
+(a constant delay keeps the order, as a real link with latency does). `--blackout START DURATION` adds a one-way
+outage: nothing reaches the controller for DURATION seconds while its commands still reach the simulator (the
+case for which the simulator accepts failsafe commands in real time). Liveliness tokens are mirrored at once and never
 dropped: they stand for the session layer's view of who is up, which a lossy data link does not change.
 
 Subscriber callbacks only queue (no Zenoh call inside a callback); one worker thread publishes what is due.
@@ -35,8 +37,21 @@ from kurl_msgs.security import SecurityError, endpoint_protocol
 @dataclass
 class DirectionStats:
     received: int = 0
-    dropped: int = 0
+    dropped: int = 0  # by the loss model and by a blackout
+    blacked_out: int = 0
     forwarded: int = 0
+
+
+@dataclass(frozen=True)
+class Blackout:
+    """The simulator-to-controller direction goes dark from `start_s` to `start_s + duration_s` after its first
+    message (the controller's direction stays up): the controller hears nothing while its commands still arrive."""
+
+    start_s: float
+    duration_s: float
+
+    def dark(self, since_first_s: float) -> bool:
+        return self.start_s <= since_first_s < self.start_s + self.duration_s
 
 
 @dataclass
@@ -84,12 +99,16 @@ class LossyLink:
 class Relay:
     """Two Zenoh sessions and the worker that carries messages between them through a `LossyLink`."""
 
-    def __init__(self, uav_id: str, upstream: str, listen: str, link: LossyLink) -> None:
+    def __init__(
+        self, uav_id: str, upstream: str, listen: str, link: LossyLink, blackout: Blackout | None = None
+    ) -> None:
         import zenoh
 
         self.uav_id = uav_id
         self.stats = RelayStats()
         self._link = link
+        self._blackout = blackout
+        self._first_sim_message: float | None = None
         self._cond = threading.Condition()
         self._stopped = False
         self._token_ops: list[tuple[Any, str, bool]] = []  # (session, key, present), applied by the worker
@@ -114,9 +133,16 @@ class Relay:
     def _on_sample(self, target: Any, stats: DirectionStats) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
             item = (target, str(sample.key_expr), sample.payload.to_bytes(), stats)
+            now = time.monotonic()
             with self._cond:
                 stats.received += 1
-                if self._link.offer(time.monotonic(), item):
+                if stats is self.stats.sim_to_fw and self._blackout is not None:
+                    self._first_sim_message = self._first_sim_message or now
+                    if self._blackout.dark(now - self._first_sim_message):
+                        stats.dropped += 1
+                        stats.blacked_out += 1
+                        return
+                if self._link.offer(now, item):
                     self._cond.notify()
                 else:
                     stats.dropped += 1
@@ -188,11 +214,11 @@ def _probability(text: str) -> float:
     return value
 
 
-def _milliseconds(text: str) -> float:
+def _non_negative(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected milliseconds, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (math.isfinite(value) and value >= 0.0):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
@@ -220,8 +246,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", type=_endpoint, required=True, help="the endpoint the controller connects to")
     p.add_argument("--uav-id", type=_uav_id, default="uav1")
     p.add_argument("--drop", type=_probability, default=0.0, help="probability that a message is dropped")
-    p.add_argument("--delay-ms", type=_milliseconds, default=0.0, help="delay of every message not dropped")
+    p.add_argument("--delay-ms", type=_non_negative, default=0.0, help="delay of every message not dropped")
     p.add_argument("--seed", type=int, default=0, help="seed of the drop pattern")
+    p.add_argument("--blackout", type=_non_negative, nargs=2, metavar=("START_S", "DURATION_S"), default=None,
+                   help="drop everything from the simulator to the controller for DURATION_S seconds, START_S seconds "
+                        "after its first message (a one-way outage)")  # fmt: skip
     p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON) on exit")
     return p
 
@@ -234,7 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        relay = Relay(args.uav_id, args.upstream, args.listen, LossyLink(args.drop, args.delay_ms / 1e3, args.seed))
+        blackout = Blackout(*args.blackout) if args.blackout else None
+        link = LossyLink(args.drop, args.delay_ms / 1e3, args.seed)
+        relay = Relay(args.uav_id, args.upstream, args.listen, link, blackout)
     except zenoh.ZError as exc:
         print(f"relay: cannot open {args.upstream} / {args.listen}: {exc}", file=sys.stderr)
         return 2

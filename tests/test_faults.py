@@ -23,7 +23,8 @@ from ground_station.telemetry import TelemetryState
 from ground_station.tlog import parse_tlog
 from kurl_msgs import keys
 from kurl_msgs.bus import Inbox, zenoh_config
-from kurl_msgs.wire import CameraState
+from kurl_msgs.wire import CameraState, GimbalCmd, GimbalMode
+from sim_bridge.__main__ import RealtimeChoice, choose_realtime_command
 from sim_bridge.hil import free_port
 from sim_bridge.relay import LossyLink
 from tests.mavproxy_helper import free_udp_port
@@ -159,6 +160,46 @@ def test_simulator_killed_controller_failsafes_then_resumes_with_a_new_one(tmp_p
     assert summary["commands_missed"] <= 3 and summary["lost_frames_percent"] < 5.0
     log = (tmp_path / "fw.log").read_text()
     assert log.count("failsafe: no camera state") >= 1 and "control resumed" in log
+
+
+# ---- real-time command choice --------------------------------------------------------------------------------------
+def test_realtime_choice_prefers_the_steps_own_command_then_the_newest_late_or_failsafe_one():
+    def cmd(step: int, mode: int = GimbalMode.TRACK, episode: int = 2) -> GimbalCmd:
+        return GimbalCmd(step, 0, episode=episode, mode=mode, pitch_deg=float(step))
+
+    own, late, older, failsafe = cmd(10), cmd(9), cmd(8), cmd(7, GimbalMode.FAILSAFE)
+    assert choose_realtime_command([late, own, failsafe], 2, 10, 8) == RealtimeChoice(own, "on_time", 2)
+    assert choose_realtime_command([older, late], 2, 10, 7) == RealtimeChoice(late, "late", 1)
+    assert choose_realtime_command([late, failsafe], 2, 10, 7) == RealtimeChoice(failsafe, "failsafe", 1)
+    # a failsafe command answers no step: accepted whatever its step and episode; nothing else from the past is
+    assert choose_realtime_command([cmd(3, GimbalMode.FAILSAFE, episode=0)], 2, 10, 9).kind == "failsafe"
+    assert choose_realtime_command([late, cmd(9, episode=1), cmd(11)], 2, 10, 9) == RealtimeChoice(None, "none", 3)
+    assert choose_realtime_command([], 2, 10, None) == RealtimeChoice(None, "none", 0)
+    # a failsafe command never passes for the step's own answer, even with its step id
+    assert choose_realtime_command([cmd(10, GimbalMode.FAILSAFE)], 2, 10, 9).kind == "failsafe"
+
+
+# ---- a one-way outage: the controller hears nothing, the simulator still hears the controller ----------------------
+def test_one_way_outage_the_simulator_flies_the_failsafe_commands(tmp_path):
+    rtf, steps, dark_s = 2.0, 120, 1.5  # the outage: 1.5 s of wall clock = 30 control periods at rtf 2
+    row = lossy_link_run(tmp_path / "blackout", drop=0.0, delay_ms=0.0, steps=steps, rtf=rtf, blackout=(1.0, dark_s))
+    rows = read_rows(tmp_path / "blackout")
+    modes = np.array([int(r["cmd_mode"]) for r in rows])
+    # the steps flown on failsafe commands, in clusters (on a busy machine a period may see none, and hold): the
+    # largest is the outage less the watchdog's 3 periods
+    failsafe = np.flatnonzero(modes == GimbalMode.FAILSAFE)
+    clusters = np.split(failsafe, np.flatnonzero(np.diff(failsafe) > 3) + 1)
+    block = max(clusters, key=len)
+    window = np.arange(block[0], block[-1] + 1)
+    periods = round(dark_s * rtf / 0.1)
+    assert row["relay_blacked_out"] > 0 and row["watchdog_trips"] >= 1
+    assert periods - 8 <= len(window) <= periods + 2 and len(block) >= 0.6 * len(window)
+    assert GimbalMode.TRACK not in modes[window]  # the controller, hearing nothing, never sent a tracking command
+    outage = [rows[k] for k in window]
+    assert all(int(r["in_image"]) for r in outage)  # pointing at the prediction, zoomed out: the target stays in view
+    assert float(outage[-1]["zoom"]) < float(outage[0]["zoom"])
+    tail = rows[-25:]  # after it, the controller is back in charge and tracking
+    assert all(int(r["cmd_mode"]) == GimbalMode.TRACK and int(r["in_image"]) for r in tail)
 
 
 # ---- a lossy, slow link ----------------------------------------------------------------------------------------------
