@@ -321,7 +321,9 @@ class OnboardController:
             self._enter_failsafe(now)
         if now < self._next_failsafe_at:
             return None
-        self._next_failsafe_at = max(self._next_failsafe_at + self.failsafe_period_s, now)
+        following = self._next_failsafe_at + self.failsafe_period_s
+        # after a stall, one command now and the next a period later: no burst to catch up with slots long gone
+        self._next_failsafe_at = following if following > now else now + self.failsafe_period_s
         return self.failsafe_command(now)
 
     def _enter_failsafe(self, now: float) -> None:
@@ -508,7 +510,7 @@ def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._E
     key_text = args.signing_key or environ.get("KURL_MAVLINK_KEY")
     signing_key = None
     if key_text:
-        from firmware_sim.mavlink_camera import parse_signing_key
+        from kurl_msgs.mavlink import parse_signing_key
 
         signing_key = parse_signing_key(key_text)
     kind, model = resolve_controller(args.controller, args.model)
@@ -633,7 +635,7 @@ def _report_events(onboard: OnboardController, link) -> None:
         level, text = onboard.events.popleft()
         print(f"firmware: {text}", flush=True)
         if link is not None:
-            from firmware_sim.mavlink_camera import mavlink
+            from kurl_msgs.mavlink import mavlink
 
             severity = {"warning": mavlink.MAV_SEVERITY_WARNING, "notice": mavlink.MAV_SEVERITY_NOTICE}
             link.statustext(text, severity.get(level, mavlink.MAV_SEVERITY_INFO))
