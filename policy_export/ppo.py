@@ -27,8 +27,18 @@ Determinism. Given `PPOConfig.seed`, initialisation (torch.manual_seed), action 
 minibatch order (a numpy Generator) and the environment (its own numpy Generator) are seeded; with the thread
 count fixed (torch.set_num_threads) the run is bit-reproducible on CPU.
 
-Deviations from the paper's numbers are the fields of `PPOConfig` whose comment says "deviation"; the values and
-their measured effect are in the report of `just train` and in policy_export/train.py.
+`PPOConfig()` holds the paper's numbers (γ 0.99, λ 0.95, clip 0.2, Adam 1e-4 / 2e-4, minibatch 256); what
+`just train` changes, and why, is in policy_export/train.py (PRESETS). Measured here, one seed each, N = 512:
+  * learning rates 1e-3 / 1e-3 instead of 1e-4 / 2e-4: with the paper's, after 3M steps the policy still sat in
+    the zoom-out optimum (11x, p 0.003); with 1e-3 it zooms in after ~1.2M steps and reaches the quality bar by
+    ~5M. Decaying the rates linearly to 0 over 6M steps made it worse (world-model Ro 67 % instead of 0.5-13 %).
+  * INPUT_SCALE ×16 on x/w, y/h (×4: the target was kept in view in 65 % of the steps after 0.8M steps, ×16: 98 %
+    after 0.5M): the offsets that matter at 400x are a few hundredths of the image.
+  * torch_threads 1, not 2: on two shared cores a second torch thread gains ~10 % in the update when the other core
+    is free and collapses to ~2 % of the speed when another process holds it (371 vs 17,700 steps/s measured);
+    `just train` trains the ablation on the other core instead.
+  * not in the paper, standard PPO practice: advantage normalisation, gradient-norm clipping 0.5, clipped value
+    loss, bootstrapped time limits; no entropy bonus (as the paper).
 """
 
 from __future__ import annotations
@@ -48,12 +58,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (the universal alias)
 
-from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM
+from kurl_msgs.layout import ACTION_AXES, ACTION_HEADS, ACTION_LEVELS, OBS_DIM
 
 POLICY_INPUT_DIM = OBS_DIM + ACTION_HEADS
 # Scale of [x/w, y/h, z/zmax, area/(w·h), f, prev_action × 4] that makes each input of order one.
 INPUT_SCALE = (16.0, 16.0, 1.0, 2000.0, 1.0, 0.5, 0.5, 0.5, 0.5)
 LEVEL_OFFSET = ACTION_LEVELS // 2  # action index 0..4 ↔ the paper's integer -2..2
+ROLL_HEAD = ACTION_AXES.index("roll")
 
 
 @dataclass(frozen=True)
@@ -72,11 +83,13 @@ class PPOConfig:
     clip: float = 0.2
     lr_actor: float = 1e-4
     lr_critic: float = 2e-4
+    lr_final_fraction: float = 1.0  # learning rates decay linearly to this fraction of their start (1: constant)
     entropy_coef: float = 0.0
     max_grad_norm: float = 0.5
     hidden: int = 64
     layers: int = 1
-    torch_threads: int = 2
+    roll_hold_logit: float = 0.0  # initial logit of the roll head's "hold" level (ActorCritic); 0: uniform
+    torch_threads: int = 1  # deviation from 2: see the module docstring
     checkpoint_every: int = 10  # iterations
 
     def to_json(self) -> str:
@@ -129,11 +142,17 @@ class RecurrentNet(nn.Module):
 class ActorCritic(nn.Module):
     """The actor (four 5-way softmax heads from one fused Linear(H, 20)) and the critic, each recurrent."""
 
-    def __init__(self, hidden: int = 64, layers: int = 1) -> None:
+    def __init__(self, hidden: int = 64, layers: int = 1, roll_hold_logit: float = 0.0) -> None:
         super().__init__()
         self.hidden, self.layers = hidden, layers
         self.actor = RecurrentNet(ACTION_HEADS * ACTION_LEVELS, hidden, layers, out_std=0.01)
         self.critic = RecurrentNet(1, hidden, layers, out_std=1.0)
+        if roll_hold_logit:
+            # A prior, not a constraint: rolling the image about the optical axis never helps the task (p and the
+            # pixel offsets' length do not depend on it), but a near-uniform roll head random-walks the image
+            # rotation, which the observation does not show. Start the roll head at "hold".
+            with torch.no_grad():
+                self.actor.head.bias[ROLL_HEAD * ACTION_LEVELS + LEVEL_OFFSET] = roll_hold_logit
 
     def initial_state(self, batch: int) -> torch.Tensor:
         return torch.zeros(self.layers, batch, self.hidden)
@@ -344,7 +363,7 @@ class PPO:
         self.env, self.cfg = env, cfg
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.train_config = train_config or {}
-        self.model = ActorCritic(cfg.hidden, cfg.layers)
+        self.model = ActorCritic(cfg.hidden, cfg.layers, cfg.roll_hold_logit)
         self.opt_actor = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr_actor, eps=1e-5)
         self.opt_critic = torch.optim.Adam(self.model.critic.parameters(), lr=cfg.lr_critic, eps=1e-5)
         self.sample_gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -447,9 +466,20 @@ class PPO:
         return ro, stats
 
     # -- learning ------------------------------------------------------------------------------------------------
+    def _set_learning_rates(self) -> float:
+        """Linear decay over the run (by global step) to `lr_final_fraction`; returns the current factor."""
+        cfg = self.cfg
+        progress = min(1.0, self.global_step / max(cfg.total_steps, 1))
+        factor = 1.0 - (1.0 - cfg.lr_final_fraction) * progress
+        for opt, lr in ((self.opt_actor, cfg.lr_actor), (self.opt_critic, cfg.lr_critic)):
+            for group in opt.param_groups:
+                group["lr"] = lr * factor
+        return factor
+
     def update(self, ro: Rollout) -> dict[str, float]:
         """PPO epochs over the rollout's chunks; returns mean losses and diagnostics."""
         cfg, model = self.cfg, self.model
+        self._set_learning_rates()
         data = ChunkedRollout(ro, cfg.segment_len)
         totals: dict[str, float] = {}
         batches = 0

@@ -5,11 +5,28 @@
 SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → PPO with the SRM reward → export
 DIR/kurl_policy.onnx → PPO without the SRM reward → DIR/kurl_nosrm.onnx → a quick evaluation in the world
 model, printed as a table (Ro on the paper's signal-loss protocol, mean p over time, CLE).
-Artefacts under DIR (default models/): srm.npz, correction.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt,
-train_log.csv), eval.json. `--resume` reuses finished stages and continues PPO from its checkpoints.
+Artefacts under DIR (default models/): srm.npz, correction.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt, best.pt,
+train_log.csv), train_report.json. `--resume` reuses finished stages and continues PPO from its checkpoints.
+
+Recipe of the `default` preset and why (world-model figures with the greedy policy, ONNX Runtime, 200 episodes):
+  * PPO with learning rates 1e-3 (policy_export.ppo explains the deviation), 512 environments × 128 steps per
+    iteration, 4 epochs, 256 chunks of 32 steps per minibatch, GRU 64, 6M steps in the training scenario
+    (policy_export.world_model.training_scenario: all motions × disturbances, two random loss windows per episode
+    drawn with probability 0.6, randomised orbits). The ablation: the same with m = 0, 2M steps.
+  * Best-iterate selection (BestPolicy): with a constant learning rate successive iterates differ a lot on the loss
+    protocol (one run: Ro 0 % at 5.2M steps, 13 % at 6M); every second iteration of the last 60 % the greedy actor
+    flies 100 held-out episodes, and the best by `selection_score` is exported.
+  * The ablation trains in a second process on the second core, so the chain takes about one PPO run's time.
 """
 
 from __future__ import annotations
+
+import os
+
+# The world model multiplies [N, ~20] matrices (SRM, correction model): OpenBLAS threads only add synchronisation,
+# and with another busy process on the machine they spin (measured: 37 → 5 ms per world-model step at N = 4096).
+# Set before numpy loads OpenBLAS; torch keeps its own threads (PPOConfig.torch_threads).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import dataclasses
@@ -17,7 +34,8 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -123,6 +141,17 @@ def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlCo
     )
 
 
+@contextmanager
+def single_torch_thread() -> Iterator[None]:
+    """Batch-of-a-hundred inference is fastest on one thread (2 threads: 5x slower on a loaded machine)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def torch_policy(model: ActorCritic) -> PolicyStep:
     """The actor as a numpy step function (batched, greedy decisions are taken by the caller)."""
     from policy_export.export import OnnxActor
@@ -168,13 +197,17 @@ class Preset:
     correction_epochs: int = 60
     dataset_workers: int = 2
     episode_steps: int | None = None  # override of cfg.time.episode_steps (tiny only)
+    select_every: int = 2  # iterations between evaluations for the best-policy selection
+    select_from: float = 0.4  # ... from this fraction of the run on
+    select_episodes: int = 100
+    parallel_ablation: bool = True  # train the no-SRM ablation in a second process, on the second core
 
 
 PRESETS = {
     "default": Preset(
         srm_samples=24_000, correction_samples=8_000,
         ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3),
-        nosrm_steps=3_000_000, eval_episodes=200,
+        nosrm_steps=2_000_000, eval_episodes=200,
     ),
     "tiny": Preset(
         srm_samples=400, correction_samples=200,
@@ -182,6 +215,7 @@ PRESETS = {
                       epochs=1, hidden=16, checkpoint_every=1),
         nosrm_steps=16 * 32, eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
         episode_steps=160,  # still past the loss protocol's step 120
+        select_every=1, select_episodes=4, parallel_ablation=False,
     ),
 }
 
@@ -210,6 +244,50 @@ def build_srm_dataset(n: int, seed: int, workers: int) -> dict[str, np.ndarray]:
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             parts = list(pool.map(_srm_dataset_part, shares, [seed * 1000 + w for w in range(workers)]))
     return {key: np.concatenate([p[key] for p in parts]) for key in ("features", "labels")}
+
+
+def selection_score(result: EvalResult) -> float:
+    """Lower is better: frames lost after a signal loss and in normal tracking, then how fast p reaches 0.9."""
+    reach = result.p_step_reaching_0_9 if result.p_step_reaching_0_9 is not None else len(result.p_by_step)
+    return result.ro_percent + result.lost_frames_percent + 0.05 * reach
+
+
+class BestPolicy:
+    """Keeps the actor that scores best (`selection_score`) in the world model during the second part of a run.
+
+    PPO's last iterate is noisy (with a constant learning rate the loss-protocol Ro of successive iterates varied
+    from 0 to 13 % in one run): every `every` iterations from `start_iteration` on, the greedy actor flies held-out
+    episodes, with seeds other than the final evaluation's, and the best one is saved to `path`.
+    """
+
+    def __init__(self, ppo: PPO, cfg: KurlConfig, srm: Any, correction: Any, path: Path, every: int,
+                 start_iteration: int, episodes: int, seed: int) -> None:
+        self.ppo, self.cfg, self.srm, self.correction, self.path = ppo, cfg, srm, correction, path
+        self.every, self.start_iteration, self.episodes, self.seed = every, start_iteration, episodes, seed
+        self.score, self.iteration = math.inf, None
+        if path.exists():
+            saved = torch.load(path, weights_only=False)
+            self.score, self.iteration = saved["score"], saved["iteration"]
+
+    def __call__(self, stats: Any) -> None:
+        final = stats.steps >= self.ppo.cfg.total_steps
+        if stats.iteration < self.start_iteration or (stats.iteration % self.every and not final):
+            return
+        model = self.ppo.model
+        with single_torch_thread():
+            result = evaluate(torch_policy(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
+                              self.episodes, self.seed)
+        score = selection_score(result)
+        if score < self.score:
+            self.score, self.iteration = score, stats.iteration
+            torch.save({"model": model.state_dict(), "score": score, "iteration": stats.iteration,
+                        "ro_percent": result.ro_percent, "lost_frames_percent": result.lost_frames_percent,
+                        "p_step_reaching_0_9": result.p_step_reaching_0_9}, self.path)
+
+    def load_best(self) -> None:
+        """Put the best actor (and its critic) into the PPO's model."""
+        if self.path.exists():
+            self.ppo.model.load_state_dict(torch.load(self.path, weights_only=False)["model"])
 
 
 @dataclass
@@ -296,16 +374,24 @@ class Chain:
                          seed=self.seed + 7)
         run_dir = self.out / "checkpoints" / name
         ppo = PPO(env, ppo_cfg, out_dir=run_dir, train_config=train_config)
-        checkpoint = run_dir / "checkpoint.pt"
+        checkpoint, best_path = run_dir / "checkpoint.pt", run_dir / "best.pt"
         if self.resume and checkpoint.exists():
             ppo.load(checkpoint)
-        elif (run_dir / "train_log.csv").exists():
-            (run_dir / "train_log.csv").unlink()  # a fresh run starts a fresh curve
-        history = ppo.train(progress=self.progress)
+        else:
+            for stale in (run_dir / "train_log.csv", best_path):  # a fresh run starts a fresh curve and selection
+                stale.unlink(missing_ok=True)
+        iterations = math.ceil(total_steps / (ppo_cfg.num_envs * ppo_cfg.rollout_steps))
+        best = BestPolicy(ppo, self.cfg, srm, correction, best_path, self.preset.select_every,
+                          max(1, int(self.preset.select_from * iterations)), self.preset.select_episodes,
+                          seed=self.seed + 20_000)
+        history = ppo.train(progress=self.progress, on_iteration=best)
         last = history[-1] if history else None
+        best.load_best()
+        train_config.update(selected_iteration=best.iteration, selection_score=best.score)
         self._stage(f"ppo {name}", start, f"{ppo.global_step:,} steps" + (
             f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
-            f"p {last.env.get('p', math.nan):.2f}" if last else ""))
+            f"p {last.env.get('p', math.nan):.2f}" if last else "") +
+            f"; best of the second half: iteration {best.iteration} (score {best.score:.2f})")
         start = time.perf_counter()
         report = export_policy(ppo.model, onnx_path, self.cfg, train_config, srm=srm, correction=correction)
         assert report is not None
@@ -318,12 +404,26 @@ class Chain:
         t0 = time.perf_counter()
         srm = self.srm()
         correction = self.correction()
-        policies = {
-            "kurl": self.policy("kurl", True, self.preset.ppo.total_steps, srm, correction,
-                                self.out / "kurl_policy.onnx"),
-            "kurl_nosrm": self.policy("nosrm", False, self.preset.nosrm_steps, srm, correction,
-                                      self.out / "kurl_nosrm.onnx"),
-        }
+        kurl_args = ("kurl", True, self.preset.ppo.total_steps, self.out / "kurl_policy.onnx")
+        nosrm_args = ("nosrm", False, self.preset.nosrm_steps, self.out / "kurl_nosrm.onnx")
+        if self.preset.parallel_ablation:
+            # Each PPO run is single-threaded (PPOConfig.torch_threads): the ablation takes the second core in a
+            # spawned process (spawn, not fork: this process holds torch threads) while this one trains KURL.
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+                ablation = pool.submit(_policy_worker, self.preset, self.out, self.seed, self.resume, *nosrm_args)
+                kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
+                nosrm, stages = ablation.result()
+            for stage in stages:
+                self.stages.append(stage)
+                if self.progress:
+                    print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (in parallel)", flush=True)
+        else:
+            kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
+            nosrm = self.policy(*nosrm_args[:3], srm, correction, nosrm_args[3])
+        policies = {"kurl": kurl, "kurl_nosrm": nosrm}
         start = time.perf_counter()
         results = {}
         for name, path in policies.items():
@@ -339,6 +439,18 @@ class Chain:
         return results
 
 
+def _policy_worker(preset: Preset, out: Path, seed: int, resume: bool, name: str, use_srm: bool, total_steps: int,
+                   onnx_path: Path) -> tuple[Path, list[Stage]]:
+    """One PPO stage in a spawned process, with the SRM and correction model the parent saved."""
+    from policy_export.correction import CorrectionNumpy
+    from policy_export.srm import SrmNumpy
+
+    chain = Chain(preset, out, seed, resume, progress=False)
+    path = chain.policy(name, use_srm, total_steps, SrmNumpy.load(out / "srm.npz"),
+                        CorrectionNumpy.load(out / "correction.npz"), onnx_path)
+    return path, chain.stages
+
+
 def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
     """The quick evaluation as a table (rich)."""
     from rich.console import Console
@@ -348,7 +460,8 @@ def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
     table.add_column("figure")
     for name in results:
         table.add_column(name, justify="right")
-    marks = (0, 20, 40, 60, 100, 200, 399)
+    steps = min(len(r.p_by_step) for r in results.values())
+    marks = tuple(k for k in (0, 20, 40, 60, 100, 200, 399) if k < steps - 1) + (steps - 1,)
     rows = [
         ("Ro % (loss at 100 for 20 steps)", lambda r: f"{r.ro_percent:.2f}"),
         ("inFoV / outFoV at step 120", lambda r: f"{r.infov} / {r.outfov}"),

@@ -28,16 +28,18 @@ Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` f
 protocol: step 100 for 20 steps) and/or draws random windows per episode (training: up to two, 5-30 steps each),
 so that the memory learns to carry the target through them.
 
-Scenarios: every environment has a fixed (motion, disturbance) pair for the model's lifetime, assigned
-round-robin over the scenario's lists, so a training batch holds every combination in equal shares. The
-`vehicle` disturbance changes how the vehicle drives; `uav` enables the camera vibration. Domain randomisation
-(per episode): UAV airspeed, orbit radius and direction; the `vehicle` disturbance varies the vehicle's speed
-(0-20 m/s) and heading.
+Scenarios: every environment has a fixed (motion, disturbance) pair for the model's lifetime, in contiguous
+blocks of equal size, so a training batch holds every combination in equal shares. The `vehicle` disturbance
+changes how the vehicle drives; `uav` enables the camera vibration. Domain randomisation (per episode): UAV
+airspeed, orbit radius and direction, the start's aim error (and optionally its zoom); the `vehicle` disturbance
+varies the vehicle's speed (0-20 m/s) and heading.
 
 Speed: the camera is observed by `observe_target`, the closed form of kurl_msgs.geometry.target_in_image for the
-earth-stabilised gimbal (tests check it against geometry to 1e-6 px); the general function builds and
-multiplies [N, 3, 3] matrices and costs ~3 ms at N = 4096, the closed form ~0.4 ms. `geometry="reference"`
-uses kurl_msgs.geometry itself.
+earth-stabilised gimbal, in float32 after the relative position (tests check it against geometry to 0.05 px);
+the general function builds and multiplies [N, 3, 3] float64 matrices and costs ~3 ms at N = 4096, the closed
+form ~0.2 ms. `geometry="reference"` uses kurl_msgs.geometry itself. numpy's float64 sin/cos are ~8x slower than
+float32's, which is why the trigonometry runs in float32. Keep OpenBLAS single-threaded (policy_export.train
+does): the SRM's and the correction model's small matrix products are much slower with threads.
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ class Scenario:
     radius_scale: tuple[float, float] = (1.0, 1.0)  # orbit radius × uniform per episode
     clockwise_fraction: float = 0.0  # share of environments orbiting clockwise (KinematicUav's default is anticlockwise)
     aim_error_deg: float = 0.0  # 1-sigma pointing error of the start state (pitch and yaw)
+    start_zoom_prob: float = 0.0  # share of episodes that start at a log-uniform zoom in start_zoom_range (training)
+    start_zoom_range: tuple[float, float] = (50.0, 400.0)
 
     def __post_init__(self) -> None:
         for m in self.motions:
@@ -208,7 +212,8 @@ class WorldModel(VectorEnv):
         geometry: str = "fast",
     ) -> None:
         """`srm`: callable features [N, 5] → p [N] (policy_export.srm.SrmNumpy); `correction`: callable
-        (gimbal_state [N, 4], action_idx [N, 4]) → next state [N, 4] (policy_export.correction.CorrectionNumpy).
+        (gimbal_state [N, 4], action_idx [N, 4]) → next state [N, 4] within the gimbal's limits
+        (policy_export.correction.CorrectionNumpy).
         `early_termination=False` flies every episode to the time limit (evaluation, as the simulator does)."""
         if geometry not in ("fast", "reference"):
             raise ValueError("geometry must be 'fast' or 'reference'")
@@ -272,6 +277,10 @@ class WorldModel(VectorEnv):
         windows = 1 + sc.random_loss_windows
         self.loss_start = np.full((n, windows), -1, dtype=np.int64)
         self.loss_end = np.full((n, windows), -1, dtype=np.int64)
+        # the windows as a per-step table [N, steps + 1]: one gather per step instead of 2·W comparisons
+        self._lost_table = np.zeros((n, cfg.time.episode_steps + 1), dtype=bool)
+        self._steps = np.arange(cfg.time.episode_steps + 1)
+        self._rows = np.arange(n)
         self._r_buffer = np.zeros((max(1, cfg.reward.terminate_window), n))
         self._r_sum = np.zeros(n)
         self._slot = 0
@@ -320,13 +329,19 @@ class WorldModel(VectorEnv):
             start[:, 1:] = np.where(drawn, rng.integers(lo, hi + 1, (k, windows - 1)), -1)
             length[:, 1:] = rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, (k, windows - 1))
         self.loss_start[idx] = start
-        self.loss_end[idx] = np.where(start >= 0, start + length, -1)
+        self.loss_end[idx] = end = np.where(start >= 0, start + length, -1)
+        steps = self._steps[None, :, None]
+        self._lost_table[idx] = ((steps >= start[:, None, :]) & (steps < end[:, None, :])).any(axis=2)
         # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
         pitch, yaw = geo.look_angles(self.target_pos[idx] - self._camera_pos(idx))
         if sc.aim_error_deg > 0:
             error = rng.normal(0.0, sc.aim_error_deg, (k, 2))
             pitch, yaw = pitch + error[:, 0], yaw + error[:, 1]
-        start_state = np.stack([pitch, yaw, np.zeros(k), np.full(k, cfg.camera.zoom_start)], axis=-1)
+        zoom = np.full(k, cfg.camera.zoom_start)
+        if sc.start_zoom_prob > 0:
+            lo, hi = np.log(sc.start_zoom_range)
+            zoom = np.where(rng.random(k) < sc.start_zoom_prob, np.exp(rng.uniform(lo, hi, k)), zoom)
+        start_state = np.stack([pitch, yaw, np.zeros(k), zoom], axis=-1)
         self.gimbal[idx] = clamp_gimbal(start_state, cfg.gimbal, cfg.camera)
         for sl, vibration in self._vibrations:
             vibration.reset(mask[sl])
@@ -378,8 +393,8 @@ class WorldModel(VectorEnv):
         return np.where(visible, self.srm(features), 0.0)
 
     def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
-        t = self.t[idx]
-        return ((t[:, None] >= self.loss_start[idx]) & (t[:, None] < self.loss_end[idx])).any(axis=1)
+        """Whether the signal is lost at each environment's current step."""
+        return self._lost_table[self._rows[idx], self.t[idx]]
 
     def _observation(self, offset: np.ndarray, area: np.ndarray, visible: np.ndarray, zoom: np.ndarray) -> np.ndarray:
         """kurl_msgs.layout.make_observation of the true image [N, 5] float32 (without its per-call conversions)."""
@@ -415,7 +430,7 @@ class WorldModel(VectorEnv):
         dt = self._dt
         # the gimbal moves; then the UAV flies towards where the vehicle is, the vehicle drives, the camera shakes
         if self.correction is not None:
-            self.gimbal = clamp_gimbal(self.correction(self.gimbal, actions), cfg.gimbal, cfg.camera)
+            self.gimbal = self.correction(self.gimbal, actions)
         else:
             self.gimbal = apply_action(self.gimbal, actions, cfg)
         self.fleet.step(self.target_pos * self._mirror, self.target_vel * self._mirror, dt)
@@ -435,23 +450,24 @@ class WorldModel(VectorEnv):
         self._slot = (self._slot + 1) % self._r_buffer.shape[0]
         terminated = (self._r_sum < cfg.reward.terminate_below) if self.early_termination else np.zeros(n, dtype=bool)
         truncated = (self.t >= cfg.time.episode_steps) & ~terminated
-        obs = self._withhold(true_obs, self._lost())
+        lost = self._lost()
+        obs = self._withhold(true_obs, lost)
+        cle = np.hypot(offset[:, 0], offset[:, 1])
         done = terminated | truncated
-        info_p, info_visible, info_offset = p, visible, offset
+        info = {"p": p, "visible": visible, "cle_px": cle, "lost": lost, "done": done}
         if done.any():
-            final_obs = obs.copy()
+            info.update(final_obs=obs.copy(), _final_obs=done, final_p=p.copy(), final_visible=visible.copy(),
+                        final_cle_px=cle.copy())
             self._reset_envs(done)
             idx = np.flatnonzero(done)
             offset0, area0, visible0, p0 = self._look(idx)
-            obs[idx] = self._withhold(self._observation(offset0, area0, visible0, self.gimbal[idx, 3]), self._lost(idx))
-            info_p, info_visible, info_offset = p.copy(), visible.copy(), offset.copy()
-            info_p[idx], info_visible[idx], info_offset[idx] = p0, visible0, offset0
-            info = self._info(info_p, info_visible, info_offset, done)
-            info["final_obs"] = final_obs
-            info["_final_obs"] = done
-            info["final_p"], info["final_visible"], info["final_cle_px"] = p, visible, np.hypot(offset[:, 0], offset[:, 1])
-        else:
-            info = self._info(info_p, info_visible, info_offset, done)
+            lost[idx] = self._lost(idx)
+            if obs is true_obs:
+                obs = obs.copy()
+            obs[idx] = self._withhold(self._observation(offset0, area0, visible0, self.gimbal[idx, 3]), lost[idx])
+            p[idx], visible[idx], cle[idx] = p0, visible0, np.hypot(offset0[:, 0], offset0[:, 1])
+        info["zoom"] = self.gimbal[:, 3].copy()
+        info["step"] = self.t.copy()
         return obs, reward, terminated, truncated, info
 
     def _info(self, p: np.ndarray, visible: np.ndarray, offset: np.ndarray, done: np.ndarray) -> dict[str, Any]:
