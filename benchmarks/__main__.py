@@ -32,8 +32,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 POLICY = REPO / "models" / "kurl_policy.onnx"
-CHECKPOINT = REPO / "models" / "checkpoints" / "kurl" / "checkpoint.pt"  # policy_export.train writes it (not in git)
-TRAIN_REPORT = REPO / "models" / "train_report.json"
+# policy_export.train writes these (not in git): the PPO checkpoint, the exported (best) actor, the chain's report
+CHECKPOINT = REPO / "models" / "checkpoints" / "kurl" / "checkpoint.pt"
+BEST_ACTOR = REPO / "models" / "checkpoints" / "kurl" / "best.pt"
+TRAIN_REPORT = REPO / "models" / "checkpoints" / "train_report.json"
 EVAL_RESULTS = REPO / "reports" / "results.json"
 
 
@@ -295,6 +297,8 @@ def bench_inference(steps: int) -> list[Row]:
 
     torch.set_num_threads(1)
     model, _, _ = load_model(CHECKPOINT)
+    if BEST_ACTOR.exists():  # the iterate that was exported (policy_export.train.BestPolicy)
+        model.load_state_dict(torch.load(BEST_ACTOR, weights_only=False)["model"])
     actor = OnnxActor(model).eval()  # the module that was exported: same inputs, same outputs
     obs, prev, h = (torch.from_numpy(feeds[k]) for k in (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN))
     h = torch.zeros_like(h)
@@ -305,10 +309,9 @@ def bench_inference(steps: int) -> list[Row]:
             _, h = actor(obs, prev, h)
             times.append(time.perf_counter() - t0)
     torch_us = float(np.median(times) * 1e6)
-    note = (
-        "same actor; the checkpoint may be newer than the ONNX file"
-        if CHECKPOINT.stat().st_mtime > POLICY.stat().st_mtime + 60
-        else ""
+    source = BEST_ACTOR if BEST_ACTOR.exists() else CHECKPOINT
+    note = f"actor from {source.relative_to(REPO)}" + (
+        ", newer than the ONNX file" if source.stat().st_mtime > POLICY.stat().st_mtime + 60 else ""
     )
     return [
         *rows,
@@ -357,7 +360,7 @@ def bench_training(iterations: int) -> list[Row]:
         )
     ]
     if not TRAIN_REPORT.exists():
-        return [*rows, Row("training", "`just train` wall time", None, "", note="no models/train_report.json")]
+        return [*rows, Row("training", "`just train` wall time", None, "", note=f"no {TRAIN_REPORT.relative_to(REPO)}")]
     report = json.loads(TRAIN_REPORT.read_text())
     stages = {s["name"]: s["wall_s"] for s in report.get("stages", [])}
     rows.append(
@@ -367,7 +370,7 @@ def bench_training(iterations: int) -> list[Row]:
             report.get("wall_s"),
             "s",
             "<= 600",
-            "from models/train_report.json",
+            f"from {TRAIN_REPORT.relative_to(REPO)}",
         )
     )
     to_kurl = sum(t for name, t in stages.items() if not name.endswith("nosrm") and name != "evaluation")

@@ -983,7 +983,7 @@ def just_train_curve(models_dir: Path = MODELS) -> dict[str, Any] | None:
         return None
     curve = [{"wall_s": float(r["wall_s"]), "steps": int(float(r["steps"])), "reward_mean": float(r["reward_mean"]),
               "p": float(r.get("env_p") or "nan")} for r in rows]  # fmt: skip
-    report_path = models_dir / "train_report.json"
+    report_path = models_dir / "checkpoints" / "train_report.json"
     wall = json.loads(report_path.read_text()).get("wall_s") if report_path.exists() else None
     return {"source": str(log_path.relative_to(REPO)) if log_path.is_relative_to(REPO) else str(log_path),
             "steps": curve[-1]["steps"], "steps_per_s": curve[-1]["steps"] / max(curve[-1]["wall_s"], 1e-9),
