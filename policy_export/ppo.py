@@ -61,8 +61,10 @@ from torch.nn import functional as F  # noqa: N812 (the universal alias)
 from kurl_msgs.layout import ACTION_AXES, ACTION_HEADS, ACTION_LEVELS, OBS_DIM
 
 POLICY_INPUT_DIM = OBS_DIM + ACTION_HEADS
+CRITIC_INPUT_DIM = POLICY_INPUT_DIM + 1  # + the signal-loss flag (privileged critic, see critic_input)
 # Scale of [x/w, y/h, z/zmax, area/(w·h), f, prev_action × 4] that makes each input of order one.
 INPUT_SCALE = (16.0, 16.0, 1.0, 2000.0, 1.0, 0.5, 0.5, 0.5, 0.5)
+CRITIC_INPUT_SCALE = (*INPUT_SCALE, 1.0)
 LEVEL_OFFSET = ACTION_LEVELS // 2  # action index 0..4 ↔ the paper's integer -2..2
 ROLL_HEAD = ACTION_AXES.index("roll")
 
@@ -96,8 +98,21 @@ class PPOConfig:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
 
+def _critic_obs(obs: torch.Tensor, info: dict[str, Any], prefix: str = "") -> torch.Tensor:
+    """[N, 6]: the unmasked observation and the loss flag from the env's info ("true_obs", "lost"); an env that
+    does not report them gets the observation itself and no loss."""
+    true_obs = info.get(prefix + "true_obs")
+    lost = info.get(prefix + "lost")
+    true_obs = obs if true_obs is None else torch.from_numpy(np.asarray(true_obs, dtype=np.float32))
+    lost = torch.zeros(obs.shape[0]) if lost is None else torch.from_numpy(np.asarray(lost, dtype=np.float32))
+    return torch.cat([true_obs, lost[:, None]], dim=-1)
+
+
 class BatchedEnv(Protocol):
-    """What PPO needs from an environment: the world model's batched, same-step auto-resetting interface."""
+    """What PPO needs from an environment: the world model's batched, same-step auto-resetting interface.
+
+    info may carry "true_obs" [N, 5] (the observation without a signal loss) and "lost" [N] for the privileged
+    critic, and "final_true_obs"/"final_lost" with "final_obs" where episodes ended."""
 
     num_envs: int
 
@@ -123,16 +138,17 @@ def _init_linear(layer: nn.Linear, std: float) -> nn.Linear:
 class RecurrentNet(nn.Module):
     """Layer 1 (Linear+tanh), layer 2 (GRU+Block), layer 3 (Linear+Block), output layer; sequence-first."""
 
-    def __init__(self, out_dim: int, hidden: int, layers: int, out_std: float) -> None:
+    def __init__(self, out_dim: int, hidden: int, layers: int, out_std: float,
+                 input_scale: tuple[float, ...] = INPUT_SCALE) -> None:
         super().__init__()
-        self.register_buffer("input_scale", torch.tensor(INPUT_SCALE, dtype=torch.float32))
-        self.encoder = _init_linear(nn.Linear(POLICY_INPUT_DIM, hidden), math.sqrt(2.0))
+        self.register_buffer("input_scale", torch.tensor(input_scale, dtype=torch.float32))
+        self.encoder = _init_linear(nn.Linear(len(input_scale), hidden), math.sqrt(2.0))
         self.gru = nn.GRU(hidden, hidden, num_layers=layers)
         self.fc = _init_linear(nn.Linear(hidden, hidden), math.sqrt(2.0))
         self.head = _init_linear(nn.Linear(hidden, out_dim), out_std)
 
     def forward(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [T, B, 9], h [layers, B, H] → (out [T, B, out_dim], h_out [layers, B, H])."""
+        """x [T, B, inputs], h [layers, B, H] → (out [T, B, out_dim], h_out [layers, B, H])."""
         z = torch.tanh(self.encoder(x * self.input_scale))
         y, h = self.gru(z, h)
         y = block(self.fc(block(y)))
@@ -146,7 +162,7 @@ class ActorCritic(nn.Module):
         super().__init__()
         self.hidden, self.layers = hidden, layers
         self.actor = RecurrentNet(ACTION_HEADS * ACTION_LEVELS, hidden, layers, out_std=0.01)
-        self.critic = RecurrentNet(1, hidden, layers, out_std=1.0)
+        self.critic = RecurrentNet(1, hidden, layers, out_std=1.0, input_scale=CRITIC_INPUT_SCALE)
         if roll_hold_logit:
             # A prior, not a constraint: rolling the image about the optical axis never helps the task (p and the
             # pixel offsets' length do not depend on it), but a near-uniform roll head random-walks the image
@@ -163,7 +179,7 @@ class ActorCritic(nn.Module):
         return out.view(*out.shape[:-1], ACTION_HEADS, ACTION_LEVELS), h
 
     def value(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [T, B, 9] → (value [T, B], h_out)."""
+        """x [T, B, 10] (critic_input) → (value [T, B], h_out)."""
         out, h = self.critic(x, h)
         return out.squeeze(-1), h
 
@@ -171,6 +187,13 @@ class ActorCritic(nn.Module):
 def policy_input(obs: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
     """Network input [..., 9] from the observation [..., 5] and the previous action [..., 4] (integers -2..2)."""
     return torch.cat([obs, prev_action], dim=-1)
+
+
+def critic_input(true_obs: torch.Tensor, lost: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+    """Critic input [..., 10]: the observation as it would be without a signal loss, the loss flag and the previous
+    action. Privileged: the critic is not exported, and with the truth it can tell a loss in which the camera keeps
+    the target from one in which it loses it, so the actor's actions during losses get low-variance advantages."""
+    return torch.cat([true_obs, lost.unsqueeze(-1).to(true_obs.dtype), prev_action], dim=-1)
 
 
 def sample_gumbel(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -195,6 +218,7 @@ class Rollout:
     """One iteration's experience, time-major [T, N, ...]; hidden states are the inputs of each step."""
 
     obs: torch.Tensor  # [T, N, 5]
+    critic_obs: torch.Tensor  # [T, N, 6]: the unmasked observation and the loss flag (critic_input)
     prev_action: torch.Tensor  # [T, N, 4] float, the paper's integers
     actions: torch.Tensor  # [T, N, 4] int64 indices 0..4
     logp: torch.Tensor  # [T, N]
@@ -251,6 +275,7 @@ class Minibatch:
     """Chunks as [L, B] sequences; `mask` is 0 on padding."""
 
     x: torch.Tensor  # [L, B, 9]
+    x_critic: torch.Tensor  # [L, B, 10]
     h_actor: torch.Tensor  # [layers, B, H] at each chunk's start
     h_critic: torch.Tensor
     actions: torch.Tensor  # [L, B, 4]
@@ -279,6 +304,7 @@ class ChunkedRollout:
 
         adv = (ro.advantages - ro.advantages.mean()) / (ro.advantages.std() + 1e-8)
         self._x = flat(policy_input(ro.obs, ro.prev_action))
+        self._x_critic = flat(torch.cat([ro.critic_obs, ro.prev_action], dim=-1))
         self._actions, self._logp, self._adv = flat(ro.actions), flat(ro.logp), flat(adv)
         self._returns, self._values = flat(ro.returns), flat(ro.values)
         layers, hidden = ro.h_actor.shape[1], ro.h_actor.shape[3]
@@ -290,7 +316,7 @@ class ChunkedRollout:
         idx = self._index[sel].T  # [L, B]
         start = self._start[sel]
         return Minibatch(
-            x=self._x[idx], h_actor=self._h_actor[start].transpose(0, 1).contiguous(),
+            x=self._x[idx], x_critic=self._x_critic[idx], h_actor=self._h_actor[start].transpose(0, 1).contiguous(),
             h_critic=self._h_critic[start].transpose(0, 1).contiguous(), actions=self._actions[idx],
             logp=self._logp[idx], advantages=self._adv[idx], returns=self._returns[idx], values=self._values[idx],
             mask=self._mask[sel].T,
@@ -300,7 +326,7 @@ class ChunkedRollout:
 def ppo_losses(model: ActorCritic, mb: Minibatch, cfg: PPOConfig) -> dict[str, torch.Tensor]:
     """Clipped surrogate, clipped value loss, entropy and diagnostics over one minibatch (masked means)."""
     logits, _ = model.logits(mb.x, mb.h_actor)
-    value, _ = model.value(mb.x, mb.h_critic)
+    value, _ = model.value(mb.x_critic, mb.h_critic)
     count = mb.mask.sum()
 
     def mean(x: torch.Tensor) -> torch.Tensor:
@@ -383,8 +409,9 @@ class PPO:
 
     # -- acting --------------------------------------------------------------------------------------------------
     def _start_envs(self) -> None:
-        obs, _ = self.env.reset(seed=self._env_seed + self.iteration)
+        obs, info = self.env.reset(seed=self._env_seed + self.iteration)
         self._obs = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+        self._critic_obs = _critic_obs(self._obs, info)
         n = self.cfg.num_envs
         self._h_actor.zero_()
         self._h_critic.zero_()
@@ -403,7 +430,8 @@ class PPO:
         cfg, model = self.cfg, self.model
         T, n, layers, hidden = cfg.rollout_steps, cfg.num_envs, cfg.layers, cfg.hidden
         ro = Rollout(
-            obs=torch.zeros(T, n, OBS_DIM), prev_action=torch.zeros(T, n, ACTION_HEADS),
+            obs=torch.zeros(T, n, OBS_DIM), critic_obs=torch.zeros(T, n, OBS_DIM + 1),
+            prev_action=torch.zeros(T, n, ACTION_HEADS),
             actions=torch.zeros(T, n, ACTION_HEADS, dtype=torch.int64), logp=torch.zeros(T, n),
             values=torch.zeros(T, n), rewards=torch.zeros(T, n), dones=torch.zeros(T, n, dtype=torch.bool),
             episode_start=torch.zeros(T, n, dtype=torch.bool), h_actor=torch.zeros(T, layers, n, hidden),
@@ -414,10 +442,12 @@ class PPO:
         info_sums = dict.fromkeys(ENV_INFO_KEYS, 0.0)
         for t in range(T):
             x = policy_input(self._obs, self._prev_action)[None]
-            ro.obs[t], ro.prev_action[t], ro.episode_start[t] = self._obs, self._prev_action, self._episode_start
+            x_critic = torch.cat([self._critic_obs, self._prev_action], dim=-1)[None]
+            ro.obs[t], ro.critic_obs[t], ro.prev_action[t] = self._obs, self._critic_obs, self._prev_action
+            ro.episode_start[t] = self._episode_start
             ro.h_actor[t], ro.h_critic[t] = self._h_actor, self._h_critic
             logits, self._h_actor = model.logits(x, self._h_actor)
-            value, self._h_critic = model.value(x, self._h_critic)
+            value, self._h_critic = model.value(x_critic, self._h_critic)
             action = sample_gumbel(logits[0], self.sample_gen)
             ro.actions[t] = action
             ro.logp[t] = joint_log_prob(logits[0], action)[0]
@@ -428,8 +458,9 @@ class PPO:
             prev_action = (action - LEVEL_OFFSET).float()
             if truncated.any():  # bootstrap the time limit with V(final observation)
                 idx = torch.from_numpy(np.flatnonzero(truncated))
-                final_obs = torch.from_numpy(np.asarray(info["final_obs"], dtype=np.float32))[idx]
-                x_final = policy_input(final_obs, prev_action[idx])[None]
+                final_obs = torch.from_numpy(np.asarray(info["final_obs"], dtype=np.float32))
+                final = _critic_obs(final_obs, info, prefix="final_")[idx]
+                x_final = torch.cat([final, prev_action[idx]], dim=-1)[None]
                 v_final, _ = model.value(x_final, self._h_critic[:, idx])
                 reward_t[idx] += cfg.gamma * v_final[0]
             ro.rewards[t] = reward_t
@@ -449,11 +480,12 @@ class PPO:
             self._prev_action = prev_action
             self._episode_start = done_t
             self._obs = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+            self._critic_obs = _critic_obs(self._obs, info)
             for key in ENV_INFO_KEYS:
                 if key in info:
                     info_sums[key] += float(np.mean(info[key]))
-        x = policy_input(self._obs, self._prev_action)[None]
-        ro.last_value = model.value(x, self._h_critic)[0][0]
+        x_critic = torch.cat([self._critic_obs, self._prev_action], dim=-1)[None]
+        ro.last_value = model.value(x_critic, self._h_critic)[0][0]
         ro.advantages, ro.returns = gae(ro.rewards, ro.values, ro.dones, ro.last_value, cfg.gamma, cfg.gae_lambda)
         self.global_step += T * n
         stats = {

@@ -6,7 +6,7 @@ SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction mode
 DIR/kurl_policy.onnx → PPO without the SRM reward → DIR/kurl_nosrm.onnx → a quick evaluation in the world
 model, printed as a table (Ro on the paper's signal-loss protocol, mean p over time, CLE).
 Artefacts under DIR (default models/): srm.npz, correction.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt, best.pt,
-train_log.csv), train_report.json. `--resume` reuses finished stages and continues PPO from its checkpoints.
+train_log.csv, train_report.json). `--resume` reuses finished stages and continues PPO from its checkpoints.
 
 Recipe of the `default` preset and why (world-model figures with the greedy policy, ONNX Runtime, 200 episodes):
   * PPO with learning rates 1e-3 (policy_export.ppo explains the deviation), 512 environments × 128 steps per
@@ -433,7 +433,9 @@ class Chain:
         total = time.perf_counter() - t0
         report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
                   "evaluation": {k: v.as_dict() for k, v in results.items()}}
-        (self.out / "train_report.json").write_text(json.dumps(report, indent=1, default=str))
+        report_path = self.out / "checkpoints" / "train_report.json"  # beside the other uncommitted artefacts
+        report_path.parent.mkdir(parents=True, exist_ok=True)
+        report_path.write_text(json.dumps(report, indent=1, default=str))
         if self.progress:
             print_table(results, total)
         return results

@@ -22,6 +22,8 @@ last 50 steps.
 
 Truncation at `cfg.time.episode_steps`. Finished environments reset in the same step (gymnasium's SAME_STEP
 autoreset): the returned observation is the new episode's first, `info["final_obs"]` holds the last one.
+info: p, visible, cle_px, zoom, lost, step, done, and "true_obs" (the observation without the signal loss, for a
+privileged critic); "final_*" versions where episodes ended.
 Start state as the paper: 50x, aimed at the target (plus an optional aim error for training).
 
 Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` fixes a loss window (the paper's
@@ -292,8 +294,11 @@ class WorldModel(VectorEnv):
             self._build(seed)
         self._reset_envs(np.ones(self.num_envs, dtype=bool))
         offset, area, visible, p = self._look(slice(None))
-        obs = self._withhold(self._observation(offset, area, visible, self.gimbal[:, 3]), self._lost())
-        return obs, self._info(p, visible, offset, np.zeros(self.num_envs, dtype=bool))
+        true_obs = self._observation(offset, area, visible, self.gimbal[:, 3])
+        obs = self._withhold(true_obs, self._lost())
+        info = self._info(p, visible, offset, np.zeros(self.num_envs, dtype=bool))
+        info["true_obs"] = true_obs
+        return obs, info
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         """New episodes for the environments in `mask` [N] bool."""
@@ -454,17 +459,18 @@ class WorldModel(VectorEnv):
         obs = self._withhold(true_obs, lost)
         cle = np.hypot(offset[:, 0], offset[:, 1])
         done = terminated | truncated
-        info = {"p": p, "visible": visible, "cle_px": cle, "lost": lost, "done": done}
+        info = {"p": p, "visible": visible, "cle_px": cle, "lost": lost, "done": done, "true_obs": true_obs}
         if done.any():
-            info.update(final_obs=obs.copy(), _final_obs=done, final_p=p.copy(), final_visible=visible.copy(),
-                        final_cle_px=cle.copy())
+            info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(), final_lost=lost.copy(),
+                        final_p=p.copy(), final_visible=visible.copy(), final_cle_px=cle.copy())
             self._reset_envs(done)
             idx = np.flatnonzero(done)
             offset0, area0, visible0, p0 = self._look(idx)
             lost[idx] = self._lost(idx)
             if obs is true_obs:
                 obs = obs.copy()
-            obs[idx] = self._withhold(self._observation(offset0, area0, visible0, self.gimbal[idx, 3]), lost[idx])
+            true_obs[idx] = self._observation(offset0, area0, visible0, self.gimbal[idx, 3])
+            obs[idx] = self._withhold(true_obs[idx], lost[idx])
             p[idx], visible[idx], cle[idx] = p0, visible0, np.hypot(offset0[:, 0], offset0[:, 1])
         info["zoom"] = self.gimbal[:, 3].copy()
         info["step"] = self.t.copy()

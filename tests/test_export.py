@@ -136,14 +136,14 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     from policy_export.train import PRESETS, Chain
 
     results = Chain(PRESETS["tiny"], tmp_path, seed=0, resume=False, progress=False).run()
-    for name in ("srm.npz", "correction.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "train_report.json",
+    for name in ("srm.npz", "correction.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "checkpoints/train_report.json",
                  "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv", "checkpoints/nosrm/checkpoint.pt"):
         assert (tmp_path / name).is_file(), name
     assert set(results) == {"kurl", "kurl_nosrm"}
     for result in results.values():
         assert 0.0 <= result.ro_percent <= 100.0 and result.infov + result.outfov == result.episodes
         assert len(result.p_by_step) == 160
-    report = json.loads((tmp_path / "train_report.json").read_text())
+    report = json.loads((tmp_path / "checkpoints/train_report.json").read_text())
     assert {"srm", "correction"} <= set(report["metrics"])
     assert report["metrics"]["srm"]["n_train"] + report["metrics"]["srm"]["n_holdout"] == 400
     kurl = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_policy.onnx")).metadata_props}

@@ -83,7 +83,7 @@ def test_actor_heads_and_initial_policy():
     x = torch.randn(3, 5, 9)
     logits, h = model.logits(x, model.initial_state(5))
     assert logits.shape == (3, 5, 4, 5) and h.shape == (1, 5, 16)
-    value, _ = model.value(x, model.initial_state(5))
+    value, _ = model.value(torch.randn(3, 5, 10), model.initial_state(5))
     assert value.shape == (3, 5)
     # small policy-head weights: the first policy is close to uniform on every head
     assert torch.softmax(logits, -1).sub(0.2).abs().max() < 0.05
@@ -111,6 +111,20 @@ def test_collect_stores_the_hidden_state_the_update_replays():
     losses = ppo.evaluate_losses(ro)
     assert abs(losses["approx_kl"]) < 1e-6  # the replay reproduces every stored log-probability
     assert losses["clip_fraction"] == 0.0
+
+
+def test_the_critic_sees_through_signal_losses():
+    cfg = dataclasses.replace(TINY, rollout_steps=40)
+    env = WorldModel(cfg.num_envs, CFG.with_overrides(time={"episode_steps": 40}),
+                     dataclasses.replace(training_scenario(), random_loss_prob=1.0, random_loss_start=(3, 10)), seed=0,
+                     early_termination=False)
+    ppo = PPO(env, cfg)
+    ro, _ = ppo.collect()
+    lost = ro.critic_obs[..., 5] > 0.5
+    assert lost.any() and (~lost).any()
+    torch.testing.assert_close(ro.critic_obs[..., :5][~lost], ro.obs[~lost])  # no loss: the same observation
+    assert (ro.obs[..., 4][lost] == 0).all()  # the actor sees nothing ...
+    assert ro.critic_obs[..., 4][lost].mean() > 0.5  # ... the critic mostly sees the target still in view
 
 
 def test_training_is_reproducible_with_a_seed():

@@ -170,8 +170,10 @@ def test_signal_loss_withholds_the_target_but_not_the_truth():
             np.testing.assert_array_equal(obs[:, [0, 1, 3, 4]], 0.0)
             np.testing.assert_allclose(obs[:, 2], 0.125)
             assert (reward > 0).all()  # paid for keeping it in view during the loss
+            assert (info["true_obs"][:, 4] == 1).all()  # what a privileged critic may see
         else:
             assert (obs[:, 4] == 1).all()
+            np.testing.assert_array_equal(info["true_obs"], obs)
 
 
 def test_random_loss_windows_are_drawn_per_episode():
