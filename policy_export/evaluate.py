@@ -261,6 +261,29 @@ class ModelFiles:
         correction = correction or MODELS / "correction.npz"
         return cls(policies, srm if srm.exists() else None, correction if correction.exists() else None)
 
+    def snapshot(self, folder: Path) -> ModelFiles:
+        """Copies of every file under `folder`, named by content, for the runs to read.
+
+        `just train` may rewrite models/ while an evaluation runs (it takes minutes): every run of one evaluation
+        must fly the same files, the ones the cache specification names."""
+        import shutil
+
+        folder.mkdir(parents=True, exist_ok=True)
+
+        def copy(path: Path | None) -> Path | None:
+            if path is None:
+                return None
+            data = path.read_bytes()
+            target = folder / f"{path.stem}-{hashlib.sha256(data).hexdigest()[:16]}{path.suffix}"
+            if not target.exists():
+                tmp = target.with_suffix(target.suffix + ".tmp")
+                tmp.write_bytes(data)
+                tmp.replace(target)
+            shutil.copystat(path, target)
+            return target
+
+        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction))
+
 
 def file_digest(path: Path | None) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path is not None else None
@@ -640,38 +663,51 @@ def _world_model_job(job: Job, cache: str, config_path: str | None, models: Mode
 
 
 class ProgressLog:
-    """Progress of the evaluation: a line per finished job (always), and a live bar over episodes on a terminal."""
+    """Progress of the evaluation: a line per finished job (always), and a live bar over episodes on a terminal.
 
-    def __init__(self, total_episodes: int, total_jobs: int) -> None:
+    The backends' episodes cost a hundredfold apart, so the time left is estimated per phase (the world model's
+    runs, then the full simulator's) from that phase's own rate."""
+
+    def __init__(self, total_jobs: int) -> None:
         self.total_jobs, self.done_jobs = total_jobs, 0
-        self.total_episodes, self.done_episodes = total_episodes, 0
         self.t0 = time.perf_counter()
         self._lock = threading.Lock()
+        self._phase = ""
+        self._phase_t0 = self.t0
+        self._phase_total = self._phase_done = 0
         self._bar = None
         if sys.stdout.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
             self._bar = Progress(
-                TextColumn("eval"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"), TimeElapsedColumn()
-            )
-            self._task = self._bar.add_task("eval", total=total_episodes)
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
+                TimeElapsedColumn(),
+            )  # fmt: skip
             self._bar.start()
+
+    def phase(self, name: str, episodes: int) -> None:
+        with self._lock:
+            self._phase, self._phase_t0 = name, time.perf_counter()
+            self._phase_total, self._phase_done = episodes, 0
+            if self._bar is not None:
+                self._task = self._bar.add_task(name, total=episodes)
 
     def episode(self, count: int = 1) -> None:
         with self._lock:
-            self.done_episodes += count
+            self._phase_done += count
             if self._bar is not None:
-                self._bar.update(self._task, completed=self.done_episodes)
+                self._bar.update(self._task, completed=self._phase_done)
 
     def job(self, text: str, episodes: int = 0) -> None:
         if episodes:
             self.episode(episodes)
         with self._lock:
             self.done_jobs += 1
-            elapsed = time.perf_counter() - self.t0
-            frac = self.done_episodes / max(self.total_episodes, 1)
-            eta = f", ETA {elapsed * (1 - frac) / frac / 60:.1f} min" if 0.02 < frac < 1 else ""
-            line = f"[{self.done_jobs:3d}/{self.total_jobs}] {text} ({elapsed / 60:.1f} min{eta})"
+            now = time.perf_counter()
+            frac = self._phase_done / max(self._phase_total, 1)
+            left = (now - self._phase_t0) * (1 - frac) / frac / 60 if 0.02 < frac < 1 else None
+            eta = f", {self._phase} done in ~{left:.1f} min" if left is not None else ""
+            line = f"[{self.done_jobs:3d}/{self.total_jobs}] {text} ({(now - self.t0) / 60:.1f} min{eta})"
             if self._bar is not None:
                 self._bar.console.print(line)
             else:
@@ -707,10 +743,11 @@ def run_jobs(
     )
     if not todo:
         return results
-    progress = ProgressLog(sum(j.episodes for j in todo), len(todo))
+    progress = ProgressLog(len(todo))
     try:
         wm_jobs = [j for j in todo if j.backend == "world_model"]
         if wm_jobs:
+            progress.phase("world model", sum(j.episodes for j in wm_jobs))
             # spawn, not fork: the parent may hold onnxruntime/zenoh state (NOTES.md)
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
                 futures = {pool.submit(_world_model_job, j, str(cache), cfg_path, models): j for j in wm_jobs}
@@ -724,6 +761,7 @@ def run_jobs(
                     )
         fs_jobs = [j for j in todo if j.backend == "full_sim"]
         if fs_jobs:
+            progress.phase("full simulator", sum(j.episodes for j in fs_jobs))
             # longest first, so the last runs to finish are short ones and every worker stays busy to the end
             fs_jobs.sort(key=lambda j: -j.episodes)
 
@@ -968,26 +1006,6 @@ def run_training_speed(
             else f"eval: {kind}: no iteration"
         )
     return result
-
-
-def just_train_curve(models_dir: Path = MODELS) -> dict[str, Any] | None:
-    """The reward curve of `just train`'s KURL run (checkpoints/kurl/train_log.csv, policy_export.ppo's log), if any."""
-    log_path = models_dir / "checkpoints" / "kurl" / "train_log.csv"
-    if not log_path.exists():
-        return None
-    import csv
-
-    with log_path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return None
-    curve = [{"wall_s": float(r["wall_s"]), "steps": int(float(r["steps"])), "reward_mean": float(r["reward_mean"]),
-              "p": float(r.get("env_p") or "nan")} for r in rows]  # fmt: skip
-    report_path = models_dir / "checkpoints" / "train_report.json"
-    wall = json.loads(report_path.read_text()).get("wall_s") if report_path.exists() else None
-    return {"source": str(log_path.relative_to(REPO)) if log_path.is_relative_to(REPO) else str(log_path),
-            "steps": curve[-1]["steps"], "steps_per_s": curve[-1]["steps"] / max(curve[-1]["wall_s"], 1e-9),
-            "chain_wall_s": wall, "curve": curve}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -1247,16 +1265,9 @@ def target_checks(results: dict[str, Any]) -> list[dict[str, Any]]:
                     continue
                 met = bool(w["kurl_better"]) and w["p_value"] is not None and w["p_value"] < TARGETS["wilcoxon_p"]
                 note = f"mean difference {w['mean_diff']:+.4g} over {w['n']} pairs" if w["n"] else "no pairs"
-                add(
-                    f"KURL beats kalman on {metric}",
-                    backend,
-                    protocol,
-                    metric,
-                    w["p_value"],
-                    "better, Wilcoxon p < 0.05",
-                    met,
-                    note,
-                )
+                add(f"KURL beats kalman on {metric}", backend, protocol, metric, w["p_value"], "better, Wilcoxon p < 0.05",
+                    met, note)  # fmt: skip
+                checks[-1]["kurl_better"] = w["kurl_better"]
     for protocol, by_method in results["gap"].items():
         for metric in ("ro_percent", "recognition_p_mean"):
             g = by_method.get("kurl", {}).get(metric)
@@ -1347,8 +1358,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
     cfg = load_config(args.config)
-    models = ModelFiles.discover(dict(args.model), args.srm, args.correction)
     cache = args.cache or REPO / "runs" / ("eval-cache-quick" if args.quick else "eval-cache")
+    originals = ModelFiles.discover(dict(args.model), args.srm, args.correction)
+    models = originals.snapshot(cache / "models")
     out = args.out or (REPO / "runs" / "eval-quick" if args.quick else REPO / "reports")
     jobs, notes = make_jobs(plan, cfg, models)
     if models.srm is None:
@@ -1362,7 +1374,6 @@ def main(argv: list[str] | None = None) -> int:
     training = None
     if plan.train_budget_s > 0:
         training = run_training_speed(plan.train_budget_s, cache, args.config, models)
-        training["just_train"] = just_train_curve()
     meta = {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": "python -m policy_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -1372,9 +1383,9 @@ def main(argv: list[str] | None = None) -> int:
         "models": {
             name: {
                 "path": str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path),
-                "sha256_16": file_digest(path),
+                "sha256_16": file_digest(models.policies[name]),  # of the snapshot every run flew
             }
-            for name, path in models.policies.items()
+            for name, path in originals.policies.items()
         },
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),

@@ -208,49 +208,53 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
     return path
 
 
+P_CASES = (
+    ("Normal (random motion, no loss)", "stability/random/none", "p_by_step"),
+    ("inFoV (loss/paper)", "loss/paper", "p_by_step_infov"),
+    ("outFoV (loss/paper)", "loss/paper", "p_by_step_outfov"),
+    ("outFoV (loss/long60, extension)", "loss/long60", "p_by_step_outfov"),
+)
+
+
 def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
-    """Fig. 7: mean p per step in the normal case (stability random/none) and in the paper protocol's inFoV and
-    outFoV episodes; solid lines the full simulator, dashed the world model."""
-    cases = [
-        ("Normal (random motion, no loss)", "stability/random/none", "p_by_step"),
-        ("inFoV (loss/paper)", "loss/paper", "p_by_step_infov"),
-        ("outFoV (loss/paper)", "loss/paper", "p_by_step_outfov"),
-    ]
-    if not any(_run(results, b, c[1], m) for b in _backends(results) for c in cases for m in _methods(results)):
+    """Fig. 7: mean p per step in the normal case (stability random/none), in the paper protocol's inFoV and outFoV
+    episodes and in the outFoV episodes of our 60-step loss; solid lines the full simulator, dashed the world model."""
+    methods, backends = _methods(results), _backends(results)
+    cases = [c for c in P_CASES if any(_run(results, b, c[1], m) for b in backends for m in methods)]
+    if not cases:
         return None
     plt = _figure()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=True)
-    loss = next((p for p in results["protocols"] if p["name"] == "loss/paper"), None)
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.6 * len(cases), 4), sharey=True, squeeze=False)
+    axes = axes[0]
+    protocols = {p["name"]: p for p in results["protocols"]}
     for ax, (title, protocol, key) in zip(axes, cases):
-        for backend in _backends(results):
-            for m in _methods(results):
+        drawn = 0
+        for backend in backends:
+            for m in methods:
                 run = _run(results, backend, protocol, m)
                 series = run.get(key) if run else None
                 if series:
-                    ax.plot(
-                        series,
-                        BACKEND_STYLES[backend],
-                        color=METHOD_COLORS[m],
-                        linewidth=1.2,
-                        label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}",
-                    )
-        if loss and protocol == "loss/paper":
-            start, end = loss["loss_start"], loss["loss_start"] + loss["loss_steps"]
+                    drawn += 1
+                    ax.plot(series, BACKEND_STYLES[backend], color=METHOD_COLORS[m], linewidth=1.2,
+                            label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}")  # fmt: skip
+        if not drawn:
+            ax.text(200, 0.5, "no episode of any method\nended its loss out of view", ha="center", fontsize=9)
+        p = protocols[protocol]
+        if p["loss_start"] >= 0:
+            start, end = p["loss_start"], p["loss_start"] + p["loss_steps"]
             ax.axvspan(start, end, color="grey", alpha=0.2)
             ax.text(start, 1.03, "start", ha="right", fontsize=7, color="grey")
             ax.text(end, 1.03, "end", ha="left", fontsize=7, color="grey")
         ax.axhline(0.124, color="black", linewidth=0.6, linestyle="-.")
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("step")
+        ax.set_xlim(0, 400)
         ax.set_ylim(-0.02, 1.08)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean recognition probability p")
-    axes[0].text(
-        0.99, 0.14, "paper's 50x start: 0.124", ha="right", fontsize=7, transform=axes[0].get_yaxis_transform()
-    )
-    handles, labels = axes[0].get_legend_handles_labels()
-    if not handles:
-        handles, labels = axes[1].get_legend_handles_labels()
+    axes[0].text(0.99, 0.14, "paper's 50x start: 0.124", ha="right", fontsize=7,
+                 transform=axes[0].get_yaxis_transform())  # fmt: skip
+    handles, labels = max((ax.get_legend_handles_labels() for ax in axes), key=lambda hl: len(hl[0]))
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(
         "Image quality (Fig. 7): solid = full simulator (recognizer's p̄ of the rendered frame), "
@@ -321,8 +325,7 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
     if not training or not any(r["curve"] for r in training["runs"].values()):
         return None
     plt = _figure()
-    just_train = training.get("just_train")
-    fig, axes = plt.subplots(1, 3 if just_train else 2, figsize=(18 if just_train else 12, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     colors = {"world_model": "#d62728", "full_sim": "#1f77b4"}
     for kind, run in training["runs"].items():
         if not run["curve"]:
@@ -339,17 +342,6 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
     axes[0].set_xlabel("wall-clock time (s), one CPU core each, run side by side")
     axes[1].set_xlabel("environment steps")
     axes[1].set_xscale("log")
-    if just_train:
-        centre, mean, std = binned_curve(just_train["curve"], bins=40)
-        axes[2].plot(
-            centre / 60,
-            mean,
-            ".-",
-            color="#9467bd",
-            label=f"KURL, `just train` ({just_train['steps']:,} steps, {just_train['steps_per_s']:,.0f} steps/s)",
-        )
-        axes[2].fill_between(centre / 60, mean - std, mean + std, color="#9467bd", alpha=0.25)
-        axes[2].set_xlabel("wall-clock time (min), `just train`'s PPO stage, two threads")
     for ax in axes:
         ax.set_ylabel("mean reward per step (m·r_k + n·r_v)")
         ax.grid(alpha=0.3)
@@ -710,64 +702,95 @@ def training_section(results: dict[str, Any]) -> list[str]:
             f"({target:+.4f}) after {_fmt(reach, '.1f', ' s')} of its {training['spec']['budget_s']:.0f} s."
         )
         lines.append("")
-    train_log = results.get("train_log")
-    if train_log:
-        lines.append(f"`just train`'s own run: {train_log}")
-        lines.append("")
     lines += ["![training speed](fig8_training_speed.png)", ""]
     return lines
 
 
-def losses_section(results: dict[str, Any]) -> list[str]:
-    """Where KURL loses: every target missed, and every significant Wilcoxon result against it, counted."""
-    lines = ["## Where KURL loses", ""]
-    missed = [c for c in results["checks"] if c["met"] is False]
-    if missed:
-        lines.append("Targets of issue 5 that are **not met**:")
-        lines.append("")
-        groups: dict[tuple[str, str | None], list[dict[str, Any]]] = {}
-        for c in results["checks"]:
-            groups.setdefault((c["kind"], c["backend"]), []).append(c)
-        for (kind, backend), group in groups.items():
-            failed = [c for c in group if c["met"] is False]
-            if not failed:
-                continue
-            where = f" ({BACKEND_LABELS[backend].split(' (')[0]})" if backend else ""
-            if len(group) == 1:
-                c = failed[0]
-                lines.append(
-                    f"* {kind}{where}, {c['protocol']}: {_check_value(c)} (target {c['target']})"
-                    f"{'; ' + c['note'] if c['note'] else ''}"
-                )
-            else:
-                listed = "; ".join(
-                    f"{c['protocol']}: {_check_value(c)}" + (f" ({c['note']})" if c["note"] else "") for c in failed
-                )
-                lines.append(
-                    f"* {kind}{where} (target {group[0]['target']}): not met in {len(failed)} of "
-                    f"{len(group)} protocols. {listed}"
-                )
-        lines.append("")
+def _wilcoxon_tally(results: dict[str, Any]) -> dict[tuple[str, str, str], list[int]]:
+    """(backend, other method, metric) → [protocols where KURL is significantly worse, better, neither]."""
     tally: dict[tuple[str, str, str], list[int]] = {}
     for backend, by_protocol in results["wilcoxon"].items():
         for by_other in by_protocol.values():
             for other, by_metric in by_other.items():
                 for metric, w in by_metric.items():
-                    counts = tally.setdefault((backend, other, metric), [0, 0, 0])  # worse, better, neither
+                    counts = tally.setdefault((backend, other, metric), [0, 0, 0])
                     significant = w["p_value"] is not None and w["p_value"] < 0.05 and w["kurl_better"] is not None
                     counts[0 if significant and not w["kurl_better"] else 1 if significant else 2] += 1
-    worse = [(k, v) for k, v in tally.items() if v[0] > 0]
+    return tally
+
+
+def _failed_group(kind: str, where: str, group: list[dict[str, Any]]) -> str:
+    """One bullet for the checks of one kind that failed; long lists are counted, not enumerated."""
+    failed = [c for c in group if c["met"] is False]
+    if len(group) == 1:
+        c = failed[0]
+        return f"* {kind}{where}, {c['protocol']}: {_check_value(c)} (target {c['target']}){'; ' + c['note'] if c['note'] else ''}"
+    head = f"* {kind}{where} (target {group[0]['target']}): not met in {len(failed)} of {len(group)} protocols"
+    if len(failed) <= 4 or "kurl_better" not in failed[0]:
+        return head + ". " + "; ".join(f"{c['protocol']}: {_check_value(c)}" + (f" ({c['note']})" if c["note"] else "")
+                                       for c in failed)  # fmt: skip
+    worse = [c for c in failed if c["kurl_better"] is False and c["value"] is not None and c["value"] < 0.05]
+    rest = [c for c in failed if c not in worse]
+    text = head
     if worse:
-        lines.append("Significantly worse than another method (Wilcoxon p < 0.05), in how many protocols:")
+        text += f": KURL significantly worse in {len(worse)} (p ≤ {max(c['value'] for c in worse):.2g})"
+    if rest:
+        text += (
+            ("," if worse else ":")
+            + " no significant difference in "
+            + ", ".join(f"{c['protocol']} (p = {_check_value(c)})" for c in rest)
+        )
+    return text
+
+
+def losses_section(results: dict[str, Any]) -> list[str]:
+    """Where KURL loses (every target missed, every significant Wilcoxon result against it, counted) and wins."""
+    lines = ["## Where KURL loses", ""]
+    missed = [c for c in results["checks"] if c["met"] is False]
+    if missed:
+        lines += ["Targets of issue 5 that are **not met**:", ""]
+        groups: dict[tuple[str, str | None], list[dict[str, Any]]] = {}
+        for c in results["checks"]:
+            groups.setdefault((c["kind"], c["backend"]), []).append(c)
+        for (kind, backend), group in groups.items():
+            if any(c["met"] is False for c in group):
+                lines.append(
+                    _failed_group(kind, f" ({BACKEND_LABELS[backend].split(' (')[0]})" if backend else "", group)
+                )
         lines.append("")
-        for (backend, other, metric), (w, b, n) in sorted(worse, key=lambda kv: -kv[1][0]):
-            lines.append(
-                f"* {BACKEND_LABELS[backend].split(' (')[0]}: worse than {METHOD_LABELS[other]} on "
-                f"{WILCOXON_NAMES[metric]} in {w} of {w + b + n} protocols (better in {b})"
-            )
+    tally = _wilcoxon_tally(results)
+    worse = sorted(((k, v) for k, v in tally.items() if v[0] > 0), key=lambda kv: -kv[1][0])
+    if worse:
+        lines += ["Significantly worse than another method (Wilcoxon p < 0.05), in how many protocols:", ""]
+        lines += [f"* {BACKEND_LABELS[b].split(' (')[0]}: worse than {METHOD_LABELS[o]} on {WILCOXON_NAMES[m]} in {w} "
+                  f"of {w + bt + n} protocols (better in {bt})" for (b, o, m), (w, bt, n) in worse]  # fmt: skip
         lines.append("")
     if not missed and not worse:
         lines += ["Nowhere in these experiments: every target is met and no method is significantly better.", ""]
+    met = [c for c in results["checks"] if c["met"] is True]
+    better = sorted(((k, v) for k, v in tally.items() if v[1] > 0), key=lambda kv: -kv[1][1])
+    lines += ["## Where KURL wins", ""]
+    if met:
+        lines += ["Targets met:", ""]
+        groups = {}
+        for c in results["checks"]:
+            groups.setdefault((c["kind"], c["backend"]), []).append(c)
+        for (kind, backend), group in groups.items():
+            ok = [c for c in group if c["met"] is True]
+            where = f" ({BACKEND_LABELS[backend].split(' (')[0]})" if backend else ""
+            if len(group) == 1 and ok:
+                lines.append(f"* {kind}{where}, {ok[0]['protocol']}: {_check_value(ok[0])} (target {ok[0]['target']})")
+            elif ok:
+                values = [c["value"] for c in ok if isinstance(c["value"], (int, float))]
+                worst = f", largest {max(values):.3g}" if values else ""
+                lines.append(f"* {kind}{where}: met in {len(ok)} of {len(group)} protocols{worst}")
+        lines.append("")
+    if better:
+        lines += [f"* {BACKEND_LABELS[b].split(' (')[0]}: better than {METHOD_LABELS[o]} on {WILCOXON_NAMES[m]} in "
+                  f"{bt} of {w + bt + n} protocols" for (b, o, m), (w, bt, n) in better]  # fmt: skip
+        lines.append("")
+    if not met and not better:
+        lines += ["Nowhere: no target is met and no method is significantly worse than KURL.", ""]
     return lines
 
 
@@ -873,7 +896,7 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
     lines = [
         "# KURL against the paper's experiments",
         "",
-        f"Generated by `{meta['command']}` on {meta['created']} (revision {meta['revision']}, "
+        f"Generated by `{meta['command'].strip()}` on {meta['created']} (revision {meta['revision']}, "
         f"{meta['machine']['cpus']} CPUs, {_workers(meta['workers'])}, {meta['wall_s_this_run'] / 60:.1f} min "
         f"for what was not cached). Episodes per run: {counts}.{' **Quick run.**' if plan['quick'] else ''}",
         "",

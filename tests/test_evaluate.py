@@ -254,7 +254,7 @@ def test_training_speed_curves_and_figure(tmp_path):
         assert all(-0.1 - 1e-6 <= c["reward_mean"] <= 0.1 for c in run["curve"])  # r = m·r_k + n·r_v, m = n = 0.1
     # the world model's batched step outruns in-process JSBSim and rendered frames, even for one iteration
     assert runs["world_model"]["steps_per_s"] > 3 * runs["full_sim"]["steps_per_s"]
-    results = {"training_speed": {"spec": {"budget_s": 0.2}, "runs": runs, "just_train": None}}
+    results = {"training_speed": {"spec": {"budget_s": 0.2}, "runs": runs}}
     assert plot_training_speed(results, tmp_path / "fig8.png").read_bytes()[:4] == b"\x89PNG"
     assert "more environment steps per second in the world model" in "\n".join(training_section(results))
 
