@@ -138,14 +138,15 @@ def camera_position_fast(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_off
     """geometry.camera_position(uav_pos, euler_to_matrix(roll, pitch, yaw), cam) in closed form [N, 3].
 
     `uav_att_rad` [N, 3] is (roll, pitch, yaw). The rotation is evaluated in float32 (numpy's float64 sin/cos is
-    ~8x slower); on a 0.5 m lever arm that is an error of ~1e-7 m.
+    ~8x slower); on a 0.5 m lever arm that is an error of ~1e-7 m. Only the columns of non-zero offsets are formed.
     """
     att = uav_att_rad.astype(np.float32)
-    c0, c1, c2 = _zyx_columns(att[:, 0], att[:, 1], att[:, 2])
-    ox, oy, oz = mount_offset_body_m
+    columns = _zyx_columns(att[:, 0], att[:, 1], att[:, 2])
     out = np.array(uav_pos, dtype=np.float64, copy=True)
-    for axis in range(3):
-        out[:, axis] += ox * c0[axis] + oy * c1[axis] + oz * c2[axis]
+    for offset, column in zip(mount_offset_body_m, columns):
+        if offset:
+            for axis in range(3):
+                out[:, axis] += offset * column[axis]
     return out
 
 
@@ -267,6 +268,7 @@ class WorldModel(VectorEnv):
         self.fleet = KinematicUav(n, cfg, self.rng, clockwise=False)
         self.clockwise = np.zeros(n, dtype=bool)
         self._mirror = np.ones((n, 3))
+        self._mirrored = False  # any clockwise UAV: skip the mirroring when there is none
         self.target_pos = np.zeros((n, 3))
         self.target_vel = np.zeros((n, 3))
         self.target_heading = np.zeros(n)
@@ -318,9 +320,10 @@ class WorldModel(VectorEnv):
         sign = np.where(clockwise, -1.0, 1.0)
         self.clockwise[idx] = clockwise
         self._mirror[idx, 1] = sign
+        self._mirrored = bool(self.clockwise.any())
         fleet.airspeed_mps[idx] = speed
         fleet.radius_m[idx] = radius
-        fleet.reset(self.target_pos * self._mirror, mask)
+        fleet.reset(self.target_pos * self._mirror if self._mirrored else self.target_pos, mask)
         self._gather_uavs()
         # signal loss: the fixed protocol window, or a random one with the scenario's probability
         windows = self.loss_start.shape[1]
@@ -364,10 +367,15 @@ class WorldModel(VectorEnv):
     def _gather_uavs(self) -> None:
         """The fleet's state, mirrored back to the world for clockwise orbits."""
         fleet, sign = self.fleet, self._mirror[:, 1]
-        np.multiply(fleet.pos, self._mirror, out=self.uav_pos)
-        np.multiply(fleet.roll_rad, sign, out=self.uav_att[:, 0])
         self.uav_att[:, 1] = fleet.pitch_rad
-        np.multiply(fleet.yaw_rad, sign, out=self.uav_att[:, 2])
+        if self._mirrored:
+            np.multiply(fleet.pos, self._mirror, out=self.uav_pos)
+            np.multiply(fleet.roll_rad, sign, out=self.uav_att[:, 0])
+            np.multiply(fleet.yaw_rad, sign, out=self.uav_att[:, 2])
+        else:
+            self.uav_pos[:] = fleet.pos
+            self.uav_att[:, 0] = fleet.roll_rad
+            self.uav_att[:, 2] = fleet.yaw_rad
 
     # -- sensing -------------------------------------------------------------------------------------------------
     def _camera_pos(self, idx: np.ndarray | slice) -> np.ndarray:
@@ -438,7 +446,10 @@ class WorldModel(VectorEnv):
             self.gimbal = self.correction(self.gimbal, actions)
         else:
             self.gimbal = apply_action(self.gimbal, actions, cfg)
-        self.fleet.step(self.target_pos * self._mirror, self.target_vel * self._mirror, dt)
+        if self._mirrored:
+            self.fleet.step(self.target_pos * self._mirror, self.target_vel * self._mirror, dt)
+        else:
+            self.fleet.step(self.target_pos, self.target_vel, dt)
         self._gather_uavs()
         for _, vehicles in self._groups:
             vehicles.step(dt)
