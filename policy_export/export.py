@@ -1,6 +1,6 @@
 """Export the trained actor to ONNX for the onboard controller, with metadata and parity checks.
 
-    python -m policy_export.export --checkpoint models/checkpoints/kurl/checkpoint.pt --out models/kurl_policy.onnx
+    python -m policy_export.export --checkpoint models/checkpoints/kurl/best.pt --out models/kurl_policy.onnx
 
 The graph follows kurl_msgs.layout: inputs "obs" [B, 5], "prev_action" [B, 4] (the previous action as the paper's
 integers -2..2, zeros at reset) and "h_in" [layers, B, hidden]; outputs "logits" [B, 4, 5] and "h_out". Actor only.
@@ -261,7 +261,8 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "checkpoints" / "kurl" / "checkpoint.pt"))
+    parser.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "checkpoints" / "kurl" / "best.pt"),
+                        help="PPO checkpoint.pt, or the best.pt that just train selected (the default)")
     parser.add_argument("--out", default=str(REPO_ROOT / "models" / "kurl_policy.onnx"))
     parser.add_argument("--config", default=None, help="KURL configuration file (default config/kurl.toml)")
     parser.add_argument("--no-check", action="store_true", help="skip the parity checks")

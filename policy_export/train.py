@@ -280,7 +280,10 @@ class BestPolicy:
         score = selection_score(result)
         if score < self.score:
             self.score, self.iteration = score, stats.iteration
-            torch.save({"model": model.state_dict(), "score": score, "iteration": stats.iteration,
+            # loadable by policy_export.ppo.load_model, so `just export` can export the selected actor
+            train_config = {**self.ppo.train_config, "selected_iteration": stats.iteration, "selection_score": score}
+            torch.save({"model": model.state_dict(), "ppo_config": dataclasses.asdict(self.ppo.cfg),
+                        "train_config": train_config, "score": score, "iteration": stats.iteration,
                         "ro_percent": result.ro_percent, "lost_frames_percent": result.lost_frames_percent,
                         "p_step_reaching_0_9": result.p_step_reaching_0_9}, self.path)
 

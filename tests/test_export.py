@@ -151,6 +151,10 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     assert json.loads(kurl["train_config"])["use_srm"] is True
     assert json.loads(nosrm["train_config"])["use_srm"] is False
     OnnxPolicyController(load_config().with_overrides(time={"episode_steps": 160}), tmp_path / "kurl_policy.onnx")
+    # `just export` re-exports the selected actor from best.pt
+    assert main(["--checkpoint", str(tmp_path / "checkpoints/kurl/best.pt"), "--out", str(tmp_path / "again.onnx")]) == 0
+    again = {p.key: p.value for p in onnx.load(str(tmp_path / "again.onnx")).metadata_props}
+    assert again["weights_sha256"] == kurl["weights_sha256"]
 
     # --resume reuses the finished stages and the finished PPO runs: nothing is trained again
     log = (tmp_path / "checkpoints/kurl/train_log.csv").read_text()
