@@ -425,19 +425,6 @@ def _u32(n: int) -> int:
 
 
 # ---- command line ------------------------------------------------------------------------------------------------
-def check_usable(cfg: KurlConfig) -> None:
-    """What the loop needs of a configuration beyond what kurl_msgs.config checks (it accepts a control period
-    shorter than one physics step, i.e. zero substeps)."""
-    if cfg.time.substeps < 1:
-        raise ConfigError(f"[time]: control_period_s = {cfg.time.control_period_s} is shorter than one physics step")
-
-
-def as_config_error(exc: Exception) -> ConfigError:
-    """kurl_msgs.config lets a few malformed values escape as TypeError, OverflowError or a plain ValueError (a table
-    where a number belongs, an integer too large for a float): the same clear configuration error as the rest."""
-    return exc if isinstance(exc, ConfigError) else ConfigError(f"configuration: {type(exc).__name__}: {exc}")
-
-
 def _finite(low_exclusive: bool):
     def parse(text: str) -> float:
         try:
@@ -499,11 +486,7 @@ def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._E
         overrides["zenoh_endpoint"] = args.endpoint
     if args.mavlink_out:
         overrides["mavlink_out"] = args.mavlink_out
-    try:
-        cfg = load_config(args.config).with_overrides(network=overrides)
-    except (TypeError, OverflowError, ValueError) as exc:
-        raise as_config_error(exc) from None
-    check_usable(cfg)
+    cfg = load_config(args.config).with_overrides(network=overrides)
     keys.controller_alive(cfg.network.uav_id)  # a bad id in the file is as bad as one on the command line
     check_mavlink_url(cfg.network.mavlink_out)
     extra = security_config(cfg.network.zenoh_endpoint, tls_identity(args), uav_id=cfg.network.uav_id)

@@ -88,6 +88,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             finally:
                 if writer is not None:
                     writer.close()
+                live.update(render(), refresh=True)  # the last screen shows the final state, not a throttled one
     if writer is not None:
         print(f"recorded {writer.records} messages to {record_path}")
     return 0

@@ -169,18 +169,32 @@ def _build(cls: type, raw: dict[str, Any], section: str) -> Any:
         if isinstance(default, tuple):
             if not isinstance(value, (list, tuple)) or (len(value) != len(default) and name != "levels"):
                 raise ConfigError(f"[{section}] {name}: expected a list like {list(default)}, got {value!r}")
-            value = tuple(type(default[0])(v) for v in value)
+            value = tuple(_number(v, type(default[0]), section, name) for v in value)
         elif isinstance(default, (bool, str)):
             if not isinstance(value, type(default)):
                 raise ConfigError(f"[{section}] {name}: expected {type(default).__name__}, got {value!r}")
         elif isinstance(default, (int, float)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f"[{section}] {name}: expected a finite number, got {value!r}")
-            value = type(default)(value)
+            value = _number(value, type(default), section, name)
         values[name] = value
     obj = cls(**values)
     _validate(obj, section)
     return obj
+
+
+def _number(value: Any, kind: type, section: str, name: str) -> int | float:
+    """A finite int or float of `kind` from a TOML value, or a ConfigError (never TypeError/OverflowError: a
+    600-digit integer overflows math.isfinite, a table has no float())."""
+    bad = ConfigError(f"[{section}] {name}: expected a finite number, got {value!r}"[:300])
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise bad
+    try:
+        finite = math.isfinite(value)
+        number = kind(value)
+    except (OverflowError, ValueError):
+        raise bad from None
+    if not finite or not math.isfinite(number):
+        raise bad
+    return number
 
 
 def _validate(obj: Any, section: str) -> None:
@@ -190,6 +204,8 @@ def _validate(obj: Any, section: str) -> None:
             bad = "periods, rates and steps must be positive"
         elif abs(obj.control_period_s * obj.physics_rate_hz - obj.substeps) > 1e-9:
             bad = "control_period_s must be a whole number of physics steps"
+        elif obj.substeps < 1:
+            bad = f"control_period_s = {obj.control_period_s} is shorter than one physics step"
     elif isinstance(obj, CameraConfig):
         if not 0 < obj.zoom_min <= obj.zoom_start <= obj.zoom_max:
             bad = "need 0 < zoom_min <= zoom_start <= zoom_max"

@@ -196,3 +196,76 @@ def ground_intersection(origin: np.ndarray, ray: np.ndarray, ground_z: float = 0
 def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:
     """Wrap angles to [-180, 180)."""
     return (np.asarray(angle_deg) + 180.0) % 360.0 - 180.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# float32 closed forms: the world model's hot path (thousands of cameras a step), tested against the above
+# ----------------------------------------------------------------------------------------------------------------
+def _zyx_columns(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
+    """Columns (c0, c1, c2), each (x, y, z), of Rz(yaw)·Ry(pitch)·Rx(roll); angles in radians."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    spcy, spsy = sp * cy, sp * sy
+    c0 = (cp * cy, cp * sy, -sp)
+    c1 = (sr * spcy - cr * sy, sr * spsy + cr * cy, sr * cp)
+    c2 = (cr * spcy + sr * sy, cr * spsy - sr * cy, cr * cp)
+    return c0, c1, c2
+
+
+def camera_position_f32(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offset_body_m: tuple[float, float, float]
+                         ) -> np.ndarray:
+    """camera_position(uav_pos, euler_to_matrix(roll, pitch, yaw), cam) in closed form [N, 3].
+
+    `uav_att_rad` [N, 3] is (roll, pitch, yaw). The rotation is evaluated in float32 (numpy's float64 sin/cos is
+    ~8x slower); on a 0.5 m lever arm that is an error of ~1e-7 m. Only the columns of non-zero offsets are formed.
+    """
+    att = uav_att_rad.astype(np.float32)
+    columns = _zyx_columns(att[:, 0], att[:, 1], att[:, 2])
+    out = np.array(uav_pos, dtype=np.float64, copy=True)
+    for offset, column in zip(mount_offset_body_m, columns):
+        if offset:
+            for axis in range(3):
+                out[:, axis] += offset * column[axis]
+    return out
+
+
+def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, camera_pos: np.ndarray,
+                   pointing_deg: np.ndarray, zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """target_in_image for the earth-stabilised camera at `pointing_deg` [N, 3] (pitch, yaw, roll).
+
+    The camera axes are columns of R = Rz(yaw)·Ry(pitch)·Rx(roll)·P: right = c1, down = c2, optical axis = c0,
+    so a world vector d has camera coordinates (c1·d, c2·d, c0·d). The four area points ±2 m along the vehicle's
+    heading h and its right are corners pc ± 2·Rᵀ(cos h, sin h, 0) and pc ± 2·Rᵀ(-sin h, cos h, 0); the
+    shoelace area of a quadrilateral is half the cross product of its diagonals. The relative position is formed
+    in float64, everything after it in float32 (errors ~1e-3 px at 400x, far below a pixel).
+    Returns (offset_px [N, 2] float32, area_px [N] float32, visible [N]).
+    """
+    f32 = np.float32
+    rad = np.radians(pointing_deg.astype(f32))
+    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    rel = (target_pos - camera_pos).astype(f32)
+    dx, dy, dz = rel[:, 0], rel[:, 1], rel[:, 2]
+    px = c1[0] * dx + c1[1] * dy + c1[2] * dz
+    py = c2[0] * dx + c2[1] * dy + c2[2] * dz
+    pz = c0[0] * dx + c0[1] * dy + c0[2] * dz
+    f = (focal_per_zoom * zoom).astype(f32)
+    min_depth = f32(MIN_DEPTH_M)
+    inv = f / np.maximum(pz, min_depth)
+    offset = np.empty((target_pos.shape[0], 2), dtype=f32)
+    offset[:, 0] = px * inv
+    offset[:, 1] = py * inv
+    visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)
+    # corner offsets in camera axes: a = Rᵀ·fwd, b = Rᵀ·right (both horizontal: only the x, y rows of R count)
+    heading = target_heading_rad.astype(f32)
+    d = f32(AREA_POINT_OFFSET_M)
+    ch, sh = d * np.cos(heading), d * np.sin(heading)
+    ax, ay, az = c1[0] * ch + c1[1] * sh, c2[0] * ch + c2[1] * sh, c0[0] * ch + c0[1] * sh
+    bx, by, bz = c1[1] * ch - c1[0] * sh, c2[1] * ch - c2[0] * sh, c0[1] * ch - c0[0] * sh
+    z0, z1, z2, z3 = pz + az, pz + bz, pz - az, pz - bz
+    i0, i1 = 1.0 / np.maximum(z0, min_depth), 1.0 / np.maximum(z1, min_depth)
+    i2, i3 = 1.0 / np.maximum(z2, min_depth), 1.0 / np.maximum(z3, min_depth)
+    u0, v0, u1, v1 = (px + ax) * i0, (py + ay) * i0, (px + bx) * i1, (py + by) * i1
+    u2, v2, u3, v3 = (px - ax) * i2, (py - ay) * i2, (px - bx) * i3, (py - by) * i3
+    area = (0.5 * f * f) * np.abs((u0 - u2) * (v1 - v3) - (u1 - u3) * (v0 - v2))
+    corners_front = np.minimum(np.minimum(z0, z1), np.minimum(z2, z3)) > min_depth
+    return offset, np.where(corners_front, area, f32(0.0)), visible

@@ -84,6 +84,23 @@ ONNX_META_KEYS = (
     "weights_sha256",  # SHA-256 of the exported weights
 )
 
+ONNX_NUMERIC_META_KEYS = ("alpha", "beta", "zoom_max", "control_period_s")  # compared as numbers, not as text
+
+
+def contract_metadata(cfg: KurlConfig) -> dict[str, str]:
+    """The metadata entries that tie a policy to this layout and configuration, as an exported model carries them;
+    the controller refuses a model whose entries differ. The other ONNX_META_KEYS describe its training."""
+    return {
+        "kurl_layout_version": str(LAYOUT_VERSION),
+        "obs_names": ",".join(OBS_NAMES),
+        "action_axes": ",".join(ACTION_AXES),
+        "action_levels": str(ACTION_LEVELS),
+        "alpha": repr(float(cfg.action.alpha)),
+        "beta": repr(float(cfg.action.beta)),
+        "zoom_max": repr(float(cfg.camera.zoom_max)),
+        "control_period_s": repr(float(cfg.time.control_period_s)),
+    }
+
 
 def tracking_reward(obs: np.ndarray, recognition_prob: np.ndarray, m: float, n: float) -> np.ndarray:
     """The paper's r = m·r_k + n·r_v [N]: r_k = p and r_v = −sqrt((x/w)² + (y/h)²) while the target is seen (f = 1),

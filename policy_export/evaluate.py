@@ -323,9 +323,7 @@ def uav_velocity(wm: Any) -> np.ndarray:
 def world_model_pointing_error(wm: Any) -> np.ndarray:
     """Angle [N] between each camera's optical axis (vibration included) and its line of sight to the target, deg:
     sim_bridge.simulator's definition."""
-    from policy_export.world_model import camera_position_fast
-
-    cam_pos = camera_position_fast(wm.uav_pos, wm.uav_att, wm.cfg.camera.mount_offset_body_m)
+    cam_pos = geo.camera_position_f32(wm.uav_pos, wm.uav_att, wm.cfg.camera.mount_offset_body_m)
     pointing = wm.gimbal[:, :3] + wm.vib
     axis = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])[:, :, 2]
     los = wm.target_pos - cam_pos

@@ -38,18 +38,16 @@ from torch import nn
 
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.layout import (
-    ACTION_AXES,
     ACTION_HEADS,
     ACTION_LEVELS,
-    LAYOUT_VERSION,
     OBS_DIM,
-    OBS_NAMES,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
     ONNX_INPUT_PREV_ACTION,
     ONNX_META_KEYS,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
+    contract_metadata,
 )
 from policy_export.ppo import LEVEL_OFFSET, ActorCritic, load_model, policy_input
 
@@ -108,14 +106,7 @@ def weights_sha256(model: onnx.ModelProto) -> str:
 def policy_metadata(cfg: KurlConfig, train_config: dict[str, Any], revision: str, sha256: str) -> dict[str, str]:
     """Every key of kurl_msgs.layout.ONNX_META_KEYS as strings."""
     meta = {
-        "kurl_layout_version": str(LAYOUT_VERSION),
-        "obs_names": ",".join(OBS_NAMES),
-        "action_axes": ",".join(ACTION_AXES),
-        "action_levels": str(ACTION_LEVELS),
-        "alpha": repr(float(cfg.action.alpha)),
-        "beta": repr(float(cfg.action.beta)),
-        "zoom_max": repr(float(cfg.camera.zoom_max)),
-        "control_period_s": repr(float(cfg.time.control_period_s)),
+        **contract_metadata(cfg),
         "train_config": json.dumps(train_config, sort_keys=True, default=str),
         "source_revision": revision,
         "weights_sha256": sha256,

@@ -36,7 +36,7 @@ changes how the vehicle drives; `uav` enables the camera vibration. Domain rando
 airspeed, orbit radius and direction, the start's aim error (and optionally its zoom); the `vehicle` disturbance
 varies the vehicle's speed (0-20 m/s) and heading.
 
-Speed: the camera is observed by `observe_target`, the closed form of kurl_msgs.geometry.target_in_image for the
+Speed: the camera is observed by `kurl_msgs.geometry.target_in_image_f32`, the closed form of kurl_msgs.geometry.target_in_image for the
 earth-stabilised gimbal, in float32 after the relative position (tests check it against geometry to 0.05 px);
 the general function builds and multiplies [N, 3, 3] float64 matrices and costs ~3 ms at N = 4096, the closed
 form ~0.2 ms. `geometry="reference"` uses kurl_msgs.geometry itself. numpy's float64 sin/cos are ~8x slower than
@@ -118,79 +118,6 @@ def evaluation_scenario(motion: str = "random", disturbance: str = "none", loss_
                         loss_steps: int = 20) -> Scenario:
     """One scenario of the paper's experiments, as the simulator flies it (no randomisation)."""
     return Scenario(motions=(motion,), disturbances=(disturbance,), loss_start=loss_start, loss_steps=loss_steps)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# the camera, in closed form
-# ----------------------------------------------------------------------------------------------------------------
-def _zyx_columns(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
-    """Columns (c0, c1, c2), each (x, y, z), of Rz(yaw)·Ry(pitch)·Rx(roll); angles in radians."""
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    spcy, spsy = sp * cy, sp * sy
-    c0 = (cp * cy, cp * sy, -sp)
-    c1 = (sr * spcy - cr * sy, sr * spsy + cr * cy, sr * cp)
-    c2 = (cr * spcy + sr * sy, cr * spsy - sr * cy, cr * cp)
-    return c0, c1, c2
-
-
-def camera_position_fast(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offset_body_m: tuple[float, float, float]
-                         ) -> np.ndarray:
-    """geometry.camera_position(uav_pos, euler_to_matrix(roll, pitch, yaw), cam) in closed form [N, 3].
-
-    `uav_att_rad` [N, 3] is (roll, pitch, yaw). The rotation is evaluated in float32 (numpy's float64 sin/cos is
-    ~8x slower); on a 0.5 m lever arm that is an error of ~1e-7 m. Only the columns of non-zero offsets are formed.
-    """
-    att = uav_att_rad.astype(np.float32)
-    columns = _zyx_columns(att[:, 0], att[:, 1], att[:, 2])
-    out = np.array(uav_pos, dtype=np.float64, copy=True)
-    for offset, column in zip(mount_offset_body_m, columns):
-        if offset:
-            for axis in range(3):
-                out[:, axis] += offset * column[axis]
-    return out
-
-
-def observe_target(target_pos: np.ndarray, target_heading_rad: np.ndarray, camera_pos: np.ndarray,
-                   pointing_deg: np.ndarray, zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """geometry.target_in_image for the earth-stabilised camera at `pointing_deg` [N, 3] (pitch, yaw, roll).
-
-    The camera axes are columns of R = Rz(yaw)·Ry(pitch)·Rx(roll)·P: right = c1, down = c2, optical axis = c0,
-    so a world vector d has camera coordinates (c1·d, c2·d, c0·d). The four area points ±2 m along the vehicle's
-    heading h and its right are corners pc ± 2·Rᵀ(cos h, sin h, 0) and pc ± 2·Rᵀ(-sin h, cos h, 0); the
-    shoelace area of a quadrilateral is half the cross product of its diagonals. The relative position is formed
-    in float64, everything after it in float32 (errors ~1e-3 px at 400x, far below a pixel).
-    Returns (offset_px [N, 2] float32, area_px [N] float32, visible [N]).
-    """
-    f32 = np.float32
-    rad = np.radians(pointing_deg.astype(f32))
-    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
-    rel = (target_pos - camera_pos).astype(f32)
-    dx, dy, dz = rel[:, 0], rel[:, 1], rel[:, 2]
-    px = c1[0] * dx + c1[1] * dy + c1[2] * dz
-    py = c2[0] * dx + c2[1] * dy + c2[2] * dz
-    pz = c0[0] * dx + c0[1] * dy + c0[2] * dz
-    f = (focal_per_zoom * zoom).astype(f32)
-    min_depth = f32(geo.MIN_DEPTH_M)
-    inv = f / np.maximum(pz, min_depth)
-    offset = np.empty((target_pos.shape[0], 2), dtype=f32)
-    offset[:, 0] = px * inv
-    offset[:, 1] = py * inv
-    visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)
-    # corner offsets in camera axes: a = Rᵀ·fwd, b = Rᵀ·right (both horizontal: only the x, y rows of R count)
-    heading = target_heading_rad.astype(f32)
-    d = f32(geo.AREA_POINT_OFFSET_M)
-    ch, sh = d * np.cos(heading), d * np.sin(heading)
-    ax, ay, az = c1[0] * ch + c1[1] * sh, c2[0] * ch + c2[1] * sh, c0[0] * ch + c0[1] * sh
-    bx, by, bz = c1[1] * ch - c1[0] * sh, c2[1] * ch - c2[0] * sh, c0[1] * ch - c0[0] * sh
-    z0, z1, z2, z3 = pz + az, pz + bz, pz - az, pz - bz
-    i0, i1 = 1.0 / np.maximum(z0, min_depth), 1.0 / np.maximum(z1, min_depth)
-    i2, i3 = 1.0 / np.maximum(z2, min_depth), 1.0 / np.maximum(z3, min_depth)
-    u0, v0, u1, v1 = (px + ax) * i0, (py + ay) * i0, (px + bx) * i1, (py + by) * i1
-    u2, v2, u3, v3 = (px - ax) * i2, (py - ay) * i2, (px - bx) * i3, (py - by) * i3
-    area = (0.5 * f * f) * np.abs((u0 - u2) * (v1 - v3) - (u1 - u3) * (v0 - v2))
-    corners_front = np.minimum(np.minimum(z0, z1), np.minimum(z2, z3)) > min_depth
-    return offset, np.where(corners_front, area, f32(0.0)), visible
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -379,7 +306,7 @@ class WorldModel(VectorEnv):
 
     # -- sensing -------------------------------------------------------------------------------------------------
     def _camera_pos(self, idx: np.ndarray | slice) -> np.ndarray:
-        return camera_position_fast(self.uav_pos[idx], self.uav_att[idx], self.cfg.camera.mount_offset_body_m)
+        return geo.camera_position_f32(self.uav_pos[idx], self.uav_att[idx], self.cfg.camera.mount_offset_body_m)
 
     def _look(self, idx: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """What the camera sees in environments `idx`: (offset_px, area_px, visible, p)."""
@@ -389,7 +316,7 @@ class WorldModel(VectorEnv):
         cam_pos = self._camera_pos(idx)
         target_pos = self.target_pos[idx]
         if self.geometry == "fast":
-            offset, area, visible = observe_target(target_pos, self.target_heading[idx], cam_pos, pointing,
+            offset, area, visible = geo.target_in_image_f32(target_pos, self.target_heading[idx], cam_pos, pointing,
                                                    gimbal[:, 3], self._focal_per_zoom, self._half_w, self._half_h)
         else:
             cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])

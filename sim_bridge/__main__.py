@@ -191,14 +191,7 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
         timeouts["peer_wait_timeout_s"] = args.peer_timeout
     if args.lockstep_timeout is not None:
         timeouts["lockstep_timeout_s"] = args.lockstep_timeout
-    try:
-        cfg = config_from_args(args).with_overrides(network=timeouts)
-    except (TypeError, OverflowError, ValueError) as exc:
-        # kurl_msgs.config lets a few malformed values escape as TypeError, OverflowError or a plain ValueError (a
-        # table where a number belongs, an integer too large for a float): the same clear configuration error
-        raise exc if isinstance(exc, ConfigError) else ConfigError(f"configuration: {type(exc).__name__}: {exc}") from None
-    if cfg.time.substeps < 1:  # kurl_msgs.config accepts it; the physics cannot step zero times a period
-        raise ConfigError(f"[time]: control_period_s = {cfg.time.control_period_s} is shorter than one physics step")
+    cfg = config_from_args(args).with_overrides(network=timeouts)
     net = cfg.network
     for name, value in (("peer-timeout", net.peer_wait_timeout_s), ("lockstep-timeout", net.lockstep_timeout_s)):
         if not value > 0:

@@ -18,10 +18,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import (
-    ACTION_AXES,
     ACTION_HEADS,
     ACTION_LEVELS,
-    LAYOUT_VERSION,
     OBS_DIM,
     OBS_NAMES,
     ONNX_INPUT_HIDDEN,
@@ -29,6 +27,7 @@ from kurl_msgs.layout import (
     ONNX_INPUT_PREV_ACTION,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
+    contract_metadata,
 )
 
 OPSET = 17
@@ -54,14 +53,7 @@ class GruPolicy:
 def policy_metadata(cfg: KurlConfig) -> dict[str, str]:
     """The metadata_props an exported policy carries for this configuration (kurl_msgs.layout.ONNX_META_KEYS)."""
     return {
-        "kurl_layout_version": str(LAYOUT_VERSION),
-        "obs_names": ",".join(OBS_NAMES),
-        "action_axes": ",".join(ACTION_AXES),
-        "action_levels": str(ACTION_LEVELS),
-        "alpha": repr(cfg.action.alpha),
-        "beta": repr(cfg.action.beta),
-        "zoom_max": repr(cfg.camera.zoom_max),
-        "control_period_s": repr(cfg.time.control_period_s),
+        **contract_metadata(cfg),
         "train_config": '{"fixture": true}',
         "source_revision": "test-fixture",
         "weights_sha256": "0" * 64,

@@ -390,9 +390,8 @@ test_configuration_files, test_configuration_files_100k = check_config_process
     "[time]\nepisode_steps = 1" + "0" * 400,  # OverflowError from math.isfinite
     "[gimbal]\nroll_limits_deg = [{a = 1}, 2]",  # TypeError from float()
     '[gimbal]\nroll_limits_deg = ["", 2]',  # a plain ValueError, not ConfigError
-], ids=["huge-int", "table-in-list", "text-in-list"])  # fmt: skip
-@pytest.mark.xfail(strict=True, reason="kurl_msgs.config (shared contract) lets these escape load_config as other "
-                                       "exceptions than ConfigError; the processes map them to ConfigError meanwhile")
+    "[time]\ncontrol_period_s = 0.001\nphysics_rate_hz = 1",  # zero physics steps per control period
+], ids=["huge-int", "table-in-list", "text-in-list", "zero-substeps"])  # fmt: skip
 def test_load_config_raises_only_config_error(text):
     _CONFIG_PATH.write_text(text)
     with pytest.raises(ConfigError):

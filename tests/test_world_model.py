@@ -15,9 +15,7 @@ from kurl_msgs.layout import ACTION_HEADS, apply_action
 from policy_export.world_model import (
     Scenario,
     WorldModel,
-    camera_position_fast,
     evaluation_scenario,
-    observe_target,
     training_scenario,
 )
 
@@ -53,7 +51,7 @@ def test_observe_target_matches_geometry():
     half_fov = geo.hfov_deg(zoom, CAM) / 2
     pointing = np.column_stack([pitch + rng.uniform(-1, 1, n) * half_fov, yaw + rng.uniform(-1, 1, n) * half_fov,
                                 rng.uniform(-20, 20, n)])
-    offset, area, visible = observe_target(target, heading, cam_pos, pointing, zoom, float(geo.focal_px(1.0, CAM)),
+    offset, area, visible = geo.target_in_image_f32(target, heading, cam_pos, pointing, zoom, float(geo.focal_px(1.0, CAM)),
                                            CAM.image_width_px / 2, CAM.image_height_px / 2)
     rot = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
     ref_offset, ref_area, ref_visible = geo.target_in_image(target, heading, cam_pos, rot, zoom, CAM)
@@ -69,7 +67,7 @@ def test_observe_target_matches_geometry():
 def test_observe_target_behind_the_camera_is_not_visible():
     cam_pos = np.array([[0.0, 0.0, -300.0]])
     target = np.array([[-1000.0, 0.0, 0.0]])  # south of the camera, which looks north
-    _offset, _area, visible = observe_target(target, np.zeros(1), cam_pos, np.array([[-10.0, 0.0, 0.0]]),
+    _offset, _area, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[-10.0, 0.0, 0.0]]),
                                            np.array([50.0]), float(geo.focal_px(1.0, CAM)), 512, 384)
     assert not visible[0]
 
@@ -80,7 +78,7 @@ def test_camera_position_matches_geometry():
     att = rng.uniform(-0.5, 0.5, (n, 3)) * np.array([1, 1, 6])
     uav = rng.uniform(-2000, 2000, (n, 3))
     ref = geo.camera_position(uav, geo.euler_to_matrix(att[:, 0], att[:, 1], att[:, 2]), CAM)
-    np.testing.assert_allclose(camera_position_fast(uav, att, CAM.mount_offset_body_m), ref, atol=1e-6)
+    np.testing.assert_allclose(geo.camera_position_f32(uav, att, CAM.mount_offset_body_m), ref, atol=1e-6)
 
 
 def test_target_off_axis_gives_the_hand_computed_offset():
@@ -88,7 +86,7 @@ def test_target_off_axis_gives_the_hand_computed_offset():
     cam_pos = np.array([[1500.0, 0.0, 0.0]])
     target = np.array([[0.0, 10.0, 0.0]])
     for zoom in (50.0, 400.0):
-        offset, _, visible = observe_target(target, np.zeros(1), cam_pos, np.array([[0.0, 180.0, 0.0]]),
+        offset, _, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[0.0, 180.0, 0.0]]),
                                             np.array([zoom]), float(geo.focal_px(1.0, CAM)), 512, 384)
         f = 512 * zoom / (math.tan(math.radians(10)) * 50)
         # float32 angles: 1e-7 rad is 3e-4 px at 50x, 2e-3 px at 400x

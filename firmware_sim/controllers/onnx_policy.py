@@ -31,19 +31,18 @@ from firmware_sim.controllers.base import (
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import (
-    ACTION_AXES,
     ACTION_HEADS,
     ACTION_LEVELS,
-    LAYOUT_VERSION,
     OBS_DIM,
-    OBS_NAMES,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
     ONNX_INPUT_PREV_ACTION,
     ONNX_META_KEYS,
+    ONNX_NUMERIC_META_KEYS,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
     apply_action,
+    contract_metadata,
     make_observation,
 )
 from kurl_msgs.wire import CameraState, ControllerId, UavState
@@ -55,28 +54,14 @@ class ModelError(RuntimeError):
     """A policy file that cannot be used by this build and configuration; the message says why."""
 
 
-def expected_metadata(cfg: KurlConfig) -> dict[str, object]:
-    """What the model's metadata must say for this build and configuration (floats compared as numbers)."""
-    return {
-        "kurl_layout_version": LAYOUT_VERSION,
-        "obs_names": ",".join(OBS_NAMES),
-        "action_axes": ",".join(ACTION_AXES),
-        "action_levels": ACTION_LEVELS,
-        "alpha": cfg.action.alpha,
-        "beta": cfg.action.beta,
-        "zoom_max": cfg.camera.zoom_max,
-        "control_period_s": cfg.time.control_period_s,
-    }
-
-
 def metadata_mismatches(metadata: dict[str, str], cfg: KurlConfig) -> list[str]:
     """Every way `metadata` disagrees with this build and configuration; empty when it fits."""
     problems = [f"metadata key {key!r} is missing" for key in ONNX_META_KEYS if key not in metadata]
-    for key, want in expected_metadata(cfg).items():
+    for key, want in contract_metadata(cfg).items():
         if key not in metadata:
             continue
         have = metadata[key]
-        if isinstance(want, str):
+        if key not in ONNX_NUMERIC_META_KEYS:
             ok = have == want
         else:
             try:
