@@ -179,13 +179,13 @@ def make_plan(
             ("full_sim", "robustness"): 5,
         }
     else:
-        # the paper's counts in the world model; in the full simulator (~2.2 s per episode per pair of processes,
-        # three pairs at a time: ~0.75 s per episode) ~1500 episodes, ~20 min: 20 per stability scenario, the
-        # paper's 50 for its loss protocol, 30 for each of our harder variants
+        # the paper's counts (30 per stability scenario, 50 for its loss protocol) in both backends, and 30 for each
+        # of our harder loss variants; in the full simulator (~2.2 s per episode per pair of processes, three pairs
+        # at a time: ~0.75 s per episode) ~2000 episodes, ~30 min on two cores
         counts = {
             ("world_model", "stability"): 30,
             ("world_model", "robustness"): 50,
-            ("full_sim", "stability"): 20,
+            ("full_sim", "stability"): 30,
             ("full_sim", "robustness"): 50,
             ("full_sim", "extension"): 30,
         }
