@@ -1,7 +1,7 @@
 """`just bench`: one table of every speed, memory and tracking figure of the project, each with its target, written to
 reports/bench.json.
 
-    python -m benchmarks [--quick] [--soak SIM_SECONDS] [--faults] [--out reports/bench.json]
+    python -m benchmarks [--quick] [--soak SIM_SECONDS] [--no-faults] [--out reports/bench.json]
 
 Speed and memory are measured in this run, on this machine, side by side (the machines are shared and noisy: medians
 of repeats and ratios of things measured together): lockstep over Zenoh, the controller's decision time, start-up
@@ -534,6 +534,24 @@ def bench_faults(trials: int) -> list[Row]:
     ]
 
 
+def bench_soak(sim_seconds: float) -> list[Row]:
+    """Resident memory and per-step latency over a lockstep run (the hour-long version is a slow test)."""
+    from benchmarks.soak import soak
+
+    s = soak(sim_seconds)
+    span = f"{s['sim_seconds']:.0f} s simulated, {s['steps']} steps"
+    rows = [
+        Row("soak", f"{name} resident memory growth", s["memory"][name]["growth_percent"], "%", "<= 5",
+            f"{s['memory'][name]['baseline_mib']:.0f} -> {s['memory'][name]['final_mib']:.0f} MiB; {span}")
+        for name in ("simulator", "controller")
+    ]  # fmt: skip
+    latency = s["step_latency"]
+    rows.append(Row("soak", "per-step latency, last / first 10 % (median)", latency["ratio"], "x", "<= 1.2",
+                    f"{latency['first_10pct_median_ms']:.2f} -> {latency['last_10pct_median_ms']:.2f} ms"))  # fmt: skip
+    rows.append(Row("soak", "commands missed", float(s["commands_missed"]), "", "<= 0", f"rtf {s['real_time_factor']}"))
+    return rows
+
+
 # -- tlog --------------------------------------------------------------------------------------------------------------
 def bench_tlog(records: int) -> list[Row]:
     from ground_station.tlog import TlogWriter
@@ -574,11 +592,16 @@ def print_table(rows: list[Row]) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="just bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="short measurements (a smoke test)")
-    p.add_argument("--soak", type=float, default=0.0, help="also run a lockstep soak of this many simulated seconds")
-    p.add_argument("--faults", action="store_true", help="also time the watchdog's failsafe detection (issue 6)")
+    p.add_argument("--soak", type=float, default=None,
+                   help="simulated seconds of the lockstep soak (default 600, --quick 0: none); the hour-long one is "
+                        "`just test-slow`'s")  # fmt: skip
+    p.add_argument("--no-faults", dest="faults", action="store_false",
+                   help="skip timing the watchdog's failsafe detection (kill -STOP of the simulator)")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "bench.json")
     args = p.parse_args(argv)
     quick = args.quick
+    if args.soak is None:
+        args.soak = 0.0 if quick else 600.0
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
     rows += bench_decision_time(steps=100 if quick else 400)
@@ -591,10 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.faults:
         rows += bench_faults(trials=3 if quick else 5)
     if args.soak:
-        from benchmarks.soak import soak
-
-        s = soak(args.soak)
-        rows += [Row("soak", k, float(v), "") for k, v in s.items() if isinstance(v, (int, float))]
+        rows += bench_soak(args.soak)
     print_table(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
