@@ -410,12 +410,12 @@ class PolicyDriver:
     action fed back every call (firmware_sim.controllers.onnx_policy's contract, and its checks at load)."""
 
     def __init__(self, path: Path, cfg: KurlConfig, n: int) -> None:
-        from firmware_sim.controllers.onnx_policy import ModelError, io_mismatches, metadata_mismatches
+        from firmware_sim.controllers.onnx_policy import ModelError, graph_ports, io_mismatches, metadata_mismatches
         from policy_export.export import session
 
         self.session = session(Path(path).read_bytes())
         problems = metadata_mismatches(dict(self.session.get_modelmeta().custom_metadata_map), cfg)
-        io_problems, hidden_shape = io_mismatches(self.session.get_inputs(), self.session.get_outputs())
+        io_problems, hidden_shape = io_mismatches(*graph_ports(self.session))
         if problems or io_problems or hidden_shape is None:
             raise ModelError(f"policy {path} does not fit this configuration: " + "; ".join(problems + io_problems))
         layers, hidden = hidden_shape

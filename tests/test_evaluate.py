@@ -140,7 +140,7 @@ def test_plan_counts():
     paper = ev.ROBUSTNESS[0]
     assert full.episodes_for("world_model", paper) == 50 and full.episodes_for("full_sim", paper) == 50
     assert full.episodes_for("world_model", full.protocols[0]) == 30
-    assert full.episodes_for("full_sim", full.protocols[0]) == 20
+    assert full.episodes_for("full_sim", full.protocols[0]) == 30  # the paper's 30 per stability scenario
     assert full.episodes_for("full_sim", ev.ROBUSTNESS[1]) == 30  # an extension
     quick = ev.make_plan(quick=True, episodes=2)
     assert {p.name for p in quick.protocols} == set(ev.QUICK_PROTOCOLS)

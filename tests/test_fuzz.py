@@ -520,3 +520,14 @@ def test_recorder_keeps_recording_through_random_bytes(tmp_path):
     assert recorder.returncode == 0, err
     texts = [r.msg.text for r in read_tlog(path).records[before:] if r.msg.get_type() == "STATUSTEXT"]
     assert [t for t in texts if t.startswith("still here")] == [f"still here {i}" for i in range(sent)]
+
+
+def test_a_model_whose_shape_names_are_not_utf8_is_a_model_error():
+    """Found by the 100k-case run: a poked byte in a symbolic dimension's name made reading the input's shape raise
+    UnicodeDecodeError outside the load's error handling."""
+    data = _VALID_MODEL.replace(b"\x12\x05batch", b"\x12\x05\x00\x00\xc0\x7fh", 1)
+    assert data != _VALID_MODEL
+    path = _MODEL_DIR / "not-utf8.onnx"
+    path.write_bytes(data)
+    with pytest.raises(ModelError, match="cannot load policy"):
+        OnnxPolicyController(CFG, path)

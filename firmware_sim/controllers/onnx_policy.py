@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import onnxruntime as ort
@@ -83,8 +84,26 @@ def _check_batch(name: str, dim: object, problems: list[str]) -> None:
         problems.append(f"{name}: batch dimension is fixed at {dim}, the controller runs batch 1")
 
 
-def io_mismatches(inputs: list, outputs: list) -> tuple[list[str], tuple[int, int] | None]:
-    """Check the graph's inputs and outputs (onnxruntime NodeArg lists) against the contract.
+class GraphPort(NamedTuple):
+    """One input or output of the graph as plain Python values."""
+
+    name: str
+    type: str
+    shape: tuple[object, ...]  # ints, symbolic names (str) or None
+
+
+def graph_ports(session: ort.InferenceSession) -> tuple[list[GraphPort], list[GraphPort]]:
+    """The session's inputs and outputs, read once. A damaged file can carry names that are not UTF-8: reading them
+    raises UnicodeDecodeError (found by the 100k-case fuzzing), so callers read them where they handle load errors."""
+
+    def ports(args: list) -> list[GraphPort]:
+        return [GraphPort(str(a.name), str(a.type), tuple(a.shape)) for a in args]
+
+    return ports(session.get_inputs()), ports(session.get_outputs())
+
+
+def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort]) -> tuple[list[str], tuple[int, int] | None]:
+    """Check the graph's inputs and outputs (see graph_ports) against the contract.
 
     Returns (problems, (layers, hidden) of the recurrent state, or None if it could not be determined).
     """
@@ -177,10 +196,11 @@ class OnnxPolicyController:
             self._session = open_session(self.model_path)
             # inside the try: metadata that is not UTF-8 raises UnicodeDecodeError here (found by tests/test_fuzz.py)
             self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
+            inputs, outputs = graph_ports(self._session)
         except Exception as exc:  # onnxruntime raises its own types for unreadable, truncated or invalid files
             raise ModelError(f"cannot load policy {self.model_path}: {exc}") from exc
         problems = metadata_mismatches(self.metadata, cfg)
-        io_problems, hidden_shape = io_mismatches(self._session.get_inputs(), self._session.get_outputs())
+        io_problems, hidden_shape = io_mismatches(inputs, outputs)
         problems += io_problems
         if problems:
             raise ModelError(f"policy {self.model_path} does not fit this controller: " + "; ".join(problems))
