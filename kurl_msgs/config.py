@@ -202,6 +202,8 @@ def _validate(obj: Any, section: str) -> None:
     if isinstance(obj, TimeConfig):
         if obj.control_period_s <= 0 or obj.physics_rate_hz <= 0 or obj.episode_steps <= 0:
             bad = "periods, rates and steps must be positive"
+        elif not math.isfinite(obj.control_period_s * obj.physics_rate_hz):  # substeps would be round(inf)
+            bad = "control_period_s × physics_rate_hz is too large"
         elif abs(obj.control_period_s * obj.physics_rate_hz - obj.substeps) > 1e-9:
             bad = "control_period_s must be a whole number of physics steps"
         elif obj.substeps < 1:
