@@ -253,6 +253,35 @@ def bench_world_model(seconds: float) -> list[Row]:
                     "the paper's world model: ~10x its simulator",
                 )
             )
+    rows += bench_srm(repeats=50 if seconds < 1.0 else 500)
+    return rows
+
+
+def bench_srm(repeats: int) -> list[Row]:
+    """The SRM's numpy forward pass at the world model's batch (it runs once per world-model step), and the wall time
+    of the recognizer-labelled SRM dataset from the last `just train`."""
+    from policy_export.srm import SrmNumpy, StateRecognitionModel, srm_features
+
+    rng = np.random.default_rng(0)
+    n = 4096
+    features = srm_features(
+        rng.uniform(-1500, 1500, (n, 3)) * [1, 1, 0] + [0, 0, -300], rng.uniform(-50, 50, (n, 3)) * [1, 1, 0],
+        rng.uniform(-30, -5, n), rng.uniform(10, 400, n), rng.random(n) < 0.9,
+    )  # fmt: skip
+    srm = SrmNumpy.from_torch(StateRecognitionModel().eval())
+    srm(features)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        srm(features)
+        times.append(time.perf_counter() - t0)
+    rows = [Row("world model", "SRM forward, numpy (N = 4096)", _median(times) * 1e6, "us", "<= 150",
+                f"median of {repeats}")]  # fmt: skip
+    if TRAIN_REPORT.exists():
+        stages = {s["name"]: s for s in json.loads(TRAIN_REPORT.read_text())["stages"]}
+        if "srm dataset" in stages:
+            rows.append(Row("training", "SRM dataset (24,000 rendered, recognizer-labelled frames)",
+                            stages["srm dataset"]["wall_s"], "s", "<= 60", "from models/checkpoints/train_report.json"))
     return rows
 
 

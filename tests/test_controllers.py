@@ -182,16 +182,14 @@ def signal_loss(k: int) -> bool:
 
 
 def test_import_pulls_in_nothing_heavy() -> None:
+    # what it imports, not how long it takes: the start-up time is a `just bench` row (0.2 s import, 0.7 s to ready)
     code = (
-        "import sys, time; t = time.perf_counter(); import firmware_sim.controllers; "
-        "dt = time.perf_counter() - t; "
-        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'jsbsim', 'onnx', 'scipy'}); "
-        "print(repr(heavy), f'{dt:.3f}')"
+        "import sys; import firmware_sim.controllers; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'cv2', 'jsbsim', 'onnx', 'scipy'}))"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    heavy, seconds = out.stdout.split()
+    heavy = out.stdout.strip()
     assert heavy == "[]", f"firmware_sim.controllers imports {heavy}"
-    assert float(seconds) < 2.0
 
 
 def test_make_controller_names_and_errors(cfg: KurlConfig, tmp_path: Path) -> None:

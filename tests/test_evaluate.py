@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -190,7 +189,7 @@ def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, c
 
 
 # -- end to end ------------------------------------------------------------------------------------------------------
-def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
+def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, capsys):
     cache, out = tmp_path / "cache", tmp_path / "report"
     argv = [
         "--quick",
@@ -237,9 +236,9 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     assert "Table 1" in md and "Where KURL loses" in md
     # resume: everything is cached, nothing runs again
-    t0 = time.perf_counter()
+    capsys.readouterr()
     assert ev.main([*argv, "--no-report"]) == 0
-    assert time.perf_counter() - t0 < 20
+    assert re.search(r"eval: (\d+) runs, \1 cached, 0 to run", capsys.readouterr().out)
     again = json.loads((out / "results.json").read_text())
     assert again["runs"] == results["runs"] and again["checks"] == results["checks"]
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -138,19 +137,11 @@ def test_training_is_seeded() -> None:
 
 
 @pytest.mark.slow
-def test_numpy_forward_speed_at_4096() -> None:
-    srm = SrmNumpy.from_torch(StateRecognitionModel().eval())
-    features = random_features(4096, np.random.default_rng(0))
-    srm(features)
-    times = []
-    for _ in range(500):
-        start = time.perf_counter()
-        srm(features)
-        times.append(time.perf_counter() - start)
-    assert np.median(times) < 150e-6
-
-
-@pytest.mark.slow
-def test_full_dataset_fits_the_budget() -> None:
+def test_full_size_dataset() -> None:
+    """The training chain's 24,000 samples (its speed is a `just bench` row, not an assertion here)."""
     data = make_srm_dataset(24_000, CFG, np.random.default_rng(0))
-    assert float(data["wall_s"]) < 60.0
+    features, labels = data["features"], data["labels"]
+    assert features.shape == (24_000, 5) and labels.shape == (24_000,)
+    assert np.isfinite(features).all() and ((labels >= 0) & (labels <= 1)).all()
+    seen = features[:, 4] > 0.5
+    assert 0 < seen.mean() < 1 and labels[~seen].max() == 0.0 and labels[seen].max() > 0.9
