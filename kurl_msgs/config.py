@@ -184,7 +184,11 @@ def _build(cls: type, raw: dict[str, Any], section: str) -> Any:
 def _number(value: Any, kind: type, section: str, name: str) -> int | float:
     """A finite int or float of `kind` from a TOML value, or a ConfigError (never TypeError/OverflowError: a
     600-digit integer overflows math.isfinite, a table has no float())."""
-    bad = ConfigError(f"[{section}] {name}: expected a finite number, got {value!r}"[:300])
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 1024:
+        shown = f"an integer of {value.bit_length()} bits"  # repr() refuses integers of over 4300 digits
+    else:
+        shown = repr(value)[:200]
+    bad = ConfigError(f"[{section}] {name}: expected a finite number, got {shown}")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise bad
     try:
@@ -236,7 +240,7 @@ def load_config(path: str | Path | None = None) -> KurlConfig:
         raw = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"configuration file not found: {path}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (tomllib.TOMLDecodeError, ValueError) as exc:  # ValueError: undecodable bytes, integers over 4300 digits
         raise ConfigError(f"configuration file {path} is not valid TOML: {exc}") from None
     sections = {f.name: f.type for f in dataclasses.fields(KurlConfig)}
     unknown = set(raw) - set(sections)

@@ -392,7 +392,8 @@ test_configuration_files, test_configuration_files_100k = check_config_process
     '[gimbal]\nroll_limits_deg = ["", 2]',  # a plain ValueError, not ConfigError
     "[time]\ncontrol_period_s = 0.001\nphysics_rate_hz = 1",  # zero physics steps per control period
     "[time]\ncontrol_period_s = 1.4980776123852632e+306",  # substeps = round(inf): OverflowError (100k-case run)
-], ids=["huge-int", "table-in-list", "text-in-list", "zero-substeps", "overflowing-substeps"])  # fmt: skip
+    "[time]\nepisode_steps = 1" + "0" * 5000,  # tomllib's int() refuses over 4300 digits with a plain ValueError
+], ids=["huge-int", "table-in-list", "text-in-list", "zero-substeps", "overflowing-substeps", "over-4300-digits"])  # fmt: skip
 def test_load_config_raises_only_config_error(text):
     _CONFIG_PATH.write_text(text)
     with pytest.raises(ConfigError):
