@@ -1,7 +1,8 @@
 """Camera geometry of the paper's world-model section, vectorised with the batch axis first.
 
 One implementation serves the simulator (batch of 1), the world model (batch of thousands) and the
-onboard Kalman baseline, so the three agree to the last bit.
+onboard Kalman baseline. The world model's hot path uses the float32 closed forms at the end of this module
+(`target_in_image_f32`, `camera_position_f32`), tested against the float64 reference to 0.05 px.
 
 Frames
   world   local NED: x north, y east, z down, metres; the ground is the plane z = 0.

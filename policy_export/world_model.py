@@ -36,8 +36,9 @@ changes how the vehicle drives; `uav` enables the camera vibration. Domain rando
 airspeed, orbit radius and direction, the start's aim error (and optionally its zoom); the `vehicle` disturbance
 varies the vehicle's speed (0-20 m/s) and heading.
 
-Speed: the camera is observed by `kurl_msgs.geometry.target_in_image_f32`, the closed form of kurl_msgs.geometry.target_in_image for the
-earth-stabilised gimbal, in float32 after the relative position (tests check it against geometry to 0.05 px);
+Speed: the camera is observed by `kurl_msgs.geometry.target_in_image_f32`, the closed form of
+kurl_msgs.geometry.target_in_image for the earth-stabilised gimbal, in float32 after the relative position (tests check
+it against the reference to 0.05 px);
 the general function builds and multiplies [N, 3, 3] float64 matrices and costs ~3 ms at N = 4096, the closed
 form ~0.2 ms. `geometry="reference"` uses kurl_msgs.geometry itself. numpy's float64 sin/cos are ~8x slower than
 float32's, which is why the trigonometry runs in float32. Keep OpenBLAS single-threaded (policy_export.train
