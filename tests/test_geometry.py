@@ -130,3 +130,64 @@ def test_batch_equals_single():
 
 def test_wrap_deg():
     np.testing.assert_allclose(geo.wrap_deg(np.array([180.0, -180.0, 190.0, -190.0, 359.0])), [-180, -180, -170, 170, -1])
+
+
+# ---- the float32 closed forms of the world model's hot path ----------------------------------------------------------
+def test_f32_target_in_image_matches_the_reference():
+    rng = np.random.default_rng(1)
+    n = 2000
+    target = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.zeros(n)])
+    heading = rng.uniform(-math.pi, math.pi, n)
+    cam_pos = np.column_stack([rng.uniform(-1600, 1600, n), rng.uniform(-1600, 1600, n), np.full(n, -300.0)])
+    pitch, yaw = geo.look_angles(target - cam_pos)
+    zoom = rng.uniform(CAM.zoom_min, CAM.zoom_max, n)
+    # point near the target, within about a field of view, with roll
+    half_fov = geo.hfov_deg(zoom, CAM) / 2
+    pointing = np.column_stack([pitch + rng.uniform(-1, 1, n) * half_fov, yaw + rng.uniform(-1, 1, n) * half_fov,
+                                rng.uniform(-20, 20, n)])
+    focal_per_zoom = float(geo.focal_px(1.0, CAM))
+    offset, area, visible = geo.target_in_image_f32(target, heading, cam_pos, pointing, zoom, focal_per_zoom,
+                                                    CAM.image_width_px / 2, CAM.image_height_px / 2)
+    rot = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
+    ref_offset, ref_area, ref_visible = geo.target_in_image(target, heading, cam_pos, rot, zoom, CAM)
+    # float32 after the relative position: well below a pixel, and the area to 1e-3 relative
+    np.testing.assert_allclose(offset, ref_offset, atol=0.05, rtol=1e-4)
+    np.testing.assert_allclose(area, ref_area, rtol=2e-3, atol=1e-3)
+    edge = (np.abs(np.abs(ref_offset[:, 0]) - CAM.image_width_px / 2) < 0.1) | (
+        np.abs(np.abs(ref_offset[:, 1]) - CAM.image_height_px / 2) < 0.1)
+    assert np.array_equal(visible[~edge], ref_visible[~edge])
+    assert 0.2 < visible.mean() < 0.9  # the sample covers both cases
+
+
+def test_f32_target_behind_the_camera_is_not_visible():
+    cam_pos = np.array([[0.0, 0.0, -300.0]])
+    target = np.array([[-1000.0, 0.0, 0.0]])  # south of the camera, which looks north
+    _offset, _area, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[-10.0, 0.0, 0.0]]),
+                                                      np.array([50.0]), float(geo.focal_px(1.0, CAM)), 512, 384)
+    assert not visible[0]
+
+
+def test_f32_camera_position_matches_the_reference():
+    rng = np.random.default_rng(2)
+    n = 100
+    att = rng.uniform(-0.5, 0.5, (n, 3)) * np.array([1, 1, 6])
+    uav = rng.uniform(-2000, 2000, (n, 3))
+    ref = geo.camera_position(uav, geo.euler_to_matrix(att[:, 0], att[:, 1], att[:, 2]), CAM)
+    np.testing.assert_allclose(geo.camera_position_f32(uav, att, CAM.mount_offset_body_m), ref, atol=1e-6)
+
+
+def test_f32_target_off_axis_gives_the_hand_computed_offset():
+    # camera 1500 m north... looking south, level; a target 10 m east of the axis appears f·10/1500 px to the left
+    cam_pos = np.array([[1500.0, 0.0, 0.0]])
+    target = np.array([[0.0, 10.0, 0.0]])
+    for zoom in (50.0, 400.0):
+        offset, _, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[0.0, 180.0, 0.0]]),
+                                                     np.array([zoom]), float(geo.focal_px(1.0, CAM)), 512, 384)
+        f = 512 * zoom / (math.tan(math.radians(10)) * 50)
+        # float32 angles: 1e-7 rad is 3e-4 px at 50x, 2e-3 px at 400x
+        assert offset[0, 0] == pytest.approx(-f * 10 / 1500, abs=0.01)
+        assert offset[0, 1] == pytest.approx(0.0, abs=0.01)
+        assert visible[0] == (f * 10 / 1500 <= 512)
+
+
+# -- the environment --------------------------------------------------------------------------------------------
