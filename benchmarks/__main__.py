@@ -565,7 +565,7 @@ def bench_faults(trials: int) -> list[Row]:
 
 def bench_soak(sim_seconds: float) -> list[Row]:
     """Resident memory and per-step latency over a lockstep run (the hour-long version is a slow test)."""
-    from benchmarks.soak import soak
+    from benchmarks.soak import LATENCY_GROWTH_LIMIT, LATENCY_NOISE_MS, latency_holds, soak
 
     s = soak(sim_seconds)
     span = f"{s['sim_seconds']:.0f} s simulated, {s['steps']} steps"
@@ -575,8 +575,10 @@ def bench_soak(sim_seconds: float) -> list[Row]:
         for name in ("simulator", "controller")
     ]  # fmt: skip
     latency = s["step_latency"]
-    rows.append(Row("soak", "per-step latency, last / first 10 % (median)", latency["ratio"], "x", "<= 1.2",
-                    f"{latency['first_10pct_median_ms']:.2f} -> {latency['last_10pct_median_ms']:.2f} ms"))  # fmt: skip
+    rows.append(Row("soak", "per-step latency, last / first 10 % (median)", latency["ratio"], "x",
+                    f"<= {LATENCY_GROWTH_LIMIT:g}x + {LATENCY_NOISE_MS:g} ms",
+                    f"{latency['first_10pct_median_ms']:.2f} -> {latency['last_10pct_median_ms']:.2f} ms",
+                    passed=latency_holds(latency)))  # fmt: skip
     rows.append(Row("soak", "commands missed", float(s["commands_missed"]), "", "<= 0", f"rtf {s['real_time_factor']}"))
     return rows
 
@@ -625,7 +627,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="simulated seconds of the lockstep soak (default 600, --quick 0: none); the hour-long one is "
                         "`just test-slow`'s")  # fmt: skip
     p.add_argument("--no-faults", dest="faults", action="store_false",
-                   help="skip timing the watchdog's failsafe detection (kill -STOP of the simulator)")
+                   help="skip timing the watchdog's failsafe detection (camera states stopped 5 times)")
     p.add_argument("--out", type=Path, default=REPO / "reports" / "bench.json")
     args = p.parse_args(argv)
     quick = args.quick

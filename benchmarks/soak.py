@@ -66,6 +66,17 @@ def growth(samples: list[tuple[float, float]], loop_start_s: float) -> dict[str,
     }  # fmt: skip
 
 
+# "no growth in per-step latency": the last tenth's median at most 20 % above the first's, plus 0.2 ms for the noise of
+# a shared machine (the slow test and `just bench` judge by this one rule)
+LATENCY_GROWTH_LIMIT, LATENCY_NOISE_MS = 1.2, 0.2
+
+
+def latency_holds(step_latency: dict[str, float]) -> bool:
+    """Whether `soak()`'s step_latency shows no growth by the rule above."""
+    first, last = step_latency["first_10pct_median_ms"], step_latency["last_10pct_median_ms"]
+    return last <= LATENCY_GROWTH_LIMIT * first + LATENCY_NOISE_MS
+
+
 def soak(sim_seconds: float, controller: str = "kalman", seed: int = 0) -> dict[str, Any]:
     """Fly `sim_seconds` of simulated time in lockstep over Zenoh; memory and per-step latency figures.
 

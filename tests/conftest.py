@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 # The default run's tests each finish in seconds to a minute (pyproject's timeout of 300 s catches a hang). The slow
-# marker's runs are long by design: 100,000 hypothesis cases of one decoder take 5-10 min on a loaded two-core machine,
-# the ONNX model-file decoder about an hour, the soak an hour of simulated flight; a timeout mid-run also leaves
-# hypothesis reporting a misleading FlakyStrategyDefinition instead of the timeout.
+# marker's runs are long by design: 100,000 hypothesis cases of one decoder took 3-9 min on a loaded two-core machine,
+# the soak (an hour of simulated flight) about 3 min; a timeout mid-run also leaves hypothesis reporting a misleading
+# FlakyStrategyDefinition instead of the timeout.
 SLOW_TIMEOUT_S = 4 * 3600
 
 

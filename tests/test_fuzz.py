@@ -387,9 +387,10 @@ test_configuration_files, test_configuration_files_100k = check_config_process
 
 
 @pytest.mark.parametrize("text", [
+    # each once escaped load_config as another exception than ConfigError:
     "[time]\nepisode_steps = 1" + "0" * 400,  # OverflowError from math.isfinite
     "[gimbal]\nroll_limits_deg = [{a = 1}, 2]",  # TypeError from float()
-    '[gimbal]\nroll_limits_deg = ["", 2]',  # a plain ValueError, not ConfigError
+    '[gimbal]\nroll_limits_deg = ["", 2]',  # a plain ValueError from float()
     "[time]\ncontrol_period_s = 0.001\nphysics_rate_hz = 1",  # zero physics steps per control period
     "[time]\ncontrol_period_s = 1.4980776123852632e+306",  # substeps = round(inf): OverflowError (100k-case run)
     "[time]\nepisode_steps = 1" + "0" * 5000,  # tomllib's int() refuses over 4300 digits with a plain ValueError

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from benchmarks.soak import growth, soak
+from benchmarks.soak import growth, latency_holds, soak
 
 
 def test_growth_is_measured_after_step_zero_between_warm_and_final_windows():
@@ -38,6 +38,9 @@ def test_one_hour_of_flight_neither_leaks_nor_slows_down(capsys):
     assert result["steps"] == 36_000 and result["commands_missed"] == 0
     for process in ("simulator", "controller"):
         assert result["memory"][process]["growth_percent"] < 5.0, result["memory"]
-    # "no growth": the last tenth's median no more than 20 % (plus 0.2 ms of a shared machine's noise) above the first
-    latency = result["step_latency"]
-    assert latency["last_10pct_median_ms"] <= 1.2 * latency["first_10pct_median_ms"] + 0.2, latency
+    assert latency_holds(result["step_latency"]), result["step_latency"]
+
+
+def test_latency_rule_allows_noise_not_growth():
+    assert latency_holds({"first_10pct_median_ms": 2.0, "last_10pct_median_ms": 2.6})  # 1.2 x 2.0 + 0.2
+    assert not latency_holds({"first_10pct_median_ms": 2.0, "last_10pct_median_ms": 2.7})
