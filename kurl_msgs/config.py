@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "kurl.toml"
+from kurl_msgs.paths import CONFIG_PATH
+
+DEFAULT_CONFIG_PATH = CONFIG_PATH
 
 MOTIONS = ("rectilinear", "s_curve", "random")
 DISTURBANCES = ("none", "vehicle", "uav", "both")
