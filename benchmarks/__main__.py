@@ -120,8 +120,8 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
 
 # -- the controller, in-process ---------------------------------------------------------------------------------------
 def bench_decision_time(steps: int) -> list[Row]:
-    from firmware_sim.__main__ import resolve_controller
     from firmware_sim.controllers import make_controller
+    from firmware_sim.settings import resolve_controller
     from kurl_msgs.config import load_config
     from sim_bridge.simulator import Simulator
 

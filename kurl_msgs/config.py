@@ -70,7 +70,6 @@ class GimbalConfig:
 class ActionConfig:
     alpha: float = 50.0
     beta: float = 5.0
-    levels: tuple[int, ...] = (-2, -1, 0, 1, 2)
 
 
 @dataclass(frozen=True)
@@ -169,7 +168,7 @@ def _build(cls: type, raw: dict[str, Any], section: str) -> Any:
     for name, value in raw.items():
         default = getattr(cls(), name)
         if isinstance(default, tuple):
-            if not isinstance(value, (list, tuple)) or (len(value) != len(default) and name != "levels"):
+            if not isinstance(value, (list, tuple)) or len(value) != len(default):
                 raise ConfigError(f"[{section}] {name}: expected a list like {list(default)}, got {value!r}")
             value = tuple(_number(v, type(default[0]), section, name) for v in value)
         elif isinstance(default, (bool, str)):

@@ -26,9 +26,6 @@ import numpy as np
 
 from kurl_msgs.config import CameraConfig
 
-# Camera axes (right, down, forward) expressed in body/level axes (forward, right, down).
-CAM_TO_BODY = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
 # The paper's pixel area: four points 2 m ahead, behind, left and right of the vehicle.
 AREA_POINT_OFFSET_M = 2.0
 MIN_DEPTH_M = 1e-5
@@ -192,6 +189,11 @@ def ground_intersection(origin: np.ndarray, ray: np.ndarray, ground_z: float = 0
     t = np.where(valid, (ground_z - origin[..., 2]) / np.where(valid, dz, 1.0), 0.0)
     valid &= t > 0
     return origin + t[..., None] * ray, valid
+
+
+def wrap_360(angle_deg: float) -> float:
+    """A compass heading in [0, 360) degrees."""
+    return angle_deg % 360.0
 
 
 def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:

@@ -15,26 +15,31 @@ def _check(uav_id: str) -> str:
     return uav_id
 
 
+def _key(uav_id: str, owner: str, topic: str) -> str:
+    return f"{ROOT}/{_check(uav_id)}/{owner}/{topic}"
+
+
 def camera_state(uav_id: str) -> str:
-    return f"{ROOT}/{_check(uav_id)}/sim/camera_state"
+    return _key(uav_id, "sim", "camera_state")
 
 
 def uav_state(uav_id: str) -> str:
-    return f"{ROOT}/{_check(uav_id)}/sim/uav_state"
+    return _key(uav_id, "sim", "uav_state")
+
+
+def simulator_alive(uav_id: str) -> str:
+    """Liveliness token the simulator holds while it runs."""
+    return _key(uav_id, "sim", "alive")
 
 
 def gimbal_cmd(uav_id: str) -> str:
-    return f"{ROOT}/{_check(uav_id)}/fw/gimbal_cmd"
+    return _key(uav_id, "fw", "gimbal_cmd")
 
 
 def controller_status(uav_id: str) -> str:
-    return f"{ROOT}/{_check(uav_id)}/fw/status"
+    return _key(uav_id, "fw", "status")
 
 
 def controller_alive(uav_id: str) -> str:
     """Liveliness token the controller holds while it runs; the simulator waits for it."""
-    return f"{ROOT}/{_check(uav_id)}/fw/alive"
-
-
-def simulator_alive(uav_id: str) -> str:
-    return f"{ROOT}/{_check(uav_id)}/sim/alive"
+    return _key(uav_id, "fw", "alive")

@@ -1,4 +1,4 @@
-"""Observation and action layout of the policy (DESIGN §6); shared by the simulator, the world model,
+"""Observation and action layout of the policy (the paper's s_t and a_t); shared by the simulator, the world model,
 the exported ONNX policy and the onboard controller. LAYOUT_VERSION is written into every exported
 model and checked by the controller."""
 
@@ -15,7 +15,6 @@ OBS_DIM = len(OBS_NAMES)
 ACTION_AXES = ("pitch", "yaw", "roll", "zoom")
 ACTION_HEADS = len(ACTION_AXES)
 ACTION_LEVELS = 5  # indices 0..4 map to the paper's integers -2..2
-GIMBAL_AXES = ("pitch_deg", "yaw_deg", "roll_deg", "zoom")
 
 
 def make_observation(
@@ -48,11 +47,18 @@ def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) 
     return inc
 
 
+def yaw_pans_continuously(gimbal: GimbalConfig) -> bool:
+    """A yaw range of a full turn or more has no end stops: yaw wraps instead."""
+    low, high = gimbal.yaw_limits_deg
+    return high - low >= 360.0
+
+
 def clamp_gimbal(setpoint: np.ndarray, gimbal: GimbalConfig, cam: CameraConfig) -> np.ndarray:
-    """Gimbal setpoints [N, 4] within the mechanical limits (yaw wraps, it pans continuously)."""
+    """Gimbal setpoints [N, 4] within the configured limits: pitch, roll and zoom clipped, yaw wrapped when it pans
+    continuously, else clipped at its end stops."""
     out = np.array(setpoint, dtype=np.float64, copy=True)
     out[:, 0] = np.clip(out[:, 0], *gimbal.pitch_limits_deg)
-    out[:, 1] = wrap_deg(out[:, 1])
+    out[:, 1] = wrap_deg(out[:, 1]) if yaw_pans_continuously(gimbal) else np.clip(out[:, 1], *gimbal.yaw_limits_deg)
     out[:, 2] = np.clip(out[:, 2], *gimbal.roll_limits_deg)
     out[:, 3] = np.clip(out[:, 3], cam.zoom_min, cam.zoom_max)
     return out

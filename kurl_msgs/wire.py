@@ -15,6 +15,8 @@ import struct
 from dataclasses import dataclass, fields
 from typing import ClassVar, TypeVar
 
+import numpy as np
+
 WIRE_VERSION = 1
 HEADER = struct.Struct("<BBHIIQ")
 
@@ -162,6 +164,16 @@ class CameraState(Message):
     }
 
     @property
+    def gimbal(self) -> np.ndarray:
+        """The measured gimbal state [4]: pitch_deg, yaw_deg, roll_deg, zoom (float64)."""
+        return np.array([self.pitch_deg, self.yaw_deg, self.roll_deg, self.zoom], dtype=np.float64)
+
+    @property
+    def target_offset_px(self) -> np.ndarray:
+        """The tracker's target centroid [2] from the image centre (x right, y down), pixels."""
+        return np.array([self.target_x_px, self.target_y_px], dtype=np.float64)
+
+    @property
     def target_valid(self) -> bool:
         return bool(self.flags & CameraFlags.TARGET_VALID)
 
@@ -213,6 +225,19 @@ class GimbalCmd(Message):
         "mode": (0, max(GimbalMode)), "controller": (0, max(ControllerId)),
         "pitch_deg": _ANGLE, "yaw_deg": _ANGLE, "roll_deg": _ANGLE, "zoom": _ZOOM,
     }
+
+    @classmethod
+    def from_setpoint(cls, step_id: int, sim_time_us: int, episode: int, mode: int, controller: int,
+                      setpoint: np.ndarray) -> GimbalCmd:
+        """A command carrying the gimbal setpoint [4] (pitch_deg, yaw_deg, roll_deg, zoom)."""
+        pitch, yaw, roll, zoom = (float(v) for v in setpoint)
+        return cls(step_id, sim_time_us, episode=episode, mode=mode, controller=controller, pitch_deg=pitch,
+                   yaw_deg=yaw, roll_deg=roll, zoom=zoom)
+
+    @property
+    def setpoint(self) -> np.ndarray:
+        """The gimbal setpoint [4]: pitch_deg, yaw_deg, roll_deg, zoom (float64)."""
+        return np.array([self.pitch_deg, self.yaw_deg, self.roll_deg, self.zoom], dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ import numpy as np
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
 from policy_export.srm import srm_features
-from sim_bridge.recognizer import Recognizer, recognition_prob
+from sim_bridge.camera import recognition_prob
+from sim_bridge.recognizer import Recognizer
 from sim_bridge.render import CameraView
 
 

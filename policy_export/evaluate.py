@@ -379,8 +379,8 @@ class FirmwareDriver:
     """pid or kalman in the onboard controller's own loop, one per environment, driving a PlantGimbal."""
 
     def __init__(self, method: str, cfg: KurlConfig, n: int, gimbal: PlantGimbal) -> None:
-        from firmware_sim.__main__ import OnboardController
         from firmware_sim.controllers import make_controller
+        from firmware_sim.onboard import OnboardController
 
         self.gimbal = gimbal
         self.onboard = [OnboardController(cfg, make_controller(method, cfg)) for _ in range(n)]

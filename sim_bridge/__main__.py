@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from kurl_msgs import keys
+from kurl_msgs import cli, keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError, KurlConfig
-from kurl_msgs.security import SecurityError, TlsIdentity, check_mavlink_url, security_config
+from kurl_msgs.security import SecurityError, check_mavlink_url, security_config
 from kurl_msgs.wire import GimbalCmd, GimbalMode, WireError
 from sim_bridge.cli import add_scenario_args, config_from_args
 from sim_bridge.recorder import RunRecorder
@@ -169,21 +169,6 @@ class RealtimeCounts:
     overruns: int = 0  # steps whose own work ran past their deadline (the simulator fell behind the wall clock)
 
 
-def _finite_number(name: str, value: float) -> None:
-    if not math.isfinite(value):
-        raise ValueError(f"--{name} must be a finite number, got {value}")
-
-
-def tls_identity(args: argparse.Namespace) -> TlsIdentity | None:
-    """The TLS identity from --tls-ca/--tls-cert/--tls-key: all three, or none."""
-    given = [args.tls_ca, args.tls_cert, args.tls_key]
-    if not any(given):
-        return None
-    if not all(given):
-        raise SecurityError("TLS needs all of --tls-ca, --tls-cert and --tls-key")
-    return TlsIdentity(Path(args.tls_ca), Path(args.tls_cert), Path(args.tls_key))
-
-
 def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, Any]]:
     """The configuration and the Zenoh security fragment; raises ConfigError, SecurityError or ValueError."""
     timeouts = {}
@@ -196,15 +181,11 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
     for name, value in (("peer-timeout", net.peer_wait_timeout_s), ("lockstep-timeout", net.lockstep_timeout_s)):
         if not value > 0:
             raise ValueError(f"--{name} must be > 0 seconds, got {value}")
-    if rtf_of(args) is not None and not math.isfinite(rtf_of(args)):
-        raise ValueError(f"--rtf must be a finite real-time factor, got {args.rtf}")
     check_mavlink_url(net.mavlink_out)
-    _finite_number("wind", args.wind)
-    _finite_number("wind-from", args.wind_from)
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    keys.controller_alive(net.uav_id)  # the id must make valid key expressions
-    extra = security_config(net.zenoh_endpoint, tls_identity(args), args.acl_controller_cn or (), net.uav_id)
+    cli.check_network(cfg)  # the id and endpoint in the file must be as valid as on the command line
+    extra = security_config(net.zenoh_endpoint, cli.tls_identity(args), args.acl_controller_cn or (), net.uav_id)
     return cfg, extra
 
 
@@ -282,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
                     missed_step = False
                 missed += missed_step
                 if cmd is not None:
-                    last_setpoint = np.array([cmd.pitch_deg, cmd.yaw_deg, cmd.roll_deg, cmd.zoom])
+                    last_setpoint = cmd.setpoint
                 recorder.record(ep, sim.truth, last_setpoint, -1 if cmd is None else cmd.mode, missed_step)
                 sim.step(last_setpoint)
                 if node.controller_lost != controller_lost_seen:
@@ -378,29 +359,18 @@ def _episode_line(m, missed: int | None) -> str:
     return "  ".join(parts)
 
 
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__.split("\n\n")[0])
     add_scenario_args(p)
     p.add_argument("--out", default=None, help="write episodes.csv and summary.json here")
     p.add_argument("--label", default="unknown", help="controller name recorded in summary.json")
-    p.add_argument("--peer-timeout", type=_seconds, default=None, help="seconds to wait for the controller before step 0")
-    p.add_argument("--lockstep-timeout", type=_seconds, default=None, help="seconds to wait for each command in lockstep")
+    p.add_argument("--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0")
+    p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
     p.add_argument("--step-times", default=None, metavar="FILE.npy",
                    help="save per-step wall times [steps, 2] (step, wait for the command; s) for soak analysis")
-    g = p.add_argument_group("Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control")
-    g.add_argument("--tls-ca", default=None, help="CA certificate (PEM) that signs every peer's certificate")
-    g.add_argument("--tls-cert", default=None, help="the simulator's certificate (PEM; its names must cover HOST)")
-    g.add_argument("--tls-key", default=None, help="its private key (PEM)")
+    g = cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control",
+                         ca_help="CA certificate (PEM) that signs every peer's certificate",
+                         cert_help="the simulator's certificate (PEM; its names must cover HOST)")
     g.add_argument("--acl-controller-cn", action="append", default=[], metavar="CN",
                    help="access control: only a peer whose certificate has this common name may publish gimbal "
                         "commands or declare the controller's liveliness (repeatable)")

@@ -5,50 +5,28 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from kurl_msgs import cli
 from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig, load_config
-
-
-def _positive(kind: type):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-        return value
-
-    return parse
-
-
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario")
     g.add_argument("--config", type=Path, default=None, help="configuration file (default config/kurl.toml)")
-    g.add_argument("--episodes", type=_positive(int), default=1)
-    g.add_argument("--steps", type=_positive(int), default=None, help="steps per episode (default 400)")
+    g.add_argument("--episodes", type=cli.positive(int), default=1)
+    g.add_argument("--steps", type=cli.positive(int), default=None, help="steps per episode (default 400)")
     g.add_argument("--motion", choices=MOTIONS, default=None)
     g.add_argument("--disturbance", choices=DISTURBANCES, default=None)
     g.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
     g.add_argument("--aircraft", default=None, help="JSBSim aircraft model (default c172x)")
-    g.add_argument("--altitude", type=_positive(float), default=None, help="m above ground")
-    g.add_argument("--vehicle-speed", type=_non_negative_float, default=None, help="m/s")
-    g.add_argument("--wind", type=_non_negative_float, default=0.0, help="wind speed, kt")
-    g.add_argument("--wind-from", type=float, default=270.0, help="wind direction it blows from, deg")
+    g.add_argument("--altitude", type=cli.positive(float), default=None, help="m above ground")
+    g.add_argument("--vehicle-speed", type=cli.finite(), default=None, help="m/s")
+    g.add_argument("--wind", type=cli.finite(), default=0.0, help="wind speed, kt")
+    g.add_argument("--wind-from", type=cli.real, default=270.0, help="wind direction it blows from, deg")
     g.add_argument("--loss-start", type=int, default=None, help="signal-loss start step (the paper: 100)")
     g.add_argument("--loss-steps", type=int, default=None, help="signal-loss length (the paper: 20)")
-    g.add_argument("--uav-id", default=None)
-    g.add_argument("--endpoint", default=None, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
-    g.add_argument("--rtf", type=_positive(float), default=None,
+    g.add_argument("--uav-id", type=cli.uav_id, default=None)
+    g.add_argument("--endpoint", type=cli.endpoint, default=None, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--rtf", type=cli.finite(positive=True), default=None,
                    help="pace to the wall clock at this real-time factor (default: as fast as possible)")
     g.add_argument("--realtime", action="store_true",
                    help="real-time mode: never wait for a command, count late/missing ones (implies --rtf 1 if not given)")
@@ -57,7 +35,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> KurlConfig:
     cfg = load_config(args.config)
-    target, uav, loss, time, network = {}, {}, {}, {}, {}
+    target, uav, loss, time = {}, {}, {}, {}
     if args.motion:
         target["motion"] = args.motion
     if args.disturbance:
@@ -74,10 +52,4 @@ def config_from_args(args: argparse.Namespace) -> KurlConfig:
         loss["steps"] = args.loss_steps
     if args.steps is not None:
         time["episode_steps"] = args.steps
-    if args.uav_id:
-        network["uav_id"] = args.uav_id
-    if args.endpoint:
-        network["zenoh_endpoint"] = args.endpoint
-    if args.mavlink_out:
-        network["mavlink_out"] = args.mavlink_out
-    return cfg.with_overrides(target=target, uav=uav, loss=loss, time=time, network=network)
+    return cfg.with_overrides(target=target, uav=uav, loss=loss, time=time, network=cli.network_overrides(args))

@@ -27,6 +27,7 @@ from pathlib import Path
 import jsbsim
 import numpy as np
 
+from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
 from sim_bridge.guidance import bank_command_scalar, orbit_start, standoff_guidance
 
@@ -263,7 +264,7 @@ class JsbsimUav:
         # (Trimming with ic/vt-kts after the wind leaves a large sideslip that the full trim cannot remove.)
         fdm["ic/vw-mag-fps"] = wind_fps
         fdm["ic/vw-dir-deg"] = math.degrees(math.atan2(wind_e_fps, wind_n_fps)) if wind_fps > 0 else 0.0
-        fdm["ic/psi-true-deg"] = math.degrees(heading_rad) % 360.0
+        fdm["ic/psi-true-deg"] = geo.wrap_360(math.degrees(heading_rad))
         fdm["ic/theta-deg"] = 2.0
         fdm["ic/phi-deg"] = 0.0
         fdm["ic/vn-fps"] = air_fps * math.cos(heading_rad) + wind_n_fps
@@ -390,6 +391,6 @@ class JsbsimUav:
             lon_deg=lon,
             alt_msl_m=fdm["position/h-sl-meters"],
             throttle=self._throttles[0].get_double_value(),
-            heading_deg=math.degrees(psi) % 360.0,
+            heading_deg=geo.wrap_360(math.degrees(psi)),
             climb_mps=-vel_ned[2],
         )

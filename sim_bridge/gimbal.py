@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from kurl_msgs.config import CameraConfig, GimbalConfig
+from kurl_msgs.layout import yaw_pans_continuously
 
 PITCH, YAW, ROLL, ZOOM = range(4)
 
@@ -87,7 +88,7 @@ class GimbalPlant:
         # rate limits in servo coordinates: deg/s for the angles, ln z (or z) per second for the zoom
         self.servo_rate_limit = np.array([*gimbal.rate_limit_deg_s, zoom_rate], dtype=np.float64)
         yaw_lo, yaw_hi = gimbal.yaw_limits_deg
-        self.continuous_yaw = yaw_hi - yaw_lo >= 360.0
+        self.continuous_yaw = yaw_pans_continuously(gimbal)
         # limits in servo coordinates as [N, 4] arrays (one clip per step; yaw's are open when it pans freely)
         lo = [
             gimbal.pitch_limits_deg[0],

@@ -109,10 +109,8 @@ def standoff_course(
     clockwise: bool = False,
 ) -> np.ndarray:
     """Desired ground course [N] rad (from north towards east) to converge on and hold the standoff circle."""
-    rel = np.asarray(rel_pos_ne, dtype=np.float64)
-    vt = np.asarray(target_vel_ne, dtype=np.float64)
-    vx, vy = _course(rel[..., 0], rel[..., 1], vt[..., 0], vt[..., 1], radius_m, np.asarray(speed_mps), clockwise)
-    return np.arctan2(vy, vx)
+    velocity = standoff_velocity(rel_pos_ne, target_vel_ne, radius_m, speed_mps, clockwise)
+    return np.arctan2(velocity[..., 1], velocity[..., 0])
 
 
 def standoff_guidance(

@@ -18,10 +18,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from kurl_msgs.paths import DEFAULT_POLICIES, RUNS_DIR
 from sim_bridge.cli import add_scenario_args
-
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_POLICY = REPO / "models" / "kurl_policy.onnx"
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -59,8 +57,8 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    controller = args.controller or ("kurl" if DEFAULT_POLICY.exists() else "kalman")
-    out = Path(args.out) if args.out else REPO / "runs" / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
+    controller = args.controller or ("kurl" if DEFAULT_POLICIES["kurl"].exists() else "kalman")
+    out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     out.mkdir(parents=True, exist_ok=True)
     endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
     py = sys.executable

@@ -1,4 +1,4 @@
-"""Tracking metrics of DESIGN §7, as pure functions of per-step records (shared by `just hil` and `just eval`)."""
+"""Tracking metrics (centre location error, lost frames, Ro, inFoV/outFoV), as pure functions of per-step records (shared by `just hil` and `just eval`)."""
 
 from __future__ import annotations
 

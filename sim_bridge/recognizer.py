@@ -24,17 +24,18 @@ measures, from the pixels alone, the quantities that decide recognisability in e
 
 So p̄ rises with pixels on target (N ∝ size) and falls with blur (ξ ∝ 1/σ), with haze (lower C against the same
 sensor noise) and with noise. N50 = 4 is Johnson's; τ_r = 1 is the one calibrated constant: with the camera of
-DESIGN §5 (50x, 1.5 km) the vehicle's blob spans about 6 px, N ≈ 1.9 and p̄ ≈ 0.13 (the paper: 0.124; an ideal
+the configured standoff (50x, 1.5 km) the vehicle's blob spans about 6 px, N ≈ 1.9 and p̄ ≈ 0.13 (the paper: 0.124; an ideal
 camera resolving 2 px per cycle would give N ≈ 2.9, TTPF 0.25). At 400x (≈ 45 px) p̄ → 1.
 tests/test_recognizer.py checks these trends.
 
 Region proposal: like the second stage of a two-stage detector, the recognizer scores a region (the window around
 where the target is expected: the tracker's gate onboard, the simulator's projection here) and reads nothing but the
 pixels in it; the box only says where to look, the size and sharpness are measured. A target whose centroid is not
-in the image has no proposal and p̄ = 0. The per-step path renders only that window (sim_bridge.render), so the
+in the image has no proposal and p̄ = 0. The per-step path renders only that window (sim_bridge.camera), so the
 simulator can run far faster than real time.
 
-OpenCV and numpy only: the simulator imports this module and must not import torch.
+OpenCV and numpy only, and nothing that renders: the recognizer reads pixels (sim_bridge.camera composes the two for
+the simulator). The simulator imports this module and must not import torch.
 """
 
 from __future__ import annotations
@@ -46,17 +47,6 @@ import cv2
 import numpy as np
 
 from kurl_msgs.config import CameraConfig
-from sim_bridge.render import (
-    DEFAULT_RENDER,
-    CameraView,
-    PixelRegion,
-    PointSpreadFunction,
-    RenderConfig,
-    VehicleImage,
-    psf,
-    render_region,
-    vehicle_image,
-)
 
 NYQUIST_CYCLES_PER_PX = 0.5
 MIN_BLUR_PX = 0.3  # a pixel's own aperture (1/√12 px): no sharper edge can be measured
@@ -248,40 +238,4 @@ class Recognizer:
                            p_detect, p_recognise)
 
 
-def proposal_region(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER,
-                    cfg: RecognizerConfig = DEFAULT_RECOGNIZER) -> PixelRegion | None:
-    """The recognizer's window: the vehicle's (and shadow's) box, grown by the blur and the background ring,
-    clipped to the image; None when the target's centroid is not in the image."""
-    vehicle = vehicle_image(view, cam, rc)
-    if vehicle is None:
-        return None
-    return _proposal(cam, cfg, vehicle, psf(view, cam, rc))
-
-
-def _proposal(cam: CameraConfig, cfg: RecognizerConfig, vehicle: VehicleImage,
-              spread: PointSpreadFunction) -> PixelRegion | None:
-    if not vehicle.centre_in_image(cam):
-        return None
-    x0, y0, x1, y1 = vehicle.bbox
-    margin = cfg.ring_px + spread.radius + 2
-    region = PixelRegion(math.floor(x0) - margin, math.floor(y0) - margin, math.ceil(x1) + margin,
-                         math.ceil(y1) + margin).clipped(cam)
-    return region if region.width > 0 and region.height > 0 else None
-
-
-def recognition_prob(view: CameraView, cam: CameraConfig, rng: np.random.Generator,
-                     recognizer: Recognizer | None = None, rc: RenderConfig = DEFAULT_RENDER) -> float:
-    """p̄ for the simulator's state: render the proposal window, let the recognizer read it (0: not in the image)."""
-    vehicle = vehicle_image(view, cam, rc)
-    if vehicle is None:
-        return 0.0
-    recognizer = recognizer or Recognizer(cam)
-    spread = psf(view, cam, rc)
-    region = _proposal(cam, recognizer.cfg, vehicle, spread)
-    if region is None:
-        return 0.0
-    return recognizer.probability(render_region(view, cam, rng, region, rc, vehicle, spread))
-
-
-__all__ = ["CameraView", "Measurement", "Recognizer", "RecognizerConfig", "johnson_ttpf",
-           "proposal_region", "recognition_prob"]
+__all__ = ["Measurement", "Recognizer", "RecognizerConfig", "johnson_ttpf"]

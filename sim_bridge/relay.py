@@ -29,9 +29,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from kurl_msgs import keys
+from kurl_msgs import cli, keys
 from kurl_msgs.bus import zenoh_config
-from kurl_msgs.security import SecurityError, endpoint_protocol
 
 
 @dataclass
@@ -204,51 +203,15 @@ class Relay:
         self.sim_side.close()
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _endpoint(text: str) -> str:
-    try:
-        endpoint_protocol(text)
-    except SecurityError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
-def _uav_id(text: str) -> str:
-    try:
-        keys.controller_alive(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.relay", description=__doc__.split("\n\n")[0])
-    p.add_argument("--upstream", type=_endpoint, required=True, help="the simulator's endpoint (connects to it)")
-    p.add_argument("--listen", type=_endpoint, required=True, help="the endpoint the controller connects to")
-    p.add_argument("--uav-id", type=_uav_id, default="uav1")
-    p.add_argument("--drop", type=_probability, default=0.0, help="probability that a message is dropped")
-    p.add_argument("--delay-ms", type=_non_negative, default=0.0, help="delay of every message not dropped")
+    p.add_argument("--upstream", type=cli.endpoint, required=True, help="the simulator's endpoint (connects to it)")
+    p.add_argument("--listen", type=cli.endpoint, required=True, help="the endpoint the controller connects to")
+    p.add_argument("--uav-id", type=cli.uav_id, default="uav1")
+    p.add_argument("--drop", type=cli.probability, default=0.0, help="probability that a message is dropped")
+    p.add_argument("--delay-ms", type=cli.finite(), default=0.0, help="delay of every message not dropped")
     p.add_argument("--seed", type=int, default=0, help="seed of the drop pattern")
-    p.add_argument("--blackout", type=_non_negative, nargs=2, metavar=("START_S", "DURATION_S"), default=None,
+    p.add_argument("--blackout", type=cli.finite(), nargs=2, metavar=("START_S", "DURATION_S"), default=None,
                    help="drop everything from the simulator to the controller for DURATION_S seconds, START_S seconds "
                         "after its first message (a one-way outage)")  # fmt: skip
     p.add_argument("--stats", type=Path, default=None, help="write the counters here (JSON) on exit")

@@ -25,18 +25,15 @@ radius before blurring, so a window's pixels equal the same pixels of the full f
 
 from __future__ import annotations
 
-import argparse
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from kurl_msgs import geometry as geo
-from kurl_msgs.config import CameraConfig, KurlConfig, TargetConfig, load_config
+from kurl_msgs.config import CameraConfig, KurlConfig, TargetConfig
 
 KOSCHMIEDER = 3.912  # ln(1/0.02): the visibility is the range at which contrast falls to 2 %
 NOISE_TILE_PX = 1024
@@ -272,13 +269,6 @@ def _vehicle_axes(heading_rad: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, -1.0]])
 
 
-def vehicle_corners(view: CameraView, rc: RenderConfig = DEFAULT_RENDER) -> np.ndarray:
-    """The eight corners [8, 3] (NED) of the vehicle box: bottom front-left, front-right, rear-right, rear-left,
-    then the top four in the same order."""
-    model = _vehicle_model(*view.target_size_m, rc.vehicle_height_m)
-    return np.asarray(view.target_pos, np.float64) + model.points[:8] @ _vehicle_axes(view.target_heading_rad)
-
-
 def _to_pixels(points: np.ndarray, view: CameraView, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points [K, 3] → absolute pixel coordinates [K, 2] (continuous; pixel i spans [i, i+1)) and in-front."""
     pc = geo.world_to_camera(points[None], view.camera_pos[None], view.cam_to_world[None])
@@ -381,11 +371,6 @@ def psf(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) 
     streak_px = abs(math.radians(view.angular_rate_deg_s)) * rc.exposure_s * float(geo.focal_px(view.zoom, cam))
     return _psf(round(streak_px * 4) / 4, float(round(view.blur_direction_deg % 180.0)), round(view.defocus_px * 4) / 4,
                 rc.optics_sigma_px, rc.supersample)
-
-
-def psf_kernel(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> np.ndarray:
-    """Normalised PSF [K, K] float32 of this frame (optics Gaussian ⊗ defocus disk ⊗ motion streak)."""
-    return psf(view, cam, rc).kernel
 
 
 def _supersampled_shape(radius: int, ss: int, draw) -> np.ndarray:
@@ -647,55 +632,6 @@ def standoff_view(cfg: KurlConfig, zoom: float | None = None, *, bearing_deg: fl
                       target_size_m=(cfg.target.length_m, cfg.target.width_m), **{**defaults, **view_fields})
 
 
-def save_frames(views: Iterable[CameraView], out_dir: str | Path, cam: CameraConfig, rng: np.random.Generator,
-                box: bool = True, rc: RenderConfig = DEFAULT_RENDER) -> list[Path]:
-    """Full frames as PNGs, with the target's box and the recognizer's p̄ drawn on a BGR copy."""
-    from sim_bridge.recognizer import Recognizer, proposal_region
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    recognizer = Recognizer(cam)
-    paths = []
-    for i, view in enumerate(views):
-        frame = render_frame(view, cam, rng, rc=rc)
-        bgr = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-        region = proposal_region(view, cam, rc)
-        if box and region is not None:
-            crop = frame[region.y0:region.y1, region.x0:region.x1]
-            p = recognizer.probability(crop)
-            cv2.rectangle(bgr, (region.x0, region.y0), (region.x1 - 1, region.y1 - 1), (0, 200, 255), 1)
-            label = f"{view.zoom:.0f}x  p={p:.3f}  vis {view.visibility_m / 1000:.0f} km  rate {view.angular_rate_deg_s:.1f} deg/s"
-            cv2.putText(bgr, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 200, 255), 1, cv2.LINE_AA)
-        path = out / f"frame_{i:03d}_{view.zoom:.0f}x.png"
-        cv2.imwrite(str(path), bgr)
-        paths.append(path)
-    return paths
-
-
-def demo_views(cfg: KurlConfig) -> list[CameraView]:
-    """The frames a person should look at: 50x, 150x, 400x, blurred, hazy, and a wide 10x view with the horizon."""
-    return [
-        standoff_view(cfg, 50.0),
-        standoff_view(cfg, 150.0),
-        standoff_view(cfg, 400.0),
-        standoff_view(cfg, 400.0, angular_rate_deg_s=8.0, blur_direction_deg=20.0),
-        standoff_view(cfg, 400.0, visibility_m=3000.0),
-        standoff_view(cfg, 150.0, defocus_px=2.0),
-        standoff_view(cfg, 10.0, aim_offset_deg=(6.0, 0.0)),
-    ]
-
-
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description="Render demonstration camera frames (PNG) of the KURL scene.")
-    p.add_argument("--save-frames", required=True, metavar="DIR", help="directory for the PNGs")
-    p.add_argument("--config", default=None, help="configuration file (default config/kurl.toml)")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    cfg = load_config(args.config)
-    for path in save_frames(demo_views(cfg), args.save_frames, cfg.camera, np.random.default_rng(args.seed)):
-        print(path)
-
-
 __all__ = [
     "DEFAULT_RENDER",
     "CameraView",
@@ -704,18 +640,12 @@ __all__ = [
     "PointSpreadFunction",
     "RenderConfig",
     "VehicleImage",
-    "demo_views",
     "psf",
-    "psf_kernel",
     "render_frame",
     "render_radiance",
     "render_region",
-    "save_frames",
     "standoff_view",
-    "vehicle_corners",
     "vehicle_image",
     "window_region",
 ]
 
-if __name__ == "__main__":
-    main()

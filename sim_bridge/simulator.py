@@ -23,11 +23,12 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
-from kurl_msgs.layout import clamp_gimbal
 from kurl_msgs.wire import CameraFlags, CameraState, UavState
+from sim_bridge.camera import recognition_prob
 from sim_bridge.flight import JsbsimUav, UavKinematics
 from sim_bridge.gimbal import CameraVibration, GimbalPlant
-from sim_bridge.recognizer import CameraView, Recognizer, recognition_prob
+from sim_bridge.recognizer import Recognizer
+from sim_bridge.render import CameraView
 from sim_bridge.target import GroundVehicles
 
 
@@ -123,9 +124,10 @@ class Simulator:
         self._vib = self.vibration.step(dt)
 
     def step(self, setpoint: np.ndarray) -> Truth:
-        """Apply a gimbal setpoint [4] for one control period; returns the truth of the next step."""
+        """Apply a gimbal setpoint [4] for one control period (the plant stops at its own end stops); returns the truth
+        of the next step."""
         self.prefetch()
-        setpoint = clamp_gimbal(np.asarray(setpoint, dtype=np.float64).reshape(1, 4), self.cfg.gimbal, self.cfg.camera)
+        setpoint = np.asarray(setpoint, dtype=np.float64).reshape(1, 4)
         self.plant.step(setpoint, self.cfg.time.control_period_s, self.cfg.time.substeps)
         uav, self._pending_uav = self._pending_uav, None
         self._last_p = self.truth.recognition_prob

@@ -27,6 +27,7 @@ from firmware_sim.controllers import (
     make_controller,
 )
 from firmware_sim.controllers.kalman import ConstantVelocityFilter, lag_compensated_lead_s
+from firmware_sim.onboard import OnboardController
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, apply_action, make_observation
@@ -382,39 +383,52 @@ def assert_within_limits(setpoint: np.ndarray, cfg: KurlConfig) -> None:
     g, c = cfg.gimbal, cfg.camera
     assert setpoint.shape == (4,) and np.isfinite(setpoint).all()
     assert g.pitch_limits_deg[0] <= setpoint[0] <= g.pitch_limits_deg[1]
-    assert -180.0 <= setpoint[1] < 180.0
+    if g.yaw_limits_deg[1] - g.yaw_limits_deg[0] >= 360.0:
+        assert -180.0 <= setpoint[1] < 180.0
+    else:
+        assert g.yaw_limits_deg[0] <= setpoint[1] <= g.yaw_limits_deg[1]
     assert g.roll_limits_deg[0] <= setpoint[2] <= g.roll_limits_deg[1]
     assert c.zoom_min <= setpoint[3] <= c.zoom_max
 
 
+@pytest.mark.parametrize("yaw_limits", [(-180.0, 180.0), (-60.0, 75.0)], ids=["continuous", "end_stops"])
 @pytest.mark.parametrize("name", CONTROLLER_NAMES)
-def test_setpoints_stay_within_gimbal_limits(cfg: KurlConfig, tmp_path: Path, name: str) -> None:
-    # Arbitrary frames, including ones at the mechanical limits asking to go past them.
+def test_every_command_the_loop_sends_is_within_the_configured_limits(
+    cfg: KurlConfig, tmp_path: Path, name: str, yaw_limits: tuple[float, float]
+) -> None:
+    # Arbitrary frames, including ones at the mechanical limits asking to go past them: controllers say what they
+    # want (finite), the loop's one safety clamp holds every command to the limits, yaw end stops included.
+    cfg = cfg.with_overrides(gimbal={"yaw_limits_deg": yaw_limits})
     policy = build_gru_policy(tmp_path / "policy.onnx", cfg, weight_scale=3.0)
     controller = make_controller(name, cfg, policy.path)
-    states = random_camera_states(cfg, 200, seed=11)
-    controller.reset(states[0], None)
-    for state in states:
-        assert_within_limits(controller.step(state, None).setpoint, cfg)
+    onboard = OnboardController(cfg, controller)
+    at_end_stop = 0
+    for state in random_camera_states(cfg, 200, seed=11):
+        cmd = onboard.on_camera_state(state.encode(), now=float(state.step_id))
+        assert onboard.counters.controller_faults == 0
+        assert_within_limits(cmd.setpoint, cfg)
+        at_end_stop += cmd.yaw_deg in (np.float32(yaw_limits[0]), np.float32(yaw_limits[1]))
+    if yaw_limits[1] - yaw_limits[0] < 360.0:
+        assert at_end_stop > 0, "the frames must ask for yaw beyond the end stops, or the clamp is not tested"
 
 
-def test_onnx_setpoints_clamped_at_the_limits(cfg: KurlConfig, tmp_path: Path) -> None:
+def test_onnx_setpoints_past_the_limits_are_clamped_by_the_loop(cfg: KurlConfig, tmp_path: Path) -> None:
     bias = np.zeros((ACTION_HEADS, ACTION_LEVELS))
     bias[0, 0] = bias[1, 4] = bias[2, 4] = bias[3, 4] = 50.0  # pitch -2, yaw +2, roll +2, zoom +2, always
     policy = build_gru_policy(tmp_path / "pinned.onnx", cfg, weight_scale=0.1, logit_bias=bias)
     controller = OnnxPolicyController(cfg, policy.path)
     state = CameraState(
-        step_id=0, sim_time_us=0, flags=int(CameraFlags.TARGET_VALID),
+        step_id=0, sim_time_us=0, flags=int(CameraFlags.TARGET_VALID | CameraFlags.EPISODE_START),
         pitch_deg=-109.9, yaw_deg=179.9, roll_deg=39.9, zoom=398.0, target_x_px=3.0, target_y_px=-2.0,
     )
-    controller.reset(state, None)
-    decision = controller.step(state, None)
+    cmd = OnboardController(cfg, controller).on_camera_state(state.encode(), now=0.0)
     assert controller.last_action.tolist() == [0, 4, 4, 4]
-    assert decision.setpoint[0] == cfg.gimbal.pitch_limits_deg[0]
-    assert decision.setpoint[2] == cfg.gimbal.roll_limits_deg[1]
-    assert decision.setpoint[3] == cfg.camera.zoom_max
-    assert decision.setpoint[1] == pytest.approx(179.9 + 2 * cfg.action.alpha / 398.0 - 360.0)  # wraps
-    assert_within_limits(decision.setpoint, cfg)
+    # the policy asked for pitch < -110, roll > 40, zoom > 400 and yaw past 180: the command is at the limits
+    assert cmd.pitch_deg == cfg.gimbal.pitch_limits_deg[0]
+    assert cmd.roll_deg == cfg.gimbal.roll_limits_deg[1]
+    assert cmd.zoom == cfg.camera.zoom_max
+    assert cmd.yaw_deg == pytest.approx(np.float32(179.9) + 2 * cfg.action.alpha / 398.0 - 360.0, abs=1e-4)  # wraps
+    assert_within_limits(cmd.setpoint, cfg)
 
 
 # --- ONNX policy --------------------------------------------------------------------------------------------------

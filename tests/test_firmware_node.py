@@ -16,8 +16,10 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from benchmarks.faults import BusSimulator, failsafe_detection_latency, firmware_counters, processes, start_firmware
-from firmware_sim.__main__ import OnboardController, Watchdog, dead_reckoned
 from firmware_sim.controllers import make_controller
+from firmware_sim.failsafe import dead_reckoned
+from firmware_sim.onboard import OnboardController
+from firmware_sim.watchdog import Watchdog
 from ground_station import commands
 from ground_station.link import GroundLink, mavlink
 from ground_station.telemetry import TelemetryState

@@ -36,6 +36,8 @@ import firmware_sim.__main__ as firmware_main
 import sim_bridge.__main__ as sim_main
 from firmware_sim.controllers import ModelError, OnnxPolicyController, make_controller
 from firmware_sim.mavlink_camera import CONTROLLER_NAMES, CameraComponent
+from firmware_sim.onboard import OnboardController
+from firmware_sim.settings import settings_from_args
 from ground_station.link import mavlink
 from ground_station.tlog import read_tlog
 from kurl_msgs.config import ConfigError, KurlConfig, load_config
@@ -154,7 +156,7 @@ test_controller_status_decoder, test_controller_status_decoder_100k = _wire_test
 
 
 # ---- the controller's receive path ---------------------------------------------------------------------------------
-_ONBOARD = firmware_main.OnboardController(CFG, make_controller("kalman", CFG), time_scale=1.0)
+_ONBOARD = OnboardController(CFG, make_controller("kalman", CFG), time_scale=1.0)
 
 
 def camera_payloads() -> st.SearchStrategy[bytes]:
@@ -376,7 +378,7 @@ def check_config_process(text: str) -> None:
     _CONFIG_PATH.write_text(text, encoding="utf-8", errors="surrogatepass")
     args = firmware_main.build_parser().parse_args(["--controller", "kalman", "--config", str(_CONFIG_PATH)])
     try:
-        settings_ = firmware_main.settings_from_args(args, environ={})
+        settings_ = settings_from_args(args, environ={})
     except (ConfigError, ModelError, SecurityError, ValueError) as exc:
         assert str(exc)
         return
@@ -441,7 +443,7 @@ def check_firmware_cli(argv: list[str]) -> None:
     if args is None:
         return
     try:
-        s = firmware_main.settings_from_args(args, environ={})
+        s = settings_from_args(args, environ={})
     except (ConfigError, ModelError, SecurityError, ValueError) as exc:
         assert str(exc)
         return

@@ -19,7 +19,7 @@ def _f(zoom: float) -> float:
 def test_hfov_calibration_matches_design():
     assert geo.hfov_deg(np.array([50.0]), CAM)[0] == pytest.approx(20.0)
     assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.0 * math.degrees(math.atan(math.tan(math.radians(10)) / 8)))
-    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.5, abs=0.03)  # "2.5° at 400x" in DESIGN
+    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.5, abs=0.03)  # 2.5° at 400x, as config/kurl.toml says
     assert geo.focal_px(np.array([50.0]), CAM)[0] == pytest.approx(2903.70, abs=0.01)
 
 

@@ -12,12 +12,9 @@ import pytest
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import load_config
-from sim_bridge.recognizer import (
-    Recognizer,
-    johnson_ttpf,
-    proposal_region,
-    recognition_prob,
-)
+from sim_bridge.camera import proposal_region, recognition_prob
+from sim_bridge.frames_demo import save_frames
+from sim_bridge.recognizer import Recognizer, johnson_ttpf
 from sim_bridge.render import (
     PixelRegion,
     RenderConfig,
@@ -25,7 +22,6 @@ from sim_bridge.render import (
     render_frame,
     render_radiance,
     render_region,
-    save_frames,
     standoff_view,
     vehicle_image,
 )
@@ -120,13 +116,23 @@ def test_motion_blur_length_is_rate_times_exposure_times_focal() -> None:
     assert kernel.sum() == pytest.approx(1.0, abs=1e-5)
 
 
-def test_save_frames_writes_pngs(tmp_path) -> None:
+def test_saved_frames_are_the_rendered_frames_with_the_recognizer_window_drawn(tmp_path) -> None:
     views = [standoff_view(CFG, 50.0), standoff_view(CFG, 400.0, visibility_m=3000.0)]
     paths = save_frames(views, tmp_path, CAM, np.random.default_rng(0))
-    assert len(paths) == 2
-    for path in paths:
+    rng = np.random.default_rng(0)  # the same noise draws as save_frames made
+    assert [p.name for p in paths] == ["frame_000_50x.png", "frame_001_400x.png"]
+    for view, path in zip(views, paths):
         image = cv2.imread(str(path))
-        assert image is not None and image.shape == (CAM.image_height_px, CAM.image_width_px, 3)
+        frame = render_frame(view, CAM, rng)
+        region = proposal_region(view, CAM)
+        assert image.shape == (CAM.image_height_px, CAM.image_width_px, 3)
+        # the window's outline in the box colour, around the vehicle's projection
+        x0, y0, x1, y1 = region.x0, region.y0, region.x1 - 1, region.y1 - 1
+        outline = np.concatenate([image[y0, x0:x1 + 1], image[y1, x0:x1 + 1], image[y0:y1 + 1, x0], image[y0:y1 + 1, x1]])
+        assert (outline == (0, 200, 255)).all()
+        # below the label and away from the box, the pixels are the camera's, grey
+        rows = slice(max(y1 + 2, 40), CAM.image_height_px)
+        assert (image[rows, :, 0] == frame[rows]).all() and (image[rows, :, 1] == frame[rows]).all()
 
 
 # -- the recognizer ----------------------------------------------------------------------------------------------

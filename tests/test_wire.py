@@ -1,7 +1,7 @@
 """Wire structs: round trips and a clear WireError for everything malformed."""
 
-import contextlib
 import math
+import random
 import struct
 
 import pytest
@@ -94,9 +94,42 @@ def test_keys_are_namespaced_per_uav_and_process():
         keys.camera_state("uav/1")
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.binary(min_size=0, max_size=96))
-def test_random_bytes_never_escape_as_other_errors(data):
-    for cls in MESSAGES.values():
-        with contextlib.suppress(WireError):
-            cls.decode(data)
+def _within_ranges(msg) -> bool:
+    for name in type(msg).body_fields():
+        value = getattr(msg, name)
+        low, high = type(msg).RANGES.get(name, (-math.inf, math.inf))
+        if not (math.isfinite(value) and low <= value <= high):
+            return False
+    return True
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(list(MESSAGES.values())), st.data())
+def test_a_well_framed_random_body_decodes_only_within_its_ranges(cls, data):
+    # A valid header of the right type and length, then random body bytes: decoding gets past the framing checks
+    # and must either refuse the body or give a message whose every field is in range and re-encodes to the bytes.
+    header = HEADER.pack(1, cls.MSG_TYPE, 0, data.draw(st.integers(0, 2**32 - 1)), 0, 0)
+    body = data.draw(st.binary(min_size=cls.BODY.size, max_size=cls.BODY.size))
+    try:
+        msg = cls.decode(header + body)
+    except WireError:
+        return
+    assert _within_ranges(msg)
+    assert cls.decode(msg.encode()) == msg
+
+
+@pytest.mark.parametrize("cls", list(MESSAGES.values()), ids=lambda c: c.__name__)
+def test_random_bodies_reach_the_range_checks(cls):
+    # The property above is only worth something if its inputs get past the framing: most random bodies of a
+    # fixed-layout struct carry at least one value out of range or not finite, and a share decode.
+    rng = random.Random(3)
+    outcomes = {"decoded": 0, "refused": 0}
+    for _ in range(2000):
+        body = bytes(rng.getrandbits(8) for _ in range(cls.BODY.size))
+        try:
+            cls.decode(HEADER.pack(1, cls.MSG_TYPE, 0, 1, 0, 0) + body)
+            outcomes["decoded"] += 1
+        except WireError as exc:
+            assert "expected" not in str(exc) and "version" not in str(exc)  # not a framing refusal
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0

@@ -1,14 +1,15 @@
 """The onboard controllers: the paper's PID baseline, the Kalman-predictive baseline and the ONNX policy.
 
 Each is driven once per control period through `Controller.reset` / `Controller.step` and returns a
-`Decision` whose setpoint is already within the gimbal's limits. Imports numpy, onnxruntime and kurl_msgs only.
+`Decision` with the setpoint it wants; the onboard loop (firmware_sim.onboard) holds it to the gimbal's limits.
+Imports numpy, onnxruntime and kurl_msgs only.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from firmware_sim.controllers.base import Controller, Decision
+from firmware_sim.controllers.base import Controller, Decision, TargetEstimator
 from firmware_sim.controllers.kalman import KalmanController, KalmanTuning
 from firmware_sim.controllers.onnx_policy import ModelError, OnnxPolicyController
 from firmware_sim.controllers.pid import PidController, PidGains
@@ -26,6 +27,7 @@ __all__ = [
     "OnnxPolicyController",
     "PidController",
     "PidGains",
+    "TargetEstimator",
     "make_controller",
 ]
 

@@ -14,7 +14,6 @@ import numpy as np
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import camera_to_world, look_angles, pixel_ray, wrap_deg
-from kurl_msgs.layout import clamp_gimbal
 from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
 
 
@@ -22,16 +21,36 @@ from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
 class Decision:
     """One control period's output."""
 
-    setpoint: np.ndarray  # [4] pitch_deg, yaw_deg, roll_deg, zoom, within the gimbal's limits
+    setpoint: np.ndarray  # [4] pitch_deg, yaw_deg, roll_deg, zoom as the controller wants it; the loop clamps it
     tracking: TrackingState  # TRACKING when the target is seen, COASTING when predicted or held without it
     cle_px: float | None  # centre location error of this frame, None when the target is not seen
 
 
+class TargetEstimator(Protocol):
+    """A controller's estimate of the target, which the failsafe flies forward on a copy (firmware_sim.failsafe)."""
+
+    def observe(self, camera_state: CameraState, uav_state: UavState | None) -> None:
+        """Predict to this frame and fuse the tracker's report, if any."""
+        ...
+
+    def command(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
+        """The setpoint that points at the estimate (after `observe` for the same frame)."""
+        ...
+
+
 class Controller(Protocol):
-    """The interface the onboard control loop (firmware_sim.__main__) drives, once per control period."""
+    """Everything the onboard control loop (firmware_sim.onboard) reads from a controller, once per control period."""
 
     controller_id: ControllerId
     name: str
+    fallback_active: bool  # the last step was commanded by a fallback, not by the controller itself
+    fallbacks: int  # steps commanded by the fallback, in total
+    last_fallback_reason: str  # why the fallback last took over ("" if it never did)
+
+    @property
+    def estimator(self) -> TargetEstimator | None:
+        """The target estimate the failsafe points with; None for a controller that keeps none."""
+        ...
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
         """Forget everything: a new episode, or tracking (re-)engaged."""
@@ -42,16 +61,12 @@ class Controller(Protocol):
         ...
 
 
-def measured_gimbal(camera_state: CameraState) -> np.ndarray:
-    """The gimbal state vector [4] (pitch_deg, yaw_deg, roll_deg, zoom) the camera reports."""
-    return np.array(
-        [camera_state.pitch_deg, camera_state.yaw_deg, camera_state.roll_deg, camera_state.zoom], dtype=np.float64
-    )
+class WithoutFallback:
+    """The fallback state of a controller that commands every step itself."""
 
-
-def target_offset_px(camera_state: CameraState) -> np.ndarray:
-    """The tracker's target centroid [2] from the image centre (x right, y down), pixels."""
-    return np.array([camera_state.target_x_px, camera_state.target_y_px], dtype=np.float64)
+    fallback_active = False
+    fallbacks = 0
+    last_fallback_reason = ""
 
 
 def centre_location_error(camera_state: CameraState) -> float | None:
@@ -69,9 +84,9 @@ def camera_rotation(gimbal_state: np.ndarray) -> np.ndarray:
 
 def line_of_sight(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray:
     """Unit level-frame direction [3] (NED) from the camera to the target the tracker reports."""
-    gimbal = measured_gimbal(camera_state)
+    gimbal = camera_state.gimbal
     rotation = camera_rotation(gimbal)[None]
-    return pixel_ray(target_offset_px(camera_state)[None], gimbal[None, 3], rotation, cfg.camera)[0]
+    return pixel_ray(camera_state.target_offset_px[None], gimbal[None, 3], rotation, cfg.camera)[0]
 
 
 def pointing_error_deg(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray:
@@ -82,11 +97,6 @@ def pointing_error_deg(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray
     """
     pitch, yaw = look_angles(line_of_sight(camera_state, cfg)[None])
     return np.array([pitch[0] - camera_state.pitch_deg, wrap_deg(yaw[0] - camera_state.yaw_deg)])
-
-
-def clamp_setpoint(setpoint: np.ndarray, cfg: KurlConfig) -> np.ndarray:
-    """A setpoint [4] within the gimbal's mechanical limits (kurl_msgs.layout.clamp_gimbal, batch of one)."""
-    return clamp_gimbal(np.asarray(setpoint, dtype=np.float64)[None], cfg.gimbal, cfg.camera)[0]
 
 
 def tracking_state(camera_state: CameraState) -> TrackingState:

@@ -30,13 +30,11 @@ import numpy as np
 
 from firmware_sim.controllers.base import (
     Decision,
+    WithoutFallback,
     camera_rotation,
     centre_location_error,
-    clamp_setpoint,
     line_of_sight,
-    measured_gimbal,
     pointing_error_deg,
-    target_offset_px,
 )
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import (
@@ -240,7 +238,7 @@ def fitting_zoom(bound_tangent: np.ndarray, fill: float, cfg: KurlConfig) -> flo
     return float(np.min(zooms))
 
 
-class KalmanController:
+class KalmanController(WithoutFallback):
     """Kalman-predictive PI pointing with zoom scheduling (the strong classical baseline)."""
 
     controller_id = ControllerId.KALMAN
@@ -264,6 +262,10 @@ class KalmanController:
 
     # -- Controller interface -------------------------------------------------------------------------------
 
+    @property
+    def estimator(self) -> KalmanController:
+        return self
+
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
         self.ground.clear()
         self.los.clear()
@@ -281,8 +283,8 @@ class KalmanController:
 
     def reset_pointing(self, camera_state: CameraState) -> None:
         """Restart the loop's own state (integrator, held setpoint, zoom slew) from the measured gimbal."""
-        gimbal = measured_gimbal(camera_state)
-        self._hold = clamp_setpoint([gimbal[0], gimbal[1], 0.0, gimbal[3]], self.cfg)
+        gimbal = camera_state.gimbal
+        self._hold = np.array([gimbal[0], wrap_deg(gimbal[1]), 0.0, gimbal[3]])
         self._integral = np.zeros(2)
         self._zoom_cmd = float(self._hold[3])
 
@@ -309,7 +311,7 @@ class KalmanController:
     def command(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         """The setpoint from the current estimate (call after `observe` for the same frame)."""
         t = self.tuning
-        gimbal = measured_gimbal(camera_state)
+        gimbal = camera_state.gimbal
         tracking = TrackingState.TRACKING if camera_state.target_valid else TrackingState.COASTING
         cle = centre_location_error(camera_state)
         aim = self._aim(uav_state)
@@ -330,7 +332,8 @@ class KalmanController:
         feed_forward = np.array([aim.lead_deg[0] - aim.now_deg[0], wrap_deg(aim.lead_deg[1] - aim.now_deg[1])])
         self.los_rate_deg_s = feed_forward / self.lead_s
         pitch_yaw = gimbal[:2] + t.kp * error + t.ki * self._integral + feed_forward
-        setpoint = clamp_setpoint([pitch_yaw[0], pitch_yaw[1], 0.0, gimbal[3]], self.cfg)
+        # yaw as the short bearing: the zoom schedule below works out the camera's rotation from it
+        setpoint = np.array([pitch_yaw[0], wrap_deg(pitch_yaw[1]), 0.0, gimbal[3]])
         setpoint[3] = self._slew_zoom(self._zoom_goal(camera_state, setpoint, aim), gimbal[3])
         self._hold = setpoint
         return Decision(setpoint.copy(), tracking, cle)
@@ -357,9 +360,9 @@ class KalmanController:
         """Intersect the report's pixel ray with the ground; its covariance from the pixel and height noise."""
         t = self.tuning
         cam_pos, _, ground_z = _uav_pose(uav_state, self.cfg)
-        gimbal = measured_gimbal(camera_state)
+        gimbal = camera_state.gimbal
         delta = 1.0  # px, for the Jacobian by differences: the ray is smooth at this scale
-        offsets = target_offset_px(camera_state)[None] + np.array([[0.0, 0.0], [delta, 0.0], [0.0, delta]])
+        offsets = camera_state.target_offset_px[None] + np.array([[0.0, 0.0], [delta, 0.0], [0.0, delta]])
         rotation = np.broadcast_to(camera_rotation(gimbal), (3, 3, 3))
         rays = pixel_ray(offsets, np.full(3, gimbal[3]), rotation, self.cfg.camera)
         points, valid = ground_intersection(np.broadcast_to(cam_pos, (3, 3)), rays, ground_z)
@@ -422,7 +425,7 @@ class KalmanController:
         offset = np.abs(predicted)
         if camera_state.target_valid:
             # What the camera sees now also bounds how far off the target can be (a manoeuvre the filter lags).
-            seen = np.abs(target_offset_px(camera_state)) / float(focal_px(np.array(camera_state.zoom), cam))
+            seen = np.abs(camera_state.target_offset_px) / float(focal_px(np.array(camera_state.zoom), cam))
             offset = np.maximum(offset, seen)
             ceiling = cam.zoom_max
         else:

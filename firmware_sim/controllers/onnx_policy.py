@@ -22,15 +22,10 @@ from typing import NamedTuple
 import numpy as np
 import onnxruntime as ort
 
-from firmware_sim.controllers.base import (
-    Decision,
-    centre_location_error,
-    measured_gimbal,
-    target_offset_px,
-    tracking_state,
-)
+from firmware_sim.controllers.base import Decision, centre_location_error, tracking_state
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
+from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.layout import (
     ACTION_HEADS,
     ACTION_LEVELS,
@@ -42,7 +37,7 @@ from kurl_msgs.layout import (
     ONNX_NUMERIC_META_KEYS,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
-    apply_action,
+    action_increment,
     contract_metadata,
     make_observation,
 )
@@ -174,7 +169,7 @@ def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlCon
     step moved the camera."""
     half = ACTION_LEVELS // 2
     delta = np.asarray(setpoint, dtype=np.float64) - gimbal
-    delta[1] = (delta[1] + 180.0) % 360.0 - 180.0
+    delta[1] = wrap_deg(delta[1])
     units = np.empty(ACTION_HEADS)
     units[:3] = delta[:3] * gimbal[3] / cfg.action.alpha
     units[3] = delta[3] / cfg.action.beta
@@ -186,6 +181,11 @@ class OnnxPolicyController:
 
     controller_id = ControllerId.ONNX
     name = "onnx"
+
+    @property
+    def estimator(self) -> KalmanController:
+        """The fallback's estimate: it watches every frame, so the failsafe can point with it."""
+        return self.fallback
 
     def __init__(self, cfg: KurlConfig, model_path: str | Path, fallback: KalmanController | None = None) -> None:
         self.cfg = cfg
@@ -248,7 +248,7 @@ class OnnxPolicyController:
     def observation(self, camera_state: CameraState) -> np.ndarray:
         """The policy's input s_t [1, 5] for this frame."""
         return make_observation(
-            target_offset_px(camera_state)[None],
+            camera_state.target_offset_px[None],
             np.array([camera_state.target_area_px]),
             np.array([camera_state.target_valid]),
             np.array([camera_state.zoom]),
@@ -258,7 +258,7 @@ class OnnxPolicyController:
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         # The fallback must know the target's track the moment it is needed, so it watches every frame.
         self.fallback.observe(camera_state, uav_state)
-        gimbal = measured_gimbal(camera_state)
+        gimbal = camera_state.gimbal
         try:
             logits, h_out = self._run(self.observation(camera_state))
             finite = bool(np.isfinite(logits).all() and np.isfinite(h_out).all())
@@ -271,7 +271,7 @@ class OnnxPolicyController:
             self.last_action = np.argmax(logits[0], axis=-1)
             self._h = h_out.astype(np.float32, copy=False)
             self._prev_action = (self.last_action - ACTION_LEVELS // 2).astype(np.float32)[None]
-            setpoint = apply_action(gimbal[None], self.last_action[None], self.cfg)[0]
+            setpoint = gimbal + action_increment(self.last_action[None], gimbal[None, 3], self.cfg)[0]
             return Decision(setpoint, tracking_state(camera_state), centre_location_error(camera_state))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.

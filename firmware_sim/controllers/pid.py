@@ -16,12 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.controllers.base import (
-    Decision,
-    centre_location_error,
-    clamp_setpoint,
-    pointing_error_deg,
-)
+from firmware_sim.controllers.base import Decision, WithoutFallback, centre_location_error, pointing_error_deg
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
 
@@ -45,11 +40,12 @@ class PidGains:
     integral_limit_deg: float = 2.0  # anti-windup bound on the integral's contribution
 
 
-class PidController:
+class PidController(WithoutFallback):
     """PID pointing at the tracker's target, roll held at 0, zoom held at the start zoom (50x)."""
 
     controller_id = ControllerId.PID
     name = "pid"
+    estimator = None  # no memory of the target: the failsafe holds the bearing
 
     def __init__(self, cfg: KurlConfig, gains: PidGains | None = None, zoom: float | None = None) -> None:
         self.cfg = cfg
@@ -60,7 +56,7 @@ class PidController:
         self._prev_error: np.ndarray | None = None
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
-        self._setpoint = clamp_setpoint([camera_state.pitch_deg, camera_state.yaw_deg, 0.0, self.zoom], self.cfg)
+        self._setpoint = np.array([camera_state.pitch_deg, camera_state.yaw_deg, 0.0, self.zoom])
         self._integral = np.zeros(2)
         self._prev_error = None
 
@@ -78,7 +74,7 @@ class PidController:
         derivative = np.zeros(2) if self._prev_error is None else error - self._prev_error
         self._prev_error = error
         increment = g.kp * error + g.ki * self._integral + g.kd * derivative
-        self._setpoint = clamp_setpoint(
-            [camera_state.pitch_deg + increment[0], camera_state.yaw_deg + increment[1], 0.0, self.zoom], self.cfg
+        self._setpoint = np.array(
+            [camera_state.pitch_deg + increment[0], camera_state.yaw_deg + increment[1], 0.0, self.zoom]
         )
         return Decision(self._setpoint.copy(), TrackingState.TRACKING, centre_location_error(camera_state))
