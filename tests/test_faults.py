@@ -24,8 +24,8 @@ from ground_station.tlog import parse_tlog
 from kurl_msgs import keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.wire import CameraState, GimbalCmd, GimbalMode
-from sim_bridge.__main__ import RealtimeChoice, choose_realtime_command
 from sim_bridge.hil import free_port
+from sim_bridge.realtime import RealtimeChoice, choose_realtime_command
 from sim_bridge.relay import LossyLink
 from tests.mavproxy_helper import free_udp_port
 
