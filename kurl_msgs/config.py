@@ -20,6 +20,7 @@ DEFAULT_CONFIG_PATH = CONFIG_PATH
 
 MOTIONS = ("rectilinear", "s_curve", "random")
 DISTURBANCES = ("none", "vehicle", "uav", "both")
+MAX_DISTRACTORS = 16
 
 
 class ConfigError(ValueError):
@@ -116,6 +117,14 @@ class TargetConfig:
 
 
 @dataclass(frozen=True)
+class SceneConfig:
+    """What else is on the ground: other vehicles of the target's size that the camera's tracker can mistake for it."""
+
+    distractors: int = 0  # the paper's scene has none
+    distractor_range_m: tuple[float, float] = (20.0, 120.0)  # their start distance from the target, uniform
+
+
+@dataclass(frozen=True)
 class LossConfig:
     start_step: int = -1
     steps: int = 20
@@ -147,6 +156,7 @@ class KurlConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     uav: UavConfig = field(default_factory=UavConfig)
     target: TargetConfig = field(default_factory=TargetConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
@@ -230,6 +240,11 @@ def _validate(obj: Any, section: str) -> None:
             bad = "need 0 < altitude_agl_m < slant_range_m"
     elif isinstance(obj, LossConfig) and obj.steps < 0:
         bad = "steps must be >= 0"
+    elif isinstance(obj, SceneConfig):
+        if not 0 <= obj.distractors <= MAX_DISTRACTORS:
+            bad = f"distractors must be in 0..{MAX_DISTRACTORS}"
+        elif not 0 < obj.distractor_range_m[0] <= obj.distractor_range_m[1]:
+            bad = "need 0 < distractor_range_m[0] <= distractor_range_m[1]"
     if bad:
         raise ConfigError(f"[{section}]: {bad}")
 

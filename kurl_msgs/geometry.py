@@ -182,6 +182,20 @@ def pixel_ray(offset_px: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray,
     return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
 
+def direction_pixel(direction_world: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray, cam: CameraConfig
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Where world directions [N, 3] appear: (offset_px [N, 2] from the image centre, in_front [N]); the inverse of
+    pixel_ray for a camera at the origin."""
+    d = np.asarray(direction_world, dtype=np.float64)
+    return project(np.einsum("nji,nj->ni", cam_to_world, d), zoom, cam)
+
+
+def look_direction(pitch_deg: np.ndarray, yaw_deg: np.ndarray) -> np.ndarray:
+    """Unit world directions [N, 3] for line-of-sight angles (the inverse of look_angles)."""
+    p, y = np.radians(np.asarray(pitch_deg, dtype=np.float64)), np.radians(np.asarray(yaw_deg, dtype=np.float64))
+    return np.stack([np.cos(p) * np.cos(y), np.cos(p) * np.sin(y), -np.sin(p)], axis=-1)
+
+
 def ground_intersection(origin: np.ndarray, ray: np.ndarray, ground_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Where rays [N, 3] from origins [N, 3] meet the ground plane; (points [N, 3], valid [N])."""
     dz = ray[..., 2]

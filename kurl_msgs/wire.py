@@ -17,7 +17,7 @@ from typing import ClassVar, TypeVar
 
 import numpy as np
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2  # 2: CameraState carries the camera tracker's state
 HEADER = struct.Struct("<BBHIIQ")
 
 
@@ -50,6 +50,15 @@ class ControllerId(enum.IntEnum):
     PID = 0
     KALMAN = 1
     ONNX = 2
+
+
+class TrackerState(enum.IntEnum):
+    """The camera payload's tracker (it reads pixels; the target flag is its detection)."""
+
+    IDLE = 0  # no target designated
+    TRACKING = 1  # detected in its gate this frame
+    COASTING = 2  # missed: the gate follows the prediction and grows
+    SEARCHING = 3  # missed for longer: a wide search window at reduced resolution
 
 
 class TrackingState(enum.IntEnum):
@@ -154,13 +163,14 @@ class CameraState(Message):
     target_y_px: float = 0.0  # y down
     target_area_px: float = 0.0
     recognition_prob: float = 0.0  # p̄ of the image-based recognizer (valid with RECOGNITION_VALID)
+    tracker_state: int = TrackerState.IDLE  # the camera tracker's state (TrackerState)
 
     MSG_TYPE: ClassVar[MsgType] = MsgType.CAMERA_STATE
-    BODY: ClassVar[struct.Struct] = struct.Struct("<8f")
+    BODY: ClassVar[struct.Struct] = struct.Struct("<8fB3x")
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
         "pitch_deg": _ANGLE, "yaw_deg": _ANGLE, "roll_deg": _ANGLE, "zoom": _ZOOM,
         "target_x_px": _PIXELS, "target_y_px": _PIXELS, "target_area_px": (0.0, 1.0e8),
-        "recognition_prob": _PROB,
+        "recognition_prob": _PROB, "tracker_state": (0, max(TrackerState)),
     }
 
     @property

@@ -20,9 +20,11 @@ from sim_bridge.render import (
     PointSpreadFunction,
     RenderConfig,
     VehicleImage,
+    binned,
     psf,
     render_region,
     vehicle_image,
+    vehicle_images,
 )
 
 
@@ -58,4 +60,47 @@ def recognition_prob(view: CameraView, cam: CameraConfig, rng: np.random.Generat
     region = _proposal(cam, recognizer.cfg, vehicle, spread)
     if region is None:
         return 0.0
-    return recognizer.probability(render_region(view, cam, rng, region, rc, vehicle, spread))
+    return recognizer.probability(render_region(view, cam, rng, region, rc, [vehicle], spread))
+
+
+class Camera:
+    """The gimbal camera's sensor, one exposure at a time: the simulator exposes a frame (the view through the lens
+    now, with one sensor-noise offset for the whole exposure); the tracker reads pixels of regions of it at the binning
+    it chooses (`capture`, a sim_bridge.tracker.FrameGrabber). Pixels are all that leave it."""
+
+    def __init__(self, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> None:
+        self.cam, self.rc = cam, rc
+        self._view: CameraView | None = None
+        self._noise_offset = (0, 0)
+        self._optics: dict[int, tuple[CameraView, CameraConfig, RenderConfig, list[VehicleImage],
+                                      PointSpreadFunction]] = {}  # fmt: skip
+        self.pixels_read = 0  # pixels rendered for the tracker in this exposure (its cost)
+
+    def expose(self, view: CameraView | None, noise_offset: tuple[int, int]) -> None:
+        """A new frame (None: the camera sees nothing this period)."""
+        self._view, self._noise_offset = view, noise_offset
+        self._optics.clear()
+        self.pixels_read = 0
+
+    @property
+    def view(self) -> CameraView | None:
+        return self._view
+
+    def vehicles(self, binning: int = 1) -> list[VehicleImage]:
+        """The vehicles of this exposure as drawn at `binning` (the target first when it is in front)."""
+        return self._binned(binning)[3]
+
+    def capture(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
+        """The pixels (uint8) of `region`, given in the binned image's pixel indices."""
+        if self._view is None:
+            raise RuntimeError("Camera.capture before a frame was exposed")
+        view, cam, rc, vehicles, spread = self._binned(binning)
+        self.pixels_read += region.width * region.height
+        return render_region(view, cam, None, region, rc, vehicles, spread, self._noise_offset)
+
+    def _binned(self, binning: int):
+        optics = self._optics.get(binning)
+        if optics is None:
+            view, cam, rc = binned(self._view, self.cam, self.rc, binning)
+            optics = self._optics[binning] = (view, cam, rc, vehicle_images(view, cam, rc), psf(view, cam, rc))
+        return optics

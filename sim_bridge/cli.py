@@ -22,6 +22,8 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vehicle-speed", type=cli.finite(), default=None, help="m/s")
     g.add_argument("--wind", type=cli.finite(), default=0.0, help="wind speed, kt")
     g.add_argument("--wind-from", type=cli.real, default=270.0, help="wind direction it blows from, deg")
+    g.add_argument("--distractors", type=int, default=None,
+                   help="other vehicles like the target on the ground (default 0, the paper's scene)")
     g.add_argument("--loss-start", type=int, default=None, help="signal-loss start step (the paper: 100)")
     g.add_argument("--loss-steps", type=int, default=None, help="signal-loss length (the paper: 20)")
     g.add_argument("--uav-id", type=cli.uav_id, default=None)
@@ -35,7 +37,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> KurlConfig:
     cfg = load_config(args.config)
-    target, uav, loss, time = {}, {}, {}, {}
+    target, uav, loss, time, scene = {}, {}, {}, {}, {}
     if args.motion:
         target["motion"] = args.motion
     if args.disturbance:
@@ -50,6 +52,9 @@ def config_from_args(args: argparse.Namespace) -> KurlConfig:
         loss["start_step"] = args.loss_start
     if args.loss_steps is not None:
         loss["steps"] = args.loss_steps
+    if args.distractors is not None:
+        scene["distractors"] = args.distractors
     if args.steps is not None:
         time["episode_steps"] = args.steps
-    return cfg.with_overrides(target=target, uav=uav, loss=loss, time=time, network=cli.network_overrides(args))
+    return cfg.with_overrides(target=target, uav=uav, loss=loss, time=time, scene=scene,
+                              network=cli.network_overrides(args))

@@ -46,7 +46,7 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
     """The scenario flags, as given, for the simulator."""
     flags = []
     for name in ("config", "episodes", "steps", "motion", "disturbance", "seed", "aircraft", "altitude",
-                 "vehicle_speed", "wind", "wind_from", "loss_start", "loss_steps", "uav_id", "rtf"):
+                 "vehicle_speed", "wind", "wind_from", "distractors", "loss_start", "loss_steps", "uav_id", "rtf"):
         value = getattr(args, name)
         if value is not None:
             flags += [f"--{name.replace('_', '-')}", str(value)]
@@ -148,6 +148,7 @@ def print_summary(s: dict) -> None:
         ("lost frames (%)", f("lost_frames_percent")),
         ("Ro (%)", f("ro_percent")),
         ("inFoV / outFoV", f"{s.get('infov', '-')} / {s.get('outfov', '-')}"),
+        ("never re-acquired (%)", f("never_reacquired_percent", ".1f")),
         ("mean p", f("recognition_p_mean", ".3f")),
         ("mean zoom", f("zoom_mean", ".0f")),
         ("sim / wall (s)", f"{f('sim_seconds', '.1f')} / {f('wall_seconds', '.2f')}"),

@@ -19,6 +19,7 @@ COLUMNS = (
     "target_north_m", "target_east_m", "target_heading_deg", "gimbal_pitch_deg", "gimbal_yaw_deg", "gimbal_roll_deg",
     "zoom", "cmd_pitch_deg", "cmd_yaw_deg", "cmd_roll_deg", "cmd_zoom", "cmd_mode", "cmd_missed", "offset_x_px",
     "offset_y_px", "area_px", "in_image", "signal_lost", "cle_px", "pointing_error_deg", "recognition_p", "slant_range_m",
+    "target_reported", "tracked", "tracker_state", "reported_x_px", "reported_y_px", "reported_area_px",
 )
 
 
@@ -52,15 +53,17 @@ class RunRecorder:
             _r(math.degrees(truth.target_heading_rad)), *(_r(v, 4) for v in truth.gimbal_state), *(_r(v, 4) for v in c),
             mode, int(missed), _r(truth.offset_px[0]), _r(truth.offset_px[1]), _r(truth.area_px), int(truth.in_image),
             int(truth.signal_lost), _r(truth.cle_px), _r(truth.pointing_error_deg, 4), _r(truth.recognition_prob, 4),
-            _r(truth.slant_range_m),
+            _r(truth.slant_range_m), int(truth.target_reported), int(truth.tracked), int(truth.tracker.state),
+            *((_r(d.centroid_px[0]), _r(d.centroid_px[1]), _r(d.area_px)) if (d := truth.tracker.detection) else ("",) * 3),
         ))
 
     def end_episode(self, episode: int) -> EpisodeMetrics:
         t = self._ep_truth
-        visible = np.array([x.in_image for x in t])
+        visible = np.array([x.tracked for x in t])
         cle = np.array([x.cle_px for x in t])
         metrics = episode_metrics(
-            episode, visible, cle, np.array([x.pointing_error_deg for x in t]), np.array([x.gimbal_state[3] for x in t]),
+            episode, visible, np.array([x.in_image for x in t]), cle, np.array([x.pointing_error_deg for x in t]),
+            np.array([x.gimbal_state[3] for x in t]),
             np.array([x.recognition_prob for x in t]), self.cfg.loss.start_step if self.cfg.loss.enabled else -1,
             self.cfg.loss.steps,
         )

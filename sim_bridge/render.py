@@ -25,6 +25,7 @@ radius before blurring, so a window's pixels equal the same pixels of the full f
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -56,6 +57,8 @@ class CameraView:
     defocus_px: float = 0.0  # blur-circle radius left by the autofocus
     blur_direction_deg: float = 0.0  # image-plane direction of the motion streak (0: along +x)
     target_size_m: tuple[float, float] = (TargetConfig.length_m, TargetConfig.width_m)
+    # other vehicles on the ground, the target's size: (north m, east m, heading rad) each
+    distractors: tuple[tuple[float, float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -303,10 +306,23 @@ def _sun(rc: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def vehicle_image(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> VehicleImage | None:
-    """Project the vehicle, its glass and its shadow (one batched projection); None if behind the camera."""
+    """Project the target vehicle, its glass and its shadow (one batched projection); None if behind the camera."""
+    return vehicle_image_at(view, cam, view.target_pos, view.target_heading_rad, rc)
+
+
+def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> list[VehicleImage]:
+    """Every vehicle of the view in front of the camera: the target first (when it is), then the distractors."""
+    images = [vehicle_image(view, cam, rc)]
+    images += [vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc) for n, e, h in view.distractors]
+    return [v for v in images if v is not None]
+
+
+def vehicle_image_at(view: CameraView, cam: CameraConfig, position: np.ndarray, heading_rad: float,
+                     rc: RenderConfig = DEFAULT_RENDER) -> VehicleImage | None:
+    """Project a vehicle of the target's size at `position` (NED, on the ground) and `heading_rad`."""
     model = _vehicle_model(*view.target_size_m, rc.vehicle_height_m)
-    axes = _vehicle_axes(view.target_heading_rad)
-    base = np.asarray(view.target_pos, np.float64)
+    axes = _vehicle_axes(heading_rad)
+    base = np.asarray(position, np.float64)
     sun, shadow_offset = _sun(rc)
     world = model.points @ axes + base
     n = len(world)
@@ -533,10 +549,10 @@ def _composite_vehicle(radiance: np.ndarray, region: PixelRegion, vehicle: Vehic
 
 
 def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc: RenderConfig = DEFAULT_RENDER,
-                    vehicle: VehicleImage | None = None) -> np.ndarray:
+                    vehicles: list[VehicleImage] | None = None) -> np.ndarray:
     """Noise-free, blur-free scene radiance after the atmosphere, [H, W] float32, for a region of the image.
 
-    `vehicle`: the projection of vehicle_image(view, cam, rc), when the caller has it already."""
+    `vehicles`: vehicle_images(view, cam, rc), when the caller has them already."""
     f = float(geo.focal_px(view.zoom, cam))
     h_ground = _ground_homography(view, cam, region)
     # per-pixel ray (x, y, 1) in camera axes: its world z component and its length give range and footprint
@@ -558,8 +574,7 @@ def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc
     log2_footprint *= np.float32(1.5)
     log2_footprint += np.float32(math.log2(-view.camera_pos[2] / f))
     radiance = _ground_radiance(h_ground, log2_footprint, rc)
-    vehicle = vehicle_image(view, cam, rc) if vehicle is None else vehicle
-    if vehicle is not None:
+    for vehicle in vehicle_images(view, cam, rc) if vehicles is None else vehicles:
         _composite_vehicle(radiance, region, vehicle, rc)
     airlight = np.float32(rc.airlight)
     radiance -= airlight  # L·t + A·(1 − t) = (L − A)·t + A
@@ -570,17 +585,19 @@ def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc
     return radiance
 
 
-def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator, region: PixelRegion,
-                  rc: RenderConfig = DEFAULT_RENDER, vehicle: VehicleImage | None = None,
-                  spread: PointSpreadFunction | None = None) -> np.ndarray:
-    """The camera's pixels (uint8 gray) over a region of the frame; draws one sensor-noise offset from `rng`.
+def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator | None, region: PixelRegion,
+                  rc: RenderConfig = DEFAULT_RENDER, vehicles: list[VehicleImage] | None = None,
+                  spread: PointSpreadFunction | None = None, noise_offset: tuple[int, int] | None = None) -> np.ndarray:
+    """The camera's pixels (uint8 gray) over a region of the frame.
 
-    `vehicle`, `spread`: vehicle_image(...) and psf(...) of this view, when the caller has them already."""
+    The sensor noise is a fixed tile read at a per-frame offset: `noise_offset` (row, column) when the caller keeps
+    one per frame (then every region of the frame shares its noise, as one exposure does), else one drawn from `rng`.
+    `vehicles`, `spread`: vehicle_images(...) and psf(...) of this view, when the caller has them already."""
     spread = psf(view, cam, rc) if spread is None else spread
     pad = spread.radius
-    radiance = spread.apply(render_radiance(view, cam, region.padded(pad), rc, vehicle))
+    radiance = spread.apply(render_radiance(view, cam, region.padded(pad), rc, vehicles))
     dn = radiance[pad:pad + region.height, pad:pad + region.width] * np.float32(255.0)
-    oy, ox = rng.integers(0, NOISE_TILE_PX, size=2)
+    oy, ox = rng.integers(0, NOISE_TILE_PX, size=2) if noise_offset is None else noise_offset
     tile = _sensor_noise_tile(rc.texture_seed + 1)
     y0, x0 = (region.y0 + oy) % NOISE_TILE_PX, (region.x0 + ox) % NOISE_TILE_PX
     if y0 + region.height <= NOISE_TILE_PX and x0 + region.width <= NOISE_TILE_PX:
@@ -593,6 +610,26 @@ def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator,
     sigma *= noise
     sigma += dn
     return np.clip(np.rint(sigma, out=sigma), 0, 255, out=sigma).astype(np.uint8)
+
+
+BINNINGS = (1, 2, 4, 8)  # divide the 1024 × 768 sensor evenly
+
+
+def binned(view: CameraView, cam: CameraConfig, rc: RenderConfig, binning: int
+           ) -> tuple[CameraView, CameraConfig, RenderConfig]:
+    """The same exposure read out with binning × binning pixels summed and averaged: a camera of W/b × H/b pixels with
+    the same field of view (the focal length in pixels ÷ b), blur lengths in binned pixels, and the sensor noise of
+    the average of b² pixels (read noise ÷ b, shot-noise variance ÷ b²)."""
+    if binning == 1:
+        return view, cam, rc
+    if binning not in BINNINGS:
+        raise ValueError(f"binning {binning} must be one of {BINNINGS}")
+    cam_b = dataclasses.replace(cam, image_width_px=cam.image_width_px // binning,
+                                image_height_px=cam.image_height_px // binning)
+    rc_b = dataclasses.replace(rc, optics_sigma_px=rc.optics_sigma_px / binning, read_noise_dn=rc.read_noise_dn / binning,
+                               shot_noise_dn_per_dn=rc.shot_noise_dn_per_dn / binning**2)
+    view_b = dataclasses.replace(view, defocus_px=view.defocus_px / binning)
+    return view_b, cam_b, rc_b
 
 
 def window_region(view: CameraView, cam: CameraConfig, size: int) -> PixelRegion:
@@ -640,12 +677,15 @@ __all__ = [
     "PointSpreadFunction",
     "RenderConfig",
     "VehicleImage",
+    "binned",
     "psf",
     "render_frame",
     "render_radiance",
     "render_region",
     "standoff_view",
     "vehicle_image",
+    "vehicle_image_at",
+    "vehicle_images",
     "window_region",
 ]
 

@@ -1,15 +1,24 @@
-"""The full simulator of one UAV: JSBSim flight, the ground vehicle, the gimbal plant, the camera.
+"""The full simulator of one UAV: JSBSim flight, the ground vehicles, the gimbal plant, the camera and its tracker.
 
 `Simulator` is transport-free: the Zenoh process (sim_bridge.__main__) and the in-process gymnasium environment
 (sim_bridge.env) both drive it, so they fly the same world. One call to `step` is one control period: the command
 for step k is applied for 0.1 s (JSBSim and the gimbal plant integrate at 120 Hz underneath), which yields the
 camera state of step k + 1.
 
-A period has two phases. `prefetch` runs the image recognizer on frame k and advances everything the gimbal command
-cannot change (the aircraft, the vehicle, the vibration); `step` then moves the gimbal and looks again. The simulator
-process calls `prefetch` right after publishing state k, so that work overlaps the controller's decision instead of
-adding to it; the order of every random draw is the same either way, so runs stay bit-identical. For the same reason
-the recognizer's p̄ reaches the controller one frame late, as a real detector pipeline's would.
+The truth boundary. The simulator knows the truth and uses it for two things only: to render the camera's pixels
+(sim_bridge.camera.Camera) and to score (`Truth`). What the camera reports comes from the payload's own tracker
+(sim_bridge.tracker.CameraTracker), which reads nothing but the pixels of the regions it asks the camera for and the
+gimbal's encoders: the target flag, centroid and area in `camera_state` are its detection, and after a loss the
+target is back only when it finds it again. A frame is *tracked* when the tracker's centroid lies in the target's
+true box (vehicle and shadow) grown by `TRACKED_MARGIN`; *lost* otherwise, a track on another vehicle included.
+
+A period has two phases. `prefetch` runs the recognizer on the tracker's window of frame k and advances everything
+the gimbal command cannot change (the aircraft, the vehicles, the vibration); `step` then moves the gimbal and looks
+again. The simulator process calls `prefetch` right after publishing state k, so that work overlaps the controller's
+decision; the recognizer's p̄ therefore reaches the controller one frame late, as a real detector pipeline's would.
+
+Random streams, per episode seed: the world (vehicles, vibration, the UAV's start), the sensor's noise and the
+distractors each have their own, so the scene an episode flies is the same whatever the controller does.
 """
 
 from __future__ import annotations
@@ -22,19 +31,35 @@ from pathlib import Path
 import numpy as np
 
 from kurl_msgs import geometry as geo
-from kurl_msgs.config import KurlConfig
+from kurl_msgs.config import CameraConfig, KurlConfig
 from kurl_msgs.wire import CameraFlags, CameraState, UavState
-from sim_bridge.camera import recognition_prob
+from sim_bridge.camera import Camera
 from sim_bridge.flight import JsbsimUav, UavKinematics
 from sim_bridge.gimbal import CameraVibration, GimbalPlant
-from sim_bridge.recognizer import Recognizer
-from sim_bridge.render import CameraView
+from sim_bridge.render import NOISE_TILE_PX, CameraView, VehicleImage, vehicle_image
 from sim_bridge.target import GroundVehicles
+from sim_bridge.tracker import CameraTracker, Detection, TrackReport
+
+TRACKED_MARGIN = (2.0, 0.25)  # px, and a share of the box's size: how far outside its true box a report still counts
+_SENSOR_STREAM, _DISTRACTOR_STREAM = 1, 2
+
+
+def reports_target(detection: Detection | None, target_image: VehicleImage | None, cam: CameraConfig) -> bool:
+    """Scoring: a detection is the target when its centroid lies in the target's true image box (vehicle and shadow)
+    grown by TRACKED_MARGIN."""
+    if detection is None or target_image is None:
+        return False
+    x0, y0, x1, y1 = target_image.bbox
+    grow_px, grow_share = TRACKED_MARGIN
+    mx, my = grow_px + grow_share * (x1 - x0), grow_px + grow_share * (y1 - y0)
+    cx = detection.centroid_px[0] + cam.image_width_px / 2.0
+    cy = detection.centroid_px[1] + cam.image_height_px / 2.0
+    return x0 - mx <= cx <= x1 + mx and y0 - my <= cy <= y1 + my
 
 
 @dataclass(frozen=True)
 class Truth:
-    """What the simulator knows and the controller does not: for metrics and logs."""
+    """What the simulator knows and the vehicle does not: for metrics and logs."""
 
     step: int
     sim_time_us: int
@@ -42,77 +67,104 @@ class Truth:
     target_pos: np.ndarray  # [3] NED
     target_heading_rad: float
     gimbal_state: np.ndarray  # [4] measured pitch, yaw, roll, zoom
-    offset_px: np.ndarray  # [2] target centroid from the image centre (true pointing, vibration included)
+    offset_px: np.ndarray  # [2] the target's ground point from the image centre (true pointing, vibration included)
+    box_offset_px: np.ndarray  # [2] centre of the target's image (vehicle and shadow box) from the image centre
     area_px: float
-    in_image: bool  # target centroid inside the image
-    signal_lost: bool  # the tracker's report is withheld (signal-loss protocol)
-    recognition_prob: float | None  # p̄ of the image recognizer on this frame (0 when not in the image); None until run
+    in_image: bool  # target centroid inside the image (geometry)
+    signal_lost: bool  # the camera's video is withheld (signal-loss protocol)
     pointing_error_deg: float  # angle between the optical axis and the line of sight
     slant_range_m: float
+    tracker: TrackReport  # what the camera's tracker made of this frame
+    tracked: bool  # its report is the true target
+    recognition_prob: float | None  # p̄ on the tracker's window when it is the target, else 0; None until run
 
     @property
     def cle_px(self) -> float:
-        return float(np.hypot(*self.offset_px))
+        """Centre location error: the target's image centre from the image centre."""
+        return float(np.hypot(*self.box_offset_px))
+
+    @property
+    def target_reported(self) -> bool:
+        return self.tracker.detection is not None
 
 
 class Simulator:
-    """One simulated UAV, its gimbal camera and its ground target."""
+    """One simulated UAV, its gimbal camera and its ground target (and the vehicles around it)."""
 
     def __init__(self, cfg: KurlConfig, output_dir: str | Path | None = None, wind_kt: float = 0.0,
                  wind_from_deg: float = 270.0) -> None:
         self.cfg = cfg
         self.wind_kt = wind_kt
         self.wind_from_deg = wind_from_deg
-        self._rng = np.random.default_rng(0)
         self.uav = JsbsimUav(cfg, output_dir=output_dir)
-        self.vehicle = GroundVehicles(1, cfg.target, self._rng)
         self.plant = GimbalPlant(1, cfg.gimbal, cfg.camera)
-        self.vibration = CameraVibration(1, cfg.gimbal, self._rng, cfg.target.uav_disturbed)
-        self.recognizer = Recognizer(cfg.camera)
+        self.camera = Camera(cfg.camera)
+        self.tracker = CameraTracker(cfg.camera)
+        self._new_streams(0)
         self.step_id = 0
         self.episode = -1
         self._vib = np.zeros((1, 3))
         self._last_offset: np.ndarray | None = None
         self._pending_uav: UavKinematics | None = None  # the aircraft after the current period (prefetch)
-        self._last_p = 0.0  # p̄ of the previous frame: what the camera reports now
-        self._image_rate_deg_s = 0.0
-        self._view: CameraView | None = None
+        self._reported_p = 0.0  # p̄ of the previous frame's tracker window: what the camera reports now
         self.truth: Truth | None = None
+
+    def _new_streams(self, seed: int) -> None:
+        cfg = self.cfg
+        self._rng = np.random.default_rng(seed)
+        self._sensor_rng = np.random.default_rng([seed, _SENSOR_STREAM])
+        self.vehicle = GroundVehicles(1, cfg.target, self._rng)
+        self.vibration = CameraVibration(1, cfg.gimbal, self._rng, cfg.target.uav_disturbed)
+        distractor_rng = np.random.default_rng([seed, _DISTRACTOR_STREAM])
+        self.distractors = GroundVehicles(cfg.scene.distractors, cfg.target, distractor_rng)
+        self._distractor_rng = distractor_rng
 
     # -- episode -------------------------------------------------------------------------------------------------
     def reset(self, seed: int, episode: int = 0) -> Truth:
-        """Start an episode: vehicle at the origin, UAV on its orbit, camera at 50x aimed at the vehicle."""
-        self._rng = np.random.default_rng(seed)
-        rng = self._rng
-        self.vehicle = GroundVehicles(1, self.cfg.target, rng)
+        """Start an episode: vehicle at the origin, UAV on its orbit, camera at 50x aimed at the vehicle, the tracker
+        designated at the image centre (as an operator starts a track)."""
+        self._new_streams(seed)
         self.vehicle.reset()
-        self.vibration = CameraVibration(1, self.cfg.gimbal, rng, self.cfg.target.uav_disturbed)
         self.vibration.reset()
-        uav = self.uav.reset(self.vehicle.pos[0], self.vehicle.vel[0], rng, self.wind_kt, self.wind_from_deg)
+        self._place_distractors()
+        uav = self.uav.reset(self.vehicle.pos[0], self.vehicle.vel[0], self._rng, self.wind_kt, self.wind_from_deg)
         cam_pos = self._camera_pos(uav)
         pitch, yaw = geo.look_angles(self.vehicle.pos - cam_pos[None])
         self.plant.reset(np.array([[pitch[0], yaw[0], 0.0, self.cfg.camera.zoom_start]]))
+        self.tracker.designate(self.plant.state[0])
         self._vib = np.zeros((1, 3))
         self.step_id = 0
         self.episode = episode
         self._last_offset = None
         self._pending_uav = None
-        self._last_p = 0.0
+        self._reported_p = 0.0
         self.truth = self._observe(uav)
         return self.truth
 
+    def _place_distractors(self) -> None:
+        """The other vehicles start around the target, at a uniform distance in the configured range."""
+        n = self.distractors.n
+        if n == 0:
+            return
+        self.distractors.reset()
+        lo, hi = self.cfg.scene.distractor_range_m
+        distance = self._distractor_rng.uniform(lo, hi, n)
+        bearing = self._distractor_rng.uniform(-math.pi, math.pi, n)
+        self.distractors.pos[:, 0] = self.vehicle.pos[0, 0] + distance * np.cos(bearing)
+        self.distractors.pos[:, 1] = self.vehicle.pos[0, 1] + distance * np.sin(bearing)
+
     def recognize(self) -> float:
-        """Run the image recognizer on the current frame (once); p̄ is also stored in `truth`."""
+        """Run the recognizer on the tracker's window of the current frame (once); p̄ is stored in `truth` when the
+        tracker has the target, and reported with the next camera state."""
         t = self._require_truth()
         if t.recognition_prob is None:
-            p = 0.0
-            if self._view is not None:
-                p = float(recognition_prob(self._view, self.cfg.camera, self._rng, self.recognizer))
-            self.truth = t = dataclasses.replace(t, recognition_prob=p)
+            p = float(self.tracker.recognize())
+            self._reported_p = p
+            self.truth = t = dataclasses.replace(t, recognition_prob=p if t.tracked else 0.0)
         return t.recognition_prob
 
     def prefetch(self) -> None:
-        """The part of the period the gimbal command cannot change: recognizer, aircraft, vehicle, vibration."""
+        """The part of the period the gimbal command cannot change: recognizer, aircraft, vehicles, vibration."""
         self._require_truth()
         if self._pending_uav is not None:
             return
@@ -121,6 +173,8 @@ class Simulator:
         target_pos, target_vel = self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy()
         self._pending_uav = self.uav.step(target_pos, target_vel)
         self.vehicle.step(dt)
+        if self.distractors.n:
+            self.distractors.step(dt)
         self._vib = self.vibration.step(dt)
 
     def step(self, setpoint: np.ndarray) -> Truth:
@@ -130,7 +184,6 @@ class Simulator:
         setpoint = np.asarray(setpoint, dtype=np.float64).reshape(1, 4)
         self.plant.step(setpoint, self.cfg.time.control_period_s, self.cfg.time.substeps)
         uav, self._pending_uav = self._pending_uav, None
-        self._last_p = self.truth.recognition_prob
         self.step_id += 1
         self.truth = self._observe(uav)
         return self.truth
@@ -162,11 +215,20 @@ class Simulator:
             shift_px = float(np.hypot(*(offset - self._last_offset)))
             image_rate_deg_s = math.degrees(math.atan(shift_px / geo.focal_px(state[3], cam))) / self.cfg.time.control_period_s
         self._last_offset = offset
-        self._view = None
-        if in_image:
-            self._view = CameraView(camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
-                                    angular_rate_deg_s=image_rate_deg_s, target_pos=target_pos,
-                                    target_heading_rad=heading)
+        view = CameraView(
+            camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
+            angular_rate_deg_s=image_rate_deg_s, target_pos=target_pos, target_heading_rad=heading,
+            target_size_m=(self.cfg.target.length_m, self.cfg.target.width_m),
+            distractors=tuple((float(p[0]), float(p[1]), float(h))
+                              for p, h in zip(self.distractors.pos, self.distractors.heading_rad)),
+        )  # fmt: skip
+        lost = self.cfg.loss.lost(self.step_id)
+        noise_offset = tuple(int(v) for v in self._sensor_rng.integers(0, NOISE_TILE_PX, size=2))
+        self.camera.expose(view, noise_offset)
+        report = self.tracker.process(None if lost else self.camera.capture, state)
+        image = vehicle_image(view, cam)
+        centre = np.array([cam.image_width_px / 2.0, cam.image_height_px / 2.0])
+        box_offset = offset if image is None else 0.5 * (np.array(image.bbox[:2]) + image.bbox[2:]) - centre
         return Truth(
             step=self.step_id,
             sim_time_us=round(self.step_id * self.cfg.time.control_period_s * 1e6),
@@ -175,21 +237,24 @@ class Simulator:
             target_heading_rad=heading,
             gimbal_state=state,
             offset_px=offset,
+            box_offset_px=box_offset,
             area_px=area_px,
             in_image=in_image,
-            signal_lost=self.cfg.loss.lost(self.step_id),
-            recognition_prob=None if in_image else 0.0,
+            signal_lost=lost,
             pointing_error_deg=pointing_error,
             slant_range_m=float(np.linalg.norm(los)),
+            tracker=report,
+            tracked=reports_target(report.detection, image, cam),
+            recognition_prob=None if report.detection is not None else 0.0,
         )
 
     # -- messages ------------------------------------------------------------------------------------------------
     def camera_state(self, last_step: bool = False) -> CameraState:
         """What the camera and its tracker report for the current step (nothing of the target during a loss)."""
         t = self._require_truth()
-        reported = t.in_image and not t.signal_lost
+        detection = t.tracker.detection
         flags = CameraFlags.RECOGNITION_VALID
-        if reported:
+        if detection is not None:
             flags |= CameraFlags.TARGET_VALID
         if t.step == 0:
             flags |= CameraFlags.EPISODE_START
@@ -199,10 +264,11 @@ class Simulator:
         return CameraState(
             t.step, t.sim_time_us, episode=self.episode, flags=int(flags),
             pitch_deg=float(g[0]), yaw_deg=float(g[1]), roll_deg=float(g[2]), zoom=float(g[3]),
-            target_x_px=float(t.offset_px[0]) if reported else 0.0,
-            target_y_px=float(t.offset_px[1]) if reported else 0.0,
-            target_area_px=t.area_px if reported else 0.0,
-            recognition_prob=self._last_p if reported else 0.0,
+            target_x_px=float(detection.centroid_px[0]) if detection else 0.0,
+            target_y_px=float(detection.centroid_px[1]) if detection else 0.0,
+            target_area_px=float(detection.area_px) if detection else 0.0,
+            recognition_prob=self._reported_p if detection else 0.0,
+            tracker_state=int(t.tracker.state),
         )
 
     def uav_state(self) -> UavState:

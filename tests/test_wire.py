@@ -12,6 +12,7 @@ from kurl_msgs import keys
 from kurl_msgs.wire import (
     HEADER,
     MESSAGES,
+    WIRE_VERSION,
     CameraFlags,
     CameraState,
     ControllerStatus,
@@ -108,7 +109,7 @@ def _within_ranges(msg) -> bool:
 def test_a_well_framed_random_body_decodes_only_within_its_ranges(cls, data):
     # A valid header of the right type and length, then random body bytes: decoding gets past the framing checks
     # and must either refuse the body or give a message whose every field is in range and re-encodes to the bytes.
-    header = HEADER.pack(1, cls.MSG_TYPE, 0, data.draw(st.integers(0, 2**32 - 1)), 0, 0)
+    header = HEADER.pack(WIRE_VERSION, cls.MSG_TYPE, 0, data.draw(st.integers(0, 2**32 - 1)), 0, 0)
     body = data.draw(st.binary(min_size=cls.BODY.size, max_size=cls.BODY.size))
     try:
         msg = cls.decode(header + body)
@@ -127,7 +128,7 @@ def test_random_bodies_reach_the_range_checks(cls):
     for _ in range(2000):
         body = bytes(rng.getrandbits(8) for _ in range(cls.BODY.size))
         try:
-            cls.decode(HEADER.pack(1, cls.MSG_TYPE, 0, 1, 0, 0) + body)
+            cls.decode(HEADER.pack(WIRE_VERSION, cls.MSG_TYPE, 0, 1, 0, 0) + body)
             outcomes["decoded"] += 1
         except WireError as exc:
             assert "expected" not in str(exc) and "version" not in str(exc)  # not a framing refusal

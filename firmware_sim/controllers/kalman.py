@@ -44,6 +44,7 @@ from kurl_msgs.geometry import (
     ground_intersection,
     hfov_deg,
     look_angles,
+    look_direction,
     pixel_ray,
     world_to_camera,
     wrap_deg,
@@ -193,12 +194,6 @@ def _uav_pose(uav_state: UavState, cfg: KurlConfig) -> tuple[np.ndarray, np.ndar
     velocity = np.array([uav_state.vn_mps, uav_state.ve_mps, uav_state.vd_mps])
     # The target is taken to be on the ground directly under the UAV (flat terrain): z_ground = down + AGL.
     return cam_pos, velocity, uav_state.down_m + uav_state.alt_agl_m
-
-
-def _direction(pitch_deg: np.ndarray, yaw_deg: np.ndarray) -> np.ndarray:
-    """Unit NED directions [N, 3] for line-of-sight angles (the inverse of geometry.look_angles)."""
-    p, y = np.radians(pitch_deg), np.radians(yaw_deg)
-    return np.stack([np.cos(p) * np.cos(y), np.cos(p) * np.sin(y), -np.sin(p)], axis=-1)
 
 
 def image_tangents(points_world: np.ndarray, camera_pos: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
@@ -403,7 +398,7 @@ class KalmanController(WithoutFallback):
             # Unit directions from the camera, put at the origin: only directions matter for the image.
             return Aim(
                 now_deg=self.los.x[:2].copy(), lead_deg=x_lead[:2], position=x_lead[:2], position_cov=cov_lead[:2, :2],
-                to_world=lambda angles: _direction(angles[:, 0], angles[:, 1]), camera_pos=np.zeros(3),
+                to_world=lambda angles: look_direction(angles[:, 0], angles[:, 1]), camera_pos=np.zeros(3),
                 diff_step=0.01,  # deg
                 manoeuvre_accel=math.degrees(self.tuning.manoeuvre_accel_mps2 / self.cfg.uav.slant_range_m),
             )

@@ -1,0 +1,395 @@
+"""The camera payload's tracker: it finds the target in the pixels of the camera frame, as a gimbal camera's own
+video tracker does, and is what the camera state reports.
+
+Its inputs are only what a payload has: the pixels of the regions it asks the camera for (`FrameGrabber`: a region
+and a binning in, pixels out), the gimbal's own telemetry (encoder angles and zoom) and its own history. It never
+sees where the target really is.
+
+Each frame:
+
+1. **Prediction and gate.** The target's line of sight is kept as level-frame angles with an α-β filter (the gimbal
+   is earth-stabilised: encoder angles plus the pixel offset give the line of sight). Its prediction for this frame,
+   seen through the gimbal's current pointing and zoom, is where the gate is centred: so the gate follows the camera's
+   own pan, tilt and zoom and the target's image motion. The gate's half-size is k·σ of the prediction error (learnt
+   from the innovations, grown every missed frame) plus half the target's predicted size.
+2. **Resolution.** The gate is read at the coarsest binning that keeps the target at least `min_target_px` long in
+   binned pixels, and coarser still if the gate's pixels would exceed the frame's budget (then the gate shrinks to the
+   budget at the coarsest binning the target allows). A wide search is affordable this way; a small target is not
+   searched for at a resolution it cannot be seen at.
+3. **Detection** (a constant-false-alarm-rate matched filter): contrast = the frame smoothed at the target's scale
+   minus a local background; divided by its robust σ (clutter and noise together); a Neyman-Pearson threshold τ with
+   P_fa per frame = n·(1 − Φ(τ)) over the n gate pixels; connected blobs above τ/2 whose peak passes τ and whose
+   polarity is the target's are the candidates.
+4. **Association.** The candidate nearest the prediction (within the gate, and of a size within a factor of four of
+   the predicted one) is the target: a vehicle passing through the gate can take the track, as on a real payload.
+5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, from full-resolution
+   pixels: when the gate was binned, a full-resolution window around the candidate is read and measured again. That
+   window is the recognizer's region proposal: p̄ is computed on it (`recognize`), while the controller decides.
+6. **States**: TRACKING (detected this frame), COASTING (missed for up to `coast_frames`; the gate follows the
+   prediction and grows), SEARCHING (missed for longer: the gate keeps growing up to the whole frame, read at the
+   resolution the budget allows). A frame that does not arrive (the signal is lost) is a miss.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from statistics import NormalDist
+
+import cv2
+import numpy as np
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import CameraConfig
+from kurl_msgs.wire import TrackerState
+from sim_bridge.recognizer import Recognizer
+from sim_bridge.render import BINNINGS, PixelRegion
+
+FrameGrabber = Callable[[PixelRegion, int], np.ndarray]
+"""(region in the binned image's pixel indices, binning) → the camera's pixels of that region (uint8 [h, w])."""
+
+_NORMAL = NormalDist()
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    false_alarms_per_frame: float = 1e-3  # the detector's Neyman-Pearson budget over the pixels it reads
+    gate_sigma: float = 4.0  # gate half-size in σ of the prediction error
+    min_gate_half_px: int = 12
+    gate_target_lengths: float = 1.5  # the gate's half-size is at least this many target lengths
+    coast_frames: int = 5  # misses before the tracker calls it a search
+    miss_growth_deg: float = 0.03  # prediction σ added per missed frame (the target's unknown manoeuvre)
+    pixel_budget: int = 24_576  # pixels the detector reads per frame (the gate at its binning)
+    min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
+    designation_half_px: int = 64  # the operator's box at the image centre that starts a track
+    size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
+    alpha: float = 0.6  # α-β filter on the line of sight's angles
+    beta: float = 0.2
+    innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
+    min_sigma_px: float = 1.5  # the prediction error's floor, in pixels at the current zoom
+    fine_margin_px: int = 8  # background ring around the measured blob (the recognizer's ring and the blur)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The target as the tracker measured it, in full-resolution pixels."""
+
+    centroid_px: tuple[float, float]  # from the image centre, x right, y down
+    area_px: float  # blob pixels at half its peak contrast
+    box: PixelRegion  # the blob's bounding box (absolute pixel indices)
+    peak_z: float  # matched-filter peak in units of the clutter σ
+
+
+@dataclass(frozen=True)
+class TrackReport:
+    state: TrackerState
+    detection: Detection | None
+    gate: PixelRegion | None  # where it looked this frame (absolute full-resolution pixels), None without a frame
+    binning: int
+
+
+@dataclass
+class _Track:
+    angles_deg: np.ndarray  # line of sight (pitch, yaw) at the last update
+    rate_deg: np.ndarray  # per frame
+    sigma_deg: np.ndarray  # prediction error σ (pitch, yaw), learnt from the innovations
+    length_px: float | None  # target's length (√area·√2.5, the vehicle's aspect) at `zoom`; None until measured
+    area_px: float | None
+    zoom: float
+    polarity: float = 0.0  # sign of the target's contrast (0: not known yet)
+    misses: int = 0
+    frames: int = field(default=0)  # frames since the last update (1 on the next frame)
+
+
+@dataclass(frozen=True)
+class _Prediction:
+    centroid_px: np.ndarray | None  # offset from the image centre; None: behind the camera
+    sigma_px: float
+    length_px: float | None  # the target's expected length and area at this zoom (None until measured)
+    area_px: float | None
+
+
+@dataclass
+class _Candidate:
+    centroid: tuple[float, float]  # in the region's own pixels (binned)
+    box: tuple[int, int, int, int]  # x, y, w, h in the region's own pixels
+    area: float  # region pixels
+    peak_z: float
+    polarity: float
+
+
+def detection_threshold(false_alarms_per_frame: float, pixels: int) -> float:
+    """τ with pixels·(1 − Φ(τ)) = false_alarms_per_frame: a Neyman-Pearson test per pixel at that frame rate."""
+    return _NORMAL.inv_cdf(1.0 - false_alarms_per_frame / max(pixels, 1))
+
+
+class CameraTracker:
+    """Detection in a gate around its own prediction, coasting and search, from pixels and gimbal telemetry only."""
+
+    def __init__(self, cam: CameraConfig, cfg: TrackerConfig | None = None, recognizer: Recognizer | None = None) -> None:
+        self.cam = cam
+        self.cfg = cfg or TrackerConfig()
+        self.recognizer = recognizer or Recognizer(cam)
+        self._track: _Track | None = None
+        # the recognizer's proposal around the last detection: (None, pixels) or (grabber, full-resolution window)
+        self._proposal: tuple[FrameGrabber | None, np.ndarray | PixelRegion] | None = None
+        self.state = TrackerState.IDLE
+
+    # -- the track ---------------------------------------------------------------------------------------------
+    def designate(self, gimbal: np.ndarray, centre_px: tuple[float, float] = (0.0, 0.0)) -> None:
+        """Start a track at a pixel the operator points at (the image centre by default), size unknown."""
+        g = np.asarray(gimbal, dtype=np.float64)
+        angles = self._angles(np.asarray(centre_px, dtype=np.float64), g)
+        sigma = self.cfg.designation_half_px / self.cfg.gate_sigma / self._focal(g[3])
+        self._track = _Track(angles, np.zeros(2), np.full(2, math.degrees(sigma)), None, None, float(g[3]))
+        self._proposal = None
+        self.state = TrackerState.COASTING
+
+    def process(self, grab: FrameGrabber | None, gimbal: np.ndarray) -> TrackReport:
+        """One frame: `grab` reads its pixels (None: no frame arrived), `gimbal` is the encoders' [4] state."""
+        track = self._track
+        self._proposal = None
+        if track is None:
+            return TrackReport(TrackerState.IDLE, None, None, 1)
+        track.frames += 1
+        g = np.asarray(gimbal, dtype=np.float64)
+        if grab is None:
+            return self._missed(None, 1)
+        prediction = self._predict(track, g)
+        gate, binning = self._gate(prediction)
+        if gate is None:  # the prediction is off the image: nothing to read
+            return self._missed(None, 1)
+        found = self._detect(grab, gate, binning, prediction, track.polarity)
+        if found is None:
+            return self._missed(gate, binning)
+        detection, polarity = found
+        self._update(track, detection, polarity, g)
+        self.state = TrackerState.TRACKING
+        return TrackReport(TrackerState.TRACKING, detection, gate, binning)
+
+    def recognize(self) -> float:
+        """p̄ of the recognizer on the last detection's window (0 when this frame had none); call it before the next
+        frame, while the camera still holds this exposure."""
+        if self._proposal is None:
+            return 0.0
+        grab, window = self._proposal
+        self._proposal = None
+        pixels = window if grab is None else grab(window, 1)
+        return self.recognizer.probability(np.ascontiguousarray(pixels))
+
+    def _missed(self, gate: PixelRegion | None, binning: int) -> TrackReport:
+        track = self._track
+        track.misses += 1
+        self.state = TrackerState.COASTING if track.misses <= self.cfg.coast_frames else TrackerState.SEARCHING
+        return TrackReport(self.state, None, gate, binning)
+
+    # -- geometry ----------------------------------------------------------------------------------------------
+    def _focal(self, zoom: float) -> float:
+        return float(geo.focal_px(np.array(zoom), self.cam))
+
+    def _angles(self, offset_px: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
+        rotation = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        ray = geo.pixel_ray(offset_px[None], gimbal[None, 3], rotation, self.cam)
+        pitch, yaw = geo.look_angles(ray)
+        return np.array([pitch[0], yaw[0]])
+
+    def _pixel(self, angles: np.ndarray, gimbal: np.ndarray) -> np.ndarray | None:
+        rotation = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        offset, front = geo.direction_pixel(geo.look_direction(angles[None, 0], angles[None, 1]), gimbal[None, 3],
+                                            rotation, self.cam)
+        return offset[0] if front[0] else None
+
+    def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
+        """Where the target should be in this frame, how sure that is, and how large it should look."""
+        angles = track.angles_deg + track.rate_deg * track.frames
+        focal = self._focal(gimbal[3])
+        sigma_deg = math.hypot(float(np.max(track.sigma_deg)), self.cfg.miss_growth_deg * (track.frames - 1))
+        sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
+        scale = gimbal[3] / track.zoom  # the image scales with the zoom
+        return _Prediction(
+            self._pixel(angles, gimbal), sigma_px,
+            None if track.length_px is None else track.length_px * scale,
+            None if track.area_px is None else track.area_px * scale**2,
+        )  # fmt: skip
+
+    def _gate(self, prediction: _Prediction) -> tuple[PixelRegion | None, int]:
+        """The region to read around the prediction and the binning to read it at (module docstring, 1-2)."""
+        predicted, sigma_px, size_px = prediction.centroid_px, prediction.sigma_px, prediction.length_px
+        if predicted is None:
+            return None, 1
+        c = self.cfg
+        w, h = self.cam.image_width_px, self.cam.image_height_px
+        # the gate holds the prediction's uncertainty and the target, and leaves the detector background around it
+        half = max(c.gate_sigma * sigma_px + 0.5 * (size_px or 0.0), c.gate_target_lengths * (size_px or 0.0),
+                   c.min_gate_half_px)
+        cx, cy = predicted[0] + w / 2.0, predicted[1] + h / 2.0
+        full = PixelRegion(math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half), math.ceil(cy + half))
+        gate = full.clipped(self.cam)
+        if gate.width <= 0 or gate.height <= 0:
+            return None, 1
+        coarsest = 1 if size_px is None else max((b for b in BINNINGS if size_px / b >= c.min_target_px), default=1)
+        binning = next((b for b in BINNINGS if b <= coarsest and gate.width * gate.height / b**2 <= c.pixel_budget),
+                       coarsest)
+        if gate.width * gate.height / binning**2 > c.pixel_budget:  # shrink to the budget at the coarsest binning
+            half = 0.5 * math.sqrt(c.pixel_budget) * binning
+            gate = PixelRegion(math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half),
+                               math.ceil(cy + half)).clipped(self.cam)
+            if gate.width <= 0 or gate.height <= 0:
+                return None, 1
+        # the binned image's pixels: whole binned pixels that cover the gate
+        return PixelRegion(gate.x0 // binning * binning, gate.y0 // binning * binning,
+                           -(-gate.x1 // binning) * binning, -(-gate.y1 // binning) * binning), binning
+
+    # -- detection ---------------------------------------------------------------------------------------------
+    def _detect(self, grab: FrameGrabber, gate: PixelRegion, binning: int, prediction: _Prediction, polarity: float
+                ) -> tuple[Detection, float] | None:
+        b = binning
+        size_px = prediction.length_px
+        region_b = PixelRegion(gate.x0 // b, gate.y0 // b, gate.x1 // b, gate.y1 // b)
+        pixels = grab(region_b, b)
+        threshold = detection_threshold(self.cfg.false_alarms_per_frame, pixels.size)
+        if size_px is not None:
+            candidates = find_blobs(pixels, size_px / b, threshold, polarity)
+        else:  # a new track, size unknown: a large target stands out against the border, a small one at its scale
+            candidates = find_blobs(pixels, None, threshold, polarity) or find_blobs(
+                pixels, UNKNOWN_SIZE_PX, threshold, polarity)
+        w, h = self.cam.image_width_px, self.cam.image_height_px
+        predicted = prediction.centroid_px
+        pred_b = ((predicted[0] + w / 2.0) / b - region_b.x0, (predicted[1] + h / 2.0) / b - region_b.y0)
+        area_b = None if prediction.area_px is None else prediction.area_px / b**2
+        pick = self._associate(candidates, pred_b, prediction.sigma_px / b, area_b)
+        if pick is None:
+            return None
+        x, y, bw, bh = pick.box
+        box = PixelRegion((region_b.x0 + x) * b, (region_b.y0 + y) * b, (region_b.x0 + x + bw) * b,
+                          (region_b.y0 + y + bh) * b)
+        detection = Detection(
+            centroid_px=((region_b.x0 + pick.centroid[0]) * b - w / 2.0, (region_b.y0 + pick.centroid[1]) * b - h / 2.0),
+            area_px=pick.area * b * b, box=box, peak_z=pick.peak_z,
+        )  # fmt: skip
+        # the recognizer's proposal: the blob with a background ring, at full resolution; read when p̄ is asked for
+        # (after the report went out), from the gate's own pixels when those are full resolution
+        window = box.padded(self.cfg.fine_margin_px).clipped(self.cam)
+        if b == 1:
+            window = PixelRegion(max(window.x0, gate.x0), max(window.y0, gate.y0), min(window.x1, gate.x1),
+                                 min(window.y1, gate.y1))
+            crop = pixels[window.y0 - gate.y0:window.y1 - gate.y0, window.x0 - gate.x0:window.x1 - gate.x0]
+            self._proposal = (None, crop)
+        else:
+            self._proposal = (grab, window)
+        return detection, pick.polarity
+
+    def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
+                   area_b: float | None) -> _Candidate | None:
+        """The candidate nearest the prediction, of a plausible size."""
+        limit = self.cfg.size_ratio_limit
+        best, best_d = None, math.inf
+        for k in candidates:
+            if area_b is not None and not (area_b / limit <= k.area <= area_b * limit):
+                continue
+            d = math.hypot(k.centroid[0] - predicted_b[0], k.centroid[1] - predicted_b[1]) / max(sigma_b, 1e-9)
+            if d < best_d:
+                best, best_d = k, d
+        return best
+
+    # -- the filter --------------------------------------------------------------------------------------------
+    def _update(self, track: _Track, detection: Detection, polarity: float, gimbal: np.ndarray) -> None:
+        c = self.cfg
+        measured = self._angles(np.asarray(detection.centroid_px), gimbal)
+        predicted = track.angles_deg + track.rate_deg * track.frames
+        innovation = measured - predicted
+        innovation[1] = geo.wrap_deg(innovation[1])
+        if track.misses > c.coast_frames:  # re-acquired after a search: the old prediction says little
+            track.angles_deg, track.sigma_deg = measured, np.maximum(track.sigma_deg, np.abs(innovation))
+        else:
+            track.angles_deg = predicted + c.alpha * innovation
+            track.rate_deg = track.rate_deg + c.beta * innovation / track.frames
+            track.sigma_deg = np.sqrt((1 - c.innovation_memory) * track.sigma_deg**2
+                                      + c.innovation_memory * innovation**2)
+        track.angles_deg[1] = geo.wrap_deg(track.angles_deg[1])
+        track.polarity = polarity
+        track.area_px = detection.area_px
+        track.length_px = math.sqrt(detection.area_px * 2.5)
+        track.zoom = float(gimbal[3])
+        track.misses = 0
+        track.frames = 0
+
+
+def _odd(n: float) -> int:
+    k = max(3, math.ceil(n))
+    return k if k % 2 else k + 1
+
+
+def _robust_sigma(values: np.ndarray) -> float:
+    """1.4826 · median absolute deviation (about the median) of a sample of `values`."""
+    sample = values[::2, ::2].ravel() if values.size > 4096 else values.ravel()
+    k = sample.size // 2
+    centre = np.partition(sample, k)[k]
+    return 1.4826 * float(np.partition(np.abs(sample - centre), k)[k])
+
+
+UNKNOWN_SIZE_PX = 4.0  # the scale a new track looks for when nothing stands out against its border
+NOISE_FLOOR_DN = 0.3  # below this the contrast's σ is quantisation, not a measurement
+RING_PX = 4
+
+
+def _ring(image: np.ndarray, r: int) -> np.ndarray:
+    if min(image.shape) <= 2 * r:
+        return image.ravel()
+    return np.concatenate([image[:r].ravel(), image[-r:].ravel(), image[r:-r, :r].ravel(), image[r:-r, -r:].ravel()])
+
+
+def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, polarity: float = 0.0,
+               segment_only: bool = False) -> list[_Candidate]:
+    """The CFAR matched-filter detector on one image (module docstring, step 3).
+
+    `size_px`: the target's expected length in these pixels (None: unknown, a few pixels); `polarity`: the target's
+    contrast sign (0: either). Candidates are blobs of |z| ≥ threshold/2 whose peak reaches `threshold` (any blob
+    with `segment_only`, for measuring one already detected); each is measured at half its peak contrast.
+    """
+    image = pixels.astype(np.float32)
+    fine = cv2.GaussianBlur(image, (5, 5), 0.7, borderType=cv2.BORDER_REFLECT)  # what the blob is measured on
+    if size_px:  # the target's scale is known: matched to it, against a local background three lengths across
+        sigma_m = max(0.7, 0.15 * size_px)
+        k = _odd(3.0 * sigma_m)
+        smooth = cv2.GaussianBlur(image, (k, k), sigma_m, borderType=cv2.BORDER_REFLECT) if sigma_m > 0.7 else fine
+        k_bg = _odd(max(3.0 * size_px + 9.0, 15.0))
+        background = cv2.blur(image, (k_bg, k_bg), borderType=cv2.BORDER_REFLECT)
+        contrast = smooth - background
+        measured = fine - background
+        sigma = max(_robust_sigma(contrast), NOISE_FLOOR_DN)
+    else:  # not known (a new track): the background and the clutter of the region's border, as the recognizer does
+        ring = _ring(fine, RING_PX)
+        background = float(np.median(ring))
+        contrast = measured = fine - np.float32(background)
+        sigma = max(1.4826 * float(np.median(np.abs(ring - background))), NOISE_FLOOR_DN)
+    z = contrast * np.float32(1.0 / sigma)
+    low = 0.5 * threshold
+    out: list[_Candidate] = []
+    for pol in (-1.0, 1.0) if polarity == 0.0 else (polarity,):
+        signed = z if pol > 0 else -z
+        mask = (signed >= low).astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n <= 1:
+            continue
+        if segment_only:
+            keep = range(1, n)
+        else:
+            keep = np.unique(labels[signed >= threshold])
+            keep = keep[keep > 0]
+        for label in keep:
+            x, y, w, h, _ = stats[label]
+            inside = labels[y:y + h, x:x + w] == label
+            peak = float(np.where(inside, signed[y:y + h, x:x + w], 0.0).max())
+            # the blob at half its peak contrast, on the lightly smoothed pixels: its area and weighted centroid
+            values = np.where(inside, pol * measured[y:y + h, x:x + w], 0.0)
+            core = values >= 0.5 * float(values.max())
+            weights = np.where(core, values, 0.0)
+            total = float(weights.sum())
+            ys, xs = np.indices(values.shape)
+            centroid = (x + float((weights * xs).sum()) / total + 0.5, y + float((weights * ys).sum()) / total + 0.5)
+            cy, cx = np.nonzero(core)
+            box = (x + int(cx.min()), y + int(cy.min()), int(cx.max() - cx.min()) + 1, int(cy.max() - cy.min()) + 1)
+            out.append(_Candidate(centroid, box, float(core.sum()), peak, pol))
+    return out
