@@ -25,7 +25,7 @@ def dead_reckoned(uav_state: UavState, dt_s: float) -> UavState:
 
 
 class FailsafePointing:
-    """The failsafe's setpoints: at the predicted target, zoomed out to the widest view.
+    """The failsafe's setpoints: at the predicted target, zoomed out to the search zoom.
 
     Flies a private copy of the controller's estimator forward on synthetic camera states (no target, the gimbal where
     the previous failsafe command put it), so the real estimator sees the whole gap as one prediction when camera
@@ -62,5 +62,5 @@ class FailsafePointing:
                     setpoint = predicted
             except (ArithmeticError, ValueError, np.linalg.LinAlgError):
                 self._estimator = None  # a broken estimate is not worth following: hold from here on
-        setpoint[3] = self.cfg.camera.zoom_min  # search: the lens slews out at its own rate
+        setpoint[3] = self.cfg.camera.search_zoom  # search, as wide as the tracker still sees: the lens slews out
         return setpoint

@@ -50,6 +50,9 @@ class CameraConfig:
     zoom_min: float = 10.0
     zoom_max: float = 400.0
     zoom_start: float = 50.0
+    # The widest view in which the camera's tracker still finds the vehicle at the standoff range: a search for a lost
+    # target zooms out to it, not further (wider, the vehicle's pixels drown in the clutter).
+    search_zoom: float = 25.0
     half_fov_ref_deg: float = 10.0
     zoom_ref: float = 50.0
     mount_offset_body_m: tuple[float, float, float] = (0.0, 0.0, 0.5)
@@ -226,6 +229,8 @@ def _validate(obj: Any, section: str) -> None:
     elif isinstance(obj, CameraConfig):
         if not 0 < obj.zoom_min <= obj.zoom_start <= obj.zoom_max:
             bad = "need 0 < zoom_min <= zoom_start <= zoom_max"
+        elif not obj.zoom_min <= obj.search_zoom <= obj.zoom_max:
+            bad = "need zoom_min <= search_zoom <= zoom_max"
         elif obj.image_width_px <= 0 or obj.image_height_px <= 0:
             bad = "image size must be positive"
     elif isinstance(obj, TargetConfig):

@@ -180,9 +180,20 @@ class GroundTexture:
         return cls(texel_m, tiles, scale, angle_rad, offset_texels, tuple(to_texel), padded)
 
 
-@lru_cache(maxsize=2)
 def _textures(rc: RenderConfig) -> tuple[GroundTexture, GroundTexture]:
-    """(macro: sand albedo with patches and tracks; micro: multiplicative grain, ripples and shrubs)."""
+    """(macro: sand albedo with patches and tracks; micro: multiplicative grain, ripples and shrubs), built once per
+    scene: configurations that differ only in optics or sensor (a binned readout) share them."""
+    return _scene_textures(_scene_of(rc))
+
+
+@lru_cache(maxsize=32)
+def _scene_of(rc: RenderConfig) -> RenderConfig:
+    """The scene's part of a configuration (the textures depend on nothing else)."""
+    return dataclasses.replace(rc, exposure_s=0.0, optics_sigma_px=0.0, read_noise_dn=0.0, shot_noise_dn_per_dn=0.0)
+
+
+@lru_cache(maxsize=2)
+def _scene_textures(rc: RenderConfig) -> tuple[GroundTexture, GroundTexture]:
     rng = np.random.default_rng(rc.texture_seed)
     n, t = rc.macro_tile_px, rc.macro_texel_m
     sand = 1.0 + sum(a * _periodic_noise(rng, n, t, size) for size, a in rc.macro_octaves)

@@ -60,7 +60,8 @@ class TrackerConfig:
     gate_target_lengths: float = 1.5  # the gate's half-size is at least this many target lengths
     coast_frames: int = 5  # misses before the tracker calls it a search
     miss_growth_deg: float = 0.03  # prediction σ added per missed frame (the target's unknown manoeuvre)
-    pixel_budget: int = 24_576  # pixels the detector reads per frame (the gate at its binning)
+    pixel_budget: int = 24_576  # pixels the detector reads per frame (the gate at its binning) ...
+    search_pixel_budget: int = 98_304  # ... and while searching
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
     designation_half_px: int = 64  # the operator's box at the image centre that starts a track
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
@@ -229,10 +230,10 @@ class CameraTracker:
         if gate.width <= 0 or gate.height <= 0:
             return None, 1
         coarsest = 1 if size_px is None else max((b for b in BINNINGS if size_px / b >= c.min_target_px), default=1)
-        binning = next((b for b in BINNINGS if b <= coarsest and gate.width * gate.height / b**2 <= c.pixel_budget),
-                       coarsest)
-        if gate.width * gate.height / binning**2 > c.pixel_budget:  # shrink to the budget at the coarsest binning
-            half = 0.5 * math.sqrt(c.pixel_budget) * binning
+        budget = c.search_pixel_budget if self.state == TrackerState.SEARCHING else c.pixel_budget
+        binning = next((b for b in BINNINGS if b <= coarsest and gate.width * gate.height / b**2 <= budget), coarsest)
+        if gate.width * gate.height / binning**2 > budget:  # shrink to the budget at the coarsest binning
+            half = 0.5 * math.sqrt(budget) * binning
             gate = PixelRegion(math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half),
                                math.ceil(cy + half)).clipped(self.cam)
             if gate.width <= 0 or gate.height <= 0:

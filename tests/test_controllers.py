@@ -353,7 +353,7 @@ def test_kalman_coasts_and_widens_without_any_track(cfg: KurlConfig) -> None:
     assert all(t == TrackingState.COASTING for t in rec["tracking"])
     widening = rec["setpoint"][:, 3]  # widening the view to search, at the lens's pace
     assert np.all(np.diff(widening) <= 0) and widening[0] < cfg.camera.zoom_start
-    assert widening[-1] == cfg.camera.zoom_min
+    assert widening[-1] == cfg.camera.search_zoom
     assert np.all(rec["setpoint"][:, :2] == rec["setpoint"][0, :2])
 
 

@@ -98,7 +98,7 @@ def test_failsafe_points_at_the_prediction_zooms_out_and_resumes(cfg, simulator)
     assert onboard.status().tracking == TrackingState.FAILSAFE and onboard.status().watchdog_trips == 1
     # the first failsafe command leaves at the timeout, then one per control period
     assert len(applied) == 38 and all(c.mode == GimbalMode.FAILSAFE for c in applied)
-    assert all(c.zoom == cfg.camera.zoom_min for c in applied)
+    assert all(c.zoom == cfg.camera.search_zoom for c in applied)
     assert [c.sim_time_us - onboard.last_camera.sim_time_us for c in applied][:3] == [300_000, 400_000, 500_000]
     level, text = onboard.events[0]
     assert level == "warning" and text.startswith("failsafe: no camera state for 0.375 s (watchdog 0.375 s)")
@@ -123,7 +123,7 @@ def test_without_an_estimate_the_failsafe_holds_the_bearing_and_zooms_out(cfg, s
     held = onboard.last_setpoint.copy()
     cmd = onboard.poll_watchdog(t_last + 0.31)
     assert cmd.mode == GimbalMode.FAILSAFE
-    assert (cmd.pitch_deg, cmd.yaw_deg, cmd.zoom) == pytest.approx((held[0], held[1], cfg.camera.zoom_min))
+    assert (cmd.pitch_deg, cmd.yaw_deg, cmd.zoom) == pytest.approx((held[0], held[1], cfg.camera.search_zoom))
 
 
 def test_the_failsafe_dead_reckons_the_uav(simulator):
@@ -143,7 +143,7 @@ def test_failsafe_detection_latency_through_the_process():
     latencies = sorted(result["latencies_s"])
     assert latencies[0] >= 0.298 and latencies[1] < 0.34 and latencies[-1] < 0.6, result
     assert result["watchdog_trips"] == [1, 2, 3] and result["resumed"] == 3
-    assert result["failsafe_commands"] >= 3 * 3 and result["failsafe_zoom_max"] == 10.0
+    assert result["failsafe_commands"] >= 3 * 3 and result["failsafe_zoom_max"] == load_config().camera.search_zoom
 
 
 def _mavlink_ground(port: int) -> GroundLink:

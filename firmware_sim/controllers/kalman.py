@@ -311,9 +311,9 @@ class KalmanController(WithoutFallback):
         cle = centre_location_error(camera_state)
         aim = self._aim(uav_state)
         if aim is None:
-            # No track: hold where we look and widen the view to search.
+            # No track: hold where we look and widen the view to search, as far as the tracker can still see.
             self.mode = "none"
-            self._hold[3] = self._slew_zoom(self.cfg.camera.zoom_min, gimbal[3])
+            self._hold[3] = self._slew_zoom(self.cfg.camera.search_zoom, gimbal[3])
             return Decision(self._hold.copy(), tracking, cle)
         error = np.array([aim.now_deg[0] - gimbal[0], wrap_deg(aim.now_deg[1] - gimbal[1])])
         if camera_state.target_valid and t.ki > 0:
@@ -433,5 +433,6 @@ class KalmanController(WithoutFallback):
         step = self.cfg.gimbal.zoom_rate_limit_per_s * self.cfg.time.control_period_s
         # Keep the command within one period's travel of the lens, so a lens that lags is not run away from.
         base = min(max(self._zoom_cmd, measured_zoom - step), measured_zoom + step)
-        self._zoom_cmd = float(np.clip(np.clip(goal, base - step, base + step), cam.zoom_min, cam.zoom_max))
+        # never wider than the tracker can see at: a wider view would only lose the target in the clutter
+        self._zoom_cmd = float(np.clip(np.clip(goal, base - step, base + step), cam.search_zoom, cam.zoom_max))
         return self._zoom_cmd
