@@ -130,6 +130,10 @@ class LossConfig:
         return self.enabled and self.start_step <= step < self.start_step + self.steps
 
 
+# the paper's signal-loss protocol: the target is withheld from step 100 for 20 steps
+PAPER_SIGNAL_LOSS = LossConfig(start_step=100, steps=20)
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     uav_id: str = "uav1"

@@ -15,6 +15,7 @@ OBS_DIM = len(OBS_NAMES)
 ACTION_AXES = ("pitch", "yaw", "roll", "zoom")
 ACTION_HEADS = len(ACTION_AXES)
 ACTION_LEVELS = 5  # indices 0..4 map to the paper's integers -2..2
+LEVEL_OFFSET = ACTION_LEVELS // 2  # action index - LEVEL_OFFSET = the paper's integer; LEVEL_OFFSET itself holds still
 GIMBAL_AXES = ("pitch_deg", "yaw_deg", "roll_deg", "zoom")
 
 

@@ -5,7 +5,7 @@
 The graph follows kurl_msgs.layout: inputs "obs" [B, 5], "prev_action" [B, 4] (the previous action as the paper's
 integers -2..2, zeros at reset) and "h_in" [layers, B, hidden]; outputs "logits" [B, 4, 5] and "h_out". Actor only.
 The legacy TorchScript exporter (dynamo=False) writes one native GRU op with explicit state and embeds the
-weights (NOTES.md: the dynamo exporter fixes a batch-1 example's batch and writes a sidecar .onnx.data).
+weights (the dynamo exporter fixes a batch-1 example's batch and writes a sidecar .onnx.data).
 
 metadata_props carry every key of kurl_msgs.layout.ONNX_META_KEYS; `weights_sha256` is the SHA-256 of the
 graph's initializers, sorted by name, each as name bytes followed by its little-endian array bytes
@@ -36,23 +36,16 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from kurl_msgs.config import KurlConfig, load_config
-from kurl_msgs.layout import (
-    ACTION_HEADS,
-    ACTION_LEVELS,
-    OBS_DIM,
-    ONNX_INPUT_HIDDEN,
-    ONNX_INPUT_OBS,
-    ONNX_INPUT_PREV_ACTION,
-    ONNX_META_KEYS,
-    ONNX_OUTPUT_HIDDEN,
-    ONNX_OUTPUT_LOGITS,
-    contract_metadata,
-)
-from policy_export.ppo import LEVEL_OFFSET, ActorCritic, load_model, policy_input
+from kurl_msgs import layout
+from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
+from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES, REPO_ROOT
+from policy_export.ppo import ActorCritic, load_model, policy_input
+from policy_export.rollout import GreedyPolicy, PolicyStep, fly
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 OPSET = 17
+# the graph's ports, in the contract's order
+INPUTS = (layout.ONNX_INPUT_OBS, layout.ONNX_INPUT_PREV_ACTION, layout.ONNX_INPUT_HIDDEN)
+OUTPUTS = (layout.ONNX_OUTPUT_LOGITS, layout.ONNX_OUTPUT_HIDDEN)
 SINGLE_STEP_RTOL, SINGLE_STEP_ATOL = 1e-3, 1e-5
 
 
@@ -66,7 +59,7 @@ class OnnxActor(nn.Module):
     def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, h_in: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         out, h_out = self.actor(policy_input(obs, prev_action)[None], h_in)
-        return out[0].reshape(-1, ACTION_HEADS, ACTION_LEVELS), h_out
+        return out[0].reshape(-1, layout.ACTION_HEADS, layout.ACTION_LEVELS), h_out
 
 
 @dataclass(frozen=True)
@@ -106,12 +99,12 @@ def weights_sha256(model: onnx.ModelProto) -> str:
 def policy_metadata(cfg: KurlConfig, train_config: dict[str, Any], revision: str, sha256: str) -> dict[str, str]:
     """Every key of kurl_msgs.layout.ONNX_META_KEYS as strings."""
     meta = {
-        **contract_metadata(cfg),
+        **layout.contract_metadata(cfg),
         "train_config": json.dumps(train_config, sort_keys=True, default=str),
         "source_revision": revision,
         "weights_sha256": sha256,
     }
-    missing = set(ONNX_META_KEYS) - set(meta)
+    missing = set(layout.ONNX_META_KEYS) - set(meta)
     assert not missing, f"metadata lacks {missing}"
     return meta
 
@@ -120,8 +113,10 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
     """The actor as an ONNX model (weights embedded, dynamic batch) with the contract's metadata."""
     actor = OnnxActor(model).eval()
     batch = 2  # not 1: a batch-1 example invites exporters to fix the batch
-    example = (torch.zeros(batch, OBS_DIM), torch.zeros(batch, ACTION_HEADS), model.initial_state(batch))
+    example = (torch.zeros(batch, layout.OBS_DIM), torch.zeros(batch, layout.ACTION_HEADS), model.initial_state(batch))
     buffer = io.BytesIO()
+    obs, prev, h_in = INPUTS
+    logits, h_out = OUTPUTS
     with torch.no_grad(), warnings.catch_warnings():
         # Known and harmless here: the legacy exporter is chosen on purpose (module docstring); the GRU batch warning
         # is about implicit initial states, and h_in is an explicit input; the tracer warnings are nn.GRU's shape
@@ -130,12 +125,10 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
         torch.onnx.export(
-            actor, example, buffer, dynamo=False, opset_version=OPSET,
-            input_names=[ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN],
-            output_names=[ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
-            dynamic_axes={ONNX_INPUT_OBS: {0: "batch"}, ONNX_INPUT_PREV_ACTION: {0: "batch"},
-                          ONNX_INPUT_HIDDEN: {1: "batch"}, ONNX_OUTPUT_LOGITS: {0: "batch"},
-                          ONNX_OUTPUT_HIDDEN: {1: "batch"}},
+            actor, example, buffer, dynamo=False, opset_version=OPSET, input_names=list(INPUTS),
+            output_names=list(OUTPUTS),
+            dynamic_axes={obs: {0: "batch"}, prev: {0: "batch"}, h_in: {1: "batch"}, logits: {0: "batch"},
+                          h_out: {1: "batch"}},
         )
     proto = onnx.load_from_string(buffer.getvalue())
     onnx.checker.check_model(proto)
@@ -156,6 +149,34 @@ def session(model_bytes: bytes) -> ort.InferenceSession:
     return ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
 
 
+def onnx_step(sess: ort.InferenceSession) -> PolicyStep:
+    """An ONNX Runtime session as a policy step (batched; the caller feeds the hidden state back)."""
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_out = sess.run(list(OUTPUTS), dict(zip(INPUTS, (obs, prev, h))))
+        return logits, h_out.copy()
+
+    return step
+
+
+def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:
+    """(layers, hidden) of an exported policy's recurrent state."""
+    shape = sess.get_inputs()[2].shape
+    return int(shape[0]), int(shape[2])
+
+
+def torch_step(model: ActorCritic) -> PolicyStep:
+    """The actor, exactly as exported (OnnxActor), as a policy step in numpy."""
+    actor = OnnxActor(model).eval()
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            logits, h_out = actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h))
+        return logits.numpy(), h_out.numpy().copy()
+
+    return step
+
+
 def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: int = 64, seed: int = 0
                        ) -> tuple[float, float]:
     """Random inputs through torch and ONNX Runtime; raises if they differ beyond rtol 1e-3 / atol 1e-5.
@@ -166,37 +187,13 @@ def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: in
     obs = np.stack([rng.uniform(-0.5, 0.5, batch), rng.uniform(-0.5, 0.5, batch), rng.uniform(0.025, 1.0, batch),
                     rng.uniform(0.0, 1e-3, batch), rng.integers(0, 2, batch)], axis=-1).astype(np.float32)
     obs[obs[:, 4] == 0, :2] = 0.0
-    prev = rng.integers(-2, 3, (batch, ACTION_HEADS)).astype(np.float32)
+    prev = rng.integers(-layout.LEVEL_OFFSET, layout.LEVEL_OFFSET + 1, (batch, layout.ACTION_HEADS)).astype(np.float32)
     h = rng.uniform(-1.0, 1.0, (model.layers, batch, model.hidden)).astype(np.float32)
-    actor = OnnxActor(model).eval()
-    with torch.no_grad():
-        logits_t, h_t = (x.numpy() for x in actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h)))
-    logits_o, h_o = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
-                             {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
+    logits_t, h_t = torch_step(model)(obs, prev, h)
+    logits_o, h_o = onnx_step(sess)(obs, prev, h)
     np.testing.assert_allclose(logits_o, logits_t, rtol=SINGLE_STEP_RTOL, atol=SINGLE_STEP_ATOL)
     np.testing.assert_allclose(h_o, h_t, rtol=SINGLE_STEP_RTOL, atol=SINGLE_STEP_ATOL)
     return float(np.abs(logits_o - logits_t).max()), float(np.abs(h_o - h_t).max())
-
-
-def closed_loop_actions(policy_step, env: Any, steps: int, hidden_shape: tuple[int, int, int]) -> np.ndarray:
-    """Run a greedy policy closed-loop for `steps` in a fresh world model; returns the actions [steps, B, 4].
-
-    `policy_step(obs, prev_action, h) -> (logits, h_out)` in numpy; the hidden state and the previous action are
-    fed back every call and reset where an episode ends.
-    """
-    obs, _ = env.reset()
-    h = np.zeros(hidden_shape, dtype=np.float32)
-    prev = np.zeros((env.num_envs, ACTION_HEADS), dtype=np.float32)
-    actions = np.zeros((steps, env.num_envs, ACTION_HEADS), dtype=np.int64)
-    for t in range(steps):
-        logits, h = policy_step(obs.astype(np.float32), prev, h)
-        actions[t] = np.argmax(logits, axis=-1)
-        obs, _, terminated, truncated, _ = env.step(actions[t])
-        done = terminated | truncated
-        prev = (actions[t] - LEVEL_OFFSET).astype(np.float32)
-        prev[done] = 0.0
-        h[:, done] = 0.0
-    return actions
 
 
 def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
@@ -206,24 +203,14 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
     from policy_export.world_model import WorldModel, evaluation_scenario
 
     steps = steps or cfg.time.episode_steps
-    scenario = evaluation_scenario("random", "both", loss_start=100, loss_steps=20)
-    actor = OnnxActor(model).eval()
-
-    def torch_step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with torch.no_grad():
-            logits, h_out = actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h))
-        return logits.numpy(), h_out.numpy().copy()
-
-    def onnx_step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        logits, h_out = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
-                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
-        return logits, h_out.copy()
-
-    shape = (model.layers, episodes, model.hidden)
+    loss = PAPER_SIGNAL_LOSS
+    scenario = evaluation_scenario("random", "both", loss_start=loss.start_step, loss_steps=loss.steps)
     runs = []
-    for step_fn in (torch_step, onnx_step):
+    for step_fn in (torch_step(model), onnx_step(sess)):
         env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, seed=seed)
-        runs.append(closed_loop_actions(step_fn, env, steps, shape))
+        policy = GreedyPolicy(step_fn, (model.layers, model.hidden), episodes)
+        # `steps` actions; an episode that terminates early starts afresh, as on board
+        runs.append(fly(env, policy, steps + 1, episodes_ended=policy.end_episodes))
     return int(np.sum(np.any(runs[0] != runs[1], axis=-1)))
 
 
@@ -252,9 +239,9 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", default=str(REPO_ROOT / "models" / "checkpoints" / "kurl" / "best.pt"),
+    parser.add_argument("--checkpoint", default=str(CHECKPOINTS_DIR / "kurl" / "best.pt"),
                         help="PPO checkpoint.pt, or the best.pt that just train selected (the default)")
-    parser.add_argument("--out", default=str(REPO_ROOT / "models" / "kurl_policy.onnx"))
+    parser.add_argument("--out", default=str(DEFAULT_POLICIES["kurl"]))
     parser.add_argument("--config", default=None, help="KURL configuration file (default config/kurl.toml)")
     parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
     args = parser.parse_args(argv)

@@ -34,7 +34,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,21 +43,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from kurl_msgs.config import KurlConfig, load_config
-from kurl_msgs.layout import (
-    ACTION_HEADS,
-    ONNX_INPUT_HIDDEN,
-    ONNX_INPUT_OBS,
-    ONNX_INPUT_PREV_ACTION,
-    ONNX_OUTPUT_HIDDEN,
-    ONNX_OUTPUT_LOGITS,
-)
-from policy_export.ppo import LEVEL_OFFSET, PPO, ActorCritic, PPOConfig
+from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
+from kurl_msgs.paths import MODELS_DIR
+from policy_export.ppo import PPO, PPOConfig
+from policy_export.rollout import GreedyPolicy, InfoRecorder, PolicyStep, fly
 from policy_export.world_model import WorldModel, evaluation_scenario, training_scenario
+from sim_bridge import metrics
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-
-PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+LOSS_END = PAPER_SIGNAL_LOSS.start_step + PAPER_SIGNAL_LOSS.steps  # the step at which the signal returns
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -65,7 +58,7 @@ PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EvalResult:
-    """A greedy policy's figures in the world model (DESIGN §7 definitions, as sim_bridge.metrics computes them)."""
+    """A greedy policy's figures in the world model, as sim_bridge.metrics defines them."""
 
     episodes: int
     ro_percent: float  # frames lost after the signal returns (loss protocol)
@@ -84,58 +77,44 @@ class EvalResult:
         return dataclasses.asdict(self)
 
 
-def greedy_rollout(policy_step: PolicyStep, env: WorldModel, steps: int, hidden_shape: tuple[int, int]
-                   ) -> dict[str, np.ndarray]:
-    """Fly a greedy policy for `steps` observations from a reset; returns per-step truth [steps, N] (no resets:
-    the environment must fly without early termination and `steps` must not exceed the time limit)."""
-    layers, hidden = hidden_shape
-    obs, info = env.reset()
-    n = env.num_envs
-    h = np.zeros((layers, n, hidden), dtype=np.float32)
-    prev = np.zeros((n, ACTION_HEADS), dtype=np.float32)
-    record = {key: np.zeros((steps, n)) for key in ("p", "visible", "cle_px", "zoom", "lost")}
-    for t in range(steps):
-        for key in record:
-            record[key][t] = info[key]
-        if t == steps - 1:
-            break
-        logits, h = policy_step(obs.astype(np.float32), prev, h)
-        action = np.argmax(logits, axis=-1)
-        obs, _, terminated, truncated, info = env.step(action)
-        assert not (terminated | truncated).any(), "greedy_rollout needs episodes that fly to the end"
-        prev = (action - LEVEL_OFFSET).astype(np.float32)
-    record["visible"] = record["visible"].astype(bool)
-    record["lost"] = record["lost"].astype(bool)
-    return record
+def greedy_truth(policy_step: PolicyStep, hidden_shape: tuple[int, int], env: WorldModel, steps: int
+                 ) -> dict[str, np.ndarray]:
+    """Fly a greedy policy for `steps` observations from a reset; per-step truth [steps, N] (p, visible, cle_px,
+    zoom). The environment must fly without early termination and `steps` must not exceed the time limit."""
+    truth = InfoRecorder(("p", "visible", "cle_px", "zoom"), steps, env.num_envs)
+    fly(env, GreedyPolicy(policy_step, hidden_shape, env.num_envs), steps, truth)
+    truth.arrays["visible"] = truth.arrays["visible"].astype(bool)
+    return truth.arrays
 
 
 def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlConfig, srm: Any, correction: Any,
              episodes: int = 200, seed: int = 10_000) -> EvalResult:
-    """The paper's experiments, in the world model: the loss protocol (random motion, loss at step 100 for 20
-    steps) for Ro, inFoV/outFoV and the zoom at the loss; the normal scenario (random motion) for p and CLE."""
+    """The paper's experiments, in the world model: the signal-loss protocol (random motion, PAPER_SIGNAL_LOSS) for
+    Ro, inFoV/outFoV and the zoom at the loss; the normal scenario (random motion) for p and CLE."""
     steps = cfg.time.episode_steps
-    loss_start, loss_steps = 100, 20
+    loss_start, loss_steps = PAPER_SIGNAL_LOSS.start_step, PAPER_SIGNAL_LOSS.steps
     loss_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none", loss_start, loss_steps), srm=srm,
                           correction=correction, early_termination=False, seed=seed)
-    loss = greedy_rollout(policy_step, loss_env, steps, hidden_shape)
-    end = loss_start + loss_steps
+    loss = greedy_truth(policy_step, hidden_shape, loss_env, steps)
     normal_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
                             early_termination=False, seed=seed + 1)
-    normal = greedy_rollout(policy_step, normal_env, steps, hidden_shape)
+    normal = greedy_truth(policy_step, hidden_shape, normal_env, steps)
     p_by_step = normal["p"].mean(axis=1)
-    reached = np.flatnonzero(p_by_step >= 0.9)
-    cle = normal["cle_px"][normal["visible"]]
+    end = metrics.recovery_step(loss_start, loss_steps, steps)
+    assert end is not None, "the episodes must last past the signal loss"
+    in_view_at_return = metrics.in_view_at_recovery(loss["visible"].T, end)
+    cle_median, cle_p90 = metrics.cle_percentiles(normal["cle_px"][normal["visible"]])
     return EvalResult(
         episodes=episodes,
-        ro_percent=100.0 * float(np.mean(~loss["visible"][end:])),
-        infov=int(loss["visible"][end].sum()),
-        outfov=int((~loss["visible"][end]).sum()),
+        ro_percent=metrics.ro_percent(loss["visible"].T, end),
+        infov=int(in_view_at_return.sum()),
+        outfov=int((~in_view_at_return).sum()),
         zoom_at_loss=float(loss["zoom"][loss_start].mean()),
-        lost_frames_percent=100.0 * float(np.mean(~normal["visible"])),
-        cle_px_median=float(np.median(cle)) if cle.size else math.nan,
-        cle_px_p90=float(np.percentile(cle, 90)) if cle.size else math.nan,
+        lost_frames_percent=metrics.lost_frames_percent(normal["visible"]),
+        cle_px_median=math.nan if cle_median is None else cle_median,
+        cle_px_p90=math.nan if cle_p90 is None else cle_p90,
         p_start=float(p_by_step[0]),
-        p_step_reaching_0_9=int(reached[0]) if reached.size else None,
+        p_step_reaching_0_9=metrics.first_step_reaching(p_by_step),
         p_by_step=p_by_step.round(4).tolist(),
         zoom_by_step=normal["zoom"].mean(axis=1).round(2).tolist(),
     )
@@ -150,35 +129,6 @@ def single_torch_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(previous)
-
-
-def torch_policy(model: ActorCritic) -> PolicyStep:
-    """The actor as a numpy step function (batched, greedy decisions are taken by the caller)."""
-    from policy_export.export import OnnxActor
-
-    actor = OnnxActor(model).eval()
-
-    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with torch.no_grad():
-            logits, h_out = actor(torch.from_numpy(obs), torch.from_numpy(prev), torch.from_numpy(h))
-        return logits.numpy(), h_out.numpy().copy()
-
-    return step
-
-
-def onnx_policy(path: str | Path) -> tuple[PolicyStep, tuple[int, int]]:
-    """An exported policy as a numpy step function, and its (layers, hidden)."""
-    from policy_export.export import session
-
-    sess = session(Path(path).read_bytes())
-    shape = sess.get_inputs()[2].shape
-
-    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        logits, h_out = sess.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN],
-                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})
-        return logits, h_out.copy()
-
-    return step, (int(shape[0]), int(shape[2]))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -214,7 +164,7 @@ PRESETS = {
         ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
                       epochs=1, hidden=16, checkpoint_every=1),
         nosrm_steps=16 * 32, eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
-        episode_steps=160,  # still past the loss protocol's step 120
+        episode_steps=160,  # still past the end of the paper's signal loss (LOSS_END)
         select_every=1, select_episodes=4, parallel_ablation=False,
     ),
 }
@@ -237,7 +187,7 @@ def build_srm_dataset(n: int, seed: int, workers: int) -> dict[str, np.ndarray]:
     if workers == 1:
         parts = [_srm_dataset_part(shares[0], seed * 1000)]
     else:
-        # spawn, not fork: this process may already hold onnxruntime or torch threads (NOTES.md)
+        # spawn, not fork: this process may already hold onnxruntime or torch threads, which a fork does not copy
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
@@ -273,9 +223,11 @@ class BestPolicy:
         final = stats.steps >= self.ppo.cfg.total_steps
         if stats.iteration < self.start_iteration or (stats.iteration % self.every and not final):
             return
+        from policy_export.export import torch_step
+
         model = self.ppo.model
         with single_torch_thread():
-            result = evaluate(torch_policy(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
+            result = evaluate(torch_step(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
                               self.episodes, self.seed)
         score = selection_score(result)
         if score < self.score:
@@ -427,11 +379,14 @@ class Chain:
             kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
             nosrm = self.policy(*nosrm_args[:3], srm, correction, nosrm_args[3])
         policies = {"kurl": kurl, "kurl_nosrm": nosrm}
+        from policy_export.export import onnx_hidden_shape, onnx_step, session
+
         start = time.perf_counter()
         results = {}
         for name, path in policies.items():
-            step, shape = onnx_policy(path)
-            results[name] = evaluate(step, shape, self.cfg, srm, correction, self.preset.eval_episodes, self.seed + 10_000)
+            sess = session(path.read_bytes())
+            results[name] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction,
+                                     self.preset.eval_episodes, self.seed + 10_000)
         self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
         total = time.perf_counter() - t0
         report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
@@ -468,12 +423,13 @@ def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
     steps = min(len(r.p_by_step) for r in results.values())
     marks = tuple(k for k in (0, 20, 40, 60, 100, 200, 399) if k < steps - 1) + (steps - 1,)
     rows = [
-        ("Ro % (loss at 100 for 20 steps)", lambda r: f"{r.ro_percent:.2f}"),
-        ("inFoV / outFoV at step 120", lambda r: f"{r.infov} / {r.outfov}"),
+        (f"Ro % (loss at {PAPER_SIGNAL_LOSS.start_step} for {PAPER_SIGNAL_LOSS.steps} steps)",
+         lambda r: f"{r.ro_percent:.2f}"),
+        (f"inFoV / outFoV at step {LOSS_END}", lambda r: f"{r.infov} / {r.outfov}"),
         ("zoom when the loss began", lambda r: f"{r.zoom_at_loss:.0f}x"),
         ("lost frames % (normal)", lambda r: f"{r.lost_frames_percent:.2f}"),
         ("CLE px median / p90 (normal)", lambda r: f"{r.cle_px_median:.1f} / {r.cle_px_p90:.1f}"),
-        ("first step with mean p >= 0.9", lambda r: str(r.p_step_reaching_0_9)),
+        (f"first step with mean p >= {metrics.RECOGNISED_P}", lambda r: str(r.p_step_reaching_0_9)),
         *[(f"mean p at step {k}", lambda r, k=k: f"{r.p_by_step[k]:.3f}") for k in marks],
         *[(f"mean zoom at step {k}", lambda r, k=k: f"{r.zoom_by_step[k]:.0f}x") for k in marks[1:4]],
     ]
@@ -487,7 +443,7 @@ def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
-    parser.add_argument("--out", default=str(REPO_ROOT / "models"), help="artefact directory (default models/)")
+    parser.add_argument("--out", default=str(MODELS_DIR), help="artefact directory (default models/)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or table")

@@ -1,4 +1,7 @@
-"""Tracking metrics of DESIGN §7, as pure functions of per-step records (shared by `just hil` and `just eval`)."""
+"""Tracking metrics as pure functions of per-step records, defined once for `just hil`, `just train` and `just eval`.
+
+Per-step arrays have the steps on their last axis: one episode [T], or several [E, T] pooled where a function says so.
+"""
 
 from __future__ import annotations
 
@@ -26,6 +29,48 @@ class EpisodeMetrics:
         return asdict(self)
 
 
+RECOGNISED_P = 0.9  # the mean p whose first step the experiments report ("nearly 1"; the paper's KURL: ~40 steps)
+
+
+def recovery_step(loss_start: int, loss_steps: int, steps: int) -> int | None:
+    """The step at which the signal returns, when a run of `steps` steps has a loss and frames after it; else None."""
+    end = loss_start + loss_steps
+    return end if loss_start >= 0 and loss_steps > 0 and end < steps else None
+
+
+def lost_frames_percent(visible: np.ndarray) -> float:
+    """% of frames with the target outside the image, pooled over every frame given (0 for none)."""
+    visible = np.asarray(visible, dtype=bool)
+    return 100.0 * float(np.mean(~visible)) if visible.size else 0.0
+
+
+def ro_percent(visible: np.ndarray, recovery: int) -> float:
+    """Ro: % of the frames from the signal's return (`recovery_step`) on without the target in the image, pooled
+    over the episodes given ([T] or [E, T])."""
+    return lost_frames_percent(np.asarray(visible, dtype=bool)[..., recovery:])
+
+
+def in_view_at_recovery(visible: np.ndarray, recovery: int) -> np.ndarray:
+    """inFoV (True) or outFoV: whether the target is in the image at the signal's return, per episode given."""
+    return np.asarray(visible, dtype=bool)[..., recovery]
+
+
+def cle_percentiles(cle_px_seen: np.ndarray) -> tuple[float | None, float | None]:
+    """(median, 90th percentile) of the CLE over the frames in which the target is in the image; None without any."""
+    seen = np.asarray(cle_px_seen)
+    if not seen.size:
+        return None, None
+    return float(np.median(seen)), float(np.percentile(seen, 90))
+
+
+def first_step_reaching(p_by_step: np.ndarray | list[float] | None, level: float = RECOGNISED_P) -> int | None:
+    """The first step at which the mean p per step reaches `level`, or None."""
+    if p_by_step is None or len(p_by_step) == 0:
+        return None
+    hits = np.flatnonzero(np.asarray(p_by_step, dtype=float) >= level)
+    return int(hits[0]) if hits.size else None
+
+
 def episode_metrics(
     episode: int,
     visible: np.ndarray,
@@ -39,18 +84,18 @@ def episode_metrics(
     """Metrics of one episode from per-step arrays (index = step id)."""
     visible = np.asarray(visible, dtype=bool)
     n = len(visible)
-    seen = np.asarray(cle_px)[visible]
-    loss_run = loss_start >= 0 and loss_steps > 0 and loss_start + loss_steps < n
-    end = loss_start + loss_steps
+    cle_median, cle_p90 = cle_percentiles(np.asarray(cle_px)[visible])
+    end = recovery_step(loss_start, loss_steps, n)
+    loss_run = end is not None
     return EpisodeMetrics(
         episode=episode,
         steps=n,
-        cle_px_median=float(np.median(seen)) if seen.size else None,
-        cle_px_p90=float(np.percentile(seen, 90)) if seen.size else None,
+        cle_px_median=cle_median,
+        cle_px_p90=cle_p90,
         pointing_error_deg_median=float(np.median(pointing_error_deg)),
-        lost_frames_percent=100.0 * float(np.mean(~visible)) if n else 0.0,
-        ro_percent=100.0 * float(np.mean(~visible[end:])) if loss_run else None,
-        infov=bool(visible[end]) if loss_run else None,
+        lost_frames_percent=lost_frames_percent(visible),
+        ro_percent=ro_percent(visible, end) if loss_run else None,
+        infov=bool(in_view_at_recovery(visible, end)) if loss_run else None,
         zoom_at_loss=float(zoom[loss_start]) if loss_run else None,
         recognition_p_mean=float(np.mean(recognition_prob)) if recognition_prob is not None and n else None,
         zoom_mean=float(np.mean(zoom)),
@@ -66,11 +111,12 @@ def summarise(episodes: list[EpisodeMetrics], all_cle_px: np.ndarray) -> dict:
     """Run-level figures. CLE percentiles pool every visible frame of every episode, as the paper's box plots."""
     ro = [e.ro_percent for e in episodes]
     loss_runs = [e for e in episodes if e.infov is not None]
+    cle_median, cle_p90 = cle_percentiles(all_cle_px)
     return {
         "episodes": len(episodes),
         "steps": int(sum(e.steps for e in episodes)),
-        "cle_px_median": float(np.median(all_cle_px)) if all_cle_px.size else None,
-        "cle_px_p90": float(np.percentile(all_cle_px, 90)) if all_cle_px.size else None,
+        "cle_px_median": cle_median,
+        "cle_px_p90": cle_p90,
         "pointing_error_deg_median": _mean([e.pointing_error_deg_median for e in episodes]),
         "lost_frames_percent": _mean([e.lost_frames_percent for e in episodes]),
         "ro_percent": _mean(ro),

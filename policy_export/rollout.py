@@ -1,0 +1,94 @@
+"""Flying a controller through a batched environment, and the greedy recurrent policy as the onboard controller runs it.
+
+`fly` is the one closed loop of the training side: training's quick evaluation, the export's closed-loop parity and
+`just eval`'s world-model runs all go through it. `GreedyPolicy` is the one greedy policy: argmax per head, the hidden
+state and the previous action (the paper's integers -2..2) fed back on every call, both zeroed where an episode ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any, Protocol
+
+import numpy as np
+
+from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET
+
+# (obs [N, 5], prev_action [N, 4], h [layers, N, hidden]) -> (logits [N, 4, 5], h_out), all float32 numpy
+PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+# (obs, info, step) -> action indices [N, 4]
+Act = Callable[[np.ndarray, dict[str, Any], int], np.ndarray]
+# (step, info): called with every observation's truth
+Record = Callable[[int, dict[str, Any]], None]
+
+
+class VectorEnv(Protocol):
+    """The batched, same-step auto-resetting interface of policy_export.world_model.WorldModel."""
+
+    num_envs: int
+
+    def reset(self) -> tuple[np.ndarray, dict[str, Any]]: ...
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+
+
+class GreedyPolicy:
+    """A recurrent policy flown greedily over `num_envs` environments, from zero hidden state and previous action."""
+
+    def __init__(self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int) -> None:
+        layers, hidden = hidden_shape
+        self.step = step
+        self.h = np.zeros((layers, num_envs, hidden), dtype=np.float32)
+        self.prev = np.zeros((num_envs, ACTION_HEADS), dtype=np.float32)
+
+    def __call__(self, obs: np.ndarray, info: dict[str, Any] | None = None, step: int = 0) -> np.ndarray:
+        """Action indices [N, 4] for the observations [N, 5] (an `Act`: the info and step are not needed)."""
+        logits, self.h = self.step(np.asarray(obs).astype(np.float32), self.prev, self.h)
+        action = np.argmax(logits, axis=-1)
+        self.prev = (action - LEVEL_OFFSET).astype(np.float32)
+        return action
+
+    def end_episodes(self, done: np.ndarray) -> None:
+        """Start the environments in `done` [N] bool afresh (their episodes ended and were reset)."""
+        self.prev[done] = 0.0
+        self.h[:, done] = 0.0
+
+
+class InfoRecorder:
+    """A `Record` that keeps info's `keys` per observation as float arrays [observations, N]."""
+
+    def __init__(self, keys: Iterable[str], observations: int, num_envs: int) -> None:
+        self.arrays = {key: np.zeros((observations, num_envs)) for key in keys}
+
+    def __call__(self, step: int, info: dict[str, Any]) -> None:
+        for key, values in self.arrays.items():
+            values[step] = info[key]
+
+
+def fly(
+    env: VectorEnv,
+    act: Act,
+    observations: int,
+    record: Record | None = None,
+    episodes_ended: Callable[[np.ndarray], None] | None = None,
+) -> np.ndarray:
+    """Reset `env` and fly `act` for `observations` observations, i.e. `observations - 1` actions [.., N, 4].
+
+    `record` sees every observation's truth (the reset's first). Where episodes end (the environment resets them in
+    the same step) `episodes_ended(done)` is told; without it every episode must fly to the end, and one that ends
+    early raises."""
+    obs, info = env.reset()
+    actions = np.zeros((observations - 1, env.num_envs, ACTION_HEADS), dtype=np.int64)
+    for t in range(observations):
+        if record is not None:
+            record(t, info)
+        if t == observations - 1:
+            break
+        actions[t] = act(obs, info, t)
+        obs, _, terminated, truncated, info = env.step(actions[t])
+        done = terminated | truncated
+        if done.any():
+            if episodes_ended is None:
+                raise RuntimeError("an episode ended early: fly without early termination and within the time limit")
+            episodes_ended(done)
+    return actions
