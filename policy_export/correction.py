@@ -31,7 +31,8 @@ from torch import nn
 
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.geometry import wrap_deg
-from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, action_increment, apply_action, clamp_gimbal
+from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, LEVEL_OFFSET, action_increment, apply_action, clamp_gimbal
+from policy_export.fitting import FitConfig, fit, holdout_split
 from sim_bridge.gimbal import GimbalPlant
 
 AXES = ("pitch_deg", "yaw_deg", "roll_deg", "zoom")
@@ -47,7 +48,7 @@ def correction_inputs(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: Kur
     state = np.asarray(gimbal_state, dtype=np.float64)
     action = np.asarray(action_idx)
     inc = action_increment(action, state[:, 3], cfg)
-    cols = [state[:, 0:1], state[:, 2:3], np.log(state[:, 3:4]), inc, action - ACTION_LEVELS // 2]
+    cols = [state[:, 0:1], state[:, 2:3], np.log(state[:, 3:4]), inc, action - LEVEL_OFFSET]
     if not _continuous_yaw(cfg):
         cols.append(state[:, 1:2])
     return np.concatenate(cols, axis=1).astype(np.float32)
@@ -148,16 +149,12 @@ class CorrectionModel(nn.Module):
         self.interior = state["interior"]
 
 
-@dataclass(frozen=True)
-class CorrectionTrainConfig:
+@dataclass(frozen=True, kw_only=True)
+class CorrectionTrainConfig(FitConfig):
     epochs: int = 60
-    batch_size: int = 256
     lr: float = 3e-3
-    lr_decay: float = 0.02  # lr_epoch = lr / (1 + lr_decay·epoch)
-    grad_clip: float = 0.5
     holdout_fraction: float = 0.2
     hidden: int = 16  # held-out error vs the interior function: 1/6 (24: 1/7, 32: 1/9, at up to 2x the numpy cost)
-    threads: int = 1
 
 
 def per_axis_mae(predicted: np.ndarray, actual: np.ndarray) -> dict[str, float]:
@@ -179,41 +176,25 @@ def train_correction(samples: dict[str, np.ndarray], train_cfg: CorrectionTrainC
     interior = apply_action(state, action, cfg)
     inputs = correction_inputs(state, action, cfg)
     target = residual(next_state, interior).astype(np.float32)
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(state))
-    n_hold = max(1, round(train_cfg.holdout_fraction * len(state)))
-    hold, train = order[:n_hold], order[n_hold:]
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(train_cfg.threads)
-    try:
-        torch.manual_seed(seed)
-        scale = np.maximum(np.abs(target[train]).mean(axis=0), 1e-6)
-        model = CorrectionModel(inputs.shape[1], inputs[train].mean(axis=0), inputs[train].std(axis=0), scale,
-                                train_cfg.hidden, cfg)
-        x, y = torch.from_numpy(inputs[train]), torch.from_numpy(target[train] / scale)
-        optimiser = torch.optim.Adam(model.parameters(), lr=train_cfg.lr)
-        schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda e: 1.0 / (1.0 + train_cfg.lr_decay * e))
-        generator = torch.Generator().manual_seed(seed)
-        history = []
-        for _ in range(train_cfg.epochs):
-            model.train()
-            total = 0.0
-            for idx in torch.randperm(len(y), generator=generator).split(train_cfg.batch_size):
-                # the paper's loss: mean absolute error, summed over the axes (each in units of its typical residual)
-                out = model.net((x[idx] - model.input_mean) / model.input_std)
-                loss = (out - y[idx]).abs().sum(dim=1).mean()
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-                optimiser.step()
-                total += float(loss.detach()) * len(idx)
-            schedule.step()
-            history.append(total / len(y))
-        model.eval()
-        with torch.no_grad():
-            r_hold = model(torch.from_numpy(inputs[hold])).double().numpy()
-    finally:
-        torch.set_num_threads(previous_threads)
+    hold, train = holdout_split(len(state), train_cfg.holdout_fraction, seed)
+    scale = np.maximum(np.abs(target[train]).mean(axis=0), 1e-6)
+
+    def batch_loss(model: CorrectionModel, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        # the paper's loss: mean absolute error, summed over the axes (each in units of its typical residual)
+        out = model.net((x - model.input_mean) / model.input_std)
+        return (out - y).abs().sum(dim=1).mean()
+
+    model, history, r_hold = fit(
+        lambda: CorrectionModel(inputs.shape[1], inputs[train].mean(axis=0), inputs[train].std(axis=0), scale,
+                                train_cfg.hidden, cfg),
+        batch_loss,
+        x=torch.from_numpy(inputs[train]),
+        y=torch.from_numpy(target[train] / scale),
+        holdout=torch.from_numpy(inputs[hold]),
+        cfg=train_cfg,
+        seed=seed,
+    )
+    r_hold = r_hold.double().numpy()
     corrected = apply_residual(interior[hold], r_hold, cfg)
     metrics = {
         "holdout_mae_interior": per_axis_mae(interior[hold], next_state[hold]),
@@ -270,7 +251,7 @@ class CorrectionNumpy:
     def _forward(self, gimbal_state: np.ndarray, action_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(interior [4, N] before clamping, residual [N, 4]), feature-major where that is faster."""
         state = np.ascontiguousarray(np.asarray(gimbal_state, dtype=np.float64).T)  # [4, N]
-        levels = np.subtract(np.asarray(action_idx).T, ACTION_LEVELS // 2, dtype=np.float64)  # [4, N]
+        levels = np.subtract(np.asarray(action_idx).T, LEVEL_OFFSET, dtype=np.float64)  # [4, N]
         inc = np.empty_like(state)  # kurl_msgs.layout.action_increment
         np.multiply(levels[:3], self.cfg.action.alpha / state[3], out=inc[:3])
         np.multiply(levels[3], self.cfg.action.beta, out=inc[3])

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 from torch import nn
 
-SRM_FEATURES = ("distance_m", "azimuth_deg", "camera_pitch_deg", "zoom", "visible")
+from policy_export.fitting import FitConfig, fit, holdout_split
+
 STATE_INPUTS = 4  # the continuous features; the flag goes to the object encoder
 STATE_CODE, OBJECT_CODE = 32, 16  # the paper's encoder widths
 
@@ -82,16 +83,12 @@ class StateRecognitionModel(nn.Module):
         return torch.sigmoid(self.logits(features))
 
 
-@dataclass(frozen=True)
-class SrmTrainConfig:
+@dataclass(frozen=True, kw_only=True)
+class SrmTrainConfig(FitConfig):
     epochs: int = 40
-    batch_size: int = 256
     lr: float = 1e-2  # lr0 of the paper's schedule (3e-3: held-out MAE 0.041 instead of 0.039 after 40 epochs)
-    lr_decay: float = 0.02  # lr_epoch = lr / (1 + lr_decay·epoch), the paper's schedule
-    grad_clip: float = 0.5  # gradient-norm clipping, the paper's threshold
     holdout_fraction: float = 0.15
-    hidden: int = 12  # hidden width (the predictor's second layer has half): 12 keeps the numpy forward < 150 us at N = 4096
-    threads: int = 1  # a tiny MLP: more threads only contend (and with OpenCV's pool, badly)
+    hidden: int = 12  # the predictor's second layer has half: 12 keeps the numpy forward < 150 us at N = 4096
 
 
 def train_srm(features: np.ndarray, labels: np.ndarray, cfg: SrmTrainConfig = SrmTrainConfig(), seed: int = 0
@@ -102,38 +99,18 @@ def train_srm(features: np.ndarray, labels: np.ndarray, cfg: SrmTrainConfig = Sr
     if features.ndim != 2 or features.shape[1] != 5 or labels.shape != (features.shape[0],):
         raise ValueError(f"need features [N, 5] and labels [N], got {features.shape} and {labels.shape}")
     start = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(labels))
-    n_hold = max(1, round(cfg.holdout_fraction * len(labels)))
-    hold, train = order[:n_hold], order[n_hold:]
+    hold, train = holdout_split(len(labels), cfg.holdout_fraction, seed)
     state = _state_inputs(torch.from_numpy(features[train])).numpy()
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
-        torch.manual_seed(seed)
-        model = StateRecognitionModel(state.mean(axis=0), state.std(axis=0), cfg.hidden)
-        x, y = torch.from_numpy(features[train]), torch.from_numpy(labels[train])
-        optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda epoch: 1.0 / (1.0 + cfg.lr_decay * epoch))
-        generator = torch.Generator().manual_seed(seed)
-        history = []
-        for _ in range(cfg.epochs):
-            model.train()
-            total = 0.0
-            for idx in torch.randperm(len(y), generator=generator).split(cfg.batch_size):
-                loss = (model(x[idx]) - y[idx]).abs().mean()
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                optimiser.step()
-                total += float(loss.detach()) * len(idx)
-            schedule.step()
-            history.append(total / len(y))
-        model.eval()
-        with torch.no_grad():
-            p_hold = model(torch.from_numpy(features[hold])).numpy()
-    finally:
-        torch.set_num_threads(previous_threads)
+    model, history, p_hold = fit(
+        lambda: StateRecognitionModel(state.mean(axis=0), state.std(axis=0), cfg.hidden),
+        lambda model, x, y: (model(x) - y).abs().mean(),  # the paper's loss, mean |p − p̄|
+        x=torch.from_numpy(features[train]),
+        y=torch.from_numpy(labels[train]),
+        holdout=torch.from_numpy(features[hold]),
+        cfg=cfg,
+        seed=seed,
+    )
+    p_hold = p_hold.numpy()
     # the best constant under an absolute loss is the median of the training labels
     constant = float(np.median(labels[train]))
     visible = features[hold, 4] > 0.5
