@@ -1,6 +1,6 @@
 """Training data for the state recognition model: simulator-like camera states, rendered, labelled by the recognizer.
 
-Each sample is one camera frame of the tracking scenario (DESIGN §5): the UAV at 1.0–2.2 km slant range and about
+Each sample is one camera frame of the tracking scenario: the UAV at 1.0–2.2 km slant range and about
 300 m above the vehicle, the gimbal pointed at the vehicle with an error from centred to outside the image, any zoom
 in [z_min, z_max] (log-uniform: the policy spends its time anywhere from 10x to 400x), the line-of-sight rates of
 tracking and slewing (motion blur), autofocus error (defocus), haze and the `uav` disturbance's vibration. The frame

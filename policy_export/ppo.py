@@ -13,7 +13,7 @@ The fixed input scale brings every input to order one (the pixel area is ~5e-4 o
 buffer, so the exported ONNX graph applies it too.
 
 Algorithm. Clipped PPO with GAE on batched rollouts of `num_envs` × `rollout_steps`, the joint log-probability
-of the four heads in the ratio, Gumbel-max sampling (NOTES: torch.distributions is slow), advantage
+of the four heads in the ratio, Gumbel-max sampling (torch.distributions costs ~7x more per step), advantage
 normalisation, gradient-norm clipping, separate Adam optimisers for actor and critic. Time-limit truncations
 are bootstrapped with the critic's value of the final observation; early terminations are not.
 
@@ -58,14 +58,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (the universal alias)
 
-from kurl_msgs.layout import ACTION_AXES, ACTION_HEADS, ACTION_LEVELS, OBS_DIM
+from kurl_msgs.layout import ACTION_AXES, ACTION_HEADS, ACTION_LEVELS, LEVEL_OFFSET, OBS_DIM
 
-POLICY_INPUT_DIM = OBS_DIM + ACTION_HEADS
-CRITIC_INPUT_DIM = POLICY_INPUT_DIM + 1  # + the signal-loss flag (privileged critic, see critic_input)
 # Scale of [x/w, y/h, z/zmax, area/(w·h), f, prev_action × 4] that makes each input of order one.
 INPUT_SCALE = (16.0, 16.0, 1.0, 2000.0, 1.0, 0.5, 0.5, 0.5, 0.5)
-CRITIC_INPUT_SCALE = (*INPUT_SCALE, 1.0)
-LEVEL_OFFSET = ACTION_LEVELS // 2  # action index 0..4 ↔ the paper's integer -2..2
+CRITIC_INPUT_SCALE = (*INPUT_SCALE, 1.0)  # the critic also sees the signal-loss flag (_critic_obs)
 ROLL_HEAD = ACTION_AXES.index("roll")
 
 
@@ -100,7 +97,11 @@ class PPOConfig:
 
 def _critic_obs(obs: torch.Tensor, info: dict[str, Any], prefix: str = "") -> torch.Tensor:
     """[N, 6]: the unmasked observation and the loss flag from the env's info ("true_obs", "lost"); an env that
-    does not report them gets the observation itself and no loss."""
+    does not report them gets the observation itself and no loss.
+
+    With the previous action this is the critic's input [N, 10]. Privileged: the critic is not exported, and with the
+    truth it can tell a loss in which the camera keeps the target from one in which it loses it, so the actor's
+    actions during losses get low-variance advantages."""
     true_obs = info.get(prefix + "true_obs")
     lost = info.get(prefix + "lost")
     true_obs = obs if true_obs is None else torch.from_numpy(np.asarray(true_obs, dtype=np.float32))
@@ -179,7 +180,7 @@ class ActorCritic(nn.Module):
         return out.view(*out.shape[:-1], ACTION_HEADS, ACTION_LEVELS), h
 
     def value(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [T, B, 10] (critic_input) → (value [T, B], h_out)."""
+        """x [T, B, 10] (_critic_obs and the previous action) → (value [T, B], h_out)."""
         out, h = self.critic(x, h)
         return out.squeeze(-1), h
 
@@ -187,13 +188,6 @@ class ActorCritic(nn.Module):
 def policy_input(obs: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
     """Network input [..., 9] from the observation [..., 5] and the previous action [..., 4] (integers -2..2)."""
     return torch.cat([obs, prev_action], dim=-1)
-
-
-def critic_input(true_obs: torch.Tensor, lost: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-    """Critic input [..., 10]: the observation as it would be without a signal loss, the loss flag and the previous
-    action. Privileged: the critic is not exported, and with the truth it can tell a loss in which the camera keeps
-    the target from one in which it loses it, so the actor's actions during losses get low-variance advantages."""
-    return torch.cat([true_obs, lost.unsqueeze(-1).to(true_obs.dtype), prev_action], dim=-1)
 
 
 def sample_gumbel(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -218,7 +212,7 @@ class Rollout:
     """One iteration's experience, time-major [T, N, ...]; hidden states are the inputs of each step."""
 
     obs: torch.Tensor  # [T, N, 5]
-    critic_obs: torch.Tensor  # [T, N, 6]: the unmasked observation and the loss flag (critic_input)
+    critic_obs: torch.Tensor  # [T, N, 6]: the unmasked observation and the loss flag (_critic_obs)
     prev_action: torch.Tensor  # [T, N, 4] float, the paper's integers
     actions: torch.Tensor  # [T, N, 4] int64 indices 0..4
     logp: torch.Tensor  # [T, N]
