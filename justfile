@@ -60,7 +60,7 @@ export *ARGS: setup-dev
 
 # the paper's experiments, in the world model and in the full simulator
 eval *ARGS: setup-dev
-    {{python}} -m policy_export.evaluate {{ARGS}}
+    {{python}} -m policy_export.evaluation {{ARGS}}
 
 # benchmarks: one table, reports/bench.json
 bench *ARGS: setup-dev

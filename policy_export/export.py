@@ -40,7 +40,7 @@ from kurl_msgs import layout
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES, REPO_ROOT
 from policy_export.ppo import ActorCritic, load_model, policy_input
-from policy_export.rollout import GreedyPolicy, PolicyStep, fly
+from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
 
 OPSET = 17
 # the graph's ports, in the contract's order
@@ -147,16 +147,6 @@ def session(model_bytes: bytes) -> ort.InferenceSession:
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     return ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
-
-
-def onnx_step(sess: ort.InferenceSession) -> PolicyStep:
-    """An ONNX Runtime session as a policy step (batched; the caller feeds the hidden state back)."""
-
-    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        logits, h_out = sess.run(list(OUTPUTS), dict(zip(INPUTS, (obs, prev, h))))
-        return logits, h_out.copy()
-
-    return step
 
 
 def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:

@@ -12,7 +12,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET
+from kurl_msgs.layout import (
+    ACTION_HEADS,
+    LEVEL_OFFSET,
+    ONNX_INPUT_HIDDEN,
+    ONNX_INPUT_OBS,
+    ONNX_INPUT_PREV_ACTION,
+    ONNX_OUTPUT_HIDDEN,
+    ONNX_OUTPUT_LOGITS,
+)
 
 # (obs [N, 5], prev_action [N, 4], h [layers, N, hidden]) -> (logits [N, 4, 5], h_out), all float32 numpy
 PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -30,6 +38,17 @@ class VectorEnv(Protocol):
     def reset(self) -> tuple[np.ndarray, dict[str, Any]]: ...
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+
+
+def onnx_step(session: Any) -> PolicyStep:
+    """An ONNX Runtime session of an exported policy (kurl_msgs.layout's ports) as a batched policy step."""
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        feeds = {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h}
+        logits, h_out = session.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN], feeds)
+        return logits, h_out.copy()
+
+    return step
 
 
 class GreedyPolicy:

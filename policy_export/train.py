@@ -46,7 +46,7 @@ import torch
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import MODELS_DIR
 from policy_export.ppo import PPO, PPOConfig
-from policy_export.rollout import GreedyPolicy, InfoRecorder, PolicyStep, fly
+from policy_export.rollout import GreedyPolicy, InfoRecorder, PolicyStep, fly, onnx_step
 from policy_export.world_model import WorldModel, evaluation_scenario, training_scenario
 from sim_bridge import metrics
 
@@ -379,7 +379,7 @@ class Chain:
             kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
             nosrm = self.policy(*nosrm_args[:3], srm, correction, nosrm_args[3])
         policies = {"kurl": kurl, "kurl_nosrm": nosrm}
-        from policy_export.export import onnx_hidden_shape, onnx_step, session
+        from policy_export.export import onnx_hidden_shape, session
 
         start = time.perf_counter()
         results = {}

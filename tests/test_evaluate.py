@@ -1,4 +1,4 @@
-"""`just eval` (policy_export.evaluate) and its report (policy_export.report).
+"""`just eval` (policy_export.evaluation) and its report (policy_export.report).
 
 The end-to-end test runs the `--quick --episodes 2` path on two protocols in both backends, with torch-free fixture
 policies standing in for the trained ones, and then reruns it from the cache. The unit tests check the world-model
@@ -9,15 +9,24 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kurl_msgs.config import load_config
+from kurl_msgs.paths import REPO_ROOT
 from kurl_msgs.wire import CameraState, UavState
-from policy_export import evaluate as ev
-from policy_export.report import binned_curve, first_step_reaching
+from policy_export.evaluation import jobs, protocols, stats, training_speed
+from policy_export.evaluation import world_model_backend as wmb
+from policy_export.evaluation.model_files import ModelFiles
+from policy_export.evaluation.records import EpisodeRecords
+from policy_export.evaluation.results import build_results
+from policy_export.report.figures import binned_curve
+from sim_bridge.metrics import first_step_reaching
+from sim_bridge.vec_env import SimulatorVecEnv
 from tests.onnx_fixtures import build_gru_policy
 
 
@@ -44,9 +53,9 @@ def test_pointing_error_is_zero_when_aimed_and_matches_the_image_offset(cfg):
     wm = WorldModel(4, cfg, evaluation_scenario("random", "none"), early_termination=False, seed=3)
     wm.reset()
     # the start state aims at the vehicle, as the simulator's
-    assert np.all(ev.world_model_pointing_error(wm) < 1e-3)
+    assert np.all(wmb.world_model_pointing_error(wm) < 1e-3)
     wm.gimbal[:, 1] += 0.5  # half a degree of yaw error, at a depression of ~11.5°
-    error = ev.world_model_pointing_error(wm)
+    error = wmb.world_model_pointing_error(wm)
     assert np.allclose(error, 0.5 * np.cos(np.radians(wm.gimbal[:, 0])), rtol=0.02)
 
 
@@ -57,9 +66,9 @@ def test_messages_carry_the_tracker_report_and_withhold_it_during_a_loss(cfg):
         3, cfg, evaluation_scenario("random", "none", loss_start=2, loss_steps=2), early_termination=False, seed=1
     )
     obs, info = wm.reset()
-    hold = np.full((3, 4), ev.HOLD_ACTION)
+    hold = np.full((3, 4), wmb.HOLD_ACTION)
     for step in range(4):
-        cameras, uavs = ev.world_model_messages(wm, obs, info, step)
+        cameras, uavs = wmb.world_model_messages(wm, obs, info, step)
         for i, (c, u) in enumerate(zip(map(CameraState.decode, cameras), map(UavState.decode, uavs))):
             assert c.step_id == step and c.episode_start == (step == 0)
             assert c.zoom == pytest.approx(wm.gimbal[i, 3], rel=1e-6)
@@ -74,10 +83,10 @@ def test_messages_carry_the_tracker_report_and_withhold_it_during_a_loss(cfg):
 
 
 def test_classical_controllers_fly_the_world_model_through_the_firmware_loop(cfg):
-    protocol = ev.Protocol("stability/rectilinear/none", "stability", "rectilinear", "none")
-    models = ev.ModelFiles({}, None, None)
-    pid = ev.run_world_model("pid", protocol, 3, cfg, models, steps=80)
-    kalman = ev.run_world_model("kalman", protocol, 3, cfg, models, steps=80)
+    protocol = protocols.Protocol("stability/rectilinear/none", "stability", "rectilinear", "none")
+    models = ModelFiles({}, None, None)
+    pid = wmb.run_world_model("pid", protocol, 3, cfg, models, steps=80)
+    kalman = wmb.run_world_model("kalman", protocol, 3, cfg, models, steps=80)
     assert pid.visible.shape == (3, 80)
     # PID keeps the target centred at a fixed 50x; Kalman-PID zooms in as its track settles
     assert pid.visible.all() and np.allclose(pid.zoom, cfg.camera.zoom_start)
@@ -86,7 +95,7 @@ def test_classical_controllers_fly_the_world_model_through_the_firmware_loop(cfg
 
 
 def test_plant_gimbal_lags_the_setpoint(cfg):
-    gimbal = ev.PlantGimbal(1, cfg)
+    gimbal = wmb.PlantGimbal(1, cfg)
     gimbal.reset(np.array([[-10.0, 0.0, 0.0, 50.0]]))
     gimbal.setpoint = np.array([[-10.0, 1.0, 0.0, 50.0]])
     after = gimbal(gimbal.plant.state, np.zeros((1, 4), int))
@@ -95,64 +104,64 @@ def test_plant_gimbal_lags_the_setpoint(cfg):
 
 
 def test_a_policy_that_holds_never_moves_the_camera(cfg, policies):
-    protocol = ev.ROBUSTNESS[0]
-    models = ev.ModelFiles(policies, None, None)
-    held = ev.run_world_model("kurl_nosrm", protocol, 2, cfg, models, steps=60)
+    protocol = protocols.ROBUSTNESS[0]
+    models = ModelFiles(policies, None, None)
+    held = wmb.run_world_model("kurl_nosrm", protocol, 2, cfg, models, steps=60)
     assert np.allclose(held.zoom, cfg.camera.zoom_start)
 
 
 # -- statistics ------------------------------------------------------------------------------------------------------
 def test_paired_wilcoxon_ties_shifts_and_missing_pairs():
-    tied = ev.paired_wilcoxon([1.0, 2.0, 3.0], [1.0, 2.0, 3.0], lower_is_better=True)
+    tied = stats.paired_wilcoxon([1.0, 2.0, 3.0], [1.0, 2.0, 3.0], lower_is_better=True)
     assert tied["p_value"] == 1.0 and tied["kurl_better"] is None
     rng = np.random.default_rng(0)
     other = rng.uniform(5, 10, 30).tolist()
     kurl = [x - 1.0 + rng.normal(0, 0.1) for x in other]
-    lower = ev.paired_wilcoxon(kurl, other, lower_is_better=True)
+    lower = stats.paired_wilcoxon(kurl, other, lower_is_better=True)
     assert lower["p_value"] < 1e-4 and lower["kurl_better"] is True and lower["n"] == 30
-    assert ev.paired_wilcoxon(kurl, other, lower_is_better=False)["kurl_better"] is False
-    gaps = ev.paired_wilcoxon([None, 1.0, 2.0], [3.0, None, 2.5], lower_is_better=True)
+    assert stats.paired_wilcoxon(kurl, other, lower_is_better=False)["kurl_better"] is False
+    gaps = stats.paired_wilcoxon([None, 1.0, 2.0], [3.0, None, 2.5], lower_is_better=True)
     assert gaps["n"] == 1
-    assert ev.paired_wilcoxon([None], [None], lower_is_better=True)["p_value"] is None
+    assert stats.paired_wilcoxon([None], [None], lower_is_better=True)["p_value"] is None
 
 
 def test_sim_to_sim_gap_is_relative_with_a_floor():
-    assert ev.sim_to_sim_gap(0.9, 1.0)["rel"] == pytest.approx(0.1)
-    assert ev.sim_to_sim_gap(0.0, 0.1, floor=1.0)["rel"] == pytest.approx(0.1)
-    assert ev.sim_to_sim_gap(None, 1.0)["rel"] is None
+    assert stats.sim_to_sim_gap(0.9, 1.0)["rel"] == pytest.approx(0.1)
+    assert stats.sim_to_sim_gap(0.0, 0.1, floor=1.0)["rel"] == pytest.approx(0.1)
+    assert stats.sim_to_sim_gap(None, 1.0)["rel"] is None
 
 
 def test_box_stats_and_curves():
-    stats = ev.box_stats(np.arange(101.0))
-    assert (stats["whislo"], stats["q1"], stats["med"], stats["q3"], stats["whishi"]) == (5, 25, 50, 75, 95)
-    assert ev.box_stats(np.array([np.nan])) is None
-    assert first_step_reaching([0.1, 0.5, 0.95, 0.99], 0.9) == 2
-    assert first_step_reaching([0.1, 0.5], 0.9) is None
+    box = stats.box_stats(np.arange(101.0))
+    assert (box["whislo"], box["q1"], box["med"], box["q3"], box["whishi"]) == (5, 25, 50, 75, 95)
+    assert stats.box_stats(np.array([np.nan])) is None
+    assert first_step_reaching([0.1, 0.5, 0.95, 0.99]) == 2
+    assert first_step_reaching([0.1, 0.5]) is None
     centre, mean, std = binned_curve([{"wall_s": t, "reward_mean": -t} for t in np.linspace(0.1, 10, 50)], bins=5)
     assert len(centre) == 5 and np.all(np.diff(mean) < 0) and np.all(std > 0)
 
 
 # -- plan and cache --------------------------------------------------------------------------------------------------
 def test_plan_counts():
-    full = ev.make_plan()
-    assert len(full.protocols) == 12 + len(ev.ROBUSTNESS)
-    paper = ev.ROBUSTNESS[0]
+    full = protocols.make_plan()
+    assert len(full.protocols) == 12 + len(protocols.ROBUSTNESS)
+    paper = protocols.ROBUSTNESS[0]
     assert full.episodes_for("world_model", paper) == 50 and full.episodes_for("full_sim", paper) == 50
     assert full.episodes_for("world_model", full.protocols[0]) == 30
     assert full.episodes_for("full_sim", full.protocols[0]) == 30  # the paper's 30 per stability scenario
-    assert full.episodes_for("full_sim", ev.ROBUSTNESS[1]) == 30  # an extension
-    quick = ev.make_plan(quick=True, episodes=2)
-    assert {p.name for p in quick.protocols} == set(ev.QUICK_PROTOCOLS)
+    assert full.episodes_for("full_sim", protocols.ROBUSTNESS[1]) == 30  # an extension
+    quick = protocols.make_plan(quick=True, episodes=2)
+    assert {p.name for p in quick.protocols} == set(protocols.QUICK_PROTOCOLS)
     assert set(quick.episodes.values()) == {2}
     with pytest.raises(ValueError):
-        ev.make_plan(methods=["aot"])
+        protocols.make_plan(methods=["aot"])
 
 
 def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
-    plan = ev.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"])
-    models = ev.ModelFiles({}, None, None)
-    (job,), _ = ev.make_jobs(plan, cfg, models)
-    records = ev.EpisodeRecords(
+    plan = protocols.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"])
+    models = ModelFiles({}, None, None)
+    (job,), _ = jobs.make_jobs(plan, cfg, models)
+    records = EpisodeRecords(
         np.arange(2),
         np.ones((2, 5), bool),
         np.zeros((2, 5)),
@@ -161,23 +170,23 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
         np.zeros((2, 5)),
         wall_s=1.0,
     )
-    ev.store(job, tmp_path, records)
-    assert ev.cached(job, tmp_path) is not None
-    (other,), _ = ev.make_jobs(
-        ev.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"]),
+    jobs.store(job, tmp_path, records)
+    assert jobs.cached(job, tmp_path) is not None
+    (other,), _ = jobs.make_jobs(
+        protocols.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"]),
         cfg,
         models,
     )
-    assert other.path(tmp_path) == job.path(tmp_path) and ev.cached(other, tmp_path) is None
+    assert other.path(tmp_path) == job.path(tmp_path) and jobs.cached(other, tmp_path) is None
 
 
 def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, cfg):
     short = cfg.with_overrides(time={"episode_steps": 3})
-    env = ev.SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)
+    env = SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)
     try:
         obs, info = env.reset(seed=0)
         assert obs.shape == (2, 5) and np.all(info["p"] >= 0)
-        hold = np.full((2, 4), ev.HOLD_ACTION)
+        hold = np.full((2, 4), wmb.HOLD_ACTION)
         for _ in range(2):
             _, _, terminated, truncated, info = env.step(hold)
             assert not (terminated | truncated).any()
@@ -189,7 +198,13 @@ def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, c
 
 
 # -- end to end ------------------------------------------------------------------------------------------------------
-def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, capsys):
+def run_eval(argv: list[str]) -> subprocess.CompletedProcess:
+    """`just eval` itself: the entry point in a process of its own."""
+    return subprocess.run([sys.executable, "-m", "policy_export.evaluation", *argv], cwd=REPO_ROOT,
+                          capture_output=True, text=True, timeout=280)  # fmt: skip
+
+
+def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     cache, out = tmp_path / "cache", tmp_path / "report"
     argv = [
         "--quick",
@@ -210,12 +225,13 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, c
         "--model",
         f"kurl_nosrm={policies['kurl_nosrm']}",
     ]
-    assert ev.main(argv) == 0
+    first = run_eval(argv)
+    assert first.returncode == 0, first.stdout + first.stderr
     results = json.loads((out / "results.json").read_text())
-    for backend in ev.BACKENDS:
-        assert set(results["runs"][backend]["loss/paper"]) == set(ev.METHODS)
+    for backend in protocols.BACKENDS:
+        assert set(results["runs"][backend]["loss/paper"]) == set(protocols.METHODS)
     # the numbers come from the per-step records: recompute Ro of one full-simulator run from its cached arrays
-    records = ev.EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "kalman.npz")
+    records = EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "kalman.npz")
     assert records.visible.shape == (2, 400)
     ro = 100 * np.mean(~records.visible[:, 120:])
     fs = results["runs"]["full_sim"]["loss/paper"]
@@ -226,7 +242,7 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, c
     assert fs["kurl_nosrm"]["summary"]["zoom_mean"] == pytest.approx(50.0)  # the fixture that holds still
     assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent"}
     assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "pid", "kalman"}
-    assert set(results["gap"]["loss/paper"]) == set(ev.METHODS)
+    assert set(results["gap"]["loss/paper"]) == set(protocols.METHODS)
     assert results["training_speed"] is None
     # the report: every figure it links exists and is a PNG
     md = (out / "paper_comparison.md").read_text()
@@ -236,20 +252,21 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, c
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     assert "Table 1" in md and "Where KURL loses" in md
     # resume: everything is cached, nothing runs again
-    capsys.readouterr()
-    assert ev.main([*argv, "--no-report"]) == 0
-    assert re.search(r"eval: (\d+) runs, \1 cached, 0 to run", capsys.readouterr().out)
+    rerun = run_eval([*argv, "--no-report"])
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert re.search(r"eval: (\d+) runs, \1 cached, 0 to run", rerun.stdout)
     again = json.loads((out / "results.json").read_text())
     assert again["runs"] == results["runs"] and again["checks"] == results["checks"]
 
 
 def test_training_speed_curves_and_figure(tmp_path):
-    from policy_export.report import plot_training_speed, training_section
+    from policy_export.report.figures import plot_training_speed
+    from policy_export.report.tables import training_section
 
-    runs = {kind: ev.training_curve(kind, budget_s=0.2) for kind in ("world_model", "full_sim")}
+    runs = {kind: training_speed.training_curve(kind, budget_s=0.2) for kind in ("world_model", "full_sim")}
     for kind, run in runs.items():
         assert run["curve"] and run["steps"] == run["curve"][-1]["steps"] > 0, kind
-        assert run["num_envs"] == ev.TRAIN_SPEED_ENVS[kind]
+        assert run["num_envs"] == training_speed.TRAIN_SPEED_ENVS[kind]
         assert all(-0.1 - 1e-6 <= c["reward_mean"] <= 0.1 for c in run["curve"])  # r = m·r_k + n·r_v, m = n = 0.1
     # the world model's batched step outruns in-process JSBSim and rendered frames, even for one iteration
     assert runs["world_model"]["steps_per_s"] > 3 * runs["full_sim"]["steps_per_s"]
@@ -259,22 +276,22 @@ def test_training_speed_curves_and_figure(tmp_path):
 
 
 def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
-    from policy_export.report import write_report
+    from policy_export.report.document import write_report
 
-    plan = ev.make_plan(
+    plan = protocols.make_plan(
         episodes=2,
         methods=["kurl", "pid", "kalman"],
         backends=["world_model"],
         protocol_prefixes=["stability/random/none", "stability/s_curve/uav"],
         train_budget_s=0,
     )
-    models = ev.ModelFiles({"kurl": policies["kurl"]}, None, None)
-    jobs, notes = ev.make_jobs(plan, cfg, models)
+    models = ModelFiles({"kurl": policies["kurl"]}, None, None)
+    planned, notes = jobs.make_jobs(plan, cfg, models)
     # in this process (run_jobs would spawn workers; the end-to-end test covers that path)
-    records = {job: ev.run_world_model(job.method, job.protocol, job.episodes, cfg, models) for job in jobs}
-    results = ev.build_results(
+    records = {job: wmb.run_world_model(job.method, job.protocol, job.episodes, cfg, models) for job in planned}
+    results = build_results(
         plan,
-        jobs,
+        planned,
         records,
         notes,
         None,

@@ -1,0 +1,175 @@
+"""results.json: every figure of the report, built from the runs' records, and written compactly."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from typing import Any
+
+import numpy as np
+
+from policy_export.evaluation.jobs import Job
+from policy_export.evaluation.protocols import Plan, Protocol
+from policy_export.evaluation.records import EpisodeRecords
+from policy_export.evaluation.stats import box_stats, paired_wilcoxon, sim_to_sim_gap
+from policy_export.evaluation.targets import TARGETS, target_checks
+from sim_bridge.metrics import summarise
+
+LOWER_IS_BETTER = {
+    "cle_px_median": True,
+    "pointing_error_deg_median": True,
+    "lost_frames_percent": True,
+    "ro_percent": True,
+    "recognition_p_mean": False,
+}
+WILCOXON_METRICS = {
+    "stability": ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent", "recognition_p_mean"),
+    "robustness": ("ro_percent", "recognition_p_mean", "pointing_error_deg_median"),
+}
+PAPER_TABLE1 = {  # the paper's Table 1: Ro % (episodes)
+    "KURL": {"infov": (0.12, 6), "outfov": (2.84, 44), "total": 2.51},
+    "AOT": {"infov": (0.15, 9), "outfov": (11.2, 41), "total": 9.25},
+    "C3Net": {"infov": (0.26, 8), "outfov": (48.49, 42), "total": 40.77},
+    "PID": {"infov": (0.20, 9), "outfov": (95.69, 41), "total": 78.50},
+}
+PAPER_FIGURES = {"p_start": 0.124, "steps_to_p_1": 40}  # the paper's Fig. 7: p at 50x, steps until it is nearly 1
+PER_EPISODE = ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent", "ro_percent", "infov",
+               "zoom_at_loss", "recognition_p_mean", "zoom_mean")  # fmt: skip
+
+
+def summarise_records(records: EpisodeRecords, protocol: Protocol) -> dict[str, Any]:
+    """Everything the report needs of one (backend, method, protocol), JSON-ready."""
+    episodes = records.metrics(protocol)
+    summary = summarise(episodes, records.cle_px[records.visible])
+    per_episode = {k: [_round(getattr(e, k)) for e in episodes] for k in PER_EPISODE}
+    out: dict[str, Any] = {
+        "summary": summary,
+        "seeds": records.seeds.astype(int).tolist(),
+        "per_episode": per_episode,
+        "cle_px_box": box_stats(records.cle_px[records.visible]),
+        "pointing_error_deg_box": box_stats(records.pointing_error_deg),
+        "p_by_step": _mean_by_step(records.recognition_p),
+        "zoom_by_step": _mean_by_step(records.zoom),
+        "wall_s": records.wall_s,
+    }
+    if protocol.family == "robustness":
+        infov = np.array([bool(x) for x in per_episode["infov"]])
+        out["p_by_step_infov"] = _mean_by_step(records.recognition_p[infov]) if infov.any() else None
+        out["p_by_step_outfov"] = _mean_by_step(records.recognition_p[~infov]) if (~infov).any() else None
+    return out
+
+
+def _round(value: Any, digits: int = 5) -> Any:
+    return round(value, digits) if isinstance(value, float) else value
+
+
+def _mean_by_step(a: np.ndarray) -> list[float]:
+    return np.round(np.nanmean(a, axis=0), 4).tolist()
+
+
+def build_results(
+    plan: Plan,
+    jobs: list[Job],
+    records: dict[Job, EpisodeRecords],
+    notes: list[str],
+    training: dict[str, Any] | None,
+    meta: dict[str, Any],
+) -> dict[str, Any]:
+    """results.json: every figure of the report."""
+    runs: dict[str, dict[str, dict[str, Any]]] = {}
+    for job in jobs:
+        if job in records:
+            runs.setdefault(job.backend, {}).setdefault(job.protocol.name, {})[job.method] = summarise_records(
+                records[job], job.protocol
+            )
+    protocols = [p for p in plan.protocols if any(p.name in runs.get(b, {}) for b in plan.backends)]
+    results = {
+        "meta": meta,
+        "notes": notes,
+        "plan": {
+            "methods": list(plan.methods),
+            "backends": list(plan.backends),
+            "quick": plan.quick,
+            "episodes": {f"{b}/{f}": n for (b, f), n in plan.episodes.items()},
+        },
+        "protocols": [dataclasses.asdict(p) | {"seed": p.seed} for p in protocols],
+        "runs": runs,
+        "wilcoxon": wilcoxon_tests(runs, protocols),
+        "gap": sim_to_sim_gaps(runs, protocols),
+        "training_speed": training,
+        "paper": {"table1": PAPER_TABLE1, **PAPER_FIGURES},
+        "targets": TARGETS,
+    }
+    results["checks"] = target_checks(results)
+    return results
+
+
+def wilcoxon_tests(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str, Any]:
+    """backend → protocol → other method → metric → KURL against the other method, episodes paired by seed."""
+    wilcoxon: dict[str, Any] = {}
+    for backend, by_protocol in runs.items():
+        for protocol in protocols:
+            methods = by_protocol.get(protocol.name, {})
+            if "kurl" not in methods:
+                continue
+            for other in methods:
+                if other == "kurl":
+                    continue
+                for metric in WILCOXON_METRICS[protocol.family]:
+                    assert methods["kurl"]["seeds"] == methods[other]["seeds"], "episodes must pair by seed"
+                    wilcoxon.setdefault(backend, {}).setdefault(protocol.name, {}).setdefault(other, {})[metric] = (
+                        paired_wilcoxon(
+                            methods["kurl"]["per_episode"][metric],
+                            methods[other]["per_episode"][metric],
+                            LOWER_IS_BETTER[metric],
+                        )
+                    )
+    return wilcoxon
+
+
+def sim_to_sim_gaps(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str, Any]:
+    """protocol → method → metric → the gap between the world model and the full simulator (judged: Ro, mean p)."""
+    gap: dict[str, Any] = {}
+    if not {"world_model", "full_sim"} <= set(runs):
+        return gap
+    for protocol in protocols:
+        wm, fs = runs["world_model"].get(protocol.name, {}), runs["full_sim"].get(protocol.name, {})
+        for method in set(wm) & set(fs):
+            metrics = ["recognition_p_mean", "cle_px_median", "pointing_error_deg_median", "lost_frames_percent"]
+            if protocol.family == "robustness":
+                metrics = ["ro_percent", *metrics]
+            for metric in metrics:
+                floor = TARGETS["gap_ro_floor_pp"] if metric == "ro_percent" else 0.0
+                g = sim_to_sim_gap(wm[method]["summary"][metric], fs[method]["summary"][metric], floor)
+                judged = metric in ("ro_percent", "recognition_p_mean") and g["rel"] is not None
+                g["met"] = g["rel"] <= TARGETS["gap_relative"] if judged else None
+                gap.setdefault(protocol.name, {}).setdefault(method, {})[metric] = g
+    return gap
+
+
+_SCALAR_LIST = re.compile(r"\[\s*([^\[\]{}]*?)\s*\]", re.DOTALL)
+
+
+def dumps_compact(obj: Any) -> str:
+    """JSON indented by object, with lists of scalars (per-step and per-episode series) on one line."""
+    text = json.dumps(_finite(obj), indent=1, default=_json_default, allow_nan=False)
+    return _SCALAR_LIST.sub(lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text)
+
+
+def _finite(obj: Any) -> Any:
+    """NaN and infinities as null (JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

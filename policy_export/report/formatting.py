@@ -1,0 +1,47 @@
+"""How the report names and formats things: labels and colours of the methods and backends, numbers, markdown."""
+
+from __future__ import annotations
+
+import math
+
+METHOD_LABELS = {"kurl": "KURL", "kurl_nosrm": "KURL w/o SRM", "pid": "PID (50x)", "kalman": "Kalman-PID"}
+METHOD_COLORS = {"kurl": "#d62728", "kurl_nosrm": "#ff9896", "pid": "#1f77b4", "kalman": "#2ca02c"}
+BACKEND_LABELS = {"world_model": "world model", "full_sim": "full simulator (Zenoh, lockstep)"}
+TRAINING_LABELS = {"world_model": "world model", "full_sim": "full simulator (gymnasium env, in-process)"}
+BACKEND_STYLES = {"full_sim": "-", "world_model": "--"}
+MOTION_LABELS = {"rectilinear": "rectilinear", "s_curve": "S-curve", "random": "random"}
+WILCOXON_NAMES = {
+    "cle_px_median": "CLE",
+    "pointing_error_deg_median": "pointing",
+    "lost_frames_percent": "lost frames",
+    "ro_percent": "Ro",
+    "recognition_p_mean": "mean p",
+}
+
+
+def short_backend(backend: str) -> str:
+    """The backend's label without its parenthesis: "full simulator", "world model"."""
+    return BACKEND_LABELS[backend].split(" (")[0]
+
+
+def fmt(value: float | None, spec: str = ".2f", unit: str = "") -> str:
+    """A number with its unit, "–" for none."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return f"{value:{spec}}{unit}"
+
+
+def p_value_text(p: float | None) -> str:
+    if p is None:
+        return "–"
+    return "<1e-4" if p < 1e-4 else f"{p:.3g}"
+
+
+def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table's lines, and the blank line after it."""
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(" --- " for _ in header) + "|",
+        *("| " + " | ".join(r) + " |" for r in rows),
+        "",
+    ]
