@@ -26,9 +26,9 @@ import numpy as np
 from kurl_msgs import keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import KurlConfig, load_config
+from kurl_msgs.paths import REPO_ROOT
 from kurl_msgs.wire import ControllerStatus, GimbalCmd, GimbalMode, TrackingState
 
-REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 COUNTERS_LINE = re.compile(r"(\d+) commands, (\d+) rejected, (\d+) watchdog trips, (\d+) controller faults")
 
@@ -149,7 +149,7 @@ def start_firmware(endpoint: str, log_path: Path, *args: str, controller: str = 
     with open(log_path, "w") as log:  # the child holds its own copy of the descriptor
         return subprocess.Popen(
             [PY, "-m", "firmware_sim", "--controller", controller, "--endpoint", endpoint, *args],
-            stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+            stdout=log, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
         )  # fmt: skip
 
 
@@ -256,14 +256,14 @@ def lossy_link_run(
                 [PY, "-m", "sim_bridge.relay", "--upstream", upstream, "--listen", downstream, "--drop", str(drop),
                  "--delay-ms", str(delay_ms), "--seed", str(seed), "--stats", str(out / "relay.json"),
                  *(["--blackout", *map(str, blackout)] if blackout else [])],
-                stdout=relay_log, stderr=subprocess.STDOUT, cwd=REPO,
+                stdout=relay_log, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
             ))  # fmt: skip
         fw = start_firmware(downstream, out / "fw.log", "--rtf", str(rtf), "--mavlink-out", "none", controller=controller)
         children.append(fw)
         sim = subprocess.run(
             [PY, "-m", "sim_bridge", "--realtime", "--rtf", str(rtf), "--steps", str(steps), "--seed", str(seed),
              "--endpoint", upstream, "--out", str(out), "--mavlink-out", "none", "--label", controller],
-            capture_output=True, text=True, timeout=steps * 0.1 / rtf + 120, cwd=REPO,
+            capture_output=True, text=True, timeout=steps * 0.1 / rtf + 120, cwd=REPO_ROOT,
         )  # fmt: skip
         if sim.returncode != 0:
             raise RuntimeError(f"simulator failed ({sim.returncode}): {sim.stderr[-2000:]}")

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from benchmarks.faults import free_port, processes, start_firmware
+from kurl_msgs.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 EPISODE_STEPS = 400
 SAMPLE_PERIOD_S = 0.1
@@ -99,7 +99,7 @@ def soak(sim_seconds: float, controller: str = "kalman", seed: int = 0) -> dict[
             [PY, "-m", "sim_bridge", "--episodes", str(episodes), "--steps", str(per_episode), "--seed", str(seed),
              "--endpoint", endpoint, "--out", str(out), "--mavlink-out", "none", "--label", controller,
              "--step-times", str(times_path)],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         children.append(sim)
         while sim.poll() is None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from benchmarks.__main__ import Row, print_table
+from benchmarks.table import Row, print_table
 
 
 def test_rows_compare_their_value_with_the_target():
@@ -19,3 +19,32 @@ def test_the_table_prints_every_row_with_its_target(capsys):
     print_table([Row("soak", "controller resident memory growth", 0.061, "%", "<= 5", "60 -> 60 MiB")])
     out = capsys.readouterr().out
     assert "controller resident memory growth" in out and "<= 5" in out and "yes" in out
+
+
+def test_tracking_rows_are_the_evaluations_own_checks():
+    from benchmarks.tracking import check_rows
+    from policy_export.evaluation.targets import TARGETS, target_checks
+
+    def wilcoxon(p: float, better: bool) -> dict:
+        return {"p_value": p, "n": 30, "median_diff": -1.0, "mean_diff": -1.0 if better else 1.0, "kurl_better": better}
+
+    results = {
+        "runs": {"full_sim": {"loss/paper": {"kurl": {"summary": {"ro_percent": 0.5, "ro_outfov_percent": 2.0,
+                                                                  "outfov": 3}}}}},
+        "wilcoxon": {"full_sim": {
+            "loss/paper": {"kalman": {"ro_percent": wilcoxon(0.01, True), "recognition_p_mean": wilcoxon(0.2, True)}},
+            "loss/long60": {"kalman": {"ro_percent": wilcoxon(0.01, False), "recognition_p_mean": wilcoxon(1e-3, True)}},
+        }},
+        "gap": {},
+    }  # fmt: skip
+    rows = {r.name: r for r in check_rows(target_checks(results), "source")}
+    total = rows["KURL's Ro total, loss/paper"]
+    assert (total.value, total.unit, total.met()) == (0.5, "%", "yes")
+    assert total.target == f"<= {TARGETS['ro_total_percent']} %"
+    assert rows["KURL's outFoV Ro, loss/paper"].met() == "no"  # 2.0 % against 1.5 %
+    # several protocols: how many of them meet the check (worse with p 0.01 does not count)
+    ro = rows["KURL beats kalman on ro_percent (better, Wilcoxon p < 0.05)"]
+    assert (ro.value, ro.target, ro.met()) == (1, "all 2", "no")
+    p = rows["KURL beats kalman on recognition_p_mean (better, Wilcoxon p < 0.05)"]
+    assert (p.value, p.met()) == (1, "no")
+    assert {r.section for r in rows.values()} == {"tracking (just eval, full simulator)"}

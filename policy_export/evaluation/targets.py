@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
+WILCOXON_KIND = "KURL beats kalman on"  # + the metric
+GAP_KIND = "sim-to-sim gap of KURL's"  # + the metric
 TARGETS = {
     "ro_total_percent": 1.0,
     "ro_outfov_percent": 1.5,
@@ -27,6 +29,15 @@ def target_checks(results: dict[str, Any]) -> list[dict[str, Any]]:
         checks += _wilcoxon_checks(backend, results["wilcoxon"].get(backend, {}))
     checks += _gap_checks(results["gap"])
     return checks
+
+
+def value_unit(check: dict[str, Any]) -> str:
+    """What a check's `value` is: a percentage (Ro), a p-value (Wilcoxon) or a relative gap."""
+    if check["kind"].startswith(WILCOXON_KIND):
+        return "p"
+    if check["kind"].startswith(GAP_KIND):
+        return "rel."
+    return "%"
 
 
 def _check(kind: str, backend: str | None, protocol: str, metric: str, value: float | None, target: str,
@@ -59,7 +70,7 @@ def _wilcoxon_checks(backend: str, by_protocol: dict[str, Any]) -> list[dict[str
                 continue
             met = bool(w["kurl_better"]) and w["p_value"] is not None and w["p_value"] < TARGETS["wilcoxon_p"]
             note = f"mean difference {w['mean_diff']:+.4g} over {w['n']} pairs" if w["n"] else "no pairs"
-            check = _check(f"KURL beats kalman on {metric}", backend, protocol, metric, w["p_value"],
+            check = _check(f"{WILCOXON_KIND} {metric}", backend, protocol, metric, w["p_value"],
                            "better, Wilcoxon p < 0.05", met, note)  # fmt: skip
             checks.append(check | {"kurl_better": w["kurl_better"]})
     return checks
@@ -72,7 +83,7 @@ def _gap_checks(gap: dict[str, Any]) -> list[dict[str, Any]]:
         for metric in ("ro_percent", "recognition_p_mean"):
             g = by_method.get("kurl", {}).get(metric)
             if g is not None:
-                checks.append(_check(f"sim-to-sim gap of KURL's {metric}", None, protocol, metric, g["rel"],
+                checks.append(_check(f"{GAP_KIND} {metric}", None, protocol, metric, g["rel"],
                                      "<= 10 % (Ro: of at least 1 pp)", g["met"],
                                      f"world model {g['world_model']:.4g}, full simulator {g['full_sim']:.4g}"))  # fmt: skip
     return checks

@@ -1,0 +1,56 @@
+"""`just bench`'s table: one row per figure with its target, printed by section and written to bench.json."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import statistics
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass
+class Row:
+    section: str
+    name: str
+    value: float | None
+    unit: str
+    target: str = ""
+    note: str = ""
+    passed: bool | None = None  # for targets that are not a bound on the value (set by the row's maker)
+
+    def met(self) -> str:
+        """'yes'/'no' against a target of the form '>= X' or '<= X' (or `passed`); '' when there is none."""
+        if self.passed is not None:
+            return "yes" if self.passed else "no"
+        m = re.match(r"^(>=|<=)\s*([0-9.e+-]+)", self.target)
+        if not m or self.value is None:
+            return ""
+        bound = float(m.group(2))
+        return "yes" if (self.value >= bound if m.group(1) == ">=" else self.value <= bound) else "no"
+
+
+def median(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+def print_table(rows: list[Row]) -> None:
+    width = max(len(r.name) for r in rows)
+    section = None
+    for r in rows:
+        if r.section != section:
+            section = r.section
+            print(f"\n{section}")
+        value = "-" if r.value is None else (f"{r.value:,.0f}" if abs(r.value) >= 100 else f"{r.value:.3g}")
+        met = r.met()
+        print(f"  {r.name:<{width}}  {value:>12} {r.unit:<8} {r.target:<12} {met:<4} {r.note}")
+
+
+def write_json(rows: list[Row], path: Path, quick: bool) -> None:
+    """bench.json: the machine, whether the run was quick, and every row with its verdict."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()}
+    rows_json = [asdict(r) | {"met": r.met()} for r in rows]
+    path.write_text(json.dumps({"machine": machine, "quick": quick, "rows": rows_json}, indent=2) + "\n")
