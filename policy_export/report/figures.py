@@ -29,6 +29,15 @@ def pyplot() -> Any:
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path, title: str, rect: tuple[float, ...] | None = None) -> Path:
+    """Title, lay out, write and close a figure."""
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=rect)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_boxes(
     results: dict[str, Any], backend: str, key: str, ylabel: str, title: str, path: Path, floor: float
 ) -> Path | None:
@@ -77,15 +86,11 @@ def plot_boxes(
             if (i, j) not in used:
                 ax.set_axis_off()
     n = query.episodes(results, backend, "stability")
-    fig.suptitle(
+    heading = (
         f"{title}, {BACKEND_LABELS[backend]}: {n} episodes × 400 steps per box "
-        "(box: quartiles, whiskers: 5th-95th percentile; floored at the record's resolution)",
-        fontsize=10,
+        "(box: quartiles, whiskers: 5th-95th percentile; floored at the record's resolution)"
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, heading)
 
 
 def _violin(ax, values: list[float], position: float, color: str) -> None:
@@ -140,11 +145,7 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
             f"{p['name']}{tag}\nloss at {p['loss_start']} for {p['loss_steps']} steps, {p['disturbance']}", fontsize=9
         )
         ax.grid(axis="y", alpha=0.3)
-    fig.suptitle(f"Robustness (Fig. 6), {BACKEND_LABELS[backend]}: per-episode Ro; (n) = episodes", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, f"Robustness (Fig. 6), {BACKEND_LABELS[backend]}: per-episode Ro; (n) = episodes")
 
 
 P_CASES = (
@@ -196,15 +197,11 @@ def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
                  transform=axes[0].get_yaxis_transform())  # fmt: skip
     handles, labels = max((ax.get_legend_handles_labels() for ax in axes), key=lambda hl: len(hl[0]))
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.suptitle(
+    title = (
         "Image quality (Fig. 7): solid = full simulator (recognizer's p̄ of the rendered frame), "
-        "dashed = world model (the SRM's p)",
-        fontsize=10,
+        "dashed = world model (the SRM's p)"
     )
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title, rect=(0, 0.12, 1, 1))
 
 
 def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
@@ -239,11 +236,8 @@ def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
     axes[0][0].set_ylabel("mean zoom (x)")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.suptitle("Zoom over time (shaded: the signal loss); solid = full simulator, dashed = world model", fontsize=10)
-    fig.tight_layout(rect=(0, 0.14, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    title = "Zoom over time (shaded: the signal loss); solid = full simulator, dashed = world model"
+    return _save(plt, fig, path, title, rect=(0, 0.14, 1, 1))
 
 
 def binned_curve(curve: list[dict[str, float]], bins: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -286,13 +280,9 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
         ax.set_ylabel("mean reward per step (m·r_k + n·r_v)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(
+    title = (
         "Training speed (Fig. 8): PPO from scratch, same hyperparameters, same wall-clock budget "
-        "(shaded: ±1 std within each time bin)",
-        fontsize=10,
+        "(shaded: ±1 std within each time bin)"
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title)
 

@@ -23,6 +23,18 @@ def _wilcoxon_tally(results: dict[str, Any]) -> dict[tuple[str, str, str], list[
     return tally
 
 
+def _tally_lines(results: dict[str, Any], worse: bool) -> list[str]:
+    """A bullet per (backend, other method, metric) where KURL is significantly worse (or better), most first."""
+    column = 0 if worse else 1
+    tally = sorted(((k, v) for k, v in _wilcoxon_tally(results).items() if v[column] > 0), key=lambda kv: -kv[1][column])
+    lines = []
+    for (backend, other, metric), (w, b, n) in tally:
+        head = f"* {short_backend(backend)}: {'worse' if worse else 'better'} than {METHOD_LABELS[other]} on "
+        tail = f" (better in {b})" if worse else ""
+        lines.append(f"{head}{WILCOXON_NAMES[metric]} in {w if worse else b} of {w + b + n} protocols{tail}")
+    return lines
+
+
 def _failed_group(kind: str, where: str, group: list[dict[str, Any]]) -> str:
     """One bullet for the checks of one kind that failed; long lists are counted, not enumerated."""
     failed = [c for c in group if c["met"] is False]
@@ -69,13 +81,10 @@ def losses_section(results: dict[str, Any]) -> list[str]:
             if any(c["met"] is False for c in group):
                 lines.append(_failed_group(kind, _where(backend), group))
         lines.append("")
-    tally = _wilcoxon_tally(results)
-    worse = sorted(((k, v) for k, v in tally.items() if v[0] > 0), key=lambda kv: -kv[1][0])
+    worse = _tally_lines(results, worse=True)
     if worse:
         lines += ["Significantly worse than another method (Wilcoxon p < 0.05), in how many protocols:", ""]
-        lines += [f"* {short_backend(b)}: worse than {METHOD_LABELS[o]} on {WILCOXON_NAMES[m]} in {w} "
-                  f"of {w + bt + n} protocols (better in {bt})" for (b, o, m), (w, bt, n) in worse]  # fmt: skip
-        lines.append("")
+        lines += [*worse, ""]
     if not missed and not worse:
         lines += ["Nowhere in these experiments: every target is met and no method is significantly better.", ""]
     return lines
@@ -84,7 +93,7 @@ def losses_section(results: dict[str, Any]) -> list[str]:
 def wins_section(results: dict[str, Any]) -> list[str]:
     """Where KURL wins: every target met, every significant Wilcoxon result for it, counted."""
     met = [c for c in results["checks"] if c["met"] is True]
-    better = sorted(((k, v) for k, v in _wilcoxon_tally(results).items() if v[1] > 0), key=lambda kv: -kv[1][1])
+    better = _tally_lines(results, worse=False)
     lines = ["## Where KURL wins", ""]
     if met:
         lines += ["Targets met:", ""]
@@ -99,9 +108,7 @@ def wins_section(results: dict[str, Any]) -> list[str]:
                 lines.append(f"* {kind}{where}: met in {len(ok)} of {len(group)} protocols{worst}")
         lines.append("")
     if better:
-        lines += [f"* {short_backend(b)}: better than {METHOD_LABELS[o]} on {WILCOXON_NAMES[m]} in "
-                  f"{bt} of {w + bt + n} protocols" for (b, o, m), (w, bt, n) in better]  # fmt: skip
-        lines.append("")
+        lines += [*better, ""]
     if not met and not better:
         lines += ["Nowhere: no target is met and no method is significantly worse than KURL.", ""]
     return lines

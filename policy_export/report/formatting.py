@@ -45,3 +45,8 @@ def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
     ]
+
+
+def section(title: str, *paragraphs: str) -> list[str]:
+    """A markdown section's heading and opening paragraphs, each followed by a blank line."""
+    return [f"## {title}", "", *(line for paragraph in paragraphs for line in (paragraph, ""))]

@@ -18,6 +18,7 @@ from policy_export.report.formatting import (
     fmt,
     markdown_table,
     p_value_text,
+    section,
     short_backend,
 )
 from sim_bridge.metrics import RECOGNISED_P, first_step_reaching
@@ -94,16 +95,14 @@ def _extension_table(results: dict[str, Any], ext: list[dict[str, Any]], methods
 
 
 def stability_section(results: dict[str, Any]) -> list[str]:
-    lines = [
-        "## Stability (Fig. 5)",
-        "",
+    lines = section(
+        "Stability (Fig. 5)",
         "CLE is the paper's pixel distance of the target centroid from the image centre, over the frames in which "
         "the target is in the image (pooled over episodes, as the paper's box plots). A pixel at 400x is an "
         "eighth of the angle of a pixel at 50x, so a zoomed-in method pays up to 8× in CLE for the same pointing: "
         "the pointing error (angle between optical axis and line of sight, every frame, median per episode) is "
         "the fair comparison across zoom levels.",
-        "",
-    ]
+    )
     methods = query.methods(results)
     for backend in query.backends(results):
         stability = query.protocols(results, "stability")
@@ -136,15 +135,13 @@ def _stability_cell(s: dict[str, Any]) -> str:
 
 
 def image_quality_section(results: dict[str, Any]) -> list[str]:
-    lines = [
-        "## Image quality (Fig. 7)",
-        "",
+    lines = section(
+        "Image quality (Fig. 7)",
         "Mean recognition probability p per step. Full simulator: the pixel-reading recognizer's p̄ of the "
         "rendered frame (0 when the target is outside the image); world model: the SRM's p. The paper: "
         f"~{results['paper']['p_start']} at 50x, KURL reaches nearly 1 within about {results['paper']['steps_to_p_1']} "
         "steps.",
-        "",
-    ]
+    )
     methods = query.methods(results)
     rows = []
     for backend in query.backends(results):
@@ -182,14 +179,12 @@ def image_quality_section(results: dict[str, Any]) -> list[str]:
 
 
 def wilcoxon_section(results: dict[str, Any]) -> list[str]:
-    lines = [
-        "## Wilcoxon signed-rank tests: KURL against each method",
-        "",
+    lines = section(
+        "Wilcoxon signed-rank tests: KURL against each method",
         "Two-sided p-values (scipy.stats.wilcoxon), episodes paired by seed; per episode the metric is the "
         "episode's median CLE / median pointing error / lost frames / mean p / Ro. A cell reads `p-value "
         "(KURL better|worse)`; `tie` where every pair is equal. Significant at p < 0.05 in bold.",
-        "",
-    ]
+    )
     for backend in query.backends(results):
         by_protocol = results["wilcoxon"].get(backend, {})
         if not by_protocol:
@@ -225,15 +220,13 @@ def _by_metric(by_other: dict[str, dict[str, Any]], others: list[str]) -> dict[s
 def gap_section(results: dict[str, Any]) -> list[str]:
     if not results["gap"]:
         return []
-    lines = [
-        "## Sim-to-sim gap: world model against the full simulator",
-        "",
+    lines = section(
+        "Sim-to-sim gap: world model against the full simulator",
         "The gap is |world model − full simulator| relative to the full simulator's value (Ro: relative to at least 1 "
         "percentage point, so that 0.0 % against 0.1 % is not a 100 % gap). Target for KURL: at most 10 % on Ro "
         "and on mean p. The world model's p is the SRM's and the full simulator's the recognizer's, so the p gap "
         "includes the SRM's error; the episode counts differ (see the sections above).",
-        "",
-    ]
+    )
     # the robustness protocols one by one (Ro lives there), the twelve stability scenarios summarised
     rows = []
     methods = query.methods(results)
@@ -293,9 +286,8 @@ def training_section(results: dict[str, Any]) -> list[str]:
     if not training:
         return []
     runs = training["runs"]
-    lines = [
-        "## Training speed (Fig. 8)",
-        "",
+    lines = section(
+        "Training speed (Fig. 8)",
         f"PPO (policy_export.ppo with `just train`'s hyperparameters, one torch thread) trained from scratch for "
         f"{training['spec']['budget_s']:.0f} s of wall-clock time in each environment, both at once on the two "
         "cores: the world model (one batched step for all environments, SRM and correction model) and the full "
@@ -303,8 +295,7 @@ def training_section(results: dict[str, Any]) -> list[str]:
         "batched by sim_bridge.vec_env.SimulatorVecEnv). Same task: every motion × disturbance, no loss, "
         "the paper's reward with early termination (the world model's p is the SRM's, the simulator's the "
         "recognizer's).",
-        "",
-    ]
+    )
     rows = []
     for kind, r in runs.items():
         curve = r["curve"]
