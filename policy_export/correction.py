@@ -32,7 +32,7 @@ from torch import nn
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, LEVEL_OFFSET, action_increment, apply_action, clamp_gimbal
-from policy_export.fitting import FitConfig, fit, holdout_split
+from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
 from sim_bridge.gimbal import GimbalPlant
 
 AXES = ("pitch_deg", "yaw_deg", "roll_deg", "zoom")
@@ -200,10 +200,7 @@ def train_correction(samples: dict[str, np.ndarray], train_cfg: CorrectionTrainC
         "holdout_mae_interior": per_axis_mae(interior[hold], next_state[hold]),
         "holdout_mae_corrected": per_axis_mae(corrected, next_state[hold]),
         "train_loss_history": history,
-        "n_train": len(train),
-        "n_holdout": len(hold),
-        "wall_s": time.perf_counter() - start,
-        "config": asdict(train_cfg),
+        **fit_facts(train, hold, start, train_cfg),
     }
     return model, metrics
 

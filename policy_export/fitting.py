@@ -7,9 +7,10 @@ model is built) and the minibatch order (a torch.Generator) all come from `seed`
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -77,3 +78,10 @@ def fit(
     finally:
         torch.set_num_threads(previous_threads)
     return model, history, predicted
+
+
+def fit_facts(train: np.ndarray, hold: np.ndarray, started: float, cfg: FitConfig) -> dict[str, Any]:
+    """What a model's training metrics record of the fit: the split's sizes, the wall time since `started`
+    (time.perf_counter) and the settings."""
+    return {"n_train": len(train), "n_holdout": len(hold), "wall_s": time.perf_counter() - started,
+            "config": asdict(cfg)}  # fmt: skip

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policy_export.fitting import FitConfig, fit, holdout_split
+from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
 
 STATE_INPUTS = 4  # the continuous features; the flag goes to the object encoder
 STATE_CODE, OBJECT_CODE = 32, 16  # the paper's encoder widths
@@ -122,10 +122,7 @@ def train_srm(features: np.ndarray, labels: np.ndarray, cfg: SrmTrainConfig = Sr
         "constant_mae": float(np.abs(constant - labels[hold]).mean()),
         "train_mae": history[-1],
         "train_mae_history": history,
-        "n_train": len(train),
-        "n_holdout": len(hold),
-        "wall_s": time.perf_counter() - start,
-        "config": asdict(cfg),
+        **fit_facts(train, hold, start, cfg),
     }
     return model, metrics
 
