@@ -27,7 +27,7 @@ privileged critic); "final_*" versions where episodes ended.
 Start state as the paper: 50x, aimed at the target (plus an optional aim error for training).
 
 Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` fixes a loss window (the paper's
-protocol: step 100 for 20 steps) and/or draws random windows per episode (training: up to two, 5-30 steps each),
+protocol: kurl_msgs.config.PAPER_SIGNAL_LOSS) and/or draws random windows per episode (training: up to two, 5-30 steps each),
 so that the memory learns to carry the target through them.
 
 Scenarios: every environment has a fixed (motion, disturbance) pair for the model's lifetime, in contiguous
@@ -55,7 +55,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kurl_msgs import geometry as geo
-from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig
+from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfig
 from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM, apply_action, clamp_gimbal, tracking_reward
 from policy_export.srm import srm_features
 from sim_bridge.gimbal import CameraVibration
@@ -71,8 +71,8 @@ class Scenario:
 
     motions: tuple[str, ...] = ("random",)
     disturbances: tuple[str, ...] = ("none",)
-    loss_start: int = -1  # fixed loss window (the paper's protocol: 100); -1 for none
-    loss_steps: int = 20
+    loss_start: int = -1  # fixed loss window (the paper's protocol: PAPER_SIGNAL_LOSS.start_step); -1 for none
+    loss_steps: int = PAPER_SIGNAL_LOSS.steps
     random_loss_windows: int = 0  # random loss windows per episode (training), each drawn with random_loss_prob
     random_loss_prob: float = 0.0
     random_loss_start: tuple[int, int] = (20, 340)  # uniform, inclusive
@@ -116,7 +116,7 @@ def training_scenario() -> Scenario:
 
 
 def evaluation_scenario(motion: str = "random", disturbance: str = "none", loss_start: int = -1,
-                        loss_steps: int = 20) -> Scenario:
+                        loss_steps: int = PAPER_SIGNAL_LOSS.steps) -> Scenario:
     """One scenario of the paper's experiments, as the simulator flies it (no randomisation)."""
     return Scenario(motions=(motion,), disturbances=(disturbance,), loss_start=loss_start, loss_steps=loss_steps)
 

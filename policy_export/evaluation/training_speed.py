@@ -16,7 +16,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from kurl_msgs.config import DISTURBANCES, MOTIONS, load_config
+from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig, load_config
 from policy_export.evaluation.jobs import EVAL_VERSION
 from policy_export.evaluation.model_files import ModelFiles, file_digest
 
@@ -47,28 +47,7 @@ def training_curve(
     torch.set_num_threads(1)
     n = TRAIN_SPEED_ENVS[env_kind]
     t_setup = time.perf_counter()
-    if env_kind == "world_model":
-        from policy_export.world_model import Scenario, WorldModel
-
-        srm = correction = None
-        if srm_path:
-            from policy_export.srm import SrmNumpy
-
-            srm = SrmNumpy.load(srm_path)
-        if correction_path:
-            from policy_export.correction import CorrectionNumpy
-
-            correction = CorrectionNumpy.load(correction_path)
-        env: Any = WorldModel(
-            n, cfg, Scenario(motions=MOTIONS, disturbances=DISTURBANCES), srm=srm, correction=correction, seed=seed
-        )
-        rollout = 64
-    else:
-        from sim_bridge.vec_env import SimulatorVecEnv
-
-        with _stdout_silenced():  # JSBSim prints a banner per instance from C++, to file descriptor 1
-            env = SimulatorVecEnv(n, cfg, seed=seed)
-        rollout = 32
+    env, rollout = _training_env(env_kind, n, cfg, seed, srm_path, correction_path)
     ppo_cfg = dataclasses.replace(
         PRESETS["default"].ppo, seed=seed, num_envs=n, rollout_steps=rollout, total_steps=10**12, torch_threads=1
     )
@@ -101,6 +80,29 @@ def training_curve(
         "steps_per_s": steps / max(curve[-1]["wall_s"], 1e-9) if curve else 0.0,
         "curve": curve,
     }
+
+
+def _training_env(env_kind: str, n: int, cfg: KurlConfig, seed: int, srm_path: str | None,
+                  correction_path: str | None) -> tuple[Any, int]:  # fmt: skip
+    """The environment of one training-speed run and its rollout length."""
+    if env_kind == "world_model":
+        from policy_export.world_model import Scenario, WorldModel
+
+        srm = correction = None
+        if srm_path:
+            from policy_export.srm import SrmNumpy
+
+            srm = SrmNumpy.load(srm_path)
+        if correction_path:
+            from policy_export.correction import CorrectionNumpy
+
+            correction = CorrectionNumpy.load(correction_path)
+        scenario = Scenario(motions=MOTIONS, disturbances=DISTURBANCES)
+        return WorldModel(n, cfg, scenario, srm=srm, correction=correction, seed=seed), 64
+    from sim_bridge.vec_env import SimulatorVecEnv
+
+    with _stdout_silenced():  # JSBSim prints a banner per instance from C++, to file descriptor 1
+        return SimulatorVecEnv(n, cfg, seed=seed), 32
 
 
 @contextlib.contextmanager
