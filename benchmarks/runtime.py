@@ -74,7 +74,6 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
 
 
 def bench_decision_time(steps: int) -> list[Row]:
-    from firmware_sim.__main__ import resolve_controller
     from firmware_sim.controllers import make_controller
     from kurl_msgs.config import load_config
     from sim_bridge.simulator import Simulator
@@ -86,8 +85,8 @@ def bench_decision_time(steps: int) -> list[Row]:
         sim_step = []
         names = ["pid", "kalman"] + (["kurl"] if POLICY.exists() else [])
         for name in names:
-            kind, model = resolve_controller(name, None)
-            controller = make_controller(kind, cfg, model)
+            # kurl is the onnx controller flying the committed policy
+            controller = make_controller("onnx", cfg, POLICY) if name == "kurl" else make_controller(name, cfg)
             sim.reset(seed=3)
             camera, uav = sim.camera_state(), sim.uav_state()
             controller.reset(camera, uav)

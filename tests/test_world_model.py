@@ -62,7 +62,7 @@ def test_start_state_is_50x_and_aimed_at_the_target():
     assert (obs[:, 4] == 1).all()
     assert (info["zoom"] == 50.0).all()
     np.testing.assert_allclose(info["p"], 0.25)
-    # the pixel area of the four-point diamond at ~1500 m and 50x: a few pixels, as DESIGN §5 says
+    # the pixel area of the four-point diamond at ~1500 m and 50x: a few pixels, the paper's small target at its start
     area_px = obs[:, 3] * CAM.image_width_px * CAM.image_height_px
     assert ((area_px > 1.0) & (area_px < 30.0)).all()
 
