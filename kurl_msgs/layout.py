@@ -15,6 +15,7 @@ OBS_DIM = len(OBS_NAMES)
 ACTION_AXES = ("pitch", "yaw", "roll", "zoom")
 ACTION_HEADS = len(ACTION_AXES)
 ACTION_LEVELS = 5  # indices 0..4 map to the paper's integers -2..2
+LEVEL_OFFSET = ACTION_LEVELS // 2  # action index - LEVEL_OFFSET = the paper's integer; LEVEL_OFFSET itself holds still
 
 
 def make_observation(
@@ -39,7 +40,7 @@ def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) 
     α applies to the angles only: α·β·a would be ±500x per step, which contradicts the paper's zoom-in
     from 50x to about 400x in about 40 steps (README, "Deviations").
     """
-    a = np.asarray(action_idx, dtype=np.float64) - (ACTION_LEVELS // 2)
+    a = np.asarray(action_idx, dtype=np.float64) - LEVEL_OFFSET
     z = np.asarray(zoom, dtype=np.float64)[:, None]
     inc = np.empty_like(a)
     inc[:, :3] = cfg.action.alpha * a[:, :3] / z
