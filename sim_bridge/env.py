@@ -64,5 +64,5 @@ class TrackingEnv(gym.Env):
 
     @staticmethod
     def _info(truth: Truth) -> dict:
-        return {"p": truth.recognition_prob, "visible": truth.in_image, "cle_px": truth.cle_px,
+        return {"p": truth.recognition_prob, "visible": truth.in_image, "tracked": truth.tracked, "cle_px": truth.cle_px,
                 "zoom": float(truth.gimbal_state[3]), "step": truth.step}

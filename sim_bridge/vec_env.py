@@ -72,7 +72,7 @@ class SimulatorVecEnv:
 
     @staticmethod
     def _stack(infos: list[dict[str, Any]]) -> dict[str, Any]:
-        return {key: np.array([float(i[key]) for i in infos]) for key in ("p", "visible", "cle_px", "zoom")}
+        return {key: np.array([float(i[key]) for i in infos]) for key in ("p", "visible", "tracked", "cle_px", "zoom")}
 
     def close(self) -> None:
         self._tmp.cleanup()
