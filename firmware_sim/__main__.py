@@ -401,7 +401,7 @@ class OnboardController:
             base = self.manual_setpoint if self.manual_setpoint is not None else measured
             zoom = float(base[3]) if base is not None else self.cfg.camera.zoom_start
             self.mode = GimbalMode.MANUAL
-            self.manual_setpoint = np.array([float(values["pitch_deg"]), yaw, 0.0, zoom])
+            self.manual_setpoint = np.array([float(values["pitch_deg"]), yaw, float(values.get("roll_deg", 0.0)), zoom])
             return f"manual pointing pitch {values['pitch_deg']:.1f} yaw {yaw:.1f}"
         return None
 
@@ -570,8 +570,10 @@ def run(args: argparse.Namespace) -> int:
         finally:
             token.undeclare()
             c = onboard.counters
+            fallbacks = int(getattr(onboard.controller, "fallbacks", 0))  # steps the policy's fallback commanded
             print(f"firmware: stopped; {c.cmds_sent} commands, {c.rx_rejected} rejected, {c.watchdog_trips} watchdog "
-                  f"trips, {c.controller_faults} controller faults", file=sys.stderr, flush=True)  # fmt: skip
+                  f"trips, {c.controller_faults} controller faults, {fallbacks} fallback steps", file=sys.stderr,
+                  flush=True)  # fmt: skip
             if camera_link is not None:
                 camera_link.close()
     return 0
@@ -601,11 +603,13 @@ def _camera_component(cfg: KurlConfig, signing_key: bytes | None):
     url = cfg.network.mavlink_out
     if not url or url == "none":
         return None
+    from firmware_sim.gimbal_manager import GimbalLimits
     from firmware_sim.mavlink_camera import CameraComponent
 
     cam = cfg.camera
     return CameraComponent(url, signing_key=signing_key, zoom_range=(cam.zoom_min, cam.zoom_max),
-                           image_size=(cam.image_width_px, cam.image_height_px))  # fmt: skip
+                           image_size=(cam.image_width_px, cam.image_height_px),
+                           gimbal_limits=GimbalLimits.from_config(cfg.gimbal))  # fmt: skip
 
 
 _TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking",
@@ -646,6 +650,7 @@ def _mavlink_step(link, onboard: OnboardController, cfg: KurlConfig, args: argpa
         target_y_norm=0.5 + camera.target_y_px / h if seen else None,
         recognition_prob=camera.recognition_prob if seen else None, cle_px=onboard.cle_px,
         loop_time_us=onboard.last_decision_us, controller=onboard.controller.name,
+        gimbal_mode=GimbalMode(onboard.mode).name.lower(),
     )  # fmt: skip
     uav = onboard.last_uav
     uav_yaw = math.degrees(uav.yaw_rad) if uav is not None else None

@@ -23,10 +23,13 @@ from kurl_msgs.mavlink import (
     CAMERA_COMPONENT_ID,
     CONTROLLER_NAMES,
     CONTROLLER_PARAM,
+    CONTROLLER_PARAM_TYPE,
     VEHICLE_SYSTEM_ID,
     char_field,
     controller_label,
     controller_param_value,
+    decode_param_value,
+    encode_param_value,
     enum_name,
     mavlink,
 )
@@ -105,7 +108,7 @@ def point_gimbal(pitch_deg: float, yaw_deg: float, system: int = VEHICLE_SYSTEM_
         lambda _confirmation: mavlink.MAVLink_gimbal_manager_set_pitchyaw_message(
             system,
             CAMERA_COMPONENT_ID,
-            mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+            mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME,
             0,
             math.radians(pitch_deg),
             math.radians(yaw_deg),
@@ -124,16 +127,20 @@ def select_controller(name: str, system: int = VEHICLE_SYSTEM_ID) -> OperatorReq
     def is_echo(msg: mavlink.MAVLink_message) -> bool:
         return msg.get_type() == "PARAM_VALUE" and char_field(msg.param_id) == CONTROLLER_PARAM
 
+    def held(msg: mavlink.MAVLink_message) -> float:
+        return decode_param_value(msg.param_value, msg.param_type)  # integers travel byte-wise
+
     def describe(msg: mavlink.MAVLink_message) -> str:
-        return f"{CONTROLLER_PARAM} = {msg.param_value:g} ({controller_label(msg.param_value)})"
+        return f"{CONTROLLER_PARAM} = {held(msg):g} ({controller_label(held(msg))})"
 
     return OperatorRequest(
         description=f"PARAM_SET {CONTROLLER_PARAM}={value:g} ({controller_label(value)})",
         build=lambda _confirmation: mavlink.MAVLink_param_set_message(
-            system, CAMERA_COMPONENT_ID, CONTROLLER_PARAM.encode(), value, mavlink.MAV_PARAM_TYPE_INT8
+            system, CAMERA_COMPONENT_ID, CONTROLLER_PARAM.encode(), encode_param_value(value, CONTROLLER_PARAM_TYPE),
+            CONTROLLER_PARAM_TYPE,
         ),
         answer=is_echo,
-        accepted=lambda msg: msg.param_value == value,
+        accepted=lambda msg: held(msg) == value,
         describe_answer=describe,
     )
 
@@ -162,14 +169,17 @@ def run_command(
                 next_send = now + retry_s
             except NoRouteError:
                 next_send = now + 0.05  # keep listening for the component's first packet
+        answer = None
         for packet in link.receive(min(0.05, max(0.0, deadline - time.monotonic()))):
             if on_packet is not None:
-                on_packet(packet.msg, packet.wall_us / 1e6)
+                on_packet(packet.msg, packet.wall_us / 1e6)  # all of them: a requested message follows its ACK
             msg = packet.msg
             from_target = (msg.get_srcSystem(), msg.get_srcComponent()) == (system, component)
             # before the first send, a matching message is someone else's answer (or a spontaneous PARAM_VALUE)
-            if attempts and from_target and request.answer(msg):
-                return CommandOutcome(request.accepted(msg), request.describe_answer(msg), msg, attempts)
+            if answer is None and attempts and from_target and request.answer(msg):
+                answer = msg
+        if answer is not None:
+            return CommandOutcome(request.accepted(answer), request.describe_answer(answer), answer, attempts)
     if attempts == 0:
         heard = ", ".join(f"{s}:{c}" for s, c in sorted(link.routes)) or "nothing"
         return CommandOutcome(

@@ -19,6 +19,7 @@ from kurl_msgs.mavlink import (
     VEHICLE_SYSTEM_ID,
     char_field,
     controller_label,
+    decode_param_value,
     mavlink,
     quaternion_to_euler_deg,
     tracking_state,
@@ -190,7 +191,7 @@ class TelemetryState:
 
     def _on_param_value(self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now_s: float) -> None:
         if char_field(msg.param_id) == CONTROLLER_PARAM:
-            self.controller = controller_label(msg.param_value)
+            self.controller = controller_label(decode_param_value(msg.param_value, msg.param_type))
 
     def _on_command_ack(self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now_s: float) -> None:
         self.last_ack = (msg.command, msg.result)

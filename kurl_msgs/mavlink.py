@@ -14,6 +14,7 @@ import hashlib
 import hmac
 import math
 import os
+import struct
 import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import TYPE_CHECKING, Any
@@ -64,7 +65,10 @@ COMMAND_MESSAGE_IDS = frozenset(
         mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
         mavlink.MAVLINK_MSG_ID_COMMAND_INT,
         mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_SET_PITCHYAW,
+        mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_SET_ATTITUDE,
         mavlink.MAVLINK_MSG_ID_PARAM_SET,
+        mavlink.MAVLINK_MSG_ID_MISSION_COUNT,
+        mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
         mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
     }
 )
@@ -305,6 +309,123 @@ def controller_param_value(controller: str) -> float:
     """KURL_CTRL value of a controller name or alias; -1 for a name this build does not know."""
     name = CONTROLLER_ALIASES.get(controller.lower(), controller.lower())
     return float(CONTROLLER_NAMES.index(name)) if name in CONTROLLER_NAMES else -1.0
+
+
+# ---- parameter values on the wire ------------------------------------------------------------------------------------
+# PARAM_VALUE/PARAM_SET carry every value in a float field. KURL encodes integer parameters byte-wise (the value's bytes
+# in the float's, MAVLink's default and what QGroundControl decodes for non-ArduPilot autopilots) and says so in
+# AUTOPILOT_VERSION (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
+CONTROLLER_PARAM_TYPE = mavlink.MAV_PARAM_TYPE_INT8
+_PARAM_FORMATS = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "<Bxxx", mavlink.MAV_PARAM_TYPE_INT8: "<bxxx",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<Hxx", mavlink.MAV_PARAM_TYPE_INT16: "<hxx",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}  # fmt: skip
+PARAM_INTEGER_RANGES = {
+    kind: (-(2 ** (8 * struct.calcsize(f) - 1)), 2 ** (8 * struct.calcsize(f) - 1) - 1)
+    if f[1].islower() else (0, 2 ** (8 * struct.calcsize(f)) - 1)
+    for kind, f in ((k, v.replace("x", "")) for k, v in _PARAM_FORMATS.items())
+}  # fmt: skip
+
+
+def is_integer_param(param_type: int) -> bool:
+    return param_type in _PARAM_FORMATS
+
+
+def encode_param_value(value: float, param_type: int) -> float:
+    """The PARAM_VALUE/PARAM_SET float for `value` of `param_type`: byte-wise for integers, the value for REAL32.
+    ValueError for an integer type that cannot hold `value` or a type KURL does not carry (64-bit ones)."""
+    if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
+        return float(value)
+    if param_type not in _PARAM_FORMATS:
+        raise ValueError(f"parameter type {enum_name('MAV_PARAM_TYPE', param_type)} is not supported")
+    low, high = PARAM_INTEGER_RANGES[param_type]
+    if not (math.isfinite(value) and value == int(value) and low <= value <= high):
+        raise ValueError(f"{value} is not a {enum_name('MAV_PARAM_TYPE', param_type)}")
+    return struct.unpack("<f", struct.pack(_PARAM_FORMATS[param_type], int(value)))[0]
+
+
+def decode_param_value(raw: float, param_type: int) -> float:
+    """The value a PARAM_VALUE/PARAM_SET float of `param_type` carries (inverse of encode_param_value); NaN for a type
+    KURL does not carry. Never raises: the float comes from a peer.
+
+    An 8- or 16-bit integer encoded byte-wise leaves the float's upper bytes zero, which a C-cast nonzero integer never
+    does (its exponent is there): such a value is read as the C-cast number it is, so a ground station that casts
+    (ArduPilot's convention) still sets the value it means.
+    """
+    if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
+        return float(raw)
+    fmt = _PARAM_FORMATS.get(param_type)
+    if fmt is None:
+        return math.nan
+    try:
+        data = struct.pack("<f", raw)
+    except (OverflowError, struct.error, TypeError):
+        return math.nan
+    if any(data[struct.calcsize(fmt.replace("x", "")) :]):
+        low, high = PARAM_INTEGER_RANGES[param_type]
+        return float(raw) if math.isfinite(raw) and raw == int(raw) and low <= raw <= high else math.nan
+    return float(struct.unpack(fmt, data)[0])
+
+
+def yaw_frame(flags: int) -> str:
+    """"earth" or "vehicle": the frame of a gimbal manager command's yaw. YAW_IN_EARTH_FRAME / YAW_IN_VEHICLE_FRAME
+    say it; without either the older rule applies: YAW_LOCK means earth frame."""
+    if flags & mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME:
+        return "earth"
+    if flags & mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME:
+        return "vehicle"
+    return "earth" if flags & mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK else "vehicle"
+
+
+def command_params(msg: mavlink.MAVLink_message) -> tuple[float, ...]:
+    """The seven parameters of a COMMAND_LONG or COMMAND_INT (which carries params 5-7 as x, y, z)."""
+    if msg.get_type() == "COMMAND_LONG":
+        return (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    return (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+
+
+# ---- PROTOCOL_VERSION (300) ------------------------------------------------------------------------------------------
+class MAVLink_protocol_version_message(mavlink.MAVLink_message):  # noqa: N801 (pymavlink's naming)
+    """PROTOCOL_VERSION, which this pymavlink's `common` lacks (the standard has since deprecated it) while ground
+    stations still ask for it when they connect; laid out as the message definition gives it (CRC extra 217)."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    fieldnames = ["version", "min_version", "max_version", "spec_version_hash", "library_version_hash"]
+    ordered_fieldnames = fieldnames
+    fieldtypes = ["uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: dict[str, str] = {}
+    fieldenums_by_name: dict[str, str] = {}
+    fieldunits_by_name: dict[str, str] = {}
+    native_format = bytearray(b"<HHHBB")
+    orders = [0, 1, 2, 3, 4]
+    lengths = [1, 1, 1, 8, 8]
+    array_lengths = [0, 0, 0, 8, 8]
+    crc_extra = 217
+    unpacker = struct.Struct("<HHH8B8B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(
+        self, version: int, min_version: int, max_version: int, spec_version_hash: Any = (0,) * 8,
+        library_version_hash: Any = (0,) * 8,
+    ) -> None:  # fmt: skip
+        super().__init__(self.id, self.msgname)
+        self._fieldnames = self.fieldnames
+        self._instance_field, self._instance_offset = self.instance_field, self.instance_offset
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+        self.spec_version_hash, self.library_version_hash = list(spec_version_hash), list(library_version_hash)
+
+    def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
+        fields = self.unpacker.pack(
+            self.version, self.min_version, self.max_version, *self.spec_version_hash, *self.library_version_hash
+        )
+        return self._pack(mav, self.crc_extra, fields, force_mavlink1=force_mavlink1)
+
+
+MAVLINK_MSG_ID_PROTOCOL_VERSION = MAVLink_protocol_version_message.id
+mavlink.mavlink_map.setdefault(MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message)  # parsers decode it
 
 
 def controller_label(param_value: float) -> str:

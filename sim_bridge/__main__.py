@@ -199,6 +199,10 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
     if rtf_of(args) is not None and not math.isfinite(rtf_of(args)):
         raise ValueError(f"--rtf must be a finite real-time factor, got {args.rtf}")
     check_mavlink_url(net.mavlink_out)
+    if net.mavlink_out and net.mavlink_out != "none":
+        from kurl_msgs.mavlink import signing_key_from
+
+        signing_key_from(None)  # a $KURL_MAVLINK_KEY that is set must be a valid key (ValueError says why)
     _finite_number("wind", args.wind)
     _finite_number("wind-from", args.wind_from)
     if args.seed < 0:
@@ -231,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     recorder = RunRecorder(out_dir, cfg)
     jsb_dir = tempfile.mkdtemp(prefix="kurl-jsbsim-")
     sim = Simulator(cfg, output_dir=jsb_dir, wind_kt=args.wind, wind_from_deg=args.wind_from)
-    autopilot = _autopilot_link(cfg)
+    autopilot = _autopilot_link(cfg, sim.uav)
     dt = cfg.time.control_period_s
     steps = cfg.time.episode_steps
     counts = RealtimeCounts()
@@ -343,13 +347,15 @@ def zenoh_transport(endpoint: str, zenoh_extra: dict[str, Any]) -> str:
     return protocol + (" + access control" if "access_control" in zenoh_extra else "")
 
 
-def _autopilot_link(cfg: KurlConfig):
+def _autopilot_link(cfg: KurlConfig, aircraft):
+    """The autopilot on MAVLink; its parameters retune `aircraft`. Signed with $KURL_MAVLINK_KEY when it is set."""
     url = cfg.network.mavlink_out
     if not url or url == "none":
         return None
+    from kurl_msgs.mavlink import signing_key_from
     from sim_bridge.mavlink_autopilot import AutopilotLink
 
-    return AutopilotLink(url)
+    return AutopilotLink(url, signing_key=signing_key_from(None), aircraft=aircraft)
 
 
 def _sleep_until(deadline: float | None) -> None:

@@ -165,7 +165,11 @@ class JsbsimUav:
         self.aircraft = aircraft or cfg.uav.aircraft
         self.clockwise = clockwise
         self.gains = gains or AutopilotGains()
+        # the targets the autopilot flies, from the configuration until a ground station retunes them (`retarget`)
         self.radius_m = cfg.uav.standoff_radius_m
+        self.altitude_agl_m = cfg.uav.altitude_agl_m
+        self.airspeed_mps = cfg.uav.airspeed_mps
+        self.max_bank_deg = cfg.uav.max_bank_deg
         self.dt_s = cfg.time.physics_dt_s
         self.substeps = cfg.time.substeps
         self.episode = -1  # index of the current episode (resets so far − 1)
@@ -247,7 +251,7 @@ class JsbsimUav:
         wind_fps = wind_kt * KT_TO_MPS * M_TO_FT
         wind_from = math.radians(wind_from_deg)
         wind_n_fps, wind_e_fps = -wind_fps * math.cos(wind_from), -wind_fps * math.sin(wind_from)
-        air_fps = self.cfg.uav.airspeed_mps * M_TO_FT
+        air_fps = self.airspeed_mps * M_TO_FT
 
         if not self._fresh:
             self._load_model()
@@ -257,7 +261,7 @@ class JsbsimUav:
         fdm["ic/terrain-elevation-ft"] = HOME_GROUND_MSL_M * M_TO_FT
         fdm["ic/lat-geod-deg"] = lat
         fdm["ic/long-gc-deg"] = lon
-        fdm["ic/h-agl-ft"] = self.cfg.uav.altitude_agl_m * M_TO_FT
+        fdm["ic/h-agl-ft"] = self.altitude_agl_m * M_TO_FT
         # The order matters: JSBSim's initial condition keeps the ground velocity when the wind changes,
         # so wind first, then the attitude, then the ground velocity = air velocity along the heading + wind.
         # (Trimming with ic/vt-kts after the wind leaves a large sideslip that the full trim cannot remove.)
@@ -276,8 +280,8 @@ class JsbsimUav:
             fdm["simulation/do_simple_trim"] = 1
         except jsbsim.TrimFailureError as exc:
             raise RuntimeError(
-                f"JSBSim cannot trim {self.aircraft} for level flight at {self.cfg.uav.airspeed_mps} m/s and "
-                f"{self.cfg.uav.altitude_agl_m} m AGL (wind {wind_kt} kt): choose another airspeed or aircraft"
+                f"JSBSim cannot trim {self.aircraft} for level flight at {self.airspeed_mps} m/s and "
+                f"{self.altitude_agl_m} m AGL (wind {wind_kt} kt): choose another airspeed or aircraft"
             ) from exc
         for i in range(self._engines):
             rpm = fdm[f"propulsion/engine[{i}]/engine-rpm"]
@@ -296,6 +300,21 @@ class JsbsimUav:
         return self.kinematics
 
     # -- flight ------------------------------------------------------------------------------------
+
+    def retarget(
+        self, *, radius_m: float | None = None, altitude_agl_m: float | None = None,
+        airspeed_mps: float | None = None, max_bank_deg: float | None = None,
+    ) -> None:  # fmt: skip
+        """New targets for the guidance and the inner loops, flown from the next physics step (and trimmed for at the
+        next reset); None keeps a target. The caller checks the values (the autopilot's parameter limits)."""
+        if radius_m is not None:
+            self.radius_m = float(radius_m)
+        if altitude_agl_m is not None:
+            self.altitude_agl_m = float(altitude_agl_m)
+        if airspeed_mps is not None:
+            self.airspeed_mps = float(airspeed_mps)
+        if max_bank_deg is not None:
+            self.max_bank_deg = float(max_bank_deg)
 
     def step(self, target_pos: np.ndarray, target_vel: np.ndarray) -> UavKinematics:
         """One control period: the guidance update, then `substeps` physics steps of the inner loops."""
@@ -335,13 +354,13 @@ class JsbsimUav:
             desired_course,
             math.hypot(vn, ve),
             guidance.course_rate_rad_s,
-            math.radians(self.cfg.uav.max_bank_deg),
+            math.radians(self.max_bank_deg),
             g.course_per_s,
         )
         aileron = trim.aileron + g.roll_kp * (bank_cmd - phi) - g.roll_kd * self._p.get_double_value()
 
         # altitude → climb rate → flight-path angle → pitch → elevator (positive elevator pitches down)
-        altitude_error = self.cfg.uav.altitude_agl_m - self._agl.get_double_value() * FT_TO_M
+        altitude_error = self.altitude_agl_m - self._agl.get_double_value() * FT_TO_M
         climb_cmd = min(max(g.climb_per_s * altitude_error, -g.max_climb_mps), g.max_climb_mps)
         gamma_error = (climb_cmd - climb) / max(airspeed, 1.0)
         pitch_cmd = trim.pitch_rad + loops.pitch_integral_rad + g.gamma_kp * gamma_error
@@ -352,7 +371,7 @@ class JsbsimUav:
         elevator = trim.elevator - g.pitch_kp * (pitch_cmd - theta) + g.pitch_kd * self._q.get_double_value()
 
         # airspeed → throttle
-        speed_error = self.cfg.uav.airspeed_mps - airspeed
+        speed_error = self.airspeed_mps - airspeed
         throttle = trim.throttle + loops.throttle_integral + g.speed_kp * speed_error
         if 0.0 < throttle < 1.0:
             loops.throttle_integral += g.speed_ki_per_s * speed_error * dt

@@ -102,8 +102,12 @@ def camera_sample(step: int, t_s: float, coasting: range = range(0)) -> CameraSa
 
 
 def drive_vehicle(autopilot, camera, steps: int, *, start_step: int = 0, coasting: range = range(0), dt_s: float = 0.1,
-                  pace_s: float = 0.0, controller: str = "onnx", poll: bool = True) -> list:  # fmt: skip
-    """Run `steps` control steps of fake flight through the two link classes; returns the commands polled."""
+                  pace_s: float = 0.0, controller: str = "onnx", poll: bool = True,
+                  gimbal_mode: str = "track") -> list:  # fmt: skip
+    """Run `steps` control steps of fake flight through the two link classes; returns the commands polled.
+
+    In gimbal mode "track" the tracker reports tracking (or coasting); in "hold" or "manual" the operator has the
+    gimbal and the tracker is idle, as on the onboard controller."""
     polled = []
     for step in range(start_step, start_step + steps):
         t_s = step * dt_s
@@ -112,8 +116,9 @@ def drive_vehicle(autopilot, camera, steps: int, *, start_step: int = 0, coastin
         sample = camera_sample(step, t_s, coasting)
         camera.update(
             sim_time_us, pitch_deg=sample.pitch_deg, yaw_deg=sample.yaw_deg, roll_deg=0.0, zoom=sample.zoom,
-            tracking=sample.tracking, target_x_norm=0.5, target_y_norm=0.5,
+            tracking=sample.tracking if gimbal_mode == "track" else "idle", target_x_norm=0.5, target_y_norm=0.5,
             recognition_prob=sample.recognition_prob, cle_px=sample.cle_px, loop_time_us=180.0, controller=controller,
+            gimbal_mode=gimbal_mode,
         )  # fmt: skip
         if poll:
             polled.extend(camera.poll())

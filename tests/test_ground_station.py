@@ -354,7 +354,7 @@ def test_cli_cmd_waits_for_the_ack_and_times_out_clearly():
     step = 0
     try:
         while cmd.poll() is None and step < 2000:
-            polled += drive_vehicle(autopilot, camera, 1, start_step=step)
+            polled += drive_vehicle(autopilot, camera, 1, start_step=step, gimbal_mode="hold")  # operator's zoom
             step += 1
             time.sleep(0.01)
         stdout, stderr = cmd.communicate(timeout=10)

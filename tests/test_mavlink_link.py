@@ -33,6 +33,8 @@ from kurl_msgs.mavlink import (
     char_field,
     controller_label,
     controller_param_value,
+    decode_param_value,
+    encode_param_value,
     enum_name,
     euler_deg_to_quaternion,
     mavlink,
@@ -79,11 +81,17 @@ def of_type(packets: list[Packet], kind: str) -> list:
     return [p.msg for p in packets if p.msg.get_type() == kind]
 
 
+def of_kind(messages: list, kind: str) -> list:
+    return [m for m in messages if m.get_type() == kind]
+
+
 def announce(camera: CameraComponent, sim_time_us: int = 0, tracking: str = "idle") -> None:
-    """One control step of camera telemetry (its heartbeat teaches the ground station the camera's address)."""
+    """One control step of camera telemetry (its heartbeat teaches the ground station the camera's address); while
+    tracking the tracker is in charge (mode "track"), else the operator holds the gimbal."""
     camera.update(
         sim_time_us, pitch_deg=-12.0, yaw_deg=40.0, roll_deg=0.0, zoom=50.0, tracking=tracking, target_x_norm=0.5,
         target_y_norm=0.5, recognition_prob=0.2, cle_px=3.0, loop_time_us=150.0, controller="pid",
+        gimbal_mode="track" if tracking in ("tracking", "coasting") else "hold",
     )  # fmt: skip
 
 
@@ -247,7 +255,10 @@ def test_autopilot_sends_a_real_autopilots_stream_on_sim_time(ground, dt_s):
     packets = collect(ground)
     autopilot.close()
     counts = Counter(p.msg.get_type() for p in packets)
-    assert counts == {"HEARTBEAT": 10, "SYS_STATUS": 10, "GLOBAL_POSITION_INT": 100, "ATTITUDE": 100, "VFR_HUD": 100}
+    assert counts == {
+        "HEARTBEAT": 10, "SYS_STATUS": 10, "BATTERY_STATUS": 10, "HOME_POSITION": 1, "GLOBAL_POSITION_INT": 100,
+        "ATTITUDE": 100, "VFR_HUD": 100,
+    }  # fmt: skip
     assert {(p.msg.get_srcSystem(), p.msg.get_srcComponent()) for p in packets} == {(1, 1)}
     heartbeat = of_type(packets, "HEARTBEAT")[0]
     assert heartbeat.type == mavlink.MAV_TYPE_FIXED_WING and heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -272,7 +283,16 @@ def test_autopilot_sends_a_real_autopilots_stream_on_sim_time(ground, dt_s):
     state = TelemetryState()
     for p in packets:
         state.apply(p.msg, p.wall_us / 1e6)
-    assert state.components[(1, 1)].lost == 0 and state.components[(1, 1)].received == 320
+    assert state.components[(1, 1)].lost == 0 and state.components[(1, 1)].received == 331
+    # the payload battery: a 4S pack a ground station shows as such, draining at the payload's load
+    status, battery = of_type(packets, "SYS_STATUS")[-1], of_type(packets, "BATTERY_STATUS")[-1]
+    assert status.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    assert 14_000 < status.voltage_battery < 16_800 and status.current_battery == 320
+    assert 0 < status.battery_remaining <= 100 and battery.battery_remaining == status.battery_remaining
+    assert battery.voltages[:4] == [round(status.voltage_battery / 4)] * 4 and battery.voltages[4] == 0xFFFF
+    assert battery.current_consumed == round(3.2 * 9.0 / 3.6)  # mAh by the last report, 9 s after the first step
+    home = of_type(packets, "HOME_POSITION")[0]
+    assert (home.latitude, home.longitude, home.altitude) == (360_000_000, -1_150_000_000, 700_000)
 
 
 def test_body_rates_kinematics():
@@ -321,8 +341,9 @@ def test_camera_reports_gimbal_tracking_zoom_and_values(ground):
     assert settings[1].zoomLevel == pytest.approx(zoom_to_percent(50.5, (10.0, 400.0)), abs=1e-4)
     assert settings[-1].zoomLevel == 0.0
     # the active controller, as the KURL_CTRL parameter, when it changes
-    params = [(m.param_id, m.param_value) for m in of_type(packets, "PARAM_VALUE")]
-    assert params == [(CONTROLLER_PARAM, 2.0), (CONTROLLER_PARAM, 1.0)]
+    params = [(m.param_id, decode_param_value(m.param_value, m.param_type)) for m in of_type(packets, "PARAM_VALUE")]
+    assert params == [(CONTROLLER_PARAM, 2.0), (CONTROLLER_PARAM, 1.0)]  # integers travel byte-wise
+    assert of_type(packets, "PARAM_VALUE")[0].param_value == encode_param_value(2, mavlink.MAV_PARAM_TYPE_INT8)
 
 
 def test_long_statustext_is_chunked_and_reassembled(ground):
@@ -350,13 +371,14 @@ def test_ground_station_routes_each_command_to_the_component_it_targets(ground):
     ground.send(stop, 1, 100)
     time.sleep(0.05)
     polled = drive_vehicle(autopilot, camera, 1, start_step=3)
-    assert polled == [OperatorCommand("stop_tracking", {})] and autopilot.dropped_inbound == 0
-    ground.send(stop, 1, 1)  # for the autopilot: the camera must not see it
+    assert polled == [OperatorCommand("stop_tracking", {})]
+    ground.send(stop, 1, 1)  # the camera's command on the autopilot's address: neither acts on it
     time.sleep(0.05)
-    assert drive_vehicle(autopilot, camera, 1, start_step=4) == [] and autopilot.dropped_inbound == 1
+    assert drive_vehicle(autopilot, camera, 1, start_step=4) == []
+    assert autopilot.commands_accepted == autopilot.commands_refused == 0
     acks = of_type(collect(ground), "COMMAND_ACK")
-    assert [(a.command, a.result, a.target_system, a.target_component) for a in acks] == [
-        (mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
+    assert [(a.get_srcComponent(), a.command, a.result, a.target_system, a.target_component) for a in acks] == [
+        (100, mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
     ]
     autopilot.close()
     camera.close()
@@ -410,12 +432,14 @@ def test_command_round_trip_with_ack(ground, request_, expected):
     received: list[Packet] = []
     with CameraLoop(camera) as loop:
         outcome = commands.run_command(ground, request_, timeout_s=3.0, on_packet=lambda m, t: received.append(m))
-        time.sleep(0.05)
+        deadline = time.monotonic() + 2.0  # a requested message follows its acknowledgement
+        while expected is None and time.monotonic() < deadline and not of_kind(received, "CAMERA_INFORMATION"):
+            received += [p.msg for p in ground.receive(0.05)]
     camera.close()
     assert outcome.ok, outcome.message
     assert outcome.attempts == 1
     if expected is None:
-        info = [m for m in received if m.get_type() == "CAMERA_INFORMATION"]
+        info = of_kind(received, "CAMERA_INFORMATION")
         assert info and (info[0].resolution_h, info[0].resolution_v) == (1024, 768)
         assert info[0].flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
         assert loop.commands == []
