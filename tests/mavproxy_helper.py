@@ -141,6 +141,23 @@ class Mavproxy:
     def output(self) -> str:
         return self.stdout_path.read_text(errors="replace")
 
+    def command(self, line: str) -> None:
+        """Type a command at MAVProxy's prompt (an interactive one: `headless_mavproxy(..., interactive=True)`)."""
+        self.process.stdin.write(line.encode() + b"\n")
+        self.process.stdin.flush()
+
+    def wait_output(self, text: str, timeout_s: float, keep_alive=None) -> bool:
+        """Until MAVProxy has printed `text`; `keep_alive()` runs meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and text not in self.output():
+            if self.process.poll() is not None:
+                raise RuntimeError(f"MAVProxy exited with {self.process.returncode}:\n{self.output()}")
+            if keep_alive is not None:
+                keep_alive()
+            else:
+                time.sleep(0.05)
+        return text in self.output()
+
     def detected(self) -> set[tuple[int, int]]:
         return {(int(s), int(c)) for s, c in DETECTED.findall(self.output())}
 
@@ -184,8 +201,10 @@ def mavproxy_available() -> bool:
 
 
 @contextmanager
-def headless_mavproxy(workdir: Path, port: int | None = None) -> Iterator[Mavproxy]:
-    """MAVProxy as a real third-party ground station: daemon, no GUI, listening on udpin:127.0.0.1:PORT."""
+def headless_mavproxy(workdir: Path, port: int | None = None, interactive: bool = False) -> Iterator[Mavproxy]:
+    """MAVProxy as a real third-party ground station: no GUI, listening on udpin:127.0.0.1:PORT; a daemon, or with
+    `interactive` a prompt that `Mavproxy.command` types at. It fetches parameters by the parameter protocol: the
+    vehicle offers no MAVLink FTP (its AUTOPILOT_VERSION does not declare it)."""
     port = port or free_udp_port()
     workdir.mkdir(parents=True, exist_ok=True)
     executable = str(MAVPROXY) if MAVPROXY.exists() else shutil.which("mavproxy.py") or "mavproxy.py"
@@ -193,9 +212,11 @@ def headless_mavproxy(workdir: Path, port: int | None = None) -> Iterator[Mavpro
     stdout_path = workdir / "mavproxy.out"
     with open(stdout_path, "wb") as stdout:
         process = subprocess.Popen(
-            [sys.executable, executable, f"--master=udpin:127.0.0.1:{port}", "--daemon", "--nowait", "--mav20",
-             f"--state-basedir={workdir}", f"--logfile={workdir / 'mp.tlog'}"],
-            cwd=workdir, env=env, stdout=stdout, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            [sys.executable, executable, f"--master=udpin:127.0.0.1:{port}", *([] if interactive else ["--daemon"]),
+             "--nowait", "--mav20", f"--state-basedir={workdir}", f"--logfile={workdir / 'mp.tlog'}",
+             "--cmd=set param_ftp 0"],
+            cwd=workdir, env=env, stdout=stdout, stderr=subprocess.STDOUT,
+            stdin=subprocess.PIPE if interactive else subprocess.DEVNULL,
             start_new_session=True,  # its own process group: stop() signals MAVProxy and nothing else
         )  # fmt: skip
     handle = Mavproxy(process, port, workdir, stdout_path)

@@ -6,12 +6,15 @@ variant against a real `just hil` run (tests/mavproxy_helper.py).
 
 from __future__ import annotations
 
+import re
 import time
 from collections import Counter
 
 import pytest
 
 from firmware_sim.mavlink_camera import CameraComponent
+from kurl_msgs.config import KurlConfig
+from sim_bridge.flight import JsbsimUav
 from sim_bridge.mavlink_autopilot import AutopilotLink
 from tests.mavproxy_helper import drive_vehicle, headless_mavproxy, mavproxy_available
 
@@ -57,3 +60,40 @@ def test_headless_mavproxy_detects_vehicle_and_components_and_logs_them(tmp_path
     assert position.relative_alt == 300_000
     camera_heartbeat = next(m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 100)
     assert camera_heartbeat.type == 30  # MAV_TYPE_CAMERA
+
+
+def test_mavproxy_param_show_lists_the_autopilots_parameters_and_param_set_retunes_the_aircraft(tmp_path):
+    aircraft = JsbsimUav(KurlConfig())
+    with headless_mavproxy(tmp_path / "mavproxy", interactive=True) as mavproxy:
+        url = f"udpout:127.0.0.1:{mavproxy.port}"
+        autopilot, camera = AutopilotLink(url, aircraft=aircraft), CameraComponent(url)
+        step = 0
+
+        def fly() -> None:
+            nonlocal step
+            drive_vehicle(autopilot, camera, 1, start_step=step, pace_s=0.02)
+            step += 1
+
+        fetched = mavproxy.wait_output("Received 4 parameters", 30.0, keep_alive=fly)
+        mavproxy.command("param show *")
+        shown = mavproxy.wait_output("ORBIT_RADIUS_M", 10.0, keep_alive=fly)
+        mavproxy.command("param set ORBIT_ALT_AGL_M 350")
+        retuned = False
+        for _ in range(500):  # until the autopilot has the PARAM_SET (MAVProxy resends until it is echoed)
+            fly()
+            if aircraft.altitude_agl_m == 350.0:
+                retuned = True
+                break
+        output = mavproxy.output()
+        autopilot.close()
+        camera.close()
+    aircraft.close()
+    assert fetched and shown, output
+    # `param show *` prints "NAME value" lines (the first after MAVProxy's prompt); the first of each is the listing
+    shown_lines = re.findall(r"(ORBIT_RADIUS_M|ORBIT_ALT_AGL_M|AIRSPEED_MPS|BANK_LIMIT_DEG) +([-0-9.e]+)$", output, re.M)
+    table = dict(reversed(shown_lines))
+    uav = KurlConfig().uav
+    assert {k: float(v) for k, v in table.items()} == pytest.approx({
+        "ORBIT_RADIUS_M": uav.standoff_radius_m, "ORBIT_ALT_AGL_M": 300.0, "AIRSPEED_MPS": 45.0, "BANK_LIMIT_DEG": 25.0,
+    })  # fmt: skip
+    assert retuned and autopilot.parameters.value("ORBIT_ALT_AGL_M") == 350.0
