@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -16,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_sim.gimbal_manager import GimbalControl
 from firmware_sim.mavlink_camera import CameraComponent, OperatorCommand
 from ground_station import commands
 from ground_station.link import GroundLink, Packet
@@ -24,6 +26,7 @@ from kurl_msgs.mavlink import (
     CONTROLLER_ALIASES,
     CONTROLLER_NAMES,
     CONTROLLER_PARAM,
+    PARAM_INTEGER_RANGES,
     SIGNING_EPOCH_S,
     SIGNING_KEY_ENV,
     TRACKING_STATES,
@@ -47,6 +50,7 @@ from kurl_msgs.mavlink import (
     tracking_status_flags,
     zoom_to_percent,
 )
+from kurl_msgs.mavlink_services import MessageSchedule
 from sim_bridge.mavlink_autopilot import AutopilotLink, body_rates
 from tests.mavproxy_helper import AIRSPEED_MPS, ORBIT_RADIUS_M, REPO, camera_sample, drive_vehicle, fake_uav
 
@@ -581,3 +585,101 @@ def test_camera_counts_malformed_packets_and_keeps_working(ground):
     camera.close()
     assert polled == [OperatorCommand("stop_tracking", {})]
     assert camera.malformed >= 2
+
+
+# ---- parameters, message rates, gimbal control ------------------------------------------------------------------------
+@pytest.mark.parametrize("param_type", sorted(PARAM_INTEGER_RANGES))
+def test_integer_parameters_travel_byte_wise_and_a_cast_value_is_read_as_meant(param_type):
+    low, high = PARAM_INTEGER_RANGES[param_type]
+    for value in (low, -1 if low < 0 else 0, 0, 1, 2, high):
+        raw = encode_param_value(value, param_type)
+        assert decode_param_value(raw, param_type) == value
+        width = 1 if high <= 0xFF else 2 if high <= 0xFFFF else 4
+        data = struct.pack("<f", raw)  # the value's own bytes first, the rest zero
+        assert data[:width] == struct.pack("<q", value)[:width] and not any(data[width:])
+    with pytest.raises(ValueError):
+        encode_param_value(high + 1, param_type)
+    with pytest.raises(ValueError):
+        encode_param_value(0.5, param_type)
+    if high <= 0xFFFF:  # 8 and 16 bits: a C-cast number has bytes a byte-wise one never has
+        assert decode_param_value(float(min(high, 100)), param_type) == min(high, 100)
+        assert math.isnan(decode_param_value(0.5, param_type)) and math.isnan(decode_param_value(math.inf, param_type))
+    assert encode_param_value(2.5, mavlink.MAV_PARAM_TYPE_REAL32) == 2.5
+
+
+def test_message_schedule_follows_set_message_interval():
+    schedule = MessageSchedule({33: 100_000, 242: None}, step_us=100_000)
+    due = [t for t in range(0, 2_000_000, 100_000) if schedule.due(33, t)]
+    assert len(due) == 20 and not any(schedule.due(242, t) for t in range(0, 500_000, 100_000))
+    assert schedule.set_interval(33, 500_000) and schedule.interval_us(33) == 500_000
+    assert [t for t in range(2_000_000, 4_000_000, 100_000) if schedule.due(33, t)] == [2_000_000, 2_500_000, 3_000_000,
+                                                                                       3_500_000]  # fmt: skip
+    assert schedule.set_interval(33, 20_000) and schedule.interval_us(33) == 100_000  # at most once per step
+    assert schedule.set_interval(33, -1) and schedule.interval_us(33) == -1 and not schedule.due(33, 5_000_000)
+    assert schedule.set_interval(33, 0) and schedule.interval_us(33) == 100_000
+    assert schedule.set_interval(242, 1_000_000) and schedule.due(242, 0)
+    for bad in (-5.0, math.nan, math.inf):
+        assert not schedule.set_interval(33, bad) and schedule.interval_us(33) == 100_000
+    assert not schedule.set_interval(30, 0) and schedule.interval_us(30) == 0  # not streamed here: "not available"
+
+
+def test_gimbal_control_is_taken_released_and_guards_pointing():
+    control = GimbalControl()
+    qgc, other = (255, 190), (254, 190)
+    assert control.may_point(qgc) and control.may_point(other)  # nobody in control: anyone
+    assert control.configure((255, 190, -1, -1), qgc) and control.primary == qgc and control.secondary == (0, 0)
+    assert control.may_point(qgc) and not control.may_point(other)
+    assert control.configure((-1, -1, -2, -2), other) and control.secondary == other and control.may_point(other)
+    assert control.configure((-3, -3, -1, -1), other) and control.primary == qgc  # only the holder releases
+    assert control.configure((-3, -3, -3, -3), qgc) and control.primary == (0, 0) and control.secondary == other
+    for bad in ((300, 1, -1, -1), (math.nan, 1, -1, -1), (1.5, 1, -1, -1), (-3, 5, -1, -1)):
+        assert not control.configure(bad, qgc) and control.primary == (0, 0)
+
+
+def test_other_ground_station_in_control_is_refused_and_set_attitude_carries_roll_and_frame(ground):
+    camera = CameraComponent(url_of(ground))
+    announce(camera)  # the camera's first datagram gives its socket the port the other station sends to
+    other = GroundLink(f"udpout:127.0.0.1:{camera.local_address[1]}", system_id=254)
+
+    def set_attitude(link: GroundLink, roll: float, pitch: float, yaw: float, flags: int) -> None:
+        q = euler_deg_to_quaternion(roll, pitch, yaw)
+        link.send(mavlink.MAVLink_gimbal_manager_set_attitude_message(1, 100, flags, 1, q, *[math.nan] * 3), 1, 100)
+
+    with CameraLoop(camera) as loop:
+        take = commands._command_long(1, 100, mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -2, -2, -1, -1, 0, 0, 1)
+        other.send(take.build(0), 1, 100)  # the other station (254) takes primary control
+        assert commands.run_command(ground, commands.point_gimbal(-10.0, 30.0), timeout_s=3.0).reply.result == (
+            mavlink.MAV_RESULT_DENIED
+        )
+        set_attitude(other, 5.0, -20.0, 15.0, mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not loop.commands:
+            time.sleep(0.01)
+    camera.close()
+    other.close()
+    assert camera.control.primary == (254, 190)
+    assert [c.kind for c in loop.commands] == ["set_pitch_yaw"]
+    values = loop.commands[0].values
+    assert values["frame"] == "vehicle"
+    assert (values["roll_deg"], values["pitch_deg"], values["yaw_deg"]) == pytest.approx((5.0, -20.0, 15.0), abs=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("raw", "param_type"),
+    [(encode_param_value(1, mavlink.MAV_PARAM_TYPE_INT8), mavlink.MAV_PARAM_TYPE_INT8),
+     (1.0, mavlink.MAV_PARAM_TYPE_REAL32), (1.0, mavlink.MAV_PARAM_TYPE_INT8)],
+    ids=["byte_wise", "sent_as_real32", "c_cast"],
+)  # fmt: skip
+def test_controller_choice_is_set_whatever_the_ground_stations_integer_convention(ground, raw, param_type):
+    camera = CameraComponent(url_of(ground))
+    request = commands.select_controller("kalman")
+    request = commands.OperatorRequest(
+        "PARAM_SET KURL_CTRL=1",
+        lambda _c: mavlink.MAVLink_param_set_message(1, 100, CONTROLLER_PARAM.encode(), raw, param_type),
+        request.answer, request.accepted, request.describe_answer,
+    )  # fmt: skip
+    with CameraLoop(camera) as loop:
+        outcome = commands.run_command(ground, request, timeout_s=3.0)
+    camera.close()
+    assert outcome.ok, outcome.message
+    assert loop.commands == [OperatorCommand("select_controller", {"controller": "kalman"})]
