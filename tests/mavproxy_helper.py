@@ -173,6 +173,23 @@ class Mavproxy:
                 time.sleep(0.05)
         return self.detected()
 
+    def wait_logged(self, wanted: set[tuple[int, int, str]], timeout_s: float, keep_alive=None) -> bool:
+        """Until MAVProxy's own tlog holds a message of each (system, component, type); `keep_alive()` runs meanwhile."""
+        deadline = time.monotonic() + timeout_s
+        while not wanted <= self.logged():
+            if time.monotonic() > deadline:
+                return False
+            if keep_alive is not None:
+                keep_alive()
+            else:
+                time.sleep(0.05)
+        return True
+
+    def logged(self) -> set[tuple[int, int, str]]:
+        if not self.tlog.exists():
+            return set()
+        return {(m.get_srcSystem(), m.get_srcComponent(), m.get_type()) for m in self.tlog_messages()}
+
     def stop(self, timeout_s: float = 10.0) -> int:
         """SIGTERM (MAVProxy's clean shutdown, which closes its tlog), then SIGKILL if it hangs."""
         if self.process.poll() is None:

@@ -288,7 +288,9 @@ def test_only_signed_commands_move_the_real_firmware(tmp_path):
             assert attempt(None) == [] and attempt(OTHER_KEY) == []
             refused_modes = set(modes)
             acks = attempt(KEY)
-            time.sleep(0.2)
+            deadline = time.monotonic() + 10.0  # until the simulator side has a command of the new mode
+            while not (modes and modes[-1] == GimbalMode.HOLD) and time.monotonic() < deadline:
+                time.sleep(0.01)
         finally:
             done.set()
             loop.join(5)

@@ -513,7 +513,12 @@ def test_recorder_keeps_recording_through_random_bytes(tmp_path):
                     camera.statustext(f"still here {sent}")
                     sent += 1
                     time.sleep(0.005)  # noise at ~4,000 datagrams/s: more than a link carries, within UDP buffers
-            time.sleep(0.5)
+            last = f"still here {sent - 1}"
+            deadline = time.monotonic() + 30  # until the recorder has written the last text (it records per datagram)
+            while time.monotonic() < deadline and not any(
+                r.msg.get_type() == "STATUSTEXT" and r.msg.text == last for r in read_tlog(path).records[before:]
+            ):
+                time.sleep(0.05)
         recorder.send_signal(signal.SIGTERM)
         _, err = recorder.communicate(timeout=20)
     finally:

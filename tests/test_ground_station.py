@@ -246,7 +246,7 @@ def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
         flight.fly(100, pace_s=0.0)
         last_step = flight.step - 1
         # everything sent is in the file before the signal: flushed per datagram, readable while recording
-        assert wait_for(lambda: _settled(path), 10.0)
+        assert wait_for(lambda: _holds_step(path, last_step), 10.0)
         before = read_tlog(path)
         recorder.send_signal(stop_signal)
         _, stderr = recorder.communicate(timeout=10)
@@ -269,11 +269,11 @@ def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
         assert recorder.returncode == 0 and f"recorded {len(after.records)} messages" in stderr
 
 
-def _settled(path: Path) -> bool:
-    """The file stopped growing for a moment (the last datagram is in)."""
-    size = path.stat().st_size
-    time.sleep(0.15)
-    return path.stat().st_size == size
+def _holds_step(path: Path, step: int) -> bool:
+    """The recording has both components' datagrams of control step `step` (the recorder writes whole datagrams)."""
+    stamped = {(r.msg.get_srcComponent(), r.msg.time_boot_ms) for r in read_tlog(path).records
+               if hasattr(r.msg, "time_boot_ms")}  # fmt: skip
+    return {(1, step * 100), (100, step * 100)} <= stamped
 
 
 def test_random_bytes_on_the_ground_station_port_do_not_crash_it(tmp_path):

@@ -59,16 +59,22 @@ def test_missing_controller_is_a_clear_error(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_controller_dying_mid_run_is_a_clear_error(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kalman", "--endpoint", endpoint,
-                           "--mavlink-out", "none", "--inject-delay-ms", "20"])
-    sim = subprocess.Popen(
-        [PY, "-m", "sim_bridge", "--steps", "400", "--endpoint", endpoint, "--lockstep-timeout", "2",
-         "--mavlink-out", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    import time
+    from ground_station.link import GroundLink
 
-    time.sleep(3.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with GroundLink("udpin:127.0.0.1:0") as ground:  # the controller's camera component speaks once commands flow
+        fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kalman", "--endpoint", endpoint,
+                               "--mavlink-out", f"udpout:127.0.0.1:{ground.local_address[1]}", "--inject-delay-ms", "20"])
+        sim = subprocess.Popen(
+            [PY, "-m", "sim_bridge", "--steps", "400", "--endpoint", endpoint, "--lockstep-timeout", "2",
+             "--peer-timeout", "90", "--mavlink-out", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        import time
+
+        # kill it mid-run, not before the pair is in lockstep (a cold start can take longer than any fixed wait)
+        deadline = time.monotonic() + 90.0
+        while not any(p.msg.get_type() == "HEARTBEAT" for p in ground.receive(0.5)):
+            assert sim.poll() is None and time.monotonic() < deadline, "the pair never got into lockstep"
     fw.kill()
     fw.wait()
     _, err = sim.communicate(timeout=60)

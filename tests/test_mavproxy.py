@@ -7,7 +7,6 @@ variant against a real `just hil` run (tests/mavproxy_helper.py).
 from __future__ import annotations
 
 import re
-import time
 from collections import Counter
 
 import pytest
@@ -24,6 +23,13 @@ pytestmark = [
 ]
 
 
+AUTOPILOT_KINDS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "HOME_POSITION", "GLOBAL_POSITION_INT", "ATTITUDE",
+                   "VFR_HUD")  # fmt: skip
+CAMERA_KINDS = ("HEARTBEAT", "GIMBAL_DEVICE_ATTITUDE_STATUS", "CAMERA_TRACKING_IMAGE_STATUS", "CAMERA_SETTINGS",
+                "NAMED_VALUE_FLOAT", "GIMBAL_MANAGER_STATUS")  # fmt: skip
+LOGGED = {(1, 1, k) for k in AUTOPILOT_KINDS} | {(1, 100, k) for k in CAMERA_KINDS}
+
+
 def test_headless_mavproxy_detects_vehicle_and_components_and_logs_them(tmp_path):
     with headless_mavproxy(tmp_path / "mavproxy") as mavproxy:
         url = f"udpout:127.0.0.1:{mavproxy.port}"
@@ -38,23 +44,21 @@ def test_headless_mavproxy_detects_vehicle_and_components_and_logs_them(tmp_path
 
         detected = mavproxy.wait_detected({(1, 1), (1, 100)}, timeout_s=25.0, keep_alive=fly)
         fly(60)  # a little more telemetry after detection, so its log holds a bit of everything
+        logged = mavproxy.wait_logged(LOGGED, 20.0, keep_alive=fly)  # MAVProxy has written what it received
         autopilot.close()
         camera.close()
-        time.sleep(0.3)
         exit_code = mavproxy.stop()
         output = mavproxy.output()
         messages = mavproxy.tlog_messages()
 
     assert {(1, 1), (1, 100)} <= detected, output
+    assert logged, f"MAVProxy's tlog lacks {LOGGED - mavproxy.logged()}"
     assert "online system 1" in output
     # a clean shutdown on SIGTERM (MAVProxy unloads its modules, then always exits with status 1), not a kill
     assert exit_code >= 0 and "Unloading module link" in output, output
     by_component = Counter((m.get_srcSystem(), m.get_srcComponent(), m.get_type()) for m in messages)
-    for kind in ("HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD"):
-        assert by_component[(1, 1, kind)] > 0, kind
-    for kind in ("HEARTBEAT", "GIMBAL_DEVICE_ATTITUDE_STATUS", "CAMERA_TRACKING_IMAGE_STATUS", "CAMERA_SETTINGS",
-                 "NAMED_VALUE_FLOAT"):  # fmt: skip
-        assert by_component[(1, 100, kind)] > 0, kind
+    for key in LOGGED:
+        assert by_component[key] > 0, key
     # decoded by pymavlink with their values intact (MAVLink 2 ids > 255 included)
     position = next(m for m in messages if m.get_type() == "GLOBAL_POSITION_INT")
     assert position.relative_alt == 300_000

@@ -136,7 +136,12 @@ def run_secured(tmp: Path, pki: dict[str, TlsIdentity], name: str, acl: bool, in
                 peers = [Peer(endpoint, pki["intruder"]), Peer(endpoint, pki["forged"])]
                 for peer in peers:
                     peer.flood(STEPS)
-                time.sleep(1.0)  # the intruders are connected and flooding before the controller comes
+                # before the controller comes, the intruder whose certificate our CA signed is connected to the
+                # simulator and flooding (the forged one never connects: that is the point)
+                deadline = time.monotonic() + 60.0
+                while not (peers[0].session.info.peers_zid() and peers[0].sent) and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert peers[0].session.info.peers_zid(), "the intruder never reached the simulator"
             children.append(subprocess.Popen(
                 [PY, "-m", "firmware_sim", "--controller", "kalman", "--endpoint", endpoint, "--mavlink-out", "none",
                  *tls_flags(pki["controller"])], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
