@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -569,14 +570,24 @@ def run(args: argparse.Namespace) -> int:
                     _mavlink_step(camera_link, onboard, cfg, args)
         finally:
             token.undeclare()
-            c = onboard.counters
-            fallbacks = int(getattr(onboard.controller, "fallbacks", 0))  # steps the policy's fallback commanded
-            print(f"firmware: stopped; {c.cmds_sent} commands, {c.rx_rejected} rejected, {c.watchdog_trips} watchdog "
-                  f"trips, {c.controller_faults} controller faults, {fallbacks} fallback steps", file=sys.stderr,
-                  flush=True)  # fmt: skip
+            c = final_counters(onboard)
+            print(f"firmware: stopped; {c['commands']} commands, {c['rx_rejected']} rejected, {c['watchdog_trips']} "
+                  f"watchdog trips, {c['controller_faults']} controller faults, {c['fallback_steps']} fallback steps",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            if args.counters_out:
+                Path(args.counters_out).write_text(json.dumps(c) + "\n")
             if camera_link is not None:
                 camera_link.close()
     return 0
+
+
+def final_counters(onboard: OnboardController) -> dict[str, int]:
+    """What the stop line and --counters-out report: commands, rejected payloads, watchdog trips, controller faults and
+    the steps the policy's fallback commanded (0 for controllers without one)."""
+    c = onboard.counters
+    return {"commands": c.cmds_sent, "rx_rejected": c.rx_rejected, "watchdog_trips": c.watchdog_trips,
+            "controller_faults": c.controller_faults,
+            "fallback_steps": int(getattr(onboard.controller, "fallbacks", 0))}  # fmt: skip
 
 
 def _await_uav_state(onboard: OnboardController, uav_inbox: Inbox, camera_payload: bytes, timeout_s: float) -> None:
@@ -682,6 +693,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: failsafe after this many wall-clock seconds without camera states")
     p.add_argument("--mavlink-out", default=None)
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex digits (or KURL_MAVLINK_KEY)")
+    p.add_argument("--counters-out", default=None, metavar="FILE.json", help="at stop, write the counters here")
     p.add_argument("--inject-delay-ms", type=_finite(False), default=0.0, help="fault injection: delay every command")
     g = p.add_argument_group("Zenoh over mutual TLS (endpoint tls/HOST:PORT)")
     g.add_argument("--tls-ca", default=None, help="CA certificate (PEM) that signed the simulator's certificate")

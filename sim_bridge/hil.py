@@ -87,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         fw += ["--config", str(args.config)]
     if args.rtf or args.realtime:
         fw += ["--rtf", str(args.rtf or 1.0)]
+    counters_path = out / "controller_counters.json"  # the controller's own counts, written when it stops
+    fw += ["--counters-out", str(counters_path)]
     sim = [py, "-m", "sim_bridge", *_passthrough(args), "--endpoint", endpoint, "--out", str(out), "--label", controller,
            "--mavlink-out", mavlink_out]
 
@@ -121,9 +123,16 @@ def main(argv: list[str] | None = None) -> int:
     summary = json.loads(summary_path.read_text())
     summary["hil_wall_seconds"] = round(time.perf_counter() - t0, 3)
     summary["tlog"] = str(out / "flight.tlog") if not args.no_tlog and args.mavlink_out is None else None
+    summary.update(_controller_counts(counters_path))
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
     return rc
+
+
+def _controller_counts(path: Path) -> dict:
+    """fallback_steps, watchdog_trips, controller_faults of the controller (None each if it left no counts)."""
+    counts = json.loads(path.read_text()) if path.exists() else {}
+    return {key: counts.get(key) for key in ("fallback_steps", "watchdog_trips", "controller_faults")}
 
 
 def _stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
@@ -152,6 +161,8 @@ def print_summary(s: dict) -> None:
         ("inFoV / outFoV", f"{s.get('infov', '-')} / {s.get('outfov', '-')}"),
         ("mean p", f("recognition_p_mean", ".3f")),
         ("mean zoom", f("zoom_mean", ".0f")),
+        ("fallback steps / watchdog trips / faults",
+         f"{f('fallback_steps', 'd')} / {f('watchdog_trips', 'd')} / {f('controller_faults', 'd')}"),
         ("sim / wall (s)", f"{f('sim_seconds', '.1f')} / {f('wall_seconds', '.2f')}"),
         ("real-time factor", f"{s['sim_seconds'] / s['wall_seconds']:.0f}x" if s.get("wall_seconds") else "-"),
     ]

@@ -1,0 +1,37 @@
+"""The counts that tell a run's story: `just hil` puts the controller's fallback steps, watchdog trips and controller
+faults in summary.json, from the controller itself (its --counters-out, written as it stops, and its stop line)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from kurl_msgs.config import load_config
+from tests.mavproxy_helper import REPO
+from tests.onnx_fixtures import build_gru_policy
+
+LOSS_START, LOSS_STEPS = 15, 12
+
+
+def test_hil_summary_and_stop_line_count_fallback_steps_watchdog_trips_and_faults(tmp_path):
+    out = tmp_path / "run"
+    hold = np.zeros((4, 5))
+    hold[:, 2] = 50.0  # a policy that holds the gimbal, and answers NaN while the target is lost
+    model = build_gru_policy(tmp_path / "nan_when_lost.onnx", load_config(), nan_output="when_lost", logit_bias=hold)
+    # the signal-loss protocol: for LOSS_STEPS steps the policy's output is refused and its Kalman fallback commands
+    hil = subprocess.run(
+        [sys.executable, "-m", "sim_bridge.hil", "--controller", "onnx", "--model", str(model.path), "--steps", "50",
+         "--loss-start", str(LOSS_START), "--loss-steps", str(LOSS_STEPS), "--out", str(out), "--gcs", "none"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert hil.returncode == 0, hil.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["fallback_steps"], summary["watchdog_trips"], summary["controller_faults"]) == (LOSS_STEPS, 0, 0)
+    assert json.loads((out / "controller_counters.json").read_text()) == {
+        "commands": 50, "rx_rejected": 0, "watchdog_trips": 0, "controller_faults": 0, "fallback_steps": LOSS_STEPS,
+    }  # fmt: skip
+    assert f"50 commands, 0 rejected, 0 watchdog trips, 0 controller faults, {LOSS_STEPS} fallback steps" in hil.stderr
+    assert f"fallback steps / watchdog trips / faults  {LOSS_STEPS} / 0 / 0" in hil.stdout
