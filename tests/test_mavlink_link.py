@@ -683,3 +683,28 @@ def test_controller_choice_is_set_whatever_the_ground_stations_integer_conventio
     camera.close()
     assert outcome.ok, outcome.message
     assert loop.commands == [OperatorCommand("select_controller", {"controller": "kalman"})]
+
+
+def test_a_signing_autopilot_takes_parameter_changes_only_signed(ground):
+    signed = GroundLink("udpin:127.0.0.1:0", signing_key=KEY)
+    autopilot, camera = AutopilotLink(url_of(ground), signing_key=KEY), CameraComponent(url_of(ground))
+    drive_vehicle(autopilot, camera, 1)  # its heartbeat teaches the ground station its address
+    camera.close()
+    collect(ground)
+    address = ground.routes[(1, 1)]
+    for link in (ground, signed):
+        link.routes[(1, 1)] = address
+        link.send(mavlink.MAVLink_param_set_message(1, 1, b"AIRSPEED_MPS", 50.0, mavlink.MAV_PARAM_TYPE_REAL32), 1, 1)
+        time.sleep(0.05)
+        autopilot.poll()
+        if link is ground:
+            assert autopilot.parameters.value("AIRSPEED_MPS") == 45.0 and autopilot.rejected_unsigned == 1
+    assert autopilot.parameters.value("AIRSPEED_MPS") == 50.0 and autopilot.commands_accepted == 1
+    autopilot.close()
+    signed.close()
+
+
+def test_the_simulator_refuses_a_malformed_signing_key_clearly():
+    result = subprocess.run([sys.executable, "-m", "sim_bridge", "--steps", "1"], cwd=REPO, capture_output=True,
+                            text=True, timeout=120, env={**os.environ, SIGNING_KEY_ENV: "abcd"})  # fmt: skip
+    assert result.returncode == 2 and "32 bytes" in result.stderr
