@@ -146,44 +146,33 @@ class Mavproxy:
         self.process.stdin.write(line.encode() + b"\n")
         self.process.stdin.flush()
 
-    def wait_output(self, text: str, timeout_s: float, keep_alive=None) -> bool:
-        """Until MAVProxy has printed `text`; `keep_alive()` runs meanwhile."""
+    def _wait(self, done, timeout_s: float, keep_alive=None) -> bool:
+        """Until `done()`, for at most `timeout_s`; `keep_alive()` (the vehicle's next steps) runs meanwhile."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and text not in self.output():
+        while time.monotonic() < deadline and not done():
             if self.process.poll() is not None:
                 raise RuntimeError(f"MAVProxy exited with {self.process.returncode}:\n{self.output()}")
             if keep_alive is not None:
                 keep_alive()
             else:
                 time.sleep(0.05)
-        return text in self.output()
+        return done()
+
+    def wait_output(self, text: str, timeout_s: float, keep_alive=None) -> bool:
+        """Until MAVProxy has printed `text`."""
+        return self._wait(lambda: text in self.output(), timeout_s, keep_alive)
 
     def detected(self) -> set[tuple[int, int]]:
         return {(int(s), int(c)) for s, c in DETECTED.findall(self.output())}
 
     def wait_detected(self, wanted: set[tuple[int, int]], timeout_s: float, keep_alive=None) -> set[tuple[int, int]]:
-        """Waits until MAVProxy reports every wanted (system, component); `keep_alive()` runs meanwhile."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not wanted <= self.detected():
-            if self.process.poll() is not None:
-                raise RuntimeError(f"MAVProxy exited with {self.process.returncode}:\n{self.output()}")
-            if keep_alive is not None:
-                keep_alive()
-            else:
-                time.sleep(0.05)
+        """Waits until MAVProxy reports every wanted (system, component)."""
+        self._wait(lambda: wanted <= self.detected(), timeout_s, keep_alive)
         return self.detected()
 
     def wait_logged(self, wanted: set[tuple[int, int, str]], timeout_s: float, keep_alive=None) -> bool:
-        """Until MAVProxy's own tlog holds a message of each (system, component, type); `keep_alive()` runs meanwhile."""
-        deadline = time.monotonic() + timeout_s
-        while not wanted <= self.logged():
-            if time.monotonic() > deadline:
-                return False
-            if keep_alive is not None:
-                keep_alive()
-            else:
-                time.sleep(0.05)
-        return True
+        """Until MAVProxy's own tlog holds a message of each (system, component, type)."""
+        return self._wait(lambda: wanted <= self.logged(), timeout_s, keep_alive)
 
     def logged(self) -> set[tuple[int, int, str]]:
         if not self.tlog.exists():
