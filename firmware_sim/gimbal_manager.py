@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from kurl_msgs.config import GimbalConfig
 from kurl_msgs.mavlink import mavlink
 
 # MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE's special values for a system or component id
@@ -41,7 +42,7 @@ class GimbalLimits:
     yaw_deg: tuple[float, float] = (-180.0, 180.0)
 
     @classmethod
-    def from_config(cls, gimbal: object) -> GimbalLimits:
+    def from_config(cls, gimbal: GimbalConfig) -> GimbalLimits:
         return cls(tuple(gimbal.roll_limits_deg), tuple(gimbal.pitch_limits_deg), tuple(gimbal.yaw_limits_deg))
 
     @property

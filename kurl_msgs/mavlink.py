@@ -4,8 +4,9 @@ Three processes speak MAVLink 2 (dialect `common`): the simulator as the autopil
 onboard controller as the gimbal/camera (firmware_sim, 1:100) and the ground station (255:190). They must agree
 on ids, on the signing rule and on how values are encoded, and the simulator may not import the onboard
 computer's package (nor either of them the ground station's), so the common part lives here, in the contract
-package. Like kurl_msgs/bus.py with zenoh, this is the only kurl_msgs module that needs pymavlink: `import
-kurl_msgs` and its other modules stay numpy-only; import this one explicitly. See docs/mavlink.md.
+package. Like kurl_msgs/bus.py with zenoh, this and kurl_msgs.mavlink_services (built on it) are the only kurl_msgs
+modules that need pymavlink: `import kurl_msgs` and its other modules stay numpy-only; import them explicitly. See
+docs/mavlink.md.
 """
 
 from __future__ import annotations
@@ -316,20 +317,17 @@ def controller_param_value(controller: str) -> float:
 # in the float's, MAVLink's default and what QGroundControl decodes for non-ArduPilot autopilots) and says so in
 # AUTOPILOT_VERSION (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
 CONTROLLER_PARAM_TYPE = mavlink.MAV_PARAM_TYPE_INT8
-_PARAM_FORMATS = {
-    mavlink.MAV_PARAM_TYPE_UINT8: "<Bxxx", mavlink.MAV_PARAM_TYPE_INT8: "<bxxx",
-    mavlink.MAV_PARAM_TYPE_UINT16: "<Hxx", mavlink.MAV_PARAM_TYPE_INT16: "<hxx",
-    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
+# integer type -> (struct format of its bytes, little-endian as MAVLink's union holds them, the values it holds)
+_PARAM_INTEGERS = {
+    mavlink.MAV_PARAM_TYPE_UINT8: ("<B", (0, 2**8 - 1)), mavlink.MAV_PARAM_TYPE_INT8: ("<b", (-(2**7), 2**7 - 1)),
+    mavlink.MAV_PARAM_TYPE_UINT16: ("<H", (0, 2**16 - 1)), mavlink.MAV_PARAM_TYPE_INT16: ("<h", (-(2**15), 2**15 - 1)),
+    mavlink.MAV_PARAM_TYPE_UINT32: ("<I", (0, 2**32 - 1)), mavlink.MAV_PARAM_TYPE_INT32: ("<i", (-(2**31), 2**31 - 1)),
 }  # fmt: skip
-PARAM_INTEGER_RANGES = {
-    kind: (-(2 ** (8 * struct.calcsize(f) - 1)), 2 ** (8 * struct.calcsize(f) - 1) - 1)
-    if f[1].islower() else (0, 2 ** (8 * struct.calcsize(f)) - 1)
-    for kind, f in ((k, v.replace("x", "")) for k, v in _PARAM_FORMATS.items())
-}  # fmt: skip
+PARAM_INTEGER_RANGES = {kind: limits for kind, (_, limits) in _PARAM_INTEGERS.items()}
 
 
 def is_integer_param(param_type: int) -> bool:
-    return param_type in _PARAM_FORMATS
+    return param_type in _PARAM_INTEGERS
 
 
 def encode_param_value(value: float, param_type: int) -> float:
@@ -337,12 +335,12 @@ def encode_param_value(value: float, param_type: int) -> float:
     ValueError for an integer type that cannot hold `value` or a type KURL does not carry (64-bit ones)."""
     if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
         return float(value)
-    if param_type not in _PARAM_FORMATS:
+    if param_type not in _PARAM_INTEGERS:
         raise ValueError(f"parameter type {enum_name('MAV_PARAM_TYPE', param_type)} is not supported")
-    low, high = PARAM_INTEGER_RANGES[param_type]
+    fmt, (low, high) = _PARAM_INTEGERS[param_type]
     if not (math.isfinite(value) and value == int(value) and low <= value <= high):
         raise ValueError(f"{value} is not a {enum_name('MAV_PARAM_TYPE', param_type)}")
-    return struct.unpack("<f", struct.pack(_PARAM_FORMATS[param_type], int(value)))[0]
+    return struct.unpack("<f", struct.pack(fmt, int(value)).ljust(4, b"\0"))[0]
 
 
 def decode_param_value(raw: float, param_type: int) -> float:
@@ -355,17 +353,17 @@ def decode_param_value(raw: float, param_type: int) -> float:
     """
     if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
         return float(raw)
-    fmt = _PARAM_FORMATS.get(param_type)
-    if fmt is None:
+    if param_type not in _PARAM_INTEGERS:
         return math.nan
+    fmt, (low, high) = _PARAM_INTEGERS[param_type]
     try:
         data = struct.pack("<f", raw)
     except (OverflowError, struct.error, TypeError):
         return math.nan
-    if any(data[struct.calcsize(fmt.replace("x", "")) :]):
-        low, high = PARAM_INTEGER_RANGES[param_type]
+    width = struct.calcsize(fmt)
+    if any(data[width:]):
         return float(raw) if math.isfinite(raw) and raw == int(raw) and low <= raw <= high else math.nan
-    return float(struct.unpack(fmt, data)[0])
+    return float(struct.unpack(fmt, data[:width])[0])
 
 
 def yaw_frame(flags: int) -> str:
