@@ -520,7 +520,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = settings.cfg
     onboard = OnboardController(cfg, settings.controller, settings.watchdog_s, settings.time_scale)
     try:
-        camera_link = _camera_component(cfg, settings.signing_key)
+        camera_link = _camera_component(cfg, settings.signing_key, _policy_model(args) is not None)
     except (OSError, ValueError) as exc:
         print(f"firmware: MAVLink {cfg.network.mavlink_out}: {exc}", file=sys.stderr)
         return 2
@@ -610,7 +610,14 @@ def _await_uav_state(onboard: OnboardController, uav_inbox: Inbox, camera_payloa
         onboard.on_uav_state(payload)
 
 
-def _camera_component(cfg: KurlConfig, signing_key: bytes | None):
+def _policy_model(args: argparse.Namespace) -> str | None:
+    """The policy a switch to the onnx controller loads: --model, else the one the process started with."""
+    if args.model:
+        return args.model
+    return str(POLICIES[args.controller]) if args.controller in POLICIES else None
+
+
+def _camera_component(cfg: KurlConfig, signing_key: bytes | None, policy_available: bool):
     url = cfg.network.mavlink_out
     if not url or url == "none":
         return None
@@ -620,7 +627,8 @@ def _camera_component(cfg: KurlConfig, signing_key: bytes | None):
     cam = cfg.camera
     return CameraComponent(url, signing_key=signing_key, zoom_range=(cam.zoom_min, cam.zoom_max),
                            image_size=(cam.image_width_px, cam.image_height_px),
-                           gimbal_limits=GimbalLimits.from_config(cfg.gimbal))  # fmt: skip
+                           gimbal_limits=GimbalLimits.from_config(cfg.gimbal),
+                           controllers=("pid", "kalman", "onnx") if policy_available else ("pid", "kalman"))  # fmt: skip
 
 
 _TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking",
@@ -669,7 +677,7 @@ def _mavlink_step(link, onboard: OnboardController, cfg: KurlConfig, args: argpa
         if command.kind == "select_controller":
             name = str(command.values["controller"])
             try:
-                kind, model = resolve_controller(name, args.model)
+                kind, model = resolve_controller(name, _policy_model(args))
                 onboard.set_controller(make_controller(kind, onboard.cfg, model))
                 event = f"controller {name}"
             except (ModelError, ValueError) as exc:

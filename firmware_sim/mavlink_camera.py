@@ -112,6 +112,7 @@ class CameraComponent(VehicleComponent):
         zoom_range: tuple[float, float] = (10.0, 400.0),
         image_size: tuple[int, int] = (1024, 768),
         gimbal_limits: GimbalLimits | None = None,
+        controllers: tuple[str, ...] = CONTROLLER_NAMES,
     ) -> None:
         if not zoom_range[0] < zoom_range[1]:
             raise ValueError(f"zoom_range must be increasing, got {zoom_range}")
@@ -130,6 +131,7 @@ class CameraComponent(VehicleComponent):
         self.zoom_range = zoom_range
         self.image_size = image_size
         self.gimbal_limits = gimbal_limits or GimbalLimits()
+        self.controllers = controllers  # what KURL_CTRL may choose on this vehicle (the policy only with a model)
         self.control = GimbalControl()
         self._heartbeat = Periodic(HEARTBEAT_PERIOD_US)
         self._statustext_id = 0
@@ -396,6 +398,9 @@ class CameraComponent(VehicleComponent):
         if not all(math.isfinite(v) for v in (pitch, yaw, values.get("roll_deg", 0.0))):
             return Answer(mavlink.MAV_RESULT_DENIED)
         return Answer(mavlink.MAV_RESULT_ACCEPTED, effect=OperatorCommand("set_pitch_yaw", values))
+
+    def _parameter_allowed(self, name: str, value: float) -> bool:
+        return CONTROLLER_NAMES[int(value)] in self.controllers if 0 <= value < len(CONTROLLER_NAMES) else False
 
     def _parameter_changed(self, name: str, value: float) -> OperatorCommand:
         """PARAM_SET KURL_CTRL (checked against 0..2): the echo (PARAM_VALUE) carries the new value."""

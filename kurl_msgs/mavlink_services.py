@@ -325,7 +325,7 @@ class VehicleComponent:
         sent_as_float = msg.param_type == mavlink.MAV_PARAM_TYPE_REAL32
         value = float(msg.param_value) if sent_as_float else decode_param_value(msg.param_value, spec.param_type)
         effect = None
-        if table.set(name, value):
+        if self._parameter_allowed(name, value) and table.set(name, value):
             self.commands_accepted += 1
             effect = self._parameter_changed(name, table.value(name))
         else:
@@ -342,6 +342,10 @@ class VehicleComponent:
         except ValueError:
             raw = math.nan  # a value the type cannot hold (nothing KURL reports): the standard's "unknown"
         self._mav.param_value_send(name.encode(), raw, spec.param_type, len(table), table.index(name))
+
+    def _parameter_allowed(self, name: str, value: float) -> bool:
+        """Whether `name` may be set to `value` now, beyond its spec's limits (refused: the held value is echoed)."""
+        return True
 
     def _parameter_changed(self, name: str, value: float) -> Any:
         """A ground station set `name` to `value` (already checked against its spec); returns an effect or None."""

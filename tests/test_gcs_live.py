@@ -17,6 +17,8 @@ from kurl_msgs.mavlink import (
     CONTROLLER_NAMES,
     MAVLINK_MSG_ID_PROTOCOL_VERSION,
     char_field,
+    decode_param_value,
+    encode_param_value,
     euler_deg_to_quaternion,
     mavlink,
     quaternion_to_euler_deg,
@@ -107,6 +109,13 @@ def test_connection_sequence_of_qgroundcontrol_and_mission_planner(live):
     assert echo is not None and echo.param_value == 30.0
     echo = station.set_parameter(AUTOPILOT, "BANK_LIMIT_DEG", 80.0, mavlink.MAV_PARAM_TYPE_REAL32)
     assert echo is not None and echo.param_value == 30.0  # out of its limits: refused, the held value echoed
+    # the controller choice, byte-wise as declared: to the Kalman filter and back to the policy the run started with
+    int8 = mavlink.MAV_PARAM_TYPE_INT8
+    for index, event in ((1, "controller kalman"), (2, "controller onnx")):
+        echo = station.set_parameter(CAMERA, "KURL_CTRL", encode_param_value(index, int8), int8)
+        assert echo is not None and decode_param_value(echo.param_value, echo.param_type) == index
+        text = station.wait_for(lambda m: m.get_type() == "STATUSTEXT" and char_field(m.text).startswith("controller"))
+        assert text is not None and char_field(text.text) == event
     # 5. the mission protocol: no mission on board, an upload refused
     station.send(mavlink.MAVLink_mission_request_list_message(1, AUTOPILOT, mavlink.MAV_MISSION_TYPE_MISSION), 1, 1)
     count = station.wait_for(lambda m: m.get_type() == "MISSION_COUNT")

@@ -708,3 +708,13 @@ def test_the_simulator_refuses_a_malformed_signing_key_clearly():
     result = subprocess.run([sys.executable, "-m", "sim_bridge", "--steps", "1"], cwd=REPO, capture_output=True,
                             text=True, timeout=120, env={**os.environ, SIGNING_KEY_ENV: "abcd"})  # fmt: skip
     assert result.returncode == 2 and "32 bytes" in result.stderr
+
+
+def test_a_controller_this_vehicle_cannot_run_is_refused_up_front(ground):
+    camera = CameraComponent(url_of(ground), controllers=("pid", "kalman"))  # started without a policy model
+    with CameraLoop(camera) as loop:
+        refused = commands.run_command(ground, commands.select_controller("onnx"), timeout_s=3.0)
+        accepted = commands.run_command(ground, commands.select_controller("kalman"), timeout_s=3.0)
+    camera.close()
+    assert not refused.ok and "pid" in refused.message  # the echo: the controller still held
+    assert accepted.ok and loop.commands == [OperatorCommand("select_controller", {"controller": "kalman"})]
