@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.rtf or args.realtime:
         fw += ["--rtf", str(args.rtf or 1.0)]
     counters_path = out / "controller_counters.json"  # the controller's own counts, written when it stops
+    counters_path.unlink(missing_ok=True)  # a rerun into the same folder must not report the last run's
     fw += ["--counters-out", str(counters_path)]
     sim = [py, "-m", "sim_bridge", *_passthrough(args), "--endpoint", endpoint, "--out", str(out), "--label", controller,
            "--mavlink-out", mavlink_out]
