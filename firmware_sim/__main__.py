@@ -8,6 +8,7 @@ parses the command line and runs the loop over Zenoh.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -16,7 +17,7 @@ from pathlib import Path
 from firmware_sim.controllers import ModelError
 from firmware_sim.onboard import OnboardController
 from firmware_sim.operator_link import OperatorLink, report_events
-from firmware_sim.settings import CONTROLLERS, settings_from_args
+from firmware_sim.settings import CONTROLLERS, policy_model, settings_from_args
 from kurl_msgs import cli, keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = settings.cfg
     onboard = OnboardController(cfg, settings.controller, settings.watchdog_s, settings.time_scale)
     try:
-        link = OperatorLink.open(onboard, settings.signing_key, args.model)
+        link = OperatorLink.open(onboard, settings.signing_key, policy_model(args.controller, args.model))
     except (OSError, ValueError) as exc:
         print(f"firmware: MAVLink {cfg.network.mavlink_out}: {exc}", file=sys.stderr)
         return 2
@@ -89,9 +90,12 @@ def run(args: argparse.Namespace) -> int:
                     link.step()
         finally:
             token.undeclare()
-            c = onboard.counters
-            print(f"firmware: stopped; {c.cmds_sent} commands, {c.rx_rejected} rejected, {c.watchdog_trips} watchdog "
-                  f"trips, {c.controller_faults} controller faults", file=sys.stderr, flush=True)  # fmt: skip
+            c = onboard.final_counts()
+            print(f"firmware: stopped; {c['commands']} commands, {c['rx_rejected']} rejected, {c['watchdog_trips']} "
+                  f"watchdog trips, {c['controller_faults']} controller faults, {c['fallback_steps']} fallback steps",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            if args.counters_out:
+                Path(args.counters_out).write_text(json.dumps(c) + "\n")
             if link is not None:
                 link.close()
     return 0
@@ -130,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: failsafe after this many wall-clock seconds without camera states")
     p.add_argument("--mavlink-out", default=None)
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex digits (or KURL_MAVLINK_KEY)")
+    p.add_argument("--counters-out", default=None, metavar="FILE.json", help="at stop, write the counters here")
     p.add_argument("--inject-delay-ms", type=cli.finite(), default=0.0, help="fault injection: delay every command")
     cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT)",
                      ca_help="CA certificate (PEM) that signed the simulator's certificate",

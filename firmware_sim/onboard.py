@@ -283,9 +283,16 @@ class OnboardController:
             base = self.manual_setpoint if self.manual_setpoint is not None else measured
             zoom = float(base[3]) if base is not None else self.cfg.camera.zoom_start
             self.mode = GimbalMode.MANUAL
-            self.manual_setpoint = np.array([float(values["pitch_deg"]), yaw, 0.0, zoom])
+            self.manual_setpoint = np.array([float(values["pitch_deg"]), yaw, float(values.get("roll_deg", 0.0)), zoom])
             return f"manual pointing pitch {values['pitch_deg']:.1f} yaw {yaw:.1f}"
         return None
+
+    def final_counts(self) -> dict[str, int]:
+        """What the stop line and --counters-out report: commands, rejected payloads, watchdog trips, controller
+        faults and the steps the policy's fallback commanded (0 for controllers without one)."""
+        c = self.counters
+        return {"commands": c.cmds_sent, "rx_rejected": c.rx_rejected, "watchdog_trips": c.watchdog_trips,
+                "controller_faults": c.controller_faults, "fallback_steps": int(self.controller.fallbacks)}  # fmt: skip
 
     def status(self) -> ControllerStatus:
         cam = self.last_camera

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 from firmware_sim.controllers import ModelError, make_controller
 from firmware_sim.onboard import OnboardController
 from firmware_sim.settings import resolve_controller
 from kurl_msgs.config import KurlConfig
-from kurl_msgs.wire import TrackingState
+from kurl_msgs.wire import GimbalMode, TrackingState
 
 TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking",
                   TrackingState.COASTING: "coasting", TrackingState.FAILSAFE: "failsafe"}  # fmt: skip
@@ -20,25 +19,27 @@ TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking"
 class OperatorLink:
     """Telemetry out and commands in for one OnboardController, over its MAVLink camera component."""
 
-    def __init__(self, onboard: OnboardController, component, model: str | Path | None) -> None:
+    def __init__(self, onboard: OnboardController, component, policy: str | None) -> None:
         self.onboard = onboard
         self.component = component
-        self.model = model  # the --model given to the process: a controller switch to "onnx" flies it
+        self.policy = policy  # what a controller switch to "onnx" flies: --model, else the policy it started with
 
     @classmethod
-    def open(cls, onboard: OnboardController, signing_key: bytes | None, model: str | Path | None
-             ) -> OperatorLink | None:
+    def open(cls, onboard: OnboardController, signing_key: bytes | None, policy: str | None) -> OperatorLink | None:
         """The link to cfg.network.mavlink_out, or None when MAVLink is off ('none')."""
         cfg = onboard.cfg
         url = cfg.network.mavlink_out
         if not url or url == "none":
             return None
+        from firmware_sim.gimbal_manager import GimbalLimits
         from firmware_sim.mavlink_camera import CameraComponent
 
         cam = cfg.camera
         component = CameraComponent(url, signing_key=signing_key, zoom_range=(cam.zoom_min, cam.zoom_max),
-                                    image_size=(cam.image_width_px, cam.image_height_px))  # fmt: skip
-        return cls(onboard, component, model)
+                                    image_size=(cam.image_width_px, cam.image_height_px),
+                                    gimbal_limits=GimbalLimits.from_config(cfg.gimbal),
+                                    controllers=("pid", "kalman", "onnx") if policy else ("pid", "kalman"))  # fmt: skip
+        return cls(onboard, component, policy)
 
     def step(self) -> None:
         """Telemetry of this step to the ground station, then its commands.
@@ -65,6 +66,7 @@ class OperatorLink:
             target_y_norm=0.5 + camera.target_y_px / h if seen else None,
             recognition_prob=camera.recognition_prob if seen else None, cle_px=onboard.cle_px,
             loop_time_us=onboard.last_decision_us, controller=onboard.controller.name,
+            gimbal_mode=GimbalMode(onboard.mode).name.lower(),
         )  # fmt: skip
         uav = onboard.last_uav
         uav_yaw = math.degrees(uav.yaw_rad) if uav is not None else None
@@ -78,7 +80,7 @@ class OperatorLink:
 
     def _select_controller(self, name: str, cfg: KurlConfig) -> str:
         try:
-            kind, model = resolve_controller(name, self.model)
+            kind, model = resolve_controller(name, self.policy)
             self.onboard.set_controller(make_controller(kind, cfg, model))
         except (ModelError, ValueError) as exc:
             return f"controller {name} refused: {exc}"

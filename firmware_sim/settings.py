@@ -29,6 +29,13 @@ def resolve_controller(name: str, model: str | Path | None) -> tuple[str, Path |
     return name, None
 
 
+def policy_model(controller: str, model: str | Path | None) -> str | None:
+    """The policy a switch to the onnx controller loads: --model, else the one the process started with."""
+    if model:
+        return str(model)
+    return str(DEFAULT_POLICIES[controller]) if controller in DEFAULT_POLICIES else None
+
+
 @dataclass(frozen=True)
 class Settings:
     """Everything the process needs, checked before anything is opened."""

@@ -38,6 +38,10 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
         if not value > 0:
             raise ValueError(f"--{name} must be > 0 seconds, got {value}")
     check_mavlink_url(net.mavlink_out)
+    if net.mavlink_out and net.mavlink_out != "none":
+        from kurl_msgs.mavlink import signing_key_from
+
+        signing_key_from(None)  # a $KURL_MAVLINK_KEY that is set must be a valid key (ValueError says why)
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     cli.check_network(cfg)  # the id and endpoint in the file must be as valid as on the command line
@@ -67,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     recorder = RunRecorder(Path(args.out) if args.out else None, cfg)
     sim = Simulator(cfg, output_dir=tempfile.mkdtemp(prefix="kurl-jsbsim-"), wind_kt=args.wind,
                     wind_from_deg=args.wind_from)
-    autopilot = _autopilot_link(cfg)
+    autopilot = _autopilot_link(cfg, sim.uav)
     step_times = np.full((args.episodes * cfg.time.episode_steps, 2), np.nan) if args.step_times else None
     runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times)
     wall_start = loop_start = time.perf_counter()
@@ -129,13 +133,15 @@ def _summary(args: argparse.Namespace, cfg: KurlConfig, runner: EpisodeRunner, z
     })  # fmt: skip
 
 
-def _autopilot_link(cfg: KurlConfig):
+def _autopilot_link(cfg: KurlConfig, aircraft):
+    """The autopilot on MAVLink; its parameters retune `aircraft`. Signed with $KURL_MAVLINK_KEY when it is set."""
     url = cfg.network.mavlink_out
     if not url or url == "none":
         return None
+    from kurl_msgs.mavlink import signing_key_from
     from sim_bridge.mavlink_autopilot import AutopilotLink
 
-    return AutopilotLink(url)
+    return AutopilotLink(url, signing_key=signing_key_from(None), aircraft=aircraft)
 
 
 def build_parser() -> argparse.ArgumentParser:

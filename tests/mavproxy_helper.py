@@ -102,8 +102,12 @@ def camera_sample(step: int, t_s: float, coasting: range = range(0)) -> CameraSa
 
 
 def drive_vehicle(autopilot, camera, steps: int, *, start_step: int = 0, coasting: range = range(0), dt_s: float = 0.1,
-                  pace_s: float = 0.0, controller: str = "onnx", poll: bool = True) -> list:  # fmt: skip
-    """Run `steps` control steps of fake flight through the two link classes; returns the commands polled."""
+                  pace_s: float = 0.0, controller: str = "onnx", poll: bool = True,
+                  gimbal_mode: str = "track") -> list:  # fmt: skip
+    """Run `steps` control steps of fake flight through the two link classes; returns the commands polled.
+
+    In gimbal mode "track" the tracker reports tracking (or coasting); in "hold" or "manual" the operator has the
+    gimbal and the tracker is idle, as on the onboard controller."""
     polled = []
     for step in range(start_step, start_step + steps):
         t_s = step * dt_s
@@ -112,8 +116,9 @@ def drive_vehicle(autopilot, camera, steps: int, *, start_step: int = 0, coastin
         sample = camera_sample(step, t_s, coasting)
         camera.update(
             sim_time_us, pitch_deg=sample.pitch_deg, yaw_deg=sample.yaw_deg, roll_deg=0.0, zoom=sample.zoom,
-            tracking=sample.tracking, target_x_norm=0.5, target_y_norm=0.5,
+            tracking=sample.tracking if gimbal_mode == "track" else "idle", target_x_norm=0.5, target_y_norm=0.5,
             recognition_prob=sample.recognition_prob, cle_px=sample.cle_px, loop_time_us=180.0, controller=controller,
+            gimbal_mode=gimbal_mode,
         )  # fmt: skip
         if poll:
             polled.extend(camera.poll())
@@ -136,20 +141,43 @@ class Mavproxy:
     def output(self) -> str:
         return self.stdout_path.read_text(errors="replace")
 
-    def detected(self) -> set[tuple[int, int]]:
-        return {(int(s), int(c)) for s, c in DETECTED.findall(self.output())}
+    def command(self, line: str) -> None:
+        """Type a command at MAVProxy's prompt (an interactive one: `headless_mavproxy(..., interactive=True)`)."""
+        self.process.stdin.write(line.encode() + b"\n")
+        self.process.stdin.flush()
 
-    def wait_detected(self, wanted: set[tuple[int, int]], timeout_s: float, keep_alive=None) -> set[tuple[int, int]]:
-        """Waits until MAVProxy reports every wanted (system, component); `keep_alive()` runs meanwhile."""
+    def _wait(self, done, timeout_s: float, keep_alive=None) -> bool:
+        """Until `done()`, for at most `timeout_s`; `keep_alive()` (the vehicle's next steps) runs meanwhile."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not wanted <= self.detected():
+        while time.monotonic() < deadline and not done():
             if self.process.poll() is not None:
                 raise RuntimeError(f"MAVProxy exited with {self.process.returncode}:\n{self.output()}")
             if keep_alive is not None:
                 keep_alive()
             else:
                 time.sleep(0.05)
+        return done()
+
+    def wait_output(self, text: str, timeout_s: float, keep_alive=None) -> bool:
+        """Until MAVProxy has printed `text`."""
+        return self._wait(lambda: text in self.output(), timeout_s, keep_alive)
+
+    def detected(self) -> set[tuple[int, int]]:
+        return {(int(s), int(c)) for s, c in DETECTED.findall(self.output())}
+
+    def wait_detected(self, wanted: set[tuple[int, int]], timeout_s: float, keep_alive=None) -> set[tuple[int, int]]:
+        """Waits until MAVProxy reports every wanted (system, component)."""
+        self._wait(lambda: wanted <= self.detected(), timeout_s, keep_alive)
         return self.detected()
+
+    def wait_logged(self, wanted: set[tuple[int, int, str]], timeout_s: float, keep_alive=None) -> bool:
+        """Until MAVProxy's own tlog holds a message of each (system, component, type)."""
+        return self._wait(lambda: wanted <= self.logged(), timeout_s, keep_alive)
+
+    def logged(self) -> set[tuple[int, int, str]]:
+        if not self.tlog.exists():
+            return set()
+        return {(m.get_srcSystem(), m.get_srcComponent(), m.get_type()) for m in self.tlog_messages()}
 
     def stop(self, timeout_s: float = 10.0) -> int:
         """SIGTERM (MAVProxy's clean shutdown, which closes its tlog), then SIGKILL if it hangs."""
@@ -179,8 +207,10 @@ def mavproxy_available() -> bool:
 
 
 @contextmanager
-def headless_mavproxy(workdir: Path, port: int | None = None) -> Iterator[Mavproxy]:
-    """MAVProxy as a real third-party ground station: daemon, no GUI, listening on udpin:127.0.0.1:PORT."""
+def headless_mavproxy(workdir: Path, port: int | None = None, interactive: bool = False) -> Iterator[Mavproxy]:
+    """MAVProxy as a real third-party ground station: no GUI, listening on udpin:127.0.0.1:PORT; a daemon, or with
+    `interactive` a prompt that `Mavproxy.command` types at. It fetches parameters by the parameter protocol: the
+    vehicle offers no MAVLink FTP (its AUTOPILOT_VERSION does not declare it)."""
     port = port or free_udp_port()
     workdir.mkdir(parents=True, exist_ok=True)
     executable = str(MAVPROXY) if MAVPROXY.exists() else shutil.which("mavproxy.py") or "mavproxy.py"
@@ -188,9 +218,11 @@ def headless_mavproxy(workdir: Path, port: int | None = None) -> Iterator[Mavpro
     stdout_path = workdir / "mavproxy.out"
     with open(stdout_path, "wb") as stdout:
         process = subprocess.Popen(
-            [sys.executable, executable, f"--master=udpin:127.0.0.1:{port}", "--daemon", "--nowait", "--mav20",
-             f"--state-basedir={workdir}", f"--logfile={workdir / 'mp.tlog'}"],
-            cwd=workdir, env=env, stdout=stdout, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            [sys.executable, executable, f"--master=udpin:127.0.0.1:{port}", *([] if interactive else ["--daemon"]),
+             "--nowait", "--mav20", f"--state-basedir={workdir}", f"--logfile={workdir / 'mp.tlog'}",
+             "--cmd=set param_ftp 0"],
+            cwd=workdir, env=env, stdout=stdout, stderr=subprocess.STDOUT,
+            stdin=subprocess.PIPE if interactive else subprocess.DEVNULL,
             start_new_session=True,  # its own process group: stop() signals MAVProxy and nothing else
         )  # fmt: skip
     handle = Mavproxy(process, port, workdir, stdout_path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -16,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_sim.gimbal_manager import GimbalControl
 from firmware_sim.mavlink_camera import CameraComponent, OperatorCommand
 from ground_station import commands
 from ground_station.link import GroundLink, Packet
@@ -24,6 +26,7 @@ from kurl_msgs.mavlink import (
     CONTROLLER_ALIASES,
     CONTROLLER_NAMES,
     CONTROLLER_PARAM,
+    PARAM_INTEGER_RANGES,
     SIGNING_EPOCH_S,
     SIGNING_KEY_ENV,
     TRACKING_STATES,
@@ -33,6 +36,8 @@ from kurl_msgs.mavlink import (
     char_field,
     controller_label,
     controller_param_value,
+    decode_param_value,
+    encode_param_value,
     enum_name,
     euler_deg_to_quaternion,
     mavlink,
@@ -45,6 +50,7 @@ from kurl_msgs.mavlink import (
     tracking_status_flags,
     zoom_to_percent,
 )
+from kurl_msgs.mavlink_services import MessageSchedule
 from sim_bridge.mavlink_autopilot import AutopilotLink, body_rates
 from tests.mavproxy_helper import AIRSPEED_MPS, ORBIT_RADIUS_M, REPO, camera_sample, drive_vehicle, fake_uav
 
@@ -79,11 +85,17 @@ def of_type(packets: list[Packet], kind: str) -> list:
     return [p.msg for p in packets if p.msg.get_type() == kind]
 
 
+def of_kind(messages: list, kind: str) -> list:
+    return [m for m in messages if m.get_type() == kind]
+
+
 def announce(camera: CameraComponent, sim_time_us: int = 0, tracking: str = "idle") -> None:
-    """One control step of camera telemetry (its heartbeat teaches the ground station the camera's address)."""
+    """One control step of camera telemetry (its heartbeat teaches the ground station the camera's address); while
+    tracking the tracker is in charge (mode "track"), else the operator holds the gimbal."""
     camera.update(
         sim_time_us, pitch_deg=-12.0, yaw_deg=40.0, roll_deg=0.0, zoom=50.0, tracking=tracking, target_x_norm=0.5,
         target_y_norm=0.5, recognition_prob=0.2, cle_px=3.0, loop_time_us=150.0, controller="pid",
+        gimbal_mode="track" if tracking in ("tracking", "coasting") else "hold",
     )  # fmt: skip
 
 
@@ -247,7 +259,10 @@ def test_autopilot_sends_a_real_autopilots_stream_on_sim_time(ground, dt_s):
     packets = collect(ground)
     autopilot.close()
     counts = Counter(p.msg.get_type() for p in packets)
-    assert counts == {"HEARTBEAT": 10, "SYS_STATUS": 10, "GLOBAL_POSITION_INT": 100, "ATTITUDE": 100, "VFR_HUD": 100}
+    assert counts == {
+        "HEARTBEAT": 10, "SYS_STATUS": 10, "BATTERY_STATUS": 10, "HOME_POSITION": 1, "GLOBAL_POSITION_INT": 100,
+        "ATTITUDE": 100, "VFR_HUD": 100,
+    }  # fmt: skip
     assert {(p.msg.get_srcSystem(), p.msg.get_srcComponent()) for p in packets} == {(1, 1)}
     heartbeat = of_type(packets, "HEARTBEAT")[0]
     assert heartbeat.type == mavlink.MAV_TYPE_FIXED_WING and heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -272,7 +287,16 @@ def test_autopilot_sends_a_real_autopilots_stream_on_sim_time(ground, dt_s):
     state = TelemetryState()
     for p in packets:
         state.apply(p.msg, p.wall_us / 1e6)
-    assert state.components[(1, 1)].lost == 0 and state.components[(1, 1)].received == 320
+    assert state.components[(1, 1)].lost == 0 and state.components[(1, 1)].received == 331
+    # the payload battery: a 4S pack a ground station shows as such, draining at the payload's load
+    status, battery = of_type(packets, "SYS_STATUS")[-1], of_type(packets, "BATTERY_STATUS")[-1]
+    assert status.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    assert 14_000 < status.voltage_battery < 16_800 and status.current_battery == 320
+    assert 0 < status.battery_remaining <= 100 and battery.battery_remaining == status.battery_remaining
+    assert battery.voltages[:4] == [round(status.voltage_battery / 4)] * 4 and battery.voltages[4] == 0xFFFF
+    assert battery.current_consumed == round(3.2 * 9.0 / 3.6)  # mAh by the last report, 9 s after the first step
+    home = of_type(packets, "HOME_POSITION")[0]
+    assert (home.latitude, home.longitude, home.altitude) == (360_000_000, -1_150_000_000, 700_000)
 
 
 def test_body_rates_kinematics():
@@ -321,8 +345,9 @@ def test_camera_reports_gimbal_tracking_zoom_and_values(ground):
     assert settings[1].zoomLevel == pytest.approx(zoom_to_percent(50.5, (10.0, 400.0)), abs=1e-4)
     assert settings[-1].zoomLevel == 0.0
     # the active controller, as the KURL_CTRL parameter, when it changes
-    params = [(m.param_id, m.param_value) for m in of_type(packets, "PARAM_VALUE")]
-    assert params == [(CONTROLLER_PARAM, 2.0), (CONTROLLER_PARAM, 1.0)]
+    params = [(m.param_id, decode_param_value(m.param_value, m.param_type)) for m in of_type(packets, "PARAM_VALUE")]
+    assert params == [(CONTROLLER_PARAM, 2.0), (CONTROLLER_PARAM, 1.0)]  # integers travel byte-wise
+    assert of_type(packets, "PARAM_VALUE")[0].param_value == encode_param_value(2, mavlink.MAV_PARAM_TYPE_INT8)
 
 
 def test_long_statustext_is_chunked_and_reassembled(ground):
@@ -350,13 +375,14 @@ def test_ground_station_routes_each_command_to_the_component_it_targets(ground):
     ground.send(stop, 1, 100)
     time.sleep(0.05)
     polled = drive_vehicle(autopilot, camera, 1, start_step=3)
-    assert polled == [OperatorCommand("stop_tracking", {})] and autopilot.dropped_inbound == 0
-    ground.send(stop, 1, 1)  # for the autopilot: the camera must not see it
+    assert polled == [OperatorCommand("stop_tracking", {})]
+    ground.send(stop, 1, 1)  # the camera's command on the autopilot's address: neither acts on it
     time.sleep(0.05)
-    assert drive_vehicle(autopilot, camera, 1, start_step=4) == [] and autopilot.dropped_inbound == 1
+    assert drive_vehicle(autopilot, camera, 1, start_step=4) == []
+    assert autopilot.commands_accepted == autopilot.commands_refused == 0
     acks = of_type(collect(ground), "COMMAND_ACK")
-    assert [(a.command, a.result, a.target_system, a.target_component) for a in acks] == [
-        (mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
+    assert [(a.get_srcComponent(), a.command, a.result, a.target_system, a.target_component) for a in acks] == [
+        (100, mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
     ]
     autopilot.close()
     camera.close()
@@ -410,12 +436,14 @@ def test_command_round_trip_with_ack(ground, request_, expected):
     received: list[Packet] = []
     with CameraLoop(camera) as loop:
         outcome = commands.run_command(ground, request_, timeout_s=3.0, on_packet=lambda m, t: received.append(m))
-        time.sleep(0.05)
+        deadline = time.monotonic() + 2.0  # a requested message follows its acknowledgement
+        while expected is None and time.monotonic() < deadline and not of_kind(received, "CAMERA_INFORMATION"):
+            received += [p.msg for p in ground.receive(0.05)]
     camera.close()
     assert outcome.ok, outcome.message
     assert outcome.attempts == 1
     if expected is None:
-        info = [m for m in received if m.get_type() == "CAMERA_INFORMATION"]
+        info = of_kind(received, "CAMERA_INFORMATION")
         assert info and (info[0].resolution_h, info[0].resolution_v) == (1024, 768)
         assert info[0].flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
         assert loop.commands == []
@@ -557,3 +585,136 @@ def test_camera_counts_malformed_packets_and_keeps_working(ground):
     camera.close()
     assert polled == [OperatorCommand("stop_tracking", {})]
     assert camera.malformed >= 2
+
+
+# ---- parameters, message rates, gimbal control ------------------------------------------------------------------------
+@pytest.mark.parametrize("param_type", sorted(PARAM_INTEGER_RANGES))
+def test_integer_parameters_travel_byte_wise_and_a_cast_value_is_read_as_meant(param_type):
+    low, high = PARAM_INTEGER_RANGES[param_type]
+    for value in (low, -1 if low < 0 else 0, 0, 1, 2, high):
+        raw = encode_param_value(value, param_type)
+        assert decode_param_value(raw, param_type) == value
+        width = 1 if high <= 0xFF else 2 if high <= 0xFFFF else 4
+        data = struct.pack("<f", raw)  # the value's own bytes first, the rest zero
+        assert data[:width] == struct.pack("<q", value)[:width] and not any(data[width:])
+    with pytest.raises(ValueError):
+        encode_param_value(high + 1, param_type)
+    with pytest.raises(ValueError):
+        encode_param_value(0.5, param_type)
+    if high <= 0xFFFF:  # 8 and 16 bits: a C-cast number has bytes a byte-wise one never has
+        assert decode_param_value(float(min(high, 100)), param_type) == min(high, 100)
+        assert math.isnan(decode_param_value(0.5, param_type)) and math.isnan(decode_param_value(math.inf, param_type))
+    assert encode_param_value(2.5, mavlink.MAV_PARAM_TYPE_REAL32) == 2.5
+
+
+def test_message_schedule_follows_set_message_interval():
+    schedule = MessageSchedule({33: 100_000, 242: None}, step_us=100_000)
+    due = [t for t in range(0, 2_000_000, 100_000) if schedule.due(33, t)]
+    assert len(due) == 20 and not any(schedule.due(242, t) for t in range(0, 500_000, 100_000))
+    assert schedule.set_interval(33, 500_000) and schedule.interval_us(33) == 500_000
+    assert [t for t in range(2_000_000, 4_000_000, 100_000) if schedule.due(33, t)] == [2_000_000, 2_500_000, 3_000_000,
+                                                                                       3_500_000]  # fmt: skip
+    assert schedule.set_interval(33, 20_000) and schedule.interval_us(33) == 100_000  # at most once per step
+    assert schedule.set_interval(33, -1) and schedule.interval_us(33) == -1 and not schedule.due(33, 5_000_000)
+    assert schedule.set_interval(33, 0) and schedule.interval_us(33) == 100_000
+    assert schedule.set_interval(242, 1_000_000) and schedule.due(242, 0)
+    for bad in (-5.0, math.nan, math.inf):
+        assert not schedule.set_interval(33, bad) and schedule.interval_us(33) == 100_000
+    assert not schedule.set_interval(30, 0) and schedule.interval_us(30) == 0  # not streamed here: "not available"
+
+
+def test_gimbal_control_is_taken_released_and_guards_pointing():
+    control = GimbalControl()
+    qgc, other = (255, 190), (254, 190)
+    assert control.may_point(qgc) and control.may_point(other)  # nobody in control: anyone
+    assert control.configure((255, 190, -1, -1), qgc) and control.primary == qgc and control.secondary == (0, 0)
+    assert control.may_point(qgc) and not control.may_point(other)
+    assert control.configure((-1, -1, -2, -2), other) and control.secondary == other and control.may_point(other)
+    assert control.configure((-3, -3, -1, -1), other) and control.primary == qgc  # only the holder releases
+    assert control.configure((-3, -3, -3, -3), qgc) and control.primary == (0, 0) and control.secondary == other
+    for bad in ((300, 1, -1, -1), (math.nan, 1, -1, -1), (1.5, 1, -1, -1), (-3, 5, -1, -1)):
+        assert not control.configure(bad, qgc) and control.primary == (0, 0)
+
+
+def test_other_ground_station_in_control_is_refused_and_set_attitude_carries_roll_and_frame(ground):
+    camera = CameraComponent(url_of(ground))
+    announce(camera)  # the camera's first datagram gives its socket the port the other station sends to
+    other = GroundLink(f"udpout:127.0.0.1:{camera.local_address[1]}", system_id=254)
+
+    def set_attitude(link: GroundLink, roll: float, pitch: float, yaw: float, flags: int) -> None:
+        q = euler_deg_to_quaternion(roll, pitch, yaw)
+        link.send(mavlink.MAVLink_gimbal_manager_set_attitude_message(1, 100, flags, 1, q, *[math.nan] * 3), 1, 100)
+
+    with CameraLoop(camera) as loop:
+        take = commands._command_long(1, 100, mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -2, -2, -1, -1, 0, 0, 1)
+        other.send(take.build(0), 1, 100)  # the other station (254) takes primary control
+        assert commands.run_command(ground, commands.point_gimbal(-10.0, 30.0), timeout_s=3.0).reply.result == (
+            mavlink.MAV_RESULT_DENIED
+        )
+        set_attitude(other, 5.0, -20.0, 15.0, mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not loop.commands:
+            time.sleep(0.01)
+    camera.close()
+    other.close()
+    assert camera.control.primary == (254, 190)
+    assert [c.kind for c in loop.commands] == ["set_pitch_yaw"]
+    values = loop.commands[0].values
+    assert values["frame"] == "vehicle"
+    assert (values["roll_deg"], values["pitch_deg"], values["yaw_deg"]) == pytest.approx((5.0, -20.0, 15.0), abs=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("raw", "param_type"),
+    [(encode_param_value(1, mavlink.MAV_PARAM_TYPE_INT8), mavlink.MAV_PARAM_TYPE_INT8),
+     (1.0, mavlink.MAV_PARAM_TYPE_REAL32), (1.0, mavlink.MAV_PARAM_TYPE_INT8)],
+    ids=["byte_wise", "sent_as_real32", "c_cast"],
+)  # fmt: skip
+def test_controller_choice_is_set_whatever_the_ground_stations_integer_convention(ground, raw, param_type):
+    camera = CameraComponent(url_of(ground))
+    request = commands.select_controller("kalman")
+    request = commands.OperatorRequest(
+        "PARAM_SET KURL_CTRL=1",
+        lambda _c: mavlink.MAVLink_param_set_message(1, 100, CONTROLLER_PARAM.encode(), raw, param_type),
+        request.answer, request.accepted, request.describe_answer,
+    )  # fmt: skip
+    with CameraLoop(camera) as loop:
+        outcome = commands.run_command(ground, request, timeout_s=3.0)
+    camera.close()
+    assert outcome.ok, outcome.message
+    assert loop.commands == [OperatorCommand("select_controller", {"controller": "kalman"})]
+
+
+def test_a_signing_autopilot_takes_parameter_changes_only_signed(ground):
+    signed = GroundLink("udpin:127.0.0.1:0", signing_key=KEY)
+    autopilot, camera = AutopilotLink(url_of(ground), signing_key=KEY), CameraComponent(url_of(ground))
+    drive_vehicle(autopilot, camera, 1)  # its heartbeat teaches the ground station its address
+    camera.close()
+    collect(ground)
+    address = ground.routes[(1, 1)]
+    for link in (ground, signed):
+        link.routes[(1, 1)] = address
+        link.send(mavlink.MAVLink_param_set_message(1, 1, b"AIRSPEED_MPS", 50.0, mavlink.MAV_PARAM_TYPE_REAL32), 1, 1)
+        time.sleep(0.05)
+        autopilot.poll()
+        if link is ground:
+            assert autopilot.parameters.value("AIRSPEED_MPS") == 45.0 and autopilot.rejected_unsigned == 1
+    assert autopilot.parameters.value("AIRSPEED_MPS") == 50.0 and autopilot.commands_accepted == 1
+    autopilot.close()
+    signed.close()
+
+
+def test_the_simulator_refuses_a_malformed_signing_key_clearly():
+    result = subprocess.run([sys.executable, "-m", "sim_bridge", "--steps", "1"], cwd=REPO, capture_output=True,
+                            text=True, timeout=120, env={**os.environ, SIGNING_KEY_ENV: "abcd"})  # fmt: skip
+    assert result.returncode == 2 and "32 bytes" in result.stderr
+
+
+def test_a_controller_this_vehicle_cannot_run_is_refused_up_front(ground):
+    camera = CameraComponent(url_of(ground), controllers=("pid", "kalman"))  # started without a policy model
+    with CameraLoop(camera) as loop:
+        refused = commands.run_command(ground, commands.select_controller("onnx"), timeout_s=3.0)
+        accepted = commands.run_command(ground, commands.select_controller("kalman"), timeout_s=3.0)
+    camera.close()
+    assert not refused.ok and "pid" in refused.message  # the echo: the controller still held
+    assert accepted.ok and loop.commands == [OperatorCommand("select_controller", {"controller": "kalman"})]
