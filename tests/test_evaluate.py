@@ -87,11 +87,11 @@ def test_classical_controllers_fly_the_world_model_through_the_firmware_loop(cfg
     models = ModelFiles({}, None, None)
     pid = wmb.run_world_model("pid", protocol, 3, cfg, models, steps=80)
     kalman = wmb.run_world_model("kalman", protocol, 3, cfg, models, steps=80)
-    assert pid.visible.shape == (3, 80)
+    assert pid.tracked.shape == (3, 80)
     # PID keeps the target centred at a fixed 50x; Kalman-PID zooms in as its track settles
-    assert pid.visible.all() and np.allclose(pid.zoom, cfg.camera.zoom_start)
+    assert pid.tracked.all() and np.allclose(pid.zoom, cfg.camera.zoom_start)
     assert np.median(pid.pointing_error_deg[:, 20:]) < 0.05
-    assert kalman.visible.all() and np.all(kalman.zoom[:, -1] > 300)
+    assert kalman.tracked.all() and np.all(kalman.zoom[:, -1] > 300)
 
 
 def test_plant_gimbal_lags_the_setpoint(cfg):
@@ -164,6 +164,7 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
     records = EpisodeRecords(
         np.arange(2),
         np.ones((2, 5), bool),
+        np.ones((2, 5), bool),
         np.zeros((2, 5)),
         np.zeros((2, 5)),
         np.full((2, 5), 50.0),
@@ -232,8 +233,8 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         assert set(results["runs"][backend]["loss/paper"]) == set(protocols.METHODS)
     # the numbers come from the per-step records: recompute Ro of one full-simulator run from its cached arrays
     records = EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "kalman.npz")
-    assert records.visible.shape == (2, 400)
-    ro = 100 * np.mean(~records.visible[:, 120:])
+    assert records.tracked.shape == (2, 400)
+    ro = 100 * np.mean(~records.tracked[:, 120:])
     fs = results["runs"]["full_sim"]["loss/paper"]
     assert fs["kalman"]["summary"]["ro_percent"] == pytest.approx(ro)
     # physics the report must show: Kalman-PID zooms in and sees the target better than PID at its fixed 50x

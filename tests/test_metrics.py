@@ -16,19 +16,28 @@ def test_recovery_is_judged_only_with_frames_after_the_loss():
 
 
 def test_ro_and_lost_frames_pool_over_episodes_like_their_per_episode_mean():
-    visible = np.ones((2, 10), dtype=bool)
-    visible[0, 6:] = False  # episode 0 loses the target for good at step 6
-    visible[1, 2] = False  # episode 1 for one frame, during the loss
+    tracked = np.ones((2, 10), dtype=bool)
+    tracked[0, 6:] = False  # episode 0 loses the target for good at step 6
+    tracked[1, 2] = False  # episode 1 for one frame, during the loss
+    in_image = np.ones((2, 10), dtype=bool)
+    in_image[0, 8:] = False  # it leaves the image two frames after the tracker lost it
     end = metrics.recovery_step(2, 3, 10)
     assert end == 5
-    assert metrics.ro_percent(visible, end) == pytest.approx(100 * 4 / 10)  # 4 of the 2 × 5 frames after the loss
-    assert metrics.ro_percent(visible[0], end) == pytest.approx(80.0)
-    assert metrics.lost_frames_percent(visible) == pytest.approx(100 * 5 / 20)
+    assert metrics.ro_percent(tracked, end) == pytest.approx(100 * 4 / 10)  # 4 of the 2 × 5 frames after the loss
+    assert metrics.ro_percent(tracked[0], end) == pytest.approx(80.0)
+    assert metrics.lost_frames_percent(tracked) == pytest.approx(100 * 5 / 20)
     assert metrics.lost_frames_percent(np.zeros(0, dtype=bool)) == 0.0
-    np.testing.assert_array_equal(metrics.in_view_at_recovery(visible, end), [True, True])
-    one = metrics.episode_metrics(0, visible[0], np.arange(10.0), np.zeros(10), np.full(10, 50.0), None, 2, 3)
+    np.testing.assert_array_equal(metrics.in_view_at_recovery(in_image, end), [True, True])
+    one = metrics.episode_metrics(0, tracked[0], in_image[0], np.arange(10.0), np.zeros(10), np.full(10, 50.0), None,
+                                  2, 3)
     assert one.ro_percent == pytest.approx(80.0) and one.infov is True and one.lost_frames_percent == 40.0
-    assert one.cle_px_median == pytest.approx(2.5)  # the CLE of the six frames in view
+    assert one.reacquired is True  # tracked at step 5, after the signal returned
+    assert one.cle_px_median == pytest.approx(2.5)  # the CLE of the six tracked frames
+    never = metrics.episode_metrics(1, np.r_[np.ones(2), np.zeros(8)].astype(bool), in_image[0], np.arange(10.0),
+                                    np.zeros(10), np.full(10, 50.0), None, 2, 3)
+    assert never.reacquired is False and never.ro_percent == 100.0
+    summary = metrics.summarise([one, never], np.arange(10.0))
+    assert summary["never_reacquired_percent"] == 50.0 and summary["infov"] == 2
 
 
 def test_cle_percentiles_and_the_first_step_with_p_above_the_level():
