@@ -74,21 +74,26 @@ class Camera:
         self._noise_offset = (0, 0)
         self._optics: dict[int, tuple[CameraView, CameraConfig, RenderConfig, list[VehicleImage],
                                       PointSpreadFunction]] = {}  # fmt: skip
+        self._target: VehicleImage | bool | None = False
         self.pixels_read = 0  # pixels rendered for the tracker in this exposure (its cost)
 
     def expose(self, view: CameraView | None, noise_offset: tuple[int, int]) -> None:
         """A new frame (None: the camera sees nothing this period)."""
         self._view, self._noise_offset = view, noise_offset
         self._optics.clear()
+        self._target: VehicleImage | bool | None = False  # not projected yet
         self.pixels_read = 0
 
     @property
     def view(self) -> CameraView | None:
         return self._view
 
-    def vehicles(self, binning: int = 1) -> list[VehicleImage]:
-        """The vehicles of this exposure as drawn at `binning` (the target first when it is in front)."""
-        return self._binned(binning)[3]
+    def target_image(self) -> VehicleImage | None:
+        """The target as this exposure draws it at full resolution (None behind the camera): the simulator scores the
+        tracker's report against its box."""
+        if self._target is False:
+            self._target = vehicle_image(self._view, self.cam, self.rc)
+        return self._target
 
     def capture(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
         """The pixels (uint8) of `region`, given in the binned image's pixel indices."""
@@ -102,5 +107,10 @@ class Camera:
         optics = self._optics.get(binning)
         if optics is None:
             view, cam, rc = binned(self._view, self.cam, self.rc, binning)
-            optics = self._optics[binning] = (view, cam, rc, vehicle_images(view, cam, rc), psf(view, cam, rc))
+            if binning == 1:  # the target's projection is shared with the scoring
+                target = self.target_image()
+                vehicles = ([target] if target is not None else []) + vehicle_images(view, cam, rc, distractors_only=True)
+            else:
+                vehicles = vehicle_images(view, cam, rc)
+            optics = self._optics[binning] = (view, cam, rc, vehicles, psf(view, cam, rc))
         return optics

@@ -321,9 +321,10 @@ def vehicle_image(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAUL
     return vehicle_image_at(view, cam, view.target_pos, view.target_heading_rad, rc)
 
 
-def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> list[VehicleImage]:
+def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER,
+                   distractors_only: bool = False) -> list[VehicleImage]:
     """Every vehicle of the view in front of the camera: the target first (when it is), then the distractors."""
-    images = [vehicle_image(view, cam, rc)]
+    images = [] if distractors_only else [vehicle_image(view, cam, rc)]
     images += [vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc) for n, e, h in view.distractors]
     return [v for v in images if v is not None]
 

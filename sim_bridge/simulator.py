@@ -36,7 +36,7 @@ from kurl_msgs.wire import CameraFlags, CameraState, UavState
 from sim_bridge.camera import Camera
 from sim_bridge.flight import JsbsimUav, UavKinematics
 from sim_bridge.gimbal import CameraVibration, GimbalPlant
-from sim_bridge.render import NOISE_TILE_PX, CameraView, VehicleImage, vehicle_image
+from sim_bridge.render import NOISE_TILE_PX, CameraView, VehicleImage
 from sim_bridge.target import GroundVehicles
 from sim_bridge.tracker import CameraTracker, Detection, TrackReport
 
@@ -226,7 +226,7 @@ class Simulator:
         noise_offset = tuple(int(v) for v in self._sensor_rng.integers(0, NOISE_TILE_PX, size=2))
         self.camera.expose(view, noise_offset)
         report = self.tracker.process(None if lost else self.camera.capture, state)
-        image = vehicle_image(view, cam)
+        image = self.camera.target_image()
         centre = np.array([cam.image_width_px / 2.0, cam.image_height_px / 2.0])
         box_offset = offset if image is None else 0.5 * (np.array(image.bbox[:2]) + image.bbox[2:]) - centre
         return Truth(

@@ -57,7 +57,7 @@ class TrackerConfig:
     false_alarms_per_frame: float = 1e-3  # the detector's Neyman-Pearson budget over the pixels it reads
     gate_sigma: float = 4.0  # gate half-size in σ of the prediction error
     min_gate_half_px: int = 12
-    gate_target_lengths: float = 1.5  # the gate's half-size is at least this many target lengths
+    ring_px: int = 6  # background border the gate keeps around the target's predicted extent
     coast_frames: int = 5  # misses before the tracker calls it a search
     miss_growth_deg: float = 0.03  # prediction σ added per missed frame (the target's unknown manoeuvre)
     pixel_budget: int = 24_576  # pixels the detector reads per frame (the gate at its binning) ...
@@ -97,6 +97,7 @@ class _Track:
     sigma_deg: np.ndarray  # prediction error σ (pitch, yaw), learnt from the innovations
     length_px: float | None  # target's length (√area·√2.5, the vehicle's aspect) at `zoom`; None until measured
     area_px: float | None
+    extent_px: tuple[float, float] | None  # the blob's box (width, height) at `zoom`
     zoom: float
     polarity: float = 0.0  # sign of the target's contrast (0: not known yet)
     misses: int = 0
@@ -107,8 +108,9 @@ class _Track:
 class _Prediction:
     centroid_px: np.ndarray | None  # offset from the image centre; None: behind the camera
     sigma_px: float
-    length_px: float | None  # the target's expected length and area at this zoom (None until measured)
+    length_px: float | None  # the target's expected length, area and box at this zoom (None until measured)
     area_px: float | None
+    extent_px: tuple[float, float] | None
 
 
 @dataclass
@@ -136,6 +138,8 @@ class CameraTracker:
         # the recognizer's proposal around the last detection: (None, pixels) or (grabber, full-resolution window)
         self._proposal: tuple[FrameGrabber | None, np.ndarray | PixelRegion] | None = None
         self.state = TrackerState.IDLE
+        self._rotation_key: tuple[float, float, float] | None = None
+        self._rotation_value = np.eye(3)[None]
 
     # -- the track ---------------------------------------------------------------------------------------------
     def designate(self, gimbal: np.ndarray, centre_px: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -143,7 +147,7 @@ class CameraTracker:
         g = np.asarray(gimbal, dtype=np.float64)
         angles = self._angles(np.asarray(centre_px, dtype=np.float64), g)
         sigma = self.cfg.designation_half_px / self.cfg.gate_sigma / self._focal(g[3])
-        self._track = _Track(angles, np.zeros(2), np.full(2, math.degrees(sigma)), None, None, float(g[3]))
+        self._track = _Track(angles, np.zeros(2), np.full(2, math.degrees(sigma)), None, None, None, float(g[3]))
         self._proposal = None
         self.state = TrackerState.COASTING
 
@@ -189,14 +193,22 @@ class CameraTracker:
     def _focal(self, zoom: float) -> float:
         return float(geo.focal_px(np.array(zoom), self.cam))
 
+    def _rotation(self, gimbal: np.ndarray) -> np.ndarray:
+        """Camera → level frame [1, 3, 3] for the encoders' angles (once per frame: prediction and update share it)."""
+        key = (float(gimbal[0]), float(gimbal[1]), float(gimbal[2]))
+        if key != self._rotation_key:
+            self._rotation_key = key
+            self._rotation_value = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        return self._rotation_value
+
     def _angles(self, offset_px: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
-        rotation = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        rotation = self._rotation(gimbal)
         ray = geo.pixel_ray(offset_px[None], gimbal[None, 3], rotation, self.cam)
         pitch, yaw = geo.look_angles(ray)
         return np.array([pitch[0], yaw[0]])
 
     def _pixel(self, angles: np.ndarray, gimbal: np.ndarray) -> np.ndarray | None:
-        rotation = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        rotation = self._rotation(gimbal)
         offset, front = geo.direction_pixel(geo.look_direction(angles[None, 0], angles[None, 1]), gimbal[None, 3],
                                             rotation, self.cam)
         return offset[0] if front[0] else None
@@ -212,6 +224,7 @@ class CameraTracker:
             self._pixel(angles, gimbal), sigma_px,
             None if track.length_px is None else track.length_px * scale,
             None if track.area_px is None else track.area_px * scale**2,
+            None if track.extent_px is None else (track.extent_px[0] * scale, track.extent_px[1] * scale),
         )  # fmt: skip
 
     def _gate(self, prediction: _Prediction) -> tuple[PixelRegion | None, int]:
@@ -222,15 +235,17 @@ class CameraTracker:
         c = self.cfg
         w, h = self.cam.image_width_px, self.cam.image_height_px
         # the gate holds the prediction's uncertainty and the target, and leaves the detector background around it
-        half = max(c.gate_sigma * sigma_px + 0.5 * (size_px or 0.0), c.gate_target_lengths * (size_px or 0.0),
-                   c.min_gate_half_px)
+        extent = prediction.extent_px or (0.0, 0.0)
+        half_x, half_y = (max(c.gate_sigma * sigma_px + 0.5 * e + c.ring_px, c.min_gate_half_px) for e in extent)
         cx, cy = predicted[0] + w / 2.0, predicted[1] + h / 2.0
-        full = PixelRegion(math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half), math.ceil(cy + half))
+        full = PixelRegion(math.floor(cx - half_x), math.floor(cy - half_y), math.ceil(cx + half_x),
+                           math.ceil(cy + half_y))
         gate = full.clipped(self.cam)
         if gate.width <= 0 or gate.height <= 0:
             return None, 1
         coarsest = 1 if size_px is None else max((b for b in BINNINGS if size_px / b >= c.min_target_px), default=1)
         budget = c.search_pixel_budget if self.state == TrackerState.SEARCHING else c.pixel_budget
+        # full resolution while the budget allows (one read measures and feeds the recognizer), coarser when it does not
         binning = next((b for b in BINNINGS if b <= coarsest and gate.width * gate.height / b**2 <= budget), coarsest)
         if gate.width * gate.height / binning**2 > budget:  # shrink to the budget at the coarsest binning
             half = 0.5 * math.sqrt(budget) * binning
@@ -253,8 +268,8 @@ class CameraTracker:
         if size_px is not None:
             candidates = find_blobs(pixels, size_px / b, threshold, polarity)
         else:  # a new track, size unknown: a large target stands out against the border, a small one at its scale
-            candidates = find_blobs(pixels, None, threshold, polarity) or find_blobs(
-                pixels, UNKNOWN_SIZE_PX, threshold, polarity)
+            candidates = (find_blobs(pixels, None, threshold, polarity, ring_background=True)
+                          or find_blobs(pixels, None, threshold, polarity, ring_background=False))
         w, h = self.cam.image_width_px, self.cam.image_height_px
         predicted = prediction.centroid_px
         pred_b = ((predicted[0] + w / 2.0) / b - region_b.x0, (predicted[1] + h / 2.0) / b - region_b.y0)
@@ -312,6 +327,7 @@ class CameraTracker:
         track.polarity = polarity
         track.area_px = detection.area_px
         track.length_px = math.sqrt(detection.area_px * 2.5)
+        track.extent_px = (float(detection.box.width), float(detection.box.height))
         track.zoom = float(gimbal[3])
         track.misses = 0
         track.frames = 0
@@ -331,6 +347,7 @@ def _robust_sigma(values: np.ndarray) -> float:
 
 
 UNKNOWN_SIZE_PX = 4.0  # the scale a new track looks for when nothing stands out against its border
+LOCAL_BACKGROUND_LENGTHS = 6.0  # a region this many target lengths across is a search: a local background
 NOISE_FLOOR_DN = 0.3  # below this the contrast's σ is quantisation, not a measurement
 RING_PX = 4
 
@@ -342,55 +359,69 @@ def _ring(image: np.ndarray, r: int) -> np.ndarray:
 
 
 def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, polarity: float = 0.0,
-               segment_only: bool = False) -> list[_Candidate]:
+               ring_background: bool | None = None) -> list[_Candidate]:
     """The CFAR matched-filter detector on one image (module docstring, step 3).
 
     `size_px`: the target's expected length in these pixels (None: unknown, a few pixels); `polarity`: the target's
-    contrast sign (0: either). Candidates are blobs of |z| ≥ threshold/2 whose peak reaches `threshold` (any blob
-    with `segment_only`, for measuring one already detected); each is measured at half its peak contrast.
+    contrast sign (0: either). The background (None: chosen by the region's size): a local mean three target lengths
+    across, with the clutter σ of the whole region, where the region is many target lengths across (a small target,
+    or a search over changing terrain); the region's border ring (its median, and the clutter σ from its spread) where
+    the target fills a good part of it (a local mean would be the target itself). Candidates are the blobs whose
+    matched-filter peak reaches `threshold`, each segmented at half its peak contrast on the lightly smoothed pixels.
     """
     image = pixels.astype(np.float32)
     fine = cv2.GaussianBlur(image, (5, 5), 0.7, borderType=cv2.BORDER_REFLECT)  # what the blob is measured on
-    if size_px:  # the target's scale is known: matched to it, against a local background three lengths across
-        sigma_m = max(0.7, 0.15 * size_px)
+    scale = size_px or UNKNOWN_SIZE_PX
+    sigma_m = max(0.7, 0.15 * scale)
+    if sigma_m > 0.7:
         k = _odd(3.0 * sigma_m)
-        smooth = cv2.GaussianBlur(image, (k, k), sigma_m, borderType=cv2.BORDER_REFLECT) if sigma_m > 0.7 else fine
-        k_bg = _odd(max(3.0 * size_px + 9.0, 15.0))
-        background = cv2.blur(image, (k_bg, k_bg), borderType=cv2.BORDER_REFLECT)
-        contrast = smooth - background
-        measured = fine - background
-        sigma = max(_robust_sigma(contrast), NOISE_FLOOR_DN)
-    else:  # not known (a new track): the background and the clutter of the region's border, as the recognizer does
-        ring = _ring(fine, RING_PX)
-        background = float(np.median(ring))
-        contrast = measured = fine - np.float32(background)
+        smooth = cv2.GaussianBlur(image, (k, k), sigma_m, borderType=cv2.BORDER_REFLECT)
+    else:
+        smooth = fine
+    if ring_background is None:
+        ring_background = min(pixels.shape) < LOCAL_BACKGROUND_LENGTHS * scale
+    if ring_background:
+        ring = _ring(smooth, RING_PX)
+        background = np.float32(np.median(ring))
+        contrast, measured = smooth - background, fine - background
         sigma = max(1.4826 * float(np.median(np.abs(ring - background))), NOISE_FLOOR_DN)
+    else:
+        k_bg = _odd(3.0 * scale + 9.0)
+        background = cv2.blur(image, (k_bg, k_bg), borderType=cv2.BORDER_REFLECT)
+        contrast, measured = smooth - background, fine - background
+        sigma = max(_robust_sigma(contrast), NOISE_FLOOR_DN)
     z = contrast * np.float32(1.0 / sigma)
-    low = 0.5 * threshold
+    h, w = z.shape
     out: list[_Candidate] = []
     for pol in (-1.0, 1.0) if polarity == 0.0 else (polarity,):
         signed = z if pol > 0 else -z
-        mask = (signed >= low).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n <= 1:
+        seeds = np.flatnonzero(signed >= threshold)
+        if seeds.size == 0:
             continue
-        if segment_only:
-            keep = range(1, n)
-        else:
-            keep = np.unique(labels[signed >= threshold])
-            keep = keep[keep > 0]
-        for label in keep:
-            x, y, w, h, _ = stats[label]
-            inside = labels[y:y + h, x:x + w] == label
-            peak = float(np.where(inside, signed[y:y + h, x:x + w], 0.0).max())
-            # the blob at half its peak contrast, on the lightly smoothed pixels: its area and weighted centroid
-            values = np.where(inside, pol * measured[y:y + h, x:x + w], 0.0)
-            core = values >= 0.5 * float(values.max())
-            weights = np.where(core, values, 0.0)
+        seeds = seeds[np.argsort(signed.ravel()[seeds])[::-1]]  # strongest first
+        taken = np.zeros((h + 2, w + 2), np.uint8)  # floodFill's mask: every blob found so far
+        values = pol * measured
+        while seeds.size:
+            y, x = divmod(int(seeds[0]), w)
+            peak = float(signed[y, x])
+            # the blob: pixels connected to the seed whose matched-filter output is above half the threshold
+            mask = np.zeros_like(taken)
+            flags = 8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | 255 << 8
+            _, _, _, (bx, by, bw, bh) = cv2.floodFill(signed, mask, (x, y), 0, peak - 0.5 * threshold, 1e9, flags)
+            taken |= mask
+            sy, sx = np.divmod(seeds, w)
+            seeds = seeds[taken[sy + 1, sx + 1] == 0]  # the seeds not in a blob found so far
+            inside = mask[by + 1:by + bh + 1, bx + 1:bx + bw + 1] > 0
+            roi = np.where(inside, values[by:by + bh, bx:bx + bw], 0.0)
+            # at half its peak contrast, on the lightly smoothed pixels: the blob's area and weighted centroid
+            core = roi >= 0.5 * float(roi.max())
+            weights = np.where(core, roi, 0.0)
             total = float(weights.sum())
-            ys, xs = np.indices(values.shape)
-            centroid = (x + float((weights * xs).sum()) / total + 0.5, y + float((weights * ys).sum()) / total + 0.5)
-            cy, cx = np.nonzero(core)
-            box = (x + int(cx.min()), y + int(cy.min()), int(cx.max() - cx.min()) + 1, int(cy.max() - cy.min()) + 1)
-            out.append(_Candidate(centroid, box, float(core.sum()), peak, pol))
+            if total <= 0.0:
+                continue
+            ys, xs = np.nonzero(core)
+            wv = weights[ys, xs]
+            centroid = (bx + float(wv @ xs) / total + 0.5, by + float(wv @ ys) / total + 0.5)
+            box = (bx + int(xs.min()), by + int(ys.min()), int(xs.max() - xs.min()) + 1, int(ys.max() - ys.min()) + 1)
+            out.append(_Candidate(centroid, box, float(ys.size), peak, pol))
     return out
