@@ -347,7 +347,7 @@ def _robust_sigma(values: np.ndarray) -> float:
 
 
 UNKNOWN_SIZE_PX = 4.0  # the scale a new track looks for when nothing stands out against its border
-LOCAL_BACKGROUND_LENGTHS = 6.0  # a region this many target lengths across is a search: a local background
+LOCAL_BACKGROUND_LENGTHS = 2.5  # a region this many target lengths across has room for a local background
 NOISE_FLOOR_DN = 0.3  # below this the contrast's σ is quantisation, not a measurement
 RING_PX = 4
 
