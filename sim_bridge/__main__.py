@@ -18,6 +18,7 @@ import numpy as np
 from kurl_msgs import cli
 from kurl_msgs.config import ConfigError, KurlConfig
 from kurl_msgs.security import SecurityError, check_mavlink_url, security_config
+from sim_bridge.bound import truth_pointing
 from sim_bridge.cli import add_scenario_args, config_from_args
 from sim_bridge.episodes import EpisodeRunner, Pacing, episode_line
 from sim_bridge.node import PeerError, SimNode, zenoh_transport
@@ -60,27 +61,30 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, SecurityError, ValueError) as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 2
-    import zenoh
-
     pacing = Pacing(realtime=args.realtime, rtf=rtf_of(args))
-    try:
-        node = SimNode(cfg, zenoh_extra)
-    except zenoh.ZError as exc:
-        print(f"sim: cannot listen on {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
-        return 2
+    node = None
+    if not args.bound:  # the bound flies without a controller, so without the bus
+        import zenoh
+
+        try:
+            node = SimNode(cfg, zenoh_extra)
+        except zenoh.ZError as exc:
+            print(f"sim: cannot listen on {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
+            return 2
     recorder = RunRecorder(Path(args.out) if args.out else None, cfg)
     sim = Simulator(cfg, output_dir=tempfile.mkdtemp(prefix="kurl-jsbsim-"), wind_kt=args.wind,
                     wind_from_deg=args.wind_from)
     autopilot = _autopilot_link(cfg, sim.uav)
     step_times = np.full((args.episodes * cfg.time.episode_steps, 2), np.nan) if args.step_times else None
-    runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times)
+    runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times, truth_pointing if args.bound else None)
     wall_start = loop_start = time.perf_counter()
     # The first frame pays one-time initialisation (the recognizer's, ~1 s): spend it before step 0, while the
     # controller connects, not inside a real-time period. reset() reseeds everything, so runs stay bit-identical.
     sim.reset(seed=args.seed, episode=0)
     sim.recognize()
     try:
-        node.wait_for_controller(cfg.network.peer_wait_timeout_s)
+        if node is not None:
+            node.wait_for_controller(cfg.network.peer_wait_timeout_s)
         loop_start = time.perf_counter()
         for ep in range(args.episodes):
             metrics, missed = runner.fly_episode(ep, args.seed + ep)
@@ -101,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
             np.save(args.step_times, step_times[:runner.steps_done])
         if autopilot is not None:
             autopilot.close()
-        node.close()
+        if node is not None:
+            node.close()
     return 0
 
 
@@ -125,11 +130,13 @@ def _summary(args: argparse.Namespace, cfg: KurlConfig, runner: EpisodeRunner, z
         "commands_late": counts.late,
         "failsafe_commands": counts.failsafe,
         "deadline_overruns": counts.overruns,
-        "commands_rejected": node.rejected,
-        "commands_stale": node.stale,
-        "controller_lost": node.controller_lost,
-        "inbox_dropped": node.inbox.dropped,
-        "transport": zenoh_transport(cfg.network.zenoh_endpoint, zenoh_extra),
+        **({} if node is None else {
+            "commands_rejected": node.rejected,
+            "commands_stale": node.stale,
+            "controller_lost": node.controller_lost,
+            "inbox_dropped": node.inbox.dropped,
+            "transport": zenoh_transport(cfg.network.zenoh_endpoint, zenoh_extra),
+        }),
     })  # fmt: skip
 
 
@@ -149,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--out", default=None, help="write episodes.csv and summary.json here")
     p.add_argument("--label", default="unknown", help="controller name recorded in summary.json")
+    p.add_argument("--bound", action="store_true",
+                   help="no controller: the simulator points at the true target and zooms in fully (the truth-fed "
+                        "limit of the tracking figures, for comparison; never a method)")
     p.add_argument("--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0")
     p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
     p.add_argument("--step-times", default=None, metavar="FILE.npy",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,9 +34,12 @@ class Pacing:
 class EpisodeRunner:
     """Flies episodes of `sim` against the controller behind `node`, into `recorder`."""
 
-    def __init__(self, sim: Simulator, node: SimNode, recorder: RunRecorder, pacing: Pacing, autopilot=None,
-                 step_times: np.ndarray | None = None) -> None:  # fmt: skip
+    def __init__(self, sim: Simulator, node: SimNode | None, recorder: RunRecorder, pacing: Pacing, autopilot=None,
+                 step_times: np.ndarray | None = None,
+                 pointing: Callable[[Simulator], np.ndarray] | None = None) -> None:  # fmt: skip
+        """`node` None with `pointing`: no controller, the simulator points the camera itself (the truth-fed bound)."""
         self.sim, self.node, self.recorder, self.pacing, self.autopilot = sim, node, recorder, pacing, autopilot
+        self.pointing = pointing
         self.counts = RealtimeCounts()
         # (step wall time, wait for the command) per step, seconds; allocated by the caller up front, so that
         # measuring a soak does not itself grow the resident memory it measures
@@ -54,13 +58,18 @@ class EpisodeRunner:
         missed = 0
         for k in range(steps):
             step_start = time.perf_counter()
-            node.publish(sim, last_step=k == steps - 1)
+            if node is not None:
+                node.publish(sim, last_step=k == steps - 1)
             sim.prefetch()  # overlaps the controller's decision
             if self.autopilot is not None:
                 self.autopilot.update(sim.truth.sim_time_us, sim.truth.uav)
             rtf = self.pacing.rtf
             deadline = pace_start + (k + 1) * cfg.time.control_period_s / rtf if rtf else None
-            if self.pacing.realtime:
+            if self.pointing is not None:
+                cmd, waited, missed_step = None, math.nan, False
+                last_setpoint = self.pointing(sim)
+                sleep_until(deadline)
+            elif self.pacing.realtime:
                 cmd, applied_step, missed_step = self._realtime_command(episode, k, deadline, applied_step)
                 waited = math.nan
             else:
@@ -71,9 +80,10 @@ class EpisodeRunner:
             missed += missed_step
             if cmd is not None:
                 last_setpoint = cmd.setpoint
-            self.recorder.record(episode, sim.truth, last_setpoint, -1 if cmd is None else cmd.mode, missed_step)
+            mode = -1 if cmd is None else cmd.mode
+            self.recorder.record(episode, sim.truth, last_setpoint, mode, missed_step)
             sim.step(last_setpoint)
-            if node.controller_lost != self._controller_lost_seen:
+            if node is not None and node.controller_lost != self._controller_lost_seen:
                 self._controller_lost_seen = node.controller_lost
                 print(f"sim: controller gone at episode {episode} step {k}; holding the last command", file=sys.stderr)
             if self.step_times is not None:

@@ -214,3 +214,17 @@ def test_the_camera_state_is_the_trackers_report_not_the_projection(tmp_path) ->
     assert truth.in_image
     assert not sim.camera_state().target_valid and not truth.tracked
     assert sim.camera_state().tracker_state == TrackerState.COASTING
+
+
+def test_the_truth_fed_bound_keeps_the_true_target_centred_at_full_zoom(tmp_path) -> None:
+    from sim_bridge.bound import truth_pointing
+
+    sim = Simulator(CFG.with_overrides(target={"motion": "s_curve"}), output_dir=tmp_path)
+    truth = sim.reset(seed=4)
+    cle = []
+    for _ in range(120):
+        truth = sim.step(truth_pointing(sim))
+        cle.append(truth.cle_px)
+    assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)  # it zoomed in at the lens's rate
+    # pointing at the truth, through the plant's lag: the target's image centre stays within a few pixels at 400x
+    assert np.median(cle[60:]) < 10.0 and truth.tracked
