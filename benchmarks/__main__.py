@@ -20,6 +20,7 @@ from pathlib import Path
 
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
 from benchmarks.runtime import bench_decision_time, bench_faults, bench_lockstep, bench_soak, bench_startup, bench_tlog
+from benchmarks.sensing import bench_step_breakdown, bench_tracker
 from benchmarks.table import Row, print_table, write_json
 from benchmarks.tracking import bench_tracking
 from kurl_msgs.paths import REPORTS_DIR
@@ -40,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
         args.soak = 0.0 if quick else 600.0
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
+    rows += bench_step_breakdown(steps=100 if quick else 400)
+    rows += bench_tracker(frames=20 if quick else 200)
     rows += bench_decision_time(steps=100 if quick else 400)
     rows += bench_startup(repeats=1 if quick else 5)
     rows += bench_world_model(seconds=0.3 if quick else 2.0)
