@@ -1,15 +1,28 @@
-"""Observation and action layout of the policy (the paper's s_t and a_t); shared by the simulator, the world model,
-the exported ONNX policy and the onboard controller. LAYOUT_VERSION is written into every exported
-model and checked by the controller."""
+"""Observation and action layouts of the policies; shared by the world model, the exported ONNX policy and the
+onboard controller.
+
+A `PolicyLayout` names what a policy observes and how its action indices become a gimbal setpoint. Every exported
+model carries its layout's name and contents in its metadata, and the onboard controller builds exactly that
+observation and decodes exactly that action, or refuses a model whose layout it does not know. Two layouts exist:
+
+* `PAPER` (the reproduction): s_t = [x/w, y/h, z/zmax, px/(w·h), f], four heads of five levels a ∈ {−2..2}; angles
+  move α·a/z, the zoom β·a, from the measured gimbal state.
+* `KALMAN_RESIDUAL` (kurl_plus): the paper's five numbers, the camera tracker's state and how long ago it last detected
+  the target, and the Kalman-PID's proposed setpoint relative to the measured gimbal; three heads (pitch, yaw, zoom)
+  whose levels are residuals on the Kalman-PID's setpoint: angles in fractions of the field of view, the zoom as a
+  factor. With every head at its middle level the policy flies the Kalman-PID exactly.
+"""
 
 from __future__ import annotations
+
+import json
+from dataclasses import dataclass
 
 import numpy as np
 
 from kurl_msgs.config import CameraConfig, GimbalConfig, KurlConfig
-from kurl_msgs.geometry import wrap_deg
+from kurl_msgs.geometry import hfov_deg, wrap_deg
 
-LAYOUT_VERSION = 1
 OBS_NAMES = ("x_over_w", "y_over_h", "zoom_over_zmax", "area_over_wh", "visible")
 OBS_DIM = len(OBS_NAMES)
 ACTION_AXES = ("pitch", "yaw", "roll", "zoom")
@@ -71,6 +84,118 @@ def apply_action(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: KurlConf
     return clamp_gimbal(state + action_increment(action_idx, state[:, 3], cfg), cfg.gimbal, cfg.camera)
 
 
+@dataclass(frozen=True)
+class PolicyLayout:
+    """What a policy observes and what its action indices mean (module docstring)."""
+
+    name: str  # versioned: a change of meaning is a new name
+    obs_names: tuple[str, ...]
+    action_axes: tuple[str, ...]  # one head per axis
+    levels: tuple[tuple[float, ...], ...]  # per head, the value of each level (index i → levels[head][i])
+    prior: str  # "measured": increments on the measured gimbal (the paper) | "kalman": residuals on the Kalman-PID
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_names)
+
+    @property
+    def heads(self) -> int:
+        return len(self.action_axes)
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.levels[0])
+
+    @property
+    def hold_index(self) -> np.ndarray:
+        """The level index of "no change" per head [heads] (the paper's 0, a zero residual)."""
+        return np.array([row.index(0.0) for row in self.levels])
+
+    def level_values(self, action_idx: np.ndarray) -> np.ndarray:
+        """Action indices [N, heads] → their values [N, heads] (float64)."""
+        table = np.asarray(self.levels, dtype=np.float64)
+        return table[np.arange(self.heads)[None, :], np.asarray(action_idx)]
+
+    def metadata(self) -> dict[str, str]:
+        return {"policy_layout": self.name, "obs_names": ",".join(self.obs_names),
+                "action_axes": ",".join(self.action_axes), "action_levels": json.dumps(self.levels)}  # fmt: skip
+
+
+@dataclass
+class PolicyInputs:
+    """What a layout's observation is built from, batched [N, ...]: the camera state's report and gimbal, the camera
+    tracker's state, the frames since its last detection, and (layouts with the Kalman prior) that controller's setpoint
+    and whether it has a track."""
+
+    offset_px: np.ndarray  # [N, 2]
+    area_px: np.ndarray  # [N]
+    reported: np.ndarray  # [N] bool: the tracker reports the target (f)
+    gimbal: np.ndarray  # [N, 4] measured
+    tracker_state: np.ndarray | None = None  # [N] kurl_msgs.wire.TrackerState values
+    frames_since_detection: np.ndarray | None = None  # [N]
+    prior_setpoint: np.ndarray | None = None  # [N, 4] the Kalman-PID's setpoint this step
+    prior_tracking: np.ndarray | None = None  # [N] bool: it points with a track (not holding)
+
+
+PAPER = PolicyLayout("kurl-paper-v1", OBS_NAMES, ACTION_AXES, ((-2.0, -1.0, 0.0, 1.0, 2.0),) * 4, "measured")
+# residual levels: pitch and yaw in fractions of the horizontal field of view (0.008 of it is ~8 px), zoom as ln z
+_ANGLE_RESIDUALS = (-0.04, -0.01, 0.0, 0.01, 0.04)
+_ZOOM_RESIDUALS = (-0.3, -0.1, 0.0, 0.1, 0.3)
+FRAMES_SCALE = 50.0  # frames since the last detection, as a fraction of this (clipped to 1)
+KALMAN_RESIDUAL = PolicyLayout(
+    "kurl_plus-kalman-residual-v1",
+    (*OBS_NAMES, "tracker_tracking", "tracker_coasting", "tracker_searching", "frames_since_detection",
+     "prior_pitch_over_hfov", "prior_yaw_over_hfov", "prior_log_zoom_ratio", "prior_tracking"),
+    ("pitch", "yaw", "zoom"),
+    (_ANGLE_RESIDUALS, _ANGLE_RESIDUALS, _ZOOM_RESIDUALS),
+    "kalman",
+)  # fmt: skip
+LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL)}
+
+
+def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraConfig) -> np.ndarray:
+    """The layout's observation [N, obs_dim] float32."""
+    paper = make_observation(inputs.offset_px, inputs.area_px, inputs.reported, inputs.gimbal[:, 3], cam)
+    if layout.prior == "measured":
+        return paper
+    n = paper.shape[0]
+    obs = np.zeros((n, layout.obs_dim), dtype=np.float32)
+    obs[:, :OBS_DIM] = paper
+    state = np.asarray(inputs.tracker_state)
+    obs[:, OBS_DIM:OBS_DIM + 3] = state[:, None] == np.array([1, 2, 3])[None, :]  # TRACKING, COASTING, SEARCHING
+    obs[:, OBS_DIM + 3] = np.minimum(np.asarray(inputs.frames_since_detection) / FRAMES_SCALE, 1.0)
+    gimbal, prior = inputs.gimbal, inputs.prior_setpoint
+    fov = hfov_deg(gimbal[:, 3], cam)
+    obs[:, OBS_DIM + 4] = (prior[:, 0] - gimbal[:, 0]) / fov
+    obs[:, OBS_DIM + 5] = wrap_deg(prior[:, 1] - gimbal[:, 1]) / fov
+    obs[:, OBS_DIM + 6] = np.log(prior[:, 3] / gimbal[:, 3])
+    obs[:, OBS_DIM + 7] = inputs.prior_tracking
+    return obs
+
+
+def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.ndarray, prior: np.ndarray | None,
+                    cfg: KurlConfig) -> np.ndarray:
+    """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits)."""
+    gimbal = np.asarray(gimbal, dtype=np.float64)
+    if layout.prior == "measured":
+        return gimbal + action_increment(action_idx, gimbal[:, 3], cfg)
+    values = layout.level_values(action_idx)
+    fov = hfov_deg(gimbal[:, 3], cfg.camera)
+    out = np.array(prior, dtype=np.float64, copy=True)
+    out[:, 0] += values[:, 0] * fov
+    out[:, 1] += values[:, 1] * fov
+    out[:, 3] *= np.exp(values[:, 2])
+    return out
+
+
+def layout_of(metadata: dict[str, str]) -> PolicyLayout:
+    """The layout a model's metadata names; KeyError (with the reason) for one this build does not know."""
+    name = metadata.get("policy_layout")
+    if name not in LAYOUTS:
+        raise KeyError(f"policy layout {name!r} is not one this controller knows ({', '.join(LAYOUTS)})")
+    return LAYOUTS[name]
+
+
 # ONNX policy contract (written by policy_export.export, checked by firmware_sim's onnx controller).
 ONNX_INPUT_OBS = "obs"  # float32 [B, OBS_DIM]
 # The previous action as the paper's integers -2..2 (zeros at the first step). During training actions are sampled,
@@ -81,10 +206,10 @@ ONNX_OUTPUT_LOGITS = "logits"  # float32 [B, ACTION_HEADS, ACTION_LEVELS]
 ONNX_OUTPUT_HIDDEN = "h_out"  # float32 [num_layers, B, hidden]
 # metadata_props keys every exported policy carries
 ONNX_META_KEYS = (
-    "kurl_layout_version",  # str(LAYOUT_VERSION)
-    "obs_names",  # ",".join(OBS_NAMES)
-    "action_axes",  # ",".join(ACTION_AXES)
-    "action_levels",  # str(ACTION_LEVELS)
+    "policy_layout",  # PolicyLayout.name
+    "obs_names",  # ",".join(layout.obs_names)
+    "action_axes",  # ",".join(layout.action_axes)
+    "action_levels",  # JSON of layout.levels
     "alpha", "beta", "zoom_max", "control_period_s",
     "train_config",  # JSON of the training dataclass
     "source_revision",  # git revision of the code that trained it
@@ -94,14 +219,11 @@ ONNX_META_KEYS = (
 ONNX_NUMERIC_META_KEYS = ("alpha", "beta", "zoom_max", "control_period_s")  # compared as numbers, not as text
 
 
-def contract_metadata(cfg: KurlConfig) -> dict[str, str]:
-    """The metadata entries that tie a policy to this layout and configuration, as an exported model carries them;
+def contract_metadata(cfg: KurlConfig, layout: PolicyLayout = PAPER) -> dict[str, str]:
+    """The metadata entries that tie a policy to its layout and this configuration, as an exported model carries them;
     the controller refuses a model whose entries differ. The other ONNX_META_KEYS describe its training."""
     return {
-        "kurl_layout_version": str(LAYOUT_VERSION),
-        "obs_names": ",".join(OBS_NAMES),
-        "action_axes": ",".join(ACTION_AXES),
-        "action_levels": str(ACTION_LEVELS),
+        **layout.metadata(),
         "alpha": repr(float(cfg.action.alpha)),
         "beta": repr(float(cfg.action.beta)),
         "zoom_max": repr(float(cfg.camera.zoom_max)),

@@ -506,7 +506,7 @@ def test_onnx_feeds_back_its_recurrent_state(cfg: KurlConfig, tmp_path: Path) ->
         ({"beta": "2"}, "beta"),
         ({"zoom_max": "300"}, "zoom_max"),
         ({"control_period_s": "0.05"}, "control_period_s"),
-        ({"kurl_layout_version": "0"}, "kurl_layout_version"),
+        ({"policy_layout": "kurl-paper-v0"}, "policy_layout"),
         ({"obs_names": "x,y,z,area,f"}, "obs_names"),
         ({"action_axes": "yaw,pitch,roll,zoom"}, "action_axes"),
         ({"action_levels": "3"}, "action_levels"),

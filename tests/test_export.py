@@ -68,7 +68,7 @@ def test_metadata_has_every_contract_key(exported):
     proto = onnx.load(str(path))
     meta = {p.key: p.value for p in proto.metadata_props}
     assert set(ONNX_META_KEYS) <= set(meta)
-    assert meta["kurl_layout_version"] == "1"
+    assert meta["policy_layout"] == "kurl-paper-v1"
     assert meta["obs_names"] == "x_over_w,y_over_h,zoom_over_zmax,area_over_wh,visible"
     assert meta["action_axes"] == "pitch,yaw,roll,zoom"
     assert float(meta["alpha"]) == 50.0 and float(meta["beta"]) == 5.0
@@ -111,7 +111,7 @@ def test_the_onboard_controller_accepts_the_export(exported):
     _, path, _ = exported
     controller = OnnxPolicyController(CFG, path)
     assert controller.hidden_shape == (1, 1, 24)
-    assert controller.metadata["kurl_layout_version"] == "1"
+    assert controller.metadata["policy_layout"] == "kurl-paper-v1"
 
 
 def test_export_cli_from_a_checkpoint(tmp_path, capsys):
