@@ -133,6 +133,7 @@ class Mavproxy:
     port: int
     home: Path
     stdout_path: Path
+    killed: bool = False  # stop() had to SIGKILL it: it did not shut down cleanly
 
     @property
     def tlog(self) -> Path:
@@ -187,6 +188,7 @@ class Mavproxy:
                 self.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
                 os.killpg(self.process.pid, signal.SIGKILL)
+                self.killed = True
                 self.process.wait(5.0)
         return self.process.returncode
 

@@ -13,6 +13,7 @@ import pytest
 
 from firmware_sim.mavlink_camera import CameraComponent
 from kurl_msgs.config import KurlConfig
+from kurl_msgs.mavlink import mavlink
 from sim_bridge.flight import JsbsimUav
 from sim_bridge.mavlink_autopilot import AutopilotLink
 from tests.mavproxy_helper import drive_vehicle, headless_mavproxy, mavproxy_available
@@ -55,7 +56,7 @@ def test_headless_mavproxy_detects_vehicle_and_components_and_logs_them(tmp_path
     assert logged, f"MAVProxy's tlog lacks {LOGGED - mavproxy.logged()}"
     assert "online system 1" in output
     # a clean shutdown on SIGTERM (MAVProxy unloads its modules, then always exits with status 1), not a kill
-    assert exit_code >= 0 and "Unloading module link" in output, output
+    assert not mavproxy.killed and exit_code in (0, 1) and "Unloading module link" in output, output
     by_component = Counter((m.get_srcSystem(), m.get_srcComponent(), m.get_type()) for m in messages)
     for key in LOGGED:
         assert by_component[key] > 0, key
@@ -63,7 +64,7 @@ def test_headless_mavproxy_detects_vehicle_and_components_and_logs_them(tmp_path
     position = next(m for m in messages if m.get_type() == "GLOBAL_POSITION_INT")
     assert position.relative_alt == 300_000
     camera_heartbeat = next(m for m in messages if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 100)
-    assert camera_heartbeat.type == 30  # MAV_TYPE_CAMERA
+    assert camera_heartbeat.type == mavlink.MAV_TYPE_CAMERA
 
 
 def test_mavproxy_param_show_lists_the_autopilots_parameters_and_param_set_retunes_the_aircraft(tmp_path):
