@@ -50,16 +50,17 @@ SINGLE_STEP_RTOL, SINGLE_STEP_ATOL = 1e-3, 1e-5
 
 
 class OnnxActor(nn.Module):
-    """The actor as one step of the onboard contract: (obs, prev_action, h_in) → (logits [B, 4, 5], h_out)."""
+    """The actor as one step of the onboard contract: (obs, prev_action, h_in) → (logits [B, heads, levels], h_out)."""
 
     def __init__(self, model: ActorCritic) -> None:
         super().__init__()
         self.actor = model.actor
+        self.heads, self.levels = model.heads, model.levels
 
     def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, h_in: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         out, h_out = self.actor(policy_input(obs, prev_action)[None], h_in)
-        return out[0].reshape(-1, layout.ACTION_HEADS, layout.ACTION_LEVELS), h_out
+        return out[0].reshape(-1, self.heads, self.levels), h_out
 
 
 @dataclass(frozen=True)
@@ -96,10 +97,11 @@ def weights_sha256(model: onnx.ModelProto) -> str:
     return digest.hexdigest()
 
 
-def policy_metadata(cfg: KurlConfig, train_config: dict[str, Any], revision: str, sha256: str) -> dict[str, str]:
+def policy_metadata(cfg: KurlConfig, policy_layout: layout.PolicyLayout, train_config: dict[str, Any], revision: str,
+                    sha256: str) -> dict[str, str]:
     """Every key of kurl_msgs.layout.ONNX_META_KEYS as strings."""
     meta = {
-        **layout.contract_metadata(cfg),
+        **layout.contract_metadata(cfg, policy_layout),
         "train_config": json.dumps(train_config, sort_keys=True, default=str),
         "source_revision": revision,
         "weights_sha256": sha256,
@@ -113,7 +115,7 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
     """The actor as an ONNX model (weights embedded, dynamic batch) with the contract's metadata."""
     actor = OnnxActor(model).eval()
     batch = 2  # not 1: a batch-1 example invites exporters to fix the batch
-    example = (torch.zeros(batch, layout.OBS_DIM), torch.zeros(batch, layout.ACTION_HEADS), model.initial_state(batch))
+    example = (torch.zeros(batch, model.layout.obs_dim), torch.zeros(batch, model.heads), model.initial_state(batch))
     buffer = io.BytesIO()
     obs, prev, h_in = INPUTS
     logits, h_out = OUTPUTS
@@ -132,7 +134,7 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
         )
     proto = onnx.load_from_string(buffer.getvalue())
     onnx.checker.check_model(proto)
-    meta = policy_metadata(cfg, train_config, source_revision(), weights_sha256(proto))
+    meta = policy_metadata(cfg, model.layout, train_config, source_revision(), weights_sha256(proto))
     del proto.metadata_props[:]
     for key, value in meta.items():
         proto.metadata_props.add(key=key, value=value)
@@ -177,7 +179,10 @@ def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: in
     obs = np.stack([rng.uniform(-0.5, 0.5, batch), rng.uniform(-0.5, 0.5, batch), rng.uniform(0.025, 1.0, batch),
                     rng.uniform(0.0, 1e-3, batch), rng.integers(0, 2, batch)], axis=-1).astype(np.float32)
     obs[obs[:, 4] == 0, :2] = 0.0
-    prev = rng.integers(-layout.LEVEL_OFFSET, layout.LEVEL_OFFSET + 1, (batch, layout.ACTION_HEADS)).astype(np.float32)
+    extra = model.layout.obs_dim - obs.shape[1]  # a richer layout's other inputs: flags and small residuals
+    obs = np.concatenate([obs, rng.uniform(-0.2, 1.0, (batch, extra)).astype(np.float32)], axis=1)
+    hold = model.layout.hold_index
+    prev = (rng.integers(0, model.levels, (batch, model.heads)) - hold).astype(np.float32)
     h = rng.uniform(-1.0, 1.0, (model.layers, batch, model.hidden)).astype(np.float32)
     logits_t, h_t = torch_step(model)(obs, prev, h)
     logits_o, h_o = onnx_step(sess)(obs, prev, h)

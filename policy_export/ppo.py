@@ -32,7 +32,7 @@ count fixed (torch.set_num_threads) the run is bit-reproducible on CPU.
   * learning rates 1e-3 / 1e-3 instead of 1e-4 / 2e-4: with the paper's, after 3M steps the policy still sat in
     the zoom-out optimum (11x, p 0.003); with 1e-3 it zooms in after ~1.2M steps and reaches the quality bar by
     ~5M. Decaying the rates linearly to 0 over 6M steps made it worse (world-model Ro 67 % instead of 0.5-13 %).
-  * INPUT_SCALE ×16 on x/w, y/h (×4: the target was kept in view in 65 % of the steps after 0.8M steps, ×16: 98 %
+  * OBS_SCALES ×16 on x/w, y/h (×4: the target was kept in view in 65 % of the steps after 0.8M steps, ×16: 98 %
     after 0.5M): the offsets that matter at 400x are a few hundredths of the image.
   * torch_threads 1, not 2: on two shared cores a second torch thread gains ~10 % in the update when the other core
     is free and collapses to ~2 % of the speed when another process holds it (371 vs 17,700 steps/s measured);
@@ -58,12 +58,20 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (the universal alias)
 
-from kurl_msgs.layout import ACTION_AXES, ACTION_HEADS, ACTION_LEVELS, LEVEL_OFFSET, OBS_DIM
+from kurl_msgs.layout import KALMAN_RESIDUAL, LAYOUTS, PAPER, PolicyLayout
 
-# Scale of [x/w, y/h, z/zmax, area/(w·h), f, prev_action × 4] that makes each input of order one.
-INPUT_SCALE = (16.0, 16.0, 1.0, 2000.0, 1.0, 0.5, 0.5, 0.5, 0.5)
-CRITIC_INPUT_SCALE = (*INPUT_SCALE, 1.0)  # the critic also sees the signal-loss flag (_critic_obs)
-ROLL_HEAD = ACTION_AXES.index("roll")
+# Scale of each layout's observation that makes each input of order one; the previous action (level index minus the
+# holding one: -2..2) enters scaled by 0.5, and the critic also sees the signal-loss flag (_critic_obs).
+OBS_SCALES = {
+    PAPER.name: (16.0, 16.0, 1.0, 2000.0, 1.0),  # x/w, y/h, z/zmax, area/(w·h), f
+    # ... the tracker's state, frames since detection, the Kalman-PID's residual (fractions of the view, ln z), tracking
+    KALMAN_RESIDUAL.name: (16.0, 16.0, 1.0, 2000.0, 1.0, 1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 3.0, 1.0),
+}
+PREV_ACTION_SCALE = 0.5
+
+
+def input_scale(layout: PolicyLayout, critic: bool = False) -> tuple[float, ...]:
+    return (*OBS_SCALES[layout.name], *([PREV_ACTION_SCALE] * layout.heads), *((1.0,) if critic else ()))
 
 
 @dataclass(frozen=True)
@@ -87,7 +95,9 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden: int = 64
     layers: int = 1
+    layout: str = PAPER.name  # kurl_msgs.layout.LAYOUTS: what the policy observes and how its actions act
     roll_hold_logit: float = 0.0  # initial logit of the roll head's "hold" level (ActorCritic); 0: uniform
+    hold_logit: float = 0.0  # initial logit of every head's "hold" level: a residual policy starts at its prior
     torch_threads: int = 1  # deviation from 2: see the module docstring
     checkpoint_every: int = 10  # iterations
 
@@ -139,8 +149,7 @@ def _init_linear(layer: nn.Linear, std: float) -> nn.Linear:
 class RecurrentNet(nn.Module):
     """Layer 1 (Linear+tanh), layer 2 (GRU+Block), layer 3 (Linear+Block), output layer; sequence-first."""
 
-    def __init__(self, out_dim: int, hidden: int, layers: int, out_std: float,
-                 input_scale: tuple[float, ...] = INPUT_SCALE) -> None:
+    def __init__(self, out_dim: int, hidden: int, layers: int, out_std: float, input_scale: tuple[float, ...]) -> None:
         super().__init__()
         self.register_buffer("input_scale", torch.tensor(input_scale, dtype=torch.float32))
         self.encoder = _init_linear(nn.Linear(len(input_scale), hidden), math.sqrt(2.0))
@@ -157,36 +166,45 @@ class RecurrentNet(nn.Module):
 
 
 class ActorCritic(nn.Module):
-    """The actor (four 5-way softmax heads from one fused Linear(H, 20)) and the critic, each recurrent."""
+    """The actor (one softmax head per action axis, all from one fused Linear(H, heads·levels)) and the critic, each
+    recurrent; the layout fixes their inputs and outputs."""
 
-    def __init__(self, hidden: int = 64, layers: int = 1, roll_hold_logit: float = 0.0) -> None:
+    def __init__(self, layout: PolicyLayout = PAPER, hidden: int = 64, layers: int = 1, roll_hold_logit: float = 0.0,
+                 hold_logit: float = 0.0) -> None:
         super().__init__()
-        self.hidden, self.layers = hidden, layers
-        self.actor = RecurrentNet(ACTION_HEADS * ACTION_LEVELS, hidden, layers, out_std=0.01)
-        self.critic = RecurrentNet(1, hidden, layers, out_std=1.0, input_scale=CRITIC_INPUT_SCALE)
-        if roll_hold_logit:
-            # A prior, not a constraint: rolling the image about the optical axis never helps the task (p and the
-            # pixel offsets' length do not depend on it), but a near-uniform roll head random-walks the image
-            # rotation, which the observation does not show. Start the roll head at "hold".
-            with torch.no_grad():
-                self.actor.head.bias[ROLL_HEAD * ACTION_LEVELS + LEVEL_OFFSET] = roll_hold_logit
+        self.layout, self.hidden, self.layers = layout, hidden, layers
+        self.heads, self.levels = layout.heads, layout.n_levels
+        self.actor = RecurrentNet(self.heads * self.levels, hidden, layers, out_std=0.01, input_scale=input_scale(layout))
+        self.critic = RecurrentNet(1, hidden, layers, out_std=1.0, input_scale=input_scale(layout, critic=True))
+        hold = layout.hold_index
+        with torch.no_grad():
+            if hold_logit:  # a residual policy starts at "no residual": at its prior, exploring around it
+                for head in range(self.heads):
+                    self.actor.head.bias[head * self.levels + hold[head]] = hold_logit
+            if roll_hold_logit and "roll" in layout.action_axes:
+                # A prior, not a constraint: rolling the image about the optical axis never helps the task (p and the
+                # pixel offsets' length do not depend on it), but a near-uniform roll head random-walks the image
+                # rotation, which the observation does not show. Start the roll head at "hold".
+                roll = layout.action_axes.index("roll")
+                self.actor.head.bias[roll * self.levels + hold[roll]] = roll_hold_logit
 
     def initial_state(self, batch: int) -> torch.Tensor:
         return torch.zeros(self.layers, batch, self.hidden)
 
     def logits(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [T, B, 9] → (logits [T, B, 4, 5], h_out)."""
+        """x [T, B, obs + heads] → (logits [T, B, heads, levels], h_out)."""
         out, h = self.actor(x, h)
-        return out.view(*out.shape[:-1], ACTION_HEADS, ACTION_LEVELS), h
+        return out.view(*out.shape[:-1], self.heads, self.levels), h
 
     def value(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x [T, B, 10] (_critic_obs and the previous action) → (value [T, B], h_out)."""
+        """x [T, B, obs + 1 + heads] (_critic_obs and the previous action) → (value [T, B], h_out)."""
         out, h = self.critic(x, h)
         return out.squeeze(-1), h
 
 
 def policy_input(obs: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-    """Network input [..., 9] from the observation [..., 5] and the previous action [..., 4] (integers -2..2)."""
+    """Network input [..., obs + heads] from the observation and the previous action (level index minus the holding
+    one: the paper's integers -2..2)."""
     return torch.cat([obs, prev_action], dim=-1)
 
 
@@ -383,7 +401,9 @@ class PPO:
         self.env, self.cfg = env, cfg
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.train_config = train_config or {}
-        self.model = ActorCritic(cfg.hidden, cfg.layers, cfg.roll_hold_logit)
+        self.layout = LAYOUTS[cfg.layout]
+        self.model = ActorCritic(self.layout, cfg.hidden, cfg.layers, cfg.roll_hold_logit, cfg.hold_logit)
+        self._hold = torch.from_numpy(self.layout.hold_index)
         self.opt_actor = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr_actor, eps=1e-5)
         self.opt_critic = torch.optim.Adam(self.model.critic.parameters(), lr=cfg.lr_critic, eps=1e-5)
         self.sample_gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -396,7 +416,7 @@ class PPO:
         n = cfg.num_envs
         self._h_actor = self.model.initial_state(n)
         self._h_critic = self.model.initial_state(n)
-        self._prev_action = torch.zeros(n, ACTION_HEADS)
+        self._prev_action = torch.zeros(n, self.layout.heads)
         self._episode_start = torch.ones(n, dtype=torch.bool)
         self._ep_return = np.zeros(n)
         self._ep_length = np.zeros(n, dtype=np.int64)
@@ -414,7 +434,7 @@ class PPO:
         self._ep_return[:] = 0.0
         self._ep_length[:] = 0
         self._started = True
-        assert self._obs.shape == (n, OBS_DIM)
+        assert self._obs.shape == (n, self.layout.obs_dim), f"observations {tuple(self._obs.shape)} for {self.layout.name}"
 
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, dict[str, float]]:
@@ -423,10 +443,10 @@ class PPO:
             self._start_envs()
         cfg, model = self.cfg, self.model
         T, n, layers, hidden = cfg.rollout_steps, cfg.num_envs, cfg.layers, cfg.hidden
+        dim, heads = self.layout.obs_dim, self.layout.heads
         ro = Rollout(
-            obs=torch.zeros(T, n, OBS_DIM), critic_obs=torch.zeros(T, n, OBS_DIM + 1),
-            prev_action=torch.zeros(T, n, ACTION_HEADS),
-            actions=torch.zeros(T, n, ACTION_HEADS, dtype=torch.int64), logp=torch.zeros(T, n),
+            obs=torch.zeros(T, n, dim), critic_obs=torch.zeros(T, n, dim + 1), prev_action=torch.zeros(T, n, heads),
+            actions=torch.zeros(T, n, heads, dtype=torch.int64), logp=torch.zeros(T, n),
             values=torch.zeros(T, n), rewards=torch.zeros(T, n), dones=torch.zeros(T, n, dtype=torch.bool),
             episode_start=torch.zeros(T, n, dtype=torch.bool), h_actor=torch.zeros(T, layers, n, hidden),
             h_critic=torch.zeros(T, layers, n, hidden), last_value=torch.zeros(n),
@@ -449,7 +469,7 @@ class PPO:
             obs, reward, terminated, truncated, info = self.env.step(action.numpy())
             done = np.logical_or(terminated, truncated)
             reward_t = torch.from_numpy(np.asarray(reward, dtype=np.float32))
-            prev_action = (action - LEVEL_OFFSET).float()
+            prev_action = (action - self._hold).float()
             if truncated.any():  # bootstrap the time limit with V(final observation)
                 idx = torch.from_numpy(np.flatnonzero(truncated))
                 final_obs = torch.from_numpy(np.asarray(info["final_obs"], dtype=np.float32))
@@ -618,7 +638,7 @@ def load_model(path: str | Path) -> tuple[ActorCritic, PPOConfig, dict[str, Any]
     """The trained networks of a checkpoint, with its PPO and training configuration."""
     state = torch.load(path, weights_only=False)
     cfg = PPOConfig(**state["ppo_config"])
-    model = ActorCritic(cfg.hidden, cfg.layers)
+    model = ActorCritic(LAYOUTS[cfg.layout], cfg.hidden, cfg.layers)
     model.load_state_dict(state["model"])
     model.eval()
     return model, cfg, state.get("train_config", {})

@@ -13,18 +13,18 @@ from typing import Any, Protocol
 import numpy as np
 
 from kurl_msgs.layout import (
-    ACTION_HEADS,
-    LEVEL_OFFSET,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
     ONNX_INPUT_PREV_ACTION,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
+    PAPER,
+    PolicyLayout,
 )
 
-# (obs [N, 5], prev_action [N, 4], h [layers, N, hidden]) -> (logits [N, 4, 5], h_out), all float32 numpy
+# (obs [N, obs], prev_action [N, heads], h [layers, N, hidden]) -> (logits [N, heads, levels], h_out), float32 numpy
 PolicyStep = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-# (obs, info, step) -> action indices [N, 4]
+# (obs, info, step) -> action indices [N, heads]
 Act = Callable[[np.ndarray, dict[str, Any], int], np.ndarray]
 # (step, info): called with every observation's truth
 Record = Callable[[int, dict[str, Any]], None]
@@ -34,6 +34,7 @@ class VectorEnv(Protocol):
     """The batched, same-step auto-resetting interface of policy_export.world_model.WorldModel."""
 
     num_envs: int
+    single_action_space: Any  # MultiDiscrete over the layout's heads
 
     def reset(self) -> tuple[np.ndarray, dict[str, Any]]: ...
 
@@ -54,17 +55,19 @@ def onnx_step(session: Any) -> PolicyStep:
 class GreedyPolicy:
     """A recurrent policy flown greedily over `num_envs` environments, from zero hidden state and previous action."""
 
-    def __init__(self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int) -> None:
+    def __init__(self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int,
+                 layout: PolicyLayout = PAPER) -> None:
         layers, hidden = hidden_shape
         self.step = step
+        self.hold = layout.hold_index
         self.h = np.zeros((layers, num_envs, hidden), dtype=np.float32)
-        self.prev = np.zeros((num_envs, ACTION_HEADS), dtype=np.float32)
+        self.prev = np.zeros((num_envs, layout.heads), dtype=np.float32)
 
     def __call__(self, obs: np.ndarray, info: dict[str, Any] | None = None, step: int = 0) -> np.ndarray:
-        """Action indices [N, 4] for the observations [N, 5] (an `Act`: the info and step are not needed)."""
+        """Action indices [N, heads] for the observations [N, obs] (an `Act`: the info and step are not needed)."""
         logits, self.h = self.step(np.asarray(obs).astype(np.float32), self.prev, self.h)
         action = np.argmax(logits, axis=-1)
-        self.prev = (action - LEVEL_OFFSET).astype(np.float32)
+        self.prev = (action - self.hold).astype(np.float32)
         return action
 
     def end_episodes(self, done: np.ndarray) -> None:
@@ -97,7 +100,8 @@ def fly(
     the same step) `episodes_ended(done)` is told; without it every episode must fly to the end, and one that ends
     early raises."""
     obs, info = env.reset()
-    actions = np.zeros((observations - 1, env.num_envs, ACTION_HEADS), dtype=np.int64)
+    heads = env.single_action_space.shape[0]
+    actions = np.zeros((observations - 1, env.num_envs, heads), dtype=np.int64)
     for t in range(observations):
         if record is not None:
             record(t, info)
