@@ -215,8 +215,8 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         "loss/paper",
         "--train-budget",
         "0",  # test_training_speed_curves_and_figure covers it, without two more spawned processes
-        "--hil-workers",
-        "4",  # the four full-simulator runs at once
+        "--hil-per-cpu",
+        "4",  # every full-simulator run at once
         "--cache",
         str(cache),
         "--out",

@@ -2,7 +2,8 @@
 
     python -m policy_export.evaluation [--quick] [--episodes N] [--methods kurl,pid,...]
                                        [--backends world_model,full_sim] [--protocols PREFIX,...] [--model NAME=PATH]
-                                       [--workers 2] [--hil-workers 3] [--train-budget S] [--cache DIR] [--out DIR]
+                                       [--workers CPUS] [--hil-per-cpu 1.5] [--ray | --ray-address HOST:PORT]
+                                       [--episodes-per-task N] [--train-budget S] [--cache DIR] [--out DIR]
                                        [--no-report]
 
 What the protocols, backends and the cache are: policy_export.evaluation's docstring.
@@ -19,6 +20,7 @@ from kurl_msgs.paths import REPORTS_DIR, RUNS_DIR
 from policy_export.evaluation.model_files import ModelFiles
 from policy_export.evaluation.protocols import BACKENDS, METHODS, POLICY_METHODS, make_plan
 from policy_export.evaluation.runner import run_evaluation
+from policy_export.sweep import SweepError, SweepPool
 
 
 def _model_override(text: str) -> tuple[str, Path]:
@@ -63,13 +65,34 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the world model's correction model (default models/correction.npz)",
     )
-    p.add_argument("--workers", type=int, default=2, help="world-model runs at a time (processes)")
     p.add_argument(
-        "--hil-workers",
+        "--workers",
+        type=float,
+        default=None,
+        help="CPUs the local process pool (or a local Ray instance) fills (default: this machine's cores); a "
+        "world-model run takes one",
+    )
+    p.add_argument(
+        "--hil-per-cpu",
+        type=float,
+        default=1.5,
+        help="full-simulator runs per CPU (each a simulator and a firmware process; in lockstep each waits for the "
+        "other part of the time, so on two cores three runs were faster than two)",
+    )
+    ray = p.add_mutually_exclusive_group()
+    ray.add_argument("--ray", action="store_true", help="run the jobs as tasks of a local Ray instance")
+    ray.add_argument(
+        "--ray-address",
+        metavar="HOST:PORT",
+        default=None,
+        help="run the jobs on a running Ray cluster (every node with this checkout and its .venv)",
+    )
+    p.add_argument(
+        "--episodes-per-task",
         type=int,
-        default=3,
-        help="full-simulator runs at a time (each a simulator and a firmware process; in lockstep each "
-        "waits for the other half the time, so on two cores three pairs ran ~15 %% faster than two)",
+        default=None,
+        help="split each full-simulator run into tasks of at most this many episodes (default: one task per run; "
+        "on a cluster, smaller tasks spread wider, each paying its start-up); the records are the same",
     )
     p.add_argument(
         "--train-budget",
@@ -86,21 +109,38 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.episodes is not None and args.episodes < 1:
-        print("eval: --episodes must be >= 1", file=sys.stderr)
+    for name in ("episodes", "episodes_per_task"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            print(f"eval: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
+            return 2
+    for name in ("workers", "hil_per_cpu"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            print(f"eval: --{name.replace('_', '-')} must be > 0", file=sys.stderr)
+            return 2
+    if args.ray_address is not None and args.workers is not None:
+        print("eval: --workers sets the CPUs of a local pool; a Ray cluster has its nodes' CPUs", file=sys.stderr)
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
-    run_evaluation(
-        plan,
-        ModelFiles.discover(dict(args.model), args.srm, args.correction),
-        cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
-        out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
-        config_path=args.config,
-        workers=args.workers,
-        hil_workers=args.hil_workers,
-        report=not args.no_report,
-        command="python -m policy_export.evaluation " + " ".join(argv if argv is not None else sys.argv[1:]),
-    )
+    if args.ray or args.ray_address:
+        pool = SweepPool.ray(args.ray_address, args.workers)
+    else:
+        pool = SweepPool.local(args.workers)
+    try:
+        run_evaluation(
+            plan,
+            ModelFiles.discover(dict(args.model), args.srm, args.correction),
+            cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
+            out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
+            config_path=args.config,
+            pool=pool,
+            hil_per_cpu=args.hil_per_cpu,
+            episodes_per_task=args.episodes_per_task,
+            report=not args.no_report,
+            command="python -m policy_export.evaluation " + " ".join(argv if argv is not None else sys.argv[1:]),
+        )
+    except SweepError as exc:
+        print(f"eval: {exc}\neval: the finished runs are cached; a rerun runs the rest", file=sys.stderr)
+        return 1
     return 0
 
 

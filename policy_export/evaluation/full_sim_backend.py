@@ -1,5 +1,9 @@
-"""The full-simulator backend of `just eval`: one `python -m sim_bridge.hil` run per job, the simulator (JSBSim,
-rendered-frame recognizer) and the firmware as separate processes over Zenoh, in lockstep."""
+"""The full-simulator backend of `just eval`: one `python -m sim_bridge.hil` run per task, the simulator (JSBSim,
+rendered-frame recognizer) and the firmware as separate processes over Zenoh, in lockstep.
+
+Episode i of a run with seed s flies exactly as the first episode of a run with seed s + i (each episode is reset
+from its own seed, and the controller restarts its state at every episode start), so a job may be split into tasks
+of consecutive episodes that run anywhere and give the records of one run."""
 
 from __future__ import annotations
 
@@ -7,26 +11,40 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from kurl_msgs.paths import REPO_ROOT
+from policy_export.evaluation.model_files import RunInputs
 from policy_export.evaluation.protocols import Protocol
 from policy_export.evaluation.records import EpisodeRecords
+from policy_export.sweep import report_progress
 
 EPISODE_LINE = re.compile(r"^episode\s+\d+ ")  # the simulator's line per finished episode
 
 
 def hil_command(
-    method: str, protocol: Protocol, episodes: int, out_dir: Path, model: Path | None, steps: int | None = None
+    method: str,
+    protocol: Protocol,
+    episodes: int,
+    out_dir: Path,
+    model: Path | None,
+    steps: int | None = None,
+    seed: int | None = None,
+    config: Path | None = None,
 ) -> list[str]:
-    """`python -m sim_bridge.hil` for one job: lockstep, no tlog and no MAVLink (nothing listens)."""
+    """`python -m sim_bridge.hil` for one run (seed: the protocol's): lockstep, no tlog, no MAVLink (nothing listens)."""
     cmd = [sys.executable, "-m", "sim_bridge.hil", "--controller", method, "--episodes", str(episodes),
-           "--seed", str(protocol.seed), "--motion", protocol.motion, "--disturbance", protocol.disturbance,
-           "--out", str(out_dir), "--no-tlog", "--mavlink-out", "none", "--gcs", "none"]  # fmt: skip
+           "--seed", str(protocol.seed if seed is None else seed), "--motion", protocol.motion,
+           "--disturbance", protocol.disturbance, "--out", str(out_dir), "--no-tlog", "--mavlink-out", "none",
+           "--gcs", "none"]  # fmt: skip
+    if config is not None:
+        cmd += ["--config", str(config)]
     if model is not None:
         cmd += ["--model", str(model)]
     if protocol.loss_start >= 0:
@@ -68,10 +86,13 @@ def run_full_sim(
     model: Path | None,
     on_episode: Callable[[], None] = lambda: None,
     steps: int | None = None,
+    seed: int | None = None,
+    config: Path | None = None,
 ) -> EpisodeRecords:
     """One `sim_bridge.hil` run; its output goes to run_dir/hil.log, `on_episode` is called per finished episode."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    cmd = hil_command(method, protocol, episodes, run_dir, model, steps)
+    seed = protocol.seed if seed is None else seed
+    cmd = hil_command(method, protocol, episodes, run_dir, model, steps, seed, config)
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with (run_dir / "hil.log").open("w") as log:
@@ -93,6 +114,29 @@ def run_full_sim(
     if rc != 0:
         tail = "".join((run_dir / "hil.log").read_text().splitlines(keepends=True)[-15:])
         raise RuntimeError(f"hil failed with status {rc} ({' '.join(cmd[2:])}):\n{tail}")
-    records = read_episodes_csv(run_dir / "episodes.csv", episodes, protocol.seed)
+    records = read_episodes_csv(run_dir / "episodes.csv", episodes, seed)
     records.wall_s = time.perf_counter() - t0
     return records
+
+
+@dataclass
+class FullSimPart:
+    """What a full-simulator task returns: its episodes' records and the files its run folder held."""
+
+    first_episode: int
+    records: EpisodeRecords
+    files: dict[str, bytes]
+
+
+def full_sim_task(
+    method: str, protocol: Protocol, first_episode: int, episodes: int, inputs: RunInputs, steps: int | None = None
+) -> FullSimPart:
+    """A sweep task: episodes first_episode … first_episode + episodes - 1 of a job (seed: the protocol's + index),
+    run in a temporary folder from `inputs`; reports each finished episode as progress."""
+    with tempfile.TemporaryDirectory(prefix="kurl-eval-") as tmp:
+        config, models = inputs.write(Path(tmp), method)
+        run_dir = Path(tmp) / "run"
+        records = run_full_sim(method, protocol, episodes, run_dir, models.policies.get(method), report_progress,
+                               steps, protocol.seed + first_episode, config)  # fmt: skip
+        files = {p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file()}
+    return FullSimPart(first_episode, records, files)

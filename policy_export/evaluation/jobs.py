@@ -1,8 +1,10 @@
-"""The jobs of an evaluation plan, the cache that keeps every finished one, and the scheduler that runs the rest.
+"""The jobs of an evaluation plan, the cache that keeps every finished one, and the sweep that runs the rest.
 
 A job is one (backend, method, protocol). Its records are cached under the cache folder with the specification it
 was run with (EVAL_VERSION, configuration, episode count, seed, the digests of the files it flew); a rerun reuses
-what matches and runs the rest (resume).
+what matches and runs the rest (resume). The rest become tasks of one sweep (policy_export.sweep) on the local
+process pool or on Ray: pure functions of the job and the contents of the files it reads, whose results the caller
+stores, so a cluster run gives the records of a local one.
 """
 
 from __future__ import annotations
@@ -10,21 +12,22 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
+from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from kurl_msgs.config import KurlConfig, load_config
-from kurl_msgs.paths import DEFAULT_POLICIES, REPO_ROOT
-from policy_export.evaluation.full_sim_backend import run_full_sim
-from policy_export.evaluation.model_files import ModelFiles, file_digest
+from kurl_msgs.config import KurlConfig
+from kurl_msgs.paths import CONFIG_PATH, DEFAULT_POLICIES, REPO_ROOT
+from policy_export.evaluation.full_sim_backend import FullSimPart, full_sim_task
+from policy_export.evaluation.model_files import ModelFiles, RunInputs, file_digest
 from policy_export.evaluation.progress import ProgressLog
-from policy_export.evaluation.protocols import POLICY_METHODS, Plan, Protocol
+from policy_export.evaluation.protocols import BACKENDS, POLICY_METHODS, Plan, Protocol
 from policy_export.evaluation.records import EpisodeRecords
-from policy_export.evaluation.world_model_backend import run_world_model
+from policy_export.evaluation.world_model_backend import world_model_task
+from policy_export.sweep import SweepPool, Task, run_tasks
 from sim_bridge.metrics import summarise
 
 EVAL_VERSION = 2  # bump when a change makes cached runs incomparable (2: the camera's tracker, tracked frames)
@@ -95,12 +98,43 @@ def store(job: Job, cache: Path, records: EpisodeRecords) -> None:
     path.with_suffix(".json").write_text(json.dumps(job.spec, indent=1) + "\n")
 
 
-def _world_model_job(job: Job, cache: str, config_path: str | None, models: ModelFiles) -> tuple[str, float]:
-    """Worker process: one world-model job, stored in the cache; returns (label, wall seconds)."""
-    cfg = load_config(config_path)
-    records = run_world_model(job.method, job.protocol, job.episodes, cfg, models)
-    store(job, Path(cache), records)
-    return job.label, records.wall_s
+def _cost_per_episode(job: Job) -> float:
+    """Seconds per episode of a full run on two cores (three hil runs at a time), only to order the tasks."""
+    if job.backend == "full_sim":
+        return 3.4
+    return 0.02 if job.method in POLICY_METHODS else 0.5  # the classical controllers run in the firmware's own loop
+
+
+def job_tasks(job: Job, inputs: RunInputs, hil_per_cpu: float = 1.5, episodes_per_task: int | None = None) -> list[Task]:
+    """The sweep tasks of one job: a world-model job is one batch; a full-simulator job is one hil run, or runs of at
+    most `episodes_per_task` consecutive episodes (more tasks to spread over a cluster, each with its start-up)."""
+    per = _cost_per_episode(job)
+    if job.backend == "world_model":
+        return [Task(job.label, world_model_task, (job.method, job.protocol, job.episodes, inputs), per * job.episodes)]
+    size = episodes_per_task or job.episodes
+    tasks = []
+    for first in range(0, job.episodes, size):
+        count = min(size, job.episodes - first)
+        label = job.label if count == job.episodes else f"{job.label} episodes {first}-{first + count - 1}"
+        tasks.append(Task(label, full_sim_task, (job.method, job.protocol, first, count, inputs), per * count,
+                          cpus=1.0 / hil_per_cpu))  # fmt: skip
+    return tasks
+
+
+def store_full_sim_parts(job: Job, cache: Path, parts: list[FullSimPart]) -> EpisodeRecords:
+    """The records of a full-simulator job from its tasks' parts, and their run folders' files under the cache."""
+    parts = sorted(parts, key=lambda p: p.first_episode)
+    run_dir = job.path(cache).with_suffix("")
+    shutil.rmtree(run_dir, ignore_errors=True)  # a previous run's folders, perhaps split differently
+    for part in parts:
+        n = part.records.tracked.shape[0]
+        folder = run_dir if len(parts) == 1 else run_dir / f"episodes-{part.first_episode}-{part.first_episode + n - 1}"
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, data in part.files.items():
+            (folder / name).write_bytes(data)
+    records = EpisodeRecords.concatenate([p.records for p in parts])
+    store(job, cache, records)
+    return records
 
 
 def run_jobs(
@@ -108,12 +142,13 @@ def run_jobs(
     cache: Path,
     cfg_path: str | None,
     models: ModelFiles,
-    workers: int,
+    pool: SweepPool | None = None,
     log: Callable[[str], None] = print,
-    hil_workers: int | None = None,
+    hil_per_cpu: float = 1.5,
+    episodes_per_task: int | None = None,
 ) -> dict[Job, EpisodeRecords]:
-    """Run what is not cached (world-model jobs in `workers` processes, then full-simulator jobs `hil_workers` hil
-    runs at a time, default `workers`); returns the records of every job."""
+    """Run what is not cached, both backends' jobs as one sweep on `pool` (default: the local process pool), the
+    costliest first; each job is stored in the cache as it completes. Returns the records of every job."""
     results: dict[Job, EpisodeRecords] = {}
     todo = []
     for job in jobs:
@@ -128,58 +163,38 @@ def run_jobs(
     )
     if not todo:
         return results
-    progress = ProgressLog(len(todo))
+    pool = pool or SweepPool.local()
+    config = Path(cfg_path) if cfg_path else CONFIG_PATH
+    owner: dict[str, Job] = {}
+    tasks = []
+    for job in todo:
+        inputs = RunInputs.read(config, models, job.method, world_model=job.backend == "world_model")
+        for task in job_tasks(job, inputs, hil_per_cpu, episodes_per_task):
+            owner[task.label] = job
+            tasks.append(task)
+    parts: dict[Job, list[FullSimPart]] = {job: [] for job in todo if job.backend == "full_sim"}
+    expected = Counter(owner.values())
+    progress = ProgressLog(len(todo), {b: sum(j.episodes for j in todo if j.backend == b) for b in BACKENDS})
+    log(f"eval: {len(tasks)} tasks on the {pool.describe()}")
+
+    def on_result(task: Task, result: EpisodeRecords | FullSimPart) -> None:
+        job = owner[task.label]
+        if isinstance(result, FullSimPart):
+            parts[job].append(result)
+            if len(parts[job]) < expected[job]:
+                return
+            records = store_full_sim_parts(job, cache, parts.pop(job))
+        else:
+            records = result
+            store(job, cache, records)
+        results[job] = records
+        progress.job(f"{job.label}: {job.episodes} episodes in {records.wall_s:.1f} s{headline(job, records)}",
+                     job.backend, episodes=job.episodes if job.backend == "world_model" else 0)  # fmt: skip
+
     try:
-        wm_jobs = [j for j in todo if j.backend == "world_model"]
-        if wm_jobs:
-            results.update(_run_world_model_jobs(wm_jobs, cache, cfg_path, models, workers, progress))
-        fs_jobs = [j for j in todo if j.backend == "full_sim"]
-        if fs_jobs:
-            results.update(_run_full_sim_jobs(fs_jobs, cache, models, hil_workers or workers, progress))
+        run_tasks(tasks, pool, on_result, lambda task, count: progress.episode(owner[task.label].backend, count))
     finally:
         progress.close()
-    return results
-
-
-def _run_world_model_jobs(
-    jobs: list[Job], cache: Path, cfg_path: str | None, models: ModelFiles, workers: int, progress: ProgressLog
-) -> dict[Job, EpisodeRecords]:
-    results = {}
-    progress.phase("world model", sum(j.episodes for j in jobs))
-    # spawn, not fork: the parent may hold onnxruntime or zenoh threads, which a forked child would lack
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(_world_model_job, j, str(cache), cfg_path, models): j for j in jobs}
-        for future in as_completed(futures):
-            job = futures[future]
-            _, wall = future.result()
-            results[job] = EpisodeRecords.load(job.path(cache))
-            progress.job(f"{job.label}: {job.episodes} episodes in {wall:.1f} s{headline(job, results[job])}",
-                         job.episodes)  # fmt: skip
-    return results
-
-
-def _run_full_sim_jobs(
-    jobs: list[Job], cache: Path, models: ModelFiles, workers: int, progress: ProgressLog
-) -> dict[Job, EpisodeRecords]:
-    results = {}
-    progress.phase("full simulator", sum(j.episodes for j in jobs))
-    # longest first, so the last runs to finish are short ones and every worker stays busy to the end
-    jobs = sorted(jobs, key=lambda j: -j.episodes)
-
-    def run(job: Job) -> EpisodeRecords:
-        run_dir = job.path(cache).with_suffix("")
-        records = run_full_sim(job.method, job.protocol, job.episodes, run_dir, models.policies.get(job.method),
-                               on_episode=progress.episode)  # fmt: skip
-        store(job, cache, records)
-        return records
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(run, j): j for j in jobs}
-        for future in as_completed(futures):
-            job = futures[future]
-            results[job] = future.result()
-            progress.job(f"{job.label}: {job.episodes} episodes in {results[job].wall_s:.1f} s"
-                         f"{headline(job, results[job])}")  # fmt: skip
     return results
 
 

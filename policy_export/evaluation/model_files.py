@@ -54,3 +54,37 @@ class ModelFiles:
             return target
 
         return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction))
+
+
+@dataclass(frozen=True)
+class RunInputs:
+    """The contents of the files one job reads, so that it can run on a machine that has none of them (a sweep's
+    task on another node) and still fly exactly what the cache specification names."""
+
+    config: bytes
+    policy: bytes | None = None
+    srm: bytes | None = None
+    correction: bytes | None = None
+
+    @classmethod
+    def read(cls, config: Path, models: ModelFiles, method: str, world_model: bool) -> RunInputs:
+        """`config` and `method`'s policy; the SRM and correction model for a world-model job."""
+        policy = models.policies.get(method)
+
+        def read(path: Path | None) -> bytes | None:
+            return path.read_bytes() if path is not None else None
+
+        if not world_model:
+            return cls(config.read_bytes(), read(policy))
+        return cls(config.read_bytes(), read(policy), read(models.srm), read(models.correction))
+
+    def write(self, folder: Path, method: str) -> tuple[Path, ModelFiles]:
+        """The files under `folder`: the configuration's path and the ModelFiles of `method`."""
+        paths = {}
+        for name, data in (("kurl.toml", self.config), ("policy.onnx", self.policy), ("srm.npz", self.srm),
+                           ("correction.npz", self.correction)):  # fmt: skip
+            if data is not None:
+                paths[name] = folder / name
+                paths[name].write_bytes(data)
+        policies = {method: paths["policy.onnx"]} if "policy.onnx" in paths else {}
+        return paths["kurl.toml"], ModelFiles(policies, paths.get("srm.npz"), paths.get("correction.npz"))

@@ -36,6 +36,12 @@ class EpisodeRecords:
         with np.load(path) as data:
             return cls(**{k: data[k] for k in cls.ARRAYS}, wall_s=float(data["wall_s"]))
 
+    @classmethod
+    def concatenate(cls, parts: list[EpisodeRecords]) -> EpisodeRecords:
+        """The episodes of `parts` in order, as one record; wall_s is the parts' total."""
+        arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k in cls.ARRAYS}
+        return cls(**arrays, wall_s=sum(p.wall_s for p in parts))
+
     def metrics(self, protocol: Protocol) -> list[EpisodeMetrics]:
         """sim_bridge.metrics.episode_metrics of every episode."""
         return [

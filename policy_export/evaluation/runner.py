@@ -18,6 +18,7 @@ from policy_export.evaluation.model_files import ModelFiles, file_digest
 from policy_export.evaluation.protocols import Plan
 from policy_export.evaluation.results import build_results, dumps_compact
 from policy_export.evaluation.training_speed import run_training_speed
+from policy_export.sweep import SweepPool
 
 
 def run_evaluation(
@@ -26,13 +27,16 @@ def run_evaluation(
     cache: Path,
     out: Path,
     config_path: str | None = None,
-    workers: int = 2,
-    hil_workers: int = 3,
+    pool: SweepPool | None = None,
+    hil_per_cpu: float = 1.5,
+    episodes_per_task: int | None = None,
     report: bool = True,
     command: str = "",
 ) -> Path:
-    """Run `plan` with the files of `originals` (snapshotted under the cache, see ModelFiles.snapshot), caching
-    every finished job in `cache`; writes `out`/results.json (and the report) and returns its path."""
+    """Run `plan` with the files of `originals` (snapshotted under the cache, see ModelFiles.snapshot) on `pool`
+    (default: the local process pool), caching every finished job in `cache`; writes `out`/results.json (and the
+    report) and returns its path. The training-speed experiment always runs here: it measures this machine."""
+    pool = pool or SweepPool.local()
     cfg = load_config(config_path)
     models = originals.snapshot(cache / "models")
     jobs, notes = make_jobs(plan, cfg, models)
@@ -43,7 +47,8 @@ def run_evaluation(
     for note in notes:
         print(f"eval: {note}")
     t0 = time.perf_counter()
-    records = run_jobs(jobs, cache, config_path, models, max(1, workers), hil_workers=max(1, hil_workers))
+    records = run_jobs(jobs, cache, config_path, models, pool, hil_per_cpu=hil_per_cpu,
+                       episodes_per_task=episodes_per_task)  # fmt: skip
     training = None
     if plan.train_budget_s > 0:
         training = run_training_speed(plan.train_budget_s, cache, config_path, models)
@@ -56,7 +61,7 @@ def run_evaluation(
         "models": _model_meta(originals, models),
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),
-        "workers": {"world_model": workers, "full_sim": hil_workers},
+        "workers": f"{pool.describe()}, {hil_per_cpu:g} hil runs per CPU",
     }
     results = build_results(plan, jobs, records, notes, training, meta)
     out.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,7 @@ cannot take, so their setpoints drive the simulator's gimbal plant, the plant th
 
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -16,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from kurl_msgs import geometry as geo
-from kurl_msgs.config import KurlConfig
+from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET
-from policy_export.evaluation.model_files import ModelFiles
+from policy_export.evaluation.model_files import ModelFiles, RunInputs
 from policy_export.evaluation.protocols import POLICY_METHODS, Protocol
 from policy_export.evaluation.records import EpisodeRecords
 from policy_export.rollout import Act, GreedyPolicy, InfoRecorder, fly, onnx_step
@@ -209,3 +210,10 @@ def run_world_model(
         pointing_error_deg=pointing_error.T, zoom=rec["zoom"].T, recognition_p=rec["p"].T,
         wall_s=time.perf_counter() - t0,
     )  # fmt: skip
+
+
+def world_model_task(method: str, protocol: Protocol, episodes: int, inputs: RunInputs) -> EpisodeRecords:
+    """A sweep task: `run_world_model` on the configuration and model files of `inputs`."""
+    with tempfile.TemporaryDirectory(prefix="kurl-eval-") as tmp:
+        config, models = inputs.write(Path(tmp), method)
+        return run_world_model(method, protocol, episodes, load_config(config), models)

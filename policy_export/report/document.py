@@ -25,6 +25,8 @@ from policy_export.report.tables import (
 
 
 def _workers(workers: Any) -> str:
+    if isinstance(workers, str):  # where the jobs ran, as the evaluation described it
+        return workers
     if isinstance(workers, dict):
         return f"{workers['world_model']} world-model runs and {workers['full_sim']} hil runs at a time"
     return f"{workers} runs at a time"

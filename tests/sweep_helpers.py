@@ -1,0 +1,45 @@
+"""Module-level task functions for the sweep tests (a task is sent to its worker by reference to its module)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from policy_export.sweep import report_progress
+
+
+def square(x: int) -> int:
+    return x * x
+
+
+def count_up(n: int) -> int:
+    """Reports n progress steps, one at a time."""
+    for _ in range(n):
+        report_progress(1)
+    return n
+
+
+def fail(message: str) -> None:
+    raise ValueError(message)
+
+
+def meet(folder: str, name: str, count: int, wait_s: float = 20.0) -> bool:
+    """Marks `name` in `folder` and waits until `count` tasks have marked theirs: True when all were there at once,
+    False if they never were within `wait_s` (a bound so that a test fails instead of hanging)."""
+    Path(folder, name).touch()
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if len(os.listdir(folder)) >= count:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def node_at_meeting(folder: str, name: str, count: int) -> str:
+    """`meet`, then the id of the Ray node this ran on."""
+    import ray
+
+    if not meet(folder, name, count):
+        raise RuntimeError(f"{name}: the other tasks never ran at the same time")
+    return ray.get_runtime_context().get_node_id()
