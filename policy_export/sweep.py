@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any
 
+RAY_MISSING = "Ray is not installed here: pip install -c constraints.txt -e '.[ray]' (or just setup-dev)"
 POLL_S = 0.25  # how often progress reports are read while tasks run
 REPORT_WAIT_S = 30.0  # a finished task's last reports are in flight for milliseconds; this only bounds a hang
 _FIT = 1e-9  # CPU requests such as 3 × 2/3 must fit in 2 cores despite rounding
@@ -234,7 +235,7 @@ class _RayRunner:
             import ray
             from ray.util.queue import Queue
         except ImportError:
-            raise RuntimeError("--ray needs Ray: pip install -c constraints.txt -e '.[ray]'") from None
+            raise RuntimeError(RAY_MISSING) from None
         self.ray = ray
         if pool.address is None:
             ray.init(address="local", num_cpus=pool.cpus or os.cpu_count(), include_dashboard=False)

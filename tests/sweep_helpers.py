@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -34,6 +35,24 @@ def meet(folder: str, name: str, count: int, wait_s: float = 20.0) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def hold(folder: str, name: str, cpus: float, hold_s: float = 0.5) -> float:
+    """Marks `name` with its CPUs in `folder` for `hold_s`, and returns the most CPUs the marks there added up to
+    meanwhile: what the tasks running alongside this one occupied."""
+    mark = Path(folder, name)
+    mark.write_text(str(cpus))
+    peak = 0.0
+    deadline = time.monotonic() + hold_s
+    while time.monotonic() < deadline:
+        total = 0.0
+        for other in Path(folder).iterdir():
+            with contextlib.suppress(OSError, ValueError):  # removed, or still being written
+                total += float(other.read_text() or 0.0)
+        peak = max(peak, total)
+        time.sleep(0.01)
+    mark.unlink()
+    return peak
 
 
 def node_at_meeting(folder: str, name: str, count: int) -> str:

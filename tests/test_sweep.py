@@ -3,8 +3,12 @@ decide how many run at once, progress from inside a task, and a failure that sto
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
+from kurl_msgs.paths import REPO_ROOT
 from policy_export.sweep import SweepError, SweepPool, Task, run_tasks
 from tests import sweep_helpers as helpers
 
@@ -34,10 +38,11 @@ def test_fractional_cpu_requests_run_side_by_side(tmp_path):
     three = [Task(f"t{i}", helpers.meet, (str(tmp_path / "a"), f"t{i}", 3), cpus=2 / 3) for i in range(3)]
     (tmp_path / "a").mkdir()
     assert run_tasks(three, SweepPool.local(cpus=2)) == [True, True, True]
-    # three tasks of one CPU on two: never all three at once; the first two give up waiting for the third
+    # one-CPU and 2/3-CPU tasks mixed: three pool processes, but never more CPUs at once than the pool has
     (tmp_path / "b").mkdir()
-    whole = [Task(f"t{i}", helpers.meet, (str(tmp_path / "b"), f"t{i}", 3, 2.0), cost=3 - i) for i in range(3)]
-    assert run_tasks(whole, SweepPool.local(cpus=2)) == [False, False, True]
+    mixed = [Task(f"m{i}", helpers.hold, (str(tmp_path / "b"), f"m{i}", c, 2.0), cpus=c)
+             for i, c in enumerate([1, 1, 2 / 3, 2 / 3])]  # fmt: skip
+    assert all(peak <= 2 + 1e-9 for peak in run_tasks(mixed, SweepPool.local(cpus=2)))
 
 
 def test_a_failed_task_stops_new_starts_and_keeps_what_finished():
@@ -55,3 +60,18 @@ def test_no_tasks_and_bad_pools():
     assert run_tasks([], SweepPool.local()) == []
     with pytest.raises(ValueError):
         SweepPool.ray("127.0.0.1:6379", cpus=2)
+
+
+def test_the_default_paths_never_import_ray():
+    # the evaluation's entry point, the local pool and every other entry point run where Ray is not installed
+    code = (
+        "import sys\n"
+        "import policy_export.evaluation.__main__, policy_export.train, sim_bridge.hil, firmware_sim.__main__\n"
+        "from policy_export.sweep import SweepPool, Task, run_tasks\n"
+        "from tests.sweep_helpers import square\n"
+        "assert run_tasks([Task('x', square, (3,))], SweepPool.local(1)) == [9]\n"
+        "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -16,7 +16,13 @@ Protocols (protocols.py; the definitions of every metric are sim_bridge.metrics'
 Backends:
   world_model  world_model_backend.py: policy_export.world_model.WorldModel, E episodes as one batch.
   full_sim     full_sim_backend.py: `python -m sim_bridge.hil`, the simulator (JSBSim, rendered-frame recognizer) and
-               the firmware as separate processes over Zenoh, lockstep; `--hil-workers` hil runs at a time.
+               the firmware as separate processes over Zenoh, lockstep; `--hil-per-cpu` hil runs per CPU.
+
+Where the jobs run: one sweep (policy_export.sweep) of both backends' jobs, the costliest first, on the local process
+pool (default, `--workers` CPUs), a local Ray instance (`--ray`) or a Ray cluster (`--ray-address HOST:PORT`). Each
+task carries the contents of the files it flies and returns its records, which are stored here, so every pool gives
+the same records; `--episodes-per-task N` splits full-simulator jobs into runs of consecutive episodes to spread them
+wider. The training-speed experiment always runs on this machine: it measures it.
 
 Pairing: for each protocol every method flies the same seeds (world model: one seed for the batch, and nothing the
 world draws depends on the actions; full simulator: episode i has seed s + i), so Wilcoxon signed-rank tests pair

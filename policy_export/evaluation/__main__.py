@@ -12,6 +12,7 @@ What the protocols, backends and the cache are: policy_export.evaluation's docst
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +21,7 @@ from kurl_msgs.paths import REPORTS_DIR, RUNS_DIR
 from policy_export.evaluation.model_files import ModelFiles
 from policy_export.evaluation.protocols import BACKENDS, METHODS, POLICY_METHODS, make_plan
 from policy_export.evaluation.runner import run_evaluation
-from policy_export.sweep import SweepError, SweepPool
+from policy_export.sweep import RAY_MISSING, SweepError, SweepPool
 
 
 def _model_override(text: str) -> tuple[str, Path]:
@@ -122,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
     if args.ray or args.ray_address:
+        if importlib.util.find_spec("ray") is None:
+            print(f"eval: {RAY_MISSING}", file=sys.stderr)
+            return 2
         pool = SweepPool.ray(args.ray_address, args.workers)
     else:
         pool = SweepPool.local(args.workers)

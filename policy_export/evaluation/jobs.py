@@ -174,7 +174,11 @@ def run_jobs(
             tasks.append(task)
     parts: dict[Job, list[FullSimPart]] = {job: [] for job in todo if job.backend == "full_sim"}
     expected = Counter(owner.values())
-    progress = ProgressLog(len(todo), {b: sum(j.episodes for j in todo if j.backend == b) for b in BACKENDS})
+    progress = ProgressLog(
+        len(todo),
+        {b: sum(j.episodes for j in todo if j.backend == b) for b in BACKENDS},
+        {b: sum(t.cost for t in tasks if owner[t.label].backend == b) for b in BACKENDS},
+    )
     log(f"eval: {len(tasks)} tasks on the {pool.describe()}")
 
     def on_result(task: Task, result: EpisodeRecords | FullSimPart) -> None:

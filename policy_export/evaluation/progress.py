@@ -10,15 +10,16 @@ BACKEND_NAMES = {"world_model": "world model", "full_sim": "full simulator"}
 
 
 class ProgressLog:
-    """The backends' episodes cost a hundredfold apart, so the time left is estimated per backend, from the share of
-    that backend's episodes done since the sweep began (both backends' jobs run in one sweep)."""
+    """Both backends' jobs run in one sweep and their episodes cost a hundredfold apart, so the share done (for the
+    time left) weighs each backend's episodes done by its estimated cost."""
 
-    def __init__(self, total_jobs: int, episodes: dict[str, int]) -> None:
+    def __init__(self, total_jobs: int, episodes: dict[str, int], cost: dict[str, float]) -> None:
         self.total_jobs, self.done_jobs = total_jobs, 0
         self.t0 = time.perf_counter()
         self._lock = threading.Lock()
         self._total = {b: n for b, n in episodes.items() if n}
         self._done = dict.fromkeys(self._total, 0)
+        self._weight = {b: cost.get(b, 0.0) / max(sum(cost.values()), 1e-9) for b in self._total}
         self._bar = None
         if sys.stdout.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -42,9 +43,9 @@ class ProgressLog:
         with self._lock:
             self.done_jobs += 1
             now = time.perf_counter()
-            frac = self._done[backend] / max(self._total[backend], 1)
-            left = (now - self.t0) * (1 - frac) / frac / 60 if 0.02 < frac < 1 else None
-            eta = f", {BACKEND_NAMES.get(backend, backend)} done in ~{left:.1f} min" if left is not None else ""
+            frac = sum(w * self._done[b] / self._total[b] for b, w in self._weight.items())
+            left = (now - self.t0) * (1 - frac) / frac / 60 if 0.02 < frac < 0.999 else None
+            eta = f", ~{left:.1f} min left" if left is not None else ""
             line = f"[{self.done_jobs:3d}/{self.total_jobs}] {text} ({(now - self.t0) / 60:.1f} min{eta})"
             if self._bar is not None:
                 self._bar.console.print(line)

@@ -86,8 +86,8 @@ QUICK_EPISODES = {
     ("full_sim", "robustness"): 5,
 }
 # the paper's counts (30 per stability scenario, 50 for its loss protocol) in both backends, and 30 for each of our
-# harder loss variants; in the full simulator (~2.2 s per episode per pair of processes, three pairs at a time:
-# ~0.75 s per episode) ~2000 episodes, ~30 min on two cores
+# harder loss variants: 2000 episodes in the full simulator. The last full run on two cores (before the camera's
+# tracker) took 3.4 s per episode per hil run, three at a time: 1.14 s per episode, 38 of its 44 minutes.
 FULL_EPISODES = {
     ("world_model", "stability"): 30,
     ("world_model", "robustness"): 50,
