@@ -181,6 +181,22 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
     assert other.path(tmp_path) == job.path(tmp_path) and jobs.cached(other, tmp_path) is None
 
 
+def test_a_full_simulator_job_splits_into_runs_of_consecutive_episodes(cfg):
+    from policy_export.evaluation.model_files import RunInputs
+
+    plan = protocols.make_plan(episodes=5, methods=["pid"], protocol_prefixes=["loss/paper"])
+    wm_job, fs_job = jobs.make_jobs(plan, cfg, ModelFiles({}, None, None))[0]
+    inputs = RunInputs(b"")
+    whole = jobs.job_tasks(fs_job, inputs)
+    assert [(t.label, t.args[2:4]) for t in whole] == [(fs_job.label, (0, 5))]
+    split = jobs.job_tasks(fs_job, inputs, hil_per_cpu=2, episodes_per_task=2)
+    assert [t.args[2:4] for t in split] == [(0, 2), (2, 2), (4, 1)]  # (first episode, episodes)
+    assert all(t.cpus == 0.5 for t in split) and len({t.label for t in split}) == 3
+    assert sum(t.cost for t in split) == pytest.approx(whole[0].cost)
+    # a world-model job is one batch whatever the split: its episodes share one seed
+    assert len(jobs.job_tasks(wm_job, inputs, episodes_per_task=2)) == 1
+
+
 def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, cfg):
     short = cfg.with_overrides(time={"episode_steps": 3})
     env = SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)

@@ -98,11 +98,17 @@ def store(job: Job, cache: Path, records: EpisodeRecords) -> None:
     path.with_suffix(".json").write_text(json.dumps(job.spec, indent=1) + "\n")
 
 
+# seconds per episode of each job's run in the last full evaluation on two cores (the full simulator: three hil runs
+# at a time), only to order the tasks; the world model's classical controllers run in the firmware's own loop
+FULL_SIM_EPISODE_S = 3.4
+WORLD_MODEL_EPISODE_S = {"kalman": 0.53, "pid": 0.13}
+POLICY_EPISODE_S = 0.015
+
+
 def _cost_per_episode(job: Job) -> float:
-    """Seconds per episode of a full run on two cores (three hil runs at a time), only to order the tasks."""
     if job.backend == "full_sim":
-        return 3.4
-    return 0.02 if job.method in POLICY_METHODS else 0.5  # the classical controllers run in the firmware's own loop
+        return FULL_SIM_EPISODE_S
+    return WORLD_MODEL_EPISODE_S.get(job.method, POLICY_EPISODE_S)
 
 
 def job_tasks(job: Job, inputs: RunInputs, hil_per_cpu: float = 1.5, episodes_per_task: int | None = None) -> list[Task]:
