@@ -73,6 +73,8 @@ class SweepPool:
     def ray(cls, address: str | None = None, cpus: float | None = None) -> SweepPool:
         if address is not None and cpus is not None:
             raise ValueError("a Ray cluster has the CPUs its nodes declared; cpus applies to a local instance")
+        if cpus is not None and (cpus < 1 or cpus != int(cpus)):
+            raise ValueError(f"a Ray instance has a whole number of CPUs, got {cpus}")
         return cls("ray", cpus, address)
 
     def describe(self) -> str:
@@ -124,6 +126,7 @@ def _schedule(
             received[index] += 1
             if on_progress is not None:
                 on_progress(tasks[index], count)
+
     while order or running:
         if not failures:
             capacity = runner.capacity()
@@ -238,7 +241,7 @@ class _RayRunner:
             raise RuntimeError(RAY_MISSING) from None
         self.ray = ray
         if pool.address is None:
-            ray.init(address="local", num_cpus=pool.cpus or os.cpu_count(), include_dashboard=False)
+            ray.init(address="local", num_cpus=int(pool.cpus or os.cpu_count() or 1), include_dashboard=False)
         else:
             ray.init(address=pool.address)
         self.remote = ray.remote(_run_remote)

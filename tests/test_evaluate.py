@@ -197,6 +197,22 @@ def test_a_full_simulator_job_splits_into_runs_of_consecutive_episodes(cfg):
     assert len(jobs.job_tasks(wm_job, inputs, episodes_per_task=2)) == 1
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--episodes-per-task", "0"], "--episodes-per-task must be >= 1"),
+        (["--hil-per-cpu", "0"], "--hil-per-cpu must be > 0"),
+        (["--ray-address", "127.0.0.1:6379", "--workers", "2"], "a Ray cluster has its nodes' CPUs"),
+        (["--ray", "--workers", "1.5"], "a whole number of CPUs"),
+    ],
+)
+def test_bad_pool_arguments_are_refused_before_anything_runs(argv, message, capsys):
+    from policy_export.evaluation.__main__ import main
+
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, cfg):
     short = cfg.with_overrides(time={"episode_steps": 3})
     env = SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)

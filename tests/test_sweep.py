@@ -60,6 +60,8 @@ def test_no_tasks_and_bad_pools():
     assert run_tasks([], SweepPool.local()) == []
     with pytest.raises(ValueError):
         SweepPool.ray("127.0.0.1:6379", cpus=2)
+    with pytest.raises(ValueError):
+        SweepPool.ray(cpus=1.5)
 
 
 def test_the_default_paths_never_import_ray():

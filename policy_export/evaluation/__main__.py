@@ -108,27 +108,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def argument_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the arguments that argparse does not check, if anything."""
     for name in ("episodes", "episodes_per_task"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
-            print(f"eval: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
-            return 2
+            return f"--{name.replace('_', '-')} must be >= 1"
     for name in ("workers", "hil_per_cpu"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
-            print(f"eval: --{name.replace('_', '-')} must be > 0", file=sys.stderr)
-            return 2
+            return f"--{name.replace('_', '-')} must be > 0"
     if args.ray_address is not None and args.workers is not None:
-        print("eval: --workers sets the CPUs of a local pool; a Ray cluster has its nodes' CPUs", file=sys.stderr)
+        return "--workers sets the CPUs of a local pool; a Ray cluster has its nodes' CPUs"
+    if args.ray or args.ray_address:
+        if args.workers is not None and args.workers != int(args.workers):
+            return f"a Ray instance has a whole number of CPUs, got --workers {args.workers}"
+        if importlib.util.find_spec("ray") is None:
+            return RAY_MISSING
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    error = argument_error(args)
+    if error:
+        print(f"eval: {error}", file=sys.stderr)
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
-    if args.ray or args.ray_address:
-        if importlib.util.find_spec("ray") is None:
-            print(f"eval: {RAY_MISSING}", file=sys.stderr)
-            return 2
-        pool = SweepPool.ray(args.ray_address, args.workers)
-    else:
-        pool = SweepPool.local(args.workers)
+    ray = args.ray or args.ray_address is not None
+    pool = SweepPool.ray(args.ray_address, args.workers) if ray else SweepPool.local(args.workers)
     try:
         run_evaluation(
             plan,
