@@ -54,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     # In real time a missing UAV state is most likely lost (it is published just before its camera state, on the same
-    # link): waiting for it must not make the command late, so wait at most a tenth of the period.
-    uav_wait_s = min(UAV_STATE_WAIT_S, 0.1 * cfg.time.control_period_s / args.rtf) if args.rtf else UAV_STATE_WAIT_S
+    # link): waiting for it must not make the command late, so wait at most a tenth of the period. In lockstep the
+    # simulator waits for this step's command, so wait for this step's UAV state as long as the watchdog would (a
+    # shorter wait let a loaded machine decide on the previous step's state: a run that depended on timing).
+    uav_wait_s = min(UAV_STATE_WAIT_S, 0.1 * cfg.time.control_period_s / args.rtf) if args.rtf else settings.watchdog_s
     try:
         session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, extra=settings.zenoh_extra))
     except zenoh.ZError as exc:
