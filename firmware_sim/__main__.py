@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     # link): waiting for it must not make the command late, so wait at most a tenth of the period.
     uav_wait_s = min(UAV_STATE_WAIT_S, 0.1 * cfg.time.control_period_s / args.rtf) if args.rtf else UAV_STATE_WAIT_S
     try:
-        session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, extra=settings.zenoh_extra))
+        session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, mode=cfg.network.zenoh_mode,
+                                          extra=settings.zenoh_extra))
     except zenoh.ZError as exc:
         print(f"firmware: cannot open Zenoh on {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
         return 2
@@ -67,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
         session.declare_subscriber(keys.uav_state(uav), uav_inbox)
         session.declare_subscriber(keys.camera_state(uav), camera_inbox)
         token = session.liveliness().declare_token(keys.controller_alive(uav))
-        print(f"firmware: {args.controller} controller up on {cfg.network.zenoh_endpoint} ({uav}), "
+        print(f"firmware: {args.controller} controller up on {cfg.network.zenoh_endpoint} ({uav}, MAVLink system "
+              f"{cfg.network.mavlink_system_id}), "
               f"watchdog {onboard.watchdog.timeout_s:.3f} s", flush=True)  # fmt: skip
         try:
             while not stop:
@@ -127,7 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="ONNX policy file (default per controller: models/*.onnx)")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--uav-id", type=cli.uav_id, default=None)
-    p.add_argument("--endpoint", type=cli.endpoint, default=None, help="Zenoh endpoint of the simulator")
+    p.add_argument("--endpoint", type=cli.endpoint, default=None,
+                   help="Zenoh endpoint of the simulator (of the router with --zenoh-mode client)")
+    cli.add_vehicle_args(p)
     p.add_argument("--rtf", type=cli.finite(positive=True), default=None,
                    help="real-time mode at this real-time factor: the watchdog is 3 control periods / rtf")
     p.add_argument("--watchdog-s", type=cli.finite(positive=True), default=1.0,

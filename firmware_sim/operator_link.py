@@ -35,7 +35,8 @@ class OperatorLink:
         from firmware_sim.mavlink_camera import CameraComponent
 
         cam = cfg.camera
-        component = CameraComponent(url, signing_key=signing_key, zoom_range=(cam.zoom_min, cam.zoom_max),
+        component = CameraComponent(url, cfg.network.mavlink_system_id, signing_key=signing_key,
+                                    zoom_range=(cam.zoom_min, cam.zoom_max),
                                     image_size=(cam.image_width_px, cam.image_height_px),
                                     gimbal_limits=GimbalLimits.from_config(cfg.gimbal),
                                     controllers=("pid", "kalman", "onnx") if policy else ("pid", "kalman"))  # fmt: skip

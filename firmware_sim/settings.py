@@ -54,7 +54,8 @@ def settings_from_args(args: argparse.Namespace, environ: dict[str, str] | os._E
     cfg = load_config(args.config).with_overrides(network=cli.network_overrides(args))
     cli.check_network(cfg)  # a bad id in the file is as bad as one on the command line
     check_mavlink_url(cfg.network.mavlink_out)
-    extra = security_config(cfg.network.zenoh_endpoint, cli.tls_identity(args), uav_id=cfg.network.uav_id)
+    net = cfg.network
+    extra = security_config(net.zenoh_endpoint, cli.tls_identity(args), uav_id=net.uav_id, zenoh_mode=net.zenoh_mode)
     from kurl_msgs.mavlink import signing_key_from  # pymavlink, which the camera component loads anyway
 
     signing_key = signing_key_from(args.signing_key, environ)

@@ -9,9 +9,12 @@ from __future__ import annotations
 import json
 from typing import Any
 
+ROUTER_CONNECT_TIMEOUT_S = 10.0  # a client whose router is not there says so instead of waiting for ever
+
 
 def zenoh_config(endpoint: str, *, listen: bool, mode: str = "peer", extra: dict[str, Any] | None = None) -> Any:
-    """A zenoh.Config that listens on (simulator side) or connects to (controller side) `endpoint`."""
+    """A zenoh.Config that listens on (the simulator of a direct link, a router) or connects to (the controller of a
+    direct link; in mode "client", either process of a vehicle, to its router) `endpoint`."""
     import zenoh
 
     cfg = zenoh.Config()
@@ -20,8 +23,10 @@ def zenoh_config(endpoint: str, *, listen: bool, mode: str = "peer", extra: dict
     cfg.insert_json5("scouting/gossip/enabled", "false")
     cfg.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
     if not listen:
-        # retry quickly: the listener may come up a moment after us
-        cfg.insert_json5("connect/timeout_ms", "-1")
+        # retry quickly: the listener may come up a moment after us; a peer waits for it as long as it takes (the
+        # simulator's own peer timeout says when that is too long), a client fails to open without its router
+        timeout_ms = round(ROUTER_CONNECT_TIMEOUT_S * 1000) if mode == "client" else -1
+        cfg.insert_json5("connect/timeout_ms", str(timeout_ms))
         cfg.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     for key, value in (extra or {}).items():
         cfg.insert_json5(key, json.dumps(value))

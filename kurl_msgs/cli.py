@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from kurl_msgs import keys
-from kurl_msgs.config import KurlConfig
+from kurl_msgs.config import MAX_VEHICLE_SYSTEM_ID, ZENOH_MODES, KurlConfig
 from kurl_msgs.security import SecurityError, TlsIdentity, endpoint_protocol
 
 
@@ -83,6 +83,25 @@ def uav_id(text: str) -> str:
     return text
 
 
+def system_id(text: str) -> int:
+    """A vehicle's MAVLink system id, 1..254 (255 is the ground station's)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer system id, got {text!r}") from None
+    if not 1 <= value <= MAX_VEHICLE_SYSTEM_ID:
+        raise argparse.ArgumentTypeError(f"must be in 1..{MAX_VEHICLE_SYSTEM_ID} (255 is the ground station), got {text}")
+    return value
+
+
+def add_vehicle_args(group: argparse._ArgumentGroup | argparse.ArgumentParser) -> None:
+    """--zenoh-mode and --system-id: how a vehicle's process joins the bus, and its MAVLink system."""
+    group.add_argument("--zenoh-mode", choices=ZENOH_MODES, default=None,
+                       help="peer: the simulator listens on --endpoint and its controller connects (default); "
+                            "client: both connect to the Zenoh router at --endpoint")
+    group.add_argument("--system-id", type=system_id, default=None, help="this vehicle's MAVLink system id (default 1)")
+
+
 def endpoint(text: str) -> str:
     """A Zenoh endpoint proto/host:port."""
     try:
@@ -111,10 +130,12 @@ def tls_identity(args: argparse.Namespace) -> TlsIdentity | None:
     return TlsIdentity(Path(args.tls_ca), Path(args.tls_cert), Path(args.tls_key))
 
 
-def network_overrides(args: argparse.Namespace) -> dict[str, str]:
-    """The [network] entries that --uav-id, --endpoint and --mavlink-out override (those given)."""
+def network_overrides(args: argparse.Namespace) -> dict[str, str | int]:
+    """The [network] entries that --uav-id, --endpoint, --mavlink-out, --zenoh-mode and --system-id override (those
+    given)."""
     overrides = {}
-    for flag, key in (("uav_id", "uav_id"), ("endpoint", "zenoh_endpoint"), ("mavlink_out", "mavlink_out")):
+    for flag, key in (("uav_id", "uav_id"), ("endpoint", "zenoh_endpoint"), ("mavlink_out", "mavlink_out"),
+                      ("zenoh_mode", "zenoh_mode"), ("system_id", "mavlink_system_id")):  # fmt: skip
         value = getattr(args, flag, None)
         if value:
             overrides[key] = value

@@ -152,6 +152,14 @@ class NetworkConfig:
     lockstep_timeout_s: float = 5.0
     peer_wait_timeout_s: float = 20.0
     mavlink_out: str = "udpout:127.0.0.1:14550"
+    # "peer": the simulator listens on zenoh_endpoint and its controller connects (one vehicle, a direct link);
+    # "client": both connect to the Zenoh router at zenoh_endpoint (a fleet shares it)
+    zenoh_mode: str = "peer"
+    mavlink_system_id: int = 1  # this vehicle's MAVLink system (its autopilot and camera components)
+
+
+ZENOH_MODES = ("peer", "client")
+MAX_VEHICLE_SYSTEM_ID = 254  # 255 is the ground station's
 
 
 @dataclass(frozen=True)
@@ -249,6 +257,11 @@ def _validate(obj: Any, section: str) -> None:
             bad = "need 0 < altitude_agl_m < slant_range_m"
     elif isinstance(obj, LossConfig) and obj.steps < 0:
         bad = "steps must be >= 0"
+    elif isinstance(obj, NetworkConfig):
+        if obj.zenoh_mode not in ZENOH_MODES:
+            bad = f"zenoh_mode must be one of {ZENOH_MODES}, got {obj.zenoh_mode!r}"
+        elif not 1 <= obj.mavlink_system_id <= MAX_VEHICLE_SYSTEM_ID:
+            bad = f"mavlink_system_id must be in 1..{MAX_VEHICLE_SYSTEM_ID}, got {obj.mavlink_system_id}"
     elif isinstance(obj, SceneConfig):
         if not 0 <= obj.distractors <= MAX_DISTRACTORS:
             bad = f"distractors must be in 0..{MAX_DISTRACTORS}"

@@ -138,11 +138,16 @@ def gimbal_command_acl(uav_id: str, controller_common_names: Sequence[str]) -> d
 
 
 def security_config(
-    endpoint: str, identity: TlsIdentity | None, acl_controller_names: Sequence[str] = (), uav_id: str = "uav1"
+    endpoint: str, identity: TlsIdentity | None, acl_controller_names: Sequence[str] = (), uav_id: str = "uav1",
+    zenoh_mode: str = "peer",
 ) -> dict[str, Any]:
     """The `extra` fragment for a process: TLS when `identity` is given, plus the simulator's access control when
-    `acl_controller_names` are. Checks that the combination makes sense for `endpoint`."""
+    `acl_controller_names` are. Checks that the combination makes sense for `endpoint` and `zenoh_mode`."""
     protocol = endpoint_protocol(endpoint)
+    if zenoh_mode == "client" and (identity is not None or acl_controller_names or protocol == "tls"):
+        # the certificates and the access control are set up for the direct link, where the simulator listens
+        raise SecurityError("mutual TLS and access control cover the direct simulator-controller link (zenoh_mode "
+                            "peer); through a Zenoh router (zenoh_mode client) the endpoint is tcp/HOST:PORT")
     if identity is None:
         if protocol == "tls":
             raise SecurityError(f"endpoint {endpoint} is TLS: give a CA certificate, a certificate and a key")

@@ -45,7 +45,8 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     cli.check_network(cfg)  # the id and endpoint in the file must be as valid as on the command line
-    extra = security_config(net.zenoh_endpoint, cli.tls_identity(args), args.acl_controller_cn or (), net.uav_id)
+    extra = security_config(net.zenoh_endpoint, cli.tls_identity(args), args.acl_controller_cn or (), net.uav_id,
+                            net.zenoh_mode)
     return cfg, extra
 
 
@@ -66,22 +67,30 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = SimNode(cfg, zenoh_extra)
     except zenoh.ZError as exc:
-        print(f"sim: cannot listen on {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
+        how = "listen on" if cfg.network.zenoh_mode == "peer" else "reach the Zenoh router at"
+        print(f"sim: cannot {how} {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        video = _camera_video(args, cfg)
+    except ValueError as exc:  # VideoError: no encoder, or a path it cannot write
+        print(f"sim: {exc}", file=sys.stderr)
+        node.close()
         return 2
     recorder = RunRecorder(Path(args.out) if args.out else None, cfg)
     sim = Simulator(cfg, output_dir=tempfile.mkdtemp(prefix="kurl-jsbsim-"), wind_kt=args.wind,
                     wind_from_deg=args.wind_from)
     autopilot = _autopilot_link(cfg, sim.uav)
     step_times = np.full((args.episodes * cfg.time.episode_steps, 2), np.nan) if args.step_times else None
-    runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times)
+    runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times, video)
     wall_start = loop_start = time.perf_counter()
+    loop_start_unix = time.time()
     # The first frame pays one-time initialisation (the recognizer's, ~1 s): spend it before step 0, while the
     # controller connects, not inside a real-time period. reset() reseeds everything, so runs stay bit-identical.
     sim.reset(seed=args.seed, episode=0)
     sim.recognize()
     try:
         node.wait_for_controller(cfg.network.peer_wait_timeout_s)
-        loop_start = time.perf_counter()
+        loop_start, loop_start_unix = time.perf_counter(), time.time()
         for ep in range(args.episodes):
             metrics, missed = runner.fly_episode(ep, args.seed + ep)
             print(episode_line(metrics, missed if args.realtime else None), flush=True)
@@ -94,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         timing = {"wall_seconds": round(time.perf_counter() - wall_start, 3),
                   # from step 0, without the peer wait
-                  "loop_wall_seconds": round(time.perf_counter() - loop_start, 3)}  # fmt: skip
+                  "loop_wall_seconds": round(time.perf_counter() - loop_start, 3),
+                  # the same span on the wall clock, where the runs of a fleet are put side by side
+                  "loop_start_unix_s": round(loop_start_unix, 3), "loop_end_unix_s": round(time.time(), 3)}  # fmt: skip
+        timing["video"] = video.close() if video is not None else None
         recorder.write_summary(_summary(args, cfg, runner, zenoh_extra, timing))
         recorder.close()
         if step_times is not None:
@@ -111,6 +123,8 @@ def _summary(args: argparse.Namespace, cfg: KurlConfig, runner: EpisodeRunner, z
     node, counts, recorder = runner.node, runner.counts, runner.recorder
     return recorder.summary({
         "controller": args.label,
+        "uav_id": cfg.network.uav_id,
+        "mavlink_system_id": cfg.network.mavlink_system_id,
         "mode": "realtime" if args.realtime else "lockstep",
         "rtf_requested": runner.pacing.rtf,
         "motion": cfg.target.motion,
@@ -133,6 +147,19 @@ def _summary(args: argparse.Namespace, cfg: KurlConfig, runner: EpisodeRunner, z
     })  # fmt: skip
 
 
+def _camera_video(args: argparse.Namespace, cfg: KurlConfig):
+    """The camera video of --video (None without it: then its module is never imported)."""
+    if not args.video:
+        return None
+    from sim_bridge.camera_video import CameraVideo, VideoError
+
+    try:
+        return CameraVideo(args.video, 1.0 / cfg.time.control_period_s, args.video_binning, cfg.camera.image_width_px,
+                           cfg.camera.image_height_px)  # fmt: skip
+    except VideoError as exc:
+        raise ValueError(str(exc)) from None
+
+
 def _autopilot_link(cfg: KurlConfig, aircraft):
     """The autopilot on MAVLink; its parameters retune `aircraft`. Signed with $KURL_MAVLINK_KEY when it is set."""
     url = cfg.network.mavlink_out
@@ -141,7 +168,7 @@ def _autopilot_link(cfg: KurlConfig, aircraft):
     from kurl_msgs.mavlink import signing_key_from
     from sim_bridge.mavlink_autopilot import AutopilotLink
 
-    return AutopilotLink(url, signing_key=signing_key_from(None), aircraft=aircraft)
+    return AutopilotLink(url, cfg.network.mavlink_system_id, signing_key=signing_key_from(None), aircraft=aircraft)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--out", default=None, help="write episodes.csv and summary.json here")
     p.add_argument("--label", default="unknown", help="controller name recorded in summary.json")
+    p.add_argument("--video", default=None, metavar="FILE.mp4",
+                   help="write the camera's video with the tracker's overlay (H.264; needs the video extra)")
+    p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=2,
+                   help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
     p.add_argument("--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0")
     p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
     p.add_argument("--step-times", default=None, metavar="FILE.npy",

@@ -92,13 +92,22 @@ class Camera:
 
     def capture(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
         """The pixels (uint8) of `region`, given in the binned image's pixel indices."""
-        if self._view is None:
-            raise RuntimeError("Camera.capture before a frame was exposed")
-        view, cam, rc, vehicles, spread = self._binned(binning)
+        pixels = self.read(region, binning)
         self.pixels_read += region.width * region.height
+        return pixels
+
+    def read(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
+        """The same pixels as `capture`, not counted as the tracker's reads (a recording of the exposure)."""
+        view, cam, rc, vehicles, spread = self._binned(binning)
         return render_region(view, cam, None, region, rc, vehicles, spread, self._noise_offset)
 
+    def frame(self, binning: int = 1) -> np.ndarray:
+        """The whole exposure read out at `binning` ([768 / binning, 1024 / binning] by default), not counted."""
+        return self.read(PixelRegion.full(self._binned(binning)[1]), binning)
+
     def _binned(self, binning: int):
+        if self._view is None:
+            raise RuntimeError("Camera read before a frame was exposed")
         optics = self._optics.get(binning)
         if optics is None:
             view, cam, rc = binned(self._view, self.cam, self.rc, binning)

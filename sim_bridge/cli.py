@@ -28,6 +28,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loss-steps", type=int, default=None, help="signal-loss length (the paper: 20)")
     g.add_argument("--uav-id", type=cli.uav_id, default=None)
     g.add_argument("--endpoint", type=cli.endpoint, default=None, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    cli.add_vehicle_args(g)
     g.add_argument("--rtf", type=cli.finite(positive=True), default=None,
                    help="pace to the wall clock at this real-time factor (default: as fast as possible)")
     g.add_argument("--realtime", action="store_true",

@@ -34,8 +34,9 @@ class EpisodeRunner:
     """Flies episodes of `sim` against the controller behind `node`, into `recorder`."""
 
     def __init__(self, sim: Simulator, node: SimNode, recorder: RunRecorder, pacing: Pacing, autopilot=None,
-                 step_times: np.ndarray | None = None) -> None:  # fmt: skip
+                 step_times: np.ndarray | None = None, video=None) -> None:  # fmt: skip
         self.sim, self.node, self.recorder, self.pacing, self.autopilot = sim, node, recorder, pacing, autopilot
+        self.video = video  # a sim_bridge.camera_video.CameraVideo, or None
         self.counts = RealtimeCounts()
         # (step wall time, wait for the command) per step, seconds; allocated by the caller up front, so that
         # measuring a soak does not itself grow the resident memory it measures
@@ -56,6 +57,8 @@ class EpisodeRunner:
             step_start = time.perf_counter()
             node.publish(sim, last_step=k == steps - 1)
             sim.prefetch()  # overlaps the controller's decision
+            if self.video is not None:  # the frame of step k, drawn while the controller decides
+                self.video.add(sim.camera, sim.truth, episode)
             if self.autopilot is not None:
                 self.autopilot.update(sim.truth.sim_time_us, sim.truth.uav)
             rtf = self.pacing.rtf

@@ -2,7 +2,10 @@
 
 Starts the controller (firmware_sim), the simulator (sim_bridge) and a MAVLink recorder that writes a tlog of the run
 next to summary.json, forwards each process's output, prints a summary table, and stops every child on exit or Ctrl-C.
-The exit status is non-zero when any process fails.
+The exit status is non-zero when any process fails. With `--vehicles N`, a fleet: one Zenoh router process
+(sim_bridge.router) and N pairs, its clients, each vehicle with its own uav id, MAVLink system id, seeds and run
+folder (sim_bridge.fleet); one recorder takes every vehicle's MAVLink into one tlog. `--video` adds camera.mp4 to
+each vehicle's folder (sim_bridge.camera_video).
 """
 
 from __future__ import annotations
@@ -10,16 +13,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
-import subprocess
 import sys
 import time
 from datetime import datetime
 from pathlib import Path
 
+from kurl_msgs import cli
 from kurl_msgs.paths import DEFAULT_POLICIES, RUNS_DIR
+from sim_bridge.child_processes import Child, ChildProcesses
 from sim_bridge.cli import add_scenario_args
+from sim_bridge.fleet import Vehicle, fleet, fleet_summary
+from sim_bridge.router import ROUTER_READY_LINE
+
+ROUTER_READY_TIMEOUT_S = 30.0
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -39,110 +46,156 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550",
                    help="where the recorder forwards MAVLink for a live ground station ('none' to disable)")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
-    return p
+    p.add_argument("--vehicles", type=cli.positive(int), default=None, metavar="N",
+                   help="a fleet: N simulator and controller pairs through one Zenoh router, vehicle k as uav<k>, "
+                        "MAVLink system --system-id + k - 1, seeds --seed + (k - 1) * 1000, in <out>/uav<k>/")
+    p.add_argument("--video", action="store_true", help="write the camera's video, camera.mp4, in the run folder")
+    p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=None,
+                   help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
+    return p  # fmt: skip
 
 
 def _passthrough(args: argparse.Namespace) -> list[str]:
-    """The scenario flags, as given, for the simulator."""
+    """The scenario flags, as given, for every simulator (those that tell vehicles apart are added per vehicle)."""
     flags = []
-    for name in ("config", "episodes", "steps", "motion", "disturbance", "seed", "aircraft", "altitude",
-                 "vehicle_speed", "wind", "wind_from", "distractors", "loss_start", "loss_steps", "uav_id", "rtf"):
+    for name in ("config", "episodes", "steps", "motion", "disturbance", "aircraft", "altitude",
+                 "vehicle_speed", "wind", "wind_from", "distractors", "loss_start", "loss_steps", "rtf"):
         value = getattr(args, name)
         if value is not None:
             flags += [f"--{name.replace('_', '-')}", str(value)]
     if args.realtime:
         flags.append("--realtime")
+    if args.video_binning is not None:
+        flags += ["--video-binning", str(args.video_binning)]
     return flags
+
+
+def _vehicles(args: argparse.Namespace, out: Path) -> list[Vehicle]:
+    """One vehicle as the flags say, or the fleet of --vehicles (ValueError for flags a fleet cannot take)."""
+    if args.vehicles is None:
+        return [Vehicle(args.uav_id, args.system_id, args.seed, out)]
+    if args.uav_id:
+        raise ValueError("--uav-id names one vehicle; a fleet's are uav1..uavN")
+    if args.zenoh_mode == "peer":
+        raise ValueError("a fleet's vehicles are clients of its Zenoh router: --zenoh-mode peer does not apply")
+    return fleet(args.vehicles, args.seed, args.system_id or 1, args.episodes, out)
+
+
+def vehicle_commands(args: argparse.Namespace, controller: str, vehicle: Vehicle, endpoint: str, zenoh_mode: str | None,
+                     mavlink_out: str) -> tuple[list[str], list[str]]:  # fmt: skip
+    """The controller's and the simulator's command lines for one vehicle."""
+    py = sys.executable
+    ident = []
+    if vehicle.uav_id:
+        ident += ["--uav-id", vehicle.uav_id]
+    if vehicle.system_id is not None:
+        ident += ["--system-id", str(vehicle.system_id)]
+    if zenoh_mode:
+        ident += ["--zenoh-mode", zenoh_mode]
+    fw = [py, "-m", "firmware_sim", "--controller", controller, "--endpoint", endpoint, "--mavlink-out", mavlink_out,
+          *ident]  # fmt: skip
+    if args.model:
+        fw += ["--model", args.model]
+    if args.config:
+        fw += ["--config", str(args.config)]
+    if args.rtf or args.realtime:
+        fw += ["--rtf", str(args.rtf or 1.0)]
+    counters_path = vehicle.out / "controller_counters.json"  # the controller's own counts, written when it stops
+    counters_path.unlink(missing_ok=True)  # a rerun into the same folder must not report the last run's
+    fw += ["--counters-out", str(counters_path)]
+    sim = [py, "-m", "sim_bridge", *_passthrough(args), "--seed", str(vehicle.seed), *ident, "--endpoint", endpoint,
+           "--out", str(vehicle.out), "--label", controller, "--mavlink-out", mavlink_out]  # fmt: skip
+    if args.video:
+        sim += ["--video", str(vehicle.out / "camera.mp4")]
+    return fw, sim
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     controller = args.controller or ("kurl" if DEFAULT_POLICIES["kurl"].exists() else "kalman")
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
-    out.mkdir(parents=True, exist_ok=True)
-    endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
-    py = sys.executable
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"}
-    children: list[tuple[str, subprocess.Popen]] = []
-
-    mavlink_out = args.mavlink_out
-    if mavlink_out is None and not args.no_tlog:
-        tlog_port = free_port(socket.SOCK_DGRAM)
-        mavlink_out = f"udpout:127.0.0.1:{tlog_port}"
-        record = [py, "-m", "ground_station", "record", str(out / "flight.tlog"), "--listen", f"udpin:127.0.0.1:{tlog_port}",
-                  "--quiet"]
-        if args.gcs and args.gcs != "none":
-            record += ["--forward", args.gcs]
-        children.append(("recorder", subprocess.Popen(record, env=env)))
-    mavlink_out = mavlink_out or "none"
-
-    fw = [py, "-m", "firmware_sim", "--controller", controller, "--endpoint", endpoint, "--mavlink-out", mavlink_out]
-    if args.model:
-        fw += ["--model", args.model]
-    if args.uav_id:
-        fw += ["--uav-id", args.uav_id]
-    if args.config:
-        fw += ["--config", str(args.config)]
-    if args.rtf or args.realtime:
-        fw += ["--rtf", str(args.rtf or 1.0)]
-    counters_path = out / "controller_counters.json"  # the controller's own counts, written when it stops
-    counters_path.unlink(missing_ok=True)  # a rerun into the same folder must not report the last run's
-    fw += ["--counters-out", str(counters_path)]
-    sim = [py, "-m", "sim_bridge", *_passthrough(args), "--endpoint", endpoint, "--out", str(out), "--label", controller,
-           "--mavlink-out", mavlink_out]
-
-    print(f"hil: {controller} controller, {args.episodes} episode(s), Zenoh {endpoint}, output {out}", flush=True)
-    t0 = time.perf_counter()
-    rc = 1
     try:
-        children.append(("firmware", subprocess.Popen(fw, env=env)))
-        sim_proc = subprocess.Popen(sim, env=env, stdout=subprocess.DEVNULL if args.quiet else None)
-        children.append(("simulator", sim_proc))
-        while sim_proc.poll() is None:
-            for name, proc in children:
-                if proc is not sim_proc and proc.poll() is not None and proc.returncode != 0:
-                    print(f"hil: {name} exited with status {proc.returncode}", file=sys.stderr)
-                    return 1
-            time.sleep(0.05)
-        rc = sim_proc.returncode
-        if rc != 0:
-            print(f"hil: simulator exited with status {rc}", file=sys.stderr)
-            return rc
+        vehicles = _vehicles(args, out)
+    except ValueError as exc:
+        print(f"hil: {exc}", file=sys.stderr)
+        return 2
+    for v in vehicles:
+        v.out.mkdir(parents=True, exist_ok=True)
+    is_fleet = args.vehicles is not None
+    endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
+    children = ChildProcesses({**os.environ, "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"})
+    sims: list[Child] = []
+    tlog = None
+    what = f"{len(vehicles)} vehicles through the Zenoh router {endpoint}" if is_fleet else f"Zenoh {endpoint}"
+    print(f"hil: {controller} controller, {args.episodes} episode(s), {what}, output {out}", flush=True)
+    t0 = time.perf_counter()
+    try:
+        if is_fleet:
+            router = children.start("router", [sys.executable, "-m", "sim_bridge.router", "--listen", endpoint],
+                                    prefix="[router] ", ready_line=ROUTER_READY_LINE)  # fmt: skip
+            children.wait_ready(router, ROUTER_READY_TIMEOUT_S)
+        mavlink_out, tlog = _start_recorder(args, out, children)
+        pairs = [vehicle_commands(args, controller, v, endpoint, "client" if is_fleet else args.zenoh_mode, mavlink_out)
+                 for v in vehicles]  # fmt: skip
+        for v, (fw, _) in zip(vehicles, pairs):
+            children.start(f"firmware {v.label}", fw, prefix=f"[{v.label}] " if is_fleet else None)
+        for v, (_, sim) in zip(vehicles, pairs):
+            sims.append(children.start(f"simulator {v.label}" if is_fleet else "simulator", sim, quiet=args.quiet,
+                                       prefix=f"[{v.label}] " if is_fleet else None))  # fmt: skip
+        rc = children.watch(sims)
+    except RuntimeError as exc:  # the router did not come up
+        print(f"hil: {exc}", file=sys.stderr)
+        rc = 1
     except KeyboardInterrupt:
         print("hil: interrupted, stopping", file=sys.stderr)
         rc = 130
+    rc = children.stop_all(rc, sims)
+    if rc != 0:
         return rc
-    finally:
-        for name, proc in reversed(children):
-            _stop(proc)
-            if proc.returncode not in (0, -signal.SIGTERM, None) and rc == 0 and name != "simulator":
-                print(f"hil: {name} exited with status {proc.returncode}", file=sys.stderr)
-                rc = 1
-    summary_path = out / "summary.json"
+    summaries = [_finish_summary(v, time.perf_counter() - t0, tlog) for v in vehicles]
+    if not is_fleet:
+        print_summary(summaries[0])
+        return 0
+    for v, s in zip(vehicles, summaries):
+        print(f"{v.uav_id}: MAVLink system {v.system_id}, seed {v.seed}, {v.out}")
+        print_summary(s)
+    facts = fleet_summary(vehicles, summaries, endpoint)
+    (out / "fleet.json").write_text(json.dumps(facts, indent=2) + "\n")
+    print(f"fleet: {facts['vehicles']} vehicles, {facts['steps']} steps in {facts['wall_seconds']:.1f} s: "
+          f"{facts['aggregate_steps_per_s']} steps/s together; {out / 'fleet.json'}")
+    return 0
+
+
+def _start_recorder(args: argparse.Namespace, out: Path, children: ChildProcesses) -> tuple[str, Path | None]:
+    """The MAVLink recorder of the run (one for every vehicle: the tlog holds their system ids), forwarding to the
+    live ground station; returns where the vehicles send MAVLink and the tlog (None: no recorder)."""
+    if args.mavlink_out is not None or args.no_tlog:
+        return args.mavlink_out or "none", None
+    tlog_port = free_port(socket.SOCK_DGRAM)
+    tlog = out / "flight.tlog"
+    record = [sys.executable, "-m", "ground_station", "record", str(tlog), "--listen", f"udpin:127.0.0.1:{tlog_port}",
+              "--quiet"]  # fmt: skip
+    if args.gcs and args.gcs != "none":
+        record += ["--forward", args.gcs]
+    children.start("recorder", record)
+    return f"udpout:127.0.0.1:{tlog_port}", tlog
+
+
+def _finish_summary(vehicle: Vehicle, wall_s: float, tlog: Path | None) -> dict:
+    """summary.json of one vehicle with what only `just hil` knows: its wall time, the tlog, the controller's counts."""
+    summary_path = vehicle.out / "summary.json"
     summary = json.loads(summary_path.read_text())
-    summary["hil_wall_seconds"] = round(time.perf_counter() - t0, 3)
-    summary["tlog"] = str(out / "flight.tlog") if not args.no_tlog and args.mavlink_out is None else None
-    summary.update(_controller_counts(counters_path))
+    summary["hil_wall_seconds"] = round(wall_s, 3)
+    summary["tlog"] = str(tlog) if tlog is not None else None
+    summary.update(_controller_counts(vehicle.out / "controller_counters.json"))
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-    print_summary(summary)
-    return rc
+    return summary
 
 
 def _controller_counts(path: Path) -> dict:
     """fallback_steps, watchdog_trips, controller_faults of the controller (None each if it left no counts)."""
     counts = json.loads(path.read_text()) if path.exists() else {}
     return {key: counts.get(key) for key in ("fallback_steps", "watchdog_trips", "controller_faults")}
-
-
-def _stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    if proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(grace_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def print_summary(s: dict) -> None:
