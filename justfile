@@ -21,21 +21,34 @@ setup:
         touch $stamp
     fi
 
-# add the training and test packages (torch CPU build, onnx, pytest, MAVProxy) to .venv
+# add the camera video's encoder (PyAV: FFmpeg with libx264) to .venv
+setup-video: setup
+    #!/usr/bin/env bash
+    set -euo pipefail
+    stamp=.venv/.kurl-video
+    if [ ! -f $stamp ] || [ constraints.txt -nt $stamp ] || [ pyproject.toml -nt $stamp ]; then
+        {{python}} -m pip install --quiet -c constraints.txt -e '.[video]'
+        touch $stamp
+    fi
+
+# add the training and test packages (torch CPU build, onnx, pytest, MAVProxy, PyAV) to .venv
 setup-dev: setup
     #!/usr/bin/env bash
     set -euo pipefail
     stamp=.venv/.kurl-dev
     if [ ! -f $stamp ] || [ constraints.txt -nt $stamp ] || [ pyproject.toml -nt $stamp ]; then
-        {{python}} -m pip install --quiet -c constraints.txt -e '.[train,dev]'
+        {{python}} -m pip install --quiet -c constraints.txt -e '.[train,dev,video]'
         # MAVProxy is the interoperability peer of the tests; run headless it needs none of its GUI deps
         # (vtk, full opencv), so it goes in without them.
         {{python}} -m pip install --quiet --no-deps -c constraints.txt MAVProxy
         touch $stamp
     fi
 
-# software-in-the-loop: simulator and onboard controller as separate processes over Zenoh
+# software-in-the-loop: simulator and onboard controller as separate processes over Zenoh (--video, --vehicles N)
 hil *ARGS: setup
+    #!/usr/bin/env bash
+    set -euo pipefail
+    case " {{ARGS}} " in *" --video "*) just setup-video ;; esac
     {{python}} -m sim_bridge.hil {{ARGS}}
 
 # run the onboard controller alone (connects to a simulator over Zenoh)

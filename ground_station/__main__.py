@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ground_station import commands
 from ground_station.link import DEFAULT_LISTEN, GroundLink
-from ground_station.telemetry import LINK_TIMEOUT_S, TelemetryState
+from ground_station.telemetry import LINK_TIMEOUT_S, FleetState, TelemetryState
 from ground_station.tlog import TlogWriter, read_tlog
 from kurl_msgs.mavlink import SIGNING_KEY_ENV, VEHICLE_SYSTEM_ID, signing_key_from
 
@@ -45,7 +45,7 @@ def stop_on_signals() -> Iterator[Callable[[], bool]]:
 def receive_loop(
     link: GroundLink,
     writer: TlogWriter | None,
-    state: TelemetryState,
+    state: TelemetryState | FleetState,
     stopped: Callable[[], bool],
     on_tick: Callable[[], None] | None = None,
 ) -> None:
@@ -65,7 +65,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     from ground_station.dashboard import render_dashboard
 
-    state = TelemetryState()
+    state = FleetState()  # every vehicle that speaks on the link
     record_path = None if args.no_record else Path(args.record or default_record_path())
     with GroundLink(args.listen, outs=args.out) as link, stop_on_signals() as stopped:
         writer = TlogWriter(record_path) if record_path is not None else None
@@ -117,7 +117,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print("error: --speed must be >= 0 (0: as fast as possible)", file=sys.stderr)
         return EXIT_USAGE
     contents = read_tlog(args.file)
-    state = TelemetryState()
+    state = FleetState()
     title = f"KURL ground station  replay {args.file}  x{args.speed:g}" if args.speed else f"replay {args.file}"
     if not contents.records:
         print(f"{args.file}: no MAVLink records", file=sys.stderr)
@@ -151,7 +151,7 @@ def cmd_summary(args: argparse.Namespace) -> int:
 
     from ground_station.summary import metrics_table, summarize
 
-    metrics, plots = summarize(args.file, args.out)
+    metrics, plots = summarize(args.file, args.out, args.system)
     console = Console()
     console.print(metrics_table(metrics))
     for path in plots:
@@ -220,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("summary", help="metrics table and PNG plots of a .tlog")
     p.add_argument("file")
     p.add_argument("--out", help="output folder (default <tlog>_summary next to the tlog)")
+    p.add_argument("--system", type=int, default=VEHICLE_SYSTEM_ID, help="the vehicle of a fleet's tlog (default 1)")
     p.set_defaults(run=cmd_summary)
 
     common = argparse.ArgumentParser(add_help=False)

@@ -1,7 +1,8 @@
-"""The operator's dashboard: a pure function of a TelemetryState and the time, drawn with rich.
+"""The operator's dashboard: a pure function of a TelemetryState (or a FleetState) and the time, drawn with rich.
 
 `render_dashboard` gives a rich renderable for `rich.live.Live`; `dashboard_text` renders the same to plain text,
-which is how the tests read it (no terminal needed).
+which is how the tests read it (no terminal needed). One vehicle gets the full screen (vehicle, camera, links); a
+fleet gets one row per vehicle, every link, and the alerts and events of all of them, each marked with its system.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from ground_station.telemetry import LINK_TIMEOUT_S, SEVERITY_NAMES, TelemetryState, alerts
+from ground_station.telemetry import LINK_TIMEOUT_S, SEVERITY_NAMES, FleetState, TelemetryState, alerts
 from kurl_msgs.mavlink import enum_name
 
 DASH = "—"
@@ -38,7 +39,7 @@ def _kv_table(title: str, rows: list[tuple[str, str]]) -> Table:
 
 def _vehicle(state: TelemetryState) -> Table:
     return _kv_table(
-        "Vehicle 1:1",
+        f"Vehicle {state.system_id}:1",
         [
             ("position", f"{_fmt(state.lat_deg, '.6f')}, {_fmt(state.lon_deg, '.6f')}"),
             ("alt MSL", _fmt(state.alt_msl_m, ".1f", " m")),
@@ -62,7 +63,7 @@ def _camera(state: TelemetryState) -> Table:
         command, result = state.last_ack
         ack = f"{command}: {enum_name('MAV_RESULT', result)}"
     table = _kv_table(
-        "Gimbal / camera 1:100",
+        f"Gimbal / camera {state.system_id}:100",
         [
             ("gimbal pitch", _fmt(state.gimbal_pitch_deg, "+.2f", "°")),
             ("gimbal yaw", _fmt(state.gimbal_yaw_deg, "+.2f", "°")),
@@ -81,11 +82,11 @@ def _camera(state: TelemetryState) -> Table:
     return table
 
 
-def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
+def _links(states: list[TelemetryState], now_s: float, link_timeout_s: float) -> Table:
     table = Table(title="Links", title_justify="left", box=None, padding=(0, 1))
     for header in ("component", "type", "heartbeat age", "received", "lost", "loss", "link losses"):
         table.add_column(header, justify="right" if header != "component" else "left", no_wrap=True)
-    for (system, component), link in sorted(state.components.items()):
+    for (system, component), link in sorted((key, link) for state in states for key, link in state.components.items()):
         age = link.heartbeat_age_s(now_s)
         stale = age is None or age > link_timeout_s
         table.add_row(
@@ -100,34 +101,83 @@ def _links(state: TelemetryState, now_s: float, link_timeout_s: float) -> Table:
     return table
 
 
-def render_dashboard(
-    state: TelemetryState, now_s: float, *, title: str = "KURL ground station", link_timeout_s: float = LINK_TIMEOUT_S
-) -> RenderableType:
-    """The whole screen for `state` as it stands at `now_s` (same clock as the arrival times applied)."""
-    header = Text.assemble(
+def _severity(severity: int) -> str:
+    return SEVERITY_NAMES[severity] if 0 <= severity < len(SEVERITY_NAMES) else str(severity)
+
+
+def _panels(found: list[str], events: list[str]) -> list[Panel]:
+    alert_text = Text("\n".join(found) if found else "none", style="bold red" if found else "green")
+    return [Panel(alert_text, title="Alerts", title_align="left"),
+            Panel(Text("\n".join(events) or DASH), title="Events (STATUSTEXT)", title_align="left")]  # fmt: skip
+
+
+def _header(title: str, sim_time_s: float | None, messages: int, vehicles: int | None = None) -> Text:
+    return Text.assemble(
         (title, "bold"),
-        f"   sim time {_fmt(state.sim_time_s, '.1f', ' s')}",
-        f"   messages {sum(state.message_counts.values())}",
+        f"   {vehicles} vehicles" if vehicles is not None else "",
+        f"   sim time {_fmt(sim_time_s, '.1f', ' s')}",
+        f"   messages {messages}",
     )
+
+
+def render_dashboard(
+    state: TelemetryState | FleetState, now_s: float, *, title: str = "KURL ground station",
+    link_timeout_s: float = LINK_TIMEOUT_S,
+) -> RenderableType:  # fmt: skip
+    """The whole screen for `state` as it stands at `now_s` (same clock as the arrival times applied)."""
+    if isinstance(state, FleetState):
+        if len(state.vehicles) > 1:
+            return _fleet_screen(state, now_s, title, link_timeout_s)
+        only = next(iter(state.vehicles.values()), None) or TelemetryState()
+        return _vehicle_screen(only, now_s, title, link_timeout_s, state.messages)
+    return _vehicle_screen(state, now_s, title, link_timeout_s, sum(state.message_counts.values()))
+
+
+def _vehicle_screen(state: TelemetryState, now_s: float, title: str, link_timeout_s: float,
+                    messages: int) -> RenderableType:  # fmt: skip
     side_by_side = Table.grid(padding=(0, 4))
     side_by_side.add_row(_vehicle(state), _camera(state))
-    current = alerts(state, now_s, link_timeout_s)
-    alert_text = Text("\n".join(current) if current else "none", style="bold red" if current else "green")
-    events = Text("\n".join(
-        f"[{SEVERITY_NAMES[severity] if 0 <= severity < len(SEVERITY_NAMES) else severity}] {text}"
-        for _, severity, text in state.statustexts
-    ) or DASH)  # fmt: skip
+    events = [f"[{_severity(severity)}] {text}" for _, severity, text in state.statustexts]
     return Group(
-        header,
+        _header(title, state.sim_time_s, messages),
         side_by_side,
-        _links(state, now_s, link_timeout_s),
-        Panel(alert_text, title="Alerts", title_align="left"),
-        Panel(events, title="Events (STATUSTEXT)", title_align="left"),
+        _links([state], now_s, link_timeout_s),
+        *_panels(alerts(state, now_s, link_timeout_s), events),
+    )
+
+
+def _fleet_screen(fleet: FleetState, now_s: float, title: str, link_timeout_s: float) -> RenderableType:
+    """One row per vehicle, then every component's link, then the alerts and events of all, marked "sys K"."""
+    states = [fleet.vehicles[k] for k in sorted(fleet.vehicles)]
+    table = Table(title="Vehicles", title_justify="left", box=None, padding=(0, 1))
+    for header in ("sys", "sim time", "position", "alt AGL", "airspeed", "hdg", "gimbal pitch/yaw", "zoom",
+                   "tracking", "p", "CLE", "controller", "last ACK"):  # fmt: skip
+        table.add_column(header, justify="left" if header in ("position", "tracking", "controller") else "right",
+                         no_wrap=True)  # fmt: skip
+    for v in states:
+        ack = DASH if v.last_ack is None else f"{v.last_ack[0]}: {enum_name('MAV_RESULT', v.last_ack[1])}"
+        table.add_row(
+            str(v.system_id), _fmt(v.sim_time_s, ".1f", " s"),
+            f"{_fmt(v.lat_deg, '.5f')}, {_fmt(v.lon_deg, '.5f')}", _fmt(v.alt_agl_m, ".0f", " m"),
+            _fmt(v.airspeed_mps, ".1f", " m/s"), _fmt(v.heading_deg, ".0f", "°"),
+            f"{_fmt(v.gimbal_pitch_deg, '+.1f', '°')} / {_fmt(v.gimbal_yaw_deg, '+.1f', '°')}",
+            _fmt(v.zoom_percent, ".0f", " %"), Text(v.tracking, style=TRACKING_STYLES.get(v.tracking, "")),
+            _fmt(v.recognition_prob, ".3f"), _fmt(v.cle_px, ".1f", " px"), v.controller or DASH, ack,
+        )  # fmt: skip
+    found = [f"sys {v.system_id}: {a}" for v in states for a in alerts(v, now_s, link_timeout_s)]
+    events = sorted((t, f"sys {v.system_id} [{_severity(severity)}] {text}") for v in states
+                    for t, severity, text in v.statustexts)  # fmt: skip
+    newest = max((v.sim_time_s for v in states if v.sim_time_s is not None), default=None)
+    return Group(
+        _header(title, newest, fleet.messages, len(states)),
+        table,
+        _links(states, now_s, link_timeout_s),
+        *_panels(found, [text for _, text in events[-2 * len(states):]]),
     )
 
 
 def dashboard_text(
-    state: TelemetryState, now_s: float, width: int = 110, *, link_timeout_s: float = LINK_TIMEOUT_S
+    state: TelemetryState | FleetState, now_s: float, width: int = 110, *, link_timeout_s: float = LINK_TIMEOUT_S
 ) -> str:
     """The dashboard as plain text (no colours, no terminal)."""
     buffer = io.StringIO()

@@ -144,9 +144,9 @@ def _time_in(series: Series, label: str) -> float:
     return total
 
 
-def compute_metrics(contents: TlogContents, series: Series) -> dict[str, Any]:
-    """The summary's numbers, JSON-ready."""
-    state = TelemetryState()
+def compute_metrics(contents: TlogContents, series: Series, system_id: int = 1) -> dict[str, Any]:
+    """The summary's numbers, JSON-ready (`series` and the state of vehicle `system_id`)."""
+    state = TelemetryState(system_id=system_id)
     for record in contents.records:
         state.apply(record.msg, record.stamp_us / 1e6)
     stamps = [r.stamp_us for r in contents.records]
@@ -275,15 +275,18 @@ def _shade_states(ax: Axes, series: Series) -> None:
             labelled.add(label)
 
 
-def summarize(tlog: str | Path, out_dir: str | Path | None = None) -> tuple[dict[str, Any], list[Path]]:
-    """Metrics and plots of a tlog; writes gs_summary.json and the PNGs into out_dir (default: <tlog>_summary/)."""
+def summarize(tlog: str | Path, out_dir: str | Path | None = None, system_id: int = 1) -> tuple[dict[str, Any], list[Path]]:
+    """Metrics and plots of vehicle `system_id` in a tlog (a fleet's holds several); writes gs_summary.json and the
+    PNGs into out_dir (default: <tlog>_summary/, <tlog>_sys<K>_summary/ for a system other than 1)."""
     tlog = Path(tlog)
-    out = Path(out_dir) if out_dir is not None else tlog.with_name(f"{tlog.stem}_summary")
+    default = f"{tlog.stem}_summary" if system_id == 1 else f"{tlog.stem}_sys{system_id}_summary"
+    out = Path(out_dir) if out_dir is not None else tlog.with_name(default)
     contents = read_tlog(tlog)
-    series = extract_series(contents)
+    series = extract_series(contents, system_id)
     cfg = load_config()
     zoom_range = (cfg.camera.zoom_min, cfg.camera.zoom_max)
-    metrics = compute_metrics(contents, series)
+    metrics = compute_metrics(contents, series, system_id)
+    metrics["system_id"] = system_id
     plots = write_plots(series, out, cfg.camera, zoom_range)
     metrics["plots"] = [str(p) for p in plots]
     metrics["json"] = str(out / "gs_summary.json")

@@ -15,6 +15,7 @@ from kurl_msgs.mavlink import (
     AUTOPILOT_COMPONENT_ID,
     CAMERA_COMPONENT_ID,
     CONTROLLER_PARAM,
+    GCS_SYSTEM_ID,
     STATUSTEXT_LEN,
     VEHICLE_SYSTEM_ID,
     char_field,
@@ -207,6 +208,29 @@ class TelemetryState:
         parts.append(text)
         if len(text.encode("utf-8")) < STATUSTEXT_LEN:
             self.statustexts.append((now_s, msg.severity, "".join(self._chunks.pop(key))))
+
+
+@dataclass
+class FleetState:
+    """Every vehicle heard, by MAVLink system id (one TelemetryState each); ground stations are not vehicles."""
+
+    vehicles: dict[int, TelemetryState] = field(default_factory=dict)
+    message_counts: Counter[str] = field(default_factory=Counter)
+
+    def apply(self, msg: mavlink.MAVLink_message, now_s: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        self.message_counts[kind] += 1
+        system = msg.get_srcSystem()
+        if system in (0, GCS_SYSTEM_ID):
+            return
+        vehicle = self.vehicles.get(system) or self.vehicles.setdefault(system, TelemetryState(system_id=system))
+        vehicle.apply(msg, now_s)
+
+    @property
+    def messages(self) -> int:
+        return sum(self.message_counts.values())
 
 
 def alerts(state: TelemetryState, now_s: float, link_timeout_s: float = LINK_TIMEOUT_S) -> list[str]:

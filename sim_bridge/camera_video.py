@@ -77,10 +77,11 @@ class CameraVideo:
                              "it)") from None  # fmt: skip
         self.path, self.binning, self.fps = Path(path), binning, fps
         self.width, self.height = width_px // binning, height_px // binning
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._container = av.open(str(self.path), "w", options={"movflags": "faststart"})
-        except (OSError, av.FFmpegError) as exc:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.open("wb").close()  # FFmpeg opens the file only when it writes: find out now, not at step 0
+            self._container = av.open(str(self.path), "w", format="mp4", options={"movflags": "faststart"})
+        except (OSError, ValueError, av.FFmpegError) as exc:
             raise VideoError(f"cannot write {self.path}: {exc}") from None
         self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
         self._stream.width, self._stream.height, self._stream.pix_fmt = self.width, self.height, "yuv420p"

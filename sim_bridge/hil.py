@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import sys
 import time
@@ -112,6 +113,8 @@ def vehicle_commands(args: argparse.Namespace, controller: str, vehicle: Vehicle
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # SIGTERM stops the run as Ctrl-C does: every child is stopped, none is left running
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     controller = args.controller or ("kurl" if DEFAULT_POLICIES["kurl"].exists() else "kalman")
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     try:
