@@ -4,7 +4,8 @@ reports/bench.json.
     python -m benchmarks [--quick] [--soak SIM_SECONDS] [--no-faults] [--out reports/bench.json]
 
 Speed and memory are measured in this run, on this machine, side by side (the machines are shared and noisy: medians
-of repeats and ratios of things measured together): lockstep over Zenoh, the controller's decision time, start-up
+of repeats and ratios of things measured together): lockstep over Zenoh, a fleet's aggregate steps/s through one
+Zenoh router (1, 2, 4 vehicles), the controller's decision time, start-up
 and memory, the world model against the full simulator, PPO training, ONNX Runtime against torch eager, tlog writes
 (benchmarks.runtime, benchmarks.learning). Figures that take longer than a benchmark should are read from the
 artefacts that measured them, and the row says so: `just train`'s wall time (models/checkpoints/train_report.json)
@@ -19,7 +20,15 @@ import sys
 from pathlib import Path
 
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
-from benchmarks.runtime import bench_decision_time, bench_faults, bench_lockstep, bench_soak, bench_startup, bench_tlog
+from benchmarks.runtime import (
+    bench_decision_time,
+    bench_faults,
+    bench_fleet,
+    bench_lockstep,
+    bench_soak,
+    bench_startup,
+    bench_tlog,
+)
 from benchmarks.table import Row, print_table, write_json
 from benchmarks.tracking import bench_tracking
 from kurl_msgs.paths import REPORTS_DIR
@@ -40,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         args.soak = 0.0 if quick else 600.0
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
+    rows += bench_fleet(episodes=1 if quick else 2)
     rows += bench_decision_time(steps=100 if quick else 400)
     rows += bench_startup(repeats=1 if quick else 5)
     rows += bench_world_model(seconds=0.3 if quick else 2.0)

@@ -73,6 +73,31 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
     return rows
 
 
+def bench_fleet(episodes: int, vehicle_counts: tuple[int, ...] = (1, 2, 4)) -> list[Row]:
+    """`just hil --vehicles N` through one Zenoh router: the steps every vehicle simulated together per wall-clock
+    second, from the first vehicle's step 0 to the last one's last step (fleet.json); and one vehicle on the direct
+    peer link, measured the same way, for what the router costs."""
+    controller = "kurl" if POLICY.exists() else "kalman"
+    rows = []
+    for n in (None, *vehicle_counts):
+        with tempfile.TemporaryDirectory() as tmp:
+            fleet = [] if n is None else ["--vehicles", str(n)]
+            subprocess.run([PY, "-m", "sim_bridge.hil", *fleet, "--controller", controller, "--episodes", str(episodes),
+                            "--out", tmp, "--no-tlog", "--quiet"],
+                           check=True, capture_output=True, text=True, timeout=900)  # fmt: skip
+            if n is None:
+                s = json.loads((Path(tmp) / "summary.json").read_text())
+                wall = s["loop_end_unix_s"] - s["loop_start_unix_s"]
+                rate, name = s["steps"] / wall, "aggregate simulated steps/s, 1 vehicle, direct link (no router)"
+            else:
+                facts = json.loads((Path(tmp) / "fleet.json").read_text())
+                wall, rate = facts["wall_seconds"], facts["aggregate_steps_per_s"]
+                name = f"aggregate simulated steps/s, {n} vehicle{'s' * (n > 1)}"
+        rows.append(Row("fleet on one Zenoh router", name, rate, "steps/s", "",
+                        f"{controller}, {episodes} x 400 steps per vehicle, lockstep, {wall:.1f} s"))
+    return rows
+
+
 def bench_decision_time(steps: int) -> list[Row]:
     from firmware_sim.controllers import make_controller
     from kurl_msgs.config import load_config
