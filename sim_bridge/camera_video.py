@@ -158,7 +158,8 @@ def draw_overlay(image: np.ndarray, camera: Camera, truth: Truth, episode: int, 
         pad = 3 * binning
         box(PixelRegion(math.floor(x0) - pad, math.floor(y0) - pad, math.ceil(x1) + pad, math.ceil(y1) + pad),
             TRUTH_COLOUR, thin)
-        _text(image, "truth", (math.floor(x0) // binning - pad // binning, math.ceil(y1) // binning + round(12 * s)),
+        # the label beside the box, where it hides none of the vehicle
+        _text(image, "truth", ((math.ceil(x1) + pad) // binning + 3, (math.floor(y0) - pad) // binning + round(8 * s)),
               0.35 * s, TRUTH_COLOUR)
     if report.gate is not None and not truth.signal_lost:
         box(report.gate, colour, thin)
