@@ -45,6 +45,8 @@ class ChildProcesses:
     @staticmethod
     def _copy(child: Child, prefix: str, ready_line: str | None) -> None:
         for line in child.proc.stdout:
+            if not line.strip():
+                continue  # the blank lines of a library's banner, which a prefix would only make noisier
             if ready_line is not None and line.startswith(ready_line):
                 child.ready.set()
             sys.stdout.write(f"{prefix}{line}")
@@ -59,10 +61,16 @@ class ChildProcesses:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{child.name} not ready after {timeout_s:.0f} s")
 
-    def watch(self, awaited: list[Child]) -> int:
+    def watch(self, awaited: list[Child], partners: dict[str, Child] | None = None) -> int:
         """Until every `awaited` child has exited: 0 when all of them succeeded; the status of the first that failed,
-        or 1 when another child fails meanwhile (each said on stderr)."""
+        or 1 when another child fails meanwhile (each said on stderr). `partners`: by an awaited child's name, a child
+        stopped as soon as that one has finished well (a vehicle's controller, whose watchdog would otherwise trip while
+        the rest of a fleet still flies)."""
+        partners = dict(partners or {})
         while any(c.proc.poll() is None for c in awaited):
+            for c in awaited:
+                if c.proc.poll() == 0 and c.name in partners:
+                    stop(partners.pop(c.name).proc)
             for c in self.children:
                 status = c.proc.poll()
                 if status is not None and status != 0:

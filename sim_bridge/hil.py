@@ -140,12 +140,12 @@ def main(argv: list[str] | None = None) -> int:
         mavlink_out, tlog = _start_recorder(args, out, children)
         pairs = [vehicle_commands(args, controller, v, endpoint, "client" if is_fleet else args.zenoh_mode, mavlink_out)
                  for v in vehicles]  # fmt: skip
-        for v, (fw, _) in zip(vehicles, pairs):
-            children.start(f"firmware {v.label}", fw, prefix=f"[{v.label}] " if is_fleet else None)
+        controllers = [children.start(f"firmware {v.label}", fw, prefix=f"[{v.label}] " if is_fleet else None)
+                       for v, (fw, _) in zip(vehicles, pairs)]  # fmt: skip
         for v, (_, sim) in zip(vehicles, pairs):
             sims.append(children.start(f"simulator {v.label}" if is_fleet else "simulator", sim, quiet=args.quiet,
                                        prefix=f"[{v.label}] " if is_fleet else None))  # fmt: skip
-        rc = children.watch(sims)
+        rc = children.watch(sims, {s.name: c for s, c in zip(sims, controllers)})
     except RuntimeError as exc:  # the router did not come up
         print(f"hil: {exc}", file=sys.stderr)
         rc = 1
