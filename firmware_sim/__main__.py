@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, mode=cfg.network.zenoh_mode,
                                           extra=settings.zenoh_extra))
     except zenoh.ZError as exc:
-        print(f"firmware: cannot open Zenoh on {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
+        how = "open Zenoh on" if cfg.network.zenoh_mode == "peer" else "reach the Zenoh router at"
+        print(f"firmware: cannot {how} {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
         return 2
     with session:
         cmd_pub = session.declare_publisher(keys.gimbal_cmd(uav))

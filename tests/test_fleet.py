@@ -142,3 +142,19 @@ def test_fleet_flags_are_checked():
         run = subprocess.run([PY, "-m", "sim_bridge.hil", "--vehicles", "2", *flags], capture_output=True, text=True,
                              timeout=60)  # fmt: skip
         assert run.returncode == 2 and reason in run.stderr, run.stderr
+
+
+def test_a_client_without_its_router_and_tls_through_a_router_are_clear_errors(tmp_path):
+    from kurl_msgs.bus import ROUTER_CONNECT_TIMEOUT_S
+    from kurl_msgs.security import SecurityError, TlsIdentity, security_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    fw = subprocess.run([PY, "-m", "firmware_sim", "--controller", "kalman", "--zenoh-mode", "client", "--endpoint",
+                         endpoint, "--mavlink-out", "none"], capture_output=True, text=True,
+                        timeout=ROUTER_CONNECT_TIMEOUT_S + 60)  # fmt: skip
+    assert fw.returncode == 2 and f"cannot reach the Zenoh router at {endpoint}" in fw.stderr, fw.stderr
+    identity = TlsIdentity(tmp_path / "ca.pem", tmp_path / "cert.pem", tmp_path / "key.pem")
+    with pytest.raises(SecurityError, match="through a Zenoh router"):
+        security_config("tls/localhost:7447", identity, zenoh_mode="client")
+    with pytest.raises(SecurityError, match="through a Zenoh router"):
+        security_config("tcp/127.0.0.1:7447", None, ("controller",), zenoh_mode="client")
