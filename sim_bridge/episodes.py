@@ -35,10 +35,11 @@ class EpisodeRunner:
     """Flies episodes of `sim` against the controller behind `node`, into `recorder`."""
 
     def __init__(self, sim: Simulator, node: SimNode | None, recorder: RunRecorder, pacing: Pacing, autopilot=None,
-                 step_times: np.ndarray | None = None,
+                 step_times: np.ndarray | None = None, video=None,
                  pointing: Callable[[Simulator], np.ndarray] | None = None) -> None:  # fmt: skip
         """`node` None with `pointing`: no controller, the simulator points the camera itself (the truth-fed bound)."""
         self.sim, self.node, self.recorder, self.pacing, self.autopilot = sim, node, recorder, pacing, autopilot
+        self.video = video  # a sim_bridge.camera_video.CameraVideo, or None
         self.pointing = pointing
         self.counts = RealtimeCounts()
         # (step wall time, wait for the command) per step, seconds; allocated by the caller up front, so that
@@ -61,6 +62,8 @@ class EpisodeRunner:
             if node is not None:
                 node.publish(sim, last_step=k == steps - 1)
             sim.prefetch()  # overlaps the controller's decision
+            if self.video is not None:  # the frame of step k, drawn while the controller decides
+                self.video.add(sim.camera, sim.truth, episode)
             if self.autopilot is not None:
                 self.autopilot.update(sim.truth.sim_time_us, sim.truth.uav)
             rtf = self.pacing.rtf
