@@ -27,7 +27,7 @@ from firmware_sim.controllers import Controller
 from firmware_sim.failsafe import FailsafePointing
 from firmware_sim.watchdog import Watchdog
 from kurl_msgs.config import KurlConfig
-from kurl_msgs.layout import clamp_gimbal
+from kurl_msgs.layout import clamp_gimbal_of_one
 from kurl_msgs.wire import (
     CameraState,
     ControllerStatus,
@@ -91,7 +91,8 @@ class OnboardController:
 
     def safe_setpoint(self, setpoint: np.ndarray) -> np.ndarray:
         """A setpoint [4] held to the configured limits: what every command carries."""
-        return clamp_gimbal(np.asarray(setpoint, dtype=np.float64)[None], self.cfg.gimbal, self.cfg.camera)[0]
+        pitch, yaw, roll, zoom = np.asarray(setpoint, dtype=np.float64).tolist()
+        return np.array(clamp_gimbal_of_one(pitch, yaw, roll, zoom, self.cfg.gimbal, self.cfg.camera))
 
     # ---- inputs ------------------------------------------------------------------------------------------------
     def set_controller(self, controller: Controller) -> None:

@@ -215,6 +215,11 @@ def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:
     return (np.asarray(angle_deg) + 180.0) % 360.0 - 180.0
 
 
+def wrap_180(angle_deg: float) -> float:
+    """wrap_deg of one float, as a float (Python's float % has numpy's sign convention, so the two agree exactly)."""
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # float32 closed forms: the world model's hot path (thousands of cameras a step), tested against the above
 # ----------------------------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from kurl_msgs.config import CameraConfig, GimbalConfig, KurlConfig
-from kurl_msgs.geometry import wrap_deg
+from kurl_msgs.geometry import wrap_180, wrap_deg
 
 LAYOUT_VERSION = 1
 OBS_NAMES = ("x_over_w", "y_over_h", "zoom_over_zmax", "area_over_wh", "visible")
@@ -33,6 +33,16 @@ def make_observation(
     return obs
 
 
+def observation_of_one(x_px: float, y_px: float, area_px: float, visible: bool, zoom: float, cam: CameraConfig
+                       ) -> tuple[float, float, float, float, float]:
+    """make_observation's row for one camera, as floats (the float32 cast is the caller's); for the onboard
+    controller, where numpy's cost per call is many times the arithmetic."""
+    w, h = cam.image_width_px, cam.image_height_px
+    if not visible:
+        return 0.0, 0.0, zoom / cam.zoom_max, 0.0, 0.0
+    return x_px / w, y_px / h, zoom / cam.zoom_max, area_px / (w * h), 1.0
+
+
 def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) -> np.ndarray:
     """Gimbal increment [N, 4] for action indices [N, 4] in 0..4.
 
@@ -46,6 +56,14 @@ def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) 
     inc[:, :3] = cfg.action.alpha * a[:, :3] / z
     inc[:, 3] = cfg.action.beta * a[:, 3]
     return inc
+
+
+def action_increment_of_one(action_idx: tuple[int, int, int, int], zoom: float, cfg: KurlConfig
+                            ) -> tuple[float, float, float, float]:
+    """action_increment for one camera, as floats."""
+    alpha, beta = cfg.action.alpha, cfg.action.beta
+    a0, a1, a2, a3 = (float(i - LEVEL_OFFSET) for i in action_idx)
+    return alpha * a0 / zoom, alpha * a1 / zoom, alpha * a2 / zoom, beta * a3
 
 
 def yaw_pans_continuously(gimbal: GimbalConfig) -> bool:
@@ -63,6 +81,19 @@ def clamp_gimbal(setpoint: np.ndarray, gimbal: GimbalConfig, cam: CameraConfig) 
     out[:, 2] = np.clip(out[:, 2], *gimbal.roll_limits_deg)
     out[:, 3] = np.clip(out[:, 3], cam.zoom_min, cam.zoom_max)
     return out
+
+
+def clamp_gimbal_of_one(pitch_deg: float, yaw_deg: float, roll_deg: float, zoom: float, gimbal: GimbalConfig,
+                        cam: CameraConfig) -> tuple[float, float, float, float]:
+    """clamp_gimbal for one setpoint, as floats."""
+    (pitch_low, pitch_high), (roll_low, roll_high) = gimbal.pitch_limits_deg, gimbal.roll_limits_deg
+    if yaw_pans_continuously(gimbal):
+        yaw = wrap_180(yaw_deg)
+    else:
+        yaw_low, yaw_high = gimbal.yaw_limits_deg
+        yaw = min(max(yaw_deg, yaw_low), yaw_high)
+    return (min(max(pitch_deg, pitch_low), pitch_high), yaw, min(max(roll_deg, roll_low), roll_high),
+            min(max(zoom, cam.zoom_min), cam.zoom_max))
 
 
 def apply_action(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: KurlConfig) -> np.ndarray:

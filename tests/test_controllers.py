@@ -274,7 +274,7 @@ def test_constant_velocity_filter_estimates_from_noisy_positions() -> None:
     for k in range(150):
         kf.predict(0.1 if k else 0.0)
         truth = np.array([100.0, 50.0]) + velocity * 0.1 * k
-        kf.update(truth + rng.normal(0, sigma, 2), np.eye(2) * sigma**2, 12.0, 16.0, 3)
+        kf.update(truth + rng.normal(0, sigma, 2), (sigma**2, 0.0, sigma**2), 12.0, 16.0, 3)
     assert np.linalg.norm(kf.x[:2] - truth) < 1.5
     assert np.linalg.norm(kf.x[2:] - velocity) < 0.6
     # 20 steps of prediction keep the constant-velocity track.
@@ -282,7 +282,7 @@ def test_constant_velocity_filter_estimates_from_noisy_positions() -> None:
     assert np.linalg.norm(kf.x[:2] - (truth + velocity * 2.0)) < 3.0
     # An outlier is gated out, and the track jumps only if the target really went there.
     before = kf.x.copy()
-    assert kf.update(kf.x[:2] + 200.0, np.eye(2) * sigma**2, 12.0, 16.0, 3) is False
+    assert kf.update(kf.x[:2] + 200.0, (sigma**2, 0.0, sigma**2), 12.0, 16.0, 3) is False
     assert np.array_equal(kf.x, before)
 
 

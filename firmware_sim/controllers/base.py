@@ -7,6 +7,7 @@ line of sight to the target in the local level frame without any UAV state (kurl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -14,7 +15,9 @@ import numpy as np
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import camera_to_world, look_angles, pixel_ray, wrap_deg
-from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
+from kurl_msgs.wire import CameraFlags, CameraState, ControllerId, TrackingState, UavState
+
+_TARGET_VALID = int(CameraFlags.TARGET_VALID)
 
 
 @dataclass(frozen=True)
@@ -69,11 +72,17 @@ class WithoutFallback:
     last_fallback_reason = ""
 
 
+def target_seen(camera_state: CameraState) -> bool:
+    """CameraState.target_valid, read off the flags as an int: the IntFlag arithmetic of the property costs ~1 µs,
+    and the onboard loop asks several times a period."""
+    return bool(camera_state.flags & _TARGET_VALID)
+
+
 def centre_location_error(camera_state: CameraState) -> float | None:
     """CLE in pixels, or None when the tracker has no target this frame."""
-    if not camera_state.target_valid:
+    if not target_seen(camera_state):
         return None
-    return float(np.hypot(camera_state.target_x_px, camera_state.target_y_px))
+    return math.hypot(camera_state.target_x_px, camera_state.target_y_px)
 
 
 def camera_rotation(gimbal_state: np.ndarray) -> np.ndarray:
@@ -100,4 +109,4 @@ def pointing_error_deg(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray
 
 
 def tracking_state(camera_state: CameraState) -> TrackingState:
-    return TrackingState.TRACKING if camera_state.target_valid else TrackingState.COASTING
+    return TrackingState.TRACKING if target_seen(camera_state) else TrackingState.COASTING

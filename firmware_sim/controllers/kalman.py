@@ -18,38 +18,37 @@ position fits in a fraction of the half-image on both axes: zoom in while tracki
 out while coasting as the uncertainty grows, never faster than the lens moves in one period.
 
 It reads nothing but camera_state and uav_state (and the configuration: camera, gimbal datasheet, period).
+
+Cost. Everything here is 2- and 4-element algebra on one camera, written out on Python floats (closed-form 2×2
+inverses, the 4×4 covariance as its 10 distinct entries, the camera model of firmware_sim.controllers.scalar_geometry):
+numpy would spend far more on its per-call overhead than on the arithmetic. policy_export.kalman_batch is the same
+controller over a batch of environments.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from firmware_sim.controllers import scalar_geometry as sg
 from firmware_sim.controllers.base import (
     Decision,
     WithoutFallback,
-    camera_rotation,
     centre_location_error,
-    line_of_sight,
-    pointing_error_deg,
+    target_seen,
+    tracking_state,
 )
 from kurl_msgs.config import KurlConfig
-from kurl_msgs.geometry import (
-    camera_position,
-    euler_to_matrix,
-    focal_px,
-    ground_intersection,
-    hfov_deg,
-    look_angles,
-    look_direction,
-    pixel_ray,
-    world_to_camera,
-    wrap_deg,
-)
-from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
+from kurl_msgs.geometry import wrap_180
+from kurl_msgs.wire import CameraState, ControllerId, UavState
+
+Cov2 = tuple[float, float, float]  # a symmetric 2×2 covariance as (c00, c01, c11)
+GROUND_DIFF_STEP_M = 0.5  # step of the image Jacobian's central differences on the ground filter
+LOS_DIFF_STEP_DEG = 0.01  # ... and on the line-of-sight filter
+RAY_DIFF_STEP_PX = 1.0  # step of the ground fix's Jacobian by differences: the ray is smooth at this scale
 
 
 @dataclass(frozen=True)
@@ -95,22 +94,36 @@ class ConstantVelocityFilter:
     """Kalman filter on a 2-D position and its velocity, x = [p0, p1, v0, v1], white-noise acceleration.
 
     `wrap_axis` names a position coordinate that is an angle in degrees (yaw): its innovations and its state
-    wrap to [-180, 180).
+    wrap to [-180, 180). The state is kept as 4 floats and the covariance as its 10 distinct entries
+    (p00 p01 p02 p03 p11 p12 p13 p22 p23 p33); `x` and `covariance` give them as arrays.
     """
 
     def __init__(self, accel_sigma: float, wrap_axis: int | None = None) -> None:
+        if wrap_axis not in (None, 0, 1):
+            raise ValueError(f"wrap_axis must be None, 0 or 1 (a position coordinate), not {wrap_axis!r}")
         self.accel_sigma = accel_sigma
         self.wrap_axis = wrap_axis
-        self.x = np.zeros(4)
-        self.P = np.eye(4)
+        self.state = (0.0, 0.0, 0.0, 0.0)
+        self.cov = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
         self.initialised = False
         self.rejections = 0  # consecutive gated-out reports
 
-    def initialise(self, position: np.ndarray, position_cov: np.ndarray, velocity_sigma: float) -> None:
-        self.x = np.concatenate([np.asarray(position, dtype=np.float64), np.zeros(2)])
-        self.P = np.zeros((4, 4))
-        self.P[:2, :2] = position_cov
-        self.P[2:, 2:] = np.eye(2) * velocity_sigma**2
+    @property
+    def x(self) -> np.ndarray:
+        """The state [4] as an array (a copy)."""
+        return np.array(self.state)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The covariance [4, 4] as an array (a copy)."""
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
+        return np.array([[p00, p01, p02, p03], [p01, p11, p12, p13], [p02, p12, p22, p23], [p03, p13, p23, p33]])
+
+    def initialise(self, position: tuple[float, float], position_cov: Cov2, velocity_sigma: float) -> None:
+        c00, c01, c11 = position_cov
+        v = velocity_sigma**2
+        self.state = (float(position[0]), float(position[1]), 0.0, 0.0)
+        self.cov = (c00, c01, 0.0, 0.0, c11, 0.0, 0.0, v, 0.0, v)
         self.initialised = True
         self.rejections = 0
 
@@ -118,40 +131,64 @@ class ConstantVelocityFilter:
         self.initialised = False
         self.rejections = 0
 
-    def predicted(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P) dt seconds ahead, without changing the filter."""
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = dt
-        # Piecewise-constant white acceleration: per axis q·[[dt⁴/4, dt³/2], [dt³/2, dt²]].
+    def _wrapped(self, p0: float, p1: float) -> tuple[float, float]:
+        if self.wrap_axis == 0:
+            return wrap_180(p0), p1
+        if self.wrap_axis == 1:
+            return p0, wrap_180(p1)
+        return p0, p1
+
+    def predicted_position(self, dt: float) -> tuple[float, float, Cov2]:
+        """The position dt seconds ahead and its covariance, without changing the filter."""
+        x0, x1, x2, x3 = self.state
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
+        # the position block of F·P·Fᵀ + Q (see predict)
         q = self.accel_sigma**2
-        Q = np.zeros((4, 4))
-        Q[:2, :2] = np.eye(2) * q * dt**4 / 4.0
-        Q[:2, 2:] = Q[2:, :2] = np.eye(2) * q * dt**3 / 2.0
-        Q[2:, 2:] = np.eye(2) * q * dt**2
-        x = F @ self.x
-        if self.wrap_axis is not None:
-            x[self.wrap_axis] = wrap_deg(x[self.wrap_axis])
-        return x, F @ self.P @ F.T + Q
+        q00 = q * dt**4 / 4.0
+        c00 = (p00 + dt * p02) + dt * (p02 + dt * p22) + q00
+        c01 = (p01 + dt * p12) + dt * (p03 + dt * p23)
+        c11 = (p11 + dt * p13) + dt * (p13 + dt * p33) + q00
+        return self._wrapped(x0 + dt * x2, x1 + dt * x3), (c00, c01, c11)
 
     def predict(self, dt: float) -> None:
-        if self.initialised and dt > 0:
-            self.x, self.P = self.predicted(dt)
+        if not (self.initialised and dt > 0):
+            return
+        x0, x1, x2, x3 = self.state
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
+        # F = [[I, dt·I], [0, I]]; piecewise-constant white acceleration: per axis q·[[dt⁴/4, dt³/2], [dt³/2, dt²]].
+        q = self.accel_sigma**2
+        q00, q02, q22 = q * dt**4 / 4.0, q * dt**3 / 2.0, q * dt**2
+        a02, a03, a12, a13 = p02 + dt * p22, p03 + dt * p23, p12 + dt * p23, p13 + dt * p33  # rows 0, 1 of F·P
+        self.cov = (
+            (p00 + dt * p02) + dt * a02 + q00, (p01 + dt * p12) + dt * a03, a02 + q02, a03,
+            (p11 + dt * p13) + dt * a13 + q00, a12, a13 + q02,
+            p22 + q22, p23, p33 + q22,
+        )  # fmt: skip
+        p0, p1 = self._wrapped(x0 + dt * x2, x1 + dt * x3)
+        self.state = (p0, p1, x2, x3)
 
     def update(
-        self, z: np.ndarray, R: np.ndarray, velocity_sigma: float, gate_chi2: float, max_rejections: int
+        self, z: tuple[float, float], R: Cov2, velocity_sigma: float, gate_chi2: float, max_rejections: int
     ) -> bool:
-        """Fuse a position measurement z [2] with covariance R; start the track if there is none.
+        """Fuse a position measurement z with covariance R; start the track if there is none.
 
         Returns False when the report was gated out as an outlier.
         """
         if not self.initialised:
             self.initialise(z, R, velocity_sigma)
             return True
-        innovation = np.asarray(z, dtype=np.float64) - self.x[:2]
+        x0, x1, x2, x3 = self.state
+        p00, p01, p02, p03, p11, p12, p13 = self.cov[:7]
+        r00, r01, r11 = R
+        i0, i1 = z[0] - x0, z[1] - x1
         if self.wrap_axis is not None:
-            innovation[self.wrap_axis] = wrap_deg(innovation[self.wrap_axis])
-        S = self.P[:2, :2] + R
-        nis = float(innovation @ np.linalg.solve(S, innovation))
+            i0, i1 = self._wrapped(i0, i1)
+        s00, s01, s11 = p00 + r00, p01 + r01, p11 + r11
+        det = s00 * s11 - s01 * s01
+        if det == 0.0:
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        v00, v01, v11 = s11 / det, -s01 / det, s00 / det  # S⁻¹
+        nis = i0 * (v00 * i0 + v01 * i1) + i1 * (v01 * i0 + v11 * i1)
         if nis > gate_chi2:
             self.rejections += 1
             if self.rejections >= max_rejections:
@@ -159,78 +196,114 @@ class ConstantVelocityFilter:
                 return True
             return False
         self.rejections = 0
-        K = self.P[:, :2] @ np.linalg.inv(S)
-        self.x = self.x + K @ innovation
-        if self.wrap_axis is not None:
-            self.x[self.wrap_axis] = wrap_deg(self.x[self.wrap_axis])
-        # Joseph form: stays symmetric and positive definite in float64 over long tracks.
-        IKH = np.eye(4)
-        IKH[:, :2] -= K
-        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
+        # K = P[:, :2]·S⁻¹
+        gain = (
+            (p00 * v00 + p01 * v01, p00 * v01 + p01 * v11), (p01 * v00 + p11 * v01, p01 * v01 + p11 * v11),
+            (p02 * v00 + p12 * v01, p02 * v01 + p12 * v11), (p03 * v00 + p13 * v01, p03 * v01 + p13 * v11),
+        )  # fmt: skip
+        (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
+        p0, p1 = self._wrapped(x0 + (k00 * i0 + k01 * i1), x1 + (k10 * i0 + k11 * i1))
+        self.state = (p0, p1, x2 + (k20 * i0 + k21 * i1), x3 + (k30 * i0 + k31 * i1))
+        self.cov = joseph_update(self.cov, gain, R)
         return True
 
 
-@dataclass(frozen=True)
-class Aim:
-    """What a filter says about the line of sight, for one command."""
+def joseph_update(
+    cov: tuple[float, ...], gain: tuple[tuple[float, float], ...], R: Cov2
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """(I − K·H)·P·(I − K·H)ᵀ + K·R·Kᵀ for a position measurement (H = [I 0]), on the 10 distinct entries.
 
-    now_deg: np.ndarray  # (pitch, yaw) to the target now
-    lead_deg: np.ndarray  # (pitch, yaw) to the target at the lead time
-    position: np.ndarray  # the filter's position at the lead time [2] (north/east m, or pitch/yaw deg)
-    position_cov: np.ndarray  # its covariance [2, 2]
-    to_world: Callable[[np.ndarray], np.ndarray]  # filter positions [N, 2] -> world points [N, 3]
-    camera_pos: np.ndarray  # the camera at the lead time [3]
-    diff_step: float  # step of the image Jacobian's differences, in the filter's units
+    The Joseph form stays symmetric and positive definite in float64 over long tracks.
+    """
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = cov
+    (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
+    r00, r01, r11 = R
+    # M = I − K·H differs from I in its first two columns only
+    m00, m01, m10, m11 = 1.0 - k00, -k01, -k10, 1.0 - k11
+    m20, m21, m30, m31 = -k20, -k21, -k30, -k31
+    # A = M·P (the entries the upper triangle of A·Mᵀ needs)
+    a00, a01, a02, a03 = m00 * p00 + m01 * p01, m00 * p01 + m01 * p11, m00 * p02 + m01 * p12, m00 * p03 + m01 * p13
+    a10, a11, a12, a13 = m10 * p00 + m11 * p01, m10 * p01 + m11 * p11, m10 * p02 + m11 * p12, m10 * p03 + m11 * p13
+    a20, a21 = m20 * p00 + m21 * p01 + p02, m20 * p01 + m21 * p11 + p12
+    a22, a23 = m20 * p02 + m21 * p12 + p22, m20 * p03 + m21 * p13 + p23
+    a30, a31, a33 = m30 * p00 + m31 * p01 + p03, m30 * p01 + m31 * p11 + p13, m30 * p03 + m31 * p13 + p33
+    # K·R, then the upper triangle of K·R·Kᵀ
+    b00, b01, b10, b11 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11, k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
+    b20, b21, b30, b31 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11, k30 * r00 + k31 * r01, k30 * r01 + k31 * r11
+    return (
+        a00 * m00 + a01 * m01 + (b00 * k00 + b01 * k01),
+        a00 * m10 + a01 * m11 + (b00 * k10 + b01 * k11),
+        a00 * m20 + a01 * m21 + a02 + (b00 * k20 + b01 * k21),
+        a00 * m30 + a01 * m31 + a03 + (b00 * k30 + b01 * k31),
+        a10 * m10 + a11 * m11 + (b10 * k10 + b11 * k11),
+        a10 * m20 + a11 * m21 + a12 + (b10 * k20 + b11 * k21),
+        a10 * m30 + a11 * m31 + a13 + (b10 * k30 + b11 * k31),
+        a20 * m20 + a21 * m21 + a22 + (b20 * k20 + b21 * k21),
+        a20 * m30 + a21 * m31 + a23 + (b20 * k30 + b21 * k31),
+        a30 * m30 + a31 * m31 + a33 + (b30 * k30 + b31 * k31),
+    )
+
+
+class Aim(NamedTuple):
+    """What a filter says about the line of sight, for one command (angles in degrees)."""
+
+    now_deg: tuple[float, float]  # (pitch, yaw) to the target now
+    lead_deg: tuple[float, float]  # (pitch, yaw) to the target at the lead time
+    position: tuple[float, float]  # the filter's position at the lead time (north/east m, or pitch/yaw deg)
+    position_cov: Cov2  # its covariance
+    camera_pos: sg.Vec3 | None  # ground filter: the camera at the lead time; None: line-of-sight filter
+    ground_z: float  # ground filter: the plane the target is on
     manoeuvre_accel: float  # the target's sustained acceleration to allow for, in the filter's units per s²
 
 
-def _uav_pose(uav_state: UavState, cfg: KurlConfig) -> tuple[np.ndarray, np.ndarray, float]:
-    """(camera position [3] NED, UAV velocity [3] NED, ground plane z) from the navigation solution."""
-    body_to_world = euler_to_matrix(
-        np.array([uav_state.roll_rad]), np.array([uav_state.pitch_rad]), np.array([uav_state.yaw_rad])
-    )
-    uav_pos = np.array([[uav_state.north_m, uav_state.east_m, uav_state.down_m]])
-    cam_pos = camera_position(uav_pos, body_to_world, cfg.camera)[0]
-    velocity = np.array([uav_state.vn_mps, uav_state.ve_mps, uav_state.vd_mps])
-    # The target is taken to be on the ground directly under the UAV (flat terrain): z_ground = down + AGL.
-    return cam_pos, velocity, uav_state.down_m + uav_state.alt_agl_m
+class FrameView(NamedTuple):
+    """What the controller works out of a camera state with a target."""
+
+    axes: sg.Axes  # the camera's right, down and optical axes
+    focal_px: float
+    seen_deg: tuple[float, float]  # (pitch, yaw) of the line of sight to the reported target
 
 
-def image_tangents(points_world: np.ndarray, camera_pos: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
-    """Image-plane tangents [N, 2] (x/z, y/z in the camera frame; pixels = tangent × focal length) of world
-    points [N, 3] seen by one camera."""
-    n = points_world.shape[0]
-    cam = world_to_camera(points_world, np.broadcast_to(camera_pos, (n, 3)), np.broadcast_to(cam_to_world, (n, 3, 3)))
-    depth = np.maximum(cam[:, 2], 1e-9)
-    return cam[:, :2] / depth[:, None]
+class UavPose(NamedTuple):
+    """What the controller takes from the navigation solution (NED)."""
+
+    camera_pos: sg.Vec3
+    velocity: sg.Vec3
+    ground_z: float  # the target is taken to be on the ground directly under the UAV (flat terrain)
 
 
-def image_jacobian(
-    to_world: Callable[[np.ndarray], np.ndarray],
-    position: np.ndarray,
-    step: float,
-    camera_pos: np.ndarray,
-    cam_to_world: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Where a filter position appears in the image, and how it moves there.
+def uav_pose(uav_state: UavState, cfg: KurlConfig) -> UavPose:
+    u = uav_state
+    cam_pos = sg.camera_position(u.north_m, u.east_m, u.down_m, u.roll_rad, u.pitch_rad, u.yaw_rad,
+                                 cfg.camera.mount_offset_body_m)
+    return UavPose(cam_pos, (u.vn_mps, u.ve_mps, u.vd_mps), u.down_m + u.alt_agl_m)
 
-    `to_world` maps filter positions [N, 2] to world points [N, 3]; the Jacobian to image tangents comes from
-    central differences of size `step`. Returns (tangent [2], jacobian [2, 2]: tangent per filter unit).
+
+def image_jacobian(aim: Aim, axes: sg.Axes) -> tuple[float, float, float, float, float, float]:
+    """Where the aim's filter position appears in the image of a camera with `axes`, and how it moves there.
+
+    Central differences of the image tangents (x/z, y/z) in the filter's coordinates. Returns (tx, ty, j00, j01,
+    j10, j11): the tangent and its Jacobian (row: image axis, column: filter coordinate).
     """
-    probes = np.asarray(position, dtype=np.float64) + np.array([[0, 0], [step, 0], [-step, 0], [0, step], [0, -step]])
-    t = image_tangents(to_world(probes), camera_pos, cam_to_world)
-    return t[0], np.stack([(t[1] - t[2]) / (2 * step), (t[3] - t[4]) / (2 * step)], axis=1)
+    a, b = aim.position
+    if aim.camera_pos is not None:
+        step = GROUND_DIFF_STEP_M
+        cx, cy, cz = aim.camera_pos
+        dz = aim.ground_z - cz
 
+        def tangent(da: float, db: float) -> tuple[float, float]:
+            return sg.image_tangent((a + da) - cx, (b + db) - cy, dz, axes)
+    else:
+        step = LOS_DIFF_STEP_DEG
 
-def fitting_zoom(bound_tangent: np.ndarray, fill: float, cfg: KurlConfig) -> float:
-    """The largest zoom at which image tangents `bound_tangent` [2] (x, y) stay within `fill` of the
-    half-image. The focal length is linear in zoom, so this is one division per axis."""
-    cam = cfg.camera
-    focal_per_zoom = float(focal_px(np.array(1.0), cam))
-    half = np.array([cam.image_width_px, cam.image_height_px]) / 2.0
-    with np.errstate(divide="ignore"):
-        zooms = fill * half / (focal_per_zoom * np.maximum(bound_tangent, 1e-12))
-    return float(np.min(zooms))
+        def tangent(da: float, db: float) -> tuple[float, float]:
+            return sg.image_tangent(*sg.look_direction(a + da, b + db), axes)
+
+    tx, ty = tangent(0.0, 0.0)
+    (ax, ay), (bx, by) = tangent(step, 0.0), tangent(-step, 0.0)
+    (cx_, cy_), (dx, dy) = tangent(0.0, step), tangent(0.0, -step)
+    h = 2 * step
+    return tx, ty, (ax - bx) / h, (cx_ - dx) / h, (ay - by) / h, (cy_ - dy) / h
 
 
 class KalmanController(WithoutFallback):
@@ -242,18 +315,37 @@ class KalmanController(WithoutFallback):
     def __init__(self, cfg: KurlConfig, tuning: KalmanTuning | None = None) -> None:
         self.cfg = cfg
         self.tuning = tuning or KalmanTuning()
-        self.ground = ConstantVelocityFilter(self.tuning.accel_sigma_mps2)  # north, east in metres
-        self.los = ConstantVelocityFilter(self.tuning.los_accel_sigma_deg_s2, wrap_axis=1)  # pitch, yaw in degrees
+        t, cam = self.tuning, cfg.camera
+        self.ground = ConstantVelocityFilter(t.accel_sigma_mps2)  # north, east in metres
+        self.los = ConstantVelocityFilter(t.los_accel_sigma_deg_s2, wrap_axis=1)  # pitch, yaw in degrees
         # Aim ahead by the period and the pitch/yaw lag of the gimbal's datasheet (the slower of the two).
         self.lead_s = lag_compensated_lead_s(cfg.time.control_period_s, max(cfg.gimbal.time_constant_s[:2]))
         self.mode = "none"  # "ground" | "image" | "none": what the last command pointed with
-        self.los_rate_deg_s = np.zeros(2)  # (pitch, yaw) rate of the predicted line of sight
+        self._los_rate = (0.0, 0.0)
         self.coast_s = 0.0  # time since the last accepted report
         self.rejected = 0  # reports gated out as outliers, in total
         self._last_time_us: int | None = None
-        self._hold = np.array([0.0, 0.0, 0.0, cfg.camera.zoom_start])
-        self._integral = np.zeros(2)
-        self._zoom_cmd = cfg.camera.zoom_start
+        # The camera model's constants, formed as kurl_msgs.geometry forms them (focal length linear in zoom).
+        self._half_w, self._half_h = cam.image_width_px / 2.0, cam.image_height_px / 2.0
+        self._tan_ref = float(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref)  # focal = half_w·zoom/this
+        self._focal_per_zoom = self._half_w * 1.0 / self._tan_ref
+        self._pointing_sigma_rad = math.radians(t.pointing_sigma_deg)
+        self._los_manoeuvre = math.degrees(t.manoeuvre_accel_mps2 / cfg.uav.slant_range_m)
+        self._zoom_step = cfg.gimbal.zoom_rate_limit_per_s * cfg.time.control_period_s
+        self._hold = (0.0, 0.0, 0.0, cam.zoom_start)
+        self._integral = (0.0, 0.0)
+        self._zoom_cmd = cam.zoom_start
+        # observe and command both need these of a frame and of a navigation solution: worked out once for each
+        # (the messages are immutable, so the same object is the same frame)
+        self._view_of: CameraState | None = None
+        self._view: FrameView | None = None
+        self._pose_of: UavState | None = None
+        self._pose: UavPose | None = None
+
+    @property
+    def los_rate_deg_s(self) -> np.ndarray:
+        """(pitch, yaw) rate [2] of the predicted line of sight, deg/s."""
+        return np.array(self._los_rate)
 
     # -- Controller interface -------------------------------------------------------------------------------
 
@@ -265,7 +357,7 @@ class KalmanController(WithoutFallback):
         self.ground.clear()
         self.los.clear()
         self.mode = "none"
-        self.los_rate_deg_s = np.zeros(2)
+        self._los_rate = (0.0, 0.0)
         self.coast_s = 0.0
         self._last_time_us = None
         self.reset_pointing(camera_state)
@@ -278,23 +370,25 @@ class KalmanController(WithoutFallback):
 
     def reset_pointing(self, camera_state: CameraState) -> None:
         """Restart the loop's own state (integrator, held setpoint, zoom slew) from the measured gimbal."""
-        gimbal = camera_state.gimbal
-        self._hold = np.array([gimbal[0], wrap_deg(gimbal[1]), 0.0, gimbal[3]])
-        self._integral = np.zeros(2)
-        self._zoom_cmd = float(self._hold[3])
+        c = camera_state
+        self._hold = (c.pitch_deg, wrap_180(c.yaw_deg), 0.0, c.zoom)
+        self._integral = (0.0, 0.0)
+        self._zoom_cmd = c.zoom
 
     def observe(self, camera_state: CameraState, uav_state: UavState | None) -> None:
         """Predict both filters to this frame and fuse the tracker's report, if any."""
         t = self.tuning
-        dt = 0.0 if self._last_time_us is None else max(camera_state.sim_time_us - self._last_time_us, 0) * 1e-6
-        self._last_time_us = camera_state.sim_time_us
+        now_us = camera_state.sim_time_us
+        dt = 0.0 if self._last_time_us is None else max(now_us - self._last_time_us, 0) * 1e-6
+        self._last_time_us = now_us
         self.ground.predict(dt)
         self.los.predict(dt)
         self.coast_s += dt
-        if camera_state.target_valid:
-            accepted = self._fuse_line_of_sight(camera_state)
+        if target_seen(camera_state):
+            sigma_px = self._sigma_px(camera_state.zoom)
+            accepted = self._fuse_line_of_sight(camera_state, sigma_px)
             if uav_state is not None:
-                accepted = self._fuse_ground(camera_state, uav_state) and accepted
+                accepted = self._fuse_ground(camera_state, uav_state, sigma_px) and accepted
             if accepted:
                 self.coast_s = 0.0
             else:
@@ -306,105 +400,121 @@ class KalmanController(WithoutFallback):
     def command(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         """The setpoint from the current estimate (call after `observe` for the same frame)."""
         t = self.tuning
-        gimbal = camera_state.gimbal
-        tracking = TrackingState.TRACKING if camera_state.target_valid else TrackingState.COASTING
-        cle = centre_location_error(camera_state)
+        c = camera_state
+        valid = target_seen(c)
+        tracking, cle = tracking_state(c), centre_location_error(c)
         aim = self._aim(uav_state)
         if aim is None:
             # No track: hold where we look and widen the view to search, as far as the tracker can still see.
             self.mode = "none"
-            self._hold[3] = self._slew_zoom(self.cfg.camera.search_zoom, gimbal[3])
-            return Decision(self._hold.copy(), tracking, cle)
-        error = np.array([aim.now_deg[0] - gimbal[0], wrap_deg(aim.now_deg[1] - gimbal[1])])
-        if camera_state.target_valid and t.ki > 0:
-            # The integral acts on the error the camera actually sees, not the filtered one: a constant-velocity
-            # filter lags a turning target, and only the measurement shows that bias. It integrates only close to
-            # the target (conditional integration), so an acquisition does not wind it up.
-            seen = pointing_error_deg(camera_state, self.cfg)
-            near = np.abs(seen) < t.integral_zone_fov * float(hfov_deg(np.array(gimbal[3]), self.cfg.camera))
-            bound = t.integral_limit_deg / t.ki
-            self._integral = np.clip(self._integral + np.where(near, seen, 0.0), -bound, bound)
-        feed_forward = np.array([aim.lead_deg[0] - aim.now_deg[0], wrap_deg(aim.lead_deg[1] - aim.now_deg[1])])
-        self.los_rate_deg_s = feed_forward / self.lead_s
-        pitch_yaw = gimbal[:2] + t.kp * error + t.ki * self._integral + feed_forward
+            h = self._hold
+            self._hold = (h[0], h[1], h[2], self._slew_zoom(self.cfg.camera.search_zoom, c.zoom))
+            return Decision(np.array(self._hold), tracking, cle)
+        (now_pitch, now_yaw), (lead_pitch, lead_yaw) = aim.now_deg, aim.lead_deg
+        error = (now_pitch - c.pitch_deg, wrap_180(now_yaw - c.yaw_deg))
+        if valid and t.ki > 0:
+            self._integrate(c)
+        feed_forward = (lead_pitch - now_pitch, wrap_180(lead_yaw - now_yaw))
+        self._los_rate = (feed_forward[0] / self.lead_s, feed_forward[1] / self.lead_s)
+        i0, i1 = self._integral
+        pitch = c.pitch_deg + t.kp * error[0] + t.ki * i0 + feed_forward[0]
         # yaw as the short bearing: the zoom schedule below works out the camera's rotation from it
-        setpoint = np.array([pitch_yaw[0], wrap_deg(pitch_yaw[1]), 0.0, gimbal[3]])
-        setpoint[3] = self._slew_zoom(self._zoom_goal(camera_state, setpoint, aim), gimbal[3])
-        self._hold = setpoint
-        return Decision(setpoint.copy(), tracking, cle)
+        yaw = wrap_180(c.yaw_deg + t.kp * error[1] + t.ki * i1 + feed_forward[1])
+        zoom = self._slew_zoom(self._zoom_goal(c, pitch, yaw, aim), c.zoom)
+        self._hold = (pitch, yaw, 0.0, zoom)
+        return Decision(np.array(self._hold), tracking, cle)
 
     # -- estimation -----------------------------------------------------------------------------------------
 
+    def _focal_px(self, zoom: float) -> float:
+        return self._half_w * zoom / self._tan_ref
+
     def _sigma_px(self, zoom: float) -> float:
         """The report's 1σ in pixels: the tracker's noise and the pointing knowledge at this zoom."""
-        f = float(focal_px(np.array(zoom), self.cfg.camera))
-        return math.hypot(self.tuning.pixel_sigma_px, math.radians(self.tuning.pointing_sigma_deg) * f)
+        return math.hypot(self.tuning.pixel_sigma_px, self._pointing_sigma_rad * self._focal_px(zoom))
 
-    def _fuse_line_of_sight(self, camera_state: CameraState) -> bool:
+    def _frame_view(self, c: CameraState) -> FrameView:
+        if self._view_of is not c:
+            axes = sg.camera_axes(c.pitch_deg, c.yaw_deg, c.roll_deg)
+            focal = self._focal_px(c.zoom)
+            seen = sg.look_angles(*sg.pixel_ray(c.target_x_px, c.target_y_px, focal, axes))
+            self._view_of, self._view = c, FrameView(axes, focal, seen)
+        return self._view
+
+    def _uav_pose(self, uav_state: UavState) -> UavPose:
+        if self._pose_of is not uav_state:
+            self._pose_of, self._pose = uav_state, uav_pose(uav_state, self.cfg)
+        return self._pose
+
+    def _fuse_line_of_sight(self, camera_state: CameraState, sigma_px: float) -> bool:
         t = self.tuning
-        pitch, yaw = look_angles(line_of_sight(camera_state, self.cfg)[None])
-        focal = float(focal_px(np.array(camera_state.zoom), self.cfg.camera))
-        sigma_deg = math.degrees(self._sigma_px(camera_state.zoom) / focal)
+        view = self._frame_view(camera_state)
+        pitch, yaw = view.seen_deg
+        sigma_deg = math.degrees(sigma_px / view.focal_px)
         # A yaw step of δ turns the line of sight by δ·cos(pitch): yaw is less certain looking steeply down.
-        sigma_yaw = sigma_deg / max(math.cos(math.radians(float(pitch[0]))), 0.05)
-        R = np.diag([sigma_deg**2, sigma_yaw**2])
-        z = np.array([pitch[0], yaw[0]])
-        return self.los.update(z, R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections)
+        sigma_yaw = sigma_deg / max(math.cos(math.radians(pitch)), 0.05)
+        R = (sigma_deg**2, 0.0, sigma_yaw**2)
+        return self.los.update((pitch, yaw), R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections)
 
-    def _fuse_ground(self, camera_state: CameraState, uav_state: UavState) -> bool:
+    def _fuse_ground(self, camera_state: CameraState, uav_state: UavState, sigma_px: float) -> bool:
         """Intersect the report's pixel ray with the ground; its covariance from the pixel and height noise."""
         t = self.tuning
-        cam_pos, _, ground_z = _uav_pose(uav_state, self.cfg)
-        gimbal = camera_state.gimbal
-        delta = 1.0  # px, for the Jacobian by differences: the ray is smooth at this scale
-        offsets = camera_state.target_offset_px[None] + np.array([[0.0, 0.0], [delta, 0.0], [0.0, delta]])
-        rotation = np.broadcast_to(camera_rotation(gimbal), (3, 3, 3))
-        rays = pixel_ray(offsets, np.full(3, gimbal[3]), rotation, self.cfg.camera)
-        points, valid = ground_intersection(np.broadcast_to(cam_pos, (3, 3)), rays, ground_z)
-        if not valid.all():
+        c = camera_state
+        cam_pos, _, ground_z = self._uav_pose(uav_state)
+        axes, focal, _ = self._frame_view(c)
+        x, y, step = c.target_x_px, c.target_y_px, RAY_DIFF_STEP_PX
+        ray = sg.pixel_ray(x, y, focal, axes)
+        fix = sg.ground_intersection(cam_pos, ray, ground_z)
+        fix_x = sg.ground_intersection(cam_pos, sg.pixel_ray(x + step, y, focal, axes), ground_z)
+        fix_y = sg.ground_intersection(cam_pos, sg.pixel_ray(x, y + step, focal, axes), ground_z)
+        if fix is None or fix_x is None or fix_y is None:
             return True  # the ray misses the ground (looking at or above the horizon): no ground fix, not an outlier
-        ne = points[:, :2]
-        J = np.stack([(ne[1] - ne[0]) / delta, (ne[2] - ne[0]) / delta], axis=1)
+        # metres per pixel (rows north/east, columns image x/y)
+        j00, j01 = (fix_x[0] - fix[0]) / step, (fix_y[0] - fix[0]) / step
+        j10, j11 = (fix_x[1] - fix[1]) / step, (fix_y[1] - fix[1]) / step
         # A ground higher by dz moves the fix along the ray by dz / ray_z.
-        height = rays[0, :2] / rays[0, 2]
-        R = self._sigma_px(gimbal[3]) ** 2 * (J @ J.T) + t.agl_sigma_m**2 * np.outer(height, height)
-        return self.ground.update(ne[0], R, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
+        h0, h1 = ray[0] / ray[2], ray[1] / ray[2]
+        s2, a2 = sigma_px**2, t.agl_sigma_m**2
+        R = (s2 * (j00 * j00 + j01 * j01) + a2 * (h0 * h0), s2 * (j00 * j10 + j01 * j11) + a2 * (h0 * h1),
+             s2 * (j10 * j10 + j11 * j11) + a2 * (h1 * h1))  # fmt: skip
+        return self.ground.update((fix[0], fix[1]), R, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
 
     # -- pointing and zoom ----------------------------------------------------------------------------------
+
+    def _integrate(self, c: CameraState) -> None:
+        """The integral acts on the error the camera actually sees, not the filtered one: a constant-velocity filter
+        lags a turning target, and only the measurement shows that bias. It integrates only close to the target
+        (conditional integration), so an acquisition does not wind it up."""
+        t = self.tuning
+        pitch, yaw = self._frame_view(c).seen_deg
+        seen = (pitch - c.pitch_deg, wrap_180(yaw - c.yaw_deg))
+        zone = t.integral_zone_fov * math.degrees(2.0 * math.atan(self._tan_ref / c.zoom))  # of the HFOV
+        bound = t.integral_limit_deg / t.ki
+        self._integral = tuple(
+            min(max(acc + (e if abs(e) < zone else 0.0), -bound), bound) for acc, e in zip(self._integral, seen)
+        )
 
     def _aim(self, uav_state: UavState | None) -> Aim | None:
         """The line of sight from the best filter available: ground (with a UAV state), else image; None: no track."""
         lead = self.lead_s
         if uav_state is not None and self.ground.initialised:
             self.mode = "ground"
-            cam_pos, uav_velocity, ground_z = _uav_pose(uav_state, self.cfg)
-            x_lead, cov_lead = self.ground.predicted(lead)
-            cam_lead = cam_pos + uav_velocity * lead
-            targets = np.array([[*self.ground.x[:2], ground_z], [*x_lead[:2], ground_z]])
-            pitch, yaw = look_angles(targets - np.stack([cam_pos, cam_lead]))
-
-            def to_ground(ne: np.ndarray) -> np.ndarray:
-                return np.column_stack([ne, np.full(len(ne), ground_z)])
-
-            return Aim(
-                now_deg=np.array([pitch[0], yaw[0]]), lead_deg=np.array([pitch[1], yaw[1]]),
-                position=x_lead[:2], position_cov=cov_lead[:2, :2], to_world=to_ground, camera_pos=cam_lead,
-                diff_step=0.5,  # m
-                manoeuvre_accel=self.tuning.manoeuvre_accel_mps2,
-            )
+            (cx, cy, cz), (vx, vy, vz), ground_z = self._uav_pose(uav_state)
+            position, cov = self.ground.predicted_position(lead)
+            lx, ly, lz = cx + vx * lead, cy + vy * lead, cz + vz * lead
+            x = self.ground.state
+            now = sg.look_angles(x[0] - cx, x[1] - cy, ground_z - cz)
+            at_lead = sg.look_angles(position[0] - lx, position[1] - ly, ground_z - lz)
+            return Aim(now, at_lead, position, cov, (lx, ly, lz), ground_z, self.tuning.manoeuvre_accel_mps2)
         if self.los.initialised:
             self.mode = "image"
-            x_lead, cov_lead = self.los.predicted(lead)
+            position, cov = self.los.predicted_position(lead)
+            x = self.los.state
             # Unit directions from the camera, put at the origin: only directions matter for the image.
-            return Aim(
-                now_deg=self.los.x[:2].copy(), lead_deg=x_lead[:2], position=x_lead[:2], position_cov=cov_lead[:2, :2],
-                to_world=lambda angles: look_direction(angles[:, 0], angles[:, 1]), camera_pos=np.zeros(3),
-                diff_step=0.01,  # deg
-                manoeuvre_accel=math.degrees(self.tuning.manoeuvre_accel_mps2 / self.cfg.uav.slant_range_m),
-            )
+            return Aim((x[0], x[1]), position, position, cov, None, 0.0, self._los_manoeuvre)
         return None
 
-    def _zoom_goal(self, camera_state: CameraState, setpoint: np.ndarray, aim: Aim) -> float:
+    def _zoom_goal(self, camera_state: CameraState, pitch: float, yaw: float, aim: Aim) -> float:
         """The zoom that keeps the target's offset + k·σ inside `zoom_fill` of the half-image."""
         t = self.tuning
         cam = self.cfg.camera
@@ -412,27 +522,36 @@ class KalmanController(WithoutFallback):
         # filter's σ and the camera's own jitter), and how far a manoeuvre since the last report can have taken it:
         # the filter's white acceleration averages out over steps, a real turn does not, and that dominates long
         # coasts (a 6°/s turn at 12 m/s drifts 60 m from a constant-velocity prediction in 10 s).
-        rotation = camera_rotation(setpoint)
-        predicted, J = image_jacobian(aim.to_world, aim.position, aim.diff_step, aim.camera_pos, rotation)
-        sigma = np.sqrt(np.maximum(np.diag(J @ aim.position_cov @ J.T), 0.0))
-        sigma = np.hypot(sigma, math.radians(t.pointing_sigma_deg))
-        reach = 0.5 * aim.manoeuvre_accel * (self.coast_s + self.lead_s) ** 2 * np.linalg.norm(J, axis=1)
-        offset = np.abs(predicted)
-        if camera_state.target_valid:
+        tx, ty, j00, j01, j10, j11 = image_jacobian(aim, sg.camera_axes(pitch, yaw, 0.0))
+        c00, c01, c11 = aim.position_cov
+        var_x = (j00 * c00 + j01 * c01) * j00 + (j00 * c01 + j01 * c11) * j01  # diag(J·C·Jᵀ)
+        var_y = (j10 * c00 + j11 * c01) * j10 + (j10 * c01 + j11 * c11) * j11
+        jitter = self._pointing_sigma_rad
+        sigma_x, sigma_y = math.hypot(math.sqrt(max(var_x, 0.0)), jitter), math.hypot(math.sqrt(max(var_y, 0.0)), jitter)
+        drift = 0.5 * aim.manoeuvre_accel * (self.coast_s + self.lead_s) ** 2
+        reach_x, reach_y = drift * math.hypot(j00, j01), drift * math.hypot(j10, j11)
+        offset_x, offset_y = abs(tx), abs(ty)
+        if target_seen(camera_state):
             # What the camera sees now also bounds how far off the target can be (a manoeuvre the filter lags).
-            seen = np.abs(camera_state.target_offset_px) / float(focal_px(np.array(camera_state.zoom), cam))
-            offset = np.maximum(offset, seen)
+            focal = self._frame_view(camera_state).focal_px
+            offset_x = max(offset_x, abs(camera_state.target_x_px) / focal)
+            offset_y = max(offset_y, abs(camera_state.target_y_px) / focal)
             ceiling = cam.zoom_max
         else:
             ceiling = camera_state.zoom  # coasting never zooms in
-        return min(fitting_zoom(offset + t.zoom_sigma_k * sigma + reach, t.zoom_fill, self.cfg), ceiling)
+        k = t.zoom_sigma_k
+        # The largest zoom at which these bounds stay within `zoom_fill` of the half-image: the focal length is
+        # linear in zoom, so this is one division per axis.
+        fit_x = t.zoom_fill * self._half_w / (self._focal_per_zoom * max(offset_x + k * sigma_x + reach_x, 1e-12))
+        fit_y = t.zoom_fill * self._half_h / (self._focal_per_zoom * max(offset_y + k * sigma_y + reach_y, 1e-12))
+        return min(min(fit_x, fit_y), ceiling)
 
     def _slew_zoom(self, goal: float, measured_zoom: float) -> float:
         """Move the zoom command towards `goal` no faster than the lens can follow in one period."""
         cam = self.cfg.camera
-        step = self.cfg.gimbal.zoom_rate_limit_per_s * self.cfg.time.control_period_s
+        step = self._zoom_step
         # Keep the command within one period's travel of the lens, so a lens that lags is not run away from.
         base = min(max(self._zoom_cmd, measured_zoom - step), measured_zoom + step)
         # never wider than the tracker can see at: a wider view would only lose the target in the clutter
-        self._zoom_cmd = float(np.clip(np.clip(goal, base - step, base + step), cam.search_zoom, cam.zoom_max))
+        self._zoom_cmd = min(max(min(max(goal, base - step), base + step), cam.search_zoom), cam.zoom_max)
         return self._zoom_cmd

@@ -22,13 +22,14 @@ from typing import NamedTuple
 import numpy as np
 import onnxruntime as ort
 
-from firmware_sim.controllers.base import Decision, centre_location_error, tracking_state
+from firmware_sim.controllers.base import Decision, centre_location_error, target_seen, tracking_state
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.layout import (
     ACTION_HEADS,
     ACTION_LEVELS,
+    LEVEL_OFFSET,
     OBS_DIM,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
@@ -37,9 +38,9 @@ from kurl_msgs.layout import (
     ONNX_NUMERIC_META_KEYS,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
-    action_increment,
+    action_increment_of_one,
     contract_metadata,
-    make_observation,
+    observation_of_one,
 )
 from kurl_msgs.wire import CameraState, ControllerId, UavState
 
@@ -247,20 +248,16 @@ class OnnxPolicyController:
 
     def observation(self, camera_state: CameraState) -> np.ndarray:
         """The policy's input s_t [1, 5] for this frame."""
-        return make_observation(
-            camera_state.target_offset_px[None],
-            np.array([camera_state.target_area_px]),
-            np.array([camera_state.target_valid]),
-            np.array([camera_state.zoom]),
-            self.cfg.camera,
-        )
+        c = camera_state
+        row = observation_of_one(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), c.zoom, self.cfg.camera)
+        return np.array([row], dtype=np.float32)
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         # The fallback must know the target's track the moment it is needed, so it watches every frame.
         self.fallback.observe(camera_state, uav_state)
-        gimbal = camera_state.gimbal
+        c = camera_state
         try:
-            logits, h_out = self._run(self.observation(camera_state))
+            logits, h_out = self._run(self.observation(c))
             finite = bool(np.isfinite(logits).all() and np.isfinite(h_out).all())
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
@@ -268,18 +265,21 @@ class OnnxPolicyController:
         if finite:
             self.fallback_active = False
             self.last_logits = logits[0]
-            self.last_action = np.argmax(logits[0], axis=-1)
+            # argmax of every head (the first of equal maxima, as np.argmax), on floats: four rows of five
+            action = tuple(row.index(max(row)) for row in self.last_logits.tolist())
+            self.last_action = np.array(action)
             self._h = h_out.astype(np.float32, copy=False)
-            self._prev_action = (self.last_action - ACTION_LEVELS // 2).astype(np.float32)[None]
-            setpoint = gimbal + action_increment(self.last_action[None], gimbal[None, 3], self.cfg)[0]
-            return Decision(setpoint, tracking_state(camera_state), centre_location_error(camera_state))
+            self._prev_action = np.array([[a - LEVEL_OFFSET for a in action]], dtype=np.float32)
+            d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action, c.zoom, self.cfg)
+            setpoint = np.array([c.pitch_deg + d_pitch, c.yaw_deg + d_yaw, c.roll_deg + d_roll, c.zoom + d_zoom])
+            return Decision(setpoint, tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.
         self.fallbacks += 1
         self.last_fallback_reason = reason
         if not self.fallback_active:
-            self.fallback.reset_pointing(camera_state)
+            self.fallback.reset_pointing(c)
         self.fallback_active = True
-        decision = self.fallback.command(camera_state, uav_state)
-        self._prev_action = increments_as_actions(gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
+        decision = self.fallback.command(c, uav_state)
+        self._prev_action = increments_as_actions(c.gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
         return decision
