@@ -26,7 +26,8 @@ from firmware_sim.controllers import (
     PidController,
     make_controller,
 )
-from firmware_sim.controllers.kalman import ConstantVelocityFilter, lag_compensated_lead_s
+from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter
+from firmware_sim.controllers.kalman import lag_compensated_lead_s
 from firmware_sim.onboard import OnboardController
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig, load_config

@@ -20,7 +20,7 @@ out while coasting as the uncertainty grows, never faster than the lens moves in
 It reads nothing but camera_state and uav_state (and the configuration: camera, gimbal datasheet, period).
 
 Cost. Everything here is 2- and 4-element algebra on one camera, written out on Python floats (closed-form 2×2
-inverses, the 4×4 covariance as its 10 distinct entries, the camera model of firmware_sim.controllers.scalar_geometry):
+inverses, the 4×4 covariance as its 10 distinct entries, the camera model of firmware_sim.controllers.camera_geometry):
 numpy would spend far more on its per-call overhead than on the arithmetic. policy_export.kalman_batch is the same
 controller over a batch of environments.
 """
@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from firmware_sim.controllers import scalar_geometry as sg
+from firmware_sim.controllers import camera_geometry as sg
 from firmware_sim.controllers.base import (
     Decision,
     WithoutFallback,
@@ -41,11 +41,11 @@ from firmware_sim.controllers.base import (
     target_seen,
     tracking_state,
 )
+from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_180
 from kurl_msgs.wire import CameraState, ControllerId, UavState
 
-Cov2 = tuple[float, float, float]  # a symmetric 2×2 covariance as (c00, c01, c11)
 GROUND_DIFF_STEP_M = 0.5  # step of the image Jacobian's central differences on the ground filter
 LOS_DIFF_STEP_DEG = 0.01  # ... and on the line-of-sight filter
 RAY_DIFF_STEP_PX = 1.0  # step of the ground fix's Jacobian by differences: the ray is smooth at this scale
@@ -90,160 +90,6 @@ def lag_compensated_lead_s(period_s: float, time_constant_s: float) -> float:
     return period_s / (1.0 - math.exp(-period_s / time_constant_s))
 
 
-class ConstantVelocityFilter:
-    """Kalman filter on a 2-D position and its velocity, x = [p0, p1, v0, v1], white-noise acceleration.
-
-    `wrap_axis` names a position coordinate that is an angle in degrees (yaw): its innovations and its state
-    wrap to [-180, 180). The state is kept as 4 floats and the covariance as its 10 distinct entries
-    (p00 p01 p02 p03 p11 p12 p13 p22 p23 p33); `x` and `covariance` give them as arrays.
-    """
-
-    def __init__(self, accel_sigma: float, wrap_axis: int | None = None) -> None:
-        if wrap_axis not in (None, 0, 1):
-            raise ValueError(f"wrap_axis must be None, 0 or 1 (a position coordinate), not {wrap_axis!r}")
-        self.accel_sigma = accel_sigma
-        self.wrap_axis = wrap_axis
-        self.state = (0.0, 0.0, 0.0, 0.0)
-        self.cov = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
-        self.initialised = False
-        self.rejections = 0  # consecutive gated-out reports
-
-    @property
-    def x(self) -> np.ndarray:
-        """The state [4] as an array (a copy)."""
-        return np.array(self.state)
-
-    @property
-    def covariance(self) -> np.ndarray:
-        """The covariance [4, 4] as an array (a copy)."""
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
-        return np.array([[p00, p01, p02, p03], [p01, p11, p12, p13], [p02, p12, p22, p23], [p03, p13, p23, p33]])
-
-    def initialise(self, position: tuple[float, float], position_cov: Cov2, velocity_sigma: float) -> None:
-        c00, c01, c11 = position_cov
-        v = velocity_sigma**2
-        self.state = (float(position[0]), float(position[1]), 0.0, 0.0)
-        self.cov = (c00, c01, 0.0, 0.0, c11, 0.0, 0.0, v, 0.0, v)
-        self.initialised = True
-        self.rejections = 0
-
-    def clear(self) -> None:
-        self.initialised = False
-        self.rejections = 0
-
-    def _wrapped(self, p0: float, p1: float) -> tuple[float, float]:
-        if self.wrap_axis == 0:
-            return wrap_180(p0), p1
-        if self.wrap_axis == 1:
-            return p0, wrap_180(p1)
-        return p0, p1
-
-    def predicted_position(self, dt: float) -> tuple[float, float, Cov2]:
-        """The position dt seconds ahead and its covariance, without changing the filter."""
-        x0, x1, x2, x3 = self.state
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
-        # the position block of F·P·Fᵀ + Q (see predict)
-        q = self.accel_sigma**2
-        q00 = q * dt**4 / 4.0
-        c00 = (p00 + dt * p02) + dt * (p02 + dt * p22) + q00
-        c01 = (p01 + dt * p12) + dt * (p03 + dt * p23)
-        c11 = (p11 + dt * p13) + dt * (p13 + dt * p33) + q00
-        return self._wrapped(x0 + dt * x2, x1 + dt * x3), (c00, c01, c11)
-
-    def predict(self, dt: float) -> None:
-        if not (self.initialised and dt > 0):
-            return
-        x0, x1, x2, x3 = self.state
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
-        # F = [[I, dt·I], [0, I]]; piecewise-constant white acceleration: per axis q·[[dt⁴/4, dt³/2], [dt³/2, dt²]].
-        q = self.accel_sigma**2
-        q00, q02, q22 = q * dt**4 / 4.0, q * dt**3 / 2.0, q * dt**2
-        a02, a03, a12, a13 = p02 + dt * p22, p03 + dt * p23, p12 + dt * p23, p13 + dt * p33  # rows 0, 1 of F·P
-        self.cov = (
-            (p00 + dt * p02) + dt * a02 + q00, (p01 + dt * p12) + dt * a03, a02 + q02, a03,
-            (p11 + dt * p13) + dt * a13 + q00, a12, a13 + q02,
-            p22 + q22, p23, p33 + q22,
-        )  # fmt: skip
-        p0, p1 = self._wrapped(x0 + dt * x2, x1 + dt * x3)
-        self.state = (p0, p1, x2, x3)
-
-    def update(
-        self, z: tuple[float, float], R: Cov2, velocity_sigma: float, gate_chi2: float, max_rejections: int
-    ) -> bool:
-        """Fuse a position measurement z with covariance R; start the track if there is none.
-
-        Returns False when the report was gated out as an outlier.
-        """
-        if not self.initialised:
-            self.initialise(z, R, velocity_sigma)
-            return True
-        x0, x1, x2, x3 = self.state
-        p00, p01, p02, p03, p11, p12, p13 = self.cov[:7]
-        r00, r01, r11 = R
-        i0, i1 = z[0] - x0, z[1] - x1
-        if self.wrap_axis is not None:
-            i0, i1 = self._wrapped(i0, i1)
-        s00, s01, s11 = p00 + r00, p01 + r01, p11 + r11
-        det = s00 * s11 - s01 * s01
-        if det == 0.0:
-            raise np.linalg.LinAlgError("singular innovation covariance")
-        v00, v01, v11 = s11 / det, -s01 / det, s00 / det  # S⁻¹
-        nis = i0 * (v00 * i0 + v01 * i1) + i1 * (v01 * i0 + v11 * i1)
-        if nis > gate_chi2:
-            self.rejections += 1
-            if self.rejections >= max_rejections:
-                self.initialise(z, R, velocity_sigma)
-                return True
-            return False
-        self.rejections = 0
-        # K = P[:, :2]·S⁻¹
-        gain = (
-            (p00 * v00 + p01 * v01, p00 * v01 + p01 * v11), (p01 * v00 + p11 * v01, p01 * v01 + p11 * v11),
-            (p02 * v00 + p12 * v01, p02 * v01 + p12 * v11), (p03 * v00 + p13 * v01, p03 * v01 + p13 * v11),
-        )  # fmt: skip
-        (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
-        p0, p1 = self._wrapped(x0 + (k00 * i0 + k01 * i1), x1 + (k10 * i0 + k11 * i1))
-        self.state = (p0, p1, x2 + (k20 * i0 + k21 * i1), x3 + (k30 * i0 + k31 * i1))
-        self.cov = joseph_update(self.cov, gain, R)
-        return True
-
-
-def joseph_update(
-    cov: tuple[float, ...], gain: tuple[tuple[float, float], ...], R: Cov2
-) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-    """(I − K·H)·P·(I − K·H)ᵀ + K·R·Kᵀ for a position measurement (H = [I 0]), on the 10 distinct entries.
-
-    The Joseph form stays symmetric and positive definite in float64 over long tracks.
-    """
-    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = cov
-    (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
-    r00, r01, r11 = R
-    # M = I − K·H differs from I in its first two columns only
-    m00, m01, m10, m11 = 1.0 - k00, -k01, -k10, 1.0 - k11
-    m20, m21, m30, m31 = -k20, -k21, -k30, -k31
-    # A = M·P (the entries the upper triangle of A·Mᵀ needs)
-    a00, a01, a02, a03 = m00 * p00 + m01 * p01, m00 * p01 + m01 * p11, m00 * p02 + m01 * p12, m00 * p03 + m01 * p13
-    a10, a11, a12, a13 = m10 * p00 + m11 * p01, m10 * p01 + m11 * p11, m10 * p02 + m11 * p12, m10 * p03 + m11 * p13
-    a20, a21 = m20 * p00 + m21 * p01 + p02, m20 * p01 + m21 * p11 + p12
-    a22, a23 = m20 * p02 + m21 * p12 + p22, m20 * p03 + m21 * p13 + p23
-    a30, a31, a33 = m30 * p00 + m31 * p01 + p03, m30 * p01 + m31 * p11 + p13, m30 * p03 + m31 * p13 + p33
-    # K·R, then the upper triangle of K·R·Kᵀ
-    b00, b01, b10, b11 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11, k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
-    b20, b21, b30, b31 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11, k30 * r00 + k31 * r01, k30 * r01 + k31 * r11
-    return (
-        a00 * m00 + a01 * m01 + (b00 * k00 + b01 * k01),
-        a00 * m10 + a01 * m11 + (b00 * k10 + b01 * k11),
-        a00 * m20 + a01 * m21 + a02 + (b00 * k20 + b01 * k21),
-        a00 * m30 + a01 * m31 + a03 + (b00 * k30 + b01 * k31),
-        a10 * m10 + a11 * m11 + (b10 * k10 + b11 * k11),
-        a10 * m20 + a11 * m21 + a12 + (b10 * k20 + b11 * k21),
-        a10 * m30 + a11 * m31 + a13 + (b10 * k30 + b11 * k31),
-        a20 * m20 + a21 * m21 + a22 + (b20 * k20 + b21 * k21),
-        a20 * m30 + a21 * m31 + a23 + (b20 * k30 + b21 * k31),
-        a30 * m30 + a31 * m31 + a33 + (b30 * k30 + b31 * k31),
-    )
-
-
 class Aim(NamedTuple):
     """What a filter says about the line of sight, for one command (angles in degrees)."""
 
@@ -274,7 +120,7 @@ class UavPose(NamedTuple):
 
 def uav_pose(uav_state: UavState, cfg: KurlConfig) -> UavPose:
     u = uav_state
-    cam_pos = sg.camera_position(u.north_m, u.east_m, u.down_m, u.roll_rad, u.pitch_rad, u.yaw_rad,
+    cam_pos = sg.camera_position((u.north_m, u.east_m, u.down_m), (u.roll_rad, u.pitch_rad, u.yaw_rad),
                                  cfg.camera.mount_offset_body_m)
     return UavPose(cam_pos, (u.vn_mps, u.ve_mps, u.vd_mps), u.down_m + u.alt_agl_m)
 

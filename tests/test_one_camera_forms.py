@@ -1,4 +1,4 @@
-"""The float forms for one camera (firmware_sim.controllers.scalar_geometry, the *_of_one functions of
+"""The float forms for one camera (firmware_sim.controllers.camera_geometry, the *_of_one functions of
 kurl_msgs.layout, kurl_msgs.geometry.wrap_180) agree with the numpy forms they stand in for, over random inputs."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.controllers import scalar_geometry as sg
+from firmware_sim.controllers import camera_geometry as sg
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.layout import (
@@ -62,7 +62,7 @@ def test_camera_position(cfg: KurlConfig, rng: np.random.Generator) -> None:
     att = rng.uniform(-1, 1, (N, 3))
     want = geo.camera_position(pos, geo.euler_to_matrix(att[:, 0], att[:, 1], att[:, 2]), cfg.camera)
     for k in range(0, N, 7):
-        close(sg.camera_position(*pos[k], *att[k], cfg.camera.mount_offset_body_m), want[k], scale=3000.0)
+        close(sg.camera_position(tuple(pos[k]), tuple(att[k]), cfg.camera.mount_offset_body_m), want[k], scale=3000.0)
 
 
 def test_rays_angles_and_ground(cfg: KurlConfig, rng: np.random.Generator) -> None:
@@ -123,3 +123,16 @@ def test_clamp_of_one_setpoint(cfg: KurlConfig, rng: np.random.Generator, yaw_li
     want = clamp_gimbal(setpoints, cfg.gimbal, cfg.camera)
     got = np.array([clamp_gimbal_of_one(*s, cfg.gimbal, cfg.camera) for s in setpoints])
     assert np.array_equal(got, want)
+
+
+def test_the_same_functions_on_arrays(cfg: KurlConfig, rng: np.random.Generator) -> None:
+    # with xp=numpy they run over a batch (policy_export.kalman_batch) and agree with kurl_msgs.geometry there too
+    p, y, r = rng.uniform(-110, 30, N), rng.uniform(-180, 180, N), rng.uniform(-40, 40, N)
+    right, down, axis = sg.camera_axes(p, y, r, np)
+    close(np.stack([np.stack(right, -1), np.stack(down, -1), np.stack(axis, -1)], -1), geo.camera_to_world(p, y, r))
+    offset, zoom = rng.uniform(-600, 600, (N, 2)), rng.uniform(10, 400, N)
+    ray = sg.pixel_ray(offset[:, 0], offset[:, 1], geo.focal_px(zoom, cfg.camera), (right, down, axis), np)
+    want = geo.pixel_ray(offset, zoom, geo.camera_to_world(p, y, r), cfg.camera)
+    close(np.stack(ray, -1), want)
+    close(np.stack(sg.look_angles(*ray, np), -1), np.stack(geo.look_angles(want), -1), scale=180.0)
+    close(np.stack(sg.look_direction(*sg.look_angles(*ray, np), np), -1), want)
