@@ -19,7 +19,15 @@ import sys
 from pathlib import Path
 
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
-from benchmarks.runtime import bench_decision_time, bench_faults, bench_lockstep, bench_soak, bench_startup, bench_tlog
+from benchmarks.runtime import (
+    bench_batch_kalman,
+    bench_decision_time,
+    bench_faults,
+    bench_lockstep,
+    bench_soak,
+    bench_startup,
+    bench_tlog,
+)
 from benchmarks.table import Row, print_table, write_json
 from benchmarks.tracking import bench_tracking
 from kurl_msgs.paths import REPORTS_DIR
@@ -40,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         args.soak = 0.0 if quick else 600.0
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
-    rows += bench_decision_time(steps=100 if quick else 400)
+    rows += bench_decision_time(steps=100 if quick else 400, repeats=1 if quick else 3)
+    rows += bench_batch_kalman(steps=10 if quick else 50)
     rows += bench_startup(repeats=1 if quick else 5)
     rows += bench_world_model(seconds=0.3 if quick else 2.0)
     rows += bench_inference(steps=200 if quick else 2000)

@@ -73,43 +73,138 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
     return rows
 
 
-def bench_decision_time(steps: int) -> list[Row]:
+def recorded_payloads(steps: int, seeds: tuple[int, ...] = (3, 5)) -> tuple[list[tuple[bytes, bytes]], list[float]]:
+    """Camera and UAV state payloads of full-simulator episodes flown by the kalman controller (a 2 s signal loss at
+    step 100 in each), and the simulator's step times."""
     from firmware_sim.controllers import make_controller
     from kurl_msgs.config import load_config
     from sim_bridge.simulator import Simulator
 
-    cfg = load_config()
-    rows = []
+    cfg = load_config().with_overrides(loss={"start_step": 100, "steps": 20})
+    payloads, sim_step = [], []
     with tempfile.TemporaryDirectory() as tmp:
         sim = Simulator(cfg, output_dir=tmp)
-        sim_step = []
-        names = ["pid", "kalman"] + (["kurl"] if POLICY.exists() else [])
-        for name in names:
-            # kurl is the onnx controller flying the committed policy
-            controller = make_controller("onnx", cfg, POLICY) if name == "kurl" else make_controller(name, cfg)
-            sim.reset(seed=3)
-            camera, uav = sim.camera_state(), sim.uav_state()
-            controller.reset(camera, uav)
-            times = []
-            for _ in range(steps):
-                t0 = time.perf_counter()
-                decision = controller.step(camera, uav)
-                times.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                sim.step(decision.setpoint)
-                sim_step.append(time.perf_counter() - t0)
+        for episode, seed in enumerate(seeds):
+            sim.reset(seed=seed, episode=episode)
+            controller = make_controller("kalman", cfg)
+            for k in range(steps):
                 camera, uav = sim.camera_state(), sim.uav_state()
-            us = np.array(times) * 1e6
-            rows.append(Row("controller", f"decision time p50 ({name})", float(np.percentile(us, 50)), "us"))
-            rows.append(Row("controller", f"decision time p99 ({name})", float(np.percentile(us, 99)), "us"))
-        rows.append(
-            Row(
-                "simulator",
-                "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
-                float(np.percentile(np.array(sim_step) * 1e6, 50)),
-                "us",
-            )
-        )
+                if k == 0:
+                    controller.reset(camera, uav)
+                payloads.append((camera.encode(), uav.encode()))
+                setpoint = controller.step(camera, uav).setpoint
+                t0 = time.perf_counter()
+                sim.step(setpoint)
+                sim_step.append(time.perf_counter() - t0)
+    return payloads, sim_step
+
+
+def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """(decision µs, whole on_camera_state µs, note) of the onboard loop answering the recorded payloads, replayed
+    `repeats` times, for controller `name` (kurl and kurl_nosrm: the onnx controller with that policy, its Kalman
+    fallback observing every frame as it does in flight)."""
+    from firmware_sim.controllers import make_controller
+    from firmware_sim.onboard import OnboardController
+    from kurl_msgs.config import load_config
+
+    cfg = load_config()
+    policy = DEFAULT_POLICIES.get(name)
+    controller = make_controller("onnx", cfg, policy) if policy else make_controller(name, cfg)
+    note = f"Kalman fallback warm; ONNX Runtime {controller.session_description}" if policy else ""
+    onboard = OnboardController(cfg, controller)
+    decision, whole = [], []
+    now = 0.0
+    for _ in range(repeats):
+        for camera, uav in payloads:  # every episode starts with EPISODE_START: the replay resets as a flight does
+            now += cfg.time.control_period_s
+            onboard.on_uav_state(uav)
+            t0 = time.perf_counter()
+            command = onboard.on_camera_state(camera, now=now)
+            whole.append(time.perf_counter() - t0)
+            if command is None or onboard.counters.controller_faults:
+                raise RuntimeError(f"{name}: the replay was refused or faulted ({onboard.last_rejection})")
+            decision.append(onboard.last_decision_us)
+    return np.array(decision), np.array(whole) * 1e6, note
+
+
+def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
+    """The onboard decision (OnboardController.last_decision_us) and the loop's whole cost per camera state, on
+    recorded full-simulator states replayed through OnboardController.on_camera_state."""
+    payloads, sim_step = recorded_payloads(steps)
+    rows = []
+    names = ["pid", "kalman"] + [name for name in ("kurl", "kurl_nosrm") if DEFAULT_POLICIES[name].exists()]
+    for name in names:
+        decision, whole, note = replay_decisions(name, payloads, repeats)
+        gated = name != "pid"
+        span = f"{len(decision)} states"
+        rows += [
+            Row("controller", f"decision time p50 ({name})", float(np.percentile(decision, 50)), "us",
+                "<= 100" if gated else "", f"{span}; {note}" if note else span),
+            Row("controller", f"decision time p99 ({name})", float(np.percentile(decision, 99)), "us",
+                "<= 250" if gated else ""),
+            Row("controller", f"camera state to command p50 ({name})", float(np.percentile(whole, 50)), "us", "",
+                "decode, step gate, decision, clamp, command"),
+        ]  # fmt: skip
+    rows.append(Row("simulator", "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
+                    float(np.percentile(np.array(sim_step) * 1e6, 50)), "us"))  # fmt: skip
+    return rows
+
+
+def orbit_frames(n: int, steps: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """BatchKalman.step's inputs for n UAVs on the standoff orbit around vehicles driving straight, the gimbal on
+    the line of sight (0.02° noise) at zooms from 50x to 400x, the target lost in 5 % of frames."""
+    from kurl_msgs import geometry as geo
+    from kurl_msgs.config import load_config
+
+    cfg = load_config()
+    cam, period = cfg.camera, cfg.time.control_period_s
+    rng = np.random.default_rng(seed)
+    heading, speed = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 20, n)
+    velocity = np.stack([speed * np.cos(heading), speed * np.sin(heading), np.zeros(n)], 1)
+    phase, radius = rng.uniform(0, 2 * np.pi, n), cfg.uav.standoff_radius_m
+    rate, airspeed = cfg.uav.airspeed_mps / radius, cfg.uav.airspeed_mps
+    zoom = rng.uniform(50.0, cam.zoom_max, n)
+    frames = []
+    for k in range(steps):
+        t = k * period
+        target = velocity * t
+        angle = phase + rate * t
+        uav = target + np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full(n, -cfg.uav.altitude_agl_m)], 1)
+        uav_vel = velocity + airspeed * np.stack([-np.sin(angle), np.cos(angle), np.zeros(n)], 1)
+        att = np.stack([np.full(n, np.arctan2(airspeed * rate, 9.81)), np.zeros(n),
+                        np.arctan2(uav_vel[:, 1], uav_vel[:, 0])], 1)  # fmt: skip
+        camera_pos = geo.camera_position(uav, geo.euler_to_matrix(att[:, 0], att[:, 1], att[:, 2]), cam)
+        pitch, yaw = geo.look_angles(target - camera_pos)
+        gimbal = np.stack([pitch + rng.normal(0, 0.02, n), yaw + rng.normal(0, 0.02, n), np.zeros(n), zoom], 1)
+        rotation = geo.camera_to_world(gimbal[:, 0], gimbal[:, 1], gimbal[:, 2])
+        offset, _, visible = geo.target_in_image(target, heading, camera_pos, rotation, zoom, cam)
+        frames.append({"gimbal": gimbal, "target_valid": visible & (rng.random(n) > 0.05), "offset_px": offset,
+                       "sim_time_us": round(t * 1e6), "uav_pos": uav, "uav_vel": uav_vel, "uav_att": att,
+                       "uav_agl": np.full(n, cfg.uav.altitude_agl_m), "uav_present": np.ones(n, dtype=bool)})
+    return frames
+
+
+def batch_kalman_step_s(n: int, steps: int) -> float:
+    """Median wall time of one BatchKalman.step over n environments (orbit_frames; the first 5 steps not counted)."""
+    from kurl_msgs.config import load_config
+    from policy_export.kalman_batch import BatchKalman
+
+    frames = orbit_frames(n, steps + 5)
+    kalman = BatchKalman(load_config(), n)
+    kalman.reset(np.ones(n, dtype=bool), frames[0]["gimbal"])
+    times = []
+    for frame in frames:
+        t0 = time.perf_counter()
+        kalman.step(**frame)
+        times.append(time.perf_counter() - t0)
+    return median(times[5:])
+
+
+def bench_batch_kalman(steps: int) -> list[Row]:
+    rows = []
+    for n, target in ((512, ""), (4096, "<= 2")):
+        rows.append(Row("controller", f"batched Kalman-PID step, N = {n}", batch_kalman_step_s(n, steps) * 1e3, "ms",
+                        target, f"policy_export.kalman_batch, median of {steps} steps; the world model's step is ~2 ms"))
     return rows
 
 

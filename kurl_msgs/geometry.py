@@ -212,7 +212,12 @@ def wrap_360(angle_deg: float) -> float:
 
 def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:
     """Wrap angles to [-180, 180)."""
-    return (np.asarray(angle_deg) + 180.0) % 360.0 - 180.0
+    shifted = np.asarray(angle_deg) + 180.0
+    if shifted.size >= 64 and np.all(np.abs(shifted) < 720.0):
+        # x − 360·⌊x/360⌋ is exactly x % 360 while |x| < 720 (its subtraction is exact there, or the same rounding
+        # as %'s own), and numpy's float % is several times slower than these four operations on a batch
+        return shifted - 360.0 * np.floor(shifted / 360.0) - 180.0
+    return shifted % 360.0 - 180.0
 
 
 def wrap_180(angle_deg: float) -> float:

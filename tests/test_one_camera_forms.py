@@ -136,3 +136,13 @@ def test_the_same_functions_on_arrays(cfg: KurlConfig, rng: np.random.Generator)
     close(np.stack(ray, -1), want)
     close(np.stack(sg.look_angles(*ray, np), -1), np.stack(geo.look_angles(want), -1), scale=180.0)
     close(np.stack(sg.look_direction(*sg.look_angles(*ray, np), np), -1), want)
+
+
+def test_wrap_deg_on_a_batch_is_the_float_modulo_exactly(rng: np.random.Generator) -> None:
+    # the batch path of wrap_deg (|x + 180| < 720) against Python's float %, boundaries and tiny angles included
+    edges = [np.float64(e) for e in (-540.0, -360.0, -180.0, 0.0, 180.0, 360.0, 539.0)]
+    near = [np.nextafter(e, direction) for e in edges for direction in (-np.inf, np.inf)] + edges
+    angles = np.concatenate([rng.uniform(-539.9, 539.9, 100_000), near, rng.normal(0, 1e-12, 1000)])
+    want = np.array([(a + 180.0) % 360.0 - 180.0 for a in angles.tolist()])
+    assert np.array_equal(geo.wrap_deg(angles), want)
+    assert np.array_equal(geo.wrap_deg(np.array([1000.0, -2000.0] * 40)), np.array([-80.0, 160.0] * 40))  # far out

@@ -68,7 +68,8 @@ def pixel_ray(x_px: Num, y_px: Num, focal_px: Num, axes: Axes, xp: ModuleType = 
 
 def look_angles(dx: Num, dy: Num, dz: Num, xp: ModuleType = math) -> tuple[Num, Num]:
     """Gimbal (pitch_deg, yaw_deg) that put a world direction on the optical axis (roll 0)."""
-    return xp.degrees(xp.atan2(-dz, xp.hypot(dx, dy))), xp.degrees(xp.atan2(dy, dx))
+    # the horizontal length as a square root (not hypot: numpy's is ~20x slower, and these are metres, never huge)
+    return xp.degrees(xp.atan2(-dz, xp.sqrt(dx * dx + dy * dy))), xp.degrees(xp.atan2(dy, dx))
 
 
 def look_direction(pitch_deg: Num, yaw_deg: Num, xp: ModuleType = math) -> Vec3:
@@ -89,10 +90,15 @@ def ground_intersection(origin: Vec3, ray: Vec3, ground_z: float) -> Vec3 | None
     return origin[0] + t * ray[0], origin[1] + t * ray[1], origin[2] + t * ray[2]
 
 
-def image_tangent(dx: float, dy: float, dz: float, axes: Axes) -> tuple[float, float]:
-    """Image-plane tangents (x/z, y/z in the camera frame) of a world vector from the camera (floats)."""
+def image_tangent(dx: Num, dy: Num, dz: Num, axes: Axes, xp: ModuleType = math) -> tuple[Num, Num]:
+    """Image-plane tangents (x/z, y/z in the camera frame) of a world vector from the camera."""
     right, down, axis = axes
     x = right[0] * dx + right[1] * dy + right[2] * dz
     y = down[0] * dx + down[1] * dy + down[2] * dz
-    depth = max(axis[0] * dx + axis[1] * dy + axis[2] * dz, MIN_TANGENT_DEPTH)
+    return tangent_of(x, y, axis[0] * dx + axis[1] * dy + axis[2] * dz, xp)
+
+
+def tangent_of(x: Num, y: Num, z: Num, xp: ModuleType = math) -> tuple[Num, Num]:
+    """Image-plane tangents of a point at (x, y, z) in camera coordinates."""
+    depth = max(z, MIN_TANGENT_DEPTH) if xp is math else xp.maximum(z, MIN_TANGENT_DEPTH)
     return x / depth, y / depth

@@ -9,6 +9,7 @@ policy_export.kalman_batch): one implementation for both.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -97,8 +98,12 @@ def joseph_update(cov: Cov4, gain: Gain, R: Cov2) -> Cov4:
     a22, a23 = m20 * p02 + m21 * p12 + p22, m20 * p03 + m21 * p13 + p23
     a30, a31, a33 = m30 * p00 + m31 * p01 + p03, m30 * p01 + m31 * p11 + p13, m30 * p03 + m31 * p13 + p33
     # K·R, then the upper triangle of K·R·Kᵀ
-    b00, b01, b10, b11 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11, k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
-    b20, b21, b30, b31 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11, k30 * r00 + k31 * r01, k30 * r01 + k31 * r11
+    if isinstance(r01, float) and r01 == 0.0:  # a diagonal R (the line of sight's): its zero terms add exactly 0
+        b00, b01, b10, b11 = k00 * r00, k01 * r11, k10 * r00, k11 * r11
+        b20, b21, b30, b31 = k20 * r00, k21 * r11, k30 * r00, k31 * r11
+    else:
+        b00, b01, b10, b11 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11, k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
+        b20, b21, b30, b31 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11, k30 * r00 + k31 * r01, k30 * r01 + k31 * r11
     return (
         a00 * m00 + a01 * m01 + (b00 * k00 + b01 * k01),
         a00 * m10 + a01 * m11 + (b00 * k10 + b01 * k11),
@@ -120,13 +125,14 @@ def initial_moments(position: tuple[Num, Num], position_cov: Cov2, velocity_sigm
     return (position[0], position[1], 0.0, 0.0), (c00, c01, 0.0, 0.0, c11, 0.0, 0.0, v, 0.0, v)
 
 
-def wrapped(position: tuple[Num, Num], wrap_axis: int | None) -> tuple[Num, Num]:
-    """The position with its angle coordinate (if any) wrapped to [-180, 180)."""
+def wrapped(position: tuple[Num, Num], wrap_axis: int | None,
+            wrap: Callable[[Num], Num] = wrap_180) -> tuple[Num, Num]:
+    """The position with its angle coordinate (if any) wrapped to [-180, 180) by `wrap` (wrap_deg for arrays)."""
     p0, p1 = position
     if wrap_axis == 0:
-        return wrap_180(p0), p1
+        return wrap(p0), p1
     if wrap_axis == 1:
-        return p0, wrap_180(p1)
+        return p0, wrap(p1)
     return p0, p1
 
 

@@ -28,7 +28,9 @@ controller over a batch of environments.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
@@ -41,7 +43,7 @@ from firmware_sim.controllers.base import (
     target_seen,
     tracking_state,
 )
-from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2
+from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2, Num
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_180
 from kurl_msgs.wire import CameraState, ControllerId, UavState
@@ -90,6 +92,34 @@ def lag_compensated_lead_s(period_s: float, time_constant_s: float) -> float:
     return period_s / (1.0 - math.exp(-period_s / time_constant_s))
 
 
+class LoopConstants(NamedTuple):
+    """What the controller derives from its configuration once (camera constants formed as kurl_msgs.geometry forms
+    them: the focal length is linear in zoom)."""
+
+    lead_s: float  # aim this far ahead (lag_compensated_lead_s)
+    half_w: float  # half the image, px
+    half_h: float
+    tan_ref: float  # focal length px = half_w · zoom / tan_ref
+    focal_per_zoom: float
+    pointing_sigma_rad: float
+    los_manoeuvre: float  # the manoeuvre the zoom schedule allows for, in the line-of-sight filter's deg/s²
+    zoom_step: float  # the lens's travel in one period
+
+
+def loop_constants(cfg: KurlConfig, t: KalmanTuning) -> LoopConstants:
+    cam = cfg.camera
+    half_w = cam.image_width_px / 2.0
+    tan_ref = float(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref)
+    return LoopConstants(
+        # Aim ahead by the period and the pitch/yaw lag of the gimbal's datasheet (the slower of the two).
+        lead_s=lag_compensated_lead_s(cfg.time.control_period_s, max(cfg.gimbal.time_constant_s[:2])),
+        half_w=half_w, half_h=cam.image_height_px / 2.0, tan_ref=tan_ref, focal_per_zoom=half_w * 1.0 / tan_ref,
+        pointing_sigma_rad=math.radians(t.pointing_sigma_deg),
+        los_manoeuvre=math.degrees(t.manoeuvre_accel_mps2 / cfg.uav.slant_range_m),
+        zoom_step=cfg.gimbal.zoom_rate_limit_per_s * cfg.time.control_period_s,
+    )  # fmt: skip
+
+
 class Aim(NamedTuple):
     """What a filter says about the line of sight, for one command (angles in degrees)."""
 
@@ -125,31 +155,48 @@ def uav_pose(uav_state: UavState, cfg: KurlConfig) -> UavPose:
     return UavPose(cam_pos, (u.vn_mps, u.ve_mps, u.vd_mps), u.down_m + u.alt_agl_m)
 
 
-def image_jacobian(aim: Aim, axes: sg.Axes) -> tuple[float, float, float, float, float, float]:
-    """Where the aim's filter position appears in the image of a camera with `axes`, and how it moves there.
+Jacobian = tuple[Num, Num, Num, Num, Num, Num]  # (tx, ty, j00, j01, j10, j11), see central_differences
 
-    Central differences of the image tangents (x/z, y/z) in the filter's coordinates. Returns (tx, ty, j00, j01,
-    j10, j11): the tangent and its Jacobian (row: image axis, column: filter coordinate).
-    """
-    a, b = aim.position
-    if aim.camera_pos is not None:
-        step = GROUND_DIFF_STEP_M
-        cx, cy, cz = aim.camera_pos
-        dz = aim.ground_z - cz
 
-        def tangent(da: float, db: float) -> tuple[float, float]:
-            return sg.image_tangent((a + da) - cx, (b + db) - cy, dz, axes)
-    else:
-        step = LOS_DIFF_STEP_DEG
-
-        def tangent(da: float, db: float) -> tuple[float, float]:
-            return sg.image_tangent(*sg.look_direction(a + da, b + db), axes)
-
+def central_differences(tangent: Callable[[float, float], tuple[Num, Num]], step: float) -> Jacobian:
+    """Where a filter position appears in the image, and how it moves there: from `tangent(da, db)`, the image
+    tangents (x/z, y/z) of the position moved by (da, db). Returns the tangent and its Jacobian by central
+    differences (row: image axis, column: filter coordinate)."""
     tx, ty = tangent(0.0, 0.0)
     (ax, ay), (bx, by) = tangent(step, 0.0), tangent(-step, 0.0)
-    (cx_, cy_), (dx, dy) = tangent(0.0, step), tangent(0.0, -step)
+    (cx, cy), (dx, dy) = tangent(0.0, step), tangent(0.0, -step)
     h = 2 * step
-    return tx, ty, (ax - bx) / h, (cx_ - dx) / h, (ay - by) / h, (cy_ - dy) / h
+    return tx, ty, (ax - bx) / h, (cx - dx) / h, (ay - by) / h, (cy - dy) / h
+
+
+def ground_jacobian(position: tuple[Num, Num], camera_pos: sg.Vec3, ground_z: Num, axes: sg.Axes,
+                    xp: ModuleType = math) -> Jacobian:
+    """central_differences of a ground filter's position (north/east m on the plane z = ground_z).
+
+    A ground point's camera coordinates are affine in it: a probe's are the centre's plus its step times the
+    camera axes' north or east components.
+    """
+    right, down, axis = axes
+    dx, dy, dz = position[0] - camera_pos[0], position[1] - camera_pos[1], ground_z - camera_pos[2]
+    centre = (right[0] * dx + right[1] * dy + right[2] * dz, down[0] * dx + down[1] * dy + down[2] * dz,
+              axis[0] * dx + axis[1] * dy + axis[2] * dz)  # fmt: skip
+    north, east = (right[0], down[0], axis[0]), (right[1], down[1], axis[1])
+
+    def tangent(da: float, db: float) -> tuple[Num, Num]:
+        x, y, z = centre
+        d, column = (da, north) if da else (db, east)
+        if d:
+            x, y, z = x + d * column[0], y + d * column[1], z + d * column[2]
+        return sg.tangent_of(x, y, z, xp)
+
+    return central_differences(tangent, GROUND_DIFF_STEP_M)
+
+
+def sight_jacobian(position: tuple[Num, Num], axes: sg.Axes, xp: ModuleType = math) -> Jacobian:
+    """central_differences of a line-of-sight filter's position (pitch/yaw deg of a direction from the camera)."""
+    a, b = position
+    return central_differences(lambda da, db: sg.image_tangent(*sg.look_direction(a + da, b + db, xp), axes, xp),
+                               LOS_DIFF_STEP_DEG)  # fmt: skip
 
 
 class KalmanController(WithoutFallback):
@@ -164,20 +211,13 @@ class KalmanController(WithoutFallback):
         t, cam = self.tuning, cfg.camera
         self.ground = ConstantVelocityFilter(t.accel_sigma_mps2)  # north, east in metres
         self.los = ConstantVelocityFilter(t.los_accel_sigma_deg_s2, wrap_axis=1)  # pitch, yaw in degrees
-        # Aim ahead by the period and the pitch/yaw lag of the gimbal's datasheet (the slower of the two).
-        self.lead_s = lag_compensated_lead_s(cfg.time.control_period_s, max(cfg.gimbal.time_constant_s[:2]))
+        self._k = loop_constants(cfg, t)
+        self.lead_s = self._k.lead_s
         self.mode = "none"  # "ground" | "image" | "none": what the last command pointed with
         self._los_rate = (0.0, 0.0)
         self.coast_s = 0.0  # time since the last accepted report
         self.rejected = 0  # reports gated out as outliers, in total
         self._last_time_us: int | None = None
-        # The camera model's constants, formed as kurl_msgs.geometry forms them (focal length linear in zoom).
-        self._half_w, self._half_h = cam.image_width_px / 2.0, cam.image_height_px / 2.0
-        self._tan_ref = float(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref)  # focal = half_w·zoom/this
-        self._focal_per_zoom = self._half_w * 1.0 / self._tan_ref
-        self._pointing_sigma_rad = math.radians(t.pointing_sigma_deg)
-        self._los_manoeuvre = math.degrees(t.manoeuvre_accel_mps2 / cfg.uav.slant_range_m)
-        self._zoom_step = cfg.gimbal.zoom_rate_limit_per_s * cfg.time.control_period_s
         self._hold = (0.0, 0.0, 0.0, cam.zoom_start)
         self._integral = (0.0, 0.0)
         self._zoom_cmd = cam.zoom_start
@@ -273,11 +313,11 @@ class KalmanController(WithoutFallback):
     # -- estimation -----------------------------------------------------------------------------------------
 
     def _focal_px(self, zoom: float) -> float:
-        return self._half_w * zoom / self._tan_ref
+        return self._k.half_w * zoom / self._k.tan_ref
 
     def _sigma_px(self, zoom: float) -> float:
         """The report's 1σ in pixels: the tracker's noise and the pointing knowledge at this zoom."""
-        return math.hypot(self.tuning.pixel_sigma_px, self._pointing_sigma_rad * self._focal_px(zoom))
+        return math.hypot(self.tuning.pixel_sigma_px, self._k.pointing_sigma_rad * self._focal_px(zoom))
 
     def _frame_view(self, c: CameraState) -> FrameView:
         if self._view_of is not c:
@@ -334,7 +374,7 @@ class KalmanController(WithoutFallback):
         t = self.tuning
         pitch, yaw = self._frame_view(c).seen_deg
         seen = (pitch - c.pitch_deg, wrap_180(yaw - c.yaw_deg))
-        zone = t.integral_zone_fov * math.degrees(2.0 * math.atan(self._tan_ref / c.zoom))  # of the HFOV
+        zone = t.integral_zone_fov * math.degrees(2.0 * math.atan(self._k.tan_ref / c.zoom))  # of the HFOV
         bound = t.integral_limit_deg / t.ki
         self._integral = tuple(
             min(max(acc + (e if abs(e) < zone else 0.0), -bound), bound) for acc, e in zip(self._integral, seen)
@@ -357,7 +397,7 @@ class KalmanController(WithoutFallback):
             position, cov = self.los.predicted_position(lead)
             x = self.los.state
             # Unit directions from the camera, put at the origin: only directions matter for the image.
-            return Aim((x[0], x[1]), position, position, cov, None, 0.0, self._los_manoeuvre)
+            return Aim((x[0], x[1]), position, position, cov, None, 0.0, self._k.los_manoeuvre)
         return None
 
     def _zoom_goal(self, camera_state: CameraState, pitch: float, yaw: float, aim: Aim) -> float:
@@ -368,11 +408,16 @@ class KalmanController(WithoutFallback):
         # filter's σ and the camera's own jitter), and how far a manoeuvre since the last report can have taken it:
         # the filter's white acceleration averages out over steps, a real turn does not, and that dominates long
         # coasts (a 6°/s turn at 12 m/s drifts 60 m from a constant-velocity prediction in 10 s).
-        tx, ty, j00, j01, j10, j11 = image_jacobian(aim, sg.camera_axes(pitch, yaw, 0.0))
+        axes = sg.camera_axes(pitch, yaw, 0.0)
+        if aim.camera_pos is not None:
+            tx, ty, j00, j01, j10, j11 = ground_jacobian(aim.position, aim.camera_pos, aim.ground_z, axes)
+        else:
+            tx, ty, j00, j01, j10, j11 = sight_jacobian(aim.position, axes)
         c00, c01, c11 = aim.position_cov
         var_x = (j00 * c00 + j01 * c01) * j00 + (j00 * c01 + j01 * c11) * j01  # diag(J·C·Jᵀ)
         var_y = (j10 * c00 + j11 * c01) * j10 + (j10 * c01 + j11 * c11) * j11
-        jitter = self._pointing_sigma_rad
+        k_ = self._k
+        jitter = k_.pointing_sigma_rad
         sigma_x, sigma_y = math.hypot(math.sqrt(max(var_x, 0.0)), jitter), math.hypot(math.sqrt(max(var_y, 0.0)), jitter)
         drift = 0.5 * aim.manoeuvre_accel * (self.coast_s + self.lead_s) ** 2
         reach_x, reach_y = drift * math.hypot(j00, j01), drift * math.hypot(j10, j11)
@@ -388,14 +433,14 @@ class KalmanController(WithoutFallback):
         k = t.zoom_sigma_k
         # The largest zoom at which these bounds stay within `zoom_fill` of the half-image: the focal length is
         # linear in zoom, so this is one division per axis.
-        fit_x = t.zoom_fill * self._half_w / (self._focal_per_zoom * max(offset_x + k * sigma_x + reach_x, 1e-12))
-        fit_y = t.zoom_fill * self._half_h / (self._focal_per_zoom * max(offset_y + k * sigma_y + reach_y, 1e-12))
+        fit_x = t.zoom_fill * k_.half_w / (k_.focal_per_zoom * max(offset_x + k * sigma_x + reach_x, 1e-12))
+        fit_y = t.zoom_fill * k_.half_h / (k_.focal_per_zoom * max(offset_y + k * sigma_y + reach_y, 1e-12))
         return min(min(fit_x, fit_y), ceiling)
 
     def _slew_zoom(self, goal: float, measured_zoom: float) -> float:
         """Move the zoom command towards `goal` no faster than the lens can follow in one period."""
         cam = self.cfg.camera
-        step = self._zoom_step
+        step = self._k.zoom_step
         # Keep the command within one period's travel of the lens, so a lens that lags is not run away from.
         base = min(max(self._zoom_cmd, measured_zoom - step), measured_zoom + step)
         # never wider than the tracker can see at: a wider view would only lose the target in the clutter

@@ -164,6 +164,13 @@ def open_session(path: Path) -> ort.InferenceSession:
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
 
 
+def describe_session(session: ort.InferenceSession) -> str:
+    """The session's provider and threading, in words (what latency figures were measured with)."""
+    o = session.get_session_options()
+    return (f"{', '.join(session.get_providers())}, {o.intra_op_num_threads} intra-op / {o.inter_op_num_threads} "
+            f"inter-op thread, {o.execution_mode.name}, {o.graph_optimization_level.name}")
+
+
 def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlConfig) -> np.ndarray:
     """A setpoint change expressed in the policy's action units (-2..2 per head), the inverse of
     kurl_msgs.layout.action_increment, rounded and clipped. Lets the policy's memory know where a fallback
@@ -217,6 +224,10 @@ class OnnxPolicyController:
         self._h = np.zeros(self.hidden_shape, dtype=np.float32)
         self._prev_action = np.zeros((1, ACTION_HEADS), dtype=np.float32)
         self._probe()
+
+    @property
+    def session_description(self) -> str:
+        return describe_session(self._session)
 
     def _probe(self) -> None:
         """One step on zeros, to catch a model that loads but cannot run or returns other shapes."""
