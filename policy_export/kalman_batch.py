@@ -326,7 +326,7 @@ class BatchKalman:
                    camera_lead: cg.Vec3, ground: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, tuple]:
         """The zoom that keeps the target's offset + k·σ inside `zoom_fill` of the half-image, and that σ."""
         t, k = self.tuning, self.k
-        axes = cg.camera_axes(aim_pitch, aim_yaw, 0.0, np)
+        axes = cg.level_camera_axes(aim_pitch, aim_yaw, np)
         tx, ty, j00, j01, j10, j11 = ground_jacobian(position, camera_lead, f.ground_z, axes, np)
         if image.any():
             idx = np.flatnonzero(image)

@@ -146,3 +146,15 @@ def test_wrap_deg_on_a_batch_is_the_float_modulo_exactly(rng: np.random.Generato
     want = np.array([(a + 180.0) % 360.0 - 180.0 for a in angles.tolist()])
     assert np.array_equal(geo.wrap_deg(angles), want)
     assert np.array_equal(geo.wrap_deg(np.array([1000.0, -2000.0] * 40)), np.array([-80.0, 160.0] * 40))  # far out
+
+
+def test_level_camera_axes_are_camera_axes_at_roll_0(rng: np.random.Generator) -> None:
+    p, y = rng.uniform(-110, 30, N), rng.uniform(-180, 180, N)
+
+    def components(axes) -> np.ndarray:  # + 0.0: -0.0 and 0.0 are the same value
+        return np.array([np.broadcast_to(c, (N,)) for column in axes for c in column]) + 0.0
+
+    assert np.array_equal(components(sg.level_camera_axes(p, y, np)), components(sg.camera_axes(p, y, 0.0, np)))
+    for k in range(0, N, 7):
+        assert np.array_equal(np.array(sg.level_camera_axes(p[k], y[k])) + 0.0,
+                              np.array(sg.camera_axes(p[k], y[k], 0.0)) + 0.0)

@@ -40,6 +40,13 @@ def camera_axes(pitch_deg: Num, yaw_deg: Num, roll_deg: Num, xp: ModuleType = ma
     return c1, c2, c0
 
 
+def level_camera_axes(pitch_deg: Num, yaw_deg: Num, xp: ModuleType = math) -> Axes:
+    """camera_axes at roll 0 (a setpoint's): the same values, without the roll's terms (exact 0s and 1s there)."""
+    p, y = xp.radians(pitch_deg), xp.radians(yaw_deg)
+    cp, sp, cy, sy = xp.cos(p), xp.sin(p), xp.cos(y), xp.sin(y)
+    return (-sy, cy, 0.0), (cy * sp, sy * sp, cp), (cy * cp, sy * cp, -sp)
+
+
 def camera_position(position: Vec3, attitude_rad: Vec3, mount_offset_body_m: tuple[float, float, float],
                     xp: ModuleType = math) -> Vec3:
     """The camera's world position: the UAV's plus the body-frame mount offset turned into the world frame.

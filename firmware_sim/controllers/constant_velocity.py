@@ -88,15 +88,15 @@ def joseph_update(cov: Cov4, gain: Gain, R: Cov2) -> Cov4:
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = cov
     (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
     r00, r01, r11 = R
-    # M = I − K·H differs from I in its first two columns only
-    m00, m01, m10, m11 = 1.0 - k00, -k01, -k10, 1.0 - k11
-    m20, m21, m30, m31 = -k20, -k21, -k30, -k31
+    # M = I − K·H differs from I in its first two columns only: m00 = 1 − k00, m11 = 1 − k11 and −k elsewhere,
+    # written as subtractions (the same roundings as adding the negated products)
+    m00, m11 = 1.0 - k00, 1.0 - k11
     # A = M·P (the entries the upper triangle of A·Mᵀ needs)
-    a00, a01, a02, a03 = m00 * p00 + m01 * p01, m00 * p01 + m01 * p11, m00 * p02 + m01 * p12, m00 * p03 + m01 * p13
-    a10, a11, a12, a13 = m10 * p00 + m11 * p01, m10 * p01 + m11 * p11, m10 * p02 + m11 * p12, m10 * p03 + m11 * p13
-    a20, a21 = m20 * p00 + m21 * p01 + p02, m20 * p01 + m21 * p11 + p12
-    a22, a23 = m20 * p02 + m21 * p12 + p22, m20 * p03 + m21 * p13 + p23
-    a30, a31, a33 = m30 * p00 + m31 * p01 + p03, m30 * p01 + m31 * p11 + p13, m30 * p03 + m31 * p13 + p33
+    a00, a01, a02, a03 = m00 * p00 - k01 * p01, m00 * p01 - k01 * p11, m00 * p02 - k01 * p12, m00 * p03 - k01 * p13
+    a10, a11, a12, a13 = m11 * p01 - k10 * p00, m11 * p11 - k10 * p01, m11 * p12 - k10 * p02, m11 * p13 - k10 * p03
+    a20, a21 = p02 - (k20 * p00 + k21 * p01), p12 - (k20 * p01 + k21 * p11)
+    a22, a23 = p22 - (k20 * p02 + k21 * p12), p23 - (k20 * p03 + k21 * p13)
+    a30, a31, a33 = p03 - (k30 * p00 + k31 * p01), p13 - (k30 * p01 + k31 * p11), p33 - (k30 * p03 + k31 * p13)
     # K·R, then the upper triangle of K·R·Kᵀ
     if isinstance(r01, float) and r01 == 0.0:  # a diagonal R (the line of sight's): its zero terms add exactly 0
         b00, b01, b10, b11 = k00 * r00, k01 * r11, k10 * r00, k11 * r11
@@ -105,16 +105,16 @@ def joseph_update(cov: Cov4, gain: Gain, R: Cov2) -> Cov4:
         b00, b01, b10, b11 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11, k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
         b20, b21, b30, b31 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11, k30 * r00 + k31 * r01, k30 * r01 + k31 * r11
     return (
-        a00 * m00 + a01 * m01 + (b00 * k00 + b01 * k01),
-        a00 * m10 + a01 * m11 + (b00 * k10 + b01 * k11),
-        a00 * m20 + a01 * m21 + a02 + (b00 * k20 + b01 * k21),
-        a00 * m30 + a01 * m31 + a03 + (b00 * k30 + b01 * k31),
-        a10 * m10 + a11 * m11 + (b10 * k10 + b11 * k11),
-        a10 * m20 + a11 * m21 + a12 + (b10 * k20 + b11 * k21),
-        a10 * m30 + a11 * m31 + a13 + (b10 * k30 + b11 * k31),
-        a20 * m20 + a21 * m21 + a22 + (b20 * k20 + b21 * k21),
-        a20 * m30 + a21 * m31 + a23 + (b20 * k30 + b21 * k31),
-        a30 * m30 + a31 * m31 + a33 + (b30 * k30 + b31 * k31),
+        a00 * m00 - a01 * k01 + (b00 * k00 + b01 * k01),
+        a01 * m11 - a00 * k10 + (b00 * k10 + b01 * k11),
+        a02 - (a00 * k20 + a01 * k21) + (b00 * k20 + b01 * k21),
+        a03 - (a00 * k30 + a01 * k31) + (b00 * k30 + b01 * k31),
+        a11 * m11 - a10 * k10 + (b10 * k10 + b11 * k11),
+        a12 - (a10 * k20 + a11 * k21) + (b10 * k20 + b11 * k21),
+        a13 - (a10 * k30 + a11 * k31) + (b10 * k30 + b11 * k31),
+        a22 - (a20 * k20 + a21 * k21) + (b20 * k20 + b21 * k21),
+        a23 - (a20 * k30 + a21 * k31) + (b20 * k30 + b21 * k31),
+        a33 - (a30 * k30 + a31 * k31) + (b30 * k30 + b31 * k31),
     )
 
 

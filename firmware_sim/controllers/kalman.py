@@ -408,7 +408,7 @@ class KalmanController(WithoutFallback):
         # filter's σ and the camera's own jitter), and how far a manoeuvre since the last report can have taken it:
         # the filter's white acceleration averages out over steps, a real turn does not, and that dominates long
         # coasts (a 6°/s turn at 12 m/s drifts 60 m from a constant-velocity prediction in 10 s).
-        axes = sg.camera_axes(pitch, yaw, 0.0)
+        axes = sg.level_camera_axes(pitch, yaw)
         if aim.camera_pos is not None:
             tx, ty, j00, j01, j10, j11 = ground_jacobian(aim.position, aim.camera_pos, aim.ground_z, axes)
         else:
