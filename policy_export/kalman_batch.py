@@ -330,7 +330,7 @@ class BatchKalman:
         tx, ty, j00, j01, j10, j11 = ground_jacobian(position, camera_lead, f.ground_z, axes, np)
         if image.any():
             idx = np.flatnonzero(image)
-            sub_axes = tuple(tuple(c[idx] for c in column) for column in axes)
+            sub_axes = tuple(tuple(c[idx] if np.ndim(c) else c for c in column) for column in axes)
             for out, value in zip((tx, ty, j00, j01, j10, j11),
                                   sight_jacobian((position[0][idx], position[1][idx]), sub_axes, np)):  # fmt: skip
                 out[idx] = value
