@@ -45,6 +45,7 @@ from firmware_sim.controllers.constant_velocity import (
     innovation_inverse,
     joseph_update,
     kalman_gain,
+    manoeuvre_allowance,
     normalised_innovation,
     predict_moments,
     predicted_position,
@@ -168,6 +169,8 @@ class BatchKalman:
         self.los_rate_deg_s = np.zeros((2, n))  # (pitch, yaw) rate of the predicted line of sight
         self.coast_s = np.zeros(n)  # time since the last accepted report
         self.rejected = np.zeros(n, dtype=np.int64)  # reports gated out as outliers, in total
+        self._ground_blind_s = np.zeros(n)  # time since the ground filter last fused a fix
+        self._ground_missed = np.zeros(n, dtype=bool)  # the target was reported since then, but gave no ground fix
         self._last_time_us = np.zeros(n, dtype=np.int64)
         self._has_time = np.zeros(n, dtype=bool)
         self._hold = np.zeros((4, n))
@@ -184,6 +187,8 @@ class BatchKalman:
         self.mode[mask] = MODE_NONE
         self.los_rate_deg_s[:, mask] = 0.0
         self.coast_s[mask] = 0.0
+        self._ground_blind_s[mask] = 0.0
+        self._ground_missed[mask] = False
         self._has_time[mask] = False
         self._hold[:, mask] = np.array([g[:, 0], wrap_deg(g[:, 1]), np.zeros(len(g)), g[:, 3]])
         self._integral[:, mask] = 0.0
@@ -222,6 +227,7 @@ class BatchKalman:
         self.ground.predict(dt)
         self.los.predict(dt)
         self.coast_s = self.coast_s + dt
+        self._ground_blind_s = self._ground_blind_s + dt
         if f.valid.any():
             sigma_px = np.sqrt(t.pixel_sigma_px**2 + (self.k.pointing_sigma_rad * f.focal) ** 2)  # hypot, ~20x faster
             accepted = self._fuse_line_of_sight(f, sigma_px) & self._fuse_ground(f, sigma_px)
@@ -262,7 +268,15 @@ class BatchKalman:
         s2, a2 = sigma_px**2, t.agl_sigma_m**2
         R = (s2 * (j00 * j00 + j01 * j01) + a2 * (h0 * h0), s2 * (j00 * j10 + j01 * j11) + a2 * (h0 * h1),
              s2 * (j10 * j10 + j11 * j11) + a2 * (h1 * h1))  # fmt: skip
-        return self.ground.update((n0, e0), R, mask, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
+        widen = mask & self._ground_missed & self.ground.initialised  # a blind stretch: KalmanTuning.ground_gap_allowance
+        if t.ground_gap_allowance and widen.any():
+            allowed = manoeuvre_allowance(self.ground.p, self._ground_blind_s, t.manoeuvre_accel_mps2)
+            np.copyto(self.ground.p, np.array(allowed), where=widen)
+        accepted = self.ground.update((n0, e0), R, mask, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
+        fused = mask & accepted
+        self._ground_blind_s[fused] = 0.0
+        self._ground_missed = (self._ground_missed & ~fused) | (f.valid & ~mask)  # reported, but no ground fix
+        return accepted
 
     # -- command --------------------------------------------------------------------------------------------------
 

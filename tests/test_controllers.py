@@ -346,6 +346,29 @@ def test_zoom_schedule_in_while_tracking_out_while_coasting(cfg: KurlConfig) -> 
     assert commanded[-1] > 0.99 * cfg.camera.zoom_max
 
 
+@pytest.mark.parametrize("gap_steps", [50, 100])
+def test_kalman_ground_track_survives_a_gap_in_the_uav_states(cfg: KurlConfig, gap_steps: int) -> None:
+    # A turning target seen all along, but no UAV state for 5 or 10 s: the image-space filter points meanwhile, the
+    # ground filter predicts blind. When the UAV state is back, its first fix is weighed against that prediction
+    # widened by a sustained manoeuvre; the bare prediction (36 m off after 5 s of a 6°/s turn) would gate it out
+    # and point the camera there: 240-850 px off at 400x, out of the image after 10 s.
+    def fly(allowance: bool) -> np.ndarray:
+        world = OrbitWorld(cfg, seed=3, turn_rate_deg_s=6.0)
+        no_uav = lambda k: 80 <= k < 80 + gap_steps  # noqa: E731
+        controller = KalmanController(cfg, KalmanTuning(ground_gap_allowance=allowance))
+        controller.reset(world.camera_state(), world.uav_state())
+        offsets = []
+        for k in range(80 + gap_steps + 15):
+            decision = controller.step(world.camera_state(), None if no_uav(k) else world.uav_state())
+            offsets.append(world.target_image()[0] if world.target_image()[2] else np.full(2, np.inf))
+            world.advance(decision.setpoint)
+        assert controller.mode == "ground"
+        return np.hypot(*np.array(offsets[80 + gap_steps:]).T)
+
+    assert fly(allowance=True).max() < 40.0  # px at ~400x: the camera stays on the target
+    assert fly(allowance=False).max() > 200.0  # the bare prediction: what the allowance fixes
+
+
 def test_kalman_coasts_and_widens_without_any_track(cfg: KurlConfig) -> None:
     world = OrbitWorld(cfg)
     controller = KalmanController(cfg)

@@ -61,7 +61,8 @@ def test_batch_is_n_onboard_controllers(cfg: KurlConfig) -> None:
     scalar = [KalmanController(cfg) for _ in range(N)]
     batch = BatchKalman(cfg, N)
     worst: dict[str, float] = {}
-    resets, modes = 0, set()
+    resets, modes, returns = 0, set(), 0
+    blind = np.zeros(N, dtype=bool)  # the target was reported without a UAV state since the last one
     current = [next(s) for s in streams]
     for k in range(STEPS):
         frames = [(c, u) for c, u, _ in current]
@@ -73,6 +74,9 @@ def test_batch_is_n_onboard_controllers(cfg: KurlConfig) -> None:
         out = batch.step(**inputs)
         decisions = [ctrl.step(c, u) for ctrl, (c, u) in zip(scalar, frames)]
         resets += int(reset[1:].sum()) if k else 0
+        seen_with_uav = inputs["target_valid"] & inputs["uav_present"] & ~reset
+        returns += int(np.sum(blind & seen_with_uav))  # the ground filter's allowance for a blind stretch applies
+        blind = np.where(reset | seen_with_uav, False, blind | (inputs["target_valid"] & ~inputs["uav_present"]))
         modes |= set(out.mode.tolist())
 
         assert [MODE_NAMES[m] for m in out.mode] == [ctrl.mode for ctrl in scalar], f"step {k}: modes differ"
@@ -102,6 +106,8 @@ def test_batch_is_n_onboard_controllers(cfg: KurlConfig) -> None:
         bad = {n: g for n, g in gaps.items() if g > TOLERANCE}
         assert not bad, f"step {k}: batch and onboard controllers differ beyond {TOLERANCE}: {bad}"
         current = [s.send(d.setpoint) for s, d in zip(streams, decisions)] if k + 1 < STEPS else []
-    print(f"\n{N} environments x {STEPS} steps, {resets} resets mid-run; worst differences:",
+    print(f"\n{N} environments x {STEPS} steps, {resets} resets mid-run, {returns} UAV states back after a gap; "
+          "worst differences:",
           {n: f"{g:.1e}" for n, g in worst.items()})  # fmt: skip
-    assert resets > 10 and modes == {0, 1, 2}  # environments were reset mid-run, and every mode was flown
+    # environments were reset mid-run, every mode was flown, and UAV states came back after stretches without them
+    assert resets > 10 and modes == {0, 1, 2} and returns > 20, (resets, modes, returns)

@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from firmware_sim.controllers.kalman import KalmanController
+from firmware_sim.controllers.kalman import KalmanController, KalmanTuning
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.wire import CameraFlags, CameraState, UavState
@@ -165,7 +165,8 @@ def uniform_frames(cfg: KurlConfig, seed: int, steps: int) -> Iterator[tuple]:
 
 
 def fly_side_by_side(cfg: KurlConfig, frames: Iterator[tuple]) -> Divergence:
-    new, old = KalmanController(cfg), reference.KalmanController(cfg)
+    # without the allowance for a manoeuvre over the ground filter's blind stretches, which the reference lacks
+    new, old = KalmanController(cfg, KalmanTuning(ground_gap_allowance=False)), reference.KalmanController(cfg)
     seen = Divergence()
     was_observing = False
     setpoint = None

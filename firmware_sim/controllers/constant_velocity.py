@@ -38,6 +38,15 @@ def predict_moments(state: State, cov: Cov4, dt: Num, q: float) -> tuple[State, 
     return (x0 + dt * x2, x1 + dt * x3, x2, x3), new_cov
 
 
+def manoeuvre_allowance(cov: Cov4, duration: Num, accel: float) -> Cov4:
+    """P plus what a sustained acceleration of `accel` on each axis over `duration` does to position and velocity
+    (a²·[[T⁴/4, T³/2], [T³/2, T²]] per axis): for a prediction that ran blind while the target may have turned."""
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = cov
+    q = accel**2
+    q00, q02, q22 = q * duration**4 / 4.0, q * duration**3 / 2.0, q * duration**2
+    return p00 + q00, p01, p02 + q02, p03, p11 + q00, p12, p13 + q02, p22 + q22, p23, p33 + q22
+
+
 def predicted_position(state: State, cov: Cov4, dt: Num, q: float) -> tuple[tuple[Num, Num], Cov2]:
     """The position block of predict_moments: the position dt ahead (not wrapped) and its covariance."""
     x0, x1, x2, x3 = state

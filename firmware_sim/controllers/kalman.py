@@ -7,7 +7,9 @@ constant-velocity filter on the target's north/east position (white-noise accele
 predicts it through signal losses, while the UAV's own motion, which dominates the line of sight's turn
 (~1.75°/s on the orbit), is known exactly from the autopilot. Without a UAV state the controller degrades to
 a constant-velocity filter on the line of sight's pitch/yaw: it still carries the turn rate through a loss,
-but not its changes. Both filters run whenever they can, so losing the UAV state mid-flight costs nothing.
+but not its changes. Both filters run whenever they can, so losing the UAV state mid-flight costs nothing; the
+ground filter's first fix after such a gap is weighed against its prediction widened by a sustained manoeuvre over
+the gap (`KalmanTuning.ground_gap_allowance`), so that a target that turned meanwhile is not gated out.
 
 Pointing. The setpoint aims at where the target will be when the camera reports next: the filtered line of
 sight now, plus its rate × a lead that also covers the gimbal's lag (see `lag_compensated_lead_s`). A PI loop
@@ -43,7 +45,7 @@ from firmware_sim.controllers.base import (
     target_seen,
     tracking_state,
 )
-from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2, Num
+from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2, Num, manoeuvre_allowance
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_180
 from kurl_msgs.wire import CameraState, ControllerId, UavState
@@ -66,6 +68,11 @@ class KalmanTuning:
     # The manoeuvre the zoom schedule allows for while coasting: a sustained acceleration since the last report
     # (in the image-space mode over the configured slant range).
     manoeuvre_accel_mps2: float = 1.5
+    # When the ground filter had to go without fixes while the target was reported (no UAV state, or a ray above the
+    # horizon), its next fix is weighed against the prediction widened by that manoeuvre over the blind time: its
+    # white acceleration alone would gate out the fix after a few seconds of a turn. False: gate against the bare
+    # prediction (the behaviour before this allowance).
+    ground_gap_allowance: bool = True
     init_los_rate_sigma_deg_s: float = 3.0
     pixel_sigma_px: float = 1.0  # the tracker's centroid noise
     pointing_sigma_deg: float = 0.05  # gimbal encoders and the navigation solution's attitude
@@ -216,6 +223,8 @@ class KalmanController(WithoutFallback):
         self.mode = "none"  # "ground" | "image" | "none": what the last command pointed with
         self._los_rate = (0.0, 0.0)
         self.coast_s = 0.0  # time since the last accepted report
+        self._ground_blind_s = 0.0  # time since the ground filter last fused a fix
+        self._ground_missed = False  # the target was reported since then, but gave no ground fix
         self.rejected = 0  # reports gated out as outliers, in total
         self._last_time_us: int | None = None
         self._hold = (0.0, 0.0, 0.0, cam.zoom_start)
@@ -245,6 +254,7 @@ class KalmanController(WithoutFallback):
         self.mode = "none"
         self._los_rate = (0.0, 0.0)
         self.coast_s = 0.0
+        self._ground_blind_s, self._ground_missed = 0.0, False
         self._last_time_us = None
         self.reset_pointing(camera_state)
 
@@ -270,11 +280,14 @@ class KalmanController(WithoutFallback):
         self.ground.predict(dt)
         self.los.predict(dt)
         self.coast_s += dt
+        self._ground_blind_s += dt
         if target_seen(camera_state):
             sigma_px = self._sigma_px(camera_state.zoom)
             accepted = self._fuse_line_of_sight(camera_state, sigma_px)
             if uav_state is not None:
                 accepted = self._fuse_ground(camera_state, uav_state, sigma_px) and accepted
+            else:
+                self._ground_missed = True
             if accepted:
                 self.coast_s = 0.0
             else:
@@ -354,6 +367,7 @@ class KalmanController(WithoutFallback):
         fix_x = sg.ground_intersection(cam_pos, sg.pixel_ray(x + step, y, focal, axes), ground_z)
         fix_y = sg.ground_intersection(cam_pos, sg.pixel_ray(x, y + step, focal, axes), ground_z)
         if fix is None or fix_x is None or fix_y is None:
+            self._ground_missed = True
             return True  # the ray misses the ground (looking at or above the horizon): no ground fix, not an outlier
         # metres per pixel (rows north/east, columns image x/y)
         j00, j01 = (fix_x[0] - fix[0]) / step, (fix_y[0] - fix[0]) / step
@@ -363,7 +377,12 @@ class KalmanController(WithoutFallback):
         s2, a2 = sigma_px**2, t.agl_sigma_m**2
         R = (s2 * (j00 * j00 + j01 * j01) + a2 * (h0 * h0), s2 * (j00 * j10 + j01 * j11) + a2 * (h0 * h1),
              s2 * (j10 * j10 + j11 * j11) + a2 * (h1 * h1))  # fmt: skip
-        return self.ground.update((fix[0], fix[1]), R, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
+        if self._ground_missed and t.ground_gap_allowance and self.ground.initialised:
+            self.ground.cov = manoeuvre_allowance(self.ground.cov, self._ground_blind_s, t.manoeuvre_accel_mps2)
+        fused = self.ground.update((fix[0], fix[1]), R, t.init_velocity_sigma_mps, t.gate_chi2, t.max_rejections)
+        if fused:
+            self._ground_blind_s, self._ground_missed = 0.0, False
+        return fused
 
     # -- pointing and zoom ----------------------------------------------------------------------------------
 
