@@ -30,6 +30,10 @@ and returns a KalmanStep (arrays of its own, not views of the controller's state
     sigma_tan [N, 2]       1σ of that prediction in image-plane tangents (x, y) at the setpoint, the camera's
                            jitter included (× focal length in px: pixels); 0 where mode is MODE_NONE
 A learned residual observes aim_deg − gimbal and sigma_tan and adds its increments to setpoint.
+
+Cost (`just bench`, one core): ~1.1 ms per step at N = 512 and ~4.3 ms at N = 4096 in float64, about 3x the world
+model's own step; half of it is the two filters' updates (the Joseph form alone ~1 ms at N = 4096) and a sixth the
+float64 sines and cosines of the gimbal's and the UAV's attitudes.
 """
 
 from __future__ import annotations
