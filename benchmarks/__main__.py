@@ -21,6 +21,7 @@ from pathlib import Path
 
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
 from benchmarks.runtime import (
+    bench_batch_kalman,
     bench_decision_time,
     bench_faults,
     bench_fleet,
@@ -53,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     rows += bench_step_breakdown(steps=100 if quick else 400)
     rows += bench_tracker(frames=20 if quick else 200)
     rows += bench_fleet(episodes=1 if quick else 2)
-    rows += bench_decision_time(steps=100 if quick else 400)
+    rows += bench_decision_time(steps=100 if quick else 400, repeats=1 if quick else 3)
+    rows += bench_batch_kalman(steps=10 if quick else 50)
     rows += bench_startup(repeats=1 if quick else 5)
     rows += bench_world_model(seconds=0.3 if quick else 2.0)
     rows += bench_inference(steps=200 if quick else 2000)
