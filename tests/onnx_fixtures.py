@@ -18,15 +18,14 @@ from onnx import TensorProto, helper, numpy_helper
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import (
-    ACTION_HEADS,
-    ACTION_LEVELS,
-    OBS_DIM,
     OBS_NAMES,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
     ONNX_INPUT_PREV_ACTION,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
+    PAPER,
+    PolicyLayout,
     contract_metadata,
 )
 
@@ -50,10 +49,10 @@ class GruPolicy:
         return self.R.shape[1]
 
 
-def policy_metadata(cfg: KurlConfig) -> dict[str, str]:
+def policy_metadata(cfg: KurlConfig, layout: PolicyLayout = PAPER) -> dict[str, str]:
     """The metadata_props an exported policy carries for this configuration (kurl_msgs.layout.ONNX_META_KEYS)."""
     return {
-        **contract_metadata(cfg),
+        **contract_metadata(cfg, layout),
         "train_config": '{"fixture": true}',
         "source_revision": "test-fixture",
         "weights_sha256": "0" * 64,
@@ -68,8 +67,9 @@ def build_gru_policy(
     seed: int = 0,
     weight_scale: float = 0.8,
     logit_bias: np.ndarray | None = None,
-    obs_dim: int = OBS_DIM,
-    levels: int = ACTION_LEVELS,
+    layout: PolicyLayout = PAPER,
+    obs_dim: int | None = None,
+    levels: int | None = None,
     with_prev_action: bool = True,
     metadata: Mapping[str, str] | None = None,
     drop_metadata: Iterable[str] = (),
@@ -88,8 +88,11 @@ def build_gru_policy(
         raise ValueError(f"nan_output must be never, always or when_lost, got {nan_output!r}")
     path = Path(path)
     rng = np.random.default_rng(seed)
-    n_in = obs_dim + (ACTION_HEADS if with_prev_action else 0)
-    n_out = ACTION_HEADS * levels
+    heads = layout.heads
+    obs_dim = layout.obs_dim if obs_dim is None else obs_dim
+    levels = layout.n_levels if levels is None else levels
+    n_in = obs_dim + (heads if with_prev_action else 0)
+    n_out = heads * levels
     W = (rng.standard_normal((3 * hidden, n_in)) * weight_scale).astype(np.float32)
     R = (rng.standard_normal((3 * hidden, hidden)) * weight_scale / np.sqrt(hidden)).astype(np.float32)
     Wb = (rng.standard_normal(3 * hidden) * 0.1).astype(np.float32)
@@ -102,10 +105,10 @@ def build_gru_policy(
     batch = "batch"
     inputs = [helper.make_tensor_value_info(ONNX_INPUT_OBS, TensorProto.FLOAT, [batch, obs_dim])]
     if with_prev_action:
-        inputs.append(helper.make_tensor_value_info(ONNX_INPUT_PREV_ACTION, TensorProto.FLOAT, [batch, ACTION_HEADS]))
+        inputs.append(helper.make_tensor_value_info(ONNX_INPUT_PREV_ACTION, TensorProto.FLOAT, [batch, heads]))
     inputs.append(helper.make_tensor_value_info(ONNX_INPUT_HIDDEN, TensorProto.FLOAT, [1, batch, hidden]))
     outputs = [
-        helper.make_tensor_value_info(ONNX_OUTPUT_LOGITS, TensorProto.FLOAT, [batch, ACTION_HEADS, levels]),
+        helper.make_tensor_value_info(ONNX_OUTPUT_LOGITS, TensorProto.FLOAT, [batch, heads, levels]),
         helper.make_tensor_value_info(ONNX_OUTPUT_HIDDEN, TensorProto.FLOAT, [1, batch, hidden]),
     ]
     initializers = [
@@ -117,7 +120,7 @@ def build_gru_policy(
         numpy_helper.from_array(np.array([0], dtype=np.int64), "axis0"),
         numpy_helper.from_array(np.array([2], dtype=np.int64), "axis2"),
         numpy_helper.from_array(
-            np.array(runtime_logits_shape or (-1, ACTION_HEADS, levels), dtype=np.int64), "logits_shape"
+            np.array(runtime_logits_shape or (-1, heads, levels), dtype=np.int64), "logits_shape"
         ),
     ]
     features = [ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION] if with_prev_action else [ONNX_INPUT_OBS]
@@ -156,7 +159,7 @@ def build_gru_policy(
     graph = helper.make_graph(nodes, "kurl_fixture_policy", inputs, outputs, initializers)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="kurl-tests")
     model.ir_version = 8  # what onnxruntime builds of the last years all read
-    props = {**policy_metadata(cfg), **(metadata or {})}
+    props = {**policy_metadata(cfg, layout), **(metadata or {})}
     for key in drop_metadata:
         props.pop(key, None)
     helper.set_model_props(model, props)
@@ -173,8 +176,8 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 def reference_step(
     policy: GruPolicy, obs: np.ndarray, prev_action: np.ndarray, h: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The fixture network in numpy for one step: (logits [B, 4, 5], h_out [1, B, H]) from obs [B, 5],
-    prev_action [B, 4] and h [1, B, H] (ONNX GRU equations with linear_before_reset = 1)."""
+    """The fixture network in numpy for one step: (logits [B, heads, levels], h_out [1, B, H]) from obs [B, obs],
+    prev_action [B, heads] and h [1, B, H] (ONNX GRU equations with linear_before_reset = 1)."""
     x = np.concatenate([obs, prev_action], axis=1).astype(np.float64)
     h0 = h[0].astype(np.float64)
     H = policy.hidden
@@ -185,7 +188,8 @@ def reference_step(
     n = np.tanh(gx[:, 2 * H :] + r * gh[:, 2 * H :])
     h1 = (1.0 - z) * n + z * h0
     logits = h1 @ policy.W_out.T.astype(np.float64) + policy.b_out
-    return logits.reshape(-1, ACTION_HEADS, ACTION_LEVELS), h1[None]
+    heads = prev_action.shape[1]
+    return logits.reshape(-1, heads, logits.shape[1] // heads), h1[None]
 
 
 def corrupt_copy(source: str | Path, target: str | Path, keep_bytes: int = 200) -> Path:

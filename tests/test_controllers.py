@@ -530,7 +530,7 @@ def test_onnx_feeds_back_its_recurrent_state(cfg: KurlConfig, tmp_path: Path) ->
         ({"beta": "2"}, "beta"),
         ({"zoom_max": "300"}, "zoom_max"),
         ({"control_period_s": "0.05"}, "control_period_s"),
-        ({"policy_layout": "kurl-paper-v0"}, "policy_layout"),
+        ({"policy_layout": "kurl-paper-v0"}, "policy layout 'kurl-paper-v0' is not one"),
         ({"obs_names": "x,y,z,area,f"}, "obs_names"),
         ({"action_axes": "yaw,pitch,roll,zoom"}, "action_axes"),
         ({"action_levels": "3"}, "action_levels"),
@@ -612,3 +612,36 @@ def test_onnx_falls_back_only_while_output_is_not_finite(cfg: KurlConfig, tmp_pa
     state = world.camera_state()
     controller.step(state, world.uav_state())
     assert not controller.fallback_active and controller.fallbacks == 20
+
+
+def test_a_residual_layout_policy_flies_the_kalman_pid_plus_its_residual(cfg: KurlConfig, tmp_path: Path) -> None:
+    # One controller runs any layout it knows: a kurl_plus policy pinned at its middle levels commands exactly what the
+    # Kalman-PID commands on the same frames; pinned at its outer levels, that plus the levels' residuals.
+    from kurl_msgs.layout import KALMAN_RESIDUAL, action_setpoint
+
+    states = frames(cfg, 24)
+    for pinned, label in ((KALMAN_RESIDUAL.hold_index, "hold"), (np.array([4, 0, 3]), "residual")):
+        bias = np.zeros((KALMAN_RESIDUAL.heads, KALMAN_RESIDUAL.n_levels))
+        bias[np.arange(KALMAN_RESIDUAL.heads), pinned] = 50.0
+        policy = build_gru_policy(tmp_path / f"{label}.onnx", cfg, layout=KALMAN_RESIDUAL, weight_scale=0.1,
+                                  logit_bias=bias)  # fmt: skip
+        controller = OnnxPolicyController(cfg, policy.path)
+        assert controller.layout is KALMAN_RESIDUAL
+        reference = KalmanController(cfg)
+        controller.reset(states[0], None)
+        reference.reset(states[0], None)
+        for s in states:
+            decision = controller.step(s, None)
+            prior = reference.step(s, None).setpoint
+            assert controller.last_action.tolist() == pinned.tolist()
+            want = action_setpoint(KALMAN_RESIDUAL, pinned[None], s.gimbal[None], prior[None], cfg)[0]
+            np.testing.assert_allclose(decision.setpoint, want, rtol=0, atol=1e-9)
+        assert label == "residual" or np.allclose(want, prior)
+
+
+def test_a_policy_whose_observation_does_not_match_its_layout_is_refused(cfg: KurlConfig, tmp_path: Path) -> None:
+    from kurl_msgs.layout import KALMAN_RESIDUAL
+
+    policy = build_gru_policy(tmp_path / "short.onnx", cfg, layout=KALMAN_RESIDUAL, obs_dim=5)
+    with pytest.raises(ModelError, match=r"obs: shape .* the contract wants \[batch, 13\]"):
+        OnnxPolicyController(cfg, policy.path)

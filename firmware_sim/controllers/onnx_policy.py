@@ -1,9 +1,12 @@
-"""The trained KURL policy, run with ONNX Runtime, with its recurrent state kept on board.
+"""A trained policy (kurl, kurl_plus, ...), run with ONNX Runtime, with its recurrent state kept on board.
 
-Contract (kurl_msgs.layout): inputs obs [B, 5], prev_action [B, 4] (the previous action as -2..2, zeros after a
-reset) and h_in [layers, B, hidden]; outputs logits [B, 4, 5] and h_out. Each step feeds h_out back as the
-next h_in, takes the argmax of every head (deterministic), and adds the increments to the MEASURED gimbal
-state, as the paper does ("the camera state at time t-1 is added with increments").
+Contract (kurl_msgs.layout): the model's metadata names its PolicyLayout; inputs obs [B, layout.obs_dim],
+prev_action [B, heads] (the previous action's level minus the holding level, zeros after a reset) and h_in
+[layers, B, hidden]; outputs logits [B, heads, levels] and h_out. Each step builds exactly the layout's observation,
+feeds h_out back as the next h_in, takes the argmax of every head (deterministic) and decodes it as the layout says:
+the paper's increments on the MEASURED gimbal state ("the camera state at time t-1 is added with increments"), or
+residuals on the Kalman-PID's setpoint (that controller then runs every step as the policy's prior). A model whose
+layout this build does not know is refused at load.
 
 Everything that can be wrong with a model file is found when it is loaded and raised as `ModelError`: a missing
 or unreadable file, metadata that does not match this configuration, inputs or outputs of the wrong names,
@@ -28,9 +31,7 @@ from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.layout import (
     ACTION_HEADS,
-    ACTION_LEVELS,
     LEVEL_OFFSET,
-    OBS_DIM,
     ONNX_INPUT_HIDDEN,
     ONNX_INPUT_OBS,
     ONNX_INPUT_PREV_ACTION,
@@ -38,8 +39,14 @@ from kurl_msgs.layout import (
     ONNX_NUMERIC_META_KEYS,
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
+    PAPER,
+    PolicyInputs,
+    PolicyLayout,
     action_increment_of_one,
+    action_setpoint,
+    build_observation,
     contract_metadata,
+    layout_of,
     observation_of_one,
 )
 from kurl_msgs.wire import CameraState, ControllerId, UavState
@@ -54,7 +61,11 @@ class ModelError(RuntimeError):
 def metadata_mismatches(metadata: dict[str, str], cfg: KurlConfig) -> list[str]:
     """Every way `metadata` disagrees with this build and configuration; empty when it fits."""
     problems = [f"metadata key {key!r} is missing" for key in ONNX_META_KEYS if key not in metadata]
-    for key, want in contract_metadata(cfg).items():
+    try:
+        layout = layout_of(metadata)
+    except KeyError as exc:
+        return [*problems, str(exc).strip("'\"")]
+    for key, want in contract_metadata(cfg, layout).items():
         if key not in metadata:
             continue
         have = metadata[key]
@@ -98,8 +109,9 @@ def graph_ports(session: ort.InferenceSession) -> tuple[list[GraphPort], list[Gr
     return ports(session.get_inputs()), ports(session.get_outputs())
 
 
-def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort]) -> tuple[list[str], tuple[int, int] | None]:
-    """Check the graph's inputs and outputs (see graph_ports) against the contract.
+def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort], layout: PolicyLayout = PAPER
+                  ) -> tuple[list[str], tuple[int, int] | None]:
+    """Check the graph's inputs and outputs (see graph_ports) against the contract of `layout`.
 
     Returns (problems, (layers, hidden) of the recurrent state, or None if it could not be determined).
     """
@@ -130,11 +142,11 @@ def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort]) -> tuple[li
                 return
 
     if ONNX_INPUT_OBS in by_name_in:
-        expect(by_name_in[ONNX_INPUT_OBS], (OBS_DIM,))
+        expect(by_name_in[ONNX_INPUT_OBS], (layout.obs_dim,))
     if ONNX_INPUT_PREV_ACTION in by_name_in:
-        expect(by_name_in[ONNX_INPUT_PREV_ACTION], (ACTION_HEADS,))
+        expect(by_name_in[ONNX_INPUT_PREV_ACTION], (layout.heads,))
     if ONNX_OUTPUT_LOGITS in by_name_out:
-        expect(by_name_out[ONNX_OUTPUT_LOGITS], (ACTION_HEADS, ACTION_LEVELS))
+        expect(by_name_out[ONNX_OUTPUT_LOGITS], (layout.heads, layout.n_levels))
 
     hidden_shape = None
     if ONNX_INPUT_HIDDEN in by_name_in:
@@ -175,7 +187,7 @@ def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlCon
     """A setpoint change expressed in the policy's action units (-2..2 per head), the inverse of
     kurl_msgs.layout.action_increment, rounded and clipped. Lets the policy's memory know where a fallback
     step moved the camera."""
-    half = ACTION_LEVELS // 2
+    half = LEVEL_OFFSET
     delta = np.asarray(setpoint, dtype=np.float64) - gimbal
     delta[1] = wrap_deg(delta[1])
     units = np.empty(ACTION_HEADS)
@@ -208,10 +220,12 @@ class OnnxPolicyController:
         except Exception as exc:  # onnxruntime raises its own types for unreadable, truncated or invalid files
             raise ModelError(f"cannot load policy {self.model_path}: {exc}") from exc
         problems = metadata_mismatches(self.metadata, cfg)
-        io_problems, hidden_shape = io_mismatches(inputs, outputs)
-        problems += io_problems
         if problems:
             raise ModelError(f"policy {self.model_path} does not fit this controller: " + "; ".join(problems))
+        self.layout = layout_of(self.metadata)
+        io_problems, hidden_shape = io_mismatches(inputs, outputs, self.layout)
+        if io_problems:
+            raise ModelError(f"policy {self.model_path} does not fit this controller: " + "; ".join(io_problems))
         assert hidden_shape is not None  # io_mismatches reports a problem whenever it cannot tell
         self.hidden_shape = (hidden_shape[0], 1, hidden_shape[1])
         self.fallback = fallback or KalmanController(cfg)
@@ -219,10 +233,12 @@ class OnnxPolicyController:
         self.fallback_active = False  # the last step was commanded by the fallback
         self.last_fallback_reason = ""
         self.inference_time_s = 0.0  # wall time of the last sess.run (latency is measured, dynamics never are)
-        self.last_logits = np.zeros((ACTION_HEADS, ACTION_LEVELS), dtype=np.float32)
-        self.last_action = np.full(ACTION_HEADS, ACTION_LEVELS // 2)  # indices 0..4 of the last policy step
+        self._hold = tuple(int(i) for i in self.layout.hold_index)
+        self.last_logits = np.zeros((self.layout.heads, self.layout.n_levels), dtype=np.float32)
+        self.last_action = np.array(self._hold)  # level indices of the last policy step
+        self._frames_since_detection = 0  # the residual layout observes it
         self._h = np.zeros(self.hidden_shape, dtype=np.float32)
-        self._prev_action = np.zeros((1, ACTION_HEADS), dtype=np.float32)
+        self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
         self._probe()
 
     @property
@@ -232,13 +248,14 @@ class OnnxPolicyController:
     def _probe(self) -> None:
         """One step on zeros, to catch a model that loads but cannot run or returns other shapes."""
         try:
-            logits, h_out = self._run(np.zeros((1, OBS_DIM), dtype=np.float32))
+            logits, h_out = self._run(np.zeros((1, self.layout.obs_dim), dtype=np.float32))
         except Exception as exc:
             raise ModelError(f"policy {self.model_path} fails on a probe step: {exc}") from exc
-        if logits.shape != (1, ACTION_HEADS, ACTION_LEVELS) or h_out.shape != self.hidden_shape:
+        heads, levels = self.layout.heads, self.layout.n_levels
+        if logits.shape != (1, heads, levels) or h_out.shape != self.hidden_shape:
             raise ModelError(
                 f"policy {self.model_path} returns logits {list(logits.shape)} and h_out {list(h_out.shape)}, "
-                f"the contract wants [1, {ACTION_HEADS}, {ACTION_LEVELS}] and {list(self.hidden_shape)}"
+                f"the contract wants [1, {heads}, {levels}] and {list(self.hidden_shape)}"
             )
 
     def _run(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,23 +269,38 @@ class OnnxPolicyController:
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
         self._h = np.zeros(self.hidden_shape, dtype=np.float32)
-        self._prev_action = np.zeros((1, ACTION_HEADS), dtype=np.float32)
-        self.last_action = np.full(ACTION_HEADS, ACTION_LEVELS // 2)
+        self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
+        self.last_action = np.array(self._hold)
+        self._frames_since_detection = 0
         self.fallback_active = False
         self.fallback.reset(camera_state, uav_state)
 
-    def observation(self, camera_state: CameraState) -> np.ndarray:
-        """The policy's input s_t [1, 5] for this frame."""
+    def observation(self, camera_state: CameraState, prior: Decision | None = None) -> np.ndarray:
+        """The policy's input [1, obs_dim] for this frame (`prior`: the Kalman-PID's decision, for the residual
+        layout)."""
         c = camera_state
-        row = observation_of_one(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), c.zoom, self.cfg.camera)
-        return np.array([row], dtype=np.float32)
+        if self.layout is PAPER:
+            row = observation_of_one(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), c.zoom,
+                                     self.cfg.camera)  # fmt: skip
+            return np.array([row], dtype=np.float32)
+        inputs = PolicyInputs(
+            offset_px=c.target_offset_px[None], area_px=np.array([c.target_area_px]), reported=np.array([c.target_valid]),
+            gimbal=c.gimbal[None], tracker_state=np.array([c.tracker_state]),
+            frames_since_detection=np.array([self._frames_since_detection]),
+            prior_setpoint=np.asarray(prior.setpoint, dtype=np.float64)[None],
+            prior_tracking=np.array([self.fallback.mode != "none"]),
+        )  # fmt: skip
+        return build_observation(self.layout, inputs, self.cfg.camera)
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         # The fallback must know the target's track the moment it is needed, so it watches every frame.
         self.fallback.observe(camera_state, uav_state)
         c = camera_state
+        self._frames_since_detection = 0 if c.target_valid else self._frames_since_detection + 1
+        # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
+        prior = self.fallback.command(c, uav_state) if self.layout.prior == "kalman" else None
         try:
-            logits, h_out = self._run(self.observation(c))
+            logits, h_out = self._run(self.observation(c, prior))
             finite = bool(np.isfinite(logits).all() and np.isfinite(h_out).all())
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
@@ -276,13 +308,17 @@ class OnnxPolicyController:
         if finite:
             self.fallback_active = False
             self.last_logits = logits[0]
-            # argmax of every head (the first of equal maxima, as np.argmax), on floats: four rows of five
+            # argmax of every head (the first of equal maxima, as np.argmax), on floats: a row per head
             action = tuple(row.index(max(row)) for row in self.last_logits.tolist())
             self.last_action = np.array(action)
             self._h = h_out.astype(np.float32, copy=False)
-            self._prev_action = np.array([[a - LEVEL_OFFSET for a in action]], dtype=np.float32)
-            d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action, c.zoom, self.cfg)
-            setpoint = np.array([c.pitch_deg + d_pitch, c.yaw_deg + d_yaw, c.roll_deg + d_roll, c.zoom + d_zoom])
+            self._prev_action = np.array([[a - h for a, h in zip(action, self._hold)]], dtype=np.float32)
+            if prior is None:  # the paper's increments on the measured gimbal
+                d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action, c.zoom, self.cfg)
+                setpoint = np.array([c.pitch_deg + d_pitch, c.yaw_deg + d_yaw, c.roll_deg + d_roll, c.zoom + d_zoom])
+            else:
+                setpoint = action_setpoint(self.layout, np.array([action]), c.gimbal[None],
+                                           np.asarray(prior.setpoint, dtype=np.float64)[None], self.cfg)[0]
             return Decision(setpoint, tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.
@@ -291,6 +327,9 @@ class OnnxPolicyController:
         if not self.fallback_active:
             self.fallback.reset_pointing(c)
         self.fallback_active = True
+        if prior is not None:  # the prior is the fallback's own command: the policy's memory is told "no residual"
+            self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
+            return prior
         decision = self.fallback.command(c, uav_state)
         self._prev_action = increments_as_actions(c.gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
         return decision
