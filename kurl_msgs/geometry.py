@@ -286,3 +286,37 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     area = (0.5 * f * f) * np.abs((u0 - u2) * (v1 - v3) - (u1 - u3) * (v0 - v2))
     corners_front = np.minimum(np.minimum(z0, z1), np.minimum(z2, z3)) > min_depth
     return offset, np.where(corners_front, area, f32(0.0)), visible
+
+
+def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
+    (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] of earth-stabilised cameras at gimbal states
+    [N, 4] (pitch, yaw, roll deg, zoom). The ray's world direction is c0 + (u/f)·c1 + (v/f)·c2 (camera axes as in
+    target_in_image_f32)."""
+    f32 = np.float32
+    rad = np.radians(gimbal_deg[:, :3].astype(f32))
+    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    inv_f = f32(1.0) / (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32))
+    u, v = offset_px[:, 0].astype(f32) * inv_f, offset_px[:, 1].astype(f32) * inv_f
+    dx, dy, dz = (c0[k] + u * c1[k] + v * c2[k] for k in range(3))
+    return np.degrees(np.arctan2(-dz, np.hypot(dx, dy))), np.degrees(np.arctan2(dy, dx))
+
+
+def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
+    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4]; (offset_px [N, 2] float32, in_front [N])."""
+    f32 = np.float32
+    rad = np.radians(gimbal_deg[:, :3].astype(f32))
+    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    p, y = np.radians(pitch_deg.astype(f32)), np.radians(yaw_deg.astype(f32))
+    cp = np.cos(p)
+    d = (cp * np.cos(y), cp * np.sin(y), -np.sin(p))
+    depth = c0[0] * d[0] + c0[1] * d[1] + c0[2] * d[2]
+    min_depth = f32(MIN_DEPTH_M)
+    scale = (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32)) / np.maximum(depth, min_depth)
+    offset = np.empty((pitch_deg.shape[0], 2), dtype=f32)
+    offset[:, 0] = (c1[0] * d[0] + c1[1] * d[1] + c1[2] * d[2]) * scale
+    offset[:, 1] = (c2[0] * d[0] + c2[1] * d[1] + c2[2] * d[2]) * scale
+    return offset, depth > min_depth

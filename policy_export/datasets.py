@@ -25,7 +25,8 @@ from sim_bridge.render import CameraView
 
 
 def sample_views(n: int, cfg: KurlConfig, rng: np.random.Generator) -> tuple[list[CameraView], dict[str, np.ndarray]]:
-    """n camera views of the tracking scenario, and their states (uav_pos, target_pos, gimbal, ...) as arrays."""
+    """n camera views of the tracking scenario, and their states (uav_pos, target_pos, the gimbal's encoder angles,
+    ...) as arrays."""
     cam = cfg.camera
     slant = rng.uniform(1000.0, 2200.0, n)
     altitude = np.clip(rng.normal(cfg.uav.altitude_agl_m, 15.0, n), 200.0, 400.0)
@@ -62,8 +63,11 @@ def sample_views(n: int, cfg: KurlConfig, rng: np.random.Generator) -> tuple[lis
                         visibility_m=float(visibility[i]), defocus_px=float(defocus[i]),
                         blur_direction_deg=float(rng.uniform(0.0, 180.0)), target_size_m=size) for i in range(n)]
     _, _, visible = geo.target_in_image(target, heading, camera, cam_to_world, zoom, cam)
-    states = {"uav_pos": uav, "target_pos": target, "camera_pitch_deg": pitch, "zoom": zoom, "visible": visible,
-              "slant_range_m": slant, "visibility_m": visibility, "angular_rate_deg_s": rate, "defocus_px": defocus}
+    # the gimbal's encoders read the commanded pointing: the vibration is what they do not see
+    states = {"uav_pos": uav, "target_pos": target, "camera_pitch_deg": pitch, "camera_yaw_deg": yaw,
+              "camera_roll_deg": roll, "zoom": zoom, "visible": visible, "slant_range_m": slant,
+              "visibility_m": visibility, "angular_rate_deg_s": rate, "defocus_px": defocus,
+              "target_heading_rad": heading}
     return views, states
 
 

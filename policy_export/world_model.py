@@ -47,7 +47,7 @@ does): the SRM's and the correction model's small matrix products are much slowe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -57,12 +57,29 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfig
 from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM, apply_action, clamp_gimbal, tracking_reward
+from kurl_msgs.wire import TrackerState
+from policy_export.camera_report import CameraReports, Report
 from policy_export.srm import srm_features
 from sim_bridge.gimbal import CameraVibration
 from sim_bridge.guidance import KinematicUav
 from sim_bridge.target import GroundVehicles
 
-_LOSS_MASK = np.array([0.0, 0.0, 1.0, 0.0, 0.0], dtype=np.float32)  # what survives of the observation in a loss
+_SENSOR_STREAM = 1  # the tracker's random stream: [seed, 1], as the simulator's sensor
+_FRAME_INFO = ("p", "visible", "cle_px", "lost", "tracked", "reported", "tracker_state")  # also as final_* at an end
+
+
+@dataclass
+class _Frame:
+    """One frame of environments `rows` (None: all): the true image, the signal loss, the tracker's report, p, CLE."""
+
+    rows: np.ndarray | None
+    offset: np.ndarray  # [k, 2] the target's centroid from the image centre (truth)
+    area: np.ndarray  # [k] its four-point area (truth)
+    visible: np.ndarray  # [k] the centroid is in the image (truth)
+    lost: np.ndarray  # [k] no video (signal loss)
+    report: Report
+    p: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cle: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -137,6 +154,7 @@ class WorldModel(VectorEnv):
         *,
         srm: Any = None,
         correction: Any = None,
+        detection: Any = None,
         use_srm: bool = True,
         early_termination: bool = True,
         seed: int = 0,
@@ -144,7 +162,8 @@ class WorldModel(VectorEnv):
     ) -> None:
         """`srm`: callable features [N, 5] → p [N] (policy_export.srm.SrmNumpy); `correction`: callable
         (gimbal_state [N, 4], action_idx [N, 4]) → next state [N, 4] within the gimbal's limits
-        (policy_export.correction.CorrectionNumpy).
+        (policy_export.correction.CorrectionNumpy); `detection`: the camera tracker's detection model
+        (policy_export.detection.DetectionNumpy; without one the report is the target whenever it is in the image).
         `early_termination=False` flies every episode to the time limit (evaluation, as the simulator does)."""
         if geometry not in ("fast", "reference"):
             raise ValueError("geometry must be 'fast' or 'reference'")
@@ -153,6 +172,7 @@ class WorldModel(VectorEnv):
         self.scenario = scenario or evaluation_scenario()
         self.srm = srm
         self.correction = correction
+        self.detection = detection
         self.use_srm = use_srm
         self.early_termination = early_termination
         self.geometry = geometry
@@ -213,6 +233,9 @@ class WorldModel(VectorEnv):
         self._lost_table = np.zeros((n, cfg.time.episode_steps + 1), dtype=bool)
         self._steps = np.arange(cfg.time.episode_steps + 1)
         self._rows = np.arange(n)
+        # the camera's tracker and what it holds, with the sensor's own random stream (the world's stays the same)
+        self.reports = CameraReports(n, cfg, self.detection, np.random.default_rng([seed, _SENSOR_STREAM]))
+        self.tracker = self.reports.tracker
         self._r_buffer = np.zeros((max(1, cfg.reward.terminate_window), n))
         self._r_sum = np.zeros(n)
         self._slot = 0
@@ -223,12 +246,10 @@ class WorldModel(VectorEnv):
         if seed is not None:
             self._build(seed)
         self._reset_envs(np.ones(self.num_envs, dtype=bool))
-        offset, area, visible, p = self._look(slice(None))
-        true_obs = self._observation(offset, area, visible, self.gimbal[:, 3])
-        obs = self._withhold(true_obs, self._lost())
-        info = self._info(p, visible, offset, np.zeros(self.num_envs, dtype=bool))
-        info["true_obs"] = true_obs
-        return obs, info
+        frame = self._look(slice(None))
+        info = self._info(frame, np.zeros(self.num_envs, dtype=bool))
+        info["true_obs"] = self._true_observation(frame, self.gimbal[:, 3])
+        return self._observation(frame, self.gimbal[:, 3]), info
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         """New episodes for the environments in `mask` [N] bool."""
@@ -266,8 +287,10 @@ class WorldModel(VectorEnv):
             length[:, 1:] = rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, (k, windows - 1))
         self.loss_start[idx] = start
         self.loss_end[idx] = end = np.where(start >= 0, start + length, -1)
-        steps = self._steps[None, :, None]
-        self._lost_table[idx] = ((steps >= start[:, None, :]) & (steps < end[:, None, :])).any(axis=2)
+        lost = np.zeros((k, self._steps.size), dtype=bool)
+        for w in range(windows):  # one window at a time: an any() over a short last axis is ~8x slower
+            lost |= (self._steps >= start[:, w:w + 1]) & (self._steps < end[:, w:w + 1])
+        self._lost_table[idx] = lost
         # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
         pitch, yaw = geo.look_angles(self.target_pos[idx] - self._camera_pos(idx))
         if sc.aim_error_deg > 0:
@@ -279,6 +302,7 @@ class WorldModel(VectorEnv):
             zoom = np.where(rng.random(k) < sc.start_zoom_prob, np.exp(rng.uniform(lo, hi, k)), zoom)
         start_state = np.stack([pitch, yaw, np.zeros(k), zoom], axis=-1)
         self.gimbal[idx] = clamp_gimbal(start_state, cfg.gimbal, cfg.camera)
+        self.reports.designate(idx, self.gimbal[idx])  # the operator's box at the image centre, as the simulator
         for sl, vibration in self._vibrations:
             vibration.reset(mask[sl])
         self.vib[idx] = 0.0
@@ -309,8 +333,8 @@ class WorldModel(VectorEnv):
     def _camera_pos(self, idx: np.ndarray | slice) -> np.ndarray:
         return geo.camera_position_f32(self.uav_pos[idx], self.uav_att[idx], self.cfg.camera.mount_offset_body_m)
 
-    def _look(self, idx: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """What the camera sees in environments `idx`: (offset_px, area_px, visible, p)."""
+    def _look(self, idx: np.ndarray | slice) -> _Frame:
+        """What the camera sees in environments `idx`, and what its tracker reports of it."""
         cam = self.cfg.camera
         gimbal = self.gimbal[idx]
         pointing = gimbal[:, :3] + self.vib[idx]
@@ -323,38 +347,54 @@ class WorldModel(VectorEnv):
             cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
             offset, area, visible = geo.target_in_image(target_pos, self.target_heading[idx], cam_pos, cam_to_world,
                                                         gimbal[:, 3], cam)
-        p = self._recognition(target_pos, gimbal, visible, idx)
-        return offset, area, visible, p
+        lost = self._lost(idx)
+        if self.detection is None:  # a tracker that sees the target whenever it is in the image
+            seen = visible & ~lost
+            report = Report(seen, offset, area, seen)
+        else:
+            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, target_pos)
+        frame = _Frame(None if isinstance(idx, slice) else idx, offset, area, visible, lost, report)
+        frame.p = self._recognition(target_pos, gimbal, visible, report.tracked, idx)
+        if self.detection is not None:  # the centre of the target's image: the blob's mean offset from the centroid
+            px_per_m = self._focal_per_zoom * gimbal[:, 3] / np.linalg.norm(target_pos - cam_pos, axis=1)
+            centre = offset + px_per_m[:, None] * self.detection.centroid_offset_m
+            frame.cle = np.hypot(centre[:, 0], centre[:, 1])
+        else:
+            frame.cle = np.hypot(offset[:, 0], offset[:, 1])
+        return frame
 
-    def _recognition(self, target_pos: np.ndarray, gimbal: np.ndarray, visible: np.ndarray,
+    def _recognition(self, target_pos: np.ndarray, gimbal: np.ndarray, visible: np.ndarray, tracked: np.ndarray,
                      idx: np.ndarray | slice) -> np.ndarray:
+        """The SRM's p where the tracker has the target (p̄ is computed on its blob), else 0."""
         if self.srm is None:
             return np.zeros(visible.shape[0])
         features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
-        return np.where(visible, self.srm(features), 0.0)
+        return np.where(tracked, self.srm(features), 0.0)
 
     def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Whether the signal is lost at each environment's current step."""
         return self._lost_table[self._rows[idx], self.t[idx]]
 
-    def _observation(self, offset: np.ndarray, area: np.ndarray, visible: np.ndarray, zoom: np.ndarray) -> np.ndarray:
-        """kurl_msgs.layout.make_observation of the true image [N, 5] float32 (without its per-call conversions)."""
-        cam = self.cfg.camera
-        obs = np.empty((visible.shape[0], OBS_DIM), dtype=np.float32)
-        obs[:, 0] = np.where(visible, offset[:, 0] * np.float32(1.0 / cam.image_width_px), 0.0)
-        obs[:, 1] = np.where(visible, offset[:, 1] * np.float32(1.0 / cam.image_height_px), 0.0)
-        obs[:, 2] = zoom * (1.0 / cam.zoom_max)
-        obs[:, 3] = np.where(visible, area * np.float32(1.0 / (cam.image_width_px * cam.image_height_px)), 0.0)
-        obs[:, 4] = visible
-        return obs
+    def _true_observation(self, frame: _Frame, zoom: np.ndarray) -> np.ndarray:
+        """kurl_msgs.layout.make_observation of the true image [k, 5] float32 (a perfect tracker's report, for a
+        privileged critic and the reward's r_v)."""
+        return self._make_observation(frame.offset, frame.area, frame.visible, zoom)
 
-    @staticmethod
-    def _withhold(true_obs: np.ndarray, lost: np.ndarray) -> np.ndarray:
-        """The tracker's report: [0, 0, z/zmax, 0, 0] where the signal is lost (a copy only when needed)."""
-        if not lost.any():
-            return true_obs
-        obs = true_obs.copy()
-        obs[lost] *= _LOSS_MASK
+    def _observation(self, frame: _Frame, zoom: np.ndarray) -> np.ndarray:
+        """The policy's observation [k, 5] float32: the tracker's report ([0, 0, z/zmax, 0, 0] without a detection)."""
+        r = frame.report
+        return self._make_observation(r.centroid, r.area, r.reported, zoom)
+
+    def _make_observation(self, offset: np.ndarray, area: np.ndarray, seen: np.ndarray, zoom: np.ndarray
+                          ) -> np.ndarray:
+        """kurl_msgs.layout.make_observation [k, 5] float32 (without its per-call conversions)."""
+        cam = self.cfg.camera
+        obs = np.empty((seen.shape[0], OBS_DIM), dtype=np.float32)
+        obs[:, 0] = np.where(seen, offset[:, 0] * np.float32(1.0 / cam.image_width_px), 0.0)
+        obs[:, 1] = np.where(seen, offset[:, 1] * np.float32(1.0 / cam.image_height_px), 0.0)
+        obs[:, 2] = zoom * (1.0 / cam.zoom_max)
+        obs[:, 3] = np.where(seen, area * np.float32(1.0 / (cam.image_width_px * cam.image_height_px)), 0.0)
+        obs[:, 4] = seen
         return obs
 
     # -- stepping ------------------------------------------------------------------------------------------------
@@ -385,43 +425,42 @@ class WorldModel(VectorEnv):
         for sl, vibration in self._vibrations:
             self.vib[sl] = vibration.step(dt)
         self.t += 1
-        offset, area, visible, p = self._look(slice(None))
-        # the paper's reward on the true image (module docstring), its running sum over the last window of steps
-        true_obs = self._observation(offset, area, visible, self.gimbal[:, 3])
-        reward = tracking_reward(true_obs, p, self._m, self._n)
+        frame = self._look(slice(None))
+        # the paper's reward: r_k on the tracker's blob, r_v on the true image (module docstring); its running sum
+        true_obs = self._true_observation(frame, self.gimbal[:, 3])
+        reward = tracking_reward(true_obs, frame.p, self._m, self._n)
         self._r_sum += reward - self._r_buffer[self._slot]
         self._r_buffer[self._slot] = reward
         self._slot = (self._slot + 1) % self._r_buffer.shape[0]
         terminated = (self._r_sum < cfg.reward.terminate_below) if self.early_termination else np.zeros(n, dtype=bool)
         truncated = (self.t >= cfg.time.episode_steps) & ~terminated
-        lost = self._lost()
-        obs = self._withhold(true_obs, lost)
-        cle = np.hypot(offset[:, 0], offset[:, 1])
+        obs = self._observation(frame, self.gimbal[:, 3])
         done = terminated | truncated
-        info = {"p": p, "visible": visible, "cle_px": cle, "lost": lost, "done": done, "true_obs": true_obs}
+        info = self._info(frame, done)
+        info["true_obs"] = true_obs
         if done.any():
-            info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(), final_lost=lost.copy(),
-                        final_p=p.copy(), final_visible=visible.copy(), final_cle_px=cle.copy())
+            info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(),
+                        **{f"final_{key}": info[key].copy() for key in _FRAME_INFO})
             self._reset_envs(done)
             idx = np.flatnonzero(done)
-            offset0, area0, visible0, p0 = self._look(idx)
-            lost[idx] = self._lost(idx)
-            if obs is true_obs:
-                obs = obs.copy()
-            true_obs[idx] = self._observation(offset0, area0, visible0, self.gimbal[idx, 3])
-            obs[idx] = self._withhold(true_obs[idx], lost[idx])
-            p[idx], visible[idx], cle[idx] = p0, visible0, np.hypot(offset0[:, 0], offset0[:, 1])
-        info["zoom"] = self.gimbal[:, 3].copy()
-        info["step"] = self.t.copy()
-        info["tracked"] = visible & ~lost  # the camera's report is the target
+            first = self._look(idx)
+            zoom = self.gimbal[idx, 3]
+            true_obs[idx] = self._true_observation(first, zoom)
+            obs[idx] = self._observation(first, zoom)
+            for key, values in self._info(first, done[idx]).items():
+                info[key][idx] = values
         return obs, reward, terminated, truncated, info
 
-    def _info(self, p: np.ndarray, visible: np.ndarray, offset: np.ndarray, done: np.ndarray) -> dict[str, Any]:
-        """Truth of the returned observation (a new episode's first where `done`)."""
+    def _info(self, frame: _Frame, done: np.ndarray) -> dict[str, Any]:
+        """Truth and report of the returned observation (a new episode's first where `done`)."""
+        idx = frame.rows if frame.rows is not None else slice(None)
         return {
-            "p": p, "visible": visible, "cle_px": np.hypot(offset[:, 0], offset[:, 1]), "zoom": self.gimbal[:, 3].copy(),
-            "lost": self._lost(), "step": self.t.copy(), "done": done, "tracked": visible & ~self._lost(),
-        }
+            "p": frame.p, "visible": frame.visible, "cle_px": frame.cle, "lost": frame.lost,
+            "tracked": frame.report.tracked, "reported": frame.report.reported,
+            "tracker_state": self.tracker.state[idx].copy() if self.detection is not None
+            else np.where(frame.report.reported, int(TrackerState.TRACKING), int(TrackerState.COASTING)),
+            "zoom": self.gimbal[idx, 3].copy(), "step": self.t[idx].copy(), "done": done,
+        }  # fmt: skip
 
     def close_extras(self, **kwargs: Any) -> None:
         pass

@@ -109,8 +109,12 @@ def test_signal_loss_withholds_the_target_but_not_the_truth():
         if lost:
             np.testing.assert_array_equal(obs[:, [0, 1, 3, 4]], 0.0)
             np.testing.assert_allclose(obs[:, 2], 0.125)
-            assert (reward > 0).all()  # paid for keeping it in view during the loss
-            assert (info["true_obs"][:, 4] == 1).all()  # what a privileged critic may see
+            # no frames, no recognition (r_k = 0), but r_v of the true image: paid for keeping it in view
+            true = info["true_obs"]
+            np.testing.assert_allclose(reward, -0.1 * np.hypot(true[:, 0], true[:, 1]), rtol=1e-5, atol=1e-7)
+            assert (reward > -0.01).all()
+            assert (true[:, 4] == 1).all()  # what a privileged critic may see
+            assert not info["tracked"].any() and (info["p"] == 0).all()
         else:
             assert (obs[:, 4] == 1).all()
             np.testing.assert_array_equal(info["true_obs"], obs)

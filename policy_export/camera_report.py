@@ -1,0 +1,147 @@
+"""What the camera's tracker reports in the world model, one frame at a time: the simulator's side of the tracker.
+
+The track (prediction, gate, binning, α-β update, states) is policy_export.tracker_model's and reads no truth. This
+module is where the truth meets it, as the rendered pixels meet the real tracker in the full simulator:
+
+* No frame (a signal loss): a miss.
+* A frame: the gate is read only if the prediction is in front of the camera and the gate holds image pixels. The
+  detection model (policy_export.detection) gives P(the vehicle), P(something else) for this gate and this geometry; a
+  vehicle whose centroid lies more than `GATE_REACH` vehicle lengths outside the gate is not in the pixels read.
+* A track that holds something else (clutter it took, a static ground object) keeps it while the object is in its
+  gate and the detector finds it again (the model's hold probability); only otherwise is the frame drawn afresh.
+* The report: the vehicle's centroid and area from the report model (around the geometric centroid and four-point
+  area), or the other object's pixel and the track's expected area; the track is updated with it. Nothing: a miss.
+
+`tracked` (the report is the vehicle) is the frame's score, as sim_bridge.simulator scores the real tracker's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import KurlConfig
+from policy_export.detection import detection_features
+from policy_export.tracker_model import TrackerModel
+
+GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
+
+
+@dataclass
+class Report:
+    """The tracker's report on one frame of environments `rows` (None: all)."""
+
+    reported: np.ndarray  # [k] a detection (the observation's flag f)
+    centroid: np.ndarray  # [k, 2] its centroid, px from the image centre
+    area: np.ndarray  # [k] px
+    tracked: np.ndarray  # [k] the detection is the vehicle
+
+
+class CameraReports:
+    """The trackers of N environments and what they hold; draws each frame's outcome with its own random stream."""
+
+    def __init__(self, n: int, cfg: KurlConfig, detection: object, rng: np.random.Generator) -> None:
+        self.cfg, self.detection, self.rng = cfg, detection, rng
+        self.tracker = TrackerModel(n, cfg.camera)
+        self.holds_other = np.zeros(n, dtype=bool)  # the track is on something other than the vehicle ...
+        self.other_pos = np.zeros((n, 3))  # ... at this ground point
+        cam = cfg.camera
+        self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
+        self.rows = np.arange(n)
+
+    def designate(self, idx: np.ndarray, gimbal: np.ndarray) -> None:
+        self.tracker.designate(idx, gimbal)
+        self.holds_other[idx] = False
+
+    def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
+              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray) -> Report:
+        """One frame of environments `idx`: the gimbal's encoder states [k, 4], the vehicle's true image (centroid
+        [k, 2], four-point area [k]), the signal loss [k], the camera's position [k, 3] and true pointing [k, 3]
+        (vibration included), the vehicle's position [k, 3]."""
+        k = lost.shape[0]
+        report = Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
+                        np.zeros(k, dtype=bool))
+        rows = self.rows[idx]
+        if lost.any():
+            self.tracker.no_frame(rows[lost])
+        framed = np.flatnonzero(~lost)
+        if framed.size == 0:
+            return report
+        if framed.size == k:  # the usual case: every environment has a frame (no copies)
+            sub, local = idx, slice(None)
+        else:
+            sub, local = rows[framed], framed
+        self._read(sub, local, gimbal[local], offset[local], area[local], cam_pos[local], pointing[local],
+                   target_pos[local], report)
+        return report
+
+    def _read(self, sub: np.ndarray | slice, local: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray,
+              area: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
+              report: Report) -> None:
+        """The frames of tracks `sub` (rows `local` of `report`) that have video."""
+        tracker, det, cfg = self.tracker, self.detection, self.cfg
+        centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal)
+        gate, binning, valid = tracker.gate(sub, centroid, front, sigma_px, length)
+        slant = np.linalg.norm(target_pos - cam_pos, axis=1)
+        features = detection_features(gimbal[:, 3], slant, length, gate, binning, offset,
+                                      tracker.focal_per_zoom, self.half, cfg.target.length_m)
+        p_vehicle, p_other = det.outcome_probabilities(features)
+        p_vehicle = np.where(valid & (features[:, 4] > -GATE_REACH), p_vehicle, 0.0)
+        u = self.rng.random(gimbal.shape[0])
+        vehicle = u < p_vehicle
+        other = ~vehicle & valid & (u < p_vehicle + p_other)
+        other_px = np.zeros((gimbal.shape[0], 2))
+        holds = self.holds_other[sub]
+        if holds.any():  # a track on something else keeps it while it is in the gate and found again
+            h = np.flatnonzero(holds & valid)
+            seen, inside = self._project(self.other_pos[self.rows[sub][h]], cam_pos[h], pointing[h], gimbal[h, 3],
+                                         gate[h])
+            kept = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
+            vehicle[h[kept]], other[h[kept]], other_px[h[kept]] = False, True, seen[kept]
+            fresh = other.copy()
+            fresh[h[kept]] = False
+        else:
+            fresh = other
+        if fresh.any():  # something else in the gate took the track: a point of the gate, a ground object
+            f = np.flatnonzero(fresh)
+            pixel = self.rng.uniform(gate[f, :2], gate[f, 2:]) - np.array(self.half)
+            other_px[f] = pixel
+            ground = _ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3], cfg)
+            self.other_pos[self.rows[sub][f]] = ground
+        rows_sub = self.rows[sub]
+        self.holds_other[rows_sub[vehicle]] = False
+        self.holds_other[rows_sub[other]] = True
+        seen_any = vehicle | other
+        out_centroid = other_px.astype(np.float32)
+        out_area = np.where(np.isnan(expected_area), area, expected_area).astype(np.float32)
+        if vehicle.any():
+            v = np.flatnonzero(vehicle)
+            noise = self.rng.standard_normal((v.size, 3))
+            px_per_m = tracker.focal_per_zoom * gimbal[v, 3] / slant[v]
+            out_centroid[v] = det.centroid(offset[v], px_per_m, noise[:, :2])
+            out_area[v] = det.area(area[v], binning[v], noise[:, 2])
+        detected = np.flatnonzero(seen_any)
+        tracker.update(rows_sub[detected], out_centroid[detected], out_area[detected], gimbal[detected])
+        tracker.missed(rows_sub[~seen_any])
+        report.reported[local], report.tracked[local] = seen_any, vehicle
+        report.centroid[local], report.area[local] = out_centroid, np.where(seen_any, out_area, 0.0)
+
+    def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
+                 gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ground points [h, 3] in the image (px from its centre) and whether they lie in the gates [h, 4]."""
+        cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
+        offset, front = geo.project(geo.world_to_camera(points, cam_pos, cam_to_world), zoom, self.cfg.camera)
+        x, y = offset[:, 0] + self.half[0], offset[:, 1] + self.half[1]
+        inside = front & (x >= gate[:, 0]) & (x < gate[:, 2]) & (y >= gate[:, 1]) & (y < gate[:, 3])
+        return offset, inside
+
+
+def _ground_points(pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
+                   cfg: KurlConfig) -> np.ndarray:
+    """The ground points [f, 3] seen at pixel offsets [f, 2] (a point far down the ray where it misses the ground)."""
+    cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
+    ray = geo.pixel_ray(pixel, zoom, cam_to_world, cfg.camera)
+    ground, valid = geo.ground_intersection(cam_pos, ray)
+    return np.where(valid[:, None], ground, cam_pos + 1e4 * ray)

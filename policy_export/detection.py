@@ -1,0 +1,338 @@
+"""The detection model: a model of the camera's tracker (sim_bridge.tracker.CameraTracker), used only by the world model.
+
+The world model has no pixels: it stands in for the simulator, so it may use the geometry the simulator knows (the
+vehicle's range, its projected centroid and four-point area). What it must reproduce is what the camera's tracker does
+with the pixels that geometry would give: whether its report on a frame is the vehicle, something else or nothing,
+and, when it is the vehicle, the centroid and area it reports. The tracker's own state (its prediction, gate and
+binning) is not modelled but run (policy_export.tracker_model); this model gives the outcome of one frame given it.
+
+Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset):
+  * P(report = vehicle), P(report = something else) | features: a small network, three-way softmax (vehicle, other,
+    none), cross-entropy, torch to fit, numpy forward (DetectionNumpy) for the world model's thousands of frames.
+  * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + Gaussian residual.
+  * The reported centroid: the geometric centroid plus a fixed offset and a Gaussian error, both in metres at the
+    vehicle (pixels per metre = focal / slant range): the dark blob is the body and its shadow, above the ground point.
+  * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
+
+Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
+fit scores again: the gate's size and the camera's pitch added nothing once these are in):
+  ln(L/b): the vehicle's length L = length·focal/range in the pixels the detector reads (binning b);
+  ln n: the pixels read (the CFAR threshold grows with them);
+  known: whether the track has measured the vehicle's size (a new track searches for a blob of unknown size);
+  ln(L_pred/L): the track's expected length over the vehicle's (known tracks; the association's size test);
+  margin/L: the vehicle's centroid from the gate's nearest edge, in vehicle lengths (negative outside).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from kurl_msgs.config import KurlConfig
+from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
+
+TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
+OUTCOMES = 3
+MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
+FEATURE_NAMES = ("ln_length_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin")
+# the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
+FEATURE_SETS = {
+    "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
+    "the SRM's camera state": ("ln_range", "pitch", "ln_zoom"),
+    "target size, pixels read, known": FEATURE_NAMES[:3],
+    "chosen": FEATURE_NAMES,
+    "chosen + gate size, pitch": (*FEATURE_NAMES, "ln_gate", "pitch"),
+}
+
+
+def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, predicted_length_px: np.ndarray,
+                       gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray, focal_per_zoom: float,
+                       half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
+    """The model's input [N, 5] float32 (module docstring). `predicted_length_px` is NaN where the track has not
+    measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in absolute pixels; `centroid_px` [N, 2] is the
+    vehicle's geometric centroid from the image centre."""
+    f32 = np.float32
+    out = np.empty((zoom.shape[0], len(FEATURE_NAMES)), dtype=f32)
+    length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
+    b = binning.astype(f32)
+    gate = gate.astype(f32)
+    x0, y0, x1, y1 = gate[:, 0], gate[:, 1], gate[:, 2], gate[:, 3]
+    out[:, 0] = np.log(length / b)
+    out[:, 1] = np.log(np.maximum((x1 - x0) * (y1 - y0) / (b * b), f32(1.0)))
+    known = ~np.isnan(predicted_length_px)
+    out[:, 2] = known
+    out[:, 3] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
+    x = centroid_px[:, 0].astype(f32) + f32(half_size_px[0])
+    y = centroid_px[:, 1].astype(f32) + f32(half_size_px[1])
+    margin = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
+    out[:, 4] = np.clip(margin / length, -MARGIN_CLIP, MARGIN_CLIP)
+    return out
+
+
+def _usable(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The frames that read a gate, without the tracks that started on something else (the world model keeps a
+    track on something else apart: policy_export.camera_report)."""
+    return ~np.isnan(data["gate_x0"]) & ~(np.isfinite(data["predicted_length_px"]) & (data["primed_on_target"] == 0))
+
+
+def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Every candidate feature of a detection data set's usable frames (by name, [M] float32 each) and the outcome
+    [M] (TARGET, OTHER or NOTHING)."""
+    from kurl_msgs import geometry as geo
+
+    cam = cfg.camera
+    keep = _usable(data)
+    gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
+    zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
+    chosen = detection_features(
+        zoom, slant, data["predicted_length_px"][keep], gate, data["binning"][keep],
+        np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], float(geo.focal_px(1.0, cam)),
+        (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
+    )  # fmt: skip
+    columns = {name: chosen[:, i] for i, name in enumerate(FEATURE_NAMES)}
+    length = cfg.target.length_m * geo.focal_px(zoom, cam) / slant
+    half = 0.5 * np.minimum(gate[:, 2] - gate[:, 0], gate[:, 3] - gate[:, 1])
+    extra = {"ln_zoom": np.log(zoom), "ln_range": np.log(slant), "pitch": data["camera_pitch_deg"][keep] / 30.0,
+             "ln_gate": np.log(np.maximum(half, 1.0) / length)}
+    columns |= {k: v.astype(np.float32) for k, v in extra.items()}
+    outcome = np.where(data["label"] == 1, TARGET, np.where(data["reported"] == 1, OTHER, NOTHING))[keep]
+    return columns, outcome.astype(np.int64)
+
+
+class DetectionNetwork(nn.Module):
+    """features [N, F] → logits [N, 3] (vehicle, other, none): 2 hidden ReLU layers; the input normalisation is part of
+    the model."""
+
+    def __init__(self, n_inputs: int, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
+                 hidden: int = 16) -> None:
+        super().__init__()
+        mean = np.zeros(n_inputs) if input_mean is None else np.asarray(input_mean, dtype=np.float64)
+        std = np.ones(n_inputs) if input_std is None else np.maximum(np.asarray(input_std, dtype=np.float64), 1e-6)
+        self.register_buffer("input_mean", torch.tensor(mean, dtype=torch.float32))
+        self.register_buffer("input_std", torch.tensor(std, dtype=torch.float32))
+        self.net = nn.Sequential(nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, OUTCOMES))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net((features - self.input_mean) / self.input_std)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DetectionTrainConfig(FitConfig):
+    epochs: int = 30
+    lr: float = 3e-3
+    holdout_fraction: float = 0.2
+    hidden: int = 16
+
+
+def _scores(p_target: np.ndarray, is_target: np.ndarray) -> dict[str, float]:
+    """Brier score and log-loss of P(vehicle) against what the tracker did."""
+    p = np.clip(p_target, 1e-6, 1 - 1e-6)
+    return {"brier": float(np.mean((p - is_target) ** 2)),
+            "log_loss": float(-np.mean(is_target * np.log(p) + (1 - is_target) * np.log(1 - p)))}  # fmt: skip
+
+
+def _fit_network(x: np.ndarray, y: np.ndarray, hold: np.ndarray, train: np.ndarray, cfg: DetectionTrainConfig,
+                 seed: int) -> tuple[DetectionNetwork, np.ndarray]:
+    """A network on columns x (train rows), its softmax on the held-out rows."""
+    loss = nn.CrossEntropyLoss()
+    model, _, logits = fit(
+        lambda: DetectionNetwork(x.shape[1], x[train].mean(axis=0), x[train].std(axis=0), cfg.hidden),
+        lambda model, xb, yb: loss(model(xb), yb),
+        x=torch.from_numpy(x[train]), y=torch.from_numpy(y[train]), holdout=torch.from_numpy(x[hold]), cfg=cfg,
+        seed=seed,
+    )  # fmt: skip
+    return model, torch.softmax(logits, dim=1).numpy()
+
+
+def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
+                    cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
+                    ) -> tuple[DetectionNetwork, dict[str, Any]]:
+    """Fit the chosen features (and, with `compare`, every alternative of FEATURE_SETS, else zoom alone) on one
+    split; the metrics hold each one's held-out Brier score and log-loss of P(vehicle) and a constant's, over every
+    held-out frame and over those with the vehicle's centroid in the gate."""
+    start = time.perf_counter()
+    hold, train = holdout_split(len(outcome), cfg.holdout_fraction, seed)
+    is_target = (outcome[hold] == TARGET).astype(np.float64)
+    in_gate = columns["margin"][hold] > 0
+    prior = np.full(len(hold), np.mean(outcome[train] == TARGET))
+    scores = {"constant": _scores(prior, is_target), "constant, in the gate": _scores(prior[in_gate], is_target[in_gate])}
+    chosen = None
+    for name, names in FEATURE_SETS.items():
+        if not compare and name not in ("zoom alone", "chosen"):
+            continue
+        x = np.ascontiguousarray(np.stack([columns[c] for c in names], axis=1), dtype=np.float32)
+        model, p = _fit_network(x, outcome, hold, train, cfg, seed)
+        scores[name] = _scores(p[:, TARGET], is_target) | {"other_share_predicted": float(p[:, OTHER].mean())}
+        scores[f"{name}, in the gate"] = _scores(p[in_gate, TARGET], is_target[in_gate])
+        if name == "chosen":
+            chosen = model
+    assert chosen is not None
+    metrics = {"holdout": scores, "outcome_shares": np.bincount(outcome, minlength=OUTCOMES).tolist(),
+               "other_share": float(np.mean(outcome[hold] == OTHER)), **fit_facts(train, hold, start, cfg)}  # fmt: skip
+    return chosen, metrics
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# what the tracker reports of the vehicle, and whether it holds something else
+# ----------------------------------------------------------------------------------------------------------------
+def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray) -> np.ndarray:
+    return np.stack([np.ones_like(ln_area), ln_area, ln_area**2, ln_binning, ln_binning * ln_area], axis=0)
+
+
+def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
+    """Least squares on the frames whose report was the vehicle: the area's coefficients and residual σ, the
+    centroid's offset and σ in metres at the vehicle (x right, y down); and on the frames that took something else,
+    the logistic of holding it the next frame against ln zoom."""
+    from kurl_msgs import geometry as geo
+
+    on = data["label"] == 1
+    ln_area = np.log(np.maximum(data["area_px"][on], 1e-3))
+    basis = _area_basis(ln_area, np.log(data["binning"][on]))
+    ln_reported = np.log(data["reported_area_px"][on])
+    area_coef, *_ = np.linalg.lstsq(basis.T, ln_reported, rcond=None)
+    area_sigma = float(np.std(ln_reported - area_coef @ basis))
+    px_per_m = geo.focal_px(data["zoom"][on], cfg.camera) / data["slant_range_m"][on]
+    error_m = np.c_[data["reported_x_px"][on] - data["centroid_x_px"][on],
+                    data["reported_y_px"][on] - data["centroid_y_px"][on]] / px_per_m[:, None]  # fmt: skip
+    other = np.isfinite(data["relocked"])
+    hold_coef = _logistic(np.log(data["zoom"][other]), data["relocked"][other])
+    return {"area_coef": area_coef, "area_sigma": area_sigma, "centroid_offset_m": error_m.mean(axis=0),
+            "centroid_sigma_m": error_m.std(axis=0), "hold_coef": hold_coef, "n_on_target": int(on.sum()),
+            "n_other": int(other.sum()), "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0}
+
+
+def _logistic(x: np.ndarray, y: np.ndarray, iterations: int = 25) -> np.ndarray:
+    """(a, b) of P(y) = 1 / (1 + exp(-(a + b·x))) by Newton's method (a ridge keeps a separable sample finite)."""
+    coef = np.zeros(2)
+    if x.size == 0:
+        return coef
+    basis = np.c_[np.ones_like(x), x]
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(basis @ coef)))
+        hessian = basis.T @ (basis * (p * (1 - p))[:, None]) + 1e-3 * np.eye(2)
+        coef -= np.linalg.solve(hessian, basis.T @ (p - y) + 1e-3 * coef)
+    return coef
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the frozen model for the world model
+# ----------------------------------------------------------------------------------------------------------------
+class DetectionNumpy:
+    """The detection model with frozen weights, in numpy float32, and the report model.
+
+    `outcome_probabilities(features)` → (P(vehicle), P(something else)) [N]; `area`, `centroid` and `holds` give the
+    report. The network runs feature-major (contiguous rows) with the input normalisation folded into its first layer
+    and the biases on a constant-1 row."""
+
+    def __init__(self, layers: list[np.ndarray], report: dict[str, Any]) -> None:
+        self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
+        self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
+        self.area_coef = self.report["area_coef"]
+        self.area_sigma = float(self.report["area_sigma"])
+        self.centroid_offset_m = self.report["centroid_offset_m"]
+        self.centroid_sigma_m = self.report["centroid_sigma_m"]
+        self.hold_coef = self.report["hold_coef"]
+        self._buffers: dict[int, list[np.ndarray]] = {}
+
+    @classmethod
+    def from_torch(cls, model: DetectionNetwork, report: dict[str, Any]) -> DetectionNumpy:
+        sd = {k: v.detach().double().numpy() for k, v in model.state_dict().items()}
+        mean, std = sd["input_mean"], sd["input_std"]
+        (w1, b1), (w2, b2), (w3, b3) = ((sd[f"net.{i}.weight"], sd[f"net.{i}.bias"]) for i in (0, 2, 4))
+        h1, h2 = w1.shape[0], w2.shape[0]
+        # each layer [outputs (+ the constant 1 passed on), inputs + 1]
+        l1 = np.zeros((h1 + 1, w1.shape[1] + 1))
+        l1[:h1, :-1], l1[:h1, -1], l1[h1, -1] = w1 / std, b1 - w1 @ (mean / std), 1.0
+        l2 = np.zeros((h2 + 1, h1 + 1))
+        l2[:h2, :-1], l2[:h2, -1], l2[h2, -1] = w2, b2, 1.0
+        l3 = np.zeros((OUTCOMES, h2 + 1))
+        l3[:, :-1], l3[:, -1] = w3, b3
+        return cls([l1, l2, l3], report)
+
+    def save(self, path: str | Path) -> None:
+        np.savez(path, **{f"layer{i}": w for i, w in enumerate(self.layers)},
+                 **{f"report_{k}": v for k, v in self.report.items()})  # fmt: skip
+
+    @classmethod
+    def load(cls, path: str | Path) -> DetectionNumpy:
+        with np.load(path) as data:
+            layers = [data[f"layer{i}"] for i in range(sum(1 for k in data.files if k.startswith("layer")))]
+            report = {k.removeprefix("report_"): data[k] for k in data.files if k.startswith("report_")}
+        return cls(layers, report)
+
+    @property
+    def n_inputs(self) -> int:
+        return self.layers[0].shape[1] - 1
+
+    def _scratch(self, n: int) -> list[np.ndarray]:
+        if n not in self._buffers:
+            if len(self._buffers) > 8:
+                self._buffers.clear()
+            self._buffers[n] = [np.empty((self.n_inputs + 1, n), np.float32),
+                                *[np.empty((w.shape[0], n), np.float32) for w in self.layers]]  # fmt: skip
+        return self._buffers[n]
+
+    def outcome_probabilities(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """features [N, F] (detection_features) → (P(vehicle), P(something else)), each [N] float32 (new arrays)."""
+        x, *outs = self._scratch(features.shape[0])
+        np.copyto(x[:-1], features.T)
+        x[-1] = 1.0
+        h = x
+        for w, out in zip(self.layers[:-1], outs[:-1]):
+            np.matmul(w, h, out=out)
+            np.maximum(out, 0.0, out=out)
+            h = out
+        logits = np.matmul(self.layers[-1], h, out=outs[-1])
+        logits -= logits.max(axis=0)
+        np.exp(logits, out=logits)
+        total = logits.sum(axis=0)
+        return logits[TARGET] / total, logits[OTHER] / total
+
+    def area(self, area_px: np.ndarray, binning: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """The area [N] the tracker reports of the vehicle, from the four-point area and the binning; `noise` [N] is
+        standard normal."""
+        ln_area = np.log(np.maximum(area_px, 1e-3))
+        return np.exp(self.area_coef @ _area_basis(ln_area, np.log(binning)) + self.area_sigma * noise)
+
+    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `noise` [N, 2] standard
+        normal."""
+        return centroid_px + px_per_m[:, None] * (self.centroid_offset_m + self.centroid_sigma_m * noise)
+
+    def holds(self, zoom: np.ndarray) -> np.ndarray:
+        """P [N] that a track on something else finds it again in the next frame."""
+        return 1.0 / (1.0 + np.exp(-(self.hold_coef[0] + self.hold_coef[1] * np.log(zoom))))
+
+
+def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
+                          train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
+                          ) -> tuple[DetectionNumpy, dict[str, Any]]:
+    """The whole fit from a detection data set: the outcome network and the report model; (model, metrics)."""
+    columns, outcome = candidate_columns(data, cfg)
+    network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
+    report = fit_report(data, cfg)
+    metrics["report"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in report.items()}
+    return DetectionNumpy.from_torch(network, report), metrics
+
+
+def constant_outcome_model(p_target: float, p_other: float = 0.0, n_inputs: int = len(FEATURE_NAMES),
+                           report: dict[str, Any] | None = None) -> DetectionNumpy:
+    """A model of known output (every frame: P(vehicle) = p_target, P(other) = p_other) and a noiseless report
+    (area = four-point area, centroid = geometric): for tests of the world model's tracker logic."""
+    logits = np.log(np.array([p_target, p_other, max(1.0 - p_target - p_other, 0.0)]) + 1e-12)
+    l1 = np.zeros((1, n_inputs + 1))
+    l1[0, -1] = 1.0
+    l2 = np.zeros((1, 1))
+    l2[0, 0] = 1.0
+    l3 = logits[:, None].astype(np.float64)
+    report = report or {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0], "area_sigma": 0.0, "centroid_offset_m": [0.0, 0.0],
+                        "centroid_sigma_m": [0.0, 0.0], "hold_coef": [-math.inf, 0.0]}
+    return DetectionNumpy([l1, l2, l3], report)
