@@ -7,6 +7,7 @@ import json
 import tempfile
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -20,9 +21,40 @@ BEST_ACTOR = CHECKPOINTS_DIR / "kurl" / "best.pt"
 TRAIN_REPORT = CHECKPOINTS_DIR / "train_report.json"
 
 
+def training_models(cfg: Any) -> tuple[Any, Any, Any, str]:
+    """The world model's learnt parts as `just train` gives them to PPO, from models/: (srm, correction, detection,
+    note). Without its file the SRM or the correction model is the same network with initial weights (the same cost);
+    the detection model is None without models/detection.npz (its outcomes decide what the step does)."""
+    from policy_export.correction import CorrectionModel, CorrectionNumpy, correction_inputs
+    from policy_export.srm import SrmNumpy, StateRecognitionModel
+
+    missing = []
+    if (MODELS_DIR / "srm.npz").exists():
+        srm = SrmNumpy.load(MODELS_DIR / "srm.npz")
+    else:
+        srm = SrmNumpy.from_torch(StateRecognitionModel().eval())
+        missing.append("srm")
+    if (MODELS_DIR / "correction.npz").exists():
+        correction = CorrectionNumpy.load(MODELS_DIR / "correction.npz")
+    else:
+        n_inputs = correction_inputs(np.array([[0.0, 0.0, 0.0, 50.0]]), np.zeros((1, 4), int), cfg).shape[1]
+        correction = CorrectionNumpy.from_torch(CorrectionModel(n_inputs, config=cfg).eval())
+        missing.append("correction")
+    detection = None
+    if (MODELS_DIR / "detection.npz").exists():
+        from policy_export.detection import DetectionNumpy
+
+        detection = DetectionNumpy.load(MODELS_DIR / "detection.npz")
+    note = "; untrained " + ", ".join(missing) + " (no models/ file)" if missing else ""
+    return srm, correction, detection, note
+
+
 def bench_world_model(seconds: float) -> list[Row]:
+    """The world model as PPO trains in it (policy_export.train: the training scenario, SRM, correction model and the
+    camera tracker's detection model, early termination), random actions (a fresh policy's), against the full
+    simulator's gymnasium environment."""
     try:
-        from policy_export.world_model import WorldModel
+        from policy_export.world_model import WorldModel, training_scenario
     except ImportError as exc:
         return [Row("world model", "world model", None, "", note=f"not available: {exc}")]
     from kurl_msgs.config import load_config
@@ -51,13 +83,18 @@ def bench_world_model(seconds: float) -> list[Row]:
 
         full = rate(full_step, 1)
     rows.append(Row("world model", "full simulator (gymnasium env, N = 1)", full, "steps/s"))
+    srm, correction, detection, note = training_models(cfg)
+    if detection is None:
+        return [*rows, Row("world model", "world model steps/s, training configuration", None, "",
+                           note="no models/detection.npz (run `just train`)")]
     for n in (1, 256, 4096):
-        wm = WorldModel(n, cfg, seed=0)
+        wm = WorldModel(n, cfg, training_scenario(), srm=srm, correction=correction, detection=detection, seed=0)
         wm.reset(seed=0)
         actions = rng.integers(0, 5, (n, 4))
         wm_rate = rate(lambda wm=wm, actions=actions: wm.step(actions), n)
         target = ">= 2000000" if n == 4096 else ""
-        rows.append(Row("world model", f"world model steps/s (N = {n})", wm_rate, "steps/s", target))
+        rows.append(Row("world model", f"world model steps/s (N = {n}), training configuration", wm_rate, "steps/s",
+                        target, "training scenario, SRM, correction and detection models, random actions" + note))
         if n == 4096:
             rows.append(
                 Row(
@@ -69,8 +106,7 @@ def bench_world_model(seconds: float) -> list[Row]:
                     "the paper's world model: ~10x its simulator",
                 )
             )
-    rows += bench_srm(repeats=50 if seconds < 1.0 else 500)
-    return rows
+    return [*rows, *bench_srm(repeats=50 if seconds < 1.0 else 500)]
 
 
 def bench_srm(repeats: int) -> list[Row]:
@@ -175,17 +211,11 @@ def bench_training(iterations: int) -> list[Row]:
     from policy_export.world_model import WorldModel, training_scenario
 
     cfg = load_config()
-    srm = correction = None
-    if (MODELS_DIR / "srm.npz").exists():
-        from policy_export.srm import SrmNumpy
-
-        srm = SrmNumpy.load(MODELS_DIR / "srm.npz")
-    if (MODELS_DIR / "correction.npz").exists():
-        from policy_export.correction import CorrectionNumpy
-
-        correction = CorrectionNumpy.load(MODELS_DIR / "correction.npz")
+    srm, correction, detection, _ = training_models(cfg)
     ppo_cfg = dataclasses.replace(PRESETS["default"].ppo, total_steps=10**12)
-    ppo = PPO(WorldModel(ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, seed=0), ppo_cfg)
+    wm = WorldModel(ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, detection=detection,
+                    seed=0)
+    ppo = PPO(wm, ppo_cfg)
     ppo.update(ppo.collect()[0])  # warm-up: allocations, first-call overheads
     t0 = time.perf_counter()
     for _ in range(iterations):

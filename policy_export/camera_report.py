@@ -23,10 +23,11 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
-from policy_export.detection import detection_features
+from policy_export.detection import FEATURE_NAMES, detection_features
 from policy_export.tracker_model import TrackerModel
 
 GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
+MARGIN = FEATURE_NAMES.index("margin")
 
 
 @dataclass
@@ -47,6 +48,7 @@ class CameraReports:
         self.tracker = TrackerModel(n, cfg.camera)
         self.holds_other = np.zeros(n, dtype=bool)  # the track is on something other than the vehicle ...
         self.other_pos = np.zeros((n, 3))  # ... at this ground point
+        self.gate = np.full((n, 4), np.nan)  # the region each track read in its last frame (NaN: none)
         cam = cfg.camera
         self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
         self.rows = np.arange(n)
@@ -66,6 +68,7 @@ class CameraReports:
         rows = self.rows[idx]
         if lost.any():
             self.tracker.no_frame(rows[lost])
+            self.gate[rows[lost]] = np.nan
         framed = np.flatnonzero(~lost)
         if framed.size == 0:
             return report
@@ -84,11 +87,12 @@ class CameraReports:
         tracker, det, cfg = self.tracker, self.detection, self.cfg
         centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal)
         gate, binning, valid = tracker.gate(sub, centroid, front, sigma_px, length)
+        self.gate[sub] = np.where(valid[:, None], gate, np.nan)
         slant = np.linalg.norm(target_pos - cam_pos, axis=1)
-        features = detection_features(gimbal[:, 3], slant, length, gate, binning, offset,
+        features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, offset,
                                       tracker.focal_per_zoom, self.half, cfg.target.length_m)
         p_vehicle, p_other = det.outcome_probabilities(features)
-        p_vehicle = np.where(valid & (features[:, 4] > -GATE_REACH), p_vehicle, 0.0)
+        p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
         u = self.rng.random(gimbal.shape[0])
         vehicle = u < p_vehicle
         other = ~vehicle & valid & (u < p_vehicle + p_other)

@@ -15,8 +15,9 @@ Fitted on rendered frames labelled by the real tracker (policy_export.detection_
   * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
 
 Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
-fit scores again: the gate's size and the camera's pitch added nothing once these are in):
+fit scores again; the gate's size and the camera's pitch added nothing once these are in):
   ln(L/b): the vehicle's length L = length·focal/range in the pixels the detector reads (binning b);
+  ln(A/b²): its four-point area in those pixels (the foreshortening: the vehicle seen from low elevations);
   ln n: the pixels read (the CFAR threshold grows with them);
   known: whether the track has measured the vehicle's size (a new track searches for a blob of unknown size);
   ln(L_pred/L): the track's expected length over the vehicle's (known tracks; the association's size test);
@@ -25,7 +26,6 @@ fit scores again: the gate's size and the camera's pitch added nothing once thes
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,38 +41,42 @@ from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
 TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
 OUTCOMES = 3
 MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
-FEATURE_NAMES = ("ln_length_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin")
+MIN_AREA_PX = 1e-2  # the four-point area's floor (a vehicle seen edge-on has none)
+FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin")
 # the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
 FEATURE_SETS = {
     "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
     "the SRM's camera state": ("ln_range", "pitch", "ln_zoom"),
-    "target size, pixels read, known": FEATURE_NAMES[:3],
+    "target size, pixels read, known": FEATURE_NAMES[:4],
+    "+ size ratio, margin, without the area": tuple(n for n in FEATURE_NAMES if n != "ln_area_binned"),
     "chosen": FEATURE_NAMES,
     "chosen + gate size, pitch": (*FEATURE_NAMES, "ln_gate", "pitch"),
 }
 
 
-def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, predicted_length_px: np.ndarray,
-                       gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray, focal_per_zoom: float,
-                       half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
-    """The model's input [N, 5] float32 (module docstring). `predicted_length_px` is NaN where the track has not
-    measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in absolute pixels; `centroid_px` [N, 2] is the
-    vehicle's geometric centroid from the image centre."""
+def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.ndarray,
+                       predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray,
+                       focal_per_zoom: float, half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
+    """The model's input [N, 6] float32 (module docstring). `area_px` is the vehicle's four-point area;
+    `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
+    absolute pixels; `centroid_px` [N, 2] is the vehicle's geometric centroid from the image centre."""
     f32 = np.float32
     out = np.empty((zoom.shape[0], len(FEATURE_NAMES)), dtype=f32)
     length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
     b = binning.astype(f32)
     gate = gate.astype(f32)
     x0, y0, x1, y1 = gate[:, 0], gate[:, 1], gate[:, 2], gate[:, 3]
+    b2 = b * b
     out[:, 0] = np.log(length / b)
-    out[:, 1] = np.log(np.maximum((x1 - x0) * (y1 - y0) / (b * b), f32(1.0)))
+    out[:, 1] = np.log(np.maximum(area_px.astype(f32), f32(MIN_AREA_PX)) / b2)
+    out[:, 2] = np.log(np.maximum((x1 - x0) * (y1 - y0) / b2, f32(1.0)))
     known = ~np.isnan(predicted_length_px)
-    out[:, 2] = known
-    out[:, 3] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
+    out[:, 3] = known
+    out[:, 4] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
     x = centroid_px[:, 0].astype(f32) + f32(half_size_px[0])
     y = centroid_px[:, 1].astype(f32) + f32(half_size_px[1])
     margin = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
-    out[:, 4] = np.clip(margin / length, -MARGIN_CLIP, MARGIN_CLIP)
+    out[:, 5] = np.clip(margin / length, -MARGIN_CLIP, MARGIN_CLIP)
     return out
 
 
@@ -92,7 +96,7 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig) -> tuple[dic
     gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
     zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
     chosen = detection_features(
-        zoom, slant, data["predicted_length_px"][keep], gate, data["binning"][keep],
+        zoom, slant, data["area_px"][keep], data["predicted_length_px"][keep], gate, data["binning"][keep],
         np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], float(geo.focal_px(1.0, cam)),
         (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
     )  # fmt: skip
@@ -126,10 +130,11 @@ class DetectionNetwork(nn.Module):
 
 @dataclass(frozen=True, kw_only=True)
 class DetectionTrainConfig(FitConfig):
-    epochs: int = 30
+    epochs: int = 60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1
+    batch_size: int = 128
     lr: float = 3e-3
     holdout_fraction: float = 0.2
-    hidden: int = 16
+    hidden: int = 16  # 24 or 32: no better (0.184, 0.179 at 2x the numpy cost)
 
 
 def _scores(p_target: np.ndarray, is_target: np.ndarray) -> dict[str, float]:
@@ -321,18 +326,3 @@ def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
     report = fit_report(data, cfg)
     metrics["report"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in report.items()}
     return DetectionNumpy.from_torch(network, report), metrics
-
-
-def constant_outcome_model(p_target: float, p_other: float = 0.0, n_inputs: int = len(FEATURE_NAMES),
-                           report: dict[str, Any] | None = None) -> DetectionNumpy:
-    """A model of known output (every frame: P(vehicle) = p_target, P(other) = p_other) and a noiseless report
-    (area = four-point area, centroid = geometric): for tests of the world model's tracker logic."""
-    logits = np.log(np.array([p_target, p_other, max(1.0 - p_target - p_other, 0.0)]) + 1e-12)
-    l1 = np.zeros((1, n_inputs + 1))
-    l1[0, -1] = 1.0
-    l2 = np.zeros((1, 1))
-    l2[0, 0] = 1.0
-    l3 = logits[:, None].astype(np.float64)
-    report = report or {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0], "area_sigma": 0.0, "centroid_offset_m": [0.0, 0.0],
-                        "centroid_sigma_m": [0.0, 0.0], "hold_coef": [-math.inf, 0.0]}
-    return DetectionNumpy([l1, l2, l3], report)

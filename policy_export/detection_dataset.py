@@ -5,11 +5,12 @@ One sample is one tracker frame, built the way a track gets there:
 
 1. A camera view of the tracking scenario (policy_export.datasets.sample_views, the SRM's distribution: zoom 10-400x
    log-uniform, slant range 1.0-2.2 km, the vehicle's aspect, motion blur from the line-of-sight rate, the `uav`
-   disturbance's vibration, the pointing), with the haze and focus the simulator renders (the SRM's data vary both:
-   the detection model stands in for the simulator's tracker, so it is fitted to the frames that tracker reads).
+   disturbance's vibration, the pointing), with the haze and focus the simulator renders and on the ground its vehicles
+   drive on (the SRM's data vary both and range over the whole ground texture: the detection model stands in for the
+   simulator's tracker, so it is fitted to the frames that tracker reads; the clutter sets its threshold).
 2. A track. Either a fresh designation (an episode's start: the operator's box at a point near the vehicle, its size
-   not known yet), or a track that has seen the vehicle once, at a zoom up to 2x wider or 3x narrower than this
-   frame's (it zoomed since): designated with a box of 4σ of a drawn prediction error (σ 1.5-40 px), then one frame.
+   not known yet), or a track that has seen the vehicle in two frames, at this zoom or one up to 2x wider or 3x
+   narrower (it zoomed since), the vehicle moving up to 1.2 of its lengths between them (the prediction error).
 3. 0-40 frames without video: the misses of a signal loss, coasting then searching, the gate growing.
 4. The frame itself, the vehicle moved from where the track last saw it: by about the prediction error, or anywhere
    in and around the gate the track will read.
@@ -41,12 +42,13 @@ from sim_bridge.tracker import CameraTracker, TrackerConfig, TrackReport
 DESIGNATION_SHARE = 0.2  # samples that start from a designation (size unknown)
 ZOOMED_SHARE = 0.5  # tracks that last saw the vehicle at another zoom
 ZOOM_CHANGE = (0.5, 3.0)  # that zoom over this frame's, log-uniform
-SIGMA_PX = (1.5, 16.0)  # a track's prediction error, log-uniform, in pixels at the zoom it last saw the vehicle at
-# (larger gates come from misses: a designation error of 2.5σ beyond the box would start the track on clutter)
+PRIMING_AIM_PX = 3.0  # σ of the designation that starts a track which then sees the vehicle move ...
+PRIMING_MOVE = 1.2  # ... by up to this many vehicle lengths (a track's prediction error: its innovations)
 DESIGNATION_ERROR_PX = 15.0  # σ of the operator's aim (the world model's start: 0.3° at 50x)
 NEAR_SHARE = 0.55  # frames with the vehicle about one prediction error from where it was; the rest anywhere in and
 GATE_SPREAD = 1.4  # ... around the gate: uniform within this many expected gate half-sizes
 MAX_MISSES = 40
+DRIVE_RADIUS_M = 800.0  # the simulator's vehicles start at the origin and drive at most ~20 m/s for 40 s
 SIMULATOR_VIEW = CameraView(np.zeros(3), np.eye(3), 50.0, 0.0, np.zeros(3), 0.0)  # its haze and focus: the defaults
 RELOCK_PX = 3.0  # a report this close (in binned pixels) to the last one is the same object again
 
@@ -97,7 +99,7 @@ class _Labeller:
         if designated:
             tracker, sigma_px, primed_length = self._designated(view, gimbal), math.nan, math.nan
         else:
-            tracker, sigma_px, primed_length = self._primed(view, encoders)
+            tracker, view, sigma_px, primed_length = self._primed(view, encoders)
         misses = _misses(rng)
         for _ in range(misses):
             tracker.process(None, gimbal)
@@ -125,37 +127,44 @@ class _Labeller:
         tracker.designate(gimbal, tuple(centroid + aim))
         return tracker
 
-    def _primed(self, view: CameraView, encoders: np.ndarray) -> tuple[CameraTracker, float, float]:
-        """A track that has seen the vehicle, at this zoom or another: (tracker, its prediction error σ in pixels at
-        this frame's zoom, the vehicle's length it expects in this frame's pixels, NaN if it never measured it).
+    def _primed(self, view: CameraView, encoders: np.ndarray) -> tuple[CameraTracker, CameraView, float, float]:
+        """A track that has seen the vehicle, at this zoom or another: (tracker, the view with the vehicle where the
+        track last saw it, the track's prediction error σ in pixels at this frame's zoom, the vehicle's length it
+        expects in this frame's pixels, NaN if it never measured it).
 
-        Two frames of a still scene, with no rate learnt (β = 0) and the last innovation as the prediction error
-        (innovation memory 1): after a designation error ε (per axis) the innovations are -ε and -0.4ε, so the track
-        ends with σ = 0.4|ε| and its prediction 0.16ε from the vehicle. Then the tracker's own settings again."""
+        Two frames: the operator's box on the vehicle, then the vehicle moved by δ (up to PRIMING_MOVE lengths). With
+        no rate learnt (β = 0) and the last innovation as the prediction error (innovation memory 1), the track ends
+        with σ ≈ |δ| per axis, predicting where it saw the vehicle last. Then the tracker's own settings again."""
         cfg, rng, tc = self.cfg, self.rng, self.tracker_cfg
         zoom = view.zoom
         zoom_then = zoom
         if rng.random() < ZOOMED_SHARE:
             zoom_then = float(np.clip(zoom * math.exp(rng.uniform(*np.log(ZOOM_CHANGE))), cfg.camera.zoom_min,
                                       cfg.camera.zoom_max))
-        view_then = dataclasses.replace(view, zoom=zoom_then)
         gimbal_then = np.array([*encoders, zoom_then])
+        view_then = dataclasses.replace(view, zoom=zoom_then)
         seen, _ = _offset(view_then, cfg)
-        sigma_then = math.exp(rng.uniform(*np.log(SIGMA_PX)))
-        aim = 2.5 * sigma_then * rng.choice([-1.0, 1.0], 2)
         slant = float(np.linalg.norm(view.target_pos - view.camera_pos))
         length = cfg.target.length_m * float(geo.focal_px(zoom_then, cfg.camera)) / slant
-        priming = dataclasses.replace(tc, designation_half_px=max(tc.designation_half_px, 2.5 * sigma_then + length),
+        aim = rng.normal(0.0, PRIMING_AIM_PX, 2)
+        priming = dataclasses.replace(tc, designation_half_px=max(tc.designation_half_px, float(np.abs(aim).max()) + length),
                                       innovation_memory=1.0, beta=0.0)  # fmt: skip
         tracker = CameraTracker(cfg.camera, priming, self.recognizer)
         tracker.designate(gimbal_then, tuple(seen + aim))
-        measured = [r.detection for r in (self._frame(tracker, view_then, gimbal_then) for _ in range(2))
-                    if r.detection is not None]  # fmt: skip
+        first = self._frame(tracker, view_then, gimbal_then).detection
+        heading = rng.uniform(0.0, 2.0 * math.pi)
+        move = rng.uniform(0.0, PRIMING_MOVE) * length * np.array([math.cos(heading), math.sin(heading)])
+        moved = _ground_at(view_then, seen + move, cfg)
+        if moved is not None:
+            view, view_then = (dataclasses.replace(v, target_pos=moved) for v in (view, view_then))
+        second = self._frame(tracker, view_then, gimbal_then).detection
         tracker.cfg = tc
-        self.primed_on_target = bool(measured) and reports_target(measured[-1], vehicle_image(view_then, cfg.camera),
-                                                                  cfg.camera)
-        primed_length = math.sqrt(2.5 * measured[-1].area_px) * zoom / zoom_then if measured else math.nan
-        return tracker, sigma_then * zoom / zoom_then, primed_length
+        last = second or first
+        self.primed_on_target = last is not None and reports_target(last, vehicle_image(view_then, cfg.camera),
+                                                                    cfg.camera)
+        primed_length = math.sqrt(2.5 * last.area_px) * zoom / zoom_then if last else math.nan
+        sigma_px = max(float(np.abs(move).max()), tc.min_sigma_px) * zoom / zoom_then
+        return tracker, view, sigma_px, primed_length
 
     def _moved(self, view: CameraView, sigma_px: float, length_px: float) -> CameraView:
         """The view with the vehicle about one prediction error from where it was, or anywhere in and around the
@@ -205,9 +214,15 @@ def make_detection_dataset(n: int, cfg: KurlConfig, rng: np.random.Generator) ->
     """n samples (module docstring): per-sample arrays of the tracker's outcome and the geometry, and `wall_s`."""
     start = time.perf_counter()
     views, states = sample_views(n, cfg, rng)
-    # the simulator renders every frame at the camera's default visibility and in focus: so are these
+    # the simulator renders every frame at the camera's default visibility and in focus, of the ground its vehicles
+    # drive on (they start at the origin): so are these, the whole scene moved to a point of that ground
+    radius = DRIVE_RADIUS_M * np.sqrt(rng.random(n))
+    bearing = rng.uniform(0.0, 2.0 * math.pi, n)
+    shift = np.c_[radius * np.cos(bearing), radius * np.sin(bearing), np.zeros(n)] - states["target_pos"]
     clear = {"visibility_m": SIMULATOR_VIEW.visibility_m, "defocus_px": SIMULATOR_VIEW.defocus_px}
-    views = [dataclasses.replace(view, **clear) for view in views]
+    views = [dataclasses.replace(view, camera_pos=view.camera_pos + d, target_pos=view.target_pos + d, **clear)
+             for view, d in zip(views, shift)]
+    states["uav_pos"] = states["uav_pos"] + shift
     labeller = _Labeller(cfg, rng)
     rows = [labeller.sample(view, np.array([states["camera_pitch_deg"][i], states["camera_yaw_deg"][i],
                                             states["camera_roll_deg"][i]]))

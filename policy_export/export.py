@@ -187,7 +187,8 @@ def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: in
 
 
 def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
-                       steps: int | None = None, seed: int = 0, srm: Any = None, correction: Any = None) -> int:
+                       steps: int | None = None, seed: int = 0, srm: Any = None, correction: Any = None,
+                       detection: Any = None) -> int:
     """Torch and ONNX Runtime each fly the paper's signal-loss protocol in their own copy of the world model (same
     seed); returns how many of the chosen actions differ (0 for an export that is good)."""
     from policy_export.world_model import WorldModel, evaluation_scenario
@@ -197,7 +198,7 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
     scenario = evaluation_scenario("random", "both", loss_start=loss.start_step, loss_steps=loss.steps)
     runs = []
     for step_fn in (torch_step(model), onnx_step(sess)):
-        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, seed=seed)
+        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed)
         policy = GreedyPolicy(step_fn, (model.layers, model.hidden), episodes)
         # `steps` actions; an episode that terminates early starts afresh, as on board
         runs.append(fly(env, policy, steps + 1, episodes_ended=policy.end_episodes))
@@ -205,7 +206,8 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
 
 
 def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, train_config: dict[str, Any],
-                  check: bool = True, srm: Any = None, correction: Any = None) -> ParityReport | None:
+                  check: bool = True, srm: Any = None, correction: Any = None, detection: Any = None
+                  ) -> ParityReport | None:
     """Write the ONNX policy to `out_path`; with `check`, run the parity checks first and refuse on failure."""
     proto = to_onnx(model, cfg, train_config)
     data = proto.SerializeToString()
@@ -214,7 +216,8 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
         sess = session(data)
         d_logits, d_hidden = single_step_parity(model, sess)
         episodes = 4
-        mismatches = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction)
+        mismatches = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction,
+                                        detection=detection)
         report = ParityReport(d_logits, d_hidden, cfg.time.episode_steps, episodes, mismatches)
         if not report.ok:
             raise RuntimeError(f"ONNX closed-loop parity failed: {mismatches} of {episodes} x {cfg.time.episode_steps} "

@@ -2,10 +2,11 @@
 
     python -m policy_export.train [--preset default|tiny] [--out DIR] [--seed N] [--resume]
 
-SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → PPO with the SRM reward → export
+SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → detection dataset (labelled by the
+camera's tracker) → detection model → PPO with the SRM reward → export
 DIR/kurl_policy.onnx → PPO without the SRM reward → DIR/kurl_nosrm.onnx → a quick evaluation in the world
 model, printed as a table (Ro on the paper's signal-loss protocol, mean p over time, CLE).
-Artefacts under DIR (default models/): srm.npz, correction.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt, best.pt,
+Artefacts under DIR (default models/): srm.npz, correction.npz, detection.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt, best.pt,
 train_log.csv, train_report.json). `--resume` reuses finished stages and continues PPO from its checkpoints.
 
 Recipe of the `default` preset and why (world-model figures with the greedy policy, ONNX Runtime, 200 episodes):
@@ -51,6 +52,8 @@ from policy_export.world_model import WorldModel, evaluation_scenario, training_
 from sim_bridge import metrics
 
 LOSS_END = PAPER_SIGNAL_LOSS.start_step + PAPER_SIGNAL_LOSS.steps  # the step at which the signal returns
+DETECTION_SAMPLES = 20_000  # the default preset's detection data set (cost: `just train`'s "detection dataset" stage)
+DETECTION_SEED_OFFSET = 100  # its workers' seeds, apart from the SRM data set's
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -89,16 +92,16 @@ def greedy_truth(policy_step: PolicyStep, hidden_shape: tuple[int, int], env: Wo
 
 
 def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlConfig, srm: Any, correction: Any,
-             episodes: int = 200, seed: int = 10_000) -> EvalResult:
+             detection: Any = None, episodes: int = 200, seed: int = 10_000) -> EvalResult:
     """The paper's experiments, in the world model: the signal-loss protocol (random motion, PAPER_SIGNAL_LOSS) for
     Ro, inFoV/outFoV and the zoom at the loss; the normal scenario (random motion) for p and CLE."""
     steps = cfg.time.episode_steps
     loss_start, loss_steps = PAPER_SIGNAL_LOSS.start_step, PAPER_SIGNAL_LOSS.steps
     loss_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none", loss_start, loss_steps), srm=srm,
-                          correction=correction, early_termination=False, seed=seed)
+                          correction=correction, detection=detection, early_termination=False, seed=seed)
     loss = greedy_truth(policy_step, hidden_shape, loss_env, steps)
     normal_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                            early_termination=False, seed=seed + 1)
+                            detection=detection, early_termination=False, seed=seed + 1)
     normal = greedy_truth(policy_step, hidden_shape, normal_env, steps)
     p_by_step = normal["p"].mean(axis=1)
     end = metrics.recovery_step(loss_start, loss_steps, steps)
@@ -141,11 +144,14 @@ class Preset:
 
     srm_samples: int
     correction_samples: int
+    detection_samples: int
     ppo: PPOConfig
     nosrm_steps: int  # the ablation's PPO budget
     eval_episodes: int
     srm_epochs: int = 40
     correction_epochs: int = 60
+    detection_epochs: int = 30
+    detection_check_episodes: int = 24  # episodes per zoom of the detection rate check against the real tracker
     dataset_workers: int = 2
     episode_steps: int | None = None  # override of cfg.time.episode_steps (tiny only)
     select_every: int = 2  # iterations between evaluations for the best-policy selection
@@ -156,12 +162,12 @@ class Preset:
 
 PRESETS = {
     "default": Preset(
-        srm_samples=24_000, correction_samples=8_000,
+        srm_samples=24_000, correction_samples=8_000, detection_samples=DETECTION_SAMPLES,
         ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3),
         nosrm_steps=2_000_000, eval_episodes=200,
     ),
     "tiny": Preset(
-        srm_samples=400, correction_samples=200,
+        srm_samples=400, correction_samples=200, detection_samples=300, detection_epochs=2, detection_check_episodes=2,
         ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
                       epochs=1, hidden=16, checkpoint_every=1),
         nosrm_steps=16 * 32, eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
@@ -171,30 +177,39 @@ PRESETS = {
 }
 
 
-def _srm_dataset_part(n: int, seed: int) -> dict[str, np.ndarray]:
-    """One worker's share of the SRM dataset (a top-level function: it runs in a spawned process)."""
-    from policy_export.datasets import make_srm_dataset
+def _dataset_part(kind: str, n: int, seed: int) -> dict[str, np.ndarray]:
+    """One worker's share of a rendered data set, "srm" or "detection" (a top-level function: it runs in a spawned
+    process); its per-sample arrays."""
+    if kind == "srm":
+        from policy_export.datasets import make_srm_dataset
 
-    data = make_srm_dataset(n, load_config(), np.random.default_rng(seed))
-    return {"features": data["features"], "labels": data["labels"]}
+        data = make_srm_dataset(n, load_config(), np.random.default_rng(seed))
+    else:
+        from policy_export.detection_dataset import make_detection_dataset
+
+        data = make_detection_dataset(n, load_config(), np.random.default_rng(seed))
+    return {key: value for key, value in data.items() if value.ndim > 0}
 
 
-def build_srm_dataset(n: int, seed: int, workers: int) -> dict[str, np.ndarray]:
-    """The recognizer-labelled SRM dataset; rendering is the slow part, so it is split over processes.
+def build_dataset(kind: str, n: int, seed: int, workers: int, seed_offset: int = 0) -> dict[str, np.ndarray]:
+    """A rendered data set ("srm": recognizer-labelled, "detection": labelled by the camera's tracker); rendering is
+    the slow part, so it is split over processes.
 
-    Each worker draws from its own seed (seed·1000 + worker), so the dataset depends on the worker count.
+    Each worker draws from its own seed (seed·1000 + seed_offset + worker), so the data set depends on the worker
+    count.
     """
     shares = [n // workers + (1 if w < n % workers else 0) for w in range(workers)]
     if workers == 1:
-        parts = [_srm_dataset_part(shares[0], seed * 1000)]
+        parts = [_dataset_part(kind, shares[0], seed * 1000 + seed_offset)]
     else:
         # spawn, not fork: this process may already hold onnxruntime or torch threads, which a fork does not copy
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            parts = list(pool.map(_srm_dataset_part, shares, [seed * 1000 + w for w in range(workers)]))
-    return {key: np.concatenate([p[key] for p in parts]) for key in ("features", "labels")}
+            seeds = [seed * 1000 + seed_offset + w for w in range(workers)]
+            parts = list(pool.map(_dataset_part, [kind] * workers, shares, seeds))
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
 def selection_score(result: EvalResult) -> float:
@@ -211,9 +226,10 @@ class BestPolicy:
     episodes, with seeds other than the final evaluation's, and the best one is saved to `path`.
     """
 
-    def __init__(self, ppo: PPO, cfg: KurlConfig, srm: Any, correction: Any, path: Path, every: int,
+    def __init__(self, ppo: PPO, cfg: KurlConfig, srm: Any, correction: Any, detection: Any, path: Path, every: int,
                  start_iteration: int, episodes: int, seed: int) -> None:
         self.ppo, self.cfg, self.srm, self.correction, self.path = ppo, cfg, srm, correction, path
+        self.detection = detection
         self.every, self.start_iteration, self.episodes, self.seed = every, start_iteration, episodes, seed
         self.score, self.iteration = math.inf, None
         if path.exists():
@@ -229,7 +245,7 @@ class BestPolicy:
         model = self.ppo.model
         with single_torch_thread():
             result = evaluate(torch_step(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
-                              self.episodes, self.seed)
+                              self.detection, self.episodes, self.seed)
         score = selection_score(result)
         if score < self.score:
             self.score, self.iteration = score, stats.iteration
@@ -280,7 +296,7 @@ class Chain:
         if self.resume and path.exists():
             self._stage("srm", start, f"reused {path}")
             return SrmNumpy.load(path)
-        data = build_srm_dataset(self.preset.srm_samples, self.seed, self.preset.dataset_workers)
+        data = build_dataset("srm", self.preset.srm_samples, self.seed, self.preset.dataset_workers)
         self._stage("srm dataset", start, f"{len(data['labels'])} recognizer-labelled frames, mean p̄ "
                     f"{float(np.mean(data['labels'])):.3f}")
         start = time.perf_counter()
@@ -316,7 +332,40 @@ class Chain:
             interior["yaw_deg"], corrected["yaw_deg"], interior["zoom"], corrected["zoom"]))
         return correction
 
-    def policy(self, name: str, use_srm: bool, total_steps: int, srm: Any, correction: Any, onnx_path: Path) -> Path:
+    def detection(self) -> Any:
+        """The detection model: frames labelled by the camera's tracker, the fit, and the world model's detection rate
+        against zoom next to the real tracker's on the same episodes."""
+        from policy_export.detection import DetectionNumpy, DetectionTrainConfig, train_detection_model
+        from policy_export.detection_check import compare_detection_rates
+
+        path = self.out / "detection.npz"
+        start = time.perf_counter()
+        if self.resume and path.exists():
+            self._stage("detection", start, f"reused {path}")
+            return DetectionNumpy.load(path)
+        p = self.preset
+        data = build_dataset("detection", p.detection_samples, self.seed, p.dataset_workers, DETECTION_SEED_OFFSET)
+        self._stage("detection dataset", start, f"{len(data['label'])} frames labelled by the camera's tracker, its "
+                    f"report the vehicle in {100 * float(np.mean(data['label'])):.0f} %")
+        start = time.perf_counter()
+        model, metrics = train_detection_model(data, self.cfg, DetectionTrainConfig(epochs=p.detection_epochs),
+                                               seed=self.seed)
+        model.save(path)
+        rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
+                                        world_model_episodes=max(p.detection_check_episodes, 1000 if
+                                                                 p.detection_check_episodes >= 24 else 20))
+        metrics["rate_against_zoom"] = [dataclasses.asdict(r) for r in rates]
+        self.metrics["detection"] = metrics
+        scores = metrics["holdout"]
+        rate_note = ", ".join(f"{r.zoom:.0f}x {r.world_model:.2f}/{r.tracker:.2f}" for r in rates)
+        self._stage("detection", start, "held-out log-loss {:.3f} (zoom alone {:.3f}, a constant {:.3f}); reported "
+                    "rate, world model/tracker: {}".format(scores["chosen"]["log_loss"],
+                                                            scores["zoom alone"]["log_loss"],
+                                                            scores["constant"]["log_loss"], rate_note))
+        return model
+
+    def policy(self, name: str, use_srm: bool, total_steps: int, srm: Any, correction: Any, detection: Any,
+               onnx_path: Path) -> Path:
         """Train PPO in the world model (resuming its checkpoint with --resume) and export it to `onnx_path`."""
         from policy_export.export import export_policy
 
@@ -325,9 +374,10 @@ class Chain:
         scenario = training_scenario()
         train_config = {"ppo": dataclasses.asdict(ppo_cfg), "scenario": dataclasses.asdict(scenario),
                         "use_srm": use_srm, "reward": dataclasses.asdict(self.cfg.reward),
-                        "correction_model": correction is not None, "seed": self.seed}
-        env = WorldModel(ppo_cfg.num_envs, self.cfg, scenario, srm=srm, correction=correction, use_srm=use_srm,
-                         seed=self.seed + 7)
+                        "correction_model": correction is not None, "detection_model": detection is not None,
+                        "seed": self.seed}
+        env = WorldModel(ppo_cfg.num_envs, self.cfg, scenario, srm=srm, correction=correction, detection=detection,
+                         use_srm=use_srm, seed=self.seed + 7)
         run_dir = self.out / "checkpoints" / name
         ppo = PPO(env, ppo_cfg, out_dir=run_dir, train_config=train_config)
         checkpoint, best_path = run_dir / "checkpoint.pt", run_dir / "best.pt"
@@ -337,7 +387,7 @@ class Chain:
             for stale in (run_dir / "train_log.csv", best_path):  # a fresh run starts a fresh curve and selection
                 stale.unlink(missing_ok=True)
         iterations = math.ceil(total_steps / (ppo_cfg.num_envs * ppo_cfg.rollout_steps))
-        best = BestPolicy(ppo, self.cfg, srm, correction, best_path, self.preset.select_every,
+        best = BestPolicy(ppo, self.cfg, srm, correction, detection, best_path, self.preset.select_every,
                           max(1, int(self.preset.select_from * iterations)), self.preset.select_episodes,
                           seed=self.seed + 20_000)
         history = ppo.train(progress=self.progress, on_iteration=best)
@@ -349,7 +399,8 @@ class Chain:
             f"p {last.env.get('p', math.nan):.2f}" if last else "") +
             f"; best of the second half: iteration {best.iteration} (score {best.score:.2f})")
         start = time.perf_counter()
-        report = export_policy(ppo.model, onnx_path, self.cfg, train_config, srm=srm, correction=correction)
+        report = export_policy(ppo.model, onnx_path, self.cfg, train_config, srm=srm, correction=correction,
+                               detection=detection)
         assert report is not None
         self._stage(f"export {name}", start, f"{onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
                     f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches, "
@@ -360,6 +411,7 @@ class Chain:
         t0 = time.perf_counter()
         srm = self.srm()
         correction = self.correction()
+        detection = self.detection()
         kurl_args = ("kurl", True, self.preset.ppo.total_steps, self.out / "kurl_policy.onnx")
         nosrm_args = ("nosrm", False, self.preset.nosrm_steps, self.out / "kurl_nosrm.onnx")
         if self.preset.parallel_ablation:
@@ -370,15 +422,15 @@ class Chain:
 
             with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
                 ablation = pool.submit(_policy_worker, self.preset, self.out, self.seed, self.resume, *nosrm_args)
-                kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
+                kurl = self.policy(*kurl_args[:3], srm, correction, detection, kurl_args[3])
                 nosrm, stages = ablation.result()
             for stage in stages:
                 self.stages.append(stage)
                 if self.progress:
                     print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (in parallel)", flush=True)
         else:
-            kurl = self.policy(*kurl_args[:3], srm, correction, kurl_args[3])
-            nosrm = self.policy(*nosrm_args[:3], srm, correction, nosrm_args[3])
+            kurl = self.policy(*kurl_args[:3], srm, correction, detection, kurl_args[3])
+            nosrm = self.policy(*nosrm_args[:3], srm, correction, detection, nosrm_args[3])
         policies = {"kurl": kurl, "kurl_nosrm": nosrm}
         from policy_export.export import onnx_hidden_shape, session
 
@@ -386,7 +438,7 @@ class Chain:
         results = {}
         for name, path in policies.items():
             sess = session(path.read_bytes())
-            results[name] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction,
+            results[name] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction, detection,
                                      self.preset.eval_episodes, self.seed + 10_000)
         self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
         total = time.perf_counter() - t0
@@ -404,11 +456,13 @@ def _policy_worker(preset: Preset, out: Path, seed: int, resume: bool, name: str
                    onnx_path: Path) -> tuple[Path, list[Stage]]:
     """One PPO stage in a spawned process, with the SRM and correction model the parent saved."""
     from policy_export.correction import CorrectionNumpy
+    from policy_export.detection import DetectionNumpy
     from policy_export.srm import SrmNumpy
 
     chain = Chain(preset, out, seed, resume, progress=False)
     path = chain.policy(name, use_srm, total_steps, SrmNumpy.load(out / "srm.npz"),
-                        CorrectionNumpy.load(out / "correction.npz"), onnx_path)
+                        CorrectionNumpy.load(out / "correction.npz"), DetectionNumpy.load(out / "detection.npz"),
+                        onnx_path)
     return path, chain.stages
 
 

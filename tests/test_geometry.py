@@ -191,3 +191,42 @@ def test_f32_target_off_axis_gives_the_hand_computed_offset():
 
 
 # -- the environment --------------------------------------------------------------------------------------------
+
+
+def test_f32_line_of_sight_of_a_pixel_by_hand():
+    # Level camera looking north (pitch 0, yaw 0, roll 0) at 50x: the centre looks north; a pixel one focal length
+    # right looks 45° east; one focal length down looks 45° down (pitch < 0); the camera's yaw adds to the bearing.
+    f = _f(50.0)
+    gimbal = np.array([[0.0, 0.0, 0.0, 50.0], [0.0, 0.0, 0.0, 50.0], [0.0, 0.0, 0.0, 50.0], [-10.0, 90.0, 0.0, 50.0]])
+    offset = np.array([[0.0, 0.0], [f, 0.0], [0.0, f], [0.0, 0.0]])
+    pitch, yaw = geo.pixel_look_angles_f32(offset, gimbal, _f(1.0))
+    np.testing.assert_allclose(pitch, [0.0, 0.0, -45.0, -10.0], atol=1e-4)
+    np.testing.assert_allclose(yaw, [0.0, 45.0, 0.0, 90.0], atol=1e-4)
+    # rolled 90° the image's right is the level frame's down: the pixel one focal length right looks 45° down
+    p_roll, y_roll = geo.pixel_look_angles_f32(np.array([[f, 0.0]]), np.array([[0.0, 0.0, 90.0, 50.0]]), _f(1.0))
+    assert (p_roll[0], y_roll[0]) == (pytest.approx(-45.0, abs=1e-4), pytest.approx(0.0, abs=1e-4))
+
+
+def test_f32_pixel_of_a_line_of_sight_by_hand_and_behind():
+    f = _f(100.0)
+    gimbal = np.array([[0.0, 0.0, 0.0, 100.0]] * 3)
+    offset, front = geo.look_angles_pixel_f32(np.array([0.0, -45.0, 0.0]), np.array([45.0, 0.0, 180.0]), gimbal,
+                                              _f(1.0))
+    np.testing.assert_allclose(offset[:2], [[f, 0.0], [0.0, f]], rtol=1e-5)
+    assert list(front) == [True, True, False]  # due south is behind a camera looking north
+
+
+def test_f32_line_of_sight_round_trip_matches_the_reference():
+    rng = np.random.default_rng(0)
+    n = 500
+    gimbal = np.c_[rng.uniform(-60, 10, n), rng.uniform(-180, 180, n), rng.uniform(-20, 20, n),
+                   np.exp(rng.uniform(np.log(10), np.log(400), n))]
+    offset = rng.uniform(-500, 500, (n, 2))
+    pitch, yaw = geo.pixel_look_angles_f32(offset, gimbal, _f(1.0))
+    rotation = geo.camera_to_world(gimbal[:, 0], gimbal[:, 1], gimbal[:, 2])
+    ref_pitch, ref_yaw = geo.look_angles(geo.pixel_ray(offset, gimbal[:, 3], rotation, CAM))
+    np.testing.assert_allclose(pitch, ref_pitch, atol=1e-4)
+    np.testing.assert_allclose(geo.wrap_deg(yaw - ref_yaw), 0.0, atol=1e-4)
+    back, front = geo.look_angles_pixel_f32(ref_pitch, ref_yaw, gimbal, _f(1.0))
+    assert front.all()
+    np.testing.assert_allclose(back, offset, atol=0.02)  # ~0.005 px in float32

@@ -1,5 +1,6 @@
 """The batched world model: its closed-form camera against kurl_msgs.geometry, observation and reward against
-hand-computed cases, signal loss, termination, truncation and auto-reset, determinism, the orbit's mirror."""
+hand-computed cases, signal loss, termination, truncation and auto-reset, determinism, the orbit's mirror, and the
+camera's tracker: its report is the observation, found only inside its own gate."""
 
 from __future__ import annotations
 
@@ -11,12 +12,14 @@ import pytest
 
 from kurl_msgs.config import load_config
 from kurl_msgs.layout import ACTION_HEADS, apply_action
+from kurl_msgs.wire import TrackerState
 from policy_export.world_model import (
     Scenario,
     WorldModel,
     evaluation_scenario,
     training_scenario,
 )
+from tests.detection_fixtures import known_outcomes
 
 CFG = load_config()
 CAM = CFG.camera
@@ -266,3 +269,91 @@ def test_evaluation_scenario_validates_names():
         evaluation_scenario("zigzag")
     with pytest.raises(ValueError, match="disturbance"):
         evaluation_scenario("random", "storm")
+
+
+# -- the camera's tracker ----------------------------------------------------------------------------------------
+def follow(env: WorldModel, info: dict) -> np.ndarray:
+    """A controller that keeps the true target centred (the test's, not the policy's: it reads the truth)."""
+    true = info["true_obs"]
+    action = hold(env.num_envs)
+    action[:, 1] = np.where(true[:, 0] > 0.01, 3, np.where(true[:, 0] < -0.01, 1, HOLD))
+    action[:, 0] = np.where(true[:, 1] > 0.01, 1, np.where(true[:, 1] < -0.01, 3, HOLD))
+    return action
+
+
+def target_length_px(env: WorldModel) -> np.ndarray:
+    cam_pos = env._camera_pos(slice(None))
+    return CFG.target.length_m * env._focal_per_zoom * env.gimbal[:, 3] / np.linalg.norm(env.target_pos - cam_pos, axis=1)
+
+
+def gate_margin_px(env: WorldModel, info: dict) -> np.ndarray:
+    """The true centroid's distance inside the gate the tracker read (negative outside; NaN: no gate)."""
+    x = info["true_obs"][:, 0] * CAM.image_width_px + CAM.image_width_px / 2
+    y = info["true_obs"][:, 1] * CAM.image_height_px + CAM.image_height_px / 2
+    g = env.reports.gate
+    return np.minimum(np.minimum(x - g[:, 0], g[:, 2] - x), np.minimum(y - g[:, 1], g[:, 3] - y))
+
+
+def test_the_observation_is_the_trackers_report_and_visible_stays_the_truth():
+    blind = WorldModel(4, CFG, quiet_scenario(), srm=constant_p(0.4), detection=known_outcomes(0.0), seed=2)
+    obs, info = blind.reset()
+    for _ in range(5):
+        assert info["visible"].all() and not info["tracked"].any() and not info["reported"].any()
+        assert (obs[:, [0, 1, 3, 4]] == 0).all() and (info["p"] == 0).all()
+        obs, reward, *_, info = blind.step(hold(4))
+        # no recognition without the tracker's blob (r_k = 0); r_v of the true image
+        np.testing.assert_allclose(reward, -0.1 * np.hypot(*info["true_obs"][:, :2].T), rtol=1e-5, atol=1e-7)
+    sure = WorldModel(4, CFG, quiet_scenario(), srm=constant_p(0.4), detection=known_outcomes(1.0), seed=2)
+    obs, info = sure.reset()
+    for _ in range(5):
+        assert info["tracked"].all() and (obs[:, 4] == 1).all()
+        np.testing.assert_allclose(obs[:, :4], info["true_obs"][:, :4], atol=1e-6)  # the exact report: the truth
+        np.testing.assert_allclose(info["p"], 0.4)
+        assert (info["tracker_state"] == TrackerState.TRACKING).all()
+        obs, reward, *_, info = sure.step(follow(sure, info))
+
+
+def test_detections_are_drawn_from_the_model_and_something_else_is_reported_but_not_tracked():
+    env = WorldModel(3000, CFG, quiet_scenario(), detection=known_outcomes(0.5, 0.3), seed=3)
+    _, info = env.reset()
+    other = info["reported"] & ~info["tracked"]
+    assert abs(info["tracked"].mean() - 0.5) < 0.04 and abs(other.mean() - 0.3) < 0.04
+    assert env.reports.holds_other[other].all() and not env.reports.holds_other[info["tracked"]].any()
+
+
+def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_once_it_is_back_inside():
+    # The camera keeps the target centred through a 20-step loss; the tracker's belief is 2.8° off (142 px at 50x):
+    # when the video returns the target is in the image but outside the gate, which grows while the track searches.
+    env = WorldModel(6, CFG, quiet_scenario(loss_start=10, loss_steps=20), detection=known_outcomes(1.0),
+                     early_termination=False, seed=4)
+    _, info = env.reset()
+    outside_in_view = reported_after = 0
+    for step in range(1, 80):
+        if step == 10:  # the track's belief moves off the target (its line-of-sight rate stays right)
+            env.tracker.angles[:, 1] += 2.8
+        _, _, _, _, info = env.step(follow(env, info))
+        if step < 30:
+            continue
+        margin, length = gate_margin_px(env, info), target_length_px(env)
+        assert info["visible"].all()
+        far_outside = ~(margin > -0.5 * length)  # no gate, or the centroid over half a length outside it
+        assert not info["reported"][far_outside].any(), step
+        np.testing.assert_array_equal(info["tracked"][margin > 0], True)
+        outside_in_view += int((far_outside & info["visible"]).sum())
+        reported_after += int(info["reported"].sum())
+    assert outside_in_view > 0 and reported_after > 0
+    assert info["tracked"].all()  # found again by the search
+
+
+def test_the_gate_is_the_trackers_own_moving_the_target_during_a_loss_does_not_move_it():
+    envs = [WorldModel(4, CFG, quiet_scenario(loss_start=5, loss_steps=10), detection=known_outcomes(1.0),
+                       early_termination=False, seed=5) for _ in range(2)]
+    infos = [env.reset()[1] for env in envs]
+    for step in range(1, 16):
+        if step == 8:  # the truth changes in one of them while the tracker has no video
+            vehicles = envs[1]._groups[0][1]
+            vehicles.pos[:, 1] += 40.0
+        infos = [env.step(hold(4))[4] for env in envs]
+    # the first frame after the loss: the same gates, read where each tracker predicted; the truth differs
+    np.testing.assert_array_equal(envs[0].reports.gate, envs[1].reports.gate)
+    assert not np.allclose(infos[0]["true_obs"][:, 0], infos[1]["true_obs"][:, 0])

@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the world model's correction model (default models/correction.npz)",
     )
+    p.add_argument("--detection", type=Path, default=None,
+                   help="the world model's detection model of the camera's tracker (default models/detection.npz)")
     p.add_argument("--workers", type=int, default=2, help="world-model runs at a time (processes)")
     p.add_argument(
         "--hil-workers",
@@ -92,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
     run_evaluation(
         plan,
-        ModelFiles.discover(dict(args.model), args.srm, args.correction),
+        ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection),
         cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
         out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
         config_path=args.config,

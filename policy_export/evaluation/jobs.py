@@ -27,7 +27,8 @@ from policy_export.evaluation.records import EpisodeRecords
 from policy_export.evaluation.world_model_backend import run_world_model
 from sim_bridge.metrics import summarise
 
-EVAL_VERSION = 2  # bump when a change makes cached runs incomparable (2: the camera's tracker, tracked frames)
+EVAL_VERSION = 3  # bump when a change makes cached runs incomparable (2: the camera's tracker, tracked frames;
+# 3: the world model's tracker)
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ def make_jobs(plan: Plan, cfg: KurlConfig, models: ModelFiles) -> tuple[list[Job
                 }
                 if backend == "world_model":
                     spec["srm"] = file_digest(models.srm)
+                    spec["detection"] = file_digest(models.detection)
                     if method in POLICY_METHODS:
                         spec["correction"] = file_digest(models.correction)
                 jobs.append(Job(backend, method, protocol, episodes, spec))

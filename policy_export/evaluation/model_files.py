@@ -22,17 +22,19 @@ class ModelFiles:
     policies: dict[str, Path]
     srm: Path | None
     correction: Path | None
+    detection: Path | None = None  # the camera tracker's detection model of the world model
 
     @classmethod
     def discover(
-        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None
+        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None,
+        detection: Path | None = None,
     ) -> ModelFiles:
         """models/'s files (what `just train` writes), with any given paths instead."""
         policies = {name: path for name, path in DEFAULT_POLICIES.items() if path.exists()}
         policies.update(overrides or {})
-        srm = srm or MODELS_DIR / "srm.npz"
-        correction = correction or MODELS_DIR / "correction.npz"
-        return cls(policies, srm if srm.exists() else None, correction if correction.exists() else None)
+        found = [path or MODELS_DIR / name for path, name in
+                 ((srm, "srm.npz"), (correction, "correction.npz"), (detection, "detection.npz"))]
+        return cls(policies, *(path if path.exists() else None for path in found))
 
     def snapshot(self, folder: Path) -> ModelFiles:
         """Copies of every file under `folder`, named by content, for the runs to read.
@@ -53,4 +55,5 @@ class ModelFiles:
             shutil.copystat(path, target)
             return target
 
-        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction))
+        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction),
+                          copy(self.detection))

@@ -14,7 +14,7 @@ from policy_export.evaluation.jobs import Job
 from policy_export.evaluation.protocols import Plan, Protocol
 from policy_export.evaluation.records import EpisodeRecords
 from policy_export.evaluation.stats import box_stats, paired_wilcoxon, sim_to_sim_gap
-from policy_export.evaluation.targets import TARGETS, target_checks
+from policy_export.evaluation.targets import GAP_JUDGED, PERCENT_OF_FRAMES, TARGETS, target_checks
 from sim_bridge.metrics import summarise
 
 LOWER_IS_BETTER = {
@@ -130,7 +130,8 @@ def wilcoxon_tests(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str,
 
 
 def sim_to_sim_gaps(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str, Any]:
-    """protocol → method → metric → the gap between the world model and the full simulator (judged: Ro, mean p)."""
+    """protocol → method → metric → the gap between the world model and the full simulator (judged: Ro, lost frames,
+    mean p: GAP_JUDGED)."""
     gap: dict[str, Any] = {}
     if not {"world_model", "full_sim"} <= set(runs):
         return gap
@@ -141,9 +142,9 @@ def sim_to_sim_gaps(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str
             if protocol.family == "robustness":
                 metrics = ["ro_percent", *metrics]
             for metric in metrics:
-                floor = TARGETS["gap_ro_floor_pp"] if metric == "ro_percent" else 0.0
+                floor = TARGETS["gap_ro_floor_pp"] if metric in PERCENT_OF_FRAMES else 0.0
                 g = sim_to_sim_gap(wm[method]["summary"][metric], fs[method]["summary"][metric], floor)
-                judged = metric in ("ro_percent", "recognition_p_mean") and g["rel"] is not None
+                judged = metric in GAP_JUDGED and g["rel"] is not None
                 g["met"] = g["rel"] <= TARGETS["gap_relative"] if judged else None
                 gap.setdefault(protocol.name, {}).setdefault(method, {})[metric] = g
     return gap

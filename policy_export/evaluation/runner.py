@@ -40,6 +40,9 @@ def run_evaluation(
         notes.append("no models/srm.npz: p in the world model is 0 (run `just train`)")
     if models.correction is None:
         notes.append("no models/correction.npz: the policies' world model uses the interior function alone")
+    if models.detection is None:
+        notes.append("no models/detection.npz: the world model's tracker reports the target whenever it is in the "
+                     "image (run `just train`)")
     for note in notes:
         print(f"eval: {note}")
     t0 = time.perf_counter()
@@ -56,6 +59,7 @@ def run_evaluation(
         "models": _model_meta(originals, models),
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),
+        "detection": file_digest(models.detection),
         "workers": {"world_model": workers, "full_sim": hil_workers},
     }
     results = build_results(plan, jobs, records, notes, training, meta)

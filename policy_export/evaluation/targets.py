@@ -1,5 +1,5 @@
 """The evaluation's targets and their checks against a results.json: KURL's Ro on the paper's protocol, KURL
-against Kalman-PID (Wilcoxon, paired by seed) and the sim-to-sim gap of KURL's Ro and mean p."""
+against Kalman-PID (Wilcoxon, paired by seed) and the sim-to-sim gap of KURL's Ro, lost frames and mean p."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ from typing import Any
 
 WILCOXON_KIND = "KURL beats kalman on"  # + the metric
 GAP_KIND = "sim-to-sim gap of KURL's"  # + the metric
+GAP_JUDGED = ("ro_percent", "lost_frames_percent", "recognition_p_mean")  # the world model must match the simulator
+PERCENT_OF_FRAMES = ("ro_percent", "lost_frames_percent")  # their gap relative to at least gap_ro_floor_pp
 TARGETS = {
     "ro_total_percent": 1.0,
     "ro_outfov_percent": 1.5,
@@ -77,13 +79,13 @@ def _wilcoxon_checks(backend: str, by_protocol: dict[str, Any]) -> list[dict[str
 
 
 def _gap_checks(gap: dict[str, Any]) -> list[dict[str, Any]]:
-    """The sim-to-sim gap of KURL's Ro and mean p, per protocol."""
+    """The sim-to-sim gap of KURL's Ro, lost frames and mean p, per protocol."""
     checks = []
     for protocol, by_method in gap.items():
-        for metric in ("ro_percent", "recognition_p_mean"):
+        for metric in GAP_JUDGED:
             g = by_method.get("kurl", {}).get(metric)
             if g is not None:
                 checks.append(_check(f"{GAP_KIND} {metric}", None, protocol, metric, g["rel"],
-                                     "<= 10 % (Ro: of at least 1 pp)", g["met"],
+                                     "<= 10 % (Ro, lost frames: of at least 1 pp)", g["met"],
                                      f"world model {g['world_model']:.4g}, full simulator {g['full_sim']:.4g}"))  # fmt: skip
     return checks

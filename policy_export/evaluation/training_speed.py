@@ -30,6 +30,7 @@ def training_curve(
     config_path: str | None = None,
     srm_path: str | None = None,
     correction_path: str | None = None,
+    detection_path: str | None = None,
 ) -> dict[str, Any]:
     """PPO (policy_export.ppo, one thread) for `budget_s` of wall-clock time; reward per iteration against time.
 
@@ -47,7 +48,7 @@ def training_curve(
     torch.set_num_threads(1)
     n = TRAIN_SPEED_ENVS[env_kind]
     t_setup = time.perf_counter()
-    env, rollout = _training_env(env_kind, n, cfg, seed, srm_path, correction_path)
+    env, rollout = _training_env(env_kind, n, cfg, seed, srm_path, correction_path, detection_path)
     ppo_cfg = dataclasses.replace(
         PRESETS["default"].ppo, seed=seed, num_envs=n, rollout_steps=rollout, total_steps=10**12, torch_threads=1
     )
@@ -83,12 +84,16 @@ def training_curve(
 
 
 def _training_env(env_kind: str, n: int, cfg: KurlConfig, seed: int, srm_path: str | None,
-                  correction_path: str | None) -> tuple[Any, int]:  # fmt: skip
+                  correction_path: str | None, detection_path: str | None) -> tuple[Any, int]:  # fmt: skip
     """The environment of one training-speed run and its rollout length."""
     if env_kind == "world_model":
         from policy_export.world_model import Scenario, WorldModel
 
-        srm = correction = None
+        srm = correction = detection = None
+        if detection_path:
+            from policy_export.detection import DetectionNumpy
+
+            detection = DetectionNumpy.load(detection_path)
         if srm_path:
             from policy_export.srm import SrmNumpy
 
@@ -98,7 +103,7 @@ def _training_env(env_kind: str, n: int, cfg: KurlConfig, seed: int, srm_path: s
 
             correction = CorrectionNumpy.load(correction_path)
         scenario = Scenario(motions=MOTIONS, disturbances=DISTURBANCES)
-        return WorldModel(n, cfg, scenario, srm=srm, correction=correction, seed=seed), 64
+        return WorldModel(n, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed), 64
     from sim_bridge.vec_env import SimulatorVecEnv
 
     with _stdout_silenced():  # JSBSim prints a banner per instance from C++, to file descriptor 1
@@ -128,6 +133,7 @@ def run_training_speed(
         "budget_s": budget_s,
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),
+        "detection": file_digest(models.detection),
         "envs": TRAIN_SPEED_ENVS,
     }
     path = cache / "training_speed.json"
@@ -138,9 +144,9 @@ def run_training_speed(
             return stored
     log(f"eval: training speed, PPO for {budget_s:.0f} s in the world model and in the full simulator, side by side")
     with ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn")) as pool:
-        srm, correction = (str(p) if p else None for p in (models.srm, models.correction))
+        srm, correction, detection = (str(p) if p else None for p in (models.srm, models.correction, models.detection))
         futures = {
-            kind: pool.submit(training_curve, kind, budget_s, 0, config_path, srm, correction)
+            kind: pool.submit(training_curve, kind, budget_s, 0, config_path, srm, correction, detection)
             for kind in ("world_model", "full_sim")
         }
         runs = {kind: f.result() for kind, f in futures.items()}

@@ -71,8 +71,9 @@ def world_model_pointing_error(wm: Any) -> np.ndarray:
 def world_model_messages(wm: Any, obs: np.ndarray, info: dict[str, Any], step: int) -> tuple[list[bytes], list[bytes]]:
     """The encoded CameraState and UavState of every environment, as the simulator would publish them.
 
-    The tracker's report is the observation (zeros while the signal is lost or the target is outside the image);
-    the gimbal angles are the measured ones (vibration is not seen by the encoders); p is the SRM's.
+    The tracker's report is the observation (zeros while it reports nothing: the signal is lost, or its detection
+    missed); its state is the world model's tracker's; the gimbal angles are the measured ones (vibration is not seen
+    by the encoders); p is the SRM's.
     """
     from kurl_msgs.wire import CameraFlags, CameraState, UavState
 
@@ -100,6 +101,7 @@ def world_model_messages(wm: Any, obs: np.ndarray, info: dict[str, Any], step: i
                 target_y_px=float(obs[i, 1]) * h,
                 target_area_px=float(obs[i, 3]) * w * h,
                 recognition_prob=float(info["p"][i]) if valid else 0.0,
+                tracker_state=int(info["tracker_state"][i]),
             ).encode()
         )
         pos, att = wm.uav_pos[i], wm.uav_att[i]
@@ -171,11 +173,15 @@ def run_world_model(
 
     t0 = time.perf_counter()
     steps = steps or cfg.time.episode_steps
-    srm = correction = None
+    srm = correction = detection = None
     if models.srm is not None:
         from policy_export.srm import SrmNumpy
 
         srm = SrmNumpy.load(models.srm)
+    if models.detection is not None:
+        from policy_export.detection import DetectionNumpy
+
+        detection = DetectionNumpy.load(models.detection)
     scenario = evaluation_scenario(protocol.motion, protocol.disturbance, protocol.loss_start, protocol.loss_steps)
     if method in POLICY_METHODS:
         if method not in models.policies:
@@ -187,7 +193,8 @@ def run_world_model(
     else:
         correction = PlantGimbal(episodes, cfg)
     wm = WorldModel(
-        episodes, cfg, scenario, srm=srm, correction=correction, early_termination=False, seed=protocol.seed
+        episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, early_termination=False,
+        seed=protocol.seed,
     )
     act: Act
     if method in POLICY_METHODS:
