@@ -268,7 +268,7 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     f = (focal_per_zoom * zoom).astype(f32)
     min_depth = f32(MIN_DEPTH_M)
     inv = f / np.maximum(pz, min_depth)
-    offset = np.empty((target_pos.shape[0], 2), dtype=f32)
+    offset = np.empty((2, target_pos.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
     offset[:, 0] = px * inv
     offset[:, 1] = py * inv
     visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)
@@ -288,35 +288,44 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     return offset, np.where(corners_front, area, f32(0.0)), visible
 
 
-def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float
-                          ) -> tuple[np.ndarray, np.ndarray]:
+Axes = tuple[tuple[np.ndarray, ...], ...]  # camera axes as world columns (optical axis, right, down), each (x, y, z)
+
+
+def camera_axes_f32(gimbal_deg: np.ndarray) -> Axes:
+    """The axes of earth-stabilised cameras at gimbal states [N, ≥3] (pitch, yaw, roll deg) in float32: (c0, c1, c2),
+    the optical axis, the image's right and its down as world vectors (the columns of camera_to_world, reordered)."""
+    rad = np.radians(gimbal_deg[:, :3].astype(np.float32))
+    return _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+
+
+def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
     """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
     (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] of earth-stabilised cameras at gimbal states
-    [N, 4] (pitch, yaw, roll deg, zoom). The ray's world direction is c0 + (u/f)·c1 + (v/f)·c2 (camera axes as in
-    target_in_image_f32)."""
+    [N, 4] (pitch, yaw, roll deg, zoom); `axes`: camera_axes_f32(gimbal_deg), when the caller has them. The ray's
+    world direction is c0 + (u/f)·c1 + (v/f)·c2."""
     f32 = np.float32
-    rad = np.radians(gimbal_deg[:, :3].astype(f32))
-    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
     inv_f = f32(1.0) / (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32))
     u, v = offset_px[:, 0].astype(f32) * inv_f, offset_px[:, 1].astype(f32) * inv_f
     dx, dy, dz = (c0[k] + u * c1[k] + v * c2[k] for k in range(3))
-    return np.degrees(np.arctan2(-dz, np.hypot(dx, dy))), np.degrees(np.arctan2(dy, dx))
+    return np.degrees(np.arctan2(-dz, np.sqrt(dx * dx + dy * dy))), np.degrees(np.arctan2(dy, dx))
 
 
-def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
     """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
-    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4]; (offset_px [N, 2] float32, in_front [N])."""
+    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_look_angles_f32);
+    (offset_px [N, 2] float32, in_front [N])."""
     f32 = np.float32
-    rad = np.radians(gimbal_deg[:, :3].astype(f32))
-    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
     p, y = np.radians(pitch_deg.astype(f32)), np.radians(yaw_deg.astype(f32))
     cp = np.cos(p)
     d = (cp * np.cos(y), cp * np.sin(y), -np.sin(p))
     depth = c0[0] * d[0] + c0[1] * d[1] + c0[2] * d[2]
     min_depth = f32(MIN_DEPTH_M)
     scale = (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32)) / np.maximum(depth, min_depth)
-    offset = np.empty((pitch_deg.shape[0], 2), dtype=f32)
+    offset = np.empty((2, pitch_deg.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
     offset[:, 0] = (c1[0] * d[0] + c1[1] * d[1] + c1[2] * d[2]) * scale
     offset[:, 1] = (c2[0] * d[0] + c2[1] * d[1] + c2[2] * d[2]) * scale
     return offset, depth > min_depth

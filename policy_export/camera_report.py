@@ -10,7 +10,8 @@ module is where the truth meets it, as the rendered pixels meet the real tracker
 * A track that holds something else (clutter it took, a static ground object) keeps it while the object is in its
   gate and the detector finds it again (the model's hold probability); only otherwise is the frame drawn afresh.
 * The report: the vehicle's centroid and area from the report model (around the geometric centroid and four-point
-  area), or the other object's pixel and the track's expected area; the track is updated with it. Nothing: a miss.
+  area, with the scene's residuals drawn once per track), or the other object's pixel and the track's expected area;
+  the track is updated with it. Nothing: a miss.
 
 `tracked` (the report is the vehicle) is the frame's score, as sim_bridge.simulator scores the real tracker's.
 """
@@ -23,7 +24,7 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
-from policy_export.detection import FEATURE_NAMES, detection_features
+from policy_export.detection import FEATURE_NAMES, detection_features, view_terms
 from policy_export.tracker_model import TrackerModel
 
 GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
@@ -48,7 +49,10 @@ class CameraReports:
         self.tracker = TrackerModel(n, cfg.camera)
         self.holds_other = np.zeros(n, dtype=bool)  # the track is on something other than the vehicle ...
         self.other_pos = np.zeros((n, 3))  # ... at this ground point
-        self.gate = np.full((n, 4), np.nan)  # the region each track read in its last frame (NaN: none)
+        self.gate = np.zeros((n, 4))  # the region each track read in its last frame, where gate_valid
+        self.gate_valid = np.zeros(n, dtype=bool)
+        # the scene's residuals of the report model (area, centroid x, y), standard normal, drawn once per track
+        self.residual = np.zeros((n, 3))
         cam = cfg.camera
         self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
         self.rows = np.arange(n)
@@ -56,19 +60,21 @@ class CameraReports:
     def designate(self, idx: np.ndarray, gimbal: np.ndarray) -> None:
         self.tracker.designate(idx, gimbal)
         self.holds_other[idx] = False
+        self.residual[idx] = self.rng.standard_normal((len(self.rows[idx]), 3))
 
     def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
-              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray) -> Report:
+              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
+              heading: np.ndarray) -> Report:
         """One frame of environments `idx`: the gimbal's encoder states [k, 4], the vehicle's true image (centroid
         [k, 2], four-point area [k]), the signal loss [k], the camera's position [k, 3] and true pointing [k, 3]
-        (vibration included), the vehicle's position [k, 3]."""
+        (vibration included), the vehicle's position [k, 3] and heading [k] (rad)."""
         k = lost.shape[0]
         report = Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
                         np.zeros(k, dtype=bool))
         rows = self.rows[idx]
         if lost.any():
             self.tracker.no_frame(rows[lost])
-            self.gate[rows[lost]] = np.nan
+            self.gate_valid[rows[lost]] = False
         framed = np.flatnonzero(~lost)
         if framed.size == 0:
             return report
@@ -77,60 +83,59 @@ class CameraReports:
         else:
             sub, local = rows[framed], framed
         self._read(sub, local, gimbal[local], offset[local], area[local], cam_pos[local], pointing[local],
-                   target_pos[local], report)
+                   target_pos[local], heading[local], report)
         return report
 
     def _read(self, sub: np.ndarray | slice, local: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray,
               area: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
-              report: Report) -> None:
-        """The frames of tracks `sub` (rows `local` of `report`) that have video."""
+              heading: np.ndarray, report: Report) -> None:
+        """The frames of tracks `sub` (rows `local` of `report`) that have video. The vehicle's report is computed
+        for every row and picked where it was found (cheaper than gathering the rows)."""
         tracker, det, cfg = self.tracker, self.detection, self.cfg
-        centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal)
+        axes = geo.camera_axes_f32(gimbal)  # the encoders' pointing: the prediction's and the update's
+        centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal, axes)
         gate, binning, valid = tracker.gate(sub, centroid, front, sigma_px, length)
-        self.gate[sub] = np.where(valid[:, None], gate, np.nan)
-        slant = np.linalg.norm(target_pos - cam_pos, axis=1)
+        self.gate[sub] = gate
+        self.gate_valid[sub] = valid
+        rel = (target_pos - cam_pos).astype(np.float32)
+        slant = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2)
         features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, offset,
                                       tracker.focal_per_zoom, self.half, cfg.target.length_m)
         p_vehicle, p_other = det.outcome_probabilities(features)
         p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
         u = self.rng.random(gimbal.shape[0])
         vehicle = u < p_vehicle
-        other = ~vehicle & valid & (u < p_vehicle + p_other)
+        other = valid & ~vehicle & (u < p_vehicle + p_other)
         other_px = np.zeros((gimbal.shape[0], 2))
         holds = self.holds_other[sub]
+        fresh = other
         if holds.any():  # a track on something else keeps it while it is in the gate and found again
             h = np.flatnonzero(holds & valid)
             seen, inside = self._project(self.other_pos[self.rows[sub][h]], cam_pos[h], pointing[h], gimbal[h, 3],
                                          gate[h])
-            kept = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
-            vehicle[h[kept]], other[h[kept]], other_px[h[kept]] = False, True, seen[kept]
+            keep = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
+            kept = h[keep]
+            vehicle[kept], other[kept], other_px[kept] = False, True, seen[keep]
             fresh = other.copy()
-            fresh[h[kept]] = False
-        else:
-            fresh = other
+            fresh[kept] = False
         if fresh.any():  # something else in the gate took the track: a point of the gate, a ground object
             f = np.flatnonzero(fresh)
             pixel = self.rng.uniform(gate[f, :2], gate[f, 2:]) - np.array(self.half)
             other_px[f] = pixel
-            ground = _ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3], cfg)
-            self.other_pos[self.rows[sub][f]] = ground
-        rows_sub = self.rows[sub]
-        self.holds_other[rows_sub[vehicle]] = False
-        self.holds_other[rows_sub[other]] = True
+            self.other_pos[self.rows[sub][f]] = _ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3], cfg)
+        self.holds_other[sub] = np.where(vehicle, False, holds | other)
+        residual = self.residual[sub]
+        px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
+        vehicle_area = det.area(area, binning, view_terms(rel, heading), ~np.isnan(length), residual[:, 0])
+        out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
+        if other.any():
+            out_centroid[other] = other_px[other]
+        out_area = np.where(vehicle, vehicle_area, np.where(np.isnan(expected_area), area, expected_area))
         seen_any = vehicle | other
-        out_centroid = other_px.astype(np.float32)
-        out_area = np.where(np.isnan(expected_area), area, expected_area).astype(np.float32)
-        if vehicle.any():
-            v = np.flatnonzero(vehicle)
-            noise = self.rng.standard_normal((v.size, 3))
-            px_per_m = tracker.focal_per_zoom * gimbal[v, 3] / slant[v]
-            out_centroid[v] = det.centroid(offset[v], px_per_m, noise[:, :2])
-            out_area[v] = det.area(area[v], binning[v], noise[:, 2])
-        detected = np.flatnonzero(seen_any)
-        tracker.update(rows_sub[detected], out_centroid[detected], out_area[detected], gimbal[detected])
-        tracker.missed(rows_sub[~seen_any])
+        tracker.update(sub, seen_any, out_centroid, out_area, gimbal, axes)
         report.reported[local], report.tracked[local] = seen_any, vehicle
-        report.centroid[local], report.area[local] = out_centroid, np.where(seen_any, out_area, 0.0)
+        report.centroid[local] = out_centroid
+        report.area[local] = np.where(seen_any, out_area, 0.0)
 
     def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,9 +9,13 @@ binning) is not modelled but run (policy_export.tracker_model); this model gives
 Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset):
   * P(report = vehicle), P(report = something else) | features: a small network, three-way softmax (vehicle, other,
     none), cross-entropy, torch to fit, numpy forward (DetectionNumpy) for the world model's thousands of frames.
-  * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + Gaussian residual.
+  * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + the aspect and elevation terms
+    + whether the track knew the size + a Gaussian residual (σ of new and of measured tracks).
   * The reported centroid: the geometric centroid plus a fixed offset and a Gaussian error, both in metres at the
     vehicle (pixels per metre = focal / slant range): the dark blob is the body and its shadow, above the ground point.
+  Both residuals belong to the scene, not to the frame: on a still scene the real tracker's area varies by 0.3-5 %
+    and its centroid by 0.003-0.06 m from frame to frame (400x-30x), against σ ≈ 0.24 (measured tracks) in ln A
+    and ≈ 0.3 m across scenes. The world model draws them once per track (policy_export.camera_report) and keeps them.
   * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
 
 Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
@@ -61,11 +65,10 @@ def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.
     `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
     absolute pixels; `centroid_px` [N, 2] is the vehicle's geometric centroid from the image centre."""
     f32 = np.float32
-    out = np.empty((zoom.shape[0], len(FEATURE_NAMES)), dtype=f32)
+    out = np.empty((len(FEATURE_NAMES), zoom.shape[0]), dtype=f32).T  # feature-major underneath: the network's layout
     length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
     b = binning.astype(f32)
-    gate = gate.astype(f32)
-    x0, y0, x1, y1 = gate[:, 0], gate[:, 1], gate[:, 2], gate[:, 3]
+    x0, y0, x1, y1 = (gate[:, i].astype(f32) for i in range(4))
     b2 = b * b
     out[:, 0] = np.log(length / b)
     out[:, 1] = np.log(np.maximum(area_px.astype(f32), f32(MIN_AREA_PX)) / b2)
@@ -188,22 +191,55 @@ def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
 # ----------------------------------------------------------------------------------------------------------------
 # what the tracker reports of the vehicle, and whether it holds something else
 # ----------------------------------------------------------------------------------------------------------------
-def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray) -> np.ndarray:
-    return np.stack([np.ones_like(ln_area), ln_area, ln_area**2, ln_binning, ln_binning * ln_area], axis=0)
+def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
+                known: np.ndarray) -> np.ndarray:
+    """The area regression's terms [10, N]: the four-point area and the binning (quadratic in their logarithms), the
+    view (`view_terms`: the vehicle's aspect, its sides and its shadow's share, and the elevation), and whether the
+    track knew the size (a new track's detector measures the blob otherwise). DetectionNumpy.area sums the same."""
+    cos2a, sin2a, ln_sin_elevation = view
+    return np.stack([np.ones_like(ln_area), ln_area, ln_area**2, ln_binning, ln_binning * ln_area, cos2a, sin2a,
+                     ln_sin_elevation, known, known * ln_area], axis=0)  # fmt: skip
+
+
+def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cos 2a, sin 2a, ln sin e) [N] float32 of the vehicle's aspect a (its heading from the bearing the camera sees it
+    at) and the elevation e the camera sees it from (its NED position relative to the camera [N, 3])."""
+    rel = target_from_camera.astype(np.float32)
+    horizontal = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2)
+    inv = 1.0 / np.maximum(horizontal, np.float32(1e-6))
+    cb, sb = rel[:, 0] * inv, rel[:, 1] * inv  # the bearing's cosine and sine
+    h = heading_rad.astype(np.float32)
+    ch, sh = np.cos(h), np.sin(h)
+    cos_a, sin_a = ch * cb + sh * sb, sh * cb - ch * sb
+    sin_e = rel[:, 2] / np.sqrt(horizontal**2 + rel[:, 2] ** 2)
+    return cos_a * cos_a - sin_a * sin_a, 2.0 * sin_a * cos_a, np.log(np.maximum(sin_e, np.float32(1e-3)))
 
 
 def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
-    """Least squares on the frames whose report was the vehicle: the area's coefficients and residual σ, the
-    centroid's offset and σ in metres at the vehicle (x right, y down); and on the frames that took something else,
-    the logistic of holding it the next frame against ln zoom."""
+    """Least squares on the frames whose report was the vehicle, its centroid at least a length inside the gate (a
+    blob the gate's edge cuts is measured short): the area's coefficients and residual σ, the centroid's offset and
+    σ in metres at the vehicle (x right, y down); and on the frames that took something else, the logistic of holding
+    it the next frame against ln zoom."""
     from kurl_msgs import geometry as geo
 
-    on = data["label"] == 1
+    cam = cfg.camera
+    length = cfg.target.length_m * geo.focal_px(data["zoom"], cam) / data["slant_range_m"]
+    x = data["centroid_x_px"] + cam.image_width_px / 2.0
+    y = data["centroid_y_px"] + cam.image_height_px / 2.0
+    with np.errstate(invalid="ignore"):  # NaN gates: no frame read
+        margin = np.minimum(np.minimum(x - data["gate_x0"], data["gate_x1"] - x),
+                            np.minimum(y - data["gate_y0"], data["gate_y1"] - y))  # fmt: skip
+        on = (data["label"] == 1) & (margin > length)
+    target = np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(len(on))][on]
+    view = view_terms(target - data["camera_pos"][on], data["target_heading_rad"][on])
     ln_area = np.log(np.maximum(data["area_px"][on], 1e-3))
-    basis = _area_basis(ln_area, np.log(data["binning"][on]))
+    known = np.isfinite(data["predicted_length_px"][on]).astype(np.float64)
+    basis = _area_basis(ln_area, np.log(data["binning"][on]), view, known)
     ln_reported = np.log(data["reported_area_px"][on])
     area_coef, *_ = np.linalg.lstsq(basis.T, ln_reported, rcond=None)
-    area_sigma = float(np.std(ln_reported - area_coef @ basis))
+    residual = ln_reported - area_coef @ basis
+    area_sigma = [float(np.std(residual[known == k])) if (known == k).any() else 0.0 for k in (0.0, 1.0)]
     px_per_m = geo.focal_px(data["zoom"][on], cfg.camera) / data["slant_range_m"][on]
     error_m = np.c_[data["reported_x_px"][on] - data["centroid_x_px"][on],
                     data["reported_y_px"][on] - data["centroid_y_px"][on]] / px_per_m[:, None]  # fmt: skip
@@ -241,7 +277,7 @@ class DetectionNumpy:
         self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
         self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
         self.area_coef = self.report["area_coef"]
-        self.area_sigma = float(self.report["area_sigma"])
+        self.area_sigma = np.broadcast_to(self.report["area_sigma"], (2,))  # a new track's, a measured track's
         self.centroid_offset_m = self.report["centroid_offset_m"]
         self.centroid_sigma_m = self.report["centroid_sigma_m"]
         self.hold_coef = self.report["hold_coef"]
@@ -288,7 +324,7 @@ class DetectionNumpy:
     def outcome_probabilities(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """features [N, F] (detection_features) → (P(vehicle), P(something else)), each [N] float32 (new arrays)."""
         x, *outs = self._scratch(features.shape[0])
-        np.copyto(x[:-1], features.T)
+        np.copyto(x[:-1], features.T)  # contiguous rows when the features are detection_features'
         x[-1] = 1.0
         h = x
         for w, out in zip(self.layers[:-1], outs[:-1]):
@@ -296,21 +332,35 @@ class DetectionNumpy:
             np.maximum(out, 0.0, out=out)
             h = out
         logits = np.matmul(self.layers[-1], h, out=outs[-1])
-        logits -= logits.max(axis=0)
-        np.exp(logits, out=logits)
-        total = logits.sum(axis=0)
-        return logits[TARGET] / total, logits[OTHER] / total
+        # softmax relative to "nothing": e_k = exp(l_k - l_none), p_k = e_k / (1 + e_vehicle + e_other)
+        with np.errstate(over="ignore"):
+            e_vehicle = np.exp(np.minimum(logits[TARGET] - logits[NOTHING], 80.0))
+            e_other = np.exp(np.minimum(logits[OTHER] - logits[NOTHING], 80.0))
+        inv = 1.0 / (1.0 + e_vehicle + e_other)
+        return e_vehicle * inv, e_other * inv
 
-    def area(self, area_px: np.ndarray, binning: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """The area [N] the tracker reports of the vehicle, from the four-point area and the binning; `noise` [N] is
-        standard normal."""
-        ln_area = np.log(np.maximum(area_px, 1e-3))
-        return np.exp(self.area_coef @ _area_basis(ln_area, np.log(binning)) + self.area_sigma * noise)
+    def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
+             known: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
+        (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
+        track (module docstring). _area_basis's terms, summed without building them."""
+        c = self.area_coef.astype(np.float32)
+        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32)
+        ln_b = np.log(binning).astype(np.float32)
+        k = known.astype(np.float32)
+        cos2a, sin2a, ln_sin_elevation = view
+        ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
+        ln += c[7] * ln_sin_elevation + c[8] * k + self.area_sigma.astype(np.float32)[known.astype(np.intp)] * residual
+        return np.exp(ln)
 
-    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `noise` [N, 2] standard
-        normal."""
-        return centroid_px + px_per_m[:, None] * (self.centroid_offset_m + self.centroid_sigma_m * noise)
+    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `residual` [N, 2] standard
+        normal, the scene's own."""
+        out = np.empty((2, centroid_px.shape[0]), dtype=np.float32).T
+        for axis in (0, 1):
+            shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
+            out[:, axis] = centroid_px[:, axis] + px_per_m * shift
+        return out
 
     def holds(self, zoom: np.ndarray) -> np.ndarray:
         """P [N] that a track on something else finds it again in the next frame."""

@@ -29,22 +29,24 @@ from kurl_msgs.wire import TrackerState
 from sim_bridge.render import BINNINGS
 from sim_bridge.tracker import TrackerConfig
 
-_BINNINGS = np.array(BINNINGS, dtype=np.float64)
-
 
 class TrackerModel:
-    """N camera trackers; every array has the environments on its first axis."""
+    """N camera trackers; every array has the environments on its first axis (one array per quantity and axis:
+    contiguous rows are what makes a frame of thousands of tracks cheap)."""
 
     def __init__(self, n: int, cam: CameraConfig, cfg: TrackerConfig | None = None) -> None:
         self.n, self.cam, self.cfg = n, cam, cfg or TrackerConfig()
         self.focal_per_zoom = float(geo.focal_px(1.0, cam))
-        self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
-        self.angles = np.zeros((n, 2))  # line of sight (pitch, yaw) deg at the last update
-        self.rate = np.zeros((n, 2))  # deg per frame
-        self.sigma = np.zeros((n, 2))  # prediction error σ, deg
-        self.length = np.full(n, np.nan)  # the target's length (√(2.5·area)) in pixels at `zoom`; NaN: not measured
-        self.area = np.full(n, np.nan)
-        self.zoom = np.ones(n)  # the zoom of the last update
+        # the line of sight (level-frame pitch, yaw; deg) at the last update, its rate (deg per frame) and the
+        # prediction error σ (deg) of each axis; float32 (1.5e-5° at 180°: 0.006 px at 400x), as the geometry's
+        # closed forms
+        f32 = np.float32
+        self.pitch, self.yaw = np.zeros(n, f32), np.zeros(n, f32)
+        self.pitch_rate, self.yaw_rate = np.zeros(n, f32), np.zeros(n, f32)
+        self.sigma_pitch, self.sigma_yaw = np.zeros(n, f32), np.zeros(n, f32)
+        self.length = np.full(n, np.nan, f32)  # the target's length (√(2.5·area)) in px at `zoom`; NaN: not measured
+        self.area = np.full(n, np.nan, f32)
+        self.zoom = np.ones(n, f32)  # the zoom of the last update
         self.misses = np.zeros(n, dtype=np.int64)
         self.frames = np.zeros(n, dtype=np.int64)  # frames since the last update
         self.state = np.full(n, int(TrackerState.IDLE), dtype=np.int64)
@@ -53,104 +55,132 @@ class TrackerModel:
         """New tracks at the image centre of cameras `gimbal` [k, 4] (the operator's box; size unknown)."""
         pitch, yaw = geo.pixel_look_angles_f32(np.zeros((gimbal.shape[0], 2)), gimbal, self.focal_per_zoom)
         c = self.cfg
-        self.angles[idx] = np.stack([pitch, yaw], axis=1)
-        self.rate[idx] = 0.0
+        self.pitch[idx], self.yaw[idx] = pitch, yaw
+        self.pitch_rate[idx] = self.yaw_rate[idx] = 0.0
         sigma = np.degrees(c.designation_half_px / c.gate_sigma / (self.focal_per_zoom * gimbal[:, 3]))
-        self.sigma[idx] = sigma[:, None]
-        self.length[idx] = np.nan
-        self.area[idx] = np.nan
+        self.sigma_pitch[idx] = self.sigma_yaw[idx] = sigma
+        self.length[idx] = self.area[idx] = np.nan
         self.zoom[idx] = gimbal[:, 3]
-        self.misses[idx] = 0
-        self.frames[idx] = 0
+        self.misses[idx] = self.frames[idx] = 0
         self.state[idx] = int(TrackerState.COASTING)
 
     # -- one frame ---------------------------------------------------------------------------------------------
-    def predict(self, idx: np.ndarray | slice, gimbal: np.ndarray
+    def predict(self, idx: np.ndarray | slice, gimbal: np.ndarray, axes: geo.Axes | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The next frame's prediction for tracks `idx` seen by cameras `gimbal` [k, 4] (counts the frame):
-        (centroid_px [k, 2], in_front [k], sigma_px [k], length_px [k] (NaN: unknown), area_px [k])."""
+        """The next frame's prediction for tracks `idx` seen by cameras `gimbal` [k, 4] (counts the frame; `axes`:
+        geo.camera_axes_f32(gimbal) when the caller has them): (centroid_px [k, 2], in_front [k], sigma_px [k],
+        length_px [k] (NaN: unknown), area_px [k])."""
         self.frames[idx] += 1
-        frames = self.frames[idx]
-        angles = self.angles[idx] + self.rate[idx] * frames[:, None]
-        centroid, front = geo.look_angles_pixel_f32(angles[:, 0], angles[:, 1], gimbal, self.focal_per_zoom)
+        frames = self.frames[idx].astype(np.float32)
+        pitch = self.pitch[idx] + self.pitch_rate[idx] * frames
+        yaw = self.yaw[idx] + self.yaw_rate[idx] * frames
+        centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
         c = self.cfg
-        focal = self.focal_per_zoom * gimbal[:, 3]
-        sigma_deg = np.hypot(self.sigma[idx].max(axis=1), c.miss_growth_deg * (frames - 1))
-        sigma_px = np.maximum(np.radians(sigma_deg) * focal, c.min_sigma_px)
-        scale = gimbal[:, 3] / self.zoom[idx]
-        return centroid, front, sigma_px, self.length[idx] * scale, self.area[idx] * scale**2
+        sigma = np.maximum(self.sigma_pitch[idx], self.sigma_yaw[idx])
+        growth = np.float32(c.miss_growth_deg) * (frames - 1)
+        zoom = gimbal[:, 3].astype(np.float32)
+        sigma_px = np.sqrt(sigma * sigma + growth * growth) * np.float32(np.pi / 180.0 * self.focal_per_zoom) * zoom
+        scale = zoom / self.zoom[idx]
+        return centroid, front, np.maximum(sigma_px, c.min_sigma_px), self.length[idx] * scale, self.area[idx] * (
+            scale * scale)
 
     def gate(self, idx: np.ndarray | slice, centroid_px: np.ndarray, front: np.ndarray, sigma_px: np.ndarray,
              length_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The region each track reads and its binning: (gate [k, 4] x0, y0, x1, y1 in absolute pixels, binning [k],
         valid [k]: the prediction is in front of the camera and the gate holds pixels of the image)."""
         c, cam = self.cfg, self.cam
-        w, h = cam.image_width_px, cam.image_height_px
-        size = np.nan_to_num(length_px, nan=0.0)
+        w, h = np.float32(cam.image_width_px), np.float32(cam.image_height_px)
+        size = np.where(np.isnan(length_px), np.float32(0.0), length_px)
         half = np.maximum(np.maximum(c.gate_sigma * sigma_px + 0.5 * size, c.gate_target_lengths * size),
                           c.min_gate_half_px)
-        cx, cy = centroid_px[:, 0] + w / 2.0, centroid_px[:, 1] + h / 2.0
-        gate = _clipped(cx, cy, half, w, h)
+        cx, cy = centroid_px[:, 0] + w * np.float32(0.5), centroid_px[:, 1] + h * np.float32(0.5)
+        x0, y0, x1, y1 = _clipped(cx, cy, half, w, h)
         # the coarsest binning that keeps the target min_target_px long (1 while its size is unknown) ...
-        fits = size[:, None] / _BINNINGS[None, :] >= c.min_target_px
-        coarsest = np.where(fits.any(axis=1), _BINNINGS[np.maximum(fits.sum(axis=1) - 1, 0)], 1.0)
-        budget = np.where(self.state[idx] == TrackerState.SEARCHING, c.search_pixel_budget, c.pixel_budget)
-        # ... and no finer than the budget allows: the finest binning whose pixels fit, else the coarsest
-        pixels = (gate[:, 2] - gate[:, 0]) * (gate[:, 3] - gate[:, 1])
-        fine_enough = (_BINNINGS[None, :] <= coarsest[:, None]) & (pixels[:, None] / _BINNINGS[None, :] ** 2
-                                                                    <= budget[:, None])  # fmt: skip
-        binning = np.where(fine_enough.any(axis=1), _BINNINGS[np.argmax(fine_enough, axis=1)], coarsest)
-        over = pixels / binning**2 > budget
+        one, two, four = BINNINGS[:3]  # 1, 2, 4, 8: each step a factor two
+        coarsest = (one + (size >= two * c.min_target_px) + two * (size >= four * c.min_target_px)
+                    + four * (size >= BINNINGS[3] * c.min_target_px)).astype(np.float32)
+        budget = np.where(self.state[idx] == TrackerState.SEARCHING, np.float32(c.search_pixel_budget),
+                          np.float32(c.pixel_budget))
+        # ... and no finer than the budget allows: the finest binning whose pixels fit, else that coarsest one
+        pixels = (x1 - x0) * (y1 - y0)
+        fits = (one + (pixels > budget) + two * (pixels > budget * (two * two))
+                + four * (pixels > budget * (four * four))).astype(np.float32)
+        binning = np.minimum(fits, coarsest)
+        over = pixels > budget * binning * binning
         if over.any():  # shrink to the budget at that binning
-            gate[over] = _clipped(cx[over], cy[over], 0.5 * np.sqrt(budget[over]) * binning[over], w, h)
-        valid = front & (gate[:, 2] > gate[:, 0]) & (gate[:, 3] > gate[:, 1])
+            shrunk = _clipped(cx[over], cy[over], 0.5 * np.sqrt(budget[over]) * binning[over], w, h)
+            for edge, values in zip((x0, y0, x1, y1), shrunk):
+                edge[over] = values
+        valid = front & (x1 > x0) & (y1 > y0)
+        gate = np.empty((4, size.shape[0]), dtype=np.float32).T  # [k, 4] with contiguous columns
+        inv = np.float32(1.0) / binning
         # whole binned pixels that cover the gate
-        gate[:, :2] = np.floor(gate[:, :2] / binning[:, None]) * binning[:, None]
-        gate[:, 2:] = np.ceil(gate[:, 2:] / binning[:, None]) * binning[:, None]
+        gate[:, 0], gate[:, 1] = np.floor(x0 * inv) * binning, np.floor(y0 * inv) * binning
+        gate[:, 2], gate[:, 3] = np.ceil(x1 * inv) * binning, np.ceil(y1 * inv) * binning
         return gate, binning, valid
 
-    def update(self, idx: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray, gimbal: np.ndarray) -> None:
-        """Tracks `idx` (indices) detected their target at `centroid_px` [k, 2] with `area_px` [k]."""
+    def update(self, idx: np.ndarray | slice, detected: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray,
+               gimbal: np.ndarray, axes: geo.Axes | None = None) -> None:
+        """The frame's outcome for tracks `idx` (after `predict`): where `detected` [k], their target at
+        `centroid_px` [k, 2] with `area_px` [k] updates the track; elsewhere the frame is a miss."""
         c = self.cfg
-        pitch, yaw = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom)
-        measured = np.stack([pitch, yaw], axis=1).astype(np.float64)
-        frames = self.frames[idx][:, None]
-        predicted = self.angles[idx] + self.rate[idx] * frames
-        innovation = measured - predicted
-        innovation[:, 1] = geo.wrap_deg(innovation[:, 1])
-        sigma = self.sigma[idx]
-        searched = (self.misses[idx] > c.coast_frames)[:, None]  # re-acquired: the old prediction says little
-        angles = np.where(searched, measured, predicted + c.alpha * innovation)
-        angles[:, 1] = geo.wrap_deg(angles[:, 1])
-        self.angles[idx] = angles
-        self.rate[idx] = np.where(searched, self.rate[idx], self.rate[idx] + c.beta * innovation / frames)
-        self.sigma[idx] = np.where(searched, np.maximum(sigma, np.abs(innovation)),
-                                   np.sqrt((1 - c.innovation_memory) * sigma**2 + c.innovation_memory * innovation**2))
-        self.area[idx] = area_px
-        self.length[idx] = np.sqrt(area_px * 2.5)
-        self.zoom[idx] = gimbal[:, 3]
-        self.misses[idx] = 0
-        self.frames[idx] = 0
-        self.state[idx] = int(TrackerState.TRACKING)
+        pitch_m, yaw_m = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom, axes)
+        frames = self.frames[idx].astype(np.float32)
+        misses = self.misses[idx]
+        searched = misses > c.coast_frames  # re-acquired after a search: the old prediction says little
+        for angle, rate, sigma, measured, wrap in ((self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, False),
+                                                   (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, True)):
+            old_rate, old_sigma = rate[idx], sigma[idx]
+            predicted = angle[idx] + old_rate * frames
+            innovation = measured - predicted
+            if wrap:
+                innovation = _wrap(innovation)
+            new_angle = predicted + np.float32(c.alpha) * innovation
+            new_rate = old_rate + np.float32(c.beta) * innovation / np.maximum(frames, np.float32(1.0))
+            memory = np.float32(c.innovation_memory)
+            new_sigma = np.sqrt((1 - memory) * old_sigma * old_sigma + memory * innovation * innovation)
+            if searched.any():
+                new_angle = np.where(searched, predicted + innovation, new_angle)
+                new_rate = np.where(searched, old_rate, new_rate)
+                new_sigma = np.where(searched, np.maximum(old_sigma, np.abs(innovation)), new_sigma)
+            _put(angle, idx, detected, _wrap(new_angle) if wrap else new_angle)
+            _put(rate, idx, detected, new_rate)
+            _put(sigma, idx, detected, new_sigma)
+        _put(self.area, idx, detected, area_px)
+        _put(self.length, idx, detected, np.sqrt(area_px * np.float32(2.5)))
+        _put(self.zoom, idx, detected, gimbal[:, 3])
+        misses = np.where(detected, 0, misses + 1)
+        self.misses[idx] = misses
+        _put(self.frames, idx, detected, 0)
+        self.state[idx] = np.where(detected, int(TrackerState.TRACKING),
+                                   np.where(misses <= c.coast_frames, int(TrackerState.COASTING),
+                                            int(TrackerState.SEARCHING)))
 
     def no_frame(self, idx: np.ndarray) -> None:
         """Tracks `idx` (indices) got no frame (the signal is lost): a frame that counts as a miss."""
         self.frames[idx] += 1
-        self.missed(idx)
-
-    def missed(self, idx: np.ndarray | slice) -> None:
-        """Tracks `idx` found nothing in this frame's gate."""
         self.misses[idx] += 1
         self.state[idx] = np.where(self.misses[idx] <= self.cfg.coast_frames, int(TrackerState.COASTING),
                                    int(TrackerState.SEARCHING))
 
 
-def _clipped(cx: np.ndarray, cy: np.ndarray, half: np.ndarray, w: int, h: int) -> np.ndarray:
-    """The region floor(c - half) .. ceil(c + half) clipped to the image, [k, 4]."""
-    out = np.empty((cx.shape[0], 4))
-    out[:, 0] = np.maximum(np.floor(cx - half), 0.0)
-    out[:, 1] = np.maximum(np.floor(cy - half), 0.0)
-    out[:, 2] = np.minimum(np.ceil(cx + half), float(w))
-    out[:, 3] = np.minimum(np.ceil(cy + half), float(h))
-    return out
+def _wrap(angle_deg: np.ndarray) -> np.ndarray:
+    """kurl_msgs.geometry.wrap_deg with a floor instead of a modulo (several times faster in numpy)."""
+    f32 = np.float32
+    return angle_deg - f32(360.0) * np.floor((angle_deg + f32(180.0)) * f32(1.0 / 360.0))
 
+
+def _put(array: np.ndarray, idx: np.ndarray | slice, where: np.ndarray, values: np.ndarray | float) -> None:
+    """array[idx][where] = values[where], in place (a slice is a view: no gather or scatter)."""
+    if isinstance(idx, slice):
+        np.copyto(array[idx], values, where=where, casting="unsafe")
+    else:
+        array[idx] = np.where(where, values, array[idx])
+
+
+def _clipped(cx: np.ndarray, cy: np.ndarray, half: np.ndarray, w: np.float32, h: np.float32
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The region floor(c - half) .. ceil(c + half) clipped to the image: (x0, y0, x1, y1), [k] each."""
+    zero = np.float32(0.0)
+    return (np.maximum(np.floor(cx - half), zero), np.maximum(np.floor(cy - half), zero),
+            np.minimum(np.ceil(cx + half), w), np.minimum(np.ceil(cy + half), h))

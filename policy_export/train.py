@@ -151,7 +151,8 @@ class Preset:
     srm_epochs: int = 40
     correction_epochs: int = 60
     detection_epochs: int = 30
-    detection_check_episodes: int = 24  # episodes per zoom of the detection rate check against the real tracker
+    detection_check_episodes: int = 24  # episodes per zoom the real tracker flies in the detection rate check (the
+    # world model 40 times as many)
     dataset_workers: int = 2
     episode_steps: int | None = None  # override of cfg.time.episode_steps (tiny only)
     select_every: int = 2  # iterations between evaluations for the best-policy selection
@@ -352,8 +353,7 @@ class Chain:
                                                seed=self.seed)
         model.save(path)
         rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
-                                        world_model_episodes=max(p.detection_check_episodes, 1000 if
-                                                                 p.detection_check_episodes >= 24 else 20))
+                                        world_model_episodes=40 * p.detection_check_episodes)
         metrics["rate_against_zoom"] = [dataclasses.asdict(r) for r in rates]
         self.metrics["detection"] = metrics
         scores = metrics["holdout"]

@@ -6,14 +6,31 @@ disturbance (sim_bridge.gimbal.CameraVibration) and the camera geometry of kurl_
 next gimbal state = CorrectionNumpy(gimbal_state, action) (without one, the interior update
 kurl_msgs.layout.apply_action). SRM: p = SrmNumpy(srm_features(...)).
 
+The camera's tracker, as in the simulator: the simulator's observation is what the payload's tracker reports, not the
+projection. Here the tracker's own logic runs batched (policy_export.tracker_model: its prediction from its last report
+and the gimbal's encoders, its gate and binning, TRACKING / COASTING / SEARCHING), and what it finds in its gate is
+drawn from the detection model fitted on the real tracker's outcomes (policy_export.camera_report,
+policy_export.detection): the vehicle (the report model's centroid and area), something else (which the track then
+holds while it stays in the gate), or nothing. Episodes start with a designation at the image centre, as the
+simulator's. The observation's flag f, centroid and area are that report; info["tracked"] is "the report is the
+vehicle" (the simulator's score), info["visible"] the geometric truth (the centroid in the image). Without a detection
+model the tracker reports the vehicle whenever it is in the image (and the signal not lost).
+
 One step, in the simulator's order (sim_bridge.simulator.Simulator.step): the action moves the gimbal, the UAV
 flies towards where the vehicle is, the vehicle drives, the camera vibrates, then the camera looks:
-offset, area and visibility of the target, p, the reward and the next observation.
+offset, area and visibility of the target, the tracker's report, p, the reward and the next observation.
 
-Reward (paper §3.3, kurl_msgs.layout.tracking_reward): r = m·r_k + n·r_v with r_k = p if the target is in the
-image else 0 and r_v = -sqrt((x/w)² + (y/h)²) if in the image else -1. Reward and termination use the true image,
-not the tracker's report: the target is physically there during a signal loss, so a policy that keeps slewing
-through a loss is paid for it at once. The "no SRM" ablation sets m = 0 (`use_srm=False`).
+Reward (paper §3.3, kurl_msgs.layout.tracking_reward): r = m·r_k + n·r_v.
+  * r_k = p where the tracker reports the vehicle, else 0. p̄ exists only on the tracker's blob: the simulator runs the
+    recognizer on the tracker's window and reports 0 when its track is not the vehicle, so a policy is paid for
+    recognition only where the payload would recognise (a vehicle in the image but outside the gate, or too small to
+    be detected, earns nothing), and info["p"] is the same figure as the simulator's recorded p.
+  * r_v = -sqrt((x/w)² + (y/h)²) of the true image if the vehicle is in it, else -1. The centring term stays on the
+    truth: the vehicle is physically there during a signal loss and after a missed detection, so a policy that keeps
+    the camera on it through a loss, which is what lets the tracker find it again, is paid for it at once; scored on
+    the report instead, every frame without video would pay -1 whatever the camera does, and the memory would get no
+    signal to carry the target through the loss.
+  Termination uses the running sum of this reward. The "no SRM" ablation sets m = 0 (`use_srm=False`).
 
 Early termination: the running sum is Σ r over the last `cfg.reward.terminate_window` steps of the episode
 (fewer at its start); the episode terminates when it falls below `cfg.reward.terminate_below`. With r ≥ -0.1 per
@@ -22,11 +39,13 @@ last 50 steps.
 
 Truncation at `cfg.time.episode_steps`. Finished environments reset in the same step (gymnasium's SAME_STEP
 autoreset): the returned observation is the new episode's first, `info["final_obs"]` holds the last one.
-info: p, visible, cle_px, zoom, lost, step, done, and "true_obs" (the observation without the signal loss, for a
-privileged critic); "final_*" versions where episodes ended.
+info: p, visible, tracked, reported, tracker_state, cle_px (from the target's image centre), zoom, lost, step, done,
+and "true_obs" (the observation of the true image, as a tracker that never misses would report it: for a privileged
+critic); "final_*" versions where episodes ended.
 Start state as the paper: 50x, aimed at the target (plus an optional aim error for training).
 
-Signal loss: while lost, the observation is [0, 0, z/zmax, 0, 0]. A `Scenario` fixes a loss window (the paper's
+Signal loss: no frames reach the tracker (a miss each step), so the observation is [0, 0, z/zmax, 0, 0]; afterwards
+the target is back only when the tracker finds it in its gate again. A `Scenario` fixes a loss window (the paper's
 protocol: kurl_msgs.config.PAPER_SIGNAL_LOSS) and/or draws random windows per episode (training: up to two, 5-30 steps each),
 so that the memory learns to carry the target through them.
 
@@ -352,7 +371,8 @@ class WorldModel(VectorEnv):
             seen = visible & ~lost
             report = Report(seen, offset, area, seen)
         else:
-            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, target_pos)
+            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, target_pos,
+                                        self.target_heading[idx])
         frame = _Frame(None if isinstance(idx, slice) else idx, offset, area, visible, lost, report)
         frame.p = self._recognition(target_pos, gimbal, visible, report.tracked, idx)
         if self.detection is not None:  # the centre of the target's image: the blob's mean offset from the centroid

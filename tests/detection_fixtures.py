@@ -10,18 +10,20 @@ import numpy as np
 from kurl_msgs.config import load_config
 from policy_export.detection import FEATURE_NAMES, OUTCOMES, DetectionNumpy, DetectionTrainConfig
 
-EXACT_REPORT = {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0], "area_sigma": 0.0, "centroid_offset_m": [0.0, 0.0],
+EXACT_REPORT = {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "area_sigma": [0.0, 0.0], "centroid_offset_m": [0.0, 0.0],
                 "centroid_sigma_m": [0.0, 0.0], "hold_coef": [-50.0, 0.0]}  # fmt: skip
 FITTED_SAMPLES = 3000
 
 
-def known_outcomes(p_vehicle: float, p_other: float = 0.0) -> DetectionNumpy:
+def known_outcomes(p_vehicle: float, p_other: float = 0.0, holds: bool = False) -> DetectionNumpy:
     """Every frame whose gate holds the vehicle: P(vehicle) = p_vehicle, P(something else) = p_other; the report is
-    the geometric centroid and four-point area; a track on something else never finds it again."""
+    the geometric centroid and four-point area; a track on something else finds it again in its gate (`holds`) or
+    never."""
     p = np.array([p_vehicle, p_other, 1.0 - p_vehicle - p_other])
     first = np.zeros((1, len(FEATURE_NAMES) + 1))
     first[0, -1] = 1.0  # one unit that is always 1: the network's output is its last layer's bias
-    return DetectionNumpy([first, np.ones((1, 1)), np.log(np.maximum(p, 1e-12))[:OUTCOMES, None]], EXACT_REPORT)
+    report = EXACT_REPORT | {"hold_coef": [50.0 if holds else -50.0, 0.0]}
+    return DetectionNumpy([first, np.ones((1, 1)), np.log(np.maximum(p, 1e-12))[:OUTCOMES, None]], report)
 
 
 @functools.cache

@@ -51,11 +51,10 @@ def run_both(path, gimbals, blob, seed=0):
             continue
         centroid, front, sigma, length, _ = model.predict(slice(None), g)
         gate, binning, valid = model.gate(slice(None), centroid, front, sigma, length)
-        if report.detection is not None:
-            model.update(np.array([0]), np.array([report.detection.centroid_px]), np.array([report.detection.area_px]),
-                         g)
-        else:
-            model.missed(slice(None))
+        found = report.detection
+        model.update(slice(None), np.array([found is not None]),
+                     np.array([found.centroid_px if found else (0.0, 0.0)]), np.array([found.area_px if found else 0.0]),
+                     g)
         out.append((report, gate[0], binning[0], valid[0], model.state[0]))
     return out
 
@@ -110,9 +109,9 @@ def test_tracks_are_independent_rows():
     alone.designate(slice(None), gimbal[1:2])
     model.predict(slice(None), gimbal)
     alone.predict(slice(None), gimbal[1:2])
-    model.update(np.array([1]), np.array([[30.0, -12.0]]), np.array([400.0]), gimbal[1:2])
-    alone.update(np.array([0]), np.array([[30.0, -12.0]]), np.array([400.0]), gimbal[1:2])
-    model.missed(np.array([0, 2]))
+    centroid, area = np.array([[30.0, -12.0]] * 3), np.array([400.0] * 3)
+    model.update(slice(None), np.array([False, True, False]), centroid, area, gimbal)
+    alone.update(slice(None), np.array([True]), centroid[:1], area[:1], gimbal[1:2])
     both = model.gate(slice(None), *model.predict(slice(None), gimbal)[:4])
     one = alone.gate(slice(None), *alone.predict(slice(None), gimbal[1:2])[:4])
     np.testing.assert_array_equal(both[0][1], one[0][0])

@@ -291,7 +291,8 @@ def gate_margin_px(env: WorldModel, info: dict) -> np.ndarray:
     x = info["true_obs"][:, 0] * CAM.image_width_px + CAM.image_width_px / 2
     y = info["true_obs"][:, 1] * CAM.image_height_px + CAM.image_height_px / 2
     g = env.reports.gate
-    return np.minimum(np.minimum(x - g[:, 0], g[:, 2] - x), np.minimum(y - g[:, 1], g[:, 3] - y))
+    margin = np.minimum(np.minimum(x - g[:, 0], g[:, 2] - x), np.minimum(y - g[:, 1], g[:, 3] - y))
+    return np.where(env.reports.gate_valid, margin, np.nan)
 
 
 def test_the_observation_is_the_trackers_report_and_visible_stays_the_truth():
@@ -330,7 +331,7 @@ def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_onc
     outside_in_view = reported_after = 0
     for step in range(1, 80):
         if step == 10:  # the track's belief moves off the target (its line-of-sight rate stays right)
-            env.tracker.angles[:, 1] += 2.8
+            env.tracker.yaw += 2.8
         _, _, _, _, info = env.step(follow(env, info))
         if step < 30:
             continue
@@ -356,4 +357,22 @@ def test_the_gate_is_the_trackers_own_moving_the_target_during_a_loss_does_not_m
         infos = [env.step(hold(4))[4] for env in envs]
     # the first frame after the loss: the same gates, read where each tracker predicted; the truth differs
     np.testing.assert_array_equal(envs[0].reports.gate, envs[1].reports.gate)
+    assert envs[0].reports.gate_valid.all()
     assert not np.allclose(infos[0]["true_obs"][:, 0], infos[1]["true_obs"][:, 0])
+
+
+def test_a_track_on_something_else_keeps_it_while_it_is_in_the_gate_and_found_again():
+    env = WorldModel(100, CFG, quiet_scenario(), detection=known_outcomes(0.0, 1.0), early_termination=False, seed=6)
+    _, info = env.reset()
+    assert info["reported"].all() and not info["tracked"].any()  # the designation box held something else
+    assert env.reports.holds_other.all()
+    # found again each frame, the other object keeps the track although the vehicle would be found
+    env.reports.detection = known_outcomes(0.9, 0.0, holds=True)
+    for _ in range(6):
+        _, _, _, _, info = env.step(hold(100))
+        assert info["reported"].mean() > 0.9 and info["tracked"].mean() < 0.1
+    # not found again, the vehicle takes the track back where it is in the gate
+    env.reports.detection = known_outcomes(0.9, 0.0, holds=False)
+    for _ in range(6):
+        _, _, _, _, info = env.step(hold(100))
+    assert info["tracked"].mean() > 0.5 and not env.reports.holds_other[info["tracked"]].any()
