@@ -298,34 +298,49 @@ def camera_axes_f32(gimbal_deg: np.ndarray) -> Axes:
     return _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
 
 
-def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
-                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
-    (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] of earth-stabilised cameras at gimbal states
-    [N, 4] (pitch, yaw, roll deg, zoom); `axes`: camera_axes_f32(gimbal_deg), when the caller has them. The ray's
-    world direction is c0 + (u/f)·c1 + (v/f)·c2."""
+def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                        axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The world direction (x, y, z) [N] each, float32, not normalised, of the rays through pixel offsets [N, 2] of
+    earth-stabilised cameras at gimbal states [N, 4] (pitch, yaw, roll deg, zoom): c0 + (u/f)·c1 + (v/f)·c2, the
+    closed form of pixel_ray. `axes`: camera_axes_f32(gimbal_deg), when the caller has them."""
     f32 = np.float32
     c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
     inv_f = f32(1.0) / (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32))
     u, v = offset_px[:, 0].astype(f32) * inv_f, offset_px[:, 1].astype(f32) * inv_f
-    dx, dy, dz = (c0[k] + u * c1[k] + v * c2[k] for k in range(3))
+    return c0[0] + u * c1[0] + v * c2[0], c0[1] + u * c1[1] + v * c2[1], c0[2] + u * c1[2] + v * c2[2]
+
+
+def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
+    (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] (as pixel_direction_f32)."""
+    dx, dy, dz = pixel_direction_f32(offset_px, gimbal_deg, focal_per_zoom, axes)
     return np.degrees(np.arctan2(-dz, np.sqrt(dx * dx + dy * dy))), np.degrees(np.arctan2(dy, dx))
+
+
+def world_pixel_f32(direction: tuple[np.ndarray, np.ndarray, np.ndarray], gimbal_deg: np.ndarray,
+                    focal_per_zoom: float, axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where world vectors from the camera (x, y, z) [N] each appear to earth-stabilised cameras at gimbal states
+    [N, 4]: (offset_px [N, 2] float32 from the image centre, in_front [N]); the closed form of
+    project(world_to_camera(...)) (camera coordinates (c1·d, c2·d, c0·d))."""
+    f32 = np.float32
+    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
+    dx, dy, dz = direction
+    depth = c0[0] * dx + c0[1] * dy + c0[2] * dz
+    min_depth = f32(MIN_DEPTH_M)
+    scale = (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32)) / np.maximum(depth, min_depth)
+    offset = np.empty((2, dx.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
+    offset[:, 0] = (c1[0] * dx + c1[1] * dy + c1[2] * dz) * scale
+    offset[:, 1] = (c2[0] * dx + c2[1] * dy + c2[2] * dz) * scale
+    return offset, depth > min_depth
 
 
 def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
                           axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
     """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
-    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_look_angles_f32);
+    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_direction_f32);
     (offset_px [N, 2] float32, in_front [N])."""
     f32 = np.float32
-    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
     p, y = np.radians(pitch_deg.astype(f32)), np.radians(yaw_deg.astype(f32))
     cp = np.cos(p)
-    d = (cp * np.cos(y), cp * np.sin(y), -np.sin(p))
-    depth = c0[0] * d[0] + c0[1] * d[1] + c0[2] * d[2]
-    min_depth = f32(MIN_DEPTH_M)
-    scale = (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32)) / np.maximum(depth, min_depth)
-    offset = np.empty((2, pitch_deg.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
-    offset[:, 0] = (c1[0] * d[0] + c1[1] * d[1] + c1[2] * d[2]) * scale
-    offset[:, 1] = (c2[0] * d[0] + c2[1] * d[1] + c2[2] * d[2]) * scale
-    return offset, depth > min_depth
+    return world_pixel_f32((cp * np.cos(y), cp * np.sin(y), -np.sin(p)), gimbal_deg, focal_per_zoom, axes)

@@ -122,7 +122,7 @@ class CameraReports:
             f = np.flatnonzero(fresh)
             pixel = self.rng.uniform(gate[f, :2], gate[f, 2:]) - np.array(self.half)
             other_px[f] = pixel
-            self.other_pos[self.rows[sub][f]] = _ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3], cfg)
+            self.other_pos[self.rows[sub][f]] = self._ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3])
         self.holds_other[sub] = np.where(vehicle, False, holds | other)
         residual = self.residual[sub]
         px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
@@ -140,17 +140,18 @@ class CameraReports:
     def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ground points [h, 3] in the image (px from its centre) and whether they lie in the gates [h, 4]."""
-        cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
-        offset, front = geo.project(geo.world_to_camera(points, cam_pos, cam_to_world), zoom, self.cfg.camera)
+        rel = (points - cam_pos).astype(np.float32)
+        camera = np.c_[pointing, zoom]
+        offset, front = geo.world_pixel_f32((rel[:, 0], rel[:, 1], rel[:, 2]), camera, self.tracker.focal_per_zoom)
         x, y = offset[:, 0] + self.half[0], offset[:, 1] + self.half[1]
         inside = front & (x >= gate[:, 0]) & (x < gate[:, 2]) & (y >= gate[:, 1]) & (y < gate[:, 3])
         return offset, inside
 
-
-def _ground_points(pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
-                   cfg: KurlConfig) -> np.ndarray:
-    """The ground points [f, 3] seen at pixel offsets [f, 2] (a point far down the ray where it misses the ground)."""
-    cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
-    ray = geo.pixel_ray(pixel, zoom, cam_to_world, cfg.camera)
-    ground, valid = geo.ground_intersection(cam_pos, ray)
-    return np.where(valid[:, None], ground, cam_pos + 1e4 * ray)
+    def _ground_points(self, pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray
+                       ) -> np.ndarray:
+        """The ground points [f, 3] seen at pixel offsets [f, 2] (one far down the ray where it misses the ground)."""
+        dx, dy, dz = (d.astype(np.float64) for d in geo.pixel_direction_f32(pixel, np.c_[pointing, zoom],
+                                                                           self.tracker.focal_per_zoom))
+        down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
+        t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
+        return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
