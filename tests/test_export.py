@@ -136,7 +136,8 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     from policy_export.train import PRESETS, Chain
 
     results = Chain(PRESETS["tiny"], tmp_path, seed=0, resume=False, progress=False).run()
-    for name in ("srm.npz", "correction.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "checkpoints/train_report.json",
+    for name in ("srm.npz", "correction.npz", "detection.npz", "kurl_policy.onnx", "kurl_nosrm.onnx",
+                 "checkpoints/train_report.json",
                  "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv", "checkpoints/nosrm/checkpoint.pt"):
         assert (tmp_path / name).is_file(), name
     assert set(results) == {"kurl", "kurl_nosrm"}
@@ -144,11 +145,15 @@ def test_tiny_training_chain_end_to_end(tmp_path):
         assert 0.0 <= result.ro_percent <= 100.0 and result.infov + result.outfov == result.episodes
         assert len(result.p_by_step) == 160
     report = json.loads((tmp_path / "checkpoints/train_report.json").read_text())
-    assert {"srm", "correction"} <= set(report["metrics"])
+    assert {"srm", "correction", "detection"} <= set(report["metrics"])
+    detection = report["metrics"]["detection"]
+    assert {"constant", "zoom alone", "chosen"} <= set(detection["holdout"])
+    assert [r["zoom"] for r in detection["rate_against_zoom"]][:2] == [10.0, 15.0]
     assert report["metrics"]["srm"]["n_train"] + report["metrics"]["srm"]["n_holdout"] == 400
     kurl = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_policy.onnx")).metadata_props}
     nosrm = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_nosrm.onnx")).metadata_props}
     assert json.loads(kurl["train_config"])["use_srm"] is True
+    assert json.loads(kurl["train_config"])["detection_model"] is True
     assert json.loads(nosrm["train_config"])["use_srm"] is False
     OnnxPolicyController(load_config().with_overrides(time={"episode_steps": 160}), tmp_path / "kurl_policy.onnx")
     # `just export` re-exports the selected actor from best.pt
