@@ -14,8 +14,8 @@ Fitted on rendered frames labelled by the real tracker (policy_export.detection_
   * The reported centroid: the geometric centroid plus a fixed offset and a Gaussian error, both in metres at the
     vehicle (pixels per metre = focal / slant range): the dark blob is the body and its shadow, above the ground point.
   Both residuals belong to the scene, not to the frame: on a still scene the real tracker's area varies by 0.3-5 %
-    and its centroid by 0.003-0.06 m from frame to frame (400x-30x), against σ ≈ 0.24 (measured tracks) in ln A
-    and ≈ 0.3 m across scenes. The world model draws them once per track (policy_export.camera_report) and keeps them.
+    and its centroid by 0.003-0.06 m from frame to frame (400x-30x), against σ ≈ 0.15 (measured tracks; 0.32 for new
+    ones) in ln A and 0.28 m (x), 0.19 m (y) across scenes, in the default preset's fit. The world model draws them once per track (policy_export.camera_report) and keeps them.
   * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
 
 Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
