@@ -278,7 +278,7 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     f = (focal_per_zoom * zoom).astype(f32)
     min_depth = f32(MIN_DEPTH_M)
     inv = f / np.maximum(pz, min_depth)
-    offset = np.empty((target_pos.shape[0], 2), dtype=f32)
+    offset = np.empty((2, target_pos.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
     offset[:, 0] = px * inv
     offset[:, 1] = py * inv
     visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)
@@ -296,3 +296,61 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     area = (0.5 * f * f) * np.abs((u0 - u2) * (v1 - v3) - (u1 - u3) * (v0 - v2))
     corners_front = np.minimum(np.minimum(z0, z1), np.minimum(z2, z3)) > min_depth
     return offset, np.where(corners_front, area, f32(0.0)), visible
+
+
+Axes = tuple[tuple[np.ndarray, ...], ...]  # camera axes as world columns (optical axis, right, down), each (x, y, z)
+
+
+def camera_axes_f32(gimbal_deg: np.ndarray) -> Axes:
+    """The axes of earth-stabilised cameras at gimbal states [N, ≥3] (pitch, yaw, roll deg) in float32: (c0, c1, c2),
+    the optical axis, the image's right and its down as world vectors (the columns of camera_to_world, reordered)."""
+    rad = np.radians(gimbal_deg[:, :3].astype(np.float32))
+    return _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+
+
+def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                        axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The world direction (x, y, z) [N] each, float32, not normalised, of the rays through pixel offsets [N, 2] of
+    earth-stabilised cameras at gimbal states [N, 4] (pitch, yaw, roll deg, zoom): c0 + (u/f)·c1 + (v/f)·c2, the
+    closed form of pixel_ray. `axes`: camera_axes_f32(gimbal_deg), when the caller has them."""
+    f32 = np.float32
+    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
+    inv_f = f32(1.0) / (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32))
+    u, v = offset_px[:, 0].astype(f32) * inv_f, offset_px[:, 1].astype(f32) * inv_f
+    return c0[0] + u * c1[0] + v * c2[0], c0[1] + u * c1[1] + v * c2[1], c0[2] + u * c1[2] + v * c2[2]
+
+
+def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
+    (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] (as pixel_direction_f32)."""
+    dx, dy, dz = pixel_direction_f32(offset_px, gimbal_deg, focal_per_zoom, axes)
+    return np.degrees(np.arctan2(-dz, np.sqrt(dx * dx + dy * dy))), np.degrees(np.arctan2(dy, dx))
+
+
+def world_pixel_f32(direction: tuple[np.ndarray, np.ndarray, np.ndarray], gimbal_deg: np.ndarray,
+                    focal_per_zoom: float, axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where world vectors from the camera (x, y, z) [N] each appear to earth-stabilised cameras at gimbal states
+    [N, 4]: (offset_px [N, 2] float32 from the image centre, in_front [N]); the closed form of
+    project(world_to_camera(...)) (camera coordinates (c1·d, c2·d, c0·d))."""
+    f32 = np.float32
+    c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
+    dx, dy, dz = direction
+    depth = c0[0] * dx + c0[1] * dy + c0[2] * dz
+    min_depth = f32(MIN_DEPTH_M)
+    scale = (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32)) / np.maximum(depth, min_depth)
+    offset = np.empty((2, dx.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
+    offset[:, 0] = (c1[0] * dx + c1[1] * dy + c1[2] * dz) * scale
+    offset[:, 1] = (c2[0] * dx + c2[1] * dy + c2[2] * dz) * scale
+    return offset, depth > min_depth
+
+
+def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
+                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
+    sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_direction_f32);
+    (offset_px [N, 2] float32, in_front [N])."""
+    f32 = np.float32
+    p, y = np.radians(pitch_deg.astype(f32)), np.radians(yaw_deg.astype(f32))
+    cp = np.cos(p)
+    return world_pixel_f32((cp * np.cos(y), cp * np.sin(y), -np.sin(p)), gimbal_deg, focal_per_zoom, axes)

@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the world model's correction model (default models/correction.npz)",
     )
+    p.add_argument("--detection", type=Path, default=None,
+                   help="the world model's detection model of the camera's tracker (default models/detection.npz)")
     p.add_argument(
         "--workers",
         type=float,
@@ -138,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_evaluation(
             plan,
-            ModelFiles.discover(dict(args.model), args.srm, args.correction),
+            ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection),
             cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
             out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
             config_path=args.config,

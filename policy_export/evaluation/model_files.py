@@ -22,17 +22,19 @@ class ModelFiles:
     policies: dict[str, Path]
     srm: Path | None
     correction: Path | None
+    detection: Path | None = None  # the camera tracker's detection model of the world model
 
     @classmethod
     def discover(
-        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None
+        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None,
+        detection: Path | None = None,
     ) -> ModelFiles:
         """models/'s files (what `just train` writes), with any given paths instead."""
         policies = {name: path for name, path in DEFAULT_POLICIES.items() if path.exists()}
         policies.update(overrides or {})
-        srm = srm or MODELS_DIR / "srm.npz"
-        correction = correction or MODELS_DIR / "correction.npz"
-        return cls(policies, srm if srm.exists() else None, correction if correction.exists() else None)
+        found = [path or MODELS_DIR / name for path, name in
+                 ((srm, "srm.npz"), (correction, "correction.npz"), (detection, "detection.npz"))]
+        return cls(policies, *(path if path.exists() else None for path in found))
 
     def snapshot(self, folder: Path) -> ModelFiles:
         """Copies of every file under `folder`, named by content, for the runs to read.
@@ -53,7 +55,8 @@ class ModelFiles:
             shutil.copystat(path, target)
             return target
 
-        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction))
+        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction),
+                          copy(self.detection))
 
 
 @dataclass(frozen=True)
@@ -65,10 +68,11 @@ class RunInputs:
     policy: bytes | None = None
     srm: bytes | None = None
     correction: bytes | None = None
+    detection: bytes | None = None
 
     @classmethod
     def read(cls, config: Path, models: ModelFiles, method: str, world_model: bool) -> RunInputs:
-        """`config` and `method`'s policy; the SRM and correction model for a world-model job."""
+        """`config` and `method`'s policy; the SRM, correction and detection models for a world-model job."""
         policy = models.policies.get(method)
 
         def read(path: Path | None) -> bytes | None:
@@ -76,15 +80,16 @@ class RunInputs:
 
         if not world_model:
             return cls(config.read_bytes(), read(policy))
-        return cls(config.read_bytes(), read(policy), read(models.srm), read(models.correction))
+        return cls(config.read_bytes(), read(policy), read(models.srm), read(models.correction), read(models.detection))
 
     def write(self, folder: Path, method: str) -> tuple[Path, ModelFiles]:
         """The files under `folder`: the configuration's path and the ModelFiles of `method`."""
         paths = {}
         for name, data in (("kurl.toml", self.config), ("policy.onnx", self.policy), ("srm.npz", self.srm),
-                           ("correction.npz", self.correction)):  # fmt: skip
+                           ("correction.npz", self.correction), ("detection.npz", self.detection)):  # fmt: skip
             if data is not None:
                 paths[name] = folder / name
                 paths[name].write_bytes(data)
         policies = {method: paths["policy.onnx"]} if "policy.onnx" in paths else {}
-        return paths["kurl.toml"], ModelFiles(policies, paths.get("srm.npz"), paths.get("correction.npz"))
+        return paths["kurl.toml"], ModelFiles(policies, paths.get("srm.npz"), paths.get("correction.npz"),
+                                              paths.get("detection.npz"))

@@ -1,0 +1,157 @@
+"""What the camera's tracker reports in the world model, one frame at a time: the simulator's side of the tracker.
+
+The track (prediction, gate, binning, α-β update, states) is policy_export.tracker_model's and reads no truth. This
+module is where the truth meets it, as the rendered pixels meet the real tracker in the full simulator:
+
+* No frame (a signal loss): a miss.
+* A frame: the gate is read only if the prediction is in front of the camera and the gate holds image pixels. The
+  detection model (policy_export.detection) gives P(the vehicle), P(something else) for this gate and this geometry; a
+  vehicle whose centroid lies more than `GATE_REACH` vehicle lengths outside the gate is not in the pixels read.
+* A track that holds something else (clutter it took, a static ground object) keeps it while the object is in its
+  gate and the detector finds it again (the model's hold probability); only otherwise is the frame drawn afresh.
+* The report: the vehicle's centroid and area from the report model (around the geometric centroid and four-point
+  area, with the scene's residuals drawn once per track), or the other object's pixel and the track's expected area;
+  the track is updated with it. Nothing: a miss.
+
+`tracked` (the report is the vehicle) is the frame's score, as sim_bridge.simulator scores the real tracker's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kurl_msgs import geometry as geo
+from kurl_msgs.config import KurlConfig
+from policy_export.detection import FEATURE_NAMES, detection_features, view_terms
+from policy_export.tracker_model import TrackerModel
+
+GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
+MARGIN = FEATURE_NAMES.index("margin")
+
+
+@dataclass
+class Report:
+    """The tracker's report on one frame of environments `rows` (None: all)."""
+
+    reported: np.ndarray  # [k] a detection (the observation's flag f)
+    centroid: np.ndarray  # [k, 2] its centroid, px from the image centre
+    area: np.ndarray  # [k] px
+    tracked: np.ndarray  # [k] the detection is the vehicle
+
+
+class CameraReports:
+    """The trackers of N environments and what they hold; draws each frame's outcome with its own random stream."""
+
+    def __init__(self, n: int, cfg: KurlConfig, detection: object, rng: np.random.Generator) -> None:
+        self.cfg, self.detection, self.rng = cfg, detection, rng
+        self.tracker = TrackerModel(n, cfg.camera)
+        self.holds_other = np.zeros(n, dtype=bool)  # the track is on something other than the vehicle ...
+        self.other_pos = np.zeros((n, 3))  # ... at this ground point
+        self.gate = np.zeros((n, 4))  # the region each track read in its last frame, where gate_valid
+        self.gate_valid = np.zeros(n, dtype=bool)
+        # the scene's residuals of the report model (area, centroid x, y), standard normal, drawn once per track
+        self.residual = np.zeros((n, 3))
+        cam = cfg.camera
+        self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
+        self.rows = np.arange(n)
+
+    def designate(self, idx: np.ndarray, gimbal: np.ndarray) -> None:
+        self.tracker.designate(idx, gimbal)
+        self.holds_other[idx] = False
+        self.residual[idx] = self.rng.standard_normal((len(self.rows[idx]), 3))
+
+    def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
+              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
+              heading: np.ndarray) -> Report:
+        """One frame of environments `idx`: the gimbal's encoder states [k, 4], the vehicle's true image (centroid
+        [k, 2], four-point area [k]), the signal loss [k], the camera's position [k, 3] and true pointing [k, 3]
+        (vibration included), the vehicle's position [k, 3] and heading [k] (rad)."""
+        k = lost.shape[0]
+        report = Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
+                        np.zeros(k, dtype=bool))
+        rows = self.rows[idx]
+        if lost.any():
+            self.tracker.no_frame(rows[lost])
+            self.gate_valid[rows[lost]] = False
+        framed = np.flatnonzero(~lost)
+        if framed.size == 0:
+            return report
+        if framed.size == k:  # the usual case: every environment has a frame (no copies)
+            sub, local = idx, slice(None)
+        else:
+            sub, local = rows[framed], framed
+        self._read(sub, local, gimbal[local], offset[local], area[local], cam_pos[local], pointing[local],
+                   target_pos[local], heading[local], report)
+        return report
+
+    def _read(self, sub: np.ndarray | slice, local: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray,
+              area: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
+              heading: np.ndarray, report: Report) -> None:
+        """The frames of tracks `sub` (rows `local` of `report`) that have video. The vehicle's report is computed
+        for every row and picked where it was found (cheaper than gathering the rows)."""
+        tracker, det, cfg = self.tracker, self.detection, self.cfg
+        axes = geo.camera_axes_f32(gimbal)  # the encoders' pointing: the prediction's and the update's
+        centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal, axes)
+        gate, binning, valid = tracker.gate(sub, centroid, front, sigma_px, length)
+        self.gate[sub] = gate
+        self.gate_valid[sub] = valid
+        rel = (target_pos - cam_pos).astype(np.float32)
+        slant = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2)
+        features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, offset,
+                                      tracker.focal_per_zoom, self.half, cfg.target.length_m)
+        p_vehicle, p_other = det.outcome_probabilities(features)
+        p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
+        u = self.rng.random(gimbal.shape[0])
+        vehicle = u < p_vehicle
+        other = valid & ~vehicle & (u < p_vehicle + p_other)
+        other_px = np.zeros((gimbal.shape[0], 2))
+        holds = self.holds_other[sub]
+        fresh = other
+        if holds.any():  # a track on something else keeps it while it is in the gate and found again
+            h = np.flatnonzero(holds & valid)
+            seen, inside = self._project(self.other_pos[self.rows[sub][h]], cam_pos[h], pointing[h], gimbal[h, 3],
+                                         gate[h])
+            keep = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
+            kept = h[keep]
+            vehicle[kept], other[kept], other_px[kept] = False, True, seen[keep]
+            fresh = other.copy()
+            fresh[kept] = False
+        if fresh.any():  # something else in the gate took the track: a point of the gate, a ground object
+            f = np.flatnonzero(fresh)
+            pixel = self.rng.uniform(gate[f, :2], gate[f, 2:]) - np.array(self.half)
+            other_px[f] = pixel
+            self.other_pos[self.rows[sub][f]] = self._ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3])
+        self.holds_other[sub] = np.where(vehicle, False, holds | other)
+        residual = self.residual[sub]
+        px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
+        vehicle_area = det.area(area, binning, view_terms(rel, heading), ~np.isnan(length), residual[:, 0])
+        out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
+        if other.any():
+            out_centroid[other] = other_px[other]
+        out_area = np.where(vehicle, vehicle_area, np.where(np.isnan(expected_area), area, expected_area))
+        seen_any = vehicle | other
+        tracker.update(sub, seen_any, out_centroid, out_area, gimbal, axes)
+        report.reported[local], report.tracked[local] = seen_any, vehicle
+        report.centroid[local] = out_centroid
+        report.area[local] = np.where(seen_any, out_area, 0.0)
+
+    def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
+                 gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ground points [h, 3] in the image (px from its centre) and whether they lie in the gates [h, 4]."""
+        rel = (points - cam_pos).astype(np.float32)
+        camera = np.c_[pointing, zoom]
+        offset, front = geo.world_pixel_f32((rel[:, 0], rel[:, 1], rel[:, 2]), camera, self.tracker.focal_per_zoom)
+        x, y = offset[:, 0] + self.half[0], offset[:, 1] + self.half[1]
+        inside = front & (x >= gate[:, 0]) & (x < gate[:, 2]) & (y >= gate[:, 1]) & (y < gate[:, 3])
+        return offset, inside
+
+    def _ground_points(self, pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray
+                       ) -> np.ndarray:
+        """The ground points [f, 3] seen at pixel offsets [f, 2] (one far down the ray where it misses the ground)."""
+        dx, dy, dz = (d.astype(np.float64) for d in geo.pixel_direction_f32(pixel, np.c_[pointing, zoom],
+                                                                           self.tracker.focal_per_zoom))
+        down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
+        t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
+        return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)

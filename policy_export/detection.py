@@ -1,0 +1,378 @@
+"""The detection model: a model of the camera's tracker (sim_bridge.tracker.CameraTracker), used only by the world model.
+
+The world model has no pixels: it stands in for the simulator, so it may use the geometry the simulator knows (the
+vehicle's range, its projected centroid and four-point area). What it must reproduce is what the camera's tracker does
+with the pixels that geometry would give: whether its report on a frame is the vehicle, something else or nothing,
+and, when it is the vehicle, the centroid and area it reports. The tracker's own state (its prediction, gate and
+binning) is not modelled but run (policy_export.tracker_model); this model gives the outcome of one frame given it.
+
+Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset):
+  * P(report = vehicle), P(report = something else) | features: a small network, three-way softmax (vehicle, other,
+    none), cross-entropy, torch to fit, numpy forward (DetectionNumpy) for the world model's thousands of frames.
+  * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + the aspect and elevation terms
+    + whether the track knew the size + a Gaussian residual (σ of new and of measured tracks).
+  * The reported centroid: the geometric centroid plus a fixed offset and a Gaussian error, both in metres at the
+    vehicle (pixels per metre = focal / slant range): the dark blob is the body and its shadow, above the ground point.
+  Both residuals belong to the scene, not to the frame: on a still scene the real tracker's area varies by 0.3-5 %
+    and its centroid by 0.003-0.06 m from frame to frame (400x-30x), against σ ≈ 0.15 (measured tracks; 0.32 for new
+    ones) in ln A and 0.28 m (x), 0.19 m (y) across scenes, in the default preset's fit. The world model draws them once per track (policy_export.camera_report) and keeps them.
+  * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
+
+Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
+fit scores again; the gate's size and the camera's pitch added nothing once these are in):
+  ln(L/b): the vehicle's length L = length·focal/range in the pixels the detector reads (binning b);
+  ln(A/b²): its four-point area in those pixels (the foreshortening: the vehicle seen from low elevations);
+  ln n: the pixels read (the CFAR threshold grows with them);
+  known: whether the track has measured the vehicle's size (a new track searches for a blob of unknown size);
+  ln(L_pred/L): the track's expected length over the vehicle's (known tracks; the association's size test);
+  margin/L: the vehicle's centroid from the gate's nearest edge, in vehicle lengths (negative outside).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from kurl_msgs.config import KurlConfig
+from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
+
+TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
+OUTCOMES = 3
+MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
+MIN_AREA_PX = 1e-2  # the four-point area's floor (a vehicle seen edge-on has none)
+FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin")
+# the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
+FEATURE_SETS = {
+    "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
+    "the SRM's camera state": ("ln_range", "pitch", "ln_zoom"),
+    "target size, pixels read, known": FEATURE_NAMES[:4],
+    "+ size ratio, margin, without the area": tuple(n for n in FEATURE_NAMES if n != "ln_area_binned"),
+    "chosen": FEATURE_NAMES,
+    "chosen + gate size, pitch": (*FEATURE_NAMES, "ln_gate", "pitch"),
+}
+
+
+def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.ndarray,
+                       predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray,
+                       focal_per_zoom: float, half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
+    """The model's input [N, 6] float32 (module docstring). `area_px` is the vehicle's four-point area;
+    `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
+    absolute pixels; `centroid_px` [N, 2] is the vehicle's geometric centroid from the image centre."""
+    f32 = np.float32
+    out = np.empty((len(FEATURE_NAMES), zoom.shape[0]), dtype=f32).T  # feature-major underneath: the network's layout
+    length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
+    b = binning.astype(f32)
+    x0, y0, x1, y1 = (gate[:, i].astype(f32) for i in range(4))
+    b2 = b * b
+    out[:, 0] = np.log(length / b)
+    out[:, 1] = np.log(np.maximum(area_px.astype(f32), f32(MIN_AREA_PX)) / b2)
+    out[:, 2] = np.log(np.maximum((x1 - x0) * (y1 - y0) / b2, f32(1.0)))
+    known = ~np.isnan(predicted_length_px)
+    out[:, 3] = known
+    out[:, 4] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
+    x = centroid_px[:, 0].astype(f32) + f32(half_size_px[0])
+    y = centroid_px[:, 1].astype(f32) + f32(half_size_px[1])
+    margin = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
+    out[:, 5] = np.clip(margin / length, -MARGIN_CLIP, MARGIN_CLIP)
+    return out
+
+
+def _usable(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The frames that read a gate, without the tracks that started on something else (the world model keeps a
+    track on something else apart: policy_export.camera_report)."""
+    return ~np.isnan(data["gate_x0"]) & ~(np.isfinite(data["predicted_length_px"]) & (data["primed_on_target"] == 0))
+
+
+def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Every candidate feature of a detection data set's usable frames (by name, [M] float32 each) and the outcome
+    [M] (TARGET, OTHER or NOTHING)."""
+    from kurl_msgs import geometry as geo
+
+    cam = cfg.camera
+    keep = _usable(data)
+    gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
+    zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
+    chosen = detection_features(
+        zoom, slant, data["area_px"][keep], data["predicted_length_px"][keep], gate, data["binning"][keep],
+        np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], float(geo.focal_px(1.0, cam)),
+        (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
+    )  # fmt: skip
+    columns = {name: chosen[:, i] for i, name in enumerate(FEATURE_NAMES)}
+    length = cfg.target.length_m * geo.focal_px(zoom, cam) / slant
+    half = 0.5 * np.minimum(gate[:, 2] - gate[:, 0], gate[:, 3] - gate[:, 1])
+    extra = {"ln_zoom": np.log(zoom), "ln_range": np.log(slant), "pitch": data["camera_pitch_deg"][keep] / 30.0,
+             "ln_gate": np.log(np.maximum(half, 1.0) / length)}
+    columns |= {k: v.astype(np.float32) for k, v in extra.items()}
+    outcome = np.where(data["label"] == 1, TARGET, np.where(data["reported"] == 1, OTHER, NOTHING))[keep]
+    return columns, outcome.astype(np.int64)
+
+
+class DetectionNetwork(nn.Module):
+    """features [N, F] → logits [N, 3] (vehicle, other, none): 2 hidden ReLU layers; the input normalisation is part of
+    the model."""
+
+    def __init__(self, n_inputs: int, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
+                 hidden: int = 16) -> None:
+        super().__init__()
+        mean = np.zeros(n_inputs) if input_mean is None else np.asarray(input_mean, dtype=np.float64)
+        std = np.ones(n_inputs) if input_std is None else np.maximum(np.asarray(input_std, dtype=np.float64), 1e-6)
+        self.register_buffer("input_mean", torch.tensor(mean, dtype=torch.float32))
+        self.register_buffer("input_std", torch.tensor(std, dtype=torch.float32))
+        self.net = nn.Sequential(nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, OUTCOMES))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net((features - self.input_mean) / self.input_std)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DetectionTrainConfig(FitConfig):
+    epochs: int = 60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1
+    batch_size: int = 128
+    lr: float = 3e-3
+    holdout_fraction: float = 0.2
+    hidden: int = 16  # 24 or 32: no better (0.184, 0.179 at 2x the numpy cost)
+
+
+def _scores(p_target: np.ndarray, is_target: np.ndarray) -> dict[str, float]:
+    """Brier score and log-loss of P(vehicle) against what the tracker did."""
+    p = np.clip(p_target, 1e-6, 1 - 1e-6)
+    return {"brier": float(np.mean((p - is_target) ** 2)),
+            "log_loss": float(-np.mean(is_target * np.log(p) + (1 - is_target) * np.log(1 - p)))}  # fmt: skip
+
+
+def _fit_network(x: np.ndarray, y: np.ndarray, hold: np.ndarray, train: np.ndarray, cfg: DetectionTrainConfig,
+                 seed: int) -> tuple[DetectionNetwork, np.ndarray]:
+    """A network on columns x (train rows), its softmax on the held-out rows."""
+    loss = nn.CrossEntropyLoss()
+    model, _, logits = fit(
+        lambda: DetectionNetwork(x.shape[1], x[train].mean(axis=0), x[train].std(axis=0), cfg.hidden),
+        lambda model, xb, yb: loss(model(xb), yb),
+        x=torch.from_numpy(x[train]), y=torch.from_numpy(y[train]), holdout=torch.from_numpy(x[hold]), cfg=cfg,
+        seed=seed,
+    )  # fmt: skip
+    return model, torch.softmax(logits, dim=1).numpy()
+
+
+def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
+                    cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
+                    ) -> tuple[DetectionNetwork, dict[str, Any]]:
+    """Fit the chosen features (and, with `compare`, every alternative of FEATURE_SETS, else zoom alone) on one
+    split; the metrics hold each one's held-out Brier score and log-loss of P(vehicle) and a constant's, over every
+    held-out frame and over those with the vehicle's centroid in the gate."""
+    start = time.perf_counter()
+    hold, train = holdout_split(len(outcome), cfg.holdout_fraction, seed)
+    is_target = (outcome[hold] == TARGET).astype(np.float64)
+    in_gate = columns["margin"][hold] > 0
+    prior = np.full(len(hold), np.mean(outcome[train] == TARGET))
+    scores = {"constant": _scores(prior, is_target), "constant, in the gate": _scores(prior[in_gate], is_target[in_gate])}
+    chosen = None
+    for name, names in FEATURE_SETS.items():
+        if not compare and name not in ("zoom alone", "chosen"):
+            continue
+        x = np.ascontiguousarray(np.stack([columns[c] for c in names], axis=1), dtype=np.float32)
+        model, p = _fit_network(x, outcome, hold, train, cfg, seed)
+        scores[name] = _scores(p[:, TARGET], is_target) | {"other_share_predicted": float(p[:, OTHER].mean())}
+        scores[f"{name}, in the gate"] = _scores(p[in_gate, TARGET], is_target[in_gate])
+        if name == "chosen":
+            chosen = model
+    assert chosen is not None
+    metrics = {"holdout": scores, "outcome_shares": np.bincount(outcome, minlength=OUTCOMES).tolist(),
+               "other_share": float(np.mean(outcome[hold] == OTHER)), **fit_facts(train, hold, start, cfg)}  # fmt: skip
+    return chosen, metrics
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# what the tracker reports of the vehicle, and whether it holds something else
+# ----------------------------------------------------------------------------------------------------------------
+def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
+                known: np.ndarray) -> np.ndarray:
+    """The area regression's terms [10, N]: the four-point area and the binning (quadratic in their logarithms), the
+    view (`view_terms`: the vehicle's aspect, its sides and its shadow's share, and the elevation), and whether the
+    track knew the size (a new track's detector measures the blob otherwise). DetectionNumpy.area sums the same."""
+    cos2a, sin2a, ln_sin_elevation = view
+    return np.stack([np.ones_like(ln_area), ln_area, ln_area**2, ln_binning, ln_binning * ln_area, cos2a, sin2a,
+                     ln_sin_elevation, known, known * ln_area], axis=0)  # fmt: skip
+
+
+def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cos 2a, sin 2a, ln sin e) [N] float32 of the vehicle's aspect a (its heading from the bearing the camera sees it
+    at) and the elevation e the camera sees it from (its NED position relative to the camera [N, 3])."""
+    rel = target_from_camera.astype(np.float32)
+    horizontal = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2)
+    inv = 1.0 / np.maximum(horizontal, np.float32(1e-6))
+    cb, sb = rel[:, 0] * inv, rel[:, 1] * inv  # the bearing's cosine and sine
+    h = heading_rad.astype(np.float32)
+    ch, sh = np.cos(h), np.sin(h)
+    cos_a, sin_a = ch * cb + sh * sb, sh * cb - ch * sb
+    sin_e = rel[:, 2] / np.sqrt(horizontal**2 + rel[:, 2] ** 2)
+    return cos_a * cos_a - sin_a * sin_a, 2.0 * sin_a * cos_a, np.log(np.maximum(sin_e, np.float32(1e-3)))
+
+
+def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
+    """Least squares on the frames whose report was the vehicle, its centroid at least a length inside the gate (a
+    blob the gate's edge cuts is measured short): the area's coefficients and residual σ, the centroid's offset and
+    σ in metres at the vehicle (x right, y down); and on the frames that took something else, the logistic of holding
+    it the next frame against ln zoom."""
+    from kurl_msgs import geometry as geo
+
+    cam = cfg.camera
+    length = cfg.target.length_m * geo.focal_px(data["zoom"], cam) / data["slant_range_m"]
+    x = data["centroid_x_px"] + cam.image_width_px / 2.0
+    y = data["centroid_y_px"] + cam.image_height_px / 2.0
+    with np.errstate(invalid="ignore"):  # NaN gates: no frame read
+        margin = np.minimum(np.minimum(x - data["gate_x0"], data["gate_x1"] - x),
+                            np.minimum(y - data["gate_y0"], data["gate_y1"] - y))  # fmt: skip
+        on = (data["label"] == 1) & (margin > length)
+    target = np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(len(on))][on]
+    view = view_terms(target - data["camera_pos"][on], data["target_heading_rad"][on])
+    ln_area = np.log(np.maximum(data["area_px"][on], 1e-3))
+    known = np.isfinite(data["predicted_length_px"][on]).astype(np.float64)
+    basis = _area_basis(ln_area, np.log(data["binning"][on]), view, known)
+    ln_reported = np.log(data["reported_area_px"][on])
+    area_coef, *_ = np.linalg.lstsq(basis.T, ln_reported, rcond=None)
+    residual = ln_reported - area_coef @ basis
+    area_sigma = [float(np.std(residual[known == k])) if (known == k).any() else 0.0 for k in (0.0, 1.0)]
+    px_per_m = geo.focal_px(data["zoom"][on], cfg.camera) / data["slant_range_m"][on]
+    error_m = np.c_[data["reported_x_px"][on] - data["centroid_x_px"][on],
+                    data["reported_y_px"][on] - data["centroid_y_px"][on]] / px_per_m[:, None]  # fmt: skip
+    other = np.isfinite(data["relocked"])
+    hold_coef = _logistic(np.log(data["zoom"][other]), data["relocked"][other])
+    return {"area_coef": area_coef, "area_sigma": area_sigma, "centroid_offset_m": error_m.mean(axis=0),
+            "centroid_sigma_m": error_m.std(axis=0), "hold_coef": hold_coef, "n_on_target": int(on.sum()),
+            "n_other": int(other.sum()), "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0}
+
+
+def _logistic(x: np.ndarray, y: np.ndarray, iterations: int = 25) -> np.ndarray:
+    """(a, b) of P(y) = 1 / (1 + exp(-(a + b·x))) by Newton's method (a ridge keeps a separable sample finite)."""
+    coef = np.zeros(2)
+    if x.size == 0:
+        return coef
+    basis = np.c_[np.ones_like(x), x]
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(basis @ coef)))
+        hessian = basis.T @ (basis * (p * (1 - p))[:, None]) + 1e-3 * np.eye(2)
+        coef -= np.linalg.solve(hessian, basis.T @ (p - y) + 1e-3 * coef)
+    return coef
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the frozen model for the world model
+# ----------------------------------------------------------------------------------------------------------------
+class DetectionNumpy:
+    """The detection model with frozen weights, in numpy float32, and the report model.
+
+    `outcome_probabilities(features)` → (P(vehicle), P(something else)) [N]; `area`, `centroid` and `holds` give the
+    report. The network runs feature-major (contiguous rows) with the input normalisation folded into its first layer
+    and the biases on a constant-1 row."""
+
+    def __init__(self, layers: list[np.ndarray], report: dict[str, Any]) -> None:
+        self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
+        self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
+        self.area_coef = self.report["area_coef"]
+        self.area_sigma = np.broadcast_to(self.report["area_sigma"], (2,))  # a new track's, a measured track's
+        self.centroid_offset_m = self.report["centroid_offset_m"]
+        self.centroid_sigma_m = self.report["centroid_sigma_m"]
+        self.hold_coef = self.report["hold_coef"]
+        self._buffers: dict[int, list[np.ndarray]] = {}
+
+    @classmethod
+    def from_torch(cls, model: DetectionNetwork, report: dict[str, Any]) -> DetectionNumpy:
+        sd = {k: v.detach().double().numpy() for k, v in model.state_dict().items()}
+        mean, std = sd["input_mean"], sd["input_std"]
+        (w1, b1), (w2, b2), (w3, b3) = ((sd[f"net.{i}.weight"], sd[f"net.{i}.bias"]) for i in (0, 2, 4))
+        h1, h2 = w1.shape[0], w2.shape[0]
+        # each layer [outputs (+ the constant 1 passed on), inputs + 1]
+        l1 = np.zeros((h1 + 1, w1.shape[1] + 1))
+        l1[:h1, :-1], l1[:h1, -1], l1[h1, -1] = w1 / std, b1 - w1 @ (mean / std), 1.0
+        l2 = np.zeros((h2 + 1, h1 + 1))
+        l2[:h2, :-1], l2[:h2, -1], l2[h2, -1] = w2, b2, 1.0
+        l3 = np.zeros((OUTCOMES, h2 + 1))
+        l3[:, :-1], l3[:, -1] = w3, b3
+        return cls([l1, l2, l3], report)
+
+    def save(self, path: str | Path) -> None:
+        np.savez(path, **{f"layer{i}": w for i, w in enumerate(self.layers)},
+                 **{f"report_{k}": v for k, v in self.report.items()})  # fmt: skip
+
+    @classmethod
+    def load(cls, path: str | Path) -> DetectionNumpy:
+        with np.load(path) as data:
+            layers = [data[f"layer{i}"] for i in range(sum(1 for k in data.files if k.startswith("layer")))]
+            report = {k.removeprefix("report_"): data[k] for k in data.files if k.startswith("report_")}
+        return cls(layers, report)
+
+    @property
+    def n_inputs(self) -> int:
+        return self.layers[0].shape[1] - 1
+
+    def _scratch(self, n: int) -> list[np.ndarray]:
+        if n not in self._buffers:
+            if len(self._buffers) > 8:
+                self._buffers.clear()
+            self._buffers[n] = [np.empty((self.n_inputs + 1, n), np.float32),
+                                *[np.empty((w.shape[0], n), np.float32) for w in self.layers]]  # fmt: skip
+        return self._buffers[n]
+
+    def outcome_probabilities(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """features [N, F] (detection_features) → (P(vehicle), P(something else)), each [N] float32 (new arrays)."""
+        x, *outs = self._scratch(features.shape[0])
+        np.copyto(x[:-1], features.T)  # contiguous rows when the features are detection_features'
+        x[-1] = 1.0
+        h = x
+        for w, out in zip(self.layers[:-1], outs[:-1]):
+            np.matmul(w, h, out=out)
+            np.maximum(out, 0.0, out=out)
+            h = out
+        logits = np.matmul(self.layers[-1], h, out=outs[-1])
+        # softmax relative to "nothing": e_k = exp(l_k - l_none), p_k = e_k / (1 + e_vehicle + e_other)
+        with np.errstate(over="ignore"):
+            e_vehicle = np.exp(np.minimum(logits[TARGET] - logits[NOTHING], 80.0))
+            e_other = np.exp(np.minimum(logits[OTHER] - logits[NOTHING], 80.0))
+        inv = 1.0 / (1.0 + e_vehicle + e_other)
+        return e_vehicle * inv, e_other * inv
+
+    def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
+             known: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
+        (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
+        track (module docstring). _area_basis's terms, summed without building them."""
+        c = self.area_coef.astype(np.float32)
+        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32)
+        ln_b = np.log(binning).astype(np.float32)
+        k = known.astype(np.float32)
+        cos2a, sin2a, ln_sin_elevation = view
+        ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
+        ln += c[7] * ln_sin_elevation + c[8] * k + self.area_sigma.astype(np.float32)[known.astype(np.intp)] * residual
+        return np.exp(ln)
+
+    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `residual` [N, 2] standard
+        normal, the scene's own."""
+        out = np.empty((2, centroid_px.shape[0]), dtype=np.float32).T
+        for axis in (0, 1):
+            shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
+            out[:, axis] = centroid_px[:, axis] + px_per_m * shift
+        return out
+
+    def holds(self, zoom: np.ndarray) -> np.ndarray:
+        """P [N] that a track on something else finds it again in the next frame."""
+        return 1.0 / (1.0 + np.exp(-(self.hold_coef[0] + self.hold_coef[1] * np.log(zoom))))
+
+
+def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
+                          train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
+                          ) -> tuple[DetectionNumpy, dict[str, Any]]:
+    """The whole fit from a detection data set: the outcome network and the report model; (model, metrics)."""
+    columns, outcome = candidate_columns(data, cfg)
+    network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
+    report = fit_report(data, cfg)
+    metrics["report"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in report.items()}
+    return DetectionNumpy.from_torch(network, report), metrics
