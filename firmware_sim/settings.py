@@ -12,10 +12,10 @@ from firmware_sim.controllers import Controller, ModelError, make_controller
 from firmware_sim.onboard import WATCHDOG_PERIODS
 from kurl_msgs import cli
 from kurl_msgs.config import ConfigError, KurlConfig, load_config
-from kurl_msgs.paths import DEFAULT_POLICIES
+from kurl_msgs.paths import CONTROLLER_NAMES, DEFAULT_POLICIES
 from kurl_msgs.security import check_mavlink_url, security_config
 
-CONTROLLERS = ("kurl", "kurl_nosrm", "onnx", "kalman", "pid")
+CONTROLLERS = CONTROLLER_NAMES
 
 
 def resolve_controller(name: str, model: str | Path | None) -> tuple[str, Path | None]:

@@ -3,7 +3,7 @@ onboard controller.
 
 A `PolicyLayout` names what a policy observes and how its action indices become a gimbal setpoint. Every exported
 model carries its layout's name and contents in its metadata, and the onboard controller builds exactly that
-observation and decodes exactly that action, or refuses a model whose layout it does not know. Two layouts exist:
+observation and decodes exactly that action, or refuses a model whose layout it does not know.
 
 * `PAPER` (the reproduction): s_t = [x/w, y/h, z/zmax, px/(w·h), f], four heads of five levels a ∈ {−2..2}; angles
   move α·a/z, the zoom β·a, from the measured gimbal state.
@@ -11,6 +11,11 @@ observation and decodes exactly that action, or refuses a model whose layout it 
   the target, and the Kalman-PID's proposed setpoint relative to the measured gimbal; three heads (pitch, yaw, zoom)
   whose levels are residuals on the Kalman-PID's setpoint: angles in fractions of the field of view, the zoom as a
   factor. With every head at its middle level the policy flies the Kalman-PID exactly.
+* The ablations of kurl_plus, each without one ingredient: `FOV_STEPS` (no Kalman prior: the same levels as steps
+  from the measured gimbal, the tracker's state observed) and `KALMAN_RESIDUAL_PAPER_OBS` (the residual without the
+  tracker's state and frames since detection).
+
+An observation is its named columns (`OBS_COLUMNS` says what each is), so a layout is a choice of columns.
 """
 
 from __future__ import annotations
@@ -123,7 +128,8 @@ class PolicyLayout:
     obs_names: tuple[str, ...]
     action_axes: tuple[str, ...]  # one head per axis
     levels: tuple[tuple[float, ...], ...]  # per head, the value of each level (index i → levels[head][i])
-    prior: str  # "measured": increments on the measured gimbal (the paper) | "kalman": residuals on the Kalman-PID
+    prior: str  # "measured": steps from the measured gimbal | "kalman": residuals on the Kalman-PID's setpoint
+    steps: str = "paper"  # "paper": α·a/z on the angles, β·a on the zoom | "fov": a·HFOV on the angles, zoom × e^a
 
     @property
     def obs_dim(self) -> int:
@@ -169,50 +175,67 @@ class PolicyInputs:
 
 
 PAPER = PolicyLayout("kurl-paper-v1", OBS_NAMES, ACTION_AXES, ((-2.0, -1.0, 0.0, 1.0, 2.0),) * 4, "measured")
-# residual levels: pitch and yaw in fractions of the horizontal field of view (0.008 of it is ~8 px), zoom as ln z
+# residual levels: pitch and yaw in fractions of the horizontal field of view (0.01 of it is ~10 px), zoom as ln z
 _ANGLE_RESIDUALS = (-0.04, -0.01, 0.0, 0.01, 0.04)
 _ZOOM_RESIDUALS = (-0.3, -0.1, 0.0, 0.1, 0.3)
+_FOV_LEVELS = (_ANGLE_RESIDUALS, _ANGLE_RESIDUALS, _ZOOM_RESIDUALS)
+_FOV_AXES = ("pitch", "yaw", "zoom")
 FRAMES_SCALE = 50.0  # frames since the last detection, as a fraction of this (clipped to 1)
-KALMAN_RESIDUAL = PolicyLayout(
-    "kurl_plus-kalman-residual-v1",
-    (*OBS_NAMES, "tracker_tracking", "tracker_coasting", "tracker_searching", "frames_since_detection",
-     "prior_pitch_over_hfov", "prior_yaw_over_hfov", "prior_log_zoom_ratio", "prior_tracking"),
-    ("pitch", "yaw", "zoom"),
-    (_ANGLE_RESIDUALS, _ANGLE_RESIDUALS, _ZOOM_RESIDUALS),
-    "kalman",
-)  # fmt: skip
-LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL)}
+_TRACKER_COLUMNS = ("tracker_tracking", "tracker_coasting", "tracker_searching", "frames_since_detection")
+_PRIOR_COLUMNS = ("prior_pitch_over_hfov", "prior_yaw_over_hfov", "prior_log_zoom_ratio", "prior_tracking")
+OBS_COLUMNS = {
+    **dict.fromkeys(OBS_NAMES, "the paper's s_t (make_observation)"),
+    "tracker_tracking": "1 while the camera tracker's state is TRACKING", "tracker_coasting": "... COASTING",
+    "tracker_searching": "... SEARCHING",
+    "frames_since_detection": f"frames since the tracker last reported the target, / {FRAMES_SCALE:g}, at most 1",
+    "prior_pitch_over_hfov": "the Kalman-PID's pitch setpoint minus the measured pitch, / HFOV",
+    "prior_yaw_over_hfov": "... yaw (wrapped)", "prior_log_zoom_ratio": "ln(its zoom setpoint / the measured zoom)",
+    "prior_tracking": "1 while the Kalman-PID points with a track (not holding)",
+}  # fmt: skip
+KALMAN_RESIDUAL = PolicyLayout("kurl_plus-kalman-residual-v1", (*OBS_NAMES, *_TRACKER_COLUMNS, *_PRIOR_COLUMNS),
+                               _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
+FOV_STEPS = PolicyLayout("kurl_plus-ablation-fov-steps-v1", (*OBS_NAMES, *_TRACKER_COLUMNS), _FOV_AXES, _FOV_LEVELS,
+                         "measured", "fov")
+KALMAN_RESIDUAL_PAPER_OBS = PolicyLayout("kurl_plus-ablation-residual-paper-obs-v1", (*OBS_NAMES, *_PRIOR_COLUMNS),
+                                         _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
+LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL, FOV_STEPS, KALMAN_RESIDUAL_PAPER_OBS)}
 
 
 def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraConfig) -> np.ndarray:
-    """The layout's observation [N, obs_dim] float32."""
+    """The layout's observation [N, obs_dim] float32: its columns (OBS_COLUMNS) in its order."""
     paper = make_observation(inputs.offset_px, inputs.area_px, inputs.reported, inputs.gimbal[:, 3], cam)
-    if layout.prior == "measured":
+    if layout.obs_names == OBS_NAMES:
         return paper
-    n = paper.shape[0]
-    obs = np.zeros((n, layout.obs_dim), dtype=np.float32)
-    obs[:, :OBS_DIM] = paper
-    state = np.asarray(inputs.tracker_state)
-    obs[:, OBS_DIM:OBS_DIM + 3] = state[:, None] == np.array([1, 2, 3])[None, :]  # TRACKING, COASTING, SEARCHING
-    obs[:, OBS_DIM + 3] = np.minimum(np.asarray(inputs.frames_since_detection) / FRAMES_SCALE, 1.0)
-    gimbal, prior = inputs.gimbal, inputs.prior_setpoint
-    fov = hfov_deg(gimbal[:, 3], cam)
-    obs[:, OBS_DIM + 4] = (prior[:, 0] - gimbal[:, 0]) / fov
-    obs[:, OBS_DIM + 5] = wrap_deg(prior[:, 1] - gimbal[:, 1]) / fov
-    obs[:, OBS_DIM + 6] = np.log(prior[:, 3] / gimbal[:, 3])
-    obs[:, OBS_DIM + 7] = inputs.prior_tracking
+    columns = dict(zip(OBS_NAMES, paper.T))
+    names = set(layout.obs_names)
+    if names & set(_TRACKER_COLUMNS):
+        state = np.asarray(inputs.tracker_state)
+        for value, name in enumerate(_TRACKER_COLUMNS[:3], start=1):  # TRACKING, COASTING, SEARCHING
+            columns[name] = state == value
+        columns["frames_since_detection"] = np.minimum(np.asarray(inputs.frames_since_detection) / FRAMES_SCALE, 1.0)
+    if names & set(_PRIOR_COLUMNS):
+        gimbal, prior = inputs.gimbal, inputs.prior_setpoint
+        fov = hfov_deg(gimbal[:, 3], cam)
+        columns["prior_pitch_over_hfov"] = (prior[:, 0] - gimbal[:, 0]) / fov
+        columns["prior_yaw_over_hfov"] = wrap_deg(prior[:, 1] - gimbal[:, 1]) / fov
+        columns["prior_log_zoom_ratio"] = np.log(prior[:, 3] / gimbal[:, 3])
+        columns["prior_tracking"] = inputs.prior_tracking
+    obs = np.empty((paper.shape[0], layout.obs_dim), dtype=np.float32)
+    for i, name in enumerate(layout.obs_names):
+        obs[:, i] = columns[name]
     return obs
 
 
 def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.ndarray, prior: np.ndarray | None,
                     cfg: KurlConfig) -> np.ndarray:
-    """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits)."""
+    """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits): steps
+    from the measured gimbal, or residuals on `prior` (the Kalman-PID's setpoint [N, 4]) for a layout with that prior."""
     gimbal = np.asarray(gimbal, dtype=np.float64)
-    if layout.prior == "measured":
+    if layout.steps == "paper":
         return gimbal + action_increment(action_idx, gimbal[:, 3], cfg)
     values = layout.level_values(action_idx)
     fov = hfov_deg(gimbal[:, 3], cfg.camera)
-    out = np.array(prior, dtype=np.float64, copy=True)
+    out = np.array(prior if layout.prior == "kalman" else gimbal, dtype=np.float64, copy=True)
     out[:, 0] += values[:, 0] * fov
     out[:, 1] += values[:, 1] * fov
     out[:, 3] *= np.exp(values[:, 2])

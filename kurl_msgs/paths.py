@@ -16,4 +16,9 @@ CHECKPOINTS_DIR = MODELS_DIR / "checkpoints"
 DEFAULT_POLICIES = {
     "kurl": MODELS_DIR / "kurl_policy.onnx",
     "kurl_nosrm": MODELS_DIR / "kurl_nosrm.onnx",
+    "kurl_plus": MODELS_DIR / "kurl_plus.onnx",
 }
+CONTROLLER_NAMES = ("kurl", "kurl_nosrm", "kurl_plus", "onnx", "kalman", "pid")
+# `just hil`'s controller when none is named: the best one the committed report measured (reports/results.json),
+# flown when its policy file is there (else the Kalman-PID)
+DEFAULT_CONTROLLER = "kurl_plus"

@@ -7,11 +7,15 @@ module is where the truth meets it, as the rendered pixels meet the real tracker
 * A frame: the gate is read only if the prediction is in front of the camera and the gate holds image pixels. The
   detection model (policy_export.detection) gives P(the vehicle), P(something else) for this gate and this geometry; a
   vehicle whose centroid lies more than `GATE_REACH` vehicle lengths outside the gate is not in the pixels read.
+* Frames of one scene are not independent draws: the outcome is drawn from u = Φ(√ρ·η + √(1−ρ)·ε), ε the frame's,
+  η the track's scene latent (AR(1), SCENE_TIME_S) and ρ the detection model's measured persistence; each frame keeps
+  the model's probabilities, and a scene the tracker finds hard stays hard for a while (as the rendered one does).
 * A track that holds something else (clutter it took, a static ground object) keeps it while the object is in its
   gate and the detector finds it again (the model's hold probability); only otherwise is the frame drawn afresh.
-* The report: the vehicle's centroid and area from the report model (around the geometric centroid and four-point
-  area, with the scene's residuals drawn once per track), or the other object's pixel and the track's expected area;
-  the track is updated with it. Nothing: a miss.
+* The report: the vehicle's centroid, area and blob box from the report model (around the geometric centroid and
+  four-point area, with the scene's residuals drawn once per track), or the other object's pixel and the track's
+  expected area and shape; the track is updated with it (the box sizes its next gate, as the blob's box sizes the
+  real tracker's). Nothing: a miss.
 
 `tracked` (the report is the vehicle) is the frame's score, as sim_bridge.simulator scores the real tracker's.
 """
@@ -28,6 +32,9 @@ from policy_export.detection import FEATURE_NAMES, detection_features, view_term
 from policy_export.tracker_model import TrackerModel
 
 GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
+# the scene's share of a frame's outcome (the detection model's persistence ρ) drifts as the vehicle drives over other
+# ground and turns: an AR(1) latent of this time constant (an assumption: the data set measures adjacent frames only)
+SCENE_TIME_S = 2.0
 MARGIN = FEATURE_NAMES.index("margin")
 
 
@@ -53,6 +60,9 @@ class CameraReports:
         self.gate_valid = np.zeros(n, dtype=bool)
         # the scene's residuals of the report model (area, centroid x, y), standard normal, drawn once per track
         self.residual = np.zeros((n, 3))
+        self.scene_latent = np.zeros(n)  # η (module docstring)
+        period = cfg.time.control_period_s
+        self.scene_memory = float(np.exp(-period / SCENE_TIME_S))
         cam = cfg.camera
         self.half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
         self.rows = np.arange(n)
@@ -61,6 +71,7 @@ class CameraReports:
         self.tracker.designate(idx, gimbal)
         self.holds_other[idx] = False
         self.residual[idx] = self.rng.standard_normal((len(self.rows[idx]), 3))
+        self.scene_latent[idx] = self.rng.standard_normal(len(self.rows[idx]))
 
     def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
               lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
@@ -99,11 +110,18 @@ class CameraReports:
         self.gate_valid[sub] = valid
         rel = (target_pos - cam_pos).astype(np.float32)
         slant = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2)
-        features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, offset,
+        residual = self.residual[sub]
+        view = view_terms(rel, heading)
+        # the vehicle's blob as the tracker would measure it: its area, and its box (what the gate must hold)
+        vehicle_area = det.area(area, binning, view, ~np.isnan(length), residual[:, 0])
+        vehicle_box = det.box(np.sqrt(vehicle_area * np.float32(2.5)), binning, view)
+        px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
+        centre = det.centroid(offset, px_per_m, np.zeros((offset.shape[0], 2), np.float32))
+        features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, centre, vehicle_box,
                                       tracker.focal_per_zoom, self.half, cfg.target.length_m)
         p_vehicle, p_other = det.outcome_probabilities(features)
         p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
-        u = self.rng.random(gimbal.shape[0])
+        u = self._outcome_draw(sub, gimbal.shape[0])
         vehicle = u < p_vehicle
         other = valid & ~vehicle & (u < p_vehicle + p_other)
         other_px = np.zeros((gimbal.shape[0], 2))
@@ -124,18 +142,28 @@ class CameraReports:
             other_px[f] = pixel
             self.other_pos[self.rows[sub][f]] = self._ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3])
         self.holds_other[sub] = np.where(vehicle, False, holds | other)
-        residual = self.residual[sub]
-        px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
-        vehicle_area = det.area(area, binning, view_terms(rel, heading), ~np.isnan(length), residual[:, 0])
         out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
         if other.any():
             out_centroid[other] = other_px[other]
         out_area = np.where(vehicle, vehicle_area, np.where(np.isnan(expected_area), area, expected_area))
         seen_any = vehicle | other
-        tracker.update(sub, seen_any, out_centroid, out_area, gimbal, axes)
+        # the box the next gate is sized by: the vehicle's blob's, or (something else) the track's own shape
+        box = vehicle_box
+        if other.any():
+            out_length = np.sqrt(out_area[other] * np.float32(2.5))
+            box[other] = out_length[:, None] * np.c_[tracker.box_ratio_x[sub], tracker.box_ratio_y[sub]][other]
+        tracker.update(sub, seen_any, out_centroid, out_area, gimbal, axes, box_px=box)
         report.reported[local], report.tracked[local] = seen_any, vehicle
         report.centroid[local] = out_centroid
         report.area[local] = np.where(seen_any, out_area, 0.0)
+
+    def _outcome_draw(self, sub: np.ndarray | slice, k: int) -> np.ndarray:
+        """u [k], uniform on (0, 1) for each frame, shared by a scene's frames as the detection model's persistence
+        says (module docstring)."""
+        rho, memory = self.detection.persistence_rho, self.scene_memory
+        eta = memory * self.scene_latent[sub] + np.sqrt(1.0 - memory * memory) * self.rng.standard_normal(k)
+        self.scene_latent[sub] = eta
+        return _normal_cdf(np.sqrt(rho) * eta + np.sqrt(1.0 - rho) * self.rng.standard_normal(k))
 
     def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -155,3 +183,12 @@ class CameraReports:
         down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
         t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
+
+
+def _normal_cdf(x: np.ndarray) -> np.ndarray:
+    """Φ(x) [N] (Abramowitz and Stegun 7.1.26 for erf: |error| < 1.5e-7), numpy has no erf."""
+    z = np.abs(x) * (1.0 / np.sqrt(2.0))
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    erf = 1.0 - poly * np.exp(-z * z)
+    return 0.5 * (1.0 + np.where(x >= 0.0, erf, -erf))

@@ -25,11 +25,17 @@ fit scores again; the gate's size and the camera's pitch added nothing once thes
   ln n: the pixels read (the CFAR threshold grows with them);
   known: whether the track has measured the vehicle's size (a new track searches for a blob of unknown size);
   ln(L_pred/L): the track's expected length over the vehicle's (known tracks; the association's size test);
-  margin/L: the vehicle's centroid from the gate's nearest edge, in vehicle lengths (negative outside).
+  margin/L: the vehicle's blob's expected centre (the geometric centroid moved by the report model's mean offset: the
+    body and its shadow lie above the ground point) from the gate's nearest edge, in vehicle lengths (negative outside);
+  clearance/L: the background the gate leaves beside the vehicle's blob on its tightest side (the blob's box from the
+    report model; negative: the edge cuts the blob), in vehicle lengths. A steady track's gate is tight around a
+    centred blob (margin ~0.4, clearance > 0: found), a target near a wide gate's edge is cut (the same margin,
+    clearance < 0): margin alone cannot tell them apart.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,13 +52,15 @@ TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
 OUTCOMES = 3
 MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
 MIN_AREA_PX = 1e-2  # the four-point area's floor (a vehicle seen edge-on has none)
-FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin")
+FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin",
+                 "clearance")
 # the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
 FEATURE_SETS = {
     "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
     "the SRM's camera state": ("ln_range", "pitch", "ln_zoom"),
     "target size, pixels read, known": FEATURE_NAMES[:4],
     "+ size ratio, margin, without the area": tuple(n for n in FEATURE_NAMES if n != "ln_area_binned"),
+    "without the clearance": FEATURE_NAMES[:-1],
     "chosen": FEATURE_NAMES,
     "chosen + gate size, pitch": (*FEATURE_NAMES, "ln_gate", "pitch"),
 }
@@ -60,10 +68,13 @@ FEATURE_SETS = {
 
 def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.ndarray,
                        predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray,
-                       focal_per_zoom: float, half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
-    """The model's input [N, 6] float32 (module docstring). `area_px` is the vehicle's four-point area;
+                       box_px: np.ndarray, focal_per_zoom: float, half_size_px: tuple[float, float], length_m: float
+                       ) -> np.ndarray:
+    """The model's input [N, 7] float32 (module docstring). `area_px` is the vehicle's four-point area;
     `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
-    absolute pixels; `centroid_px` [N, 2] is the vehicle's geometric centroid from the image centre."""
+    absolute pixels; `centroid_px` [N, 2] and `box_px` [N, 2] are the centre (from the image centre) and the box's width
+    and height of the vehicle's blob as the tracker would measure it (ReportModel.centroid without the scene's
+    residual, ReportModel.box)."""
     f32 = np.float32
     out = np.empty((len(FEATURE_NAMES), zoom.shape[0]), dtype=f32).T  # feature-major underneath: the network's layout
     length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
@@ -78,8 +89,11 @@ def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.
     out[:, 4] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
     x = centroid_px[:, 0].astype(f32) + f32(half_size_px[0])
     y = centroid_px[:, 1].astype(f32) + f32(half_size_px[1])
-    margin = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
-    out[:, 5] = np.clip(margin / length, -MARGIN_CLIP, MARGIN_CLIP)
+    inside_x, inside_y = np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y)
+    inv = f32(1.0) / length
+    out[:, 5] = np.clip(np.minimum(inside_x, inside_y) * inv, -MARGIN_CLIP, MARGIN_CLIP)
+    half_w, half_h = f32(0.5) * box_px[:, 0].astype(f32), f32(0.5) * box_px[:, 1].astype(f32)
+    out[:, 6] = np.clip(np.minimum(inside_x - half_w, inside_y - half_h) * inv, -MARGIN_CLIP, MARGIN_CLIP)
     return out
 
 
@@ -89,21 +103,18 @@ def _usable(data: dict[str, np.ndarray]) -> np.ndarray:
     return ~np.isnan(data["gate_x0"]) & ~(np.isfinite(data["predicted_length_px"]) & (data["primed_on_target"] == 0))
 
 
-def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel
+                      ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Every candidate feature of a detection data set's usable frames (by name, [M] float32 each) and the outcome
-    [M] (TARGET, OTHER or NOTHING)."""
+    [M] (TARGET, OTHER or NOTHING); the vehicle's blob is the one `report` (fitted on the same data) expects."""
     from kurl_msgs import geometry as geo
 
     cam = cfg.camera
     keep = _usable(data)
+    chosen = _features(data, cfg, report, keep)
+    columns = {name: chosen[:, i] for i, name in enumerate(FEATURE_NAMES)}
     gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
     zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
-    chosen = detection_features(
-        zoom, slant, data["area_px"][keep], data["predicted_length_px"][keep], gate, data["binning"][keep],
-        np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], float(geo.focal_px(1.0, cam)),
-        (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
-    )  # fmt: skip
-    columns = {name: chosen[:, i] for i, name in enumerate(FEATURE_NAMES)}
     length = cfg.target.length_m * geo.focal_px(zoom, cam) / slant
     half = 0.5 * np.minimum(gate[:, 2] - gate[:, 0], gate[:, 3] - gate[:, 1])
     extra = {"ln_zoom": np.log(zoom), "ln_range": np.log(slant), "pitch": data["camera_pitch_deg"][keep] / 30.0,
@@ -111,6 +122,67 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig) -> tuple[dic
     columns |= {k: v.astype(np.float32) for k, v in extra.items()}
     outcome = np.where(data["label"] == 1, TARGET, np.where(data["reported"] == 1, OTHER, NOTHING))[keep]
     return columns, outcome.astype(np.int64)
+
+
+def _features(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel, keep: np.ndarray) -> np.ndarray:
+    """detection_features of the frames `keep` [N] bool of a data set."""
+    from kurl_msgs import geometry as geo
+
+    cam = cfg.camera
+    gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
+    zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
+    box = report.expected_box(data["area_px"][keep], data["binning"][keep], _data_view(data)[keep],
+                              np.isfinite(data["predicted_length_px"][keep]))
+    centre = report.centroid(np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep],
+                             geo.focal_px(zoom, cam) / slant, np.zeros((len(zoom), 2)))
+    return detection_features(
+        zoom, slant, data["area_px"][keep], data["predicted_length_px"][keep], gate, data["binning"][keep],
+        centre, box, float(geo.focal_px(1.0, cam)), (cam.image_width_px / 2.0, cam.image_height_px / 2.0),
+        cfg.target.length_m,
+    )  # fmt: skip
+
+
+PERSISTENCE_GRID = (0.0, 0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
+
+
+def fit_persistence(data: dict[str, np.ndarray], cfg: KurlConfig, model: DetectionNumpy) -> dict[str, Any]:
+    """How much of a frame's outcome belongs to its scene: ρ of a Gaussian copula over a scene's frames, by maximum
+    likelihood on the data set's pairs of frames (the sample and the next frame of the same scene), each frame's
+    P(vehicle) from `model`. The world model draws a frame's outcome from u = Φ(√ρ·η + √(1−ρ)·ε), η the track's own
+    (drawn once per track), ε the frame's: each frame keeps `model`'s probability, and a scene the tracker finds hard
+    stays hard (ρ = 0: independent frames)."""
+    if "next_label" not in data:
+        return {"rho": 0.0, "pairs": 0}
+    second = data | {"gate_x0": data["next_gate_x0"], "gate_y0": data["next_gate_y0"], "gate_x1": data["next_gate_x1"],
+                     "gate_y1": data["next_gate_y1"], "binning": data["next_binning"],
+                     "predicted_length_px": data["next_predicted_length_px"]}  # fmt: skip
+    first_other = (data["reported"] == 1) & (data["label"] == 0)  # a track on something else: its own model
+    keep = _usable(data) & _usable(second) & ~first_other
+    p1, _ = model.outcome_probabilities(np.ascontiguousarray(_features(data, cfg, model, keep)))
+    p2, _ = model.outcome_probabilities(np.ascontiguousarray(_features(second, cfg, model, keep)))
+    y1, y2 = data["label"][keep] == 1, data["next_label"][keep] == 1
+    nodes, weights = np.polynomial.hermite_e.hermegauss(40)
+    weights = weights / weights.sum()
+    t1, t2 = (torch.special.ndtri(torch.from_numpy(np.clip(p, 1e-6, 1 - 1e-6).astype(np.float64))) for p in (p1, p2))
+    eta = torch.from_numpy(nodes)[None, :]
+    log_lik = []
+    for rho in PERSISTENCE_GRID:
+        a, b = math.sqrt(rho), math.sqrt(1.0 - rho)
+        f1 = torch.special.ndtr((t1[:, None] - a * eta) / b)  # P(frame 1 is the vehicle | η)
+        f2 = torch.special.ndtr((t2[:, None] - a * eta) / b)
+        joint = torch.where(torch.from_numpy(y1)[:, None], f1, 1 - f1) * torch.where(torch.from_numpy(y2)[:, None], f2,
+                                                                                     1 - f2)  # fmt: skip
+        log_lik.append(float(torch.log((joint * torch.from_numpy(weights)[None, :]).sum(dim=1) + 1e-300).sum()))
+    best = int(np.argmax(log_lik))
+    agree = float(np.mean(y1 == y2))
+    return {"rho": float(PERSISTENCE_GRID[best]), "pairs": int(keep.sum()), "agreement": agree,
+            "log_likelihood": dict(zip(map(str, PERSISTENCE_GRID), log_lik))}
+
+
+def _data_view(data: dict[str, np.ndarray]) -> np.ndarray:
+    """view_terms of every frame of a data set, as one array [N, 3]."""
+    target = np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(len(data["label"]))]
+    return np.stack(view_terms(target - data["camera_pos"], data["target_heading_rad"]), axis=1)
 
 
 class DetectionNetwork(nn.Module):
@@ -133,11 +205,12 @@ class DetectionNetwork(nn.Module):
 
 @dataclass(frozen=True, kw_only=True)
 class DetectionTrainConfig(FitConfig):
-    epochs: int = 60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1
+    epochs: int = 60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1 (an earlier fit)
     batch_size: int = 128
     lr: float = 3e-3
     holdout_fraction: float = 0.2
-    hidden: int = 16  # 24 or 32: no better (0.184, 0.179 at 2x the numpy cost)
+    hidden: int = 32  # 16 on 40,000 frames: held-out log-loss 0.167 instead of 0.158, and P(vehicle) of a steady
+    # track's frames 0.92 instead of the data's 0.98
 
 
 def _scores(p_target: np.ndarray, is_target: np.ndarray) -> dict[str, float]:
@@ -201,6 +274,20 @@ def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray, view: tuple[np.ndar
                      ln_sin_elevation, known, known * ln_area], axis=0)  # fmt: skip
 
 
+BOX_TERMS = 6
+
+
+def _box_basis(length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
+               ) -> np.ndarray:
+    """The box regression's terms [BOX_TERMS, N] (of ln(box side / length), per axis): the view (the vehicle's aspect
+    turns its long side across or along the image, the elevation foreshortens it), the blur and the binning's
+    whole pixels (a small blob's box is wider than its length)."""
+    cos2a, sin2a, ln_sin_elevation = view
+    length = np.maximum(length_px, 1e-3).astype(np.float32)
+    return np.stack([np.ones_like(length), cos2a, sin2a, ln_sin_elevation, 1.0 / length,
+                     np.log(binning).astype(np.float32)], axis=0)  # fmt: skip
+
+
 def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cos 2a, sin 2a, ln sin e) [N] float32 of the vehicle's aspect a (its heading from the bearing the camera sees it
@@ -239,13 +326,19 @@ def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
     ln_reported = np.log(data["reported_area_px"][on])
     area_coef, *_ = np.linalg.lstsq(basis.T, ln_reported, rcond=None)
     residual = ln_reported - area_coef @ basis
+    box_coef = np.zeros((2, BOX_TERMS))  # the box's width and height over the target's length: 1 without box data
+    if "box_w_px" in data:
+        length_reported = np.sqrt(2.5 * data["reported_area_px"][on])
+        terms = _box_basis(length_reported, data["binning"][on], view)
+        for axis, key in enumerate(("box_w_px", "box_h_px")):
+            box_coef[axis], *_ = np.linalg.lstsq(terms.T, np.log(data[key][on] / length_reported), rcond=None)
     area_sigma = [float(np.std(residual[known == k])) if (known == k).any() else 0.0 for k in (0.0, 1.0)]
     px_per_m = geo.focal_px(data["zoom"][on], cfg.camera) / data["slant_range_m"][on]
     error_m = np.c_[data["reported_x_px"][on] - data["centroid_x_px"][on],
                     data["reported_y_px"][on] - data["centroid_y_px"][on]] / px_per_m[:, None]  # fmt: skip
     other = np.isfinite(data["relocked"])
     hold_coef = _logistic(np.log(data["zoom"][other]), data["relocked"][other])
-    return {"area_coef": area_coef, "area_sigma": area_sigma, "centroid_offset_m": error_m.mean(axis=0),
+    return {"area_coef": area_coef, "area_sigma": area_sigma, "box_coef": box_coef, "centroid_offset_m": error_m.mean(axis=0),
             "centroid_sigma_m": error_m.std(axis=0), "hold_coef": hold_coef, "n_on_target": int(on.sum()),
             "n_other": int(other.sum()), "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0}
 
@@ -266,21 +359,76 @@ def _logistic(x: np.ndarray, y: np.ndarray, iterations: int = 25) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------------
 # the frozen model for the world model
 # ----------------------------------------------------------------------------------------------------------------
-class DetectionNumpy:
-    """The detection model with frozen weights, in numpy float32, and the report model.
+class ReportModel:
+    """What the tracker reports of the vehicle when it finds it (area, centroid, its blob's box) and whether a track on
+    something else holds it: fit_report's coefficients, in numpy float32."""
 
-    `outcome_probabilities(features)` → (P(vehicle), P(something else)) [N]; `area`, `centroid` and `holds` give the
-    report. The network runs feature-major (contiguous rows) with the input normalisation folded into its first layer
-    and the biases on a constant-1 row."""
-
-    def __init__(self, layers: list[np.ndarray], report: dict[str, Any]) -> None:
-        self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
+    def __init__(self, report: dict[str, Any]) -> None:
         self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
         self.area_coef = self.report["area_coef"]
         self.area_sigma = np.broadcast_to(self.report["area_sigma"], (2,))  # a new track's, a measured track's
         self.centroid_offset_m = self.report["centroid_offset_m"]
         self.centroid_sigma_m = self.report["centroid_sigma_m"]
         self.hold_coef = self.report["hold_coef"]
+        self.box_coef = self.report.get("box_coef", np.zeros((2, BOX_TERMS)))
+        self.persistence_rho = float(self.report.get("persistence_rho", 0.0))  # fit_persistence
+
+    def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
+             known: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
+        (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
+        track (module docstring). _area_basis's terms, summed without building them."""
+        c = self.area_coef.astype(np.float32)
+        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32)
+        ln_b = np.log(binning).astype(np.float32)
+        k = known.astype(np.float32)
+        cos2a, sin2a, ln_sin_elevation = view
+        ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
+        ln += c[7] * ln_sin_elevation + c[8] * k + self.area_sigma.astype(np.float32)[known.astype(np.intp)] * residual
+        return np.exp(ln)
+
+    def box(self, length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
+            ) -> np.ndarray:
+        """The width and height [N, 2] of the box of the blob the tracker measures, for a reported length [N]
+        (√(2.5·area)) at that binning and view (view_terms): what the tracker's next gate is sized by."""
+        terms = _box_basis(length_px, binning, view)
+        return (length_px[:, None] * np.exp(self.box_coef.astype(np.float32) @ terms).T).astype(np.float32)
+
+    def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray
+                     ) -> np.ndarray:
+        """The box [N, 2] of the vehicle's blob as the tracker would measure it (the scene's residual at 0), from the
+        four-point area; `view` [N, 3] (view_terms' columns)."""
+        terms = (view[:, 0], view[:, 1], view[:, 2])
+        reported = self.area(area_px, binning, terms, known, np.zeros(area_px.shape[0], np.float32))
+        return self.box(np.sqrt(2.5 * reported).astype(np.float32), binning, terms)
+
+    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `residual` [N, 2] standard
+        normal, the scene's own."""
+        out = np.empty((2, centroid_px.shape[0]), dtype=np.float32).T
+        for axis in (0, 1):
+            shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
+            out[:, axis] = centroid_px[:, axis] + px_per_m * shift
+        return out
+
+    def holds(self, zoom: np.ndarray) -> np.ndarray:
+        """P [N] that a track on something else finds it again in the next frame."""
+        return 1.0 / (1.0 + np.exp(-(self.hold_coef[0] + self.hold_coef[1] * np.log(zoom))))
+
+
+class DetectionNumpy(ReportModel):
+    """The detection model with frozen weights, in numpy float32, and the report model.
+
+    `outcome_probabilities(features)` → (P(vehicle), P(something else)) [N]; ReportModel's methods give the report.
+    The network runs feature-major (contiguous rows) with the input normalisation folded into its first layer and the
+    biases on a constant-1 row."""
+
+    def __init__(self, layers: list[np.ndarray], report: dict[str, Any]) -> None:
+        super().__init__(report)
+        self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
+        if self.n_inputs != len(FEATURE_NAMES):
+            raise ValueError(f"a detection model of {self.n_inputs} inputs; this build's features are "
+                             f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}): fit it again (`just train`)")
         self._buffers: dict[int, list[np.ndarray]] = {}
 
     @classmethod
@@ -339,40 +487,16 @@ class DetectionNumpy:
         inv = 1.0 / (1.0 + e_vehicle + e_other)
         return e_vehicle * inv, e_other * inv
 
-    def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-             known: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
-        (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
-        track (module docstring). _area_basis's terms, summed without building them."""
-        c = self.area_coef.astype(np.float32)
-        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32)
-        ln_b = np.log(binning).astype(np.float32)
-        k = known.astype(np.float32)
-        cos2a, sin2a, ln_sin_elevation = view
-        ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
-        ln += c[7] * ln_sin_elevation + c[8] * k + self.area_sigma.astype(np.float32)[known.astype(np.intp)] * residual
-        return np.exp(ln)
-
-    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `residual` [N, 2] standard
-        normal, the scene's own."""
-        out = np.empty((2, centroid_px.shape[0]), dtype=np.float32).T
-        for axis in (0, 1):
-            shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
-            out[:, axis] = centroid_px[:, axis] + px_per_m * shift
-        return out
-
-    def holds(self, zoom: np.ndarray) -> np.ndarray:
-        """P [N] that a track on something else finds it again in the next frame."""
-        return 1.0 / (1.0 + np.exp(-(self.hold_coef[0] + self.hold_coef[1] * np.log(zoom))))
-
 
 def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
                           train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
                           ) -> tuple[DetectionNumpy, dict[str, Any]]:
     """The whole fit from a detection data set: the outcome network and the report model; (model, metrics)."""
-    columns, outcome = candidate_columns(data, cfg)
-    network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
     report = fit_report(data, cfg)
+    columns, outcome = candidate_columns(data, cfg, ReportModel(report))
+    network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
+    persistence = fit_persistence(data, cfg, DetectionNumpy.from_torch(network, report))
+    report["persistence_rho"] = persistence["rho"]
+    metrics["persistence"] = persistence
     metrics["report"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in report.items()}
     return DetectionNumpy.from_torch(network, report), metrics

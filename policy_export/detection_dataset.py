@@ -10,12 +10,15 @@ One sample is one tracker frame, built the way a track gets there:
    simulator's tracker, so it is fitted to the frames that tracker reads; the clutter sets its threshold).
 2. A track. Either a fresh designation (an episode's start: the operator's box at a point near the vehicle, its size
    not known yet), or a track that has seen the vehicle in two frames, at this zoom or one up to 2x wider or 3x
-   narrower (it zoomed since), the vehicle moving up to 1.2 of its lengths between them (the prediction error).
+   narrower (it zoomed since), the vehicle moving 0.02-1.2 of its lengths (log-uniform) between them (the prediction
+   error: a steady track's tight gate to a manoeuvre's).
 3. 0-40 frames without video: the misses of a signal loss, coasting then searching, the gate growing.
 4. The frame itself, the vehicle moved from where the track last saw it: by about the prediction error, or anywhere
    in and around the gate the track will read.
 
-The label is whether the tracker's report on that frame is the vehicle (sim_bridge.simulator.reports_target). The sample
+The label is whether the tracker's report on that frame is the vehicle (sim_bridge.simulator.reports_target); the
+tracker also reads the next frame of the same scene (`next_*`: its gate and outcome), which measures how much the
+outcome belongs to the scene rather than to the frame's noise (policy_export.detection.fit_persistence). The sample
 keeps what the tracker chose (gate, binning, pixels read), what it reported (centroid, area) and the geometry the
 world model knows (kurl_msgs.geometry's centroid and four-point area), so that policy_export.detection can fit the
 detection probability and the report on the quantities the world model has.
@@ -43,7 +46,8 @@ DESIGNATION_SHARE = 0.2  # samples that start from a designation (size unknown)
 ZOOMED_SHARE = 0.5  # tracks that last saw the vehicle at another zoom
 ZOOM_CHANGE = (0.5, 3.0)  # that zoom over this frame's, log-uniform
 PRIMING_AIM_PX = 3.0  # σ of the designation that starts a track which then sees the vehicle move ...
-PRIMING_MOVE = 1.2  # ... by up to this many vehicle lengths (a track's prediction error: its innovations)
+PRIMING_MOVE = (0.02, 1.2)  # ... by this many vehicle lengths, log-uniform (a track's prediction error: from a
+# steady track's pixel or two, whose gate holds the blob and its ring, to a manoeuvre's length)
 DESIGNATION_ERROR_PX = 15.0  # σ of the operator's aim (the world model's start: 0.3° at 50x)
 NEAR_SHARE = 0.55  # frames with the vehicle about one prediction error from where it was; the rest anywhere in and
 GATE_SPREAD = 1.4  # ... around the gate: uniform within this many expected gate half-sizes
@@ -110,10 +114,22 @@ class _Labeller:
         report = self._frame(tracker, view, gimbal)
         row = self._record(view, report, primed_length, misses, state_before)
         row["relocked"] = math.nan
+        # the next frame of the same scene (fresh sensor noise, the track's own update): how persistent the outcome
+        # is from frame to frame (policy_export.detection.fit_persistence)
+        again = self._frame(tracker, view, gimbal)
         if report.detection is not None and not row["label"]:  # locked on something else: does it hold it?
-            again = self._frame(tracker, view, gimbal).detection
-            row["relocked"] = float(again is not None and math.dist(again.centroid_px, report.detection.centroid_px)
-                                    <= RELOCK_PX * report.binning)
+            row["relocked"] = float(again.detection is not None and math.dist(again.detection.centroid_px,
+                                                                              report.detection.centroid_px)
+                                    <= RELOCK_PX * report.binning)  # fmt: skip
+        on_target = bool(row["label"])
+        row["next_label"] = float(reports_target(again.detection, vehicle_image(view, cfg.camera), cfg.camera))
+        row["next_predicted_length_px"] = (math.sqrt(2.5 * report.detection.area_px) if on_target
+                                           else primed_length)  # fmt: skip
+        for key, value in zip(("next_gate_x0", "next_gate_y0", "next_gate_x1", "next_gate_y1"),
+                              (again.gate.x0, again.gate.y0, again.gate.x1, again.gate.y1) if again.gate
+                              else (math.nan,) * 4):  # fmt: skip
+            row[key] = float(value)
+        row["next_binning"] = float(again.binning)
         return row
 
     def _designated(self, view: CameraView, gimbal: np.ndarray) -> CameraTracker:
@@ -132,7 +148,7 @@ class _Labeller:
         track last saw it, the track's prediction error σ in pixels at this frame's zoom, the vehicle's length it
         expects in this frame's pixels, NaN if it never measured it).
 
-        Two frames: the operator's box on the vehicle, then the vehicle moved by δ (up to PRIMING_MOVE lengths). With
+        Two frames: the operator's box on the vehicle, then the vehicle moved by δ (PRIMING_MOVE lengths). With
         no rate learnt (β = 0) and the last innovation as the prediction error (innovation memory 1), the track ends
         with σ ≈ |δ| per axis, predicting where it saw the vehicle last. Then the tracker's own settings again."""
         cfg, rng, tc = self.cfg, self.rng, self.tracker_cfg
@@ -153,7 +169,7 @@ class _Labeller:
         tracker.designate(gimbal_then, tuple(seen + aim))
         first = self._frame(tracker, view_then, gimbal_then).detection
         heading = rng.uniform(0.0, 2.0 * math.pi)
-        move = rng.uniform(0.0, PRIMING_MOVE) * length * np.array([math.cos(heading), math.sin(heading)])
+        move = math.exp(rng.uniform(*np.log(PRIMING_MOVE))) * length * np.array([math.cos(heading), math.sin(heading)])
         moved = _ground_at(view_then, seen + move, cfg)
         if moved is not None:
             view, view_then = (dataclasses.replace(v, target_pos=moved) for v in (view, view_then))
@@ -175,7 +191,7 @@ class _Labeller:
         if rng.random() < NEAR_SHARE:
             move = rng.normal(0.0, sigma_px, 2)
         else:
-            half = min(max(tc.gate_sigma * sigma_px + 0.5 * length, tc.gate_target_lengths * length), 400.0)
+            half = min(max(tc.gate_sigma * sigma_px + 0.5 * length + tc.ring_px, tc.min_gate_half_px), 400.0)
             move = rng.uniform(-GATE_SPREAD, GATE_SPREAD, 2) * half
         target = _ground_at(view, centroid + move, self.cfg)
         return view if target is None else dataclasses.replace(view, target_pos=target)
@@ -195,6 +211,8 @@ class _Labeller:
             "reported_x_px": detection.centroid_px[0] if detection else nan,
             "reported_y_px": detection.centroid_px[1] if detection else nan,
             "reported_area_px": detection.area_px if detection else nan,
+            "box_w_px": float(detection.box.width) if detection else nan,
+            "box_h_px": float(detection.box.height) if detection else nan,
             "centroid_x_px": float(centroid[0]), "centroid_y_px": float(centroid[1]),
             "box_x_px": float(box_centre[0]), "box_y_px": float(box_centre[1]),
             "area_px": area,

@@ -203,8 +203,9 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
     scenario = evaluation_scenario("random", "both", loss_start=loss.start_step, loss_steps=loss.steps)
     runs = []
     for step_fn in (torch_step(model), onnx_step(sess)):
-        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed)
-        policy = GreedyPolicy(step_fn, (model.layers, model.hidden), episodes)
+        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed,
+                         layout=model.layout)
+        policy = GreedyPolicy(step_fn, (model.layers, model.hidden), episodes, model.layout)
         # `steps` actions; an episode that terminates early starts afresh, as on board
         runs.append(fly(env, policy, steps + 1, episodes_ended=policy.end_episodes))
     return int(np.sum(np.any(runs[0] != runs[1], axis=-1)))

@@ -58,20 +58,21 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (the universal alias)
 
-from kurl_msgs.layout import KALMAN_RESIDUAL, LAYOUTS, PAPER, PolicyLayout
+from kurl_msgs.layout import LAYOUTS, PAPER, PolicyLayout
 
 # Scale of each layout's observation that makes each input of order one; the previous action (level index minus the
 # holding one: -2..2) enters scaled by 0.5, and the critic also sees the signal-loss flag (_critic_obs).
-OBS_SCALES = {
-    PAPER.name: (16.0, 16.0, 1.0, 2000.0, 1.0),  # x/w, y/h, z/zmax, area/(w·h), f
-    # ... the tracker's state, frames since detection, the Kalman-PID's residual (fractions of the view, ln z), tracking
-    KALMAN_RESIDUAL.name: (16.0, 16.0, 1.0, 2000.0, 1.0, 1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 3.0, 1.0),
-}
+OBS_SCALES = {  # per observation column (kurl_msgs.layout.OBS_COLUMNS)
+    "x_over_w": 16.0, "y_over_h": 16.0, "zoom_over_zmax": 1.0, "area_over_wh": 2000.0, "visible": 1.0,
+    # the tracker's state and frames since detection; the Kalman-PID's residual (fractions of the view, ln z)
+    "tracker_tracking": 1.0, "tracker_coasting": 1.0, "tracker_searching": 1.0, "frames_since_detection": 1.0,
+    "prior_pitch_over_hfov": 10.0, "prior_yaw_over_hfov": 10.0, "prior_log_zoom_ratio": 3.0, "prior_tracking": 1.0,
+}  # fmt: skip
 PREV_ACTION_SCALE = 0.5
 
 
 def input_scale(layout: PolicyLayout, critic: bool = False) -> tuple[float, ...]:
-    return (*OBS_SCALES[layout.name], *([PREV_ACTION_SCALE] * layout.heads), *((1.0,) if critic else ()))
+    return (*(OBS_SCALES[name] for name in layout.obs_names), *([PREV_ACTION_SCALE] * layout.heads), *((1.0,) if critic else ()))
 
 
 @dataclass(frozen=True)

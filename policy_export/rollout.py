@@ -58,7 +58,7 @@ class GreedyPolicy:
     def __init__(self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int,
                  layout: PolicyLayout = PAPER) -> None:
         layers, hidden = hidden_shape
-        self.step = step
+        self.step, self.layout = step, layout
         self.hold = layout.hold_index
         self.h = np.zeros((layers, num_envs, hidden), dtype=np.float32)
         self.prev = np.zeros((num_envs, layout.heads), dtype=np.float32)

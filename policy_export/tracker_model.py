@@ -8,9 +8,11 @@ environments at once, with its settings (TrackerConfig) and the same rules:
   σ grows by `miss_growth_deg` per missed frame; the predicted size scales with the zoom since the last update. Seen
   through the gimbal's encoders (the camera's own pan, tilt and zoom; never the vibration the encoders do not see),
   it is the gate's centre.
-* Gate: half-size max(k·σ + L/2, 1.5·L, min), clipped to the image; read at the coarsest binning that keeps the target
-  `min_target_px` long, coarser while the gate exceeds the pixel budget (the search budget while searching), shrunk to
-  the budget at the coarsest; aligned to whole binned pixels.
+* Gate: half-size max(k·σ + e/2 + ring, min) per axis, e the blob box's extent on that axis (given with the report,
+  else the target's length L on both: the small, blurred blobs of most frames are about that long on both axes),
+  clipped to the image; read at full resolution while the pixel budget allows (the search budget while searching),
+  coarser when not, down to the coarsest binning that keeps the target `min_target_px` long, and shrunk to the budget
+  at that one; aligned to whole binned pixels.
 * Update: the α-β filter on the measured line of sight; after a search the measurement replaces the prediction.
 * States: TRACKING, COASTING (up to `coast_frames` misses), SEARCHING; a frame that does not arrive is a miss.
 
@@ -46,6 +48,8 @@ class TrackerModel:
         self.sigma_pitch, self.sigma_yaw = np.zeros(n, f32), np.zeros(n, f32)
         self.length = np.full(n, np.nan, f32)  # the target's length (√(2.5·area)) in px at `zoom`; NaN: not measured
         self.area = np.full(n, np.nan, f32)
+        # the blob box's width and height over its length (zoom-invariant; 1: the box is not reported)
+        self.box_ratio_x, self.box_ratio_y = np.ones(n, f32), np.ones(n, f32)
         self.zoom = np.ones(n, f32)  # the zoom of the last update
         self.misses = np.zeros(n, dtype=np.int64)
         self.frames = np.zeros(n, dtype=np.int64)  # frames since the last update
@@ -60,6 +64,7 @@ class TrackerModel:
         sigma = np.degrees(c.designation_half_px / c.gate_sigma / (self.focal_per_zoom * gimbal[:, 3]))
         self.sigma_pitch[idx] = self.sigma_yaw[idx] = sigma
         self.length[idx] = self.area[idx] = np.nan
+        self.box_ratio_x[idx] = self.box_ratio_y[idx] = 1.0
         self.zoom[idx] = gimbal[:, 3]
         self.misses[idx] = self.frames[idx] = 0
         self.state[idx] = int(TrackerState.COASTING)
@@ -91,10 +96,11 @@ class TrackerModel:
         c, cam = self.cfg, self.cam
         w, h = np.float32(cam.image_width_px), np.float32(cam.image_height_px)
         size = np.where(np.isnan(length_px), np.float32(0.0), length_px)
-        half = np.maximum(np.maximum(c.gate_sigma * sigma_px + 0.5 * size, c.gate_target_lengths * size),
-                          c.min_gate_half_px)
+        spread = c.gate_sigma * sigma_px + c.ring_px
+        half_x = np.maximum(spread + 0.5 * size * self.box_ratio_x[idx], c.min_gate_half_px)
+        half_y = np.maximum(spread + 0.5 * size * self.box_ratio_y[idx], c.min_gate_half_px)
         cx, cy = centroid_px[:, 0] + w * np.float32(0.5), centroid_px[:, 1] + h * np.float32(0.5)
-        x0, y0, x1, y1 = _clipped(cx, cy, half, w, h)
+        x0, y0, x1, y1 = _clipped(cx, cy, half_x, half_y, w, h)
         # the coarsest binning that keeps the target min_target_px long (1 while its size is unknown) ...
         one, two, four = BINNINGS[:3]  # 1, 2, 4, 8: each step a factor two
         coarsest = (one + (size >= two * c.min_target_px) + two * (size >= four * c.min_target_px)
@@ -108,7 +114,8 @@ class TrackerModel:
         binning = np.minimum(fits, coarsest)
         over = pixels > budget * binning * binning
         if over.any():  # shrink to the budget at that binning
-            shrunk = _clipped(cx[over], cy[over], 0.5 * np.sqrt(budget[over]) * binning[over], w, h)
+            half = 0.5 * np.sqrt(budget[over]) * binning[over]
+            shrunk = _clipped(cx[over], cy[over], half, half, w, h)
             for edge, values in zip((x0, y0, x1, y1), shrunk):
                 edge[over] = values
         valid = front & (x1 > x0) & (y1 > y0)
@@ -120,9 +127,10 @@ class TrackerModel:
         return gate, binning, valid
 
     def update(self, idx: np.ndarray | slice, detected: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray,
-               gimbal: np.ndarray, axes: geo.Axes | None = None) -> None:
+               gimbal: np.ndarray, axes: geo.Axes | None = None, box_px: np.ndarray | None = None) -> None:
         """The frame's outcome for tracks `idx` (after `predict`): where `detected` [k], their target at
-        `centroid_px` [k, 2] with `area_px` [k] updates the track; elsewhere the frame is a miss."""
+        `centroid_px` [k, 2] with `area_px` [k] (and its box's width and height `box_px` [k, 2], when known) updates
+        the track; elsewhere the frame is a miss."""
         c = self.cfg
         pitch_m, yaw_m = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom, axes)
         frames = self.frames[idx].astype(np.float32)
@@ -147,7 +155,12 @@ class TrackerModel:
             _put(rate, idx, detected, new_rate)
             _put(sigma, idx, detected, new_sigma)
         _put(self.area, idx, detected, area_px)
-        _put(self.length, idx, detected, np.sqrt(area_px * np.float32(2.5)))
+        length = np.sqrt(area_px * np.float32(2.5))
+        _put(self.length, idx, detected, length)
+        if box_px is not None:
+            safe = np.maximum(length, np.float32(1e-6))
+            _put(self.box_ratio_x, idx, detected, box_px[:, 0] / safe)
+            _put(self.box_ratio_y, idx, detected, box_px[:, 1] / safe)
         _put(self.zoom, idx, detected, gimbal[:, 3])
         misses = np.where(detected, 0, misses + 1)
         self.misses[idx] = misses
@@ -178,9 +191,9 @@ def _put(array: np.ndarray, idx: np.ndarray | slice, where: np.ndarray, values: 
         array[idx] = np.where(where, values, array[idx])
 
 
-def _clipped(cx: np.ndarray, cy: np.ndarray, half: np.ndarray, w: np.float32, h: np.float32
+def _clipped(cx: np.ndarray, cy: np.ndarray, half_x: np.ndarray, half_y: np.ndarray, w: np.float32, h: np.float32
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The region floor(c - half) .. ceil(c + half) clipped to the image: (x0, y0, x1, y1), [k] each."""
     zero = np.float32(0.0)
-    return (np.maximum(np.floor(cx - half), zero), np.maximum(np.floor(cy - half), zero),
-            np.minimum(np.ceil(cx + half), w), np.minimum(np.ceil(cy + half), h))
+    return (np.maximum(np.floor(cx - half_x), zero), np.maximum(np.floor(cy - half_y), zero),
+            np.minimum(np.ceil(cx + half_x), w), np.minimum(np.ceil(cy + half_y), h))

@@ -1,23 +1,33 @@
 """`just train`: the whole KURL chain in one command.
 
-    python -m policy_export.train [--preset default|tiny] [--out DIR] [--seed N] [--resume]
+    python -m policy_export.train [--preset default|tiny] [--out DIR] [--seeds K] [--ablations] [--resume]
 
 SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → detection dataset (labelled by the
-camera's tracker) → detection model → PPO with the SRM reward → export
-DIR/kurl_policy.onnx → PPO without the SRM reward → DIR/kurl_nosrm.onnx → a quick evaluation in the world
-model, printed as a table (Ro on the paper's signal-loss protocol, mean p over time, CLE).
-Artefacts under DIR (default models/): srm.npz, correction.npz, detection.npz, checkpoints/{kurl,nosrm}/ (checkpoint.pt, best.pt,
-train_log.csv, train_report.json). `--resume` reuses finished stages and continues PPO from its checkpoints.
+camera's tracker) → detection model → the policies, PPO in the world model with the SRM reward, each exported to
+ONNX → a quick evaluation in the world model, printed as a table (Ro on the paper's signal-loss protocol, mean p over
+time, CLE). The policies (POLICIES):
+  * kurl (DIR/kurl_policy.onnx): the paper's policy (kurl_msgs.layout.PAPER);
+  * kurl_nosrm (DIR/kurl_nosrm.onnx): the paper's ablation without the SRM reward (m = 0);
+  * kurl_plus (DIR/kurl_plus.onnx): residuals on the Kalman-PID's command, observing the camera tracker's state
+    (kurl_msgs.layout.KALMAN_RESIDUAL);
+  * with --ablations, one run per ingredient of kurl_plus left out (ABLATIONS), DIR/ablations/<name>.onnx.
+`--seeds K` trains kurl and kurl_plus K times (training seeds 0 .. K-1; the data stages and the other policies once)
+under DIR/seeds/seed<k>/, and copies the one the selection rule picks (the best selection score on the validation
+seeds, policy_export.validation) to DIR/; DIR/seeds/selection.json says which. Artefacts: srm.npz, correction.npz,
+detection.npz, checkpoints/<run>/ (checkpoint.pt, best.pt, train_log.csv), checkpoints/train_report.json. `--resume`
+reuses finished stages and continues PPO from its checkpoints.
 
 Recipe of the `default` preset and why (world-model figures with the greedy policy, ONNX Runtime, 200 episodes):
   * PPO with learning rates 1e-3 (policy_export.ppo explains the deviation), 512 environments × 128 steps per
     iteration, 4 epochs, 256 chunks of 32 steps per minibatch, GRU 64, 6M steps in the training scenario
     (policy_export.world_model.training_scenario: all motions × disturbances, two random loss windows per episode
     drawn with probability 0.6, randomised orbits). The ablation: the same with m = 0, 2M steps.
+  * kurl_plus: the same PPO with every head's "no residual" level at logit 3 at the start (83 % per head: it starts at
+    the Kalman-PID and explores around it), fewer steps (it starts from a good controller).
   * Best-iterate selection (BestPolicy): with a constant learning rate successive iterates differ a lot on the loss
     protocol (one run: Ro 0 % at 5.2M steps, 13 % at 6M); every second iteration of the last 60 % the greedy actor
-    flies 100 held-out episodes, and the best by `selection_score` is exported.
-  * The ablation trains in a second process on the second core, so the chain takes about one PPO run's time.
+    flies 100 validation episodes, and the best by `selection_score` is exported.
+  * The runs are single-threaded (PPOConfig.torch_threads): they share the cores as separate processes.
 """
 
 from __future__ import annotations
@@ -33,111 +43,74 @@ import argparse
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
+from kurl_msgs.layout import FOV_STEPS, KALMAN_RESIDUAL, KALMAN_RESIDUAL_PAPER_OBS, LAYOUTS, PAPER
 from kurl_msgs.paths import MODELS_DIR
 from policy_export.ppo import PPO, PPOConfig
-from policy_export.rollout import GreedyPolicy, InfoRecorder, PolicyStep, fly, onnx_step
-from policy_export.world_model import WorldModel, evaluation_scenario, training_scenario
+from policy_export.rollout import onnx_step
+from policy_export.validation import (
+    CHECK_SEED,
+    TRAIN_SEED,
+    VALIDATION_SEED,
+    BestPolicy,
+    EvalResult,
+    disjoint_from_evaluation,
+    evaluate,
+)
+from policy_export.world_model import WorldModel, training_scenario
 from sim_bridge import metrics
 
 LOSS_END = PAPER_SIGNAL_LOSS.start_step + PAPER_SIGNAL_LOSS.steps  # the step at which the signal returns
-DETECTION_SAMPLES = 20_000  # the default preset's detection data set (cost: `just train`'s "detection dataset" stage)
+DETECTION_SAMPLES = 40_000  # the default preset's detection data set (cost: `just train`'s "detection dataset" stage)
 DETECTION_SEED_OFFSET = 100  # its workers' seeds, apart from the SRM data set's
+SEED_STRIDE = 1000  # training seed k's environments draw from TRAIN_SEED + k·SEED_STRIDE (validation: likewise)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# evaluation in the world model
-# ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class EvalResult:
-    """A greedy policy's figures in the world model, as sim_bridge.metrics defines them."""
+class PolicyRun:
+    """One PPO run of the chain: its name (checkpoints/<name>), its ONNX file under the output folder, how its
+    hyperparameters differ from the preset's `ppo`, and whether its reward has the SRM term."""
 
-    episodes: int
-    ro_percent: float  # frames lost after the signal returns (loss protocol)
-    infov: int  # target in the image when the signal returns
-    outfov: int
-    zoom_at_loss: float  # mean zoom when the loss began
-    lost_frames_percent: float  # normal scenario
-    cle_px_median: float  # normal scenario, tracked frames
-    cle_px_p90: float
-    p_start: float  # mean p at step 0 of the normal scenario
-    p_step_reaching_0_9: int | None  # first step at which the mean p is at least 0.9
-    p_by_step: list[float] = field(repr=False)  # mean p per step (normal scenario)
-    zoom_by_step: list[float] = field(repr=False)
+    name: str
+    onnx: str
+    changes: dict[str, Any]  # PPOConfig fields; "total_steps" as a multiple of the preset's (steps_share)
+    use_srm: bool = True
+    steps_share: float = 1.0
+    per_seed: bool = False  # trained once per training seed with --seeds
 
-    def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+    def ppo(self, preset: Preset, seed: int) -> PPOConfig:
+        steps = max(1, round(preset.ppo.total_steps * self.steps_share))
+        return dataclasses.replace(preset.ppo, **self.changes, seed=seed, total_steps=steps)
 
 
-def greedy_truth(policy_step: PolicyStep, hidden_shape: tuple[int, int], env: WorldModel, steps: int
-                 ) -> dict[str, np.ndarray]:
-    """Fly a greedy policy for `steps` observations from a reset; per-step truth [steps, N] (p, tracked, visible,
-    cle_px, zoom). The environment must fly without early termination and `steps` must not exceed the time limit."""
-    truth = InfoRecorder(("p", "tracked", "visible", "cle_px", "zoom"), steps, env.num_envs)
-    fly(env, GreedyPolicy(policy_step, hidden_shape, env.num_envs), steps, truth)
-    for key in ("tracked", "visible"):
-        truth.arrays[key] = truth.arrays[key].astype(bool)
-    return truth.arrays
+_PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": 3.0}
+POLICIES = (
+    PolicyRun("kurl", "kurl_policy.onnx", {"layout": PAPER.name}, per_seed=True),
+    PolicyRun("nosrm", "kurl_nosrm.onnx", {"layout": PAPER.name}, use_srm=False, steps_share=1 / 3),
+    PolicyRun("kurl_plus", "kurl_plus.onnx", _PLUS, steps_share=0.5, per_seed=True),
+)
+# kurl_plus with one ingredient left out, each: no Kalman prior (the same levels as steps from the measured gimbal),
+# no tracker state in the observation, no SRM reward, no "start at the prior" initialisation
+ABLATIONS = (
+    PolicyRun("kurl_plus-no_prior", "ablations/kurl_plus-no_prior.onnx", {"layout": FOV_STEPS.name}, steps_share=0.5),
+    PolicyRun("kurl_plus-paper_obs", "ablations/kurl_plus-paper_obs.onnx",
+              {**_PLUS, "layout": KALMAN_RESIDUAL_PAPER_OBS.name}, steps_share=0.5),
+    PolicyRun("kurl_plus-no_srm", "ablations/kurl_plus-no_srm.onnx", _PLUS, use_srm=False, steps_share=0.5),
+    PolicyRun("kurl_plus-uniform_start", "ablations/kurl_plus-uniform_start.onnx", {**_PLUS, "hold_logit": 0.0},
+              steps_share=0.5),
+)  # fmt: skip
+METHOD_OF_RUN = {"kurl": "kurl", "nosrm": "kurl_nosrm", "kurl_plus": "kurl_plus"}
 
 
-def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlConfig, srm: Any, correction: Any,
-             detection: Any = None, episodes: int = 200, seed: int = 10_000) -> EvalResult:
-    """The paper's experiments, in the world model: the signal-loss protocol (random motion, PAPER_SIGNAL_LOSS) for
-    Ro, inFoV/outFoV and the zoom at the loss; the normal scenario (random motion) for p and CLE."""
-    steps = cfg.time.episode_steps
-    loss_start, loss_steps = PAPER_SIGNAL_LOSS.start_step, PAPER_SIGNAL_LOSS.steps
-    loss_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none", loss_start, loss_steps), srm=srm,
-                          correction=correction, detection=detection, early_termination=False, seed=seed)
-    loss = greedy_truth(policy_step, hidden_shape, loss_env, steps)
-    normal_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                            detection=detection, early_termination=False, seed=seed + 1)
-    normal = greedy_truth(policy_step, hidden_shape, normal_env, steps)
-    p_by_step = normal["p"].mean(axis=1)
-    end = metrics.recovery_step(loss_start, loss_steps, steps)
-    assert end is not None, "the episodes must last past the signal loss"
-    in_view_at_return = metrics.in_view_at_recovery(loss["visible"].T, end)
-    cle_median, cle_p90 = metrics.cle_percentiles(normal["cle_px"][normal["tracked"]])
-    return EvalResult(
-        episodes=episodes,
-        ro_percent=metrics.ro_percent(loss["tracked"].T, end),
-        infov=int(in_view_at_return.sum()),
-        outfov=int((~in_view_at_return).sum()),
-        zoom_at_loss=float(loss["zoom"][loss_start].mean()),
-        lost_frames_percent=metrics.lost_frames_percent(normal["tracked"]),
-        cle_px_median=math.nan if cle_median is None else cle_median,
-        cle_px_p90=math.nan if cle_p90 is None else cle_p90,
-        p_start=float(p_by_step[0]),
-        p_step_reaching_0_9=metrics.first_step_reaching(p_by_step),
-        p_by_step=p_by_step.round(4).tolist(),
-        zoom_by_step=normal["zoom"].mean(axis=1).round(2).tolist(),
-    )
-
-
-@contextmanager
-def single_torch_thread() -> Iterator[None]:
-    """Batch-of-a-hundred inference is fastest on one thread (2 threads: 5x slower on a loaded machine)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# the chain
-# ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Preset:
     """Sizes of one run of the chain. `default` is the committed policy's; `tiny` runs in seconds (tests)."""
@@ -145,12 +118,11 @@ class Preset:
     srm_samples: int
     correction_samples: int
     detection_samples: int
-    ppo: PPOConfig
-    nosrm_steps: int  # the ablation's PPO budget
+    ppo: PPOConfig  # kurl's; the other runs scale its total_steps (PolicyRun.steps_share)
     eval_episodes: int
     srm_epochs: int = 40
     correction_epochs: int = 60
-    detection_epochs: int = 30
+    detection_epochs: int = 60
     detection_check_episodes: int = 24  # episodes per zoom the real tracker flies in the detection rate check (the
     # world model 40 times as many)
     dataset_workers: int = 2
@@ -158,26 +130,28 @@ class Preset:
     select_every: int = 2  # iterations between evaluations for the best-policy selection
     select_from: float = 0.4  # ... from this fraction of the run on
     select_episodes: int = 100
-    parallel_ablation: bool = True  # train the no-SRM ablation in a second process, on the second core
+    workers: int = 2  # PPO runs at once, each in its own process (1: one after another, in this process)
 
 
 PRESETS = {
     "default": Preset(
         srm_samples=24_000, correction_samples=8_000, detection_samples=DETECTION_SAMPLES,
-        ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3),
-        nosrm_steps=2_000_000, eval_episodes=200,
+        ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3), eval_episodes=200,
     ),
     "tiny": Preset(
         srm_samples=400, correction_samples=200, detection_samples=300, detection_epochs=2, detection_check_episodes=2,
         ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
                       epochs=1, hidden=16, checkpoint_every=1),
-        nosrm_steps=16 * 32, eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
+        eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
         episode_steps=160,  # still past the end of the paper's signal loss (LOSS_END)
-        select_every=1, select_episodes=4, parallel_ablation=False,
+        select_every=1, select_episodes=4, workers=1,
     ),
 }
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# the data stages
+# ----------------------------------------------------------------------------------------------------------------
 def _dataset_part(kind: str, n: int, seed: int) -> dict[str, np.ndarray]:
     """One worker's share of a rendered data set, "srm" or "detection" (a top-level function: it runs in a spawned
     process); its per-sample arrays."""
@@ -213,56 +187,6 @@ def build_dataset(kind: str, n: int, seed: int, workers: int, seed_offset: int =
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def selection_score(result: EvalResult) -> float:
-    """Lower is better: frames lost after a signal loss and in normal tracking, then how fast p reaches 0.9."""
-    reach = result.p_step_reaching_0_9 if result.p_step_reaching_0_9 is not None else len(result.p_by_step)
-    return result.ro_percent + result.lost_frames_percent + 0.05 * reach
-
-
-class BestPolicy:
-    """Keeps the actor that scores best (`selection_score`) in the world model during the second part of a run.
-
-    PPO's last iterate is noisy (with a constant learning rate the loss-protocol Ro of successive iterates varied
-    from 0 to 13 % in one run): every `every` iterations from `start_iteration` on, the greedy actor flies held-out
-    episodes, with seeds other than the final evaluation's, and the best one is saved to `path`.
-    """
-
-    def __init__(self, ppo: PPO, cfg: KurlConfig, srm: Any, correction: Any, detection: Any, path: Path, every: int,
-                 start_iteration: int, episodes: int, seed: int) -> None:
-        self.ppo, self.cfg, self.srm, self.correction, self.path = ppo, cfg, srm, correction, path
-        self.detection = detection
-        self.every, self.start_iteration, self.episodes, self.seed = every, start_iteration, episodes, seed
-        self.score, self.iteration = math.inf, None
-        if path.exists():
-            saved = torch.load(path, weights_only=False)
-            self.score, self.iteration = saved["score"], saved["iteration"]
-
-    def __call__(self, stats: Any) -> None:
-        final = stats.steps >= self.ppo.cfg.total_steps
-        if stats.iteration < self.start_iteration or (stats.iteration % self.every and not final):
-            return
-        from policy_export.export import torch_step
-
-        model = self.ppo.model
-        with single_torch_thread():
-            result = evaluate(torch_step(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
-                              self.detection, self.episodes, self.seed)
-        score = selection_score(result)
-        if score < self.score:
-            self.score, self.iteration = score, stats.iteration
-            # loadable by policy_export.ppo.load_model, so `just export` can export the selected actor
-            train_config = {**self.ppo.train_config, "selected_iteration": stats.iteration, "selection_score": score}
-            torch.save({"model": model.state_dict(), "ppo_config": dataclasses.asdict(self.ppo.cfg),
-                        "train_config": train_config, "score": score, "iteration": stats.iteration,
-                        "ro_percent": result.ro_percent, "lost_frames_percent": result.lost_frames_percent,
-                        "p_step_reaching_0_9": result.p_step_reaching_0_9}, self.path)
-
-    def load_best(self) -> None:
-        """Put the best actor (and its critic) into the PPO's model."""
-        if self.path.exists():
-            self.ppo.model.load_state_dict(torch.load(self.path, weights_only=False)["model"])
-
-
 @dataclass
 class Stage:
     name: str
@@ -270,12 +194,26 @@ class Stage:
     note: str = ""
 
 
-class Chain:
-    """The stages of `just train`, each writing its artefact under `out`; `resume` reuses finished ones."""
+@dataclass(frozen=True)
+class PolicyJob:
+    """One PPO run for one training seed, and where it writes."""
 
-    def __init__(self, preset: Preset, out: Path, seed: int, resume: bool, progress: bool = True,
-                 cfg: KurlConfig | None = None) -> None:
-        self.preset, self.out, self.seed, self.resume, self.progress = preset, out, seed, resume, progress
+    run: PolicyRun
+    seed: int
+    onnx_path: Path
+    run_dir: Path
+
+
+class Chain:
+    """The stages of `just train`, each writing its artefact under `out`; `resume` reuses finished ones. `seeds`
+    training seeds for the per-seed policies; `ablations`: the kurl_plus ablations too."""
+
+    def __init__(self, preset: Preset, out: Path, seed: int = 0, resume: bool = False, progress: bool = True,
+                 cfg: KurlConfig | None = None, seeds: int = 1, ablations: bool = False) -> None:
+        self.preset, self.out, self.resume, self.progress = preset, out, resume, progress
+        self.data_seed = seed  # the data stages' (and a single-seed run's training seed)
+        self.seeds = list(range(seed, seed + seeds))
+        self.ablations = ablations
         cfg = cfg or load_config()
         if preset.episode_steps is not None:
             cfg = cfg.with_overrides(time={"episode_steps": preset.episode_steps})
@@ -297,12 +235,12 @@ class Chain:
         if self.resume and path.exists():
             self._stage("srm", start, f"reused {path}")
             return SrmNumpy.load(path)
-        data = build_dataset("srm", self.preset.srm_samples, self.seed, self.preset.dataset_workers)
+        data = build_dataset("srm", self.preset.srm_samples, self.data_seed, self.preset.dataset_workers)
         self._stage("srm dataset", start, f"{len(data['labels'])} recognizer-labelled frames, mean p̄ "
                     f"{float(np.mean(data['labels'])):.3f}")
         start = time.perf_counter()
         model, metrics = train_srm(data["features"], data["labels"], SrmTrainConfig(epochs=self.preset.srm_epochs),
-                                   seed=self.seed)
+                                   seed=self.data_seed)
         srm = SrmNumpy.from_torch(model)
         srm.save(path)
         self.metrics["srm"] = {k: v for k, v in metrics.items() if k != "train_mae_history"}
@@ -322,9 +260,9 @@ class Chain:
         if self.resume and path.exists():
             self._stage("correction", start, f"reused {path}")
             return CorrectionNumpy.load(path)
-        samples = collect_gimbal_samples(self.preset.correction_samples, self.cfg, np.random.default_rng(self.seed + 1))
+        samples = collect_gimbal_samples(self.preset.correction_samples, self.cfg, np.random.default_rng(self.data_seed + 1))
         model, metrics = train_correction(samples, CorrectionTrainConfig(epochs=self.preset.correction_epochs),
-                                          seed=self.seed, config=self.cfg)
+                                          seed=self.data_seed, config=self.cfg)
         correction = CorrectionNumpy.from_torch(model)
         correction.save(path)
         self.metrics["correction"] = {k: v for k, v in metrics.items() if k != "train_loss_history"}
@@ -345,12 +283,12 @@ class Chain:
             self._stage("detection", start, f"reused {path}")
             return DetectionNumpy.load(path)
         p = self.preset
-        data = build_dataset("detection", p.detection_samples, self.seed, p.dataset_workers, DETECTION_SEED_OFFSET)
+        data = build_dataset("detection", p.detection_samples, self.data_seed, p.dataset_workers, DETECTION_SEED_OFFSET)
         self._stage("detection dataset", start, f"{len(data['label'])} frames labelled by the camera's tracker, its "
                     f"report the vehicle in {100 * float(np.mean(data['label'])):.0f} %")
         start = time.perf_counter()
         model, metrics = train_detection_model(data, self.cfg, DetectionTrainConfig(epochs=p.detection_epochs),
-                                               seed=self.seed)
+                                               seed=self.data_seed)
         model.save(path)
         rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
                                         world_model_episodes=40 * p.detection_check_episodes)
@@ -364,82 +302,106 @@ class Chain:
                                                             scores["constant"]["log_loss"], rate_note))
         return model
 
-    def policy(self, name: str, use_srm: bool, total_steps: int, srm: Any, correction: Any, detection: Any,
-               onnx_path: Path) -> Path:
-        """Train PPO in the world model (resuming its checkpoint with --resume) and export it to `onnx_path`."""
+    # -- the policies ---------------------------------------------------------------------------------------------
+    def jobs(self) -> list[PolicyJob]:
+        """Every PPO run of this chain, the longest first (they share the workers)."""
+        jobs = []
+        many = len(self.seeds) > 1
+        for run in (*POLICIES, *(ABLATIONS if self.ablations else ())):
+            for seed in (self.seeds if run.per_seed else self.seeds[:1]):
+                if many and run.per_seed:
+                    base = self.out / "seeds" / f"seed{seed}"
+                    jobs.append(PolicyJob(run, seed, base / run.onnx, base / "checkpoints" / run.name))
+                else:
+                    jobs.append(PolicyJob(run, seed, self.out / run.onnx, self.out / "checkpoints" / run.name))
+        return sorted(jobs, key=lambda j: -j.run.steps_share)
+
+    def policy(self, job: PolicyJob, srm: Any, correction: Any, detection: Any) -> dict[str, Any]:
+        """Train one PPO run in the world model (resuming its checkpoint with --resume), export its selected iterate to
+        its ONNX file; what it did (stages, selection)."""
         from policy_export.export import export_policy
 
+        run, seed = job.run, job.seed
         start = time.perf_counter()
-        ppo_cfg = dataclasses.replace(self.preset.ppo, seed=self.seed, total_steps=total_steps)
+        ppo_cfg = run.ppo(self.preset, seed)
         scenario = training_scenario()
+        env_seed, validation_seed = TRAIN_SEED + SEED_STRIDE * seed, VALIDATION_SEED + SEED_STRIDE * seed
+        assert disjoint_from_evaluation([env_seed, validation_seed, validation_seed + 1])
         train_config = {"ppo": dataclasses.asdict(ppo_cfg), "scenario": dataclasses.asdict(scenario),
-                        "use_srm": use_srm, "reward": dataclasses.asdict(self.cfg.reward),
+                        "use_srm": run.use_srm, "reward": dataclasses.asdict(self.cfg.reward),
                         "correction_model": correction is not None, "detection_model": detection is not None,
-                        "seed": self.seed}
+                        "seed": seed, "env_seed": env_seed, "validation_seed": validation_seed, "run": run.name}
         env = WorldModel(ppo_cfg.num_envs, self.cfg, scenario, srm=srm, correction=correction, detection=detection,
-                         use_srm=use_srm, seed=self.seed + 7)
-        run_dir = self.out / "checkpoints" / name
-        ppo = PPO(env, ppo_cfg, out_dir=run_dir, train_config=train_config)
-        checkpoint, best_path = run_dir / "checkpoint.pt", run_dir / "best.pt"
+                         use_srm=run.use_srm, seed=env_seed, layout=LAYOUTS[ppo_cfg.layout])
+        ppo = PPO(env, ppo_cfg, out_dir=job.run_dir, train_config=train_config)
+        checkpoint, best_path = job.run_dir / "checkpoint.pt", job.run_dir / "best.pt"
         if self.resume and checkpoint.exists():
             ppo.load(checkpoint)
         else:
-            for stale in (run_dir / "train_log.csv", best_path):  # a fresh run starts a fresh curve and selection
+            for stale in (job.run_dir / "train_log.csv", best_path):  # a fresh run starts a fresh curve and selection
                 stale.unlink(missing_ok=True)
-        iterations = math.ceil(total_steps / (ppo_cfg.num_envs * ppo_cfg.rollout_steps))
+        iterations = math.ceil(ppo_cfg.total_steps / (ppo_cfg.num_envs * ppo_cfg.rollout_steps))
         best = BestPolicy(ppo, self.cfg, srm, correction, detection, best_path, self.preset.select_every,
                           max(1, int(self.preset.select_from * iterations)), self.preset.select_episodes,
-                          seed=self.seed + 20_000)
+                          seed=validation_seed)
         history = ppo.train(progress=self.progress, on_iteration=best)
         last = history[-1] if history else None
         best.load_best()
         train_config.update(selected_iteration=best.iteration, selection_score=best.score)
-        self._stage(f"ppo {name}", start, f"{ppo.global_step:,} steps" + (
+        label = run.name if len(self.seeds) == 1 or not run.per_seed else f"{run.name} seed {seed}"
+        self._stage(f"ppo {label}", start, f"{ppo.global_step:,} steps" + (
             f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
             f"p {last.env.get('p', math.nan):.2f}" if last else "") +
             f"; best of the second half: iteration {best.iteration} (score {best.score:.2f})")
         start = time.perf_counter()
-        report = export_policy(ppo.model, onnx_path, self.cfg, train_config, srm=srm, correction=correction,
+        report = export_policy(ppo.model, job.onnx_path, self.cfg, train_config, srm=srm, correction=correction,
                                detection=detection)
         assert report is not None
-        self._stage(f"export {name}", start, f"{onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
+        self._stage(f"export {label}", start, f"{job.onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
                     f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches, "
                     f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}")
-        return onnx_path
+        return {"run": run.name, "seed": seed, "onnx": str(job.onnx_path), "selection_score": best.score,
+                "selected_iteration": best.iteration}
 
     def run(self) -> dict[str, EvalResult]:
         t0 = time.perf_counter()
         srm = self.srm()
         correction = self.correction()
         detection = self.detection()
-        kurl_args = ("kurl", True, self.preset.ppo.total_steps, self.out / "kurl_policy.onnx")
-        nosrm_args = ("nosrm", False, self.preset.nosrm_steps, self.out / "kurl_nosrm.onnx")
-        if self.preset.parallel_ablation:
-            # Each PPO run is single-threaded (PPOConfig.torch_threads): the ablation takes the second core in a
-            # spawned process (spawn, not fork: this process holds torch threads) while this one trains KURL.
+        jobs = self.jobs()
+        if self.preset.workers > 1 and len(jobs) > 1:
+            # spawned processes (not forked: this one holds torch threads), each with the models the stages saved
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-                ablation = pool.submit(_policy_worker, self.preset, self.out, self.seed, self.resume, *nosrm_args)
-                kurl = self.policy(*kurl_args[:3], srm, correction, detection, kurl_args[3])
-                nosrm, stages = ablation.result()
-            for stage in stages:
-                self.stages.append(stage)
-                if self.progress:
-                    print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (in parallel)", flush=True)
+            with ProcessPoolExecutor(min(self.preset.workers, len(jobs)),
+                                     mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(_policy_worker, self.preset, self.out, self.data_seed, self.resume, job)
+                           for job in jobs]  # fmt: skip
+                done = []
+                for future in futures:
+                    outcome, stages = future.result()
+                    done.append(outcome)
+                    for stage in stages:
+                        self.stages.append(stage)
+                        if self.progress:
+                            print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (in parallel)", flush=True)
         else:
-            kurl = self.policy(*kurl_args[:3], srm, correction, detection, kurl_args[3])
-            nosrm = self.policy(*nosrm_args[:3], srm, correction, detection, nosrm_args[3])
-        policies = {"kurl": kurl, "kurl_nosrm": nosrm}
+            done = [self.policy(job, srm, correction, detection) for job in jobs]
+        self.metrics["policies"] = done
+        if len(self.seeds) > 1:
+            self.metrics["seed_selection"] = self.select_seeds(done)
         from policy_export.export import onnx_hidden_shape, session
 
         start = time.perf_counter()
         results = {}
-        for name, path in policies.items():
+        for run in POLICIES:
+            path = self.out / run.onnx
             sess = session(path.read_bytes())
-            results[name] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction, detection,
-                                     self.preset.eval_episodes, self.seed + 10_000)
+            layout = LAYOUTS[run.ppo(self.preset, 0).layout]
+            results[METHOD_OF_RUN[run.name]] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm,
+                                                        correction, detection, self.preset.eval_episodes, CHECK_SEED,
+                                                        layout)  # fmt: skip
         self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
         total = time.perf_counter() - t0
         report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
@@ -451,19 +413,35 @@ class Chain:
             print_table(results, total)
         return results
 
+    def select_seeds(self, done: list[dict[str, Any]]) -> dict[str, Any]:
+        """The selection rule over training seeds: per per-seed policy, the seed whose selected iterate scored best on
+        its validation seeds; its file is copied to the output folder (what `just hil` and `just eval` fly)."""
+        picked = {}
+        for run in POLICIES:
+            if not run.per_seed:
+                continue
+            rows = [d for d in done if d["run"] == run.name]
+            best = min(rows, key=lambda d: d["selection_score"])
+            shutil.copyfile(best["onnx"], self.out / run.onnx)
+            picked[run.name] = {"seed": best["seed"], "rule": "lowest selection score on the validation seeds",
+                                "scores": {str(d["seed"]): d["selection_score"] for d in rows}}
+        path = self.out / "seeds" / "selection.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(picked, indent=1))
+        return picked
 
-def _policy_worker(preset: Preset, out: Path, seed: int, resume: bool, name: str, use_srm: bool, total_steps: int,
-                   onnx_path: Path) -> tuple[Path, list[Stage]]:
-    """One PPO stage in a spawned process, with the SRM and correction model the parent saved."""
+
+def _policy_worker(preset: Preset, out: Path, data_seed: int, resume: bool, job: PolicyJob
+                   ) -> tuple[dict[str, Any], list[Stage]]:
+    """One PPO run in a spawned process, with the SRM, correction and detection models the parent saved."""
     from policy_export.correction import CorrectionNumpy
     from policy_export.detection import DetectionNumpy
     from policy_export.srm import SrmNumpy
 
-    chain = Chain(preset, out, seed, resume, progress=False)
-    path = chain.policy(name, use_srm, total_steps, SrmNumpy.load(out / "srm.npz"),
-                        CorrectionNumpy.load(out / "correction.npz"), DetectionNumpy.load(out / "detection.npz"),
-                        onnx_path)
-    return path, chain.stages
+    chain = Chain(preset, out, data_seed, resume, progress=False)
+    outcome = chain.policy(job, SrmNumpy.load(out / "srm.npz"), CorrectionNumpy.load(out / "correction.npz"),
+                           DetectionNumpy.load(out / "detection.npz"))
+    return outcome, chain.stages
 
 
 def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
@@ -499,11 +477,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="default")
     parser.add_argument("--out", default=str(MODELS_DIR), help="artefact directory (default models/)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="the data stages' seed and the first training seed")
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds of kurl and kurl_plus (default 1)")
+    parser.add_argument("--ablations", action="store_true", help="also train the ablations of kurl_plus")
     parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or table")
     args = parser.parse_args(argv)
-    Chain(PRESETS[args.preset], Path(args.out), args.seed, args.resume, progress=not args.quiet).run()
+    if args.seeds < 1:
+        parser.error("--seeds must be at least 1")
+    Chain(PRESETS[args.preset], Path(args.out), args.seed, args.resume, progress=not args.quiet, seeds=args.seeds,
+          ablations=args.ablations).run()
     return 0
 
 

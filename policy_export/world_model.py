@@ -75,9 +75,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfig
-from kurl_msgs.layout import ACTION_HEADS, ACTION_LEVELS, OBS_DIM, apply_action, clamp_gimbal, tracking_reward
+from kurl_msgs.layout import OBS_DIM, PAPER, PolicyLayout, apply_action, clamp_gimbal, tracking_reward
 from kurl_msgs.wire import TrackerState
 from policy_export.camera_report import CameraReports, Report
+from policy_export.setpoint_actions import SetpointActions
 from policy_export.srm import srm_features
 from sim_bridge.gimbal import CameraVibration
 from sim_bridge.guidance import KinematicUav
@@ -178,12 +179,16 @@ class WorldModel(VectorEnv):
         early_termination: bool = True,
         seed: int = 0,
         geometry: str = "fast",
+        layout: PolicyLayout = PAPER,
     ) -> None:
         """`srm`: callable features [N, 5] → p [N] (policy_export.srm.SrmNumpy); `correction`: callable
         (gimbal_state [N, 4], action_idx [N, 4]) → next state [N, 4] within the gimbal's limits
         (policy_export.correction.CorrectionNumpy); `detection`: the camera tracker's detection model
         (policy_export.detection.DetectionNumpy; without one the report is the target whenever it is in the image).
-        `early_termination=False` flies every episode to the time limit (evaluation, as the simulator does)."""
+        `early_termination=False` flies every episode to the time limit (evaluation, as the simulator does).
+        `layout`: what the policy observes and how its actions act (kurl_msgs.layout); a layout of setpoints
+        (policy_export.setpoint_actions) moves the simulator's gimbal plant (the correction model is for the paper's
+        increments), with the Kalman-PID's command as the prior where the layout adds residuals to it."""
         if geometry not in ("fast", "reference"):
             raise ValueError("geometry must be 'fast' or 'reference'")
         self.num_envs = num_envs
@@ -195,10 +200,13 @@ class WorldModel(VectorEnv):
         self.use_srm = use_srm
         self.early_termination = early_termination
         self.geometry = geometry
-        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
-        self.single_action_space = gym.spaces.MultiDiscrete([ACTION_LEVELS] * ACTION_HEADS)
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, OBS_DIM), np.float32)
-        self.action_space = gym.spaces.MultiDiscrete(np.full((num_envs, ACTION_HEADS), ACTION_LEVELS))
+        self.layout = layout
+        self.setpoints = SetpointActions(cfg, layout, num_envs) if layout.steps != "paper" else None
+        dim, heads, levels = layout.obs_dim, layout.heads, layout.n_levels
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([levels] * heads)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, dim), np.float32)
+        self.action_space = gym.spaces.MultiDiscrete(np.full((num_envs, heads), levels))
         cam = cfg.camera
         self._focal_per_zoom = float(geo.focal_px(1.0, cam))
         self._half_w, self._half_h = cam.image_width_px / 2.0, cam.image_height_px / 2.0
@@ -267,8 +275,8 @@ class WorldModel(VectorEnv):
         self._reset_envs(np.ones(self.num_envs, dtype=bool))
         frame = self._look(slice(None))
         info = self._info(frame, np.zeros(self.num_envs, dtype=bool))
-        info["true_obs"] = self._true_observation(frame, self.gimbal[:, 3])
-        return self._observation(frame, self.gimbal[:, 3]), info
+        obs, info["true_obs"] = self._observations(frame, info)
+        return obs, info
 
     def _reset_envs(self, mask: np.ndarray) -> None:
         """New episodes for the environments in `mask` [N] bool."""
@@ -321,6 +329,8 @@ class WorldModel(VectorEnv):
             zoom = np.where(rng.random(k) < sc.start_zoom_prob, np.exp(rng.uniform(lo, hi, k)), zoom)
         start_state = np.stack([pitch, yaw, np.zeros(k), zoom], axis=-1)
         self.gimbal[idx] = clamp_gimbal(start_state, cfg.gimbal, cfg.camera)
+        if self.setpoints is not None:
+            self.setpoints.reset(mask, self.gimbal)
         self.reports.designate(idx, self.gimbal[idx])  # the operator's box at the image centre, as the simulator
         for sl, vibration in self._vibrations:
             vibration.reset(mask[sl])
@@ -426,11 +436,13 @@ class WorldModel(VectorEnv):
         """
         cfg, n = self.cfg, self.num_envs
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs, ACTION_HEADS):
-            raise ValueError(f"actions must be [{self.num_envs}, {ACTION_HEADS}], got {actions.shape}")
+        if actions.shape != (self.num_envs, self.layout.heads):
+            raise ValueError(f"actions must be [{self.num_envs}, {self.layout.heads}], got {actions.shape}")
         dt = self._dt
         # the gimbal moves; then the UAV flies towards where the vehicle is, the vehicle drives, the camera shakes
-        if self.correction is not None:
+        if self.setpoints is not None:
+            self.gimbal = self.setpoints.move(actions, self.gimbal)
+        elif self.correction is not None:
             self.gimbal = self.correction(self.gimbal, actions)
         else:
             self.gimbal = apply_action(self.gimbal, actions, cfg)
@@ -454,9 +466,11 @@ class WorldModel(VectorEnv):
         self._slot = (self._slot + 1) % self._r_buffer.shape[0]
         terminated = (self._r_sum < cfg.reward.terminate_below) if self.early_termination else np.zeros(n, dtype=bool)
         truncated = (self.t >= cfg.time.episode_steps) & ~terminated
-        obs = self._observation(frame, self.gimbal[:, 3])
         done = terminated | truncated
         info = self._info(frame, done)
+        if self.setpoints is not None:
+            return self._step_with_setpoints(frame, info, reward, terminated, truncated, done)
+        obs = self._observation(frame, self.gimbal[:, 3])
         info["true_obs"] = true_obs
         if done.any():
             info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(),
@@ -470,6 +484,44 @@ class WorldModel(VectorEnv):
             for key, values in self._info(first, done[idx]).items():
                 info[key][idx] = values
         return obs, reward, terminated, truncated, info
+
+    def _step_with_setpoints(self, frame: _Frame, info: dict[str, Any], reward: np.ndarray, terminated: np.ndarray,
+                         truncated: np.ndarray, done: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """The end of a step for a layout of setpoints: the finished episodes reset first, then every environment's
+        frame is observed once (a new episode's first where one ended; the Kalman-PID, where it is the prior, keeps its
+        filters and its command is the returned observation's prior). A finished episode's last observation
+        (`final_obs`, only for the critic's bootstrap at the time limit) carries the prior of the step before."""
+        if done.any():
+            info.update(_final_obs=done, **{f"final_{key}": info[key].copy() for key in _FRAME_INFO},
+                        final_obs=self.setpoints.observation(self.gimbal, frame.report.reported, frame.report.centroid,
+                                                         frame.report.area, info["tracker_state"]),
+                        final_true_obs=self.setpoints.observation(self.gimbal, frame.visible, frame.offset, frame.area,
+                                                              info["tracker_state"]))  # fmt: skip
+            self._reset_envs(done)
+            idx = np.flatnonzero(done)
+            first = self._look(idx)
+            for name in ("offset", "area", "visible", "lost", "p", "cle"):
+                getattr(frame, name)[idx] = getattr(first, name)
+            for name in ("reported", "centroid", "area", "tracked"):
+                getattr(frame.report, name)[idx] = getattr(first.report, name)
+            for key, values in self._info(first, done[idx]).items():
+                info[key][idx] = values
+        obs, info["true_obs"] = self._observations(frame, info)
+        return obs, reward, terminated, truncated, info
+
+    def _observations(self, frame: _Frame, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(the policy's observation, the true image's) of a frame of every environment; for a layout of setpoints,
+        seen once by its SetpointActions (the Kalman-PID prior keeps filters)."""
+        zoom = self.gimbal[:, 3]
+        if self.setpoints is None:
+            return self._observation(frame, zoom), self._true_observation(frame, zoom)
+        r, state = frame.report, info["tracker_state"]
+        vel = self.fleet.vel.copy()
+        vel[:, 1] *= np.where(self.clockwise, -1.0, 1.0)  # the clockwise orbits are flown mirrored in east
+        obs = self.setpoints.observe(self.gimbal, r.reported, r.centroid, r.area, state, self.t, self.uav_pos, vel,
+                                 self.uav_att, self.target_pos[:, 2] - self.uav_pos[:, 2])  # fmt: skip
+        return obs, self.setpoints.observation(self.gimbal, frame.visible, frame.offset, frame.area, state)
 
     def _info(self, frame: _Frame, done: np.ndarray) -> dict[str, Any]:
         """Truth and report of the returned observation (a new episode's first where `done`)."""

@@ -21,7 +21,7 @@ from datetime import datetime
 from pathlib import Path
 
 from kurl_msgs import cli
-from kurl_msgs.paths import DEFAULT_POLICIES, RUNS_DIR
+from kurl_msgs.paths import CONTROLLER_NAMES, DEFAULT_CONTROLLER, DEFAULT_POLICIES, RUNS_DIR
 from sim_bridge.child_processes import Child, ChildProcesses
 from sim_bridge.cli import add_scenario_args
 from sim_bridge.fleet import Vehicle, fleet, fleet_summary
@@ -36,11 +36,18 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+def default_controller() -> str:
+    """The best-measured controller (kurl_msgs.paths.DEFAULT_CONTROLLER) when its policy file is there, else kalman."""
+    policy = DEFAULT_POLICIES.get(DEFAULT_CONTROLLER)
+    return DEFAULT_CONTROLLER if policy is None or policy.exists() else "kalman"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="just hil", description=__doc__.split("\n\n")[0])
     add_scenario_args(p)
-    p.add_argument("--controller", default=None, choices=("kurl", "kurl_nosrm", "onnx", "kalman", "pid"),
-                   help="onboard controller (default: kurl when models/kurl_policy.onnx exists, else kalman)")
+    p.add_argument("--controller", default=None, choices=CONTROLLER_NAMES,
+                   help=f"onboard controller (default: {DEFAULT_CONTROLLER}, the best measured, when its policy file "
+                        "exists, else kalman)")
     p.add_argument("--model", default=None, help="ONNX policy for --controller onnx")
     p.add_argument("--out", default=None, help="run folder (default runs/hil-<time>)")
     p.add_argument("--no-tlog", action="store_true", help="do not record a MAVLink tlog")
@@ -115,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # SIGTERM stops the run as Ctrl-C does: every child is stopped, none is left running
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    controller = args.controller or ("kurl" if DEFAULT_POLICIES["kurl"].exists() else "kalman")
+    controller = args.controller or default_controller()
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     try:
         vehicles = _vehicles(args, out)

@@ -22,9 +22,10 @@ Each frame:
    polarity is the target's are the candidates.
 4. **Association.** The candidate nearest the prediction (within the gate, and of a size within a factor of four of
    the predicted one) is the target: a vehicle passing through the gate can take the track, as on a real payload.
-5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, from full-resolution
-   pixels: when the gate was binned, a full-resolution window around the candidate is read and measured again. That
-   window is the recognizer's region proposal: p̄ is computed on it (`recognize`), while the controller decides.
+5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, on the pixels the
+   gate was read at (a binned blob's area counts b² pixels each). A full-resolution window around the blob, with a
+   background ring, is the recognizer's region proposal: p̄ is computed on it (`recognize`) while the controller
+   decides; it is cut from the gate's pixels when those are full resolution, read from the camera when not.
 6. **States**: TRACKING (detected this frame), COASTING (missed for up to `coast_frames`; the gate follows the
    prediction and grows), SEARCHING (missed for longer: the gate keeps growing up to the whole frame, read at the
    resolution the budget allows). A frame that does not arrive (the signal is lost) is a miss.

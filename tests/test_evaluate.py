@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from kurl_msgs.config import load_config
+from kurl_msgs.layout import KALMAN_RESIDUAL
 from kurl_msgs.paths import REPO_ROOT
 from kurl_msgs.wire import CameraState, UavState
 from policy_export.evaluation import jobs, protocols, stats, training_speed
@@ -40,9 +41,13 @@ def policies(tmp_path_factory, cfg) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("policies")
     hold = np.zeros((4, 5))
     hold[:, 2] = 4.0  # pins every head at the paper's 0: a camera that never moves
+    no_residual = np.zeros((3, 5))
+    no_residual[:, 2] = 4.0  # every residual at 0: the Kalman-PID's own command
     return {
         "kurl": build_gru_policy(root / "kurl.onnx", cfg, seed=1).path,
         "kurl_nosrm": build_gru_policy(root / "hold.onnx", cfg, weight_scale=0.05, logit_bias=hold).path,
+        "kurl_plus": build_gru_policy(root / "plus.onnx", cfg, weight_scale=0.05, logit_bias=no_residual,
+                                      layout=KALMAN_RESIDUAL).path,
     }
 
 
@@ -257,6 +262,8 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         f"kurl={policies['kurl']}",
         "--model",
         f"kurl_nosrm={policies['kurl_nosrm']}",
+        "--model",
+        f"kurl_plus={policies['kurl_plus']}",
     ]
     first = run_eval(argv)
     assert first.returncode == 0, first.stdout + first.stderr
@@ -274,7 +281,7 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     assert fs["kalman"]["summary"]["recognition_p_mean"] > fs["pid"]["summary"]["recognition_p_mean"]
     assert fs["kurl_nosrm"]["summary"]["zoom_mean"] == pytest.approx(50.0)  # the fixture that holds still
     assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent"}
-    assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "pid", "kalman"}
+    assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "kurl_plus", "pid", "kalman"}
     assert set(results["gap"]["loss/paper"]) == set(protocols.METHODS)
     assert results["training_speed"] is None
     # the report: every figure it links exists and is a PNG

@@ -29,6 +29,7 @@ from policy_export.export import (
     weights_sha256,
 )
 from policy_export.ppo import ActorCritic
+from policy_export.validation import disjoint_from_evaluation
 
 CFG = load_config()
 
@@ -136,11 +137,11 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     from policy_export.train import PRESETS, Chain
 
     results = Chain(PRESETS["tiny"], tmp_path, seed=0, resume=False, progress=False).run()
-    for name in ("srm.npz", "correction.npz", "detection.npz", "kurl_policy.onnx", "kurl_nosrm.onnx",
-                 "checkpoints/train_report.json",
-                 "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv", "checkpoints/nosrm/checkpoint.pt"):
+    for name in ("srm.npz", "correction.npz", "detection.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "kurl_plus.onnx",
+                 "checkpoints/train_report.json", "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv",
+                 "checkpoints/nosrm/checkpoint.pt", "checkpoints/kurl_plus/best.pt"):
         assert (tmp_path / name).is_file(), name
-    assert set(results) == {"kurl", "kurl_nosrm"}
+    assert set(results) == {"kurl", "kurl_nosrm", "kurl_plus"}
     for result in results.values():
         assert 0.0 <= result.ro_percent <= 100.0 and result.infov + result.outfov == result.episodes
         assert len(result.p_by_step) == 160
@@ -155,7 +156,14 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     assert json.loads(kurl["train_config"])["use_srm"] is True
     assert json.loads(kurl["train_config"])["detection_model"] is True
     assert json.loads(nosrm["train_config"])["use_srm"] is False
-    OnnxPolicyController(load_config().with_overrides(time={"episode_steps": 160}), tmp_path / "kurl_policy.onnx")
+    plus = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_plus.onnx")).metadata_props}
+    assert plus["policy_layout"] == "kurl_plus-kalman-residual-v1"
+    for meta in (kurl, nosrm, plus):  # trained and selected on seeds no evaluation protocol draws from
+        config = json.loads(meta["train_config"])
+        assert disjoint_from_evaluation([config["env_seed"], config["validation_seed"]])
+    cfg160 = load_config().with_overrides(time={"episode_steps": 160})
+    OnnxPolicyController(cfg160, tmp_path / "kurl_policy.onnx")
+    assert OnnxPolicyController(cfg160, tmp_path / "kurl_plus.onnx").layout.prior == "kalman"
     # `just export` re-exports the selected actor from best.pt
     assert main(["--checkpoint", str(tmp_path / "checkpoints/kurl/best.pt"), "--out", str(tmp_path / "again.onnx")]) == 0
     again = {p.key: p.value for p in onnx.load(str(tmp_path / "again.onnx")).metadata_props}

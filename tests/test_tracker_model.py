@@ -54,7 +54,7 @@ def run_both(path, gimbals, blob, seed=0):
         found = report.detection
         model.update(slice(None), np.array([found is not None]),
                      np.array([found.centroid_px if found else (0.0, 0.0)]), np.array([found.area_px if found else 0.0]),
-                     g)
+                     g, box_px=np.array([(found.box.width, found.box.height) if found else (0.0, 0.0)]))
         out.append((report, gate[0], binning[0], valid[0], model.state[0]))
     return out
 

@@ -287,7 +287,7 @@ class OnnxPolicyController:
             offset_px=c.target_offset_px[None], area_px=np.array([c.target_area_px]), reported=np.array([c.target_valid]),
             gimbal=c.gimbal[None], tracker_state=np.array([c.tracker_state]),
             frames_since_detection=np.array([self._frames_since_detection]),
-            prior_setpoint=np.asarray(prior.setpoint, dtype=np.float64)[None],
+            prior_setpoint=None if prior is None else np.asarray(prior.setpoint, dtype=np.float64)[None],
             prior_tracking=np.array([self.fallback.mode != "none"]),
         )  # fmt: skip
         return build_observation(self.layout, inputs, self.cfg.camera)
@@ -313,12 +313,12 @@ class OnnxPolicyController:
             self.last_action = np.array(action)
             self._h = h_out.astype(np.float32, copy=False)
             self._prev_action = np.array([[a - h for a, h in zip(action, self._hold)]], dtype=np.float32)
-            if prior is None:  # the paper's increments on the measured gimbal
+            if self.layout.steps == "paper":  # the paper's increments on the measured gimbal
                 d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action, c.zoom, self.cfg)
                 setpoint = np.array([c.pitch_deg + d_pitch, c.yaw_deg + d_yaw, c.roll_deg + d_roll, c.zoom + d_zoom])
             else:
-                setpoint = action_setpoint(self.layout, np.array([action]), c.gimbal[None],
-                                           np.asarray(prior.setpoint, dtype=np.float64)[None], self.cfg)[0]
+                prior_setpoint = None if prior is None else np.asarray(prior.setpoint, dtype=np.float64)[None]
+                setpoint = action_setpoint(self.layout, np.array([action]), c.gimbal[None], prior_setpoint, self.cfg)[0]
             return Decision(setpoint, tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.
@@ -331,5 +331,8 @@ class OnnxPolicyController:
             self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
             return prior
         decision = self.fallback.command(c, uav_state)
-        self._prev_action = increments_as_actions(c.gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
+        if self.layout.steps == "paper":
+            self._prev_action = increments_as_actions(c.gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
+        else:  # steps in fractions of the view: the memory is told "no step" (the camera state shows the move)
+            self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
         return decision

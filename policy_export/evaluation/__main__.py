@@ -27,7 +27,7 @@ from policy_export.sweep import RAY_MISSING, SweepError, SweepPool
 def _model_override(text: str) -> tuple[str, Path]:
     name, sep, path = text.partition("=")
     if not sep or name not in POLICY_METHODS:
-        raise argparse.ArgumentTypeError(f"expected kurl=PATH or kurl_nosrm=PATH, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected NAME=PATH with NAME one of {', '.join(POLICY_METHODS)}, got {text!r}")
     if not Path(path).is_file():
         raise argparse.ArgumentTypeError(f"no such file: {path}")
     return name, Path(path).resolve()
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME=PATH",
-        help="policy file for kurl or kurl_nosrm (default models/kurl_policy.onnx, models/kurl_nosrm.onnx)",
+        help=f"policy file for one of {', '.join(POLICY_METHODS)} (default: its file in models/)",
     )
     p.add_argument("--srm", type=Path, default=None, help="the world model's SRM (default models/srm.npz)")
     p.add_argument(

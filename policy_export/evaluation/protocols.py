@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS
 
-METHODS = ("kurl", "kurl_nosrm", "pid", "kalman")
-POLICY_METHODS = ("kurl", "kurl_nosrm")
+METHODS = ("kurl", "kurl_nosrm", "kurl_plus", "pid", "kalman")
+POLICY_METHODS = ("kurl", "kurl_nosrm", "kurl_plus")
 BACKENDS = ("world_model", "full_sim")
 
 

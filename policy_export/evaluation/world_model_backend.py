@@ -1,8 +1,8 @@
 """The world-model backend of `just eval`: E episodes of one method as one batch of policy_export.world_model.
 
 The policies fly through ONNX Runtime, greedily, with their hidden state and previous action fed back (as the
-onboard controller runs them; policy_export.rollout), and their actions go through the world model's correction
-model, as in training. pid and kalman run in the onboard controller's own loop, fed CameraState/UavState messages
+onboard controller runs them; policy_export.rollout), in the layout their metadata names: the paper's actions go
+through the world model's correction model, a setpoint layout's (kurl_plus) drive the gimbal plant, as in training. pid and kalman run in the onboard controller's own loop, fed CameraState/UavState messages
 built from the world model's state; they command setpoints, which the correction model (a function of actions)
 cannot take, so their setpoints drive the simulator's gimbal plant, the plant the correction model was fitted to.
 """
@@ -18,7 +18,7 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig, load_config
-from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET
+from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET, PAPER
 from policy_export.evaluation.model_files import ModelFiles, RunInputs
 from policy_export.evaluation.protocols import POLICY_METHODS, Protocol
 from policy_export.evaluation.records import EpisodeRecords
@@ -157,13 +157,18 @@ def load_policy(path: Path, cfg: KurlConfig, n: int) -> GreedyPolicy:
         metadata_mismatches,
         open_session,
     )
+    from kurl_msgs.layout import layout_of
 
     session = open_session(Path(path))
-    problems = metadata_mismatches(dict(session.get_modelmeta().custom_metadata_map), cfg)
-    io_problems, hidden_shape = io_mismatches(*graph_ports(session))
-    if problems or io_problems or hidden_shape is None:
-        raise ModelError(f"policy {path} does not fit this configuration: " + "; ".join(problems + io_problems))
-    return GreedyPolicy(onnx_step(session), hidden_shape, n)
+    metadata = dict(session.get_modelmeta().custom_metadata_map)
+    problems = metadata_mismatches(metadata, cfg)
+    if problems:
+        raise ModelError(f"policy {path} does not fit this configuration: " + "; ".join(problems))
+    layout = layout_of(metadata)
+    io_problems, hidden_shape = io_mismatches(*graph_ports(session), layout)
+    if io_problems or hidden_shape is None:
+        raise ModelError(f"policy {path} does not fit this configuration: " + "; ".join(io_problems))
+    return GreedyPolicy(onnx_step(session), hidden_shape, n, layout)
 
 
 def run_world_model(
@@ -184,10 +189,14 @@ def run_world_model(
 
         detection = DetectionNumpy.load(models.detection)
     scenario = evaluation_scenario(protocol.motion, protocol.disturbance, protocol.loss_start, protocol.loss_steps)
+    layout = PAPER
+    policy: GreedyPolicy | None = None
     if method in POLICY_METHODS:
         if method not in models.policies:
             raise FileNotFoundError(f"no policy file for {method}")
-        if models.correction is not None:
+        policy = load_policy(models.policies[method], cfg, episodes)
+        layout = policy.layout
+        if models.correction is not None and layout.steps == "paper":  # setpoint layouts drive the plant
             from policy_export.correction import CorrectionNumpy
 
             correction = CorrectionNumpy.load(models.correction)
@@ -195,13 +204,9 @@ def run_world_model(
         correction = PlantGimbal(episodes, cfg)
     wm = WorldModel(
         episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, early_termination=False,
-        seed=protocol.seed,
+        seed=protocol.seed, layout=layout,
     )
-    act: Act
-    if method in POLICY_METHODS:
-        act = load_policy(models.policies[method], cfg, episodes)
-    else:
-        act = FirmwareDriver(method, cfg, wm, correction)
+    act: Act = policy if policy is not None else FirmwareDriver(method, cfg, wm, correction)
     truth = InfoRecorder(("tracked", "visible", "cle_px", "zoom", "p"), steps, episodes)
     pointing_error = np.zeros((steps, episodes))
 

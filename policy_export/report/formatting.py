@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
-METHOD_LABELS = {"kurl": "KURL", "kurl_nosrm": "KURL w/o SRM", "pid": "PID (50x)", "kalman": "Kalman-PID"}
-METHOD_COLORS = {"kurl": "#d62728", "kurl_nosrm": "#ff9896", "pid": "#1f77b4", "kalman": "#2ca02c"}
+METHOD_LABELS = {"kurl": "KURL", "kurl_nosrm": "KURL w/o SRM", "kurl_plus": "KURL+", "pid": "PID (50x)",
+                 "kalman": "Kalman-PID"}
+METHOD_COLORS = {"kurl": "#d62728", "kurl_nosrm": "#ff9896", "kurl_plus": "#9467bd", "pid": "#1f77b4",
+                 "kalman": "#2ca02c"}
 BACKEND_LABELS = {"world_model": "world model", "full_sim": "full simulator (Zenoh, lockstep)"}
 TRAINING_LABELS = {"world_model": "world model", "full_sim": "full simulator (gymnasium env, in-process)"}
 BACKEND_STYLES = {"full_sim": "-", "world_model": "--"}
