@@ -14,7 +14,9 @@ One sample is one tracker frame, built the way a track gets there:
    error: a steady track's tight gate to a manoeuvre's).
 3. 0-40 frames without video: the misses of a signal loss, coasting then searching, the gate growing.
 4. The frame itself, the vehicle moved from where the track last saw it: by about the prediction error, or anywhere
-   in and around the gate the track will read.
+   in and around the gate the track will read. A quarter of the samples are a steady track's next frame (seen at this
+   zoom, a prediction error of 0.005-0.05 lengths, no misses, the vehicle about that far from where it was): the frame
+   the tracker reads most of the time, where the world model must be right.
 
 The label is whether the tracker's report on that frame is the vehicle (sim_bridge.simulator.reports_target); the
 tracker also reads the next frame of the same scene (`next_*`: its gate and outcome), which measures how much the
@@ -43,6 +45,8 @@ from sim_bridge.simulator import reports_target
 from sim_bridge.tracker import CameraTracker, TrackerConfig, TrackReport
 
 DESIGNATION_SHARE = 0.2  # samples that start from a designation (size unknown)
+STEADY_SHARE = 0.25  # ... that are a steady track's next frame: seen at this zoom, a small prediction error, no misses
+STEADY_MOVE = (0.005, 0.05)  # its prediction error in vehicle lengths, log-uniform (the tracker's usual frame)
 ZOOMED_SHARE = 0.5  # tracks that last saw the vehicle at another zoom
 ZOOM_CHANGE = (0.5, 3.0)  # that zoom over this frame's, log-uniform
 PRIMING_AIM_PX = 3.0  # σ of the designation that starts a track which then sees the vehicle move ...
@@ -98,19 +102,21 @@ class _Labeller:
         """One sample: `view` is the frame's (zoom included), `encoders` the gimbal's [pitch, yaw, roll] (deg)."""
         cfg, rng, tc = self.cfg, self.rng, self.tracker_cfg
         gimbal = np.array([*encoders, view.zoom])
-        designated = rng.random() < DESIGNATION_SHARE
+        u = rng.random()
+        designated, steady = u < DESIGNATION_SHARE, DESIGNATION_SHARE <= u < DESIGNATION_SHARE + STEADY_SHARE
         self.primed_on_target = False
         if designated:
             tracker, sigma_px, primed_length = self._designated(view, gimbal), math.nan, math.nan
         else:
-            tracker, view, sigma_px, primed_length = self._primed(view, encoders)
-        misses = _misses(rng)
+            tracker, view, sigma_px, primed_length = self._primed(view, encoders, steady)
+        misses = 0 if steady else _misses(rng)
         for _ in range(misses):
             tracker.process(None, gimbal)
         state_before = tracker.state
         if not designated:  # the vehicle moved from where the track saw it
             growth_px = math.radians(tc.miss_growth_deg * misses) * float(geo.focal_px(view.zoom, cfg.camera))
-            view = self._moved(view, math.hypot(sigma_px, growth_px), primed_length)
+            near = steady or rng.random() < NEAR_SHARE
+            view = self._moved(view, math.hypot(sigma_px, growth_px), primed_length, near)
         report = self._frame(tracker, view, gimbal)
         row = self._record(view, report, primed_length, misses, state_before)
         row["relocked"] = math.nan
@@ -143,18 +149,20 @@ class _Labeller:
         tracker.designate(gimbal, tuple(centroid + aim))
         return tracker
 
-    def _primed(self, view: CameraView, encoders: np.ndarray) -> tuple[CameraTracker, CameraView, float, float]:
+    def _primed(self, view: CameraView, encoders: np.ndarray, steady: bool = False
+                ) -> tuple[CameraTracker, CameraView, float, float]:
         """A track that has seen the vehicle, at this zoom or another: (tracker, the view with the vehicle where the
         track last saw it, the track's prediction error σ in pixels at this frame's zoom, the vehicle's length it
         expects in this frame's pixels, NaN if it never measured it).
 
-        Two frames: the operator's box on the vehicle, then the vehicle moved by δ (PRIMING_MOVE lengths). With
+        Two frames: the operator's box on the vehicle, then the vehicle moved by δ (PRIMING_MOVE lengths, or
+        STEADY_MOVE at this frame's zoom for a `steady` track). With
         no rate learnt (β = 0) and the last innovation as the prediction error (innovation memory 1), the track ends
         with σ ≈ |δ| per axis, predicting where it saw the vehicle last. Then the tracker's own settings again."""
         cfg, rng, tc = self.cfg, self.rng, self.tracker_cfg
         zoom = view.zoom
         zoom_then = zoom
-        if rng.random() < ZOOMED_SHARE:
+        if not steady and rng.random() < ZOOMED_SHARE:
             zoom_then = float(np.clip(zoom * math.exp(rng.uniform(*np.log(ZOOM_CHANGE))), cfg.camera.zoom_min,
                                       cfg.camera.zoom_max))
         gimbal_then = np.array([*encoders, zoom_then])
@@ -169,7 +177,7 @@ class _Labeller:
         tracker.designate(gimbal_then, tuple(seen + aim))
         first = self._frame(tracker, view_then, gimbal_then).detection
         heading = rng.uniform(0.0, 2.0 * math.pi)
-        move = math.exp(rng.uniform(*np.log(PRIMING_MOVE))) * length * np.array([math.cos(heading), math.sin(heading)])
+        move = math.exp(rng.uniform(*np.log(STEADY_MOVE if steady else PRIMING_MOVE))) * length * np.array([math.cos(heading), math.sin(heading)])
         moved = _ground_at(view_then, seen + move, cfg)
         if moved is not None:
             view, view_then = (dataclasses.replace(v, target_pos=moved) for v in (view, view_then))
@@ -182,13 +190,13 @@ class _Labeller:
         sigma_px = max(float(np.abs(move).max()), tc.min_sigma_px) * zoom / zoom_then
         return tracker, view, sigma_px, primed_length
 
-    def _moved(self, view: CameraView, sigma_px: float, length_px: float) -> CameraView:
-        """The view with the vehicle about one prediction error from where it was, or anywhere in and around the
-        gate a track of that σ and target length reads."""
+    def _moved(self, view: CameraView, sigma_px: float, length_px: float, near: bool) -> CameraView:
+        """The view with the vehicle about one prediction error from where it was (`near`), or anywhere in and around
+        the gate a track of that σ and target length reads."""
         tc, rng = self.tracker_cfg, self.rng
         centroid, _ = _offset(view, self.cfg)
         length = 0.0 if math.isnan(length_px) else length_px
-        if rng.random() < NEAR_SHARE:
+        if near:
             move = rng.normal(0.0, sigma_px, 2)
         else:
             half = min(max(tc.gate_sigma * sigma_px + 0.5 * length + tc.ring_px, tc.min_gate_half_px), 400.0)

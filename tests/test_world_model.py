@@ -376,3 +376,34 @@ def test_a_track_on_something_else_keeps_it_while_it_is_in_the_gate_and_found_ag
     for _ in range(6):
         _, _, _, _, info = env.step(hold(100))
     assert info["tracked"].mean() > 0.5 and not env.reports.holds_other[info["tracked"]].any()
+
+
+# -- layouts of setpoints --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("loss", [(-1, 0), (30, 20)])
+def test_a_residual_policy_at_zero_flies_the_kalman_pid_of_the_onboard_loop(loss):
+    # kurl_plus's layout with every residual at its middle level, against the Kalman-PID run in the onboard
+    # controller's own loop on the same world (the evaluation's FirmwareDriver): the same frames, step for step
+    from kurl_msgs.layout import KALMAN_RESIDUAL
+    from policy_export.evaluation.world_model_backend import FirmwareDriver, PlantGimbal
+    from policy_export.rollout import InfoRecorder, fly
+
+    n, steps = 6, 90
+    scenario = evaluation_scenario("random", "both", *loss)
+    detection = known_outcomes(0.95, 0.01)  # misses and the odd capture: the tracker states all occur
+
+    def run(layout, act_of):
+        correction = PlantGimbal(n, CFG) if layout is None else None
+        env = WorldModel(n, CFG, scenario, srm=constant_p(0.5), correction=correction, detection=detection,
+                         early_termination=False, seed=11, **({} if layout is None else {"layout": layout}))
+        truth = InfoRecorder(("tracked", "cle_px", "zoom", "tracker_state"), steps, n)
+        fly(env, act_of(env, correction), steps, truth)
+        return truth.arrays
+
+    residual = run(KALMAN_RESIDUAL, lambda env, _: lambda obs, info, step: np.tile(KALMAN_RESIDUAL.hold_index, (n, 1)))
+    firmware = run(None, lambda env, plant: FirmwareDriver("kalman", CFG, env, plant))
+    # the onboard loop reads the states through the wire's float32 fields: the same decisions, to a hundredth of a pixel
+    for key in ("tracked", "tracker_state"):
+        np.testing.assert_array_equal(residual[key], firmware[key], err_msg=key)
+    np.testing.assert_allclose(residual["cle_px"], firmware["cle_px"], atol=0.02)
+    np.testing.assert_allclose(residual["zoom"], firmware["zoom"], rtol=1e-4)
+    assert residual["tracked"].mean() > 0.5 and np.median(residual["zoom"][-1]) > 100  # it tracked and zoomed in
