@@ -98,7 +98,8 @@ class PPOConfig:
     layers: int = 1
     layout: str = PAPER.name  # kurl_msgs.layout.LAYOUTS: what the policy observes and how its actions act
     roll_hold_logit: float = 0.0  # initial logit of the roll head's "hold" level (ActorCritic); 0: uniform
-    hold_logit: float = 0.0  # initial logit of every head's "hold" level: a residual policy starts at its prior
+    hold_logit: float | tuple[float, ...] = 0.0  # initial logit of every head's "hold" level (or one per head): a
+    # residual policy starts at its prior
     torch_threads: int = 1  # deviation from 2: see the module docstring
     checkpoint_every: int = 10  # iterations
 
@@ -171,7 +172,7 @@ class ActorCritic(nn.Module):
     recurrent; the layout fixes their inputs and outputs."""
 
     def __init__(self, layout: PolicyLayout = PAPER, hidden: int = 64, layers: int = 1, roll_hold_logit: float = 0.0,
-                 hold_logit: float = 0.0) -> None:
+                 hold_logit: float | tuple[float, ...] = 0.0) -> None:
         super().__init__()
         self.layout, self.hidden, self.layers = layout, hidden, layers
         self.heads, self.levels = layout.heads, layout.n_levels
@@ -179,9 +180,11 @@ class ActorCritic(nn.Module):
         self.critic = RecurrentNet(1, hidden, layers, out_std=1.0, input_scale=input_scale(layout, critic=True))
         hold = layout.hold_index
         with torch.no_grad():
-            if hold_logit:  # a residual policy starts at "no residual": at its prior, exploring around it
-                for head in range(self.heads):
-                    self.actor.head.bias[head * self.levels + hold[head]] = hold_logit
+            # a residual policy starts at "no residual": at its prior, exploring around it (a logit per head, or one)
+            per_head = tuple(hold_logit) if isinstance(hold_logit, tuple | list) else (hold_logit,) * self.heads
+            for head, logit in enumerate(per_head):
+                if logit:
+                    self.actor.head.bias[head * self.levels + hold[head]] = logit
             if roll_hold_logit and "roll" in layout.action_axes:
                 # A prior, not a constraint: rolling the image about the optical axis never helps the task (p and the
                 # pixel offsets' length do not depend on it), but a near-uniform roll head random-walks the image

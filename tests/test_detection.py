@@ -21,8 +21,10 @@ from policy_export.detection import (
     DetectionNetwork,
     DetectionNumpy,
     DetectionTrainConfig,
+    ReportModel,
     candidate_columns,
     detection_features,
+    fit_report,
     train_detection_model,
     view_terms,
 )
@@ -36,12 +38,13 @@ REPO = Path(__file__).resolve().parent.parent
 
 def test_features_by_hand():
     # 100x at 1500 m: focal 5807 px, the vehicle 4.5 m long is 17.4 px, 8.7 binned px at binning 2; its centroid 10 px
-    # right of the centre, the gate 100 px each side of the centre: 90 px (5.2 lengths, clipped to 3) to its edge
+    # right of the centre, the gate 100 px each side of the centre: 90 px (5.2 lengths, clipped to 3) to its edge; its
+    # blob 150 x 20 px leaves 90 - 75 = 15 px (0.86 lengths) clear of the gate
     focal_per_zoom = float(geo.focal_px(1.0, CAM))
     gate = np.array([[412.0, 284.0, 612.0, 484.0], [412.0, 284.0, 612.0, 484.0]])
     f = detection_features(np.array([100.0, 100.0]), np.array([1500.0, 1500.0]), np.array([40.0, 40.0]),
                            np.array([np.nan, 20.0]), gate, np.array([2.0, 2.0]), np.array([[10.0, 0.0], [-150.0, 0.0]]),
-                           focal_per_zoom, (512.0, 384.0), 4.5)  # fmt: skip
+                           np.array([[150.0, 20.0], [4.0, 4.0]]), focal_per_zoom, (512.0, 384.0), 4.5)  # fmt: skip
     length = 4.5 * focal_per_zoom * 100.0 / 1500.0
     assert f.shape == (2, len(FEATURE_NAMES)) and f.dtype == np.float32
     np.testing.assert_allclose(f[:, 0], math.log(length / 2.0), rtol=1e-5)
@@ -49,8 +52,9 @@ def test_features_by_hand():
     np.testing.assert_allclose(f[:, 2], math.log(200.0 * 200.0 / 4.0), rtol=1e-5)
     np.testing.assert_array_equal(f[:, 3], [0.0, 1.0])
     np.testing.assert_allclose(f[:, 4], [0.0, math.log(20.0 / length)], rtol=1e-5, atol=1e-6)
-    # the second centroid is 50 px outside the gate's left edge
+    # the second centroid is 50 px outside the gate's left edge, its 4 px blob 52 px
     np.testing.assert_allclose(f[:, 5], [3.0, -50.0 / length], rtol=1e-5)
+    np.testing.assert_allclose(f[:, 6], [15.0 / length, -52.0 / length], rtol=1e-5)
 
 
 def test_labels_are_the_real_trackers_reports():
@@ -159,7 +163,8 @@ def test_the_candidate_features_do_not_include_the_trackers_own_truth():
     source = (REPO / "policy_export" / "detection.py").read_text()
     imported = {node.module for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom)}
     assert not any(m and m.startswith("sim_bridge") for m in imported)
-    columns, outcome = candidate_columns(detection_data(), CFG)
+    data = detection_data()
+    columns, outcome = candidate_columns(data, CFG, ReportModel(fit_report(data, CFG)))
     assert set(FEATURE_NAMES) <= set(columns) and len(outcome) == len(columns["margin"])
 
 

@@ -32,7 +32,8 @@ AUTOPILOT, CAMERA = 1, 100
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    run = LiveRun(tmp_path_factory.mktemp("live"))
+    # a committed policy, named: the run's default follows the best measured controller, this test the protocol
+    run = LiveRun(tmp_path_factory.mktemp("live"), extra=("--controller", "kurl"))
     try:
         run.wait_ready()
         yield run.station
@@ -97,7 +98,7 @@ def test_connection_sequence_of_qgroundcontrol_and_mission_planner(live):
     assert {v[1] for v in autopilot.values()} == {mavlink.MAV_PARAM_TYPE_REAL32}
     controller = params[CAMERA]["KURL_CTRL"]
     assert controller[1] == mavlink.MAV_PARAM_TYPE_INT8 and controller[2:] == (0, 1)
-    assert CONTROLLER_NAMES[int(controller[0])] == "onnx"  # the run's default: the committed policy, read byte-wise
+    assert CONTROLLER_NAMES[int(controller[0])] == "onnx"  # the run's policy, read byte-wise
     # 4. one parameter read by name and by index; a set is echoed with the value now held, a bad one refused
     station.send(mavlink.MAVLink_param_request_read_message(1, AUTOPILOT, b"BANK_LIMIT_DEG", -1), 1, AUTOPILOT)
     read = station.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and char_field(m.param_id) == "BANK_LIMIT_DEG")
