@@ -2,6 +2,7 @@
 
     python -m policy_export.evaluation [--quick] [--episodes N] [--methods kurl,pid,...]
                                        [--backends world_model,full_sim] [--protocols PREFIX,...] [--model NAME=PATH]
+                                       [--models-dir DIR] [--no-limit] [--no-seeds] [--no-ablations]
                                        [--workers CPUS] [--hil-per-cpu 1.5] [--ray | --ray-address HOST:PORT]
                                        [--episodes-per-task N] [--train-budget S] [--cache DIR] [--out DIR]
                                        [--no-report]
@@ -17,7 +18,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from kurl_msgs.paths import REPORTS_DIR, RUNS_DIR
+from kurl_msgs.paths import MODELS_DIR, REPORTS_DIR, RUNS_DIR
 from policy_export.evaluation.model_files import ModelFiles
 from policy_export.evaluation.protocols import BACKENDS, METHODS, POLICY_METHODS, make_plan
 from policy_export.evaluation.runner import run_evaluation
@@ -50,7 +51,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, help="episodes per run, overriding every count of the plan")
     p.add_argument("--methods", type=_csv(METHODS), default=METHODS)
     p.add_argument("--backends", type=_csv(BACKENDS), default=BACKENDS)
-    p.add_argument("--protocols", type=_csv(), default=None, help="protocol name prefixes, e.g. loss/,stability/random")
+    p.add_argument("--protocols", type=_csv(), default=None,
+                   help="protocols by name or leading name components, e.g. loss/,stability/random,loss/paper+3vehicles")
+    p.add_argument("--models-dir", type=Path, default=MODELS_DIR,
+                   help="where the trained files are: the policies, seeds/seed<k>/, ablations/, srm.npz, correction.npz, "
+                        "detection.npz (default models/)")
+    p.add_argument("--no-limit", action="store_true", help="leave out the truth-fed bound's runs")
+    p.add_argument("--no-seeds", action="store_true", help="leave out the training seeds' policies (seeds/seed<k>/)")
+    p.add_argument("--no-ablations", action="store_true", help="leave out kurl_plus's ablations (ablations/*.onnx)")
     p.add_argument(
         "--model",
         type=_model_override,
@@ -59,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=PATH",
         help=f"policy file for one of {', '.join(POLICY_METHODS)} (default: its file in models/)",
     )
-    p.add_argument("--srm", type=Path, default=None, help="the world model's SRM (default models/srm.npz)")
+    p.add_argument("--srm", type=Path, default=None, help="the world model's SRM (default srm.npz of --models-dir)")
     p.add_argument(
         "--correction",
         type=Path,
@@ -134,13 +142,17 @@ def main(argv: list[str] | None = None) -> int:
     if error:
         print(f"eval: {error}", file=sys.stderr)
         return 2
-    plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget)
+    if not args.models_dir.is_dir():
+        print(f"eval: --models-dir {args.models_dir} is not a folder", file=sys.stderr)
+        return 2
+    plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget,
+                     limit=not args.no_limit, seeds=not args.no_seeds, ablations=not args.no_ablations)
     ray = args.ray or args.ray_address is not None
     pool = SweepPool.ray(args.ray_address, args.workers) if ray else SweepPool.local(args.workers)
     try:
         run_evaluation(
             plan,
-            ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection),
+            ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection, args.models_dir),
             cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
             out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
             config_path=args.config,

@@ -1,5 +1,6 @@
 """The full-simulator backend of `just eval`: one `python -m sim_bridge.hil` run per task, the simulator (JSBSim,
-rendered-frame recognizer) and the firmware as separate processes over Zenoh, in lockstep.
+rendered-frame recognizer) and the firmware as separate processes over Zenoh, in lockstep. The limit (protocols.LIMIT)
+is the simulator alone, `python -m sim_bridge --bound`: no controller, the same seeds, the same episodes.csv.
 
 Episode i of a run with seed s flies exactly as the first episode of a run with seed s + i (each episode is reset
 from its own seed, and the controller restarts its state at every episode start), so a job may be split into tasks
@@ -19,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kurl_msgs.paths import REPO_ROOT
+from kurl_msgs.paths import CONTROLLER_NAMES, REPO_ROOT
 from policy_export.evaluation.model_files import RunInputs
-from policy_export.evaluation.protocols import Protocol
+from policy_export.evaluation.protocols import LIMIT, Protocol
 from policy_export.evaluation.records import EpisodeRecords
 from policy_export.sweep import report_progress
 
@@ -38,11 +39,18 @@ def hil_command(
     seed: int | None = None,
     config: Path | None = None,
 ) -> list[str]:
-    """`python -m sim_bridge.hil` for one run (seed: the protocol's): lockstep, no tlog, no MAVLink (nothing listens)."""
-    cmd = [sys.executable, "-m", "sim_bridge.hil", "--controller", method, "--episodes", str(episodes),
-           "--seed", str(protocol.seed if seed is None else seed), "--motion", protocol.motion,
-           "--disturbance", protocol.disturbance, "--out", str(out_dir), "--no-tlog", "--mavlink-out", "none",
-           "--gcs", "none"]  # fmt: skip
+    """The command of one run (seed: the protocol's), lockstep, without MAVLink (nothing listens): `python -m
+    sim_bridge.hil` without a tlog for a method (a policy that is not a controller of its own name flies as `onnx`),
+    the simulator alone with `--bound` for the limit."""
+    if method == LIMIT:
+        cmd = [sys.executable, "-m", "sim_bridge", "--bound", "--label", LIMIT]
+    else:
+        controller = method if method in CONTROLLER_NAMES else "onnx"
+        cmd = [sys.executable, "-m", "sim_bridge.hil", "--controller", controller, "--no-tlog", "--gcs", "none"]
+    cmd += ["--episodes", str(episodes), "--seed", str(protocol.seed if seed is None else seed), "--motion",
+            protocol.motion, "--disturbance", protocol.disturbance, "--out", str(out_dir), "--mavlink-out", "none"]
+    if protocol.distractors:
+        cmd += ["--distractors", str(protocol.distractors)]
     if config is not None:
         cmd += ["--config", str(config)]
     if model is not None:
@@ -89,7 +97,7 @@ def run_full_sim(
     seed: int | None = None,
     config: Path | None = None,
 ) -> EpisodeRecords:
-    """One `sim_bridge.hil` run; its output goes to run_dir/hil.log, `on_episode` is called per finished episode."""
+    """One `hil_command` run; its output goes to run_dir/hil.log, `on_episode` is called per finished episode."""
     run_dir.mkdir(parents=True, exist_ok=True)
     seed = protocol.seed if seed is None else seed
     cmd = hil_command(method, protocol, episodes, run_dir, model, steps, seed, config)

@@ -1,8 +1,10 @@
 """The jobs of an evaluation plan, the cache that keeps every finished one, and the sweep that runs the rest.
 
-A job is one (backend, method, protocol). Its records are cached under the cache folder with the specification it
+A job is one (backend, method, protocol): a method of the plan, the limit (the truth-fed bound), or a training seed's or
+an ablation's policy (protocols.is_variant). Its records are cached under the cache folder with the specification it
 was run with (EVAL_VERSION, configuration, episode count, seed, the digests of the files it flew); a rerun reuses
-what matches and runs the rest (resume). The rest become tasks of one sweep (policy_export.sweep) on the local
+what matches and runs the rest (resume). Jobs that fly the same thing (a seed's file that is the committed policy's
+copy) run once. The rest become tasks of one sweep (policy_export.sweep) on the local
 process pool or on Ray: pure functions of the job and the contents of the files it reads, whose results the caller
 stores, so a cluster run gives the records of a local one.
 """
@@ -24,7 +26,17 @@ from kurl_msgs.paths import CONFIG_PATH, DEFAULT_POLICIES, REPO_ROOT
 from policy_export.evaluation.full_sim_backend import FullSimPart, full_sim_task
 from policy_export.evaluation.model_files import ModelFiles, RunInputs, file_digest
 from policy_export.evaluation.progress import ProgressLog
-from policy_export.evaluation.protocols import BACKENDS, POLICY_METHODS, Plan, Protocol
+from policy_export.evaluation.protocols import (
+    ABLATION_PREFIX,
+    BACKENDS,
+    LIMIT,
+    POLICY_METHODS,
+    VARIANT_FULL_SIM_PROTOCOLS,
+    Plan,
+    Protocol,
+    flies_policy,
+    seed_of,
+)
 from policy_export.evaluation.records import EpisodeRecords
 from policy_export.evaluation.world_model_backend import world_model_task
 from policy_export.sweep import SweepPool, Task, run_tasks
@@ -47,40 +59,82 @@ class Job:
         return f"{self.backend} {self.method} {self.protocol.name}"
 
     def path(self, cache: Path) -> Path:
-        return cache / self.backend / self.protocol.slug / f"{self.method}.npz"
+        return cache / self.backend / self.protocol.slug / f"{self.method.replace(':', '-')}.npz"
+
+    @property
+    def flight(self) -> str:
+        """What the job flies, whatever its method is called: jobs with the same flight give the same records."""
+        return json.dumps({k: v for k, v in self.spec.items() if k != "method" or not flies_policy(v)}, sort_keys=True)
+
+
+def planned_variants(plan: Plan, models: ModelFiles) -> list[str]:
+    """The seeds' and ablations' policies among `models` that the plan evaluates: a method's seeds when the method is
+    planned, kurl_plus's ablations when it is."""
+    out = []
+    for name in models.policies:
+        seeded = seed_of(name)
+        if seeded is not None:
+            wanted = plan.seeds and seeded[0] in plan.methods
+        else:
+            wanted = name.startswith(ABLATION_PREFIX) and plan.ablations and "kurl_plus" in plan.methods
+        if wanted:
+            out.append(name)
+    return out
+
+
+def runs_on(backend: str, method: str, protocol: Protocol) -> bool:
+    """Whether (backend, method, protocol) is a job: the distractor protocols are the full simulator's; the seeds and
+    ablations fly every protocol in the world model and VARIANT_FULL_SIM_PROTOCOLS in the full simulator."""
+    if protocol.distractors and backend != "full_sim":
+        return False
+    return backend != "full_sim" or method in (*POLICY_METHODS, LIMIT) or not flies_policy(method) or (
+        protocol.name in VARIANT_FULL_SIM_PROTOCOLS)
 
 
 def make_jobs(plan: Plan, cfg: KurlConfig, models: ModelFiles) -> tuple[list[Job], list[str]]:
-    """Every job of the plan, and a note per method that cannot run (no policy file)."""
+    """Every job of the plan (its methods, the limit, the seeds and ablations found), and a note per method that
+    cannot run (no policy file) and per part of the plan a backend does not run."""
     notes, jobs = [], []
     config_digest = hashlib.sha256(repr(cfg).encode()).hexdigest()[:16]
     for method in plan.methods:
         if method in POLICY_METHODS and method not in models.policies:
             notes.append(f"{method}: no policy file ({DEFAULT_POLICIES[method].relative_to(REPO_ROOT)}); not evaluated")
+    if "world_model" in plan.backends and any(p.distractors for p in plan.protocols):
+        notes.append("the protocols with other vehicles run in the full simulator only: the world model has no "
+                     "distractors to render or to lock onto")
+    methods = [m for m in plan.methods if m not in POLICY_METHODS or m in models.policies]
+    methods += [LIMIT] * plan.limit + planned_variants(plan, models)
     for backend in plan.backends:
         for protocol in plan.protocols:
-            for method in plan.methods:
-                if method in POLICY_METHODS and method not in models.policies:
-                    continue
-                episodes = plan.episodes_for(backend, protocol)
-                spec = {
-                    "version": EVAL_VERSION,
-                    "backend": backend,
-                    "method": method,
-                    "protocol": dataclasses.asdict(protocol),
-                    "episodes": episodes,
-                    "seed": protocol.seed,
-                    "steps": cfg.time.episode_steps,
-                    "config": config_digest,
-                    "policy": file_digest(models.policies.get(method)),
-                }
-                if backend == "world_model":
-                    spec["srm"] = file_digest(models.srm)
-                    spec["detection"] = file_digest(models.detection)
-                    if method in POLICY_METHODS:
-                        spec["correction"] = file_digest(models.correction)
-                jobs.append(Job(backend, method, protocol, episodes, spec))
+            for method in methods:
+                if runs_on(backend, method, protocol):
+                    jobs.append(_job(plan, cfg, models, backend, method, protocol, config_digest))
     return jobs, notes
+
+
+def _job(plan: Plan, cfg: KurlConfig, models: ModelFiles, backend: str, method: str, protocol: Protocol,
+         config_digest: str) -> Job:  # fmt: skip
+    episodes = plan.episodes_for(backend, protocol)
+    described = dataclasses.asdict(protocol)
+    if not protocol.distractors:  # as before distractors existed, so that those cached runs stay valid
+        del described["distractors"]
+    spec = {
+        "version": EVAL_VERSION,
+        "backend": backend,
+        "method": method,
+        "protocol": described,
+        "episodes": episodes,
+        "seed": protocol.seed,
+        "steps": cfg.time.episode_steps,
+        "config": config_digest,
+        "policy": file_digest(models.policies.get(method)),
+    }
+    if backend == "world_model":
+        spec["srm"] = file_digest(models.srm)
+        spec["detection"] = file_digest(models.detection)
+        if flies_policy(method):
+            spec["correction"] = file_digest(models.correction)
+    return Job(backend, method, protocol, episodes, spec)
 
 
 def cached(job: Job, cache: Path) -> EpisodeRecords | None:
@@ -165,9 +219,11 @@ def run_jobs(
             results[job] = hit
         else:
             todo.append(job)
+    todo, twins = _twins(todo, results, cache)
+    twin_note = f"; {sum(map(len, twins.values()))} more fly what one of them flies" if twins else ""
     log(
-        f"eval: {len(jobs)} runs, {len(jobs) - len(todo)} cached, {len(todo)} to run "
-        f"({sum(j.episodes for j in todo)} episodes)"
+        f"eval: {len(jobs)} runs, {len(jobs) - len(todo) - sum(map(len, twins.values()))} cached, {len(todo)} to run "
+        f"({sum(j.episodes for j in todo)} episodes){twin_note}"
     )
     if not todo:
         return results
@@ -200,6 +256,9 @@ def run_jobs(
             records = result
             store(job, cache, records)
         results[job] = records
+        for twin in twins.pop(job.flight, []):
+            store(twin, cache, records)
+            results[twin] = records
         progress.job(f"{job.label}: {job.episodes} episodes in {records.wall_s:.1f} s{headline(job, records)}",
                      job.backend, episodes=job.episodes if job.backend == "world_model" else 0)  # fmt: skip
 
@@ -208,6 +267,24 @@ def run_jobs(
     finally:
         progress.close()
     return results
+
+
+def _twins(todo: list[Job], results: dict[Job, EpisodeRecords], cache: Path) -> tuple[list[Job], dict[str, list[Job]]]:
+    """The jobs to run, one per flight, and per flight the other jobs to run that fly it (a seed's copy of a committed
+    policy); a job whose flight is cached under another name takes its records (into `results` and the cache)."""
+    have = {job.flight: records for job, records in results.items()}
+    run: list[Job] = []
+    twins: dict[str, list[Job]] = {}
+    for job in todo:
+        if job.flight in have:
+            store(job, cache, have[job.flight])
+            results[job] = have[job.flight]
+        elif job.flight in twins:
+            twins[job.flight].append(job)
+        else:
+            twins[job.flight] = []
+            run.append(job)
+    return run, {flight: jobs for flight, jobs in twins.items() if jobs}
 
 
 def headline(job: Job, records: EpisodeRecords) -> str:

@@ -1,13 +1,23 @@
-"""The trained artefacts an evaluation flies, found in models/ or given, and snapshotted for the runs."""
+"""The trained artefacts an evaluation flies, found in models/ or given, and snapshotted for the runs.
+
+Beside the committed policies, `just train --seeds K` leaves every training seed's policies in
+models/seeds/seed<k>/ (with models/seeds/selection.json: which seed the selection rule copied to models/), and
+`just train --ablations` leaves kurl_plus's ablations in models/ablations/<name>.onnx; each is found as a policy of its
+own, named as protocols.seed_method and protocols.ablation_method say.
+"""
 
 from __future__ import annotations
 
 import hashlib
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from kurl_msgs.paths import DEFAULT_POLICIES, MODELS_DIR
+from policy_export.evaluation.protocols import SEEDED_METHODS, ablation_method, seed_method
+
+SEED_FOLDER = re.compile(r"^seed(\d+)$")
 
 
 def file_digest(path: Path | None) -> str | None:
@@ -23,18 +33,23 @@ class ModelFiles:
     srm: Path | None
     correction: Path | None
     detection: Path | None = None  # the camera tracker's detection model of the world model
+    selection: Path | None = None  # seeds/selection.json: the seed `just train --seeds` selected per method
 
     @classmethod
     def discover(
         cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None,
-        detection: Path | None = None,
+        detection: Path | None = None, folder: Path = MODELS_DIR,
     ) -> ModelFiles:
-        """models/'s files (what `just train` writes), with any given paths instead."""
-        policies = {name: path for name, path in DEFAULT_POLICIES.items() if path.exists()}
+        """`folder`'s files (what `just train` writes there: models/ by default), with any given paths instead."""
+        policies = {name: folder / path.name for name, path in DEFAULT_POLICIES.items()}
+        policies = {name: path for name, path in policies.items() if path.exists()}
         policies.update(overrides or {})
-        found = [path or MODELS_DIR / name for path, name in
+        policies.update(variant_policies(folder))
+        found = [path or folder / name for path, name in
                  ((srm, "srm.npz"), (correction, "correction.npz"), (detection, "detection.npz"))]
-        return cls(policies, *(path if path.exists() else None for path in found))
+        selection = folder / "seeds" / "selection.json"
+        return cls(policies, *(path if path.exists() else None for path in found),
+                   selection if selection.exists() else None)  # fmt: skip
 
     def snapshot(self, folder: Path) -> ModelFiles:
         """Copies of every file under `folder`, named by content, for the runs to read.
@@ -56,7 +71,22 @@ class ModelFiles:
             return target
 
         return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction),
-                          copy(self.detection))
+                          copy(self.detection), self.selection)
+
+
+def variant_policies(folder: Path) -> dict[str, Path]:
+    """The training seeds' policies (seeds/seed<k>/) and the ablations (ablations/*.onnx) under `folder`, by method
+    name, seeds in their order."""
+    found: dict[str, Path] = {}
+    seeds = sorted((int(m.group(1)), d) for d in (folder / "seeds").glob("seed*") if (m := SEED_FOLDER.match(d.name)))
+    for seed, directory in seeds:
+        for method in SEEDED_METHODS:
+            path = directory / DEFAULT_POLICIES[method].name
+            if path.is_file():
+                found[seed_method(method, seed)] = path
+    for path in sorted((folder / "ablations").glob("*.onnx")):
+        found[ablation_method(path.stem)] = path
+    return found
 
 
 @dataclass(frozen=True)

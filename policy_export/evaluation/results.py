@@ -1,4 +1,10 @@
-"""results.json: every figure of the report, built from the runs' records, and written compactly."""
+"""results.json: every figure of the report, built from the runs' records, and written compactly.
+
+`runs` holds the plan's methods, `limit` the truth-fed bound's runs (the same figures, never a method: no Wilcoxon
+test, check or finding takes it as one), `variants` the training seeds' and ablations' headline figures; `kurl_plus`
+compares KURL+ with Kalman-PID and the limit (plus_comparison.py), `seeds` the figures over training seeds
+(seed_spread.py).
+"""
 
 from __future__ import annotations
 
@@ -11,19 +17,14 @@ from typing import Any
 import numpy as np
 
 from policy_export.evaluation.jobs import Job
-from policy_export.evaluation.protocols import Plan, Protocol
+from policy_export.evaluation.plus_comparison import plus_comparison
+from policy_export.evaluation.protocols import LIMIT, Plan, Protocol, is_variant
 from policy_export.evaluation.records import EpisodeRecords
-from policy_export.evaluation.stats import box_stats, paired_wilcoxon, sim_to_sim_gap
+from policy_export.evaluation.seed_spread import seed_spread
+from policy_export.evaluation.stats import LOWER_IS_BETTER, box_stats, paired_wilcoxon, sim_to_sim_gap
 from policy_export.evaluation.targets import GAP_JUDGED, PERCENT_OF_FRAMES, TARGETS, target_checks
-from sim_bridge.metrics import summarise
+from sim_bridge.metrics import first_step_reaching, summarise
 
-LOWER_IS_BETTER = {
-    "cle_px_median": True,
-    "pointing_error_deg_median": True,
-    "lost_frames_percent": True,
-    "ro_percent": True,
-    "recognition_p_mean": False,
-}
 WILCOXON_METRICS = {
     "stability": ("cle_px_median", "pointing_error_deg_median", "lost_frames_percent", "recognition_p_mean"),
     "robustness": ("ro_percent", "recognition_p_mean", "pointing_error_deg_median"),
@@ -69,6 +70,17 @@ def _mean_by_step(a: np.ndarray) -> list[float]:
     return np.round(np.nanmean(a, axis=0), 4).tolist()
 
 
+def variant_figures(records: EpisodeRecords, protocol: Protocol) -> dict[str, Any]:
+    """What the seeds' and ablations' tables need of one of their runs: its summary and the first step at which its
+    mean p reaches RECOGNISED_P."""
+    episodes = records.metrics(protocol)
+    return {
+        "summary": summarise(episodes, records.cle_px[records.tracked]),
+        "first_step_p": first_step_reaching(np.nanmean(records.recognition_p, axis=0)),
+        "wall_s": records.wall_s,
+    }
+
+
 def build_results(
     plan: Plan,
     jobs: list[Job],
@@ -76,15 +88,26 @@ def build_results(
     notes: list[str],
     training: dict[str, Any] | None,
     meta: dict[str, Any],
+    selection: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """results.json: every figure of the report."""
+    """results.json: every figure of the report. `selection`: models/seeds/selection.json, where there is one."""
     runs: dict[str, dict[str, dict[str, Any]]] = {}
+    limit: dict[str, dict[str, Any]] = {}
+    variants: dict[str, dict[str, dict[str, Any]]] = {}
     for job in jobs:
-        if job in records:
+        if job not in records:
+            continue
+        if job.method == LIMIT:
+            limit.setdefault(job.backend, {})[job.protocol.name] = summarise_records(records[job], job.protocol)
+        elif is_variant(job.method):
+            by_protocol = variants.setdefault(job.backend, {}).setdefault(job.protocol.name, {})
+            by_protocol[job.method] = variant_figures(records[job], job.protocol)
+        else:
             runs.setdefault(job.backend, {}).setdefault(job.protocol.name, {})[job.method] = summarise_records(
                 records[job], job.protocol
             )
-    protocols = [p for p in plan.protocols if any(p.name in runs.get(b, {}) for b in plan.backends)]
+    protocols = [p for p in plan.protocols if any(p.name in runs.get(b, {}) or p.name in limit.get(b, {})
+                                                  for b in plan.backends)]  # fmt: skip
     results = {
         "meta": meta,
         "notes": notes,
@@ -96,8 +119,13 @@ def build_results(
         },
         "protocols": [dataclasses.asdict(p) | {"seed": p.seed} for p in protocols],
         "runs": runs,
+        "limit": limit,
+        "variants": variants,
         "wilcoxon": wilcoxon_tests(runs, protocols),
         "gap": sim_to_sim_gaps(runs, protocols),
+        "kurl_plus": plus_comparison(runs, limit, protocols),
+        "seeds": seed_spread(variants, plan, selection,
+                             {name: m["sha256_16"] for name, m in meta.get("models", {}).items()}),
         "training_speed": training,
         "paper": {"table1": PAPER_TABLE1, **PAPER_FIGURES},
         "targets": TARGETS,

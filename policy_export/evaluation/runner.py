@@ -1,8 +1,9 @@
 """One evaluation from plan to report: snapshot the models, run (or reuse) every job, the training-speed
-experiment, results.json and the report."""
+experiment, results.json, seeds.json and the report."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -67,11 +68,14 @@ def run_evaluation(
         "detection": file_digest(models.detection),
         "workers": f"{pool.describe()}, {hil_per_cpu:g} hil runs per CPU",
     }
-    results = build_results(plan, jobs, records, notes, training, meta)
+    selection = json.loads(originals.selection.read_text()) if originals.selection is not None else None
+    results = build_results(plan, jobs, records, notes, training, meta, selection)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
     path.write_text(dumps_compact(results) + "\n")
     print(f"eval: wrote {path}")
+    (out / "seeds.json").write_text(dumps_compact(results["seeds"]) + "\n")
+    print(f"eval: wrote {out / 'seeds.json'}")
     if report:
         from policy_export.report.document import write_report
 

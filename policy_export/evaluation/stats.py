@@ -1,4 +1,5 @@
-"""The statistics of the report: box-plot figures, the paired Wilcoxon signed-rank test, the sim-to-sim gap."""
+"""The statistics of the report: box-plot figures, the paired Wilcoxon signed-rank test, the sim-to-sim gap, the
+Student-t interval of a mean over training seeds."""
 
 from __future__ import annotations
 
@@ -6,6 +7,14 @@ import math
 from typing import Any
 
 import numpy as np
+
+LOWER_IS_BETTER = {  # per figure: whether a lower value is the better one
+    "cle_px_median": True,
+    "pointing_error_deg_median": True,
+    "lost_frames_percent": True,
+    "ro_percent": True,
+    "recognition_p_mean": False,
+}
 
 
 def box_stats(values: np.ndarray) -> dict[str, float] | None:
@@ -61,3 +70,18 @@ def sim_to_sim_gap(world_model: float | None, full_sim: float | None, floor: flo
         "abs": diff,
         "rel": diff / scale if scale > 0 else (0.0 if diff == 0 else math.inf),
     }
+
+
+def t_interval(values: list[float | None], level: float = 0.95) -> dict[str, Any]:
+    """The mean of the finite `values` and its two-sided `level` interval from Student's t with n − 1 degrees of
+    freedom (mean ± t · s / √n, s the sample standard deviation); the interval is None for fewer than two values."""
+    from scipy.stats import t
+
+    v = np.array([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return {"mean": None, "ci": None, "n": 0}
+    if v.size == 1:
+        return {"mean": float(v[0]), "ci": None, "n": 1}
+    half = float(t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    mean = float(v.mean())
+    return {"mean": mean, "ci": [mean - half, mean + half], "n": int(v.size)}

@@ -5,6 +5,8 @@ onboard controller runs them; policy_export.rollout), in the layout their metada
 through the world model's correction model, a setpoint layout's (kurl_plus) drive the gimbal plant, as in training. pid and kalman run in the onboard controller's own loop, fed CameraState/UavState messages
 built from the world model's state; they command setpoints, which the correction model (a function of actions)
 cannot take, so their setpoints drive the simulator's gimbal plant, the plant the correction model was fitted to.
+The limit (protocols.LIMIT) drives the same plant from the truth: sim_bridge.bound's setpoint onto the next frame's
+line of sight (BoundDriver).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig, load_config
 from kurl_msgs.layout import ACTION_HEADS, LEVEL_OFFSET, PAPER
 from policy_export.evaluation.model_files import ModelFiles, RunInputs
-from policy_export.evaluation.protocols import POLICY_METHODS, Protocol
+from policy_export.evaluation.protocols import LIMIT, Protocol, flies_policy
 from policy_export.evaluation.records import EpisodeRecords
 from policy_export.rollout import Act, GreedyPolicy, InfoRecorder, fly, onnx_step
 
@@ -148,6 +150,48 @@ class FirmwareDriver:
         return np.full((wm.num_envs, ACTION_HEADS), HOLD_ACTION)
 
 
+class BoundDriver:
+    """The truth-fed bound in the world model: every period, sim_bridge.bound's setpoint for `wm`'s PlantGimbal onto the
+    line of sight to the true target's centre (half its height up) at the next frame, the vibration the encoders miss
+    taken out: the simulator's bound (sim_bridge.bound.truth_pointing), on the same point.
+
+    The next frame's truth comes from a shadow world model of the same seed and scenario flown one step ahead: what the
+    world draws (the vehicle, the orbit, the vibration) does not depend on the camera, so the shadow's next frame is
+    the one `wm` will reach; every step checks that it was. An `Act` for policy_export.rollout.fly: it returns the
+    hold action (the plant ignores actions)."""
+
+    def __init__(self, cfg: KurlConfig, wm: Any, gimbal: PlantGimbal, seed: int) -> None:
+        from policy_export.world_model import WorldModel
+        from sim_bridge.render import DEFAULT_RENDER
+
+        self.cfg, self.wm, self.gimbal = cfg, wm, gimbal
+        self.centre_up = np.array([0.0, 0.0, -0.5 * DEFAULT_RENDER.vehicle_height_m])  # NED: up is -z
+        self.shadow = WorldModel(wm.num_envs, cfg, wm.scenario, early_termination=False, seed=seed)
+        self.hold = np.full((wm.num_envs, ACTION_HEADS), HOLD_ACTION)
+        self._predicted: np.ndarray | None = None
+
+    def __call__(self, obs: np.ndarray, info: dict[str, Any], step: int) -> np.ndarray:
+        from sim_bridge.bound import bound_setpoint
+
+        wm, shadow = self.wm, self.shadow
+        if step == 0:  # a new batch of episodes: the plant starts where the world model's gimbal does
+            self.gimbal.reset(wm.gimbal)
+            shadow.reset()
+        elif not np.array_equal(self._predicted, _world_truth(wm)):
+            raise RuntimeError(f"the bound's shadow world model left the evaluated one at step {step}")
+        shadow.step(self.hold)  # to the next frame
+        self._predicted = _world_truth(shadow)
+        cam_pos = geo.camera_position_f32(shadow.uav_pos, shadow.uav_att, self.cfg.camera.mount_offset_body_m)
+        pitch, yaw = geo.look_angles(shadow.target_pos + self.centre_up - cam_pos)
+        self.gimbal.setpoint = bound_setpoint(wm.gimbal, pitch - shadow.vib[:, 0], yaw - shadow.vib[:, 1], self.cfg)
+        return self.hold
+
+
+def _world_truth(wm: Any) -> np.ndarray:
+    """What the bound reads of a world model's frame: target, UAV position and attitude, vibration [N, 12]."""
+    return np.concatenate([wm.target_pos, wm.uav_pos, wm.uav_att, wm.vib], axis=1)
+
+
 def load_policy(path: Path, cfg: KurlConfig, n: int) -> GreedyPolicy:
     """An exported policy for `n` environments, batched, checked as the onboard controller checks it at load."""
     from firmware_sim.controllers.onnx_policy import (
@@ -174,7 +218,8 @@ def load_policy(path: Path, cfg: KurlConfig, n: int) -> GreedyPolicy:
 def run_world_model(
     method: str, protocol: Protocol, episodes: int, cfg: KurlConfig, models: ModelFiles, steps: int | None = None
 ) -> EpisodeRecords:
-    """`episodes` episodes of one method in the world model, as one batch, without early termination."""
+    """`episodes` episodes of one method (or of the limit) in the world model, as one batch, without early
+    termination."""
     from policy_export.world_model import WorldModel, evaluation_scenario
 
     t0 = time.perf_counter()
@@ -191,7 +236,7 @@ def run_world_model(
     scenario = evaluation_scenario(protocol.motion, protocol.disturbance, protocol.loss_start, protocol.loss_steps)
     layout = PAPER
     policy: GreedyPolicy | None = None
-    if method in POLICY_METHODS:
+    if flies_policy(method):
         if method not in models.policies:
             raise FileNotFoundError(f"no policy file for {method}")
         policy = load_policy(models.policies[method], cfg, episodes)
@@ -206,7 +251,13 @@ def run_world_model(
         episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, early_termination=False,
         seed=protocol.seed, layout=layout,
     )
-    act: Act = policy if policy is not None else FirmwareDriver(method, cfg, wm, correction)
+    act: Act
+    if policy is not None:
+        act = policy
+    elif method == LIMIT:
+        act = BoundDriver(cfg, wm, correction, protocol.seed)
+    else:
+        act = FirmwareDriver(method, cfg, wm, correction)
     truth = InfoRecorder(("tracked", "visible", "cle_px", "zoom", "p"), steps, episodes)
     pointing_error = np.zeros((steps, episodes))
 

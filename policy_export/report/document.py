@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from policy_export.evaluation.protocols import is_variant
 from policy_export.report import query
 from policy_export.report.figures import (
     plot_boxes,
@@ -14,6 +15,7 @@ from policy_export.report.figures import (
     plot_zoom_over_time,
 )
 from policy_export.report.findings import checks_section, headline_section, losses_section, paper_pid_note, wins_section
+from policy_export.report.plus_tables import plus_section
 from policy_export.report.tables import (
     gap_section,
     image_quality_section,
@@ -22,6 +24,7 @@ from policy_export.report.tables import (
     training_section,
     wilcoxon_section,
 )
+from policy_export.report.variant_tables import ablations_section, seeds_section
 
 
 def _workers(workers: Any) -> str:
@@ -44,16 +47,24 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
         f"{meta['machine']['cpus']} CPUs, {_workers(meta['workers'])}, {meta['wall_s_this_run'] / 60:.1f} min "
         f"for what was not cached). Episodes per run: {counts}.{' **Quick run.**' if plan['quick'] else ''}",
         "",
-        "Methods: KURL (models/kurl_policy.onnx), KURL without the SRM reward (models/kurl_nosrm.onnx), PID at a "
-        "fixed 50x (the paper's baseline) and Kalman-PID (a constant-velocity Kalman filter on the target's ground "
-        "position, PI pointing with line-of-sight-rate feed-forward and zoom scheduling: the strong classical "
-        "baseline; it predicts through losses). The paper's AOT and C3Net are not reimplemented; their numbers are "
-        "quoted.",
+        "Methods: KURL (models/kurl_policy.onnx), KURL without the SRM reward (models/kurl_nosrm.onnx), KURL+ "
+        "(models/kurl_plus.onnx: learned residuals on Kalman-PID's command, with the camera tracker's state in its "
+        "observation), PID at a fixed 50x (the paper's baseline) and Kalman-PID (a constant-velocity Kalman filter on "
+        "the target's ground position, PI pointing with line-of-sight-rate feed-forward and zoom scheduling: the "
+        "strong classical baseline; it predicts through losses). The paper's AOT and C3Net are not reimplemented; "
+        "their numbers are quoted.",
+        "",
+        "The **limit (truth-fed bound)** is not a method: the simulator points the camera at the true target's "
+        "centre for the next frame (the vibration the encoders miss taken out) and zooms at the gimbal's full rate "
+        "to 400x, with no controller (sim_bridge.bound; in the world model the same setpoint drives the same gimbal "
+        "plant). The camera's tracker still reports as usual, so its figures are scored as a method's. It is shown "
+        "beside the methods as what pointing and zoom alone can reach, and is in no test, check or ranking.",
         "",
         "Backends: the **full simulator** runs `sim_bridge.hil` (JSBSim UAV, gimbal plant, rendered frames read by the "
         "recognizer) and the onboard firmware as separate processes over Zenoh, in lockstep; the **world model** is "
         "the batched training environment (interior function + correction model + SRM). Every method flies the same "
-        "seeds per protocol.",
+        "seeds per protocol. The protocols with other vehicles like the target near it (`+3vehicles`) run in the "
+        "full simulator only.",
         "",
     ]
     for note in results["notes"]:
@@ -62,11 +73,15 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
         lines.append("")
     models = meta.get("models", {})
     if models:
+        policies = {k: v for k, v in models.items() if not is_variant(k)}
         lines.append(
-            "Policy files: " + ", ".join(f"{k} = `{v['path']}` (sha256 {v['sha256_16']}…)" for k, v in models.items())
+            "Policy files: " + ", ".join(f"{k} = `{v['path']}` (sha256 {v['sha256_16']}…)" for k, v in policies.items())
         )
+        if len(policies) < len(models):
+            lines[-1] += f"; and {len(models) - len(policies)} training seeds' and ablations' files (results.json)"
         lines.append("")
     lines += headline_section(results)
+    lines += seeds_section(results)
     lines += losses_section(results)
     lines += wins_section(results)
     lines += paper_pid_note(results)
@@ -74,6 +89,8 @@ def write_markdown(results: dict[str, Any], path: Path) -> Path:
     lines += [f"![Ro violins, {b}](fig6_ro_{b}.png)" for b in query.backends(results) if results["runs"].get(b)] + [""]
     lines += stability_section(results)
     lines += image_quality_section(results)
+    lines += plus_section(results)
+    lines += ablations_section(results)
     lines += wilcoxon_section(results)
     lines += gap_section(results)
     lines += training_section(results)

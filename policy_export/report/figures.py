@@ -1,4 +1,5 @@
-"""The report's figures, in the paper's layout, drawn from results.json alone (matplotlib, no display)."""
+"""The report's figures, in the paper's layout, drawn from results.json alone (matplotlib, no display). Each draws the
+limit (the truth-fed bound) beside the methods, labelled as the bound."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from policy_export.evaluation.protocols import LIMIT
 from policy_export.report import query
 from policy_export.report.formatting import (
     BACKEND_LABELS,
@@ -41,16 +43,17 @@ def _save(plt: Any, fig: Any, path: Path, title: str, rect: tuple[float, ...] | 
 def plot_boxes(
     results: dict[str, Any], backend: str, key: str, ylabel: str, title: str, path: Path, floor: float
 ) -> Path | None:
-    """Fig. 5: one panel per (motion, disturbance), one box per method (whiskers at the 5th/95th percentiles).
+    """Fig. 5: one panel per (motion, disturbance), one box per method and the limit (whiskers at the 5th/95th
+    percentiles); the scenarios with other vehicles are in the tables only.
 
     The axis is logarithmic; values below `floor` (the resolution episodes.csv records them at) are drawn at it."""
-    protocols = query.protocols(results, "stability")
-    if not protocols or backend not in results["runs"]:
+    protocols = query.protocols(results, "stability", distractors=False)
+    if not protocols or backend not in query.backends(results):
         return None
     plt = pyplot()
     motions = list(dict.fromkeys(p["motion"] for p in protocols))
     disturbances = list(dict.fromkeys(p["disturbance"] for p in protocols))
-    methods = query.methods(results)
+    methods = query.rows(results)
     fig, axes = plt.subplots(
         len(motions),
         len(disturbances),
@@ -113,12 +116,14 @@ def _violin(ax, values: list[float], position: float, color: str) -> None:
 
 
 def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path | None:
-    """Fig. 6: per-episode Ro of each method, split by inFoV/outFoV at the end of the loss, one panel per protocol."""
-    protocols = query.protocols(results, "robustness")
-    if not protocols or backend not in results["runs"]:
+    """Fig. 6: per-episode Ro of each method and the limit, split by inFoV/outFoV at the end of the loss, one panel per
+    protocol the backend ran."""
+    protocols = [p for p in query.protocols(results, "robustness")
+                 if any(query.run(results, backend, p["name"], m) for m in query.rows(results))]  # fmt: skip
+    if not protocols:
         return None
     plt = pyplot()
-    methods = query.methods(results)
+    methods = query.rows(results)
     cols = min(2, len(protocols))
     rows = math.ceil(len(protocols) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6.5 * cols, 4.2 * rows), squeeze=False)
@@ -141,11 +146,18 @@ def plot_ro_violins(results: dict[str, Any], backend: str, path: Path) -> Path |
         ax.set_ylim(-5, 105)
         ax.set_ylabel("Ro (% of frames after the loss)")
         tag = " (extension)" if p["extension"] else ""
-        ax.set_title(
-            f"{p['name']}{tag}\nloss at {p['loss_start']} for {p['loss_steps']} steps, {p['disturbance']}", fontsize=9
-        )
+        others = f", {p['distractors']} other vehicles" if p.get("distractors") else ""
+        ax.set_title(f"{p['name']}{tag}\nloss at {p['loss_start']} for {p['loss_steps']} steps, {p['disturbance']}"
+                     f"{others}", fontsize=9)  # fmt: skip
         ax.grid(axis="y", alpha=0.3)
     return _save(plt, fig, path, f"Robustness (Fig. 6), {BACKEND_LABELS[backend]}: per-episode Ro; (n) = episodes")
+
+
+def _line_style(method: str) -> dict[str, Any]:
+    """A method's line; the limit's wide, pale and underneath, so that the methods it bounds stay visible."""
+    if method == LIMIT:
+        return {"color": METHOD_COLORS[method], "linewidth": 2.4, "alpha": 0.45, "zorder": 1}
+    return {"color": METHOD_COLORS[method], "linewidth": 1.2, "zorder": 2}
 
 
 P_CASES = (
@@ -159,7 +171,7 @@ P_CASES = (
 def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
     """Fig. 7: mean p per step in the normal case (stability random/none), in the paper protocol's inFoV and outFoV
     episodes and in the outFoV episodes of our 60-step loss; solid lines the full simulator, dashed the world model."""
-    methods, backends = query.methods(results), query.backends(results)
+    methods, backends = query.rows(results), query.backends(results)
     cases = [c for c in P_CASES if any(query.run(results, b, c[1], m) for b in backends for m in methods)]
     if not cases:
         return None
@@ -176,8 +188,8 @@ def plot_p_over_time(results: dict[str, Any], path: Path) -> Path | None:
                 series = run.get(key) if run else None
                 if series:
                     drawn += 1
-                    ax.plot(series, BACKEND_STYLES[backend], color=METHOD_COLORS[m], linewidth=1.2,
-                            label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}")  # fmt: skip
+                    ax.plot(series, BACKEND_STYLES[backend], label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}",
+                            **_line_style(m))  # fmt: skip
         if not drawn:
             ax.text(200, 0.5, "no episode of any method\nended its loss out of view", ha="center", fontsize=9)
         p = protocols[protocol]
@@ -209,7 +221,7 @@ def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
     protocols = [
         name
         for name in ("stability/random/none", "loss/paper", "loss/long60")
-        if any(query.run(results, b, name, m) for b in query.backends(results) for m in query.methods(results))
+        if any(query.run(results, b, name, m) for b in query.backends(results) for m in query.rows(results))
     ]
     if not protocols:
         return None
@@ -217,16 +229,11 @@ def plot_zoom_over_time(results: dict[str, Any], path: Path) -> Path | None:
     fig, axes = plt.subplots(1, len(protocols), figsize=(5 * len(protocols), 3.6), squeeze=False, sharey=True)
     for ax, name in zip(axes[0], protocols):
         for backend in query.backends(results):
-            for m in query.methods(results):
+            for m in query.rows(results):
                 run = query.run(results, backend, name, m)
                 if run:
-                    ax.plot(
-                        run["zoom_by_step"],
-                        BACKEND_STYLES[backend],
-                        color=METHOD_COLORS[m],
-                        linewidth=1.2,
-                        label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}",
-                    )
+                    ax.plot(run["zoom_by_step"], BACKEND_STYLES[backend],
+                            label=f"{METHOD_LABELS[m]}, {backend.replace('_', ' ')}", **_line_style(m))  # fmt: skip
         p = query.protocol(results, name)
         if p["loss_start"] >= 0:
             ax.axvspan(p["loss_start"], p["loss_start"] + p["loss_steps"], color="grey", alpha=0.15)

@@ -1,10 +1,12 @@
 """The report's findings: the headline, where KURL loses and wins against the targets and the other methods, every
-target check, and why the paper's PID collapse does not happen here."""
+target check, and why the paper's PID collapse does not happen here. The limit (the truth-fed bound) is a column of
+the headline, never a method that wins or loses; KURL+'s own checks are its section's (plus_tables.py)."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from policy_export.evaluation.targets import PLUS_KIND
 from policy_export.report import query
 from policy_export.report.formatting import METHOD_LABELS, WILCOXON_NAMES, fmt, markdown_table, short_backend
 from sim_bridge.metrics import RECOGNISED_P, first_step_reaching
@@ -59,10 +61,15 @@ def _failed_group(kind: str, where: str, group: list[dict[str, Any]]) -> str:
     return text
 
 
-def _check_groups(results: dict[str, Any]) -> dict[tuple[str, str | None], list[dict[str, Any]]]:
+def _kurl_checks(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The target checks of KURL (KURL+'s are its own section's)."""
+    return [c for c in results["checks"] if not c["kind"].startswith(PLUS_KIND)]
+
+
+def _check_groups(checks: list[dict[str, Any]]) -> dict[tuple[str, str | None], list[dict[str, Any]]]:
     """The target checks by (kind, backend), in their order."""
     groups: dict[tuple[str, str | None], list[dict[str, Any]]] = {}
-    for c in results["checks"]:
+    for c in checks:
         groups.setdefault((c["kind"], c["backend"]), []).append(c)
     return groups
 
@@ -74,10 +81,11 @@ def _where(backend: str | None) -> str:
 def losses_section(results: dict[str, Any]) -> list[str]:
     """Where KURL loses: every target missed, every significant Wilcoxon result against it, counted."""
     lines = ["## Where KURL loses", ""]
-    missed = [c for c in results["checks"] if c["met"] is False]
+    checks = _kurl_checks(results)
+    missed = [c for c in checks if c["met"] is False]
     if missed:
         lines += ["Targets that are **not met**:", ""]
-        for (kind, backend), group in _check_groups(results).items():
+        for (kind, backend), group in _check_groups(checks).items():
             if any(c["met"] is False for c in group):
                 lines.append(_failed_group(kind, _where(backend), group))
         lines.append("")
@@ -92,12 +100,13 @@ def losses_section(results: dict[str, Any]) -> list[str]:
 
 def wins_section(results: dict[str, Any]) -> list[str]:
     """Where KURL wins: every target met, every significant Wilcoxon result for it, counted."""
-    met = [c for c in results["checks"] if c["met"] is True]
+    checks = _kurl_checks(results)
+    met = [c for c in checks if c["met"] is True]
     better = _tally_lines(results, worse=False)
     lines = ["## Where KURL wins", ""]
     if met:
         lines += ["Targets met:", ""]
-        for (kind, backend), group in _check_groups(results).items():
+        for (kind, backend), group in _check_groups(checks).items():
             ok = [c for c in group if c["met"] is True]
             where = _where(backend)
             if len(group) == 1 and ok:
@@ -166,13 +175,13 @@ def _headline_row(
     return [
         name,
         short_backend(backend),
-        *(fmt(query.summary(results, backend, protocol, m, key), spec, unit) for m in query.methods(results)),
+        *(fmt(query.summary(results, backend, protocol, m, key), spec, unit) for m in query.rows(results)),
         paper,
     ]
 
 
 def headline_section(results: dict[str, Any]) -> list[str]:
-    methods = query.methods(results)
+    methods = query.rows(results)
     paper = results["paper"]
     kurl = paper["table1"]["KURL"]
     outfov_episodes = f"{kurl['outfov'][1]} of {kurl['infov'][1] + kurl['outfov'][1]}"

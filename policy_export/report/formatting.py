@@ -4,10 +4,19 @@ from __future__ import annotations
 
 import math
 
+# the limit is the truth-fed bound (sim_bridge.bound), never a method: its label says so wherever it is shown
+LIMIT_LABEL = "limit (truth-fed bound)"
 METHOD_LABELS = {"kurl": "KURL", "kurl_nosrm": "KURL w/o SRM", "kurl_plus": "KURL+", "pid": "PID (50x)",
-                 "kalman": "Kalman-PID"}
+                 "kalman": "Kalman-PID", "limit": LIMIT_LABEL}
 METHOD_COLORS = {"kurl": "#d62728", "kurl_nosrm": "#ff9896", "kurl_plus": "#9467bd", "pid": "#1f77b4",
-                 "kalman": "#2ca02c"}
+                 "kalman": "#2ca02c", "limit": "#555555"}
+# what each of kurl_plus's ablations (`just train --ablations`) leaves out
+ABLATION_REMOVES = {
+    "kurl_plus-no_prior": "no Kalman-PID prior: the same levels as steps from the measured gimbal",
+    "kurl_plus-paper_obs": "no camera-tracker state in the observation (the paper's five values and the prior)",
+    "kurl_plus-no_srm": "no SRM term in the reward (m = 0)",
+    "kurl_plus-uniform_start": "no start at the prior: PPO starts from a uniform policy, not one that holds",
+}
 BACKEND_LABELS = {"world_model": "world model", "full_sim": "full simulator (Zenoh, lockstep)"}
 TRAINING_LABELS = {"world_model": "world model", "full_sim": "full simulator (gymnasium env, in-process)"}
 BACKEND_STYLES = {"full_sim": "-", "world_model": "--"}

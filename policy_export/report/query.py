@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from policy_export.evaluation.protocols import LIMIT
+
 
 def methods(results: dict[str, Any]) -> list[str]:
     """The plan's methods that have at least one run, in the plan's order."""
@@ -12,12 +14,19 @@ def methods(results: dict[str, Any]) -> list[str]:
     return [m for m in results["plan"]["methods"] if m in present]
 
 
+def rows(results: dict[str, Any]) -> list[str]:
+    """The methods, then the limit where it ran: the rows (or columns) of a table of figures. Never the list of
+    methods that are compared, tested or ranked: that is `methods`."""
+    return methods(results) + ([LIMIT] if any(results.get("limit", {}).values()) else [])
+
+
 def backends(results: dict[str, Any]) -> list[str]:
-    return [b for b in ("full_sim", "world_model") if b in results["runs"]]
+    return [b for b in ("full_sim", "world_model") if b in results["runs"] or b in results.get("limit", {})]
 
 
-def protocols(results: dict[str, Any], family: str) -> list[dict[str, Any]]:
-    return [p for p in results["protocols"] if p["family"] == family]
+def protocols(results: dict[str, Any], family: str, distractors: bool = True) -> list[dict[str, Any]]:
+    """The protocols of a family; `distractors=False`: without those with other vehicles (the paper's grid)."""
+    return [p for p in results["protocols"] if p["family"] == family and (distractors or not p.get("distractors"))]
 
 
 def protocol(results: dict[str, Any], name: str) -> dict[str, Any] | None:
@@ -25,6 +34,9 @@ def protocol(results: dict[str, Any], name: str) -> dict[str, Any] | None:
 
 
 def run(results: dict[str, Any], backend: str, protocol: str, method: str) -> dict[str, Any] | None:
+    """A method's run, or the limit's (LIMIT)."""
+    if method == LIMIT:
+        return results.get("limit", {}).get(backend, {}).get(protocol)
     return results["runs"].get(backend, {}).get(protocol, {}).get(method)
 
 

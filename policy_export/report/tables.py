@@ -1,5 +1,6 @@
 """The report's markdown tables, one section each: the paper's Table 1 and our harder loss protocols, stability,
-image quality, the Wilcoxon tests, the sim-to-sim gap and the training speed."""
+image quality, the Wilcoxon tests, the sim-to-sim gap and the training speed. The tables of figures show the limit
+(the truth-fed bound) beside the methods; the tests and the gap compare methods only."""
 
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def _ro_cell(results: dict[str, Any], backend: str, protocol: str, method: str, 
 def table1_section(results: dict[str, Any]) -> list[str]:
     """The paper's Table 1 (Ro per inFoV/outFoV on its signal-loss protocol) beside ours, and our harder variants."""
     lines = ["## Robustness: the paper's Table 1", ""]
-    methods = query.methods(results)
+    methods = query.rows(results)
     for backend in query.backends(results):
         if any(query.run(results, backend, "loss/paper", m) for m in methods):
             lines += _table1(results, backend, methods)
@@ -50,7 +51,8 @@ def table1_section(results: dict[str, Any]) -> list[str]:
             "### Our harder loss protocols (extension, not in the paper)",
             "",
             f"Where the paper's {LOSS.steps}-step loss does not separate the methods (see the note above), these "
-            "variants lengthen the loss and/or let the vehicle manoeuvre during it.",
+            "variants lengthen the loss and/or let the vehicle manoeuvre during it, or put other vehicles like the "
+            "target near it (full simulator only: the camera's tracker can lock onto one).",
             "",
         ]
         lines += _extension_table(results, ext, methods)
@@ -61,8 +63,10 @@ def _table1(results: dict[str, Any], backend: str, methods: list[str]) -> list[s
     paper = results["paper"]["table1"]
     lines = [
         f"**{BACKEND_LABELS[backend]}**, random motion, loss at step {LOSS.start_step} for {LOSS.steps} steps, "
-        f"{query.episodes(results, backend, 'robustness')} runs per method: Ro = % of frames after step {LOSS_END} "
-        "without the target in the image, (n) = episodes.",
+        f"{query.episodes(results, backend, 'robustness')} runs per method: Ro = % of frames from step {LOSS_END} on "
+        "in which the camera's tracker does not report the target, (n) = episodes; inFoV/outFoV: the target in the "
+        "image or not at the signal's return; never re-acquired: runs without a tracked frame after it. The limit "
+        "is the truth-fed bound, not a method.",
         "",
     ]
     header = ["", *(f"{METHOD_LABELS[m]} (ours)" for m in methods), *(f"{k} (paper)" for k in paper)]
@@ -73,25 +77,45 @@ def _table1(results: dict[str, Any], backend: str, methods: list[str]) -> list[s
             f"{v['total']:.2f} %" if case == "total" else f"{v[case][0]:.2f} % ({v[case][1]})" for v in paper.values()
         ]
         rows.append([name, *ours, *theirs])
+    outfov = [_count_cell(query.run(results, backend, "loss/paper", m), "outfov") for m in methods]
+    rows.append(["outFoV episodes", *outfov,
+                 *(f"{v['outfov'][1]} of {v['infov'][1] + v['outfov'][1]}" for v in paper.values())])  # fmt: skip
+    never = [_count_cell(query.run(results, backend, "loss/paper", m), "never") for m in methods]
+    rows.append(["never re-acquired", *never, *("–" for _ in paper)])
     zoom = [fmt(query.summary(results, backend, "loss/paper", m, "zoom_at_loss_mean"), ".0f", "x") for m in methods]
     rows.append(["zoom at loss start", *zoom, *("50x" if k != "KURL" else "~400x" for k in paper)])
     return lines + markdown_table(header, rows)
 
 
+def _count_cell(run: dict[str, Any] | None, case: str) -> str:
+    """outFoV episodes ("n of N") or the runs never re-acquired ("x % (n of N)") of a loss run."""
+    if run is None:
+        return "–"
+    s = run["summary"]
+    if case == "outfov":
+        return "–" if s["outfov"] is None else f"{s['outfov']} of {s['episodes']}"
+    share = s["never_reacquired_percent"]
+    return "–" if share is None else f"{share:.1f} % ({round(share * s['episodes'] / 100)} of {s['episodes']})"
+
+
 def _extension_table(results: dict[str, Any], ext: list[dict[str, Any]], methods: list[str]) -> list[str]:
     def cell(s: dict[str, Any]) -> str:
-        return (f"Ro {fmt(s['ro_percent'], '.1f', ' %')}, outFoV {s['outfov']}/{s['episodes']}, "
-                f"p {fmt(s['recognition_p_mean'], '.2f')}")  # fmt: skip
+        return (f"Ro {fmt(s['ro_percent'], '.1f', ' %')}, outFoV {s['outfov']}/{s['episodes']}, never re-acquired "
+                f"{fmt(s['never_reacquired_percent'], '.0f', ' %')}, p {fmt(s['recognition_p_mean'], '.2f')}")  # fmt: skip
 
     rows = []
     for p in ext:
         for backend in query.backends(results):
+            runs = [query.run(results, backend, p["name"], m) for m in methods]
+            if not any(runs):
+                continue
+            episodes = next(r["summary"]["episodes"] for r in runs if r)
             rows.append([
                 f"{p['name']}: {p['description'].removeprefix('extension: ')}",
-                f"{short_backend(backend)} ({query.episodes(results, backend, 'robustness', True)})",
+                f"{short_backend(backend)} ({episodes})",
                 *query.summary_cells(results, backend, p["name"], methods, cell),
             ])  # fmt: skip
-    return markdown_table(["protocol", "backend", *(METHOD_LABELS[m] for m in methods)], rows)
+    return markdown_table(["protocol", "backend (runs)", *(METHOD_LABELS[m] for m in methods)], rows)
 
 
 def stability_section(results: dict[str, Any]) -> list[str]:
@@ -103,7 +127,7 @@ def stability_section(results: dict[str, Any]) -> list[str]:
         "the pointing error (angle between optical axis and line of sight, every frame, median per episode) is "
         "the fair comparison across zoom levels.",
     )
-    methods = query.methods(results)
+    methods = query.rows(results)
     for backend in query.backends(results):
         stability = query.protocols(results, "stability")
         if not any(query.run(results, backend, p["name"], m) for p in stability for m in methods):
@@ -115,9 +139,9 @@ def stability_section(results: dict[str, Any]) -> list[str]:
         )
         lines.append("")
         rows = [
-            [f"{MOTION_LABELS[p['motion']]}, {p['disturbance']}",
-             *query.summary_cells(results, backend, p["name"], methods, _stability_cell)]
-            for p in query.protocols(results, "stability")
+            [scenario_label(p), *query.summary_cells(results, backend, p["name"], methods, _stability_cell)]
+            for p in stability
+            if any(query.run(results, backend, p["name"], m) for m in methods)
         ]  # fmt: skip
         lines += markdown_table(["scenario", *(METHOD_LABELS[m] for m in methods)], rows)
         lines += [
@@ -127,6 +151,12 @@ def stability_section(results: dict[str, Any]) -> list[str]:
             "",
         ]
     return lines
+
+
+def scenario_label(p: dict[str, Any]) -> str:
+    """A stability scenario as the tables name it: "S-curve, uav", "random, none, 3 other vehicles"."""
+    others = f", {p['distractors']} other vehicles" if p.get("distractors") else ""
+    return f"{MOTION_LABELS[p['motion']]}, {p['disturbance']}{others}"
 
 
 def _stability_cell(s: dict[str, Any]) -> str:
@@ -142,7 +172,7 @@ def image_quality_section(results: dict[str, Any]) -> list[str]:
         f"~{results['paper']['p_start']} at 50x, KURL reaches nearly 1 within about {results['paper']['steps_to_p_1']} "
         "steps.",
     )
-    methods = query.methods(results)
+    methods = query.rows(results)
     rows = []
     for backend in query.backends(results):
         for m in methods:
