@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -149,21 +150,39 @@ def test_box_stats_and_curves():
 # -- plan and cache --------------------------------------------------------------------------------------------------
 def test_plan_counts():
     full = protocols.make_plan()
-    assert len(full.protocols) == 12 + len(protocols.ROBUSTNESS)
+    assert len(full.protocols) == 12 + len(protocols.ROBUSTNESS) + len(protocols.WITH_DISTRACTORS)
     paper = protocols.ROBUSTNESS[0]
     assert full.episodes_for("world_model", paper) == 50 and full.episodes_for("full_sim", paper) == 50
     assert full.episodes_for("world_model", full.protocols[0]) == 30
     assert full.episodes_for("full_sim", full.protocols[0]) == 30  # the paper's 30 per stability scenario
     assert full.episodes_for("full_sim", protocols.ROBUSTNESS[1]) == 30  # an extension
+    # with 3 other vehicles: the stability scenario's 30, the paper's loss protocol's 50
+    assert [full.episodes_for("full_sim", p) for p in protocols.WITH_DISTRACTORS] == [30, 50]
+    assert [p.distractors for p in protocols.WITH_DISTRACTORS] == [3, 3]
+    assert full.limit and full.seeds and full.ablations
     quick = protocols.make_plan(quick=True, episodes=2)
-    assert {p.name for p in quick.protocols} == set(protocols.QUICK_PROTOCOLS)
+    assert {p.name for p in quick.protocols} == set(protocols.QUICK_PROTOCOLS)  # no distractor protocol
     assert set(quick.episodes.values()) == {2}
     with pytest.raises(ValueError):
         protocols.make_plan(methods=["aot"])
 
 
+def test_protocols_are_selected_by_whole_name_components():
+    def names(*prefixes: str) -> list[str]:
+        return [p.name for p in protocols.make_plan(protocol_prefixes=prefixes).protocols]
+
+    assert names("loss/paper") == ["loss/paper"]
+    assert names("loss/paper+3vehicles") == ["loss/paper+3vehicles"]
+    assert len(names("loss/")) == len(names("loss")) == 5
+    assert names("stability/random") == [f"stability/random/{d}" for d in ("none", "vehicle", "uav", "both")] + [
+        "stability/random/none+3vehicles"]  # fmt: skip
+    with pytest.raises(ValueError):
+        names("loss/pap")
+
+
 def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
-    plan = protocols.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"])
+    plan = protocols.make_plan(episodes=2, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"],
+                               limit=False)  # fmt: skip
     models = ModelFiles({}, None, None)
     (job,), _ = jobs.make_jobs(plan, cfg, models)
     records = EpisodeRecords(
@@ -179,7 +198,8 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
     jobs.store(job, tmp_path, records)
     assert jobs.cached(job, tmp_path) is not None
     (other,), _ = jobs.make_jobs(
-        protocols.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"]),
+        protocols.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"],
+                            limit=False),
         cfg,
         models,
     )
@@ -189,7 +209,7 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
 def test_a_full_simulator_job_splits_into_runs_of_consecutive_episodes(cfg):
     from policy_export.evaluation.model_files import RunInputs
 
-    plan = protocols.make_plan(episodes=5, methods=["pid"], protocol_prefixes=["loss/paper"])
+    plan = protocols.make_plan(episodes=5, methods=["pid"], protocol_prefixes=["loss/paper"], limit=False)
     wm_job, fs_job = jobs.make_jobs(plan, cfg, ModelFiles({}, None, None))[0]
     inputs = RunInputs(b"")
     whole = jobs.job_tasks(fs_job, inputs)
@@ -209,6 +229,7 @@ def test_a_full_simulator_job_splits_into_runs_of_consecutive_episodes(cfg):
         (["--hil-per-cpu", "0"], "--hil-per-cpu must be > 0"),
         (["--ray-address", "127.0.0.1:6379", "--workers", "2"], "a Ray cluster has its nodes' CPUs"),
         (["--ray", "--workers", "1.5"], "a whole number of CPUs"),
+        (["--models-dir", "/nonexistent/models"], "is not a folder"),
     ],
 )
 def test_bad_pool_arguments_are_refused_before_anything_runs(argv, message, capsys):
@@ -242,7 +263,28 @@ def run_eval(argv: list[str]) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=280)  # fmt: skip
 
 
-def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
+@pytest.fixture()
+def models_dir(tmp_path, cfg, policies) -> Path:
+    """A models folder as `just train --seeds 2 --ablations` leaves it: seed 0 selected (its kurl_plus is the committed
+    one's copy), seed 1 another policy, one ablation."""
+    folder = tmp_path / "models"
+    for seed in (0, 1):
+        (folder / "seeds" / f"seed{seed}").mkdir(parents=True)
+    shutil.copyfile(policies["kurl_plus"], folder / "seeds" / "seed0" / "kurl_plus.onnx")
+    small = np.zeros((3, 5))
+    small[:, 2] = 1.0  # a weaker pull to zero residuals: this one moves the camera off Kalman-PID's command
+    build_gru_policy(folder / "seeds" / "seed1" / "kurl_plus.onnx", cfg, weight_scale=0.5, seed=7, logit_bias=small,
+                     layout=KALMAN_RESIDUAL)  # fmt: skip
+    (folder / "ablations").mkdir()
+    build_gru_policy(folder / "ablations" / "kurl_plus-no_srm.onnx", cfg, weight_scale=0.5, seed=8, logit_bias=small,
+                     layout=KALMAN_RESIDUAL)  # fmt: skip
+    selection = {"kurl_plus": {"seed": 0, "rule": "lowest selection score on the validation seeds",
+                               "scores": {"0": 1.0, "1": 2.0}}}  # fmt: skip
+    (folder / "seeds" / "selection.json").write_text(json.dumps(selection))
+    return folder
+
+
+def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies, models_dir):
     cache, out = tmp_path / "cache", tmp_path / "report"
     argv = [
         "--quick",
@@ -258,6 +300,8 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
         str(cache),
         "--out",
         str(out),
+        "--models-dir",
+        str(models_dir),
         "--model",
         f"kurl={policies['kurl']}",
         "--model",
@@ -267,36 +311,64 @@ def test_quick_eval_runs_both_backends_reports_and_resumes(tmp_path, policies):
     ]
     first = run_eval(argv)
     assert first.returncode == 0, first.stdout + first.stderr
+    # seed 0's kurl_plus is the committed file: it runs once, as kurl_plus, in each backend
+    assert "2 more fly what one of them flies" in first.stdout
     results = json.loads((out / "results.json").read_text())
     for backend in protocols.BACKENDS:
         assert set(results["runs"][backend]["loss/paper"]) == set(protocols.METHODS)
+        assert set(results["variants"][backend]["loss/paper"]) == {
+            "kurl_plus@seed0", "kurl_plus@seed1", "ablation:kurl_plus-no_srm"}  # fmt: skip
+        assert results["limit"][backend]["loss/paper"]["summary"]["zoom_mean"] > 300  # it zooms in at once
     # the numbers come from the per-step records: recompute Ro of one full-simulator run from its cached arrays
     records = EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "kalman.npz")
     assert records.tracked.shape == (2, 400)
     ro = 100 * np.mean(~records.tracked[:, 120:])
     fs = results["runs"]["full_sim"]["loss/paper"]
     assert fs["kalman"]["summary"]["ro_percent"] == pytest.approx(ro)
+    # the limit is the simulator alone, with the same seeds
+    hil_log = (cache / "full_sim" / "loss-paper" / "limit" / "hil.log").read_text().splitlines()[0]
+    assert " -m sim_bridge --bound " in hil_log and "firmware" not in hil_log
+    limit = EpisodeRecords.load(cache / "full_sim" / "loss-paper" / "limit.npz")
+    assert np.array_equal(limit.seeds, records.seeds)
     # physics the report must show: Kalman-PID zooms in and sees the target better than PID at its fixed 50x
     assert fs["kalman"]["summary"]["zoom_mean"] > 200 and fs["pid"]["summary"]["zoom_mean"] == pytest.approx(50.0)
     assert fs["kalman"]["summary"]["recognition_p_mean"] > fs["pid"]["summary"]["recognition_p_mean"]
     assert fs["kurl_nosrm"]["summary"]["zoom_mean"] == pytest.approx(50.0)  # the fixture that holds still
-    assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent"}
+    assert {c["kind"] for c in results["checks"]} >= {"KURL's Ro total", "KURL beats kalman on ro_percent",
+                                                      "KURL+ not significantly worse than kalman"}  # fmt: skip
+    # the limit and the variants are never compared as methods
     assert set(results["wilcoxon"]["full_sim"]["loss/paper"]) == {"kurl_nosrm", "kurl_plus", "pid", "kalman"}
     assert set(results["gap"]["loss/paper"]) == set(protocols.METHODS)
+    assert results["kurl_plus"]["full_sim"]["loss/paper"]["figures"]["ro_percent"]["limit"] == (
+        results["limit"]["full_sim"]["loss/paper"]["summary"]["ro_percent"])  # fmt: skip
     assert results["training_speed"] is None
+    # the seeds: seed 0 is the committed kurl_plus's copy, so its figures are kurl_plus's
+    seeds = json.loads((out / "seeds.json").read_text())
+    assert seeds == results["seeds"]
+    entry = seeds["methods"]["kurl_plus"]
+    assert entry["selection"]["seed"] == 0 and entry["committed_is_selected"] is True
+    assert entry["seeds"]["0"]["full_sim"]["ro_percent"] == pytest.approx(fs["kurl_plus"]["summary"]["ro_percent"])
+    ro_seeds = [entry["seeds"][k]["full_sim"]["ro_percent"] for k in ("0", "1")]
+    assert entry["spread"]["full_sim"]["ro_percent"]["mean"] == pytest.approx(np.mean(ro_seeds))
+    assert entry["spread"]["full_sim"]["ro_percent"]["n"] == 2
     # the report: every figure it links exists and is a PNG
     md = (out / "paper_comparison.md").read_text()
     figures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert {"fig7_p_over_time.png", "fig6_ro_full_sim.png", "zoom_over_time.png"} <= set(figures)
     for name in figures:
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
-    assert "Table 1" in md and "Where KURL loses" in md
+    assert "Table 1" in md and "Where KURL loses" in md and "limit (truth-fed bound)" in md
+    for heading in ("## Headline over training seeds", "## KURL+ against Kalman-PID against the limit",
+                    "## Ablations of KURL+"):  # fmt: skip
+        assert heading in md
+    assert "seed 0 (selected)" in md and "kurl_plus-no_srm: no SRM term in the reward" in md
     # resume: everything is cached, nothing runs again
     rerun = run_eval([*argv, "--no-report"])
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert re.search(r"eval: (\d+) runs, \1 cached, 0 to run", rerun.stdout)
     again = json.loads((out / "results.json").read_text())
     assert again["runs"] == results["runs"] and again["checks"] == results["checks"]
+    assert again["limit"] == results["limit"] and again["variants"] == results["variants"]
 
 
 def test_training_speed_curves_and_figure(tmp_path):

@@ -151,7 +151,8 @@ def run_eval(argv: list[str], env: dict[str, str] | None = None) -> subprocess.C
 
 def test_an_evaluation_on_the_cluster_gives_the_local_pools_records(cluster, tmp_path, policies):  # noqa: F811
     plan = ["--quick", "--episodes", "2", "--protocols", "loss/paper", "--methods", "kurl,pid,kalman",
-            "--train-budget", "0", "--no-report", "--model", f"kurl={policies['kurl']}"]  # fmt: skip
+            "--train-budget", "0", "--no-report", "--no-seeds", "--no-ablations", "--model",
+            f"kurl={policies['kurl']}"]  # fmt: skip
     local = run_eval([*plan, "--cache", str(tmp_path / "local"), "--out", str(tmp_path / "local-out")])
     assert local.returncode == 0, local.stdout + local.stderr
     assert "tasks on the local process pool" in local.stdout
@@ -161,11 +162,12 @@ def test_an_evaluation_on_the_cluster_gives_the_local_pools_records(cluster, tmp
         env=cluster.env,
     )  # fmt: skip
     assert on_ray.returncode == 0, on_ray.stdout + on_ray.stderr
-    assert f"9 tasks on the Ray cluster at {cluster.address}" in on_ray.stdout  # 3 world-model jobs, 3 × 2 episodes
+    # 4 world-model jobs (3 methods and the limit), 4 × 2 one-episode full-simulator tasks
+    assert f"12 tasks on the Ray cluster at {cluster.address}" in on_ray.stdout
 
     records = sorted(p.relative_to(tmp_path / "local") for p in (tmp_path / "local").rglob("*.npz"))
     records = [p for p in records if p.parts[0] != "models"]
-    assert len(records) == 6  # 2 backends × 3 methods
+    assert len(records) == 8  # 2 backends × (3 methods and the limit)
     for path in records:
         a, b = EpisodeRecords.load(tmp_path / "local" / path), EpisodeRecords.load(tmp_path / "ray" / path)
         for name in EpisodeRecords.ARRAYS:
@@ -183,5 +185,9 @@ def test_an_evaluation_on_the_cluster_gives_the_local_pools_records(cluster, tmp
         return results
 
     local_results, ray_results = runs("local-out"), runs("ray-out")
-    assert local_results["runs"] == ray_results["runs"]
+    for results in (local_results, ray_results):
+        for backend in results["limit"].values():
+            for run in backend.values():
+                run.pop("wall_s")
+    assert local_results["runs"] == ray_results["runs"] and local_results["limit"] == ray_results["limit"]
     assert local_results["wilcoxon"] == ray_results["wilcoxon"] and local_results["checks"] == ray_results["checks"]
