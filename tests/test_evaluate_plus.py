@@ -271,7 +271,8 @@ def test_seed_spread_and_its_sections(cfg):
     spread = seed_spread(variants, plan, selection, digests)
     entry = spread["methods"]["kurl_plus"]
     assert entry["seeds"]["1"]["world_model"] == {"ro_percent": 4.0, "ro_outfov_percent": None, "outfov": 0,
-                                                  "first_step_p": 40, "p_normal": 0.98, "p_stability": 0.98,
+                                                  "first_step_p": 40, "p_normal": 0.98, "lost_frames_normal": 1.0,
+                                                  "p_stability": 0.98,
                                                   "lost_frames_stability": 1.0}  # fmt: skip
     ro = entry["spread"]["world_model"]["ro_percent"]
     assert ro["mean"] == 3.0 and ro["ci"] == pytest.approx(stats.t_interval([2.0, 4.0])["ci"])

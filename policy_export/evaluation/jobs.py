@@ -35,6 +35,7 @@ from policy_export.evaluation.protocols import (
     Plan,
     Protocol,
     flies_policy,
+    is_variant,
     seed_of,
 )
 from policy_export.evaluation.records import EpisodeRecords
@@ -87,8 +88,9 @@ def runs_on(backend: str, method: str, protocol: Protocol) -> bool:
     ablations fly every protocol in the world model and VARIANT_FULL_SIM_PROTOCOLS in the full simulator."""
     if protocol.distractors and backend != "full_sim":
         return False
-    return backend != "full_sim" or method in (*POLICY_METHODS, LIMIT) or not flies_policy(method) or (
-        protocol.name in VARIANT_FULL_SIM_PROTOCOLS)
+    if is_variant(method) and backend == "full_sim":
+        return protocol.name in VARIANT_FULL_SIM_PROTOCOLS
+    return True
 
 
 def make_jobs(plan: Plan, cfg: KurlConfig, models: ModelFiles) -> tuple[list[Job], list[str]]:
@@ -161,9 +163,15 @@ WORLD_MODEL_EPISODE_S = {"kalman": 0.53, "pid": 0.13}
 POLICY_EPISODE_S = 0.015
 
 
+# the simulator alone (the limit) took 0.78 of a hil run's time per episode, and three other vehicles 1.3 times it
+# (4 episodes, one run at a time on two cores: 1.38 s and 1.77 s per episode, 1.63 s and 2.30 s with the vehicles)
+BOUND_COST_SHARE, DISTRACTORS_COST_FACTOR = 0.78, 1.3
+
+
 def _cost_per_episode(job: Job) -> float:
     if job.backend == "full_sim":
-        return FULL_SIM_EPISODE_S
+        share = BOUND_COST_SHARE if job.method == LIMIT else 1.0
+        return FULL_SIM_EPISODE_S * share * (DISTRACTORS_COST_FACTOR if job.protocol.distractors else 1.0)
     return WORLD_MODEL_EPISODE_S.get(job.method, POLICY_EPISODE_S)
 
 

@@ -106,8 +106,8 @@ def all_protocols() -> list[Protocol]:
 
 def matches(name: str, prefix: str) -> bool:
     """Whether protocol `name` is selected by `prefix`, whole name components at a time: "loss/" and "loss" select
-    every loss protocol, "loss/paper" selects loss/paper alone (not loss/paper+3vehicles), "stability/random" the four
-    random-motion scenarios."""
+    every loss protocol, "loss/paper" selects loss/paper alone (not loss/paper+3vehicles), "stability/random" every
+    random-motion scenario."""
     return name == prefix or name.startswith(prefix if prefix.endswith("/") else prefix + "/")
 
 
@@ -118,7 +118,8 @@ class Plan:
     protocols: tuple[Protocol, ...]
     methods: tuple[str, ...]
     backends: tuple[str, ...]
-    episodes: dict[tuple[str, str], int]  # (backend, family) → episodes; extensions: ("full_sim", "extension")
+    # (backend, family) → episodes; our extensions: (backend, "extension"); one protocol: (backend, its name)
+    episodes: dict[tuple[str, str], int]
     train_budget_s: float
     quick: bool
     limit: bool = True  # the truth-fed bound of every protocol and backend

@@ -19,6 +19,7 @@ SEED_FIGURES = {
     "outfov": ("loss/paper", "outFoV episodes"),
     "first_step_p": ("stability/random/none", "first step with mean p ≥ 0.9"),
     "p_normal": ("stability/random/none", "mean p"),
+    "lost_frames_normal": ("stability/random/none", "lost frames (%)"),
     "p_stability": ("stability", "mean p over the plan's stability scenarios"),
     "lost_frames_stability": ("stability", "lost frames over the plan's stability scenarios (%)"),
 }
@@ -41,6 +42,7 @@ def seed_figures(by_protocol: dict[str, Any], stability: list[str]) -> dict[str,
         "outfov": paper["summary"]["outfov"] if paper else None,
         "first_step_p": normal["first_step_p"] if normal else None,
         "p_normal": normal["summary"]["recognition_p_mean"] if normal else None,
+        "lost_frames_normal": normal["summary"]["lost_frames_percent"] if normal else None,
         "p_stability": mean("recognition_p_mean"),
         "lost_frames_stability": mean("lost_frames_percent"),
     }

@@ -21,7 +21,7 @@ from policy_export.report.formatting import (
 from sim_bridge.metrics import RECOGNISED_P, first_step_reaching
 
 SEED_FORMATS = {"ro_percent": ".2f", "ro_outfov_percent": ".2f", "outfov": ".0f", "first_step_p": ".0f",
-                "p_normal": ".3f", "p_stability": ".3f", "lost_frames_stability": ".1f"}  # fmt: skip
+                "p_normal": ".3f", "lost_frames_normal": ".1f", "p_stability": ".3f", "lost_frames_stability": ".1f"}  # fmt: skip
 
 
 def _interval(spread: dict[str, Any], spec: str) -> str:
