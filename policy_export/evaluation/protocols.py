@@ -142,9 +142,11 @@ QUICK_EPISODES = {
     ("full_sim", "robustness"): 5,
 }
 # the paper's counts (30 per stability scenario, 50 for its loss protocol) in both backends, and 30 for each of our
-# harder loss variants: 2000 episodes in the full simulator. The last full run on two cores (before the camera's
-# tracker) took 3.4 s per episode per hil run, three at a time: 1.14 s per episode, 38 of its 44 minutes. The paper's
-# loss protocol with distractors keeps its 50 runs.
+# harder loss variants: 2000 episodes of the five methods in the full simulator. The last full run on two cores (before
+# the camera's tracker) took 3.4 s per episode per hil run, three at a time: 1.14 s per episode, 38 of its 44 minutes.
+# The distractor protocols add 5 × (30 + 50) episodes (the paper's loss protocol with them keeps its 50 runs, each
+# ~1.3 times an episode without them), the limit 580 (each ~0.78 of a hil episode), and each training seed's or
+# ablation's policy found 80 (loss/paper and stability/random/none; a seed's copy of a committed policy none).
 FULL_EPISODES = {
     ("world_model", "stability"): 30,
     ("world_model", "robustness"): 50,
