@@ -22,8 +22,9 @@ Recipe of the `default` preset and why (world-model figures with the greedy poli
     iteration, 4 epochs, 256 chunks of 32 steps per minibatch, GRU 64, 6M steps in the training scenario
     (policy_export.world_model.training_scenario: all motions × disturbances, two random loss windows per episode
     drawn with probability 0.6, randomised orbits). The ablation: the same with m = 0, 2M steps.
-  * kurl_plus: the same PPO with every head's "no residual" level at logit 3 at the start (83 % per head: it starts at
-    the Kalman-PID and explores around it), fewer steps (it starts from a good controller).
+  * kurl_plus: the same PPO with each head's "no residual" level favoured at the start (logits 6, 6, 1.5 for pitch,
+    yaw, zoom: 99 %, 99 %, 53 %; it starts at the Kalman-PID and explores its zoom around it: _PLUS says why), half
+    the steps (it starts from a good controller).
   * Best-iterate selection (BestPolicy): with a constant learning rate successive iterates differ a lot on the loss
     protocol (one run: Ro 0 % at 5.2M steps, 13 % at 6M); every second iteration of the last 60 % the greedy actor
     flies 100 validation episodes, and the best by `selection_score` is exported.
@@ -92,7 +93,11 @@ class PolicyRun:
         return dataclasses.replace(preset.ppo, **self.changes, seed=seed, total_steps=steps)
 
 
-_PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": 3.0}
+# the pointing heads start at 99 % "no residual" (the Kalman-PID's pointing is what the gimbal allows), the zoom head
+# at 53 %: in the world model (3M steps, seed 0, 100 validation episodes) hold logits (3, 3, 3) and (1.5, 1.5, 1.5) ended
+# with a greedy policy that never left the prior; (6, 6, 1.5) learned a zoom residual (lost frames 4.07 % against the
+# Kalman-PID's 4.31 %), (6, 6, 0) one that zooms on every step (2.90 %, with a lower mean p in the full simulator)
+_PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": (6.0, 6.0, 1.5)}
 POLICIES = (
     PolicyRun("kurl", "kurl_policy.onnx", {"layout": PAPER.name}, per_seed=True),
     PolicyRun("nosrm", "kurl_nosrm.onnx", {"layout": PAPER.name}, use_srm=False, steps_share=1 / 3),
