@@ -70,6 +70,7 @@ class ParityReport:
     closed_loop_steps: int
     closed_loop_episodes: int
     closed_loop_action_mismatches: int
+    closed_loop_ties: int = 0
 
     @property
     def ok(self) -> bool:
@@ -191,24 +192,68 @@ def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: in
     return float(np.abs(logits_o - logits_t).max()), float(np.abs(h_o - h_t).max())
 
 
+# a head whose two best logits are closer than this in torch is a tie: float32 arithmetic in another order (ONNX
+# Runtime's) may pick either level, so such steps are counted apart and do not fail the parity (measured differences
+# of an export are ~1e-6, 100 times below it)
+TIE_LOGITS = 1e-4
+
+
+@dataclass(frozen=True)
+class ClosedLoopParity:
+    mismatches: int  # steps where ONNX Runtime chose another level of a head that torch did not see as a tie
+    ties: int  # steps where torch's two best levels of some head were within TIE_LOGITS (either choice is right)
+
+
+class _TwinPolicy:
+    """Torch's greedy policy flies; ONNX Runtime's answers the same inputs (observation, previous action and recurrent
+    state) and each step's choices are compared."""
+
+    def __init__(self, model: ActorCritic, sess: ort.InferenceSession, episodes: int) -> None:
+        shape = (model.layers, model.hidden)
+        self.torch = GreedyPolicy(torch_step(model), shape, episodes, model.layout)
+        self.onnx = GreedyPolicy(onnx_step(sess), shape, episodes, model.layout)
+        self.torch_step = self.torch.step
+        self.torch.step = self._recording_step
+        self.logits = np.zeros(0)
+        self.mismatches = self.ties = 0
+
+    def _recording_step(self, obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self.logits, h_out = self.torch_step(obs, prev, h)
+        return self.logits, h_out
+
+    def __call__(self, obs: np.ndarray, info: dict[str, Any] | None = None, step: int = 0) -> np.ndarray:
+        self.onnx.prev, self.onnx.h = self.torch.prev.copy(), self.torch.h.copy()
+        action = self.torch(obs)
+        other = self.onnx(obs)
+        top2 = np.sort(self.logits, axis=-1)[..., -2:]
+        tie = (top2[..., 1] - top2[..., 0]) < TIE_LOGITS  # [N, heads]
+        self.mismatches += int(np.sum(np.any((action != other) & ~tie, axis=-1)))
+        self.ties += int(np.sum(np.any(tie, axis=-1)))
+        return action
+
+    def end_episodes(self, done: np.ndarray) -> None:
+        self.torch.end_episodes(done)
+        self.onnx.end_episodes(done)
+
+
 def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
                        steps: int | None = None, seed: int = 0, srm: Any = None, correction: Any = None,
-                       detection: Any = None) -> int:
-    """Torch and ONNX Runtime each fly the paper's signal-loss protocol in their own copy of the world model (same
-    seed); returns how many of the chosen actions differ (0 for an export that is good)."""
+                       detection: Any = None) -> ClosedLoopParity:
+    """Torch's greedy policy flies the paper's signal-loss protocol in the world model; at every step ONNX Runtime
+    answers the same inputs and the choices are compared. One trajectory and one recurrent state for both: a tie
+    broken the other way does not make every later step differ, nor does float32 drift of a recurrent state over
+    hundreds of steps (measured on a no-SRM policy: 1e-6 per step, 5e-3 in its logits after 200 steps)."""
     from policy_export.world_model import WorldModel, evaluation_scenario
 
     steps = steps or cfg.time.episode_steps
     loss = PAPER_SIGNAL_LOSS
     scenario = evaluation_scenario("random", "both", loss_start=loss.start_step, loss_steps=loss.steps)
-    runs = []
-    for step_fn in (torch_step(model), onnx_step(sess)):
-        env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed,
-                         layout=model.layout)
-        policy = GreedyPolicy(step_fn, (model.layers, model.hidden), episodes, model.layout)
-        # `steps` actions; an episode that terminates early starts afresh, as on board
-        runs.append(fly(env, policy, steps + 1, episodes_ended=policy.end_episodes))
-    return int(np.sum(np.any(runs[0] != runs[1], axis=-1)))
+    env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed,
+                     layout=model.layout)
+    twin = _TwinPolicy(model, sess, episodes)
+    # `steps` actions; an episode that terminates early starts afresh, as on board
+    fly(env, twin, steps + 1, episodes_ended=twin.end_episodes)
+    return ClosedLoopParity(twin.mismatches, twin.ties)
 
 
 def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, train_config: dict[str, Any],
@@ -222,12 +267,12 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
         sess = session(data)
         d_logits, d_hidden = single_step_parity(model, sess)
         episodes = 4
-        mismatches = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction,
-                                        detection=detection)
-        report = ParityReport(d_logits, d_hidden, cfg.time.episode_steps, episodes, mismatches)
+        loop = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction,
+                                  detection=detection)
+        report = ParityReport(d_logits, d_hidden, cfg.time.episode_steps, episodes, loop.mismatches, loop.ties)
         if not report.ok:
-            raise RuntimeError(f"ONNX closed-loop parity failed: {mismatches} of {episodes} x {cfg.time.episode_steps} "
-                               "steps chose other actions than torch")
+            raise RuntimeError(f"ONNX closed-loop parity failed: {loop.mismatches} of {episodes} x "
+                               f"{cfg.time.episode_steps} steps chose other actions than torch")
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".onnx.tmp")
@@ -252,7 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     if report:
         print(f"parity: single step max |Δlogits| {report.single_step_max_abs_logits:.2e}, max |Δh| "
               f"{report.single_step_max_abs_hidden:.2e}; closed loop {report.closed_loop_episodes} x "
-              f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} action mismatches")
+              f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} action mismatches "
+              f"({report.closed_loop_ties} steps with a tie)")
     return 0
 
 

@@ -363,7 +363,8 @@ class Chain:
                                detection=detection)
         assert report is not None
         self._stage(f"export {label}", start, f"{job.onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
-                    f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches, "
+                    f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches "
+                    f"({report.closed_loop_ties} with a tie), "
                     f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}")
         return {"run": run.name, "seed": seed, "onnx": str(job.onnx_path), "selection_score": best.score,
                 "selected_iteration": best.iteration}

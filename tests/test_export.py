@@ -97,13 +97,13 @@ def test_single_step_parity_and_dynamic_batch(exported):
 def test_closed_loop_400_steps_choose_identical_actions(exported):
     model, path, _ = exported
     sess = session(path.read_bytes())
-    assert closed_loop_parity(model, sess, CFG, episodes=3, steps=400, seed=3) == 0
+    assert closed_loop_parity(model, sess, CFG, episodes=3, steps=400, seed=3).mismatches == 0
 
 
 def test_closed_loop_parity_detects_a_different_policy(exported):
     _, path, _ = exported
     other = trained_looking_model(seed=5)
-    assert closed_loop_parity(other, session(path.read_bytes()), CFG, episodes=2, steps=50) > 0
+    assert closed_loop_parity(other, session(path.read_bytes()), CFG, episodes=2, steps=50).mismatches > 0
 
 
 def test_the_onboard_controller_accepts_the_export(exported):
