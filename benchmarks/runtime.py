@@ -22,7 +22,7 @@ POLICY = DEFAULT_POLICIES["kurl"]
 
 def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
     rows = []
-    controllers = ["kalman", "pid"] + (["kurl"] if POLICY.exists() else [])
+    controllers = ["kalman", "pid"] + [name for name in ("kurl", "kurl_plus") if DEFAULT_POLICIES[name].exists()]
     for controller in controllers:
         rtfs, per_episode = [], []
         for _ in range(repeats):
@@ -126,8 +126,8 @@ def recorded_payloads(steps: int, seeds: tuple[int, ...] = (3, 5)) -> tuple[list
 
 def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: int) -> tuple[np.ndarray, np.ndarray, str]:
     """(decision µs, whole on_camera_state µs, note) of the onboard loop answering the recorded payloads, replayed
-    `repeats` times, for controller `name` (kurl and kurl_nosrm: the onnx controller with that policy, its Kalman
-    fallback observing every frame as it does in flight)."""
+    `repeats` times, for controller `name` (the policies: the onnx controller with that policy, its Kalman fallback
+    observing every frame as it does in flight; kurl_plus's prior is that same filter's command)."""
     from firmware_sim.controllers import make_controller
     from firmware_sim.onboard import OnboardController
     from kurl_msgs.config import load_config
@@ -157,7 +157,7 @@ def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
     recorded full-simulator states replayed through OnboardController.on_camera_state."""
     payloads, sim_step = recorded_payloads(steps)
     rows = []
-    names = ["pid", "kalman"] + [name for name in ("kurl", "kurl_nosrm") if DEFAULT_POLICIES[name].exists()]
+    names = ["pid", "kalman"] + [n for n in ("kurl", "kurl_nosrm", "kurl_plus") if DEFAULT_POLICIES[n].exists()]
     for name in names:
         decision, whole, note = replay_decisions(name, payloads, repeats)
         gated = name != "pid"
