@@ -205,35 +205,26 @@ class ClosedLoopParity:
 
 
 class _TwinPolicy:
-    """Torch's greedy policy flies; ONNX Runtime's answers the same inputs (observation, previous action and recurrent
-    state) and each step's choices are compared."""
+    """Torch's greedy policy flies; at every step ONNX Runtime answers the same inputs (observation, previous action
+    and recurrent state) and the two choices are compared."""
 
     def __init__(self, model: ActorCritic, sess: ort.InferenceSession, episodes: int) -> None:
-        shape = (model.layers, model.hidden)
-        self.torch = GreedyPolicy(torch_step(model), shape, episodes, model.layout)
-        self.onnx = GreedyPolicy(onnx_step(sess), shape, episodes, model.layout)
-        self.torch_step = self.torch.step
-        self.torch.step = self._recording_step
-        self.logits = np.zeros(0)
+        flown, answering = torch_step(model), onnx_step(sess)
+
+        def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            logits, h_out = flown(obs, prev, h)
+            self._compare(logits, answering(obs, prev, h)[0])
+            return logits, h_out
+
+        self.policy = GreedyPolicy(step, (model.layers, model.hidden), episodes, model.layout)
         self.mismatches = self.ties = 0
 
-    def _recording_step(self, obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        self.logits, h_out = self.torch_step(obs, prev, h)
-        return self.logits, h_out
-
-    def __call__(self, obs: np.ndarray, info: dict[str, Any] | None = None, step: int = 0) -> np.ndarray:
-        self.onnx.prev, self.onnx.h = self.torch.prev.copy(), self.torch.h.copy()
-        action = self.torch(obs)
-        other = self.onnx(obs)
-        top2 = np.sort(self.logits, axis=-1)[..., -2:]
+    def _compare(self, logits: np.ndarray, other: np.ndarray) -> None:
+        top2 = np.sort(logits, axis=-1)[..., -2:]
         tie = (top2[..., 1] - top2[..., 0]) < TIE_LOGITS  # [N, heads]
-        self.mismatches += int(np.sum(np.any((action != other) & ~tie, axis=-1)))
+        differs = np.argmax(logits, axis=-1) != np.argmax(other, axis=-1)
+        self.mismatches += int(np.sum(np.any(differs & ~tie, axis=-1)))
         self.ties += int(np.sum(np.any(tie, axis=-1)))
-        return action
-
-    def end_episodes(self, done: np.ndarray) -> None:
-        self.torch.end_episodes(done)
-        self.onnx.end_episodes(done)
 
 
 def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
@@ -252,7 +243,7 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
                      layout=model.layout)
     twin = _TwinPolicy(model, sess, episodes)
     # `steps` actions; an episode that terminates early starts afresh, as on board
-    fly(env, twin, steps + 1, episodes_ended=twin.end_episodes)
+    fly(env, twin.policy, steps + 1, episodes_ended=twin.policy.end_episodes)
     return ClosedLoopParity(twin.mismatches, twin.ties)
 
 
