@@ -22,6 +22,8 @@ raised with every failure.
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import math
 import os
 import queue
@@ -46,6 +48,40 @@ class Task:
     args: tuple[Any, ...] = ()
     cost: float = 1.0  # relative, for the order: the costliest start first so that the last to finish are short
     cpus: float = 1.0  # what it occupies while it runs; may be fractional
+
+
+def add_pool_arguments(parser: argparse.ArgumentParser, workers_help: str) -> None:
+    """The command-line options that choose a SweepPool: --workers CPUS, and --ray or --ray-address HOST:PORT."""
+    parser.add_argument("--workers", type=float, default=None, help=workers_help)
+    ray = parser.add_mutually_exclusive_group()
+    ray.add_argument("--ray", action="store_true", help="run the tasks on a local Ray instance")
+    ray.add_argument(
+        "--ray-address",
+        metavar="HOST:PORT",
+        default=None,
+        help="run the tasks on a running Ray cluster (every node with this checkout and its .venv)",
+    )
+
+
+def pool_argument_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with add_pool_arguments' options, if anything (Ray missing included)."""
+    if args.workers is not None and not args.workers > 0:
+        return "--workers must be > 0"
+    if args.ray_address is not None and args.workers is not None:
+        return "--workers sets the CPUs of a local pool; a Ray cluster has its nodes' CPUs"
+    if args.ray or args.ray_address:
+        if args.workers is not None and args.workers != int(args.workers):
+            return f"a Ray instance has a whole number of CPUs, got --workers {args.workers}"
+        if importlib.util.find_spec("ray") is None:
+            return RAY_MISSING
+    return None
+
+
+def pool_from_arguments(args: argparse.Namespace, default_cpus: float | None = None) -> SweepPool:
+    """The SweepPool add_pool_arguments' options name (checked by pool_argument_error first)."""
+    if args.ray or args.ray_address is not None:
+        return SweepPool.ray(args.ray_address, args.workers)
+    return SweepPool.local(args.workers if args.workers is not None else default_cpus)
 
 
 class SweepError(RuntimeError):

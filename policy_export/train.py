@@ -1,6 +1,7 @@
 """`just train`: the whole KURL chain in one command.
 
     python -m policy_export.train [--preset default|tiny] [--out DIR] [--seeds K] [--ablations] [--resume]
+                                  [--workers N] [--ray | --ray-address HOST:PORT]
 
 SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → detection dataset (labelled by the
 camera's tracker) → detection model → the policies, PPO in the world model with the SRM reward, each exported to
@@ -28,7 +29,9 @@ Recipe of the `default` preset and why (world-model figures with the greedy poli
   * Best-iterate selection (BestPolicy): with a constant learning rate successive iterates differ a lot on the loss
     protocol (one run: Ro 0 % at 5.2M steps, 13 % at 6M); every second iteration of the last 60 % the greedy actor
     flies 100 validation episodes, and the best by `selection_score` is exported.
-  * The runs are single-threaded (PPOConfig.torch_threads): they share the cores as separate processes.
+  * The runs are single-threaded (PPOConfig.torch_threads): they share the cores as separate processes, tasks of a
+    sweep (policy_export.sweep: the local process pool, `--workers` at a time, or Ray with `--ray` / `--ray-address`),
+    each given the data stages' models as bytes and returning what it made; the weights are the same either way.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import json
 import math
 import shutil
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +62,15 @@ from kurl_msgs.layout import FOV_STEPS, KALMAN_RESIDUAL, KALMAN_RESIDUAL_PAPER_O
 from kurl_msgs.paths import MODELS_DIR
 from policy_export.ppo import PPO, PPOConfig
 from policy_export.rollout import onnx_step
+from policy_export.sweep import (
+    SweepError,
+    SweepPool,
+    Task,
+    add_pool_arguments,
+    pool_argument_error,
+    pool_from_arguments,
+    run_tasks,
+)
 from policy_export.validation import (
     CHECK_SEED,
     TRAIN_SEED,
@@ -74,6 +87,7 @@ LOSS_END = PAPER_SIGNAL_LOSS.start_step + PAPER_SIGNAL_LOSS.steps  # the step at
 DETECTION_SAMPLES = 40_000  # the default preset's detection data set (cost: `just train`'s "detection dataset" stage)
 DETECTION_SEED_OFFSET = 100  # its workers' seeds, apart from the SRM data set's
 SEED_STRIDE = 1000  # training seed k's environments draw from TRAIN_SEED + k·SEED_STRIDE (validation: likewise)
+MODEL_FILES = ("srm.npz", "correction.npz", "detection.npz")  # the data stages' models, which every PPO run uses
 
 
 @dataclass(frozen=True)
@@ -207,6 +221,7 @@ class PolicyJob:
     seed: int
     onnx_path: Path
     run_dir: Path
+    label: str  # its stages' name: the run's, and the seed's with --seeds
 
 
 class Chain:
@@ -214,8 +229,10 @@ class Chain:
     training seeds for the per-seed policies; `ablations`: the kurl_plus ablations too."""
 
     def __init__(self, preset: Preset, out: Path, seed: int = 0, resume: bool = False, progress: bool = True,
-                 cfg: KurlConfig | None = None, seeds: int = 1, ablations: bool = False) -> None:
+                 cfg: KurlConfig | None = None, seeds: int = 1, ablations: bool = False,
+                 pool: SweepPool | None = None) -> None:
         self.preset, self.out, self.resume, self.progress = preset, out, resume, progress
+        self.pool = pool  # where the PPO runs go (default: a local pool of preset.workers; one: in this process)
         self.data_seed = seed  # the data stages' (and a single-seed run's training seed)
         self.seeds = list(range(seed, seed + seeds))
         self.ablations = ablations
@@ -316,9 +333,10 @@ class Chain:
             for seed in (self.seeds if run.per_seed else self.seeds[:1]):
                 if many and run.per_seed:
                     base = self.out / "seeds" / f"seed{seed}"
-                    jobs.append(PolicyJob(run, seed, base / run.onnx, base / "checkpoints" / run.name))
+                    jobs.append(PolicyJob(run, seed, base / run.onnx, base / "checkpoints" / run.name,
+                                          f"{run.name} seed {seed}"))  # fmt: skip
                 else:
-                    jobs.append(PolicyJob(run, seed, self.out / run.onnx, self.out / "checkpoints" / run.name))
+                    jobs.append(PolicyJob(run, seed, self.out / run.onnx, self.out / "checkpoints" / run.name, run.name))
         return sorted(jobs, key=lambda j: -j.run.steps_share)
 
     def policy(self, job: PolicyJob, srm: Any, correction: Any, detection: Any) -> dict[str, Any]:
@@ -353,7 +371,7 @@ class Chain:
         last = history[-1] if history else None
         best.load_best()
         train_config.update(selected_iteration=best.iteration, selection_score=best.score)
-        label = run.name if len(self.seeds) == 1 or not run.per_seed else f"{run.name} seed {seed}"
+        label = job.label
         self._stage(f"ppo {label}", start, f"{ppo.global_step:,} steps" + (
             f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
             f"p {last.env.get('p', math.nan):.2f}" if last else "") +
@@ -362,7 +380,7 @@ class Chain:
         report = export_policy(ppo.model, job.onnx_path, self.cfg, train_config, srm=srm, correction=correction,
                                detection=detection)
         assert report is not None
-        self._stage(f"export {label}", start, f"{job.onnx_path}: closed-loop parity {report.closed_loop_episodes} x "
+        self._stage(f"export {label}", start, f"{job.onnx_path.name}: closed-loop parity {report.closed_loop_episodes} x "
                     f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches "
                     f"({report.closed_loop_ties} with a tie), "
                     f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}")
@@ -375,23 +393,9 @@ class Chain:
         correction = self.correction()
         detection = self.detection()
         jobs = self.jobs()
-        if self.preset.workers > 1 and len(jobs) > 1:
-            # spawned processes (not forked: this one holds torch threads), each with the models the stages saved
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(min(self.preset.workers, len(jobs)),
-                                     mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(_policy_worker, self.preset, self.out, self.data_seed, self.resume, job)
-                           for job in jobs]  # fmt: skip
-                done = []
-                for future in futures:
-                    outcome, stages = future.result()
-                    done.append(outcome)
-                    for stage in stages:
-                        self.stages.append(stage)
-                        if self.progress:
-                            print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (in parallel)", flush=True)
+        pool = self.pool or SweepPool.local(self.preset.workers)
+        if pool.kind == "ray" or (len(jobs) > 1 and (pool.cpus or 1) > 1):
+            done = self.policies_on(pool, jobs)
         else:
             done = [self.policy(job, srm, correction, detection) for job in jobs]
         self.metrics["policies"] = done
@@ -419,6 +423,31 @@ class Chain:
             print_table(results, total)
         return results
 
+    def policies_on(self, pool: SweepPool, jobs: list[PolicyJob]) -> list[dict[str, Any]]:
+        """The PPO runs as sweep tasks (policy_export.sweep: a local process pool or Ray), each given the data stages'
+        models and, with --resume, its run folder as bytes; what a task makes is written here, where it belongs."""
+        models = {name: (self.out / name).read_bytes() for name in MODEL_FILES}
+        tasks = []
+        for job in jobs:
+            run_files = folder_files(job.run_dir) if self.resume and job.run_dir.is_dir() else {}
+            tasks.append(Task(f"ppo {job.label}", train_policy_task,
+                              (self.preset, self.cfg, self.data_seed, self.resume, job, models, run_files),
+                              cost=job.run.steps_share))  # fmt: skip
+        if self.progress:
+            print(f"[ppo] {len(tasks)} runs as tasks on the {pool.describe()}", flush=True)
+
+        def store(task: Task, outcome: PolicyOutcome) -> None:
+            job = task.args[4]
+            write_folder_files(job.run_dir, outcome.run_files)
+            job.onnx_path.parent.mkdir(parents=True, exist_ok=True)
+            job.onnx_path.write_bytes(outcome.onnx)
+            for stage in outcome.stages:
+                self.stages.append(stage)
+                if self.progress:
+                    print(f"[{stage.name}] {stage.wall_s:.1f} s  {stage.note} (a task)", flush=True)
+
+        return [outcome.summary for outcome in run_tasks(tasks, pool, on_result=store)]
+
     def select_seeds(self, done: list[dict[str, Any]]) -> dict[str, Any]:
         """The selection rule over training seeds: per per-seed policy, the seed whose selected iterate scored best on
         its validation seeds; its file is copied to the output folder (what `just hil` and `just eval` fly)."""
@@ -437,17 +466,48 @@ class Chain:
         return picked
 
 
-def _policy_worker(preset: Preset, out: Path, data_seed: int, resume: bool, job: PolicyJob
-                   ) -> tuple[dict[str, Any], list[Stage]]:
-    """One PPO run in a spawned process, with the SRM, correction and detection models the parent saved."""
+@dataclass(frozen=True)
+class PolicyOutcome:
+    """What one PPO task made: Chain.policy's summary, its stages, the ONNX file and its run folder's files."""
+
+    summary: dict[str, Any]
+    stages: list[Stage]
+    onnx: bytes
+    run_files: dict[str, bytes]  # checkpoint.pt, best.pt, train_log.csv (folder_files)
+
+
+def train_policy_task(preset: Preset, cfg: KurlConfig, data_seed: int, resume: bool, job: PolicyJob,
+                      models: dict[str, bytes], run_files: dict[str, bytes]) -> PolicyOutcome:
+    """One PPO run as a sweep task: a pure function of its arguments (the data stages' model files and, resuming, the
+    run folder's files as bytes), trained in a folder of its own; it writes nothing the caller reads."""
     from policy_export.correction import CorrectionNumpy
     from policy_export.detection import DetectionNumpy
     from policy_export.srm import SrmNumpy
 
-    chain = Chain(preset, out, data_seed, resume, progress=False)
-    outcome = chain.policy(job, SrmNumpy.load(out / "srm.npz"), CorrectionNumpy.load(out / "correction.npz"),
-                           DetectionNumpy.load(out / "detection.npz"))
-    return outcome, chain.stages
+    with tempfile.TemporaryDirectory(prefix="kurl-ppo-") as tmp:
+        folder = Path(tmp)
+        for name, data in models.items():
+            (folder / name).write_bytes(data)
+        local = dataclasses.replace(job, onnx_path=folder / job.onnx_path.name, run_dir=folder / "run")
+        write_folder_files(local.run_dir, run_files)
+        chain = Chain(preset, folder, data_seed, resume, progress=False, cfg=cfg)
+        summary = chain.policy(local, SrmNumpy.load(folder / "srm.npz"), CorrectionNumpy.load(folder / "correction.npz"),
+                               DetectionNumpy.load(folder / "detection.npz"))
+        return PolicyOutcome({**summary, "onnx": str(job.onnx_path)}, chain.stages, local.onnx_path.read_bytes(),
+                             folder_files(local.run_dir))
+
+
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """Every file under `folder`, by its path relative to it."""
+    return {f.relative_to(folder).as_posix(): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
+
+
+def write_folder_files(folder: Path, files: dict[str, bytes]) -> None:
+    """folder_files' inverse: the files written under `folder`, which is created."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(data)
 
 
 def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
@@ -488,11 +548,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablations", action="store_true", help="also train the ablations of kurl_plus")
     parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or table")
+    add_pool_arguments(parser, "PPO runs at once on the local process pool or a local Ray instance, one CPU each "
+                               "(default: the preset's, 2; 1 runs them one after another in this process)")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error("--seeds must be at least 1")
-    Chain(PRESETS[args.preset], Path(args.out), args.seed, args.resume, progress=not args.quiet, seeds=args.seeds,
-          ablations=args.ablations).run()
+    error = pool_argument_error(args)
+    if error:
+        parser.error(error)
+    preset = PRESETS[args.preset]
+    pool = pool_from_arguments(args, default_cpus=preset.workers)
+    try:
+        Chain(preset, Path(args.out), args.seed, args.resume, progress=not args.quiet, seeds=args.seeds,
+              ablations=args.ablations, pool=pool).run()
+    except SweepError as exc:
+        print(f"train: {exc}\ntrain: the finished runs are kept; --resume continues", file=sys.stderr)
+        return 1
     return 0
 
 

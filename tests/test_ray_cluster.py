@@ -191,3 +191,44 @@ def test_an_evaluation_on_the_cluster_gives_the_local_pools_records(cluster, tmp
                 run.pop("wall_s")
     assert local_results["runs"] == ray_results["runs"] and local_results["limit"] == ray_results["limit"]
     assert local_results["wilcoxon"] == ray_results["wilcoxon"] and local_results["checks"] == ray_results["checks"]
+
+
+def test_training_seeds_on_the_cluster_give_the_weights_trained_here(cluster, tmp_path):
+    """`just train --seeds 2` with its PPO runs as tasks on the cluster, against the same chain run in this process
+    (the tiny preset runs them one after another): every policy's weights and every checkpoint's tensors equal."""
+    import onnx
+    import torch
+
+    def train(out: str, *extra: str) -> None:
+        argv = [sys.executable, "-m", "policy_export.train", "--preset", "tiny", "--seeds", "2", "--quiet",
+                "--out", str(tmp_path / out), *extra]  # fmt: skip
+        done = subprocess.run(argv, cwd=REPO_ROOT, env=cluster.env, capture_output=True, text=True, timeout=280)
+        assert done.returncode == 0, done.stdout + done.stderr
+
+    train("here")
+    train("cluster", "--ray-address", cluster.address)
+    onnx_files = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.onnx"))
+    assert len(onnx_files) == 7  # kurl, kurl_plus (selected, and per seed), kurl_nosrm
+    for path in onnx_files:
+        here, there = (
+            {p.key: p.value for p in onnx.load(str(tmp_path / side / path)).metadata_props} for side in ("here", "cluster")
+        )
+        assert here["weights_sha256"] == there["weights_sha256"], path
+    checkpoints = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.pt"))
+    assert len(checkpoints) == 10
+    for path in checkpoints:
+        here, there = (torch.load(tmp_path / side / path, weights_only=False) for side in ("here", "cluster"))
+        for key in ("model", "opt_actor", "opt_critic", "iteration", "global_step"):  # not the history's wall times
+            assert key not in here or _tensors_equal(here[key], there[key]), (path, key)
+    selection = [json.loads((tmp_path / side / "seeds" / "selection.json").read_text()) for side in ("here", "cluster")]
+    assert selection[0] == selection[1]
+
+
+def _tensors_equal(a: object, b: object) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_tensors_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(map(_tensors_equal, a, b))
+    import torch
+
+    return torch.equal(a, b) if torch.is_tensor(a) else a == b

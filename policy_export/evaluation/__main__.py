@@ -13,7 +13,6 @@ What the protocols, backends and the cache are: policy_export.evaluation's docst
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -22,7 +21,7 @@ from kurl_msgs.paths import MODELS_DIR, REPORTS_DIR, RUNS_DIR
 from policy_export.evaluation.model_files import ModelFiles
 from policy_export.evaluation.protocols import BACKENDS, METHODS, POLICY_METHODS, make_plan
 from policy_export.evaluation.runner import run_evaluation
-from policy_export.sweep import RAY_MISSING, SweepError, SweepPool
+from policy_export.sweep import SweepError, add_pool_arguments, pool_argument_error, pool_from_arguments
 
 
 def _model_override(text: str) -> tuple[str, Path]:
@@ -76,27 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--detection", type=Path, default=None,
                    help="the world model's detection model of the camera's tracker (default models/detection.npz)")
-    p.add_argument(
-        "--workers",
-        type=float,
-        default=None,
-        help="CPUs the local process pool (or a local Ray instance) fills (default: this machine's cores); a "
-        "world-model run takes one",
-    )
+    add_pool_arguments(p, "CPUs the local process pool (or a local Ray instance) fills (default: this machine's cores); "
+                       "a world-model run takes one")
     p.add_argument(
         "--hil-per-cpu",
         type=float,
         default=1.5,
         help="full-simulator runs per CPU (each a simulator and a firmware process; in lockstep each waits for the "
         "other part of the time, so on two cores three runs were faster than two)",
-    )
-    ray = p.add_mutually_exclusive_group()
-    ray.add_argument("--ray", action="store_true", help="run the jobs as tasks of a local Ray instance")
-    ray.add_argument(
-        "--ray-address",
-        metavar="HOST:PORT",
-        default=None,
-        help="run the jobs on a running Ray cluster (every node with this checkout and its .venv)",
     )
     p.add_argument(
         "--episodes-per-task",
@@ -123,17 +109,9 @@ def argument_error(args: argparse.Namespace) -> str | None:
     for name in ("episodes", "episodes_per_task"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             return f"--{name.replace('_', '-')} must be >= 1"
-    for name in ("workers", "hil_per_cpu"):
-        if getattr(args, name) is not None and not getattr(args, name) > 0:
-            return f"--{name.replace('_', '-')} must be > 0"
-    if args.ray_address is not None and args.workers is not None:
-        return "--workers sets the CPUs of a local pool; a Ray cluster has its nodes' CPUs"
-    if args.ray or args.ray_address:
-        if args.workers is not None and args.workers != int(args.workers):
-            return f"a Ray instance has a whole number of CPUs, got --workers {args.workers}"
-        if importlib.util.find_spec("ray") is None:
-            return RAY_MISSING
-    return None
+    if not args.hil_per_cpu > 0:
+        return "--hil-per-cpu must be > 0"
+    return pool_argument_error(args)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,8 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget,
                      limit=not args.no_limit, seeds=not args.no_seeds, ablations=not args.no_ablations)
-    ray = args.ray or args.ray_address is not None
-    pool = SweepPool.ray(args.ray_address, args.workers) if ray else SweepPool.local(args.workers)
+    pool = pool_from_arguments(args)
     try:
         run_evaluation(
             plan,
