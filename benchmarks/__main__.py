@@ -22,6 +22,7 @@ from pathlib import Path
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
 from benchmarks.runtime import (
     bench_batch_kalman,
+    bench_bus_round_trip,
     bench_decision_time,
     bench_faults,
     bench_fleet,
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
     rows += bench_step_breakdown(steps=100 if quick else 400)
+    rows += bench_bus_round_trip(messages=200 if quick else 2000)
     rows += bench_tracker(frames=20 if quick else 200)
     rows += bench_fleet(episodes=1 if quick else 2)
     rows += bench_decision_time(steps=100 if quick else 400, repeats=1 if quick else 3)

@@ -24,7 +24,7 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
     rows = []
     controllers = ["kalman", "pid"] + [name for name in ("kurl", "kurl_plus") if DEFAULT_POLICIES[name].exists()]
     for controller in controllers:
-        rtfs, per_episode = [], []
+        rtfs, per_episode, waits, busy = [], [], [], []
         for _ in range(repeats):
             with tempfile.TemporaryDirectory() as tmp:
                 subprocess.run(
@@ -51,6 +51,8 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
                 s = json.loads((Path(tmp) / "summary.json").read_text())
             rtfs.append(s["sim_seconds"] / s["loop_wall_seconds"])
             per_episode.append(s["loop_wall_seconds"] / s["episodes"])
+            waits.append(s["command_wait_seconds"] / s["steps"])
+            busy.append((s["loop_wall_seconds"] - s["command_wait_seconds"]) / s["steps"])
         rows.append(
             Row(
                 "lockstep over Zenoh",
@@ -70,7 +72,55 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
                 "<= 0.4",
             )
         )
+        rows.append(Row("lockstep over Zenoh", f"per step: simulator working / waiting for the command ({controller})",
+                        median(busy) * 1e3, "ms", "",
+                        f"waiting {median(waits) * 1e3:.3f} ms: the bus round trip and the decision, less the "
+                        "recognizer and flight that overlap them (summary.json's command_wait_seconds)"))  # fmt: skip
     return rows
+
+
+def bench_bus_round_trip(messages: int) -> list[Row]:
+    """A camera state's payload to another process and back over Zenoh on 127.0.0.1 (benchmarks.bus_echo answers
+    it as the onboard process answers with a command, without deciding), received as the simulator receives
+    commands (kurl_msgs.bus.Inbox)."""
+    import zenoh
+
+    from kurl_msgs.bus import Inbox, zenoh_config
+    from kurl_msgs.wire import CameraState
+    from sim_bridge.hil import free_port
+
+    endpoint, prefix = f"tcp/127.0.0.1:{free_port()}", "kurl/bench/bus"
+    payload = CameraState(7, 700_000, episode=0, zoom=50.0).encode()
+    inbox = Inbox()
+    with zenoh.open(zenoh_config(endpoint, listen=True)) as session:
+        ping = session.declare_publisher(f"{prefix}/ping")
+        session.declare_subscriber(f"{prefix}/pong", inbox)
+        echo = subprocess.Popen([PY, "-m", "benchmarks.bus_echo", endpoint, prefix], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            if echo.stdout.readline().strip() != "ready":
+                raise RuntimeError("benchmarks.bus_echo did not start")
+            deadline = time.monotonic() + 20.0
+            while inbox.get(0.05) is None:  # its subscriber is declared; the routes between us may still be forming
+                if time.monotonic() > deadline:
+                    raise RuntimeError("no echo over Zenoh within 20 s")
+                ping.put(payload)
+            inbox.drain()
+            times = []
+            for _ in range(messages):
+                t0 = time.perf_counter()
+                ping.put(payload)
+                if inbox.get(5.0) is None:
+                    raise RuntimeError("an echo was lost")
+                times.append(time.perf_counter() - t0)
+        finally:
+            echo.stdin.close()
+            echo.wait(10)
+    us = np.array(times) * 1e6
+    note = f"{messages} round trips, {len(payload)}-byte payload, tcp on 127.0.0.1, two processes"
+    return [Row("full-simulator step", "bus round trip p50 (Zenoh, state out, answer back)", float(np.median(us)), "us",
+                "", note),
+            Row("full-simulator step", "bus round trip p99", float(np.percentile(us, 99)), "us", "", "")]  # fmt: skip
 
 
 def bench_fleet(episodes: int, vehicle_counts: tuple[int, ...] = (1, 2, 4)) -> list[Row]:

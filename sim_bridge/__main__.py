@@ -110,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         timing = {"wall_seconds": round(time.perf_counter() - wall_start, 3),
                   # from step 0, without the peer wait
                   "loop_wall_seconds": round(time.perf_counter() - loop_start, 3),
+                  # of it, waiting for the controller's commands (lockstep; what the prefetch did not hide)
+                  "command_wait_seconds": round(runner.command_wait_s, 3),
                   # the same span on the wall clock, where the runs of a fleet are put side by side
                   "loop_start_unix_s": round(loop_start_unix, 3), "loop_end_unix_s": round(time.time(), 3)}  # fmt: skip
         timing["video"] = video.close() if video is not None else None

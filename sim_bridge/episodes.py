@@ -46,6 +46,7 @@ class EpisodeRunner:
         # measuring a soak does not itself grow the resident memory it measures
         self.step_times = step_times
         self.steps_done = 0
+        self.command_wait_s = 0.0  # lockstep: time spent waiting for commands, after the work that overlaps them
         self._controller_lost_seen = 0
 
     def fly_episode(self, episode: int, seed: int) -> tuple[EpisodeMetrics, int]:
@@ -76,8 +77,11 @@ class EpisodeRunner:
                 cmd, applied_step, missed_step = self._realtime_command(episode, k, deadline, applied_step)
                 waited = math.nan
             else:
+                wait_start = time.perf_counter()
                 cmd = node.wait_command(episode, k, cfg.network.lockstep_timeout_s)
-                waited = time.perf_counter() - step_start
+                arrived = time.perf_counter()
+                self.command_wait_s += arrived - wait_start
+                waited = arrived - step_start
                 sleep_until(deadline)
                 missed_step = False
             missed += missed_step

@@ -213,6 +213,9 @@ def print_summary(s: dict) -> None:
         v = s.get(key)
         return "-" if v is None else format(v, spec)
 
+    def ratio(num: str, den: str, spec: str) -> str:
+        return format(s[num] / s[den], spec) if s.get(num) is not None and s.get(den) else "-"
+
     rows = [
         ("controller", str(s.get("controller"))),
         ("episodes x steps", f"{s.get('episodes')} x {s.get('steps', 0) // max(s.get('episodes') or 1, 1)}"),
@@ -226,8 +229,11 @@ def print_summary(s: dict) -> None:
         ("mean zoom", f("zoom_mean", ".0f")),
         ("fallback steps / watchdog trips / faults",
          f"{f('fallback_steps', 'd')} / {f('watchdog_trips', 'd')} / {f('controller_faults', 'd')}"),
-        ("sim / wall (s)", f"{f('sim_seconds', '.1f')} / {f('wall_seconds', '.2f')}"),
-        ("real-time factor", f"{s['sim_seconds'] / s['wall_seconds']:.0f}x" if s.get("wall_seconds") else "-"),
+        ("sim / episodes' wall / whole run (s)",
+         f"{f('sim_seconds', '.1f')} / {f('loop_wall_seconds', '.2f')} / {f('wall_seconds', '.2f')}"),
+        ("real-time factor, episodes / whole run", f"{ratio('sim_seconds', 'loop_wall_seconds', '.1f')}x / "
+                                                   f"{ratio('sim_seconds', 'wall_seconds', '.0f')}x"),
+        ("waiting for the controller (% of the episodes)", ratio("command_wait_seconds", "loop_wall_seconds", ".1%")),
     ]
     width = max(len(k) for k, _ in rows)
     print("-" * (width + 24))

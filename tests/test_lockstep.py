@@ -39,12 +39,17 @@ def _run_pair(tmp: Path, name: str, sim_extra: list[str] = (), fw_extra: list[st
 def test_same_seed_same_trajectory_full_speed_paced_and_slow_controller(tmp_path):
     full, summary = _run_pair(tmp_path, "full")
     paced, _ = _run_pair(tmp_path, "paced", sim_extra=["--rtf", "40"])
-    slow, _ = _run_pair(tmp_path, "slow", fw_extra=["--inject-delay-ms", "4"])
+    slow, slow_summary = _run_pair(tmp_path, "slow", fw_extra=["--inject-delay-ms", "4"])
     assert len(full) == 1 + 2 * STEPS
     assert full == paced  # bit-identical: every column as written
     assert full == slow
     assert summary["episodes"] == 2 and summary["steps"] == 2 * STEPS
     assert summary["commands_missed"] == 0
+    # the time spent waiting for commands is part of the episodes' time, and a controller 4 ms slower per step
+    # (longer than the simulator's work that overlaps the decision) makes the simulator wait longer
+    for s in (summary, slow_summary):
+        assert 0.0 <= s["command_wait_seconds"] <= s["loop_wall_seconds"]
+    assert slow_summary["command_wait_seconds"] > summary["command_wait_seconds"]
 
 
 def test_missing_controller_is_a_clear_error(tmp_path):
