@@ -10,6 +10,7 @@ CONFIG_PATH = REPO_ROOT / "config" / "kurl.toml"
 MODELS_DIR = REPO_ROOT / "models"
 REPORTS_DIR = REPO_ROOT / "reports"
 RUNS_DIR = REPO_ROOT / "runs"
+CACHE_DIR = RUNS_DIR / "cache"  # derived data any process may rebuild (sim_bridge.array_cache)
 CHECKPOINTS_DIR = MODELS_DIR / "checkpoints"
 
 # the committed policies, by the controller name that flies them

@@ -35,6 +35,7 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import CameraConfig, KurlConfig, TargetConfig
+from sim_bridge.array_cache import cached_arrays, entry_key
 
 KOSCHMIEDER = 3.912  # ln(1/0.02): the visibility is the range at which contrast falls to 2 %
 NOISE_TILE_PX = 1024
@@ -160,9 +161,10 @@ class GroundTexture:
     padded: tuple[np.ndarray, ...]  # each level with TEXTURE_MARGIN texels of its own wrap-around on every side
 
     @classmethod
-    def from_values(cls, values: np.ndarray, texel_m: float, scale: float, angle_rad: float,
-                    offset_texels: tuple[float, float]) -> GroundTexture:
-        levels = [np.clip(np.rint(values / scale), 0, 255).astype(np.uint8)]
+    def from_level(cls, level0: np.ndarray, texel_m: float, scale: float, angle_rad: float,
+                   offset_texels: tuple[float, float]) -> GroundTexture:
+        """The texture of a quantised tile (`quantised`), its mipmap built here."""
+        levels = [level0]
         while levels[-1].shape[0] > 4:  # (4 texels: the coarsest level, a near-uniform average)
             levels.append(cv2.resize(levels[-1], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
         c, s = math.cos(angle_rad) / texel_m, math.sin(angle_rad) / texel_m
@@ -180,6 +182,11 @@ class GroundTexture:
         return cls(texel_m, tiles, scale, angle_rad, offset_texels, tuple(to_texel), padded)
 
 
+def quantised(values: np.ndarray, scale: float) -> np.ndarray:
+    """A layer's values as its uint8 texels (value = texel · scale)."""
+    return np.clip(np.rint(values / scale), 0, 255).astype(np.uint8)
+
+
 def _textures(rc: RenderConfig) -> tuple[GroundTexture, GroundTexture]:
     """(macro: sand albedo with patches and tracks; micro: multiplicative grain, ripples and shrubs), built once per
     scene: configurations that differ only in optics or sensor (a binned readout) share them."""
@@ -192,21 +199,31 @@ def _scene_of(rc: RenderConfig) -> RenderConfig:
     return dataclasses.replace(rc, exposure_s=0.0, optics_sigma_px=0.0, read_noise_dn=0.0, shot_noise_dn_per_dn=0.0)
 
 
+_MACRO_SCALE, _MICRO_SCALE = 1.0 / 255.0, 2.0 / 255.0
+
+
 @lru_cache(maxsize=2)
 def _scene_textures(rc: RenderConfig) -> tuple[GroundTexture, GroundTexture]:
+    key = entry_key(repr(rc), (_texture_tiles, _periodic_noise, quantised))
+    tiles = cached_arrays("scene-textures", key, lambda: _texture_tiles(rc))
+    macro = GroundTexture.from_level(tiles["macro"], rc.macro_texel_m, _MACRO_SCALE, 0.3, (17.3, 5.1))
+    micro = GroundTexture.from_level(tiles["micro"], rc.micro_texel_m, _MICRO_SCALE, 1.1, (901.7, 2333.3))
+    return macro, micro
+
+
+def _texture_tiles(rc: RenderConfig) -> dict[str, np.ndarray]:
+    """The two layers' level-0 texels (the random fields: the costly part, cached on disk by sim_bridge.array_cache)."""
     rng = np.random.default_rng(rc.texture_seed)
     n, t = rc.macro_tile_px, rc.macro_texel_m
     sand = 1.0 + sum(a * _periodic_noise(rng, n, t, size) for size, a in rc.macro_octaves)
     albedo = rc.sand_albedo * sand
     track = np.clip(1.0 - np.abs(_periodic_noise(rng, n, t, rc.track_feature_m)) / rc.track_half_width, 0.0, 1.0)
     albedo += (rc.track_albedo - albedo) * track
-    macro = GroundTexture.from_values(albedo, t, 1.0 / 255.0, 0.3, (17.3, 5.1))
     n, t = rc.micro_tile_px, rc.micro_texel_m
     grain = 1.0 + sum(a * _periodic_noise(rng, n, t, size) for size, a in rc.micro_octaves)
     cover = np.clip((_periodic_noise(rng, n, t, rc.shrub_feature_m) - rc.shrub_threshold) * 3.0, 0.0, 1.0)
     factor = grain * (1.0 - cover) + cover * (rc.shrub_albedo / rc.sand_albedo)
-    micro = GroundTexture.from_values(factor, t, 2.0 / 255.0, 1.1, (901.7, 2333.3))
-    return macro, micro
+    return {"macro": quantised(albedo, _MACRO_SCALE), "micro": quantised(factor, _MICRO_SCALE)}
 
 
 # -- geometry of the frame ---------------------------------------------------------------------------------------
