@@ -10,6 +10,7 @@ import argparse
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,9 @@ def rtf_of(args: argparse.Namespace) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bound_without_vibration and not args.bound:
+        print("sim: --bound-without-vibration is a variant of --bound", file=sys.stderr)
+        return 2
     try:
         cfg, zenoh_extra = settings_from_args(args)
     except (ConfigError, SecurityError, ValueError) as exc:
@@ -86,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     autopilot = _autopilot_link(cfg, sim.uav)
     step_times = np.full((args.episodes * cfg.time.episode_steps, 2), np.nan) if args.step_times else None
     runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times, video,
-                           truth_pointing if args.bound else None)
+                           partial(truth_pointing, knows_vibration=not args.bound_without_vibration) if args.bound
+                           else None)  # fmt: skip
     wall_start = loop_start = time.perf_counter()
     loop_start_unix = time.time()
     # The first frame pays one-time initialisation (the recognizer's, ~1 s): spend it before step 0, while the
@@ -190,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bound", action="store_true",
                    help="no controller: the simulator points at the true target and zooms in fully (the truth-fed "
                         "limit of the tracking figures, for comparison; never a method)")
+    p.add_argument("--bound-without-vibration", action="store_true",
+                   help="with --bound: point at the true target as the gimbal's encoders see it, without the camera "
+                        "vibration they miss (what a controller that knew the target exactly could do)")
     p.add_argument("--video", default=None, metavar="FILE.mp4",
                    help="write the camera's video with the tracker's overlay (H.264; needs the video extra)")
     p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=2,

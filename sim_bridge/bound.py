@@ -34,7 +34,8 @@ def bound_setpoint(gimbal: np.ndarray, pitch_deg: np.ndarray, yaw_deg: np.ndarra
     return out
 
 
-def truth_pointing(sim: Simulator) -> np.ndarray:
-    """The setpoint [4] of the bound for the full simulator's next period."""
-    pitch, yaw = sim.next_line_of_sight()
+def truth_pointing(sim: Simulator, knows_vibration: bool = True) -> np.ndarray:
+    """The setpoint [4] of the bound for the full simulator's next period; without `knows_vibration`, the line of sight
+    as the encoders see it (the vibration left in: the bound of a controller that knew only the target exactly)."""
+    pitch, yaw = sim.next_line_of_sight(knows_vibration)
     return bound_setpoint(sim.truth.gimbal_state[None], np.array([pitch]), np.array([yaw]), sim.cfg)[0]

@@ -188,13 +188,16 @@ class Simulator:
         self.truth = self._observe(uav)
         return self.truth
 
-    def next_line_of_sight(self) -> tuple[float, float]:
+    def next_line_of_sight(self, knows_vibration: bool = True) -> tuple[float, float]:
         """(pitch_deg, yaw_deg) that put the true target's centre (half its height up) on the optical axis at the next
-        frame, the vibration the encoders do not see taken out: the truth-fed bound points with it (sim_bridge.bound)."""
+        frame, the vibration the encoders do not see taken out (unless not `knows_vibration`): the truth-fed bound
+        points with it (sim_bridge.bound)."""
         self.prefetch()
         cam_pos = self._camera_pos(self._pending_uav)
         centre = self.vehicle.pos[0] - np.array([0.0, 0.0, 0.5 * self.camera.rc.vehicle_height_m])
         pitch, yaw = geo.look_angles((centre - cam_pos)[None])
+        if not knows_vibration:
+            return float(pitch[0]), float(geo.wrap_deg(yaw[0]))
         return float(pitch[0] - self._vib[0, 0]), float(geo.wrap_deg(yaw[0] - self._vib[0, 1]))
 
     # -- sensing -------------------------------------------------------------------------------------------------

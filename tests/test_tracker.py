@@ -228,3 +228,21 @@ def test_the_truth_fed_bound_keeps_the_true_target_centred_at_full_zoom(tmp_path
     assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)  # it zoomed in at the lens's rate
     # pointing at the truth, through the plant's lag: the target's image centre stays within a few pixels at 400x
     assert np.median(cle[60:]) < 10.0 and truth.tracked
+
+
+def test_the_bound_without_the_vibration_points_as_the_encoders_see(tmp_path) -> None:
+    """Without the vibration it does not know, the bound's line of sight is the clairvoyant one plus the vibration;
+    without a `uav` disturbance the two are the same."""
+    from sim_bridge.bound import truth_pointing
+
+    for disturbance, differs in (("none", False), ("uav", True)):
+        sim = Simulator(CFG.with_overrides(target={"disturbance": disturbance}), output_dir=tmp_path)
+        truth = sim.reset(seed=4)
+        gaps = []
+        for _ in range(30):
+            knows, blind = sim.next_line_of_sight(True), sim.next_line_of_sight(False)
+            gaps.append(blind[0] - knows[0])
+            assert blind[0] - knows[0] == pytest.approx(sim._vib[0, 0], abs=1e-9)
+            truth = sim.step(truth_pointing(sim, knows_vibration=False))
+        assert (max(map(abs, gaps)) > 0.01) == differs
+    assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)
