@@ -68,6 +68,12 @@ def hfov_deg(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
     return np.degrees(2.0 * np.arctan(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref / z))
 
 
+def hfov_deg_of_one(zoom: float, cam: CameraConfig) -> float:
+    """hfov_deg of one zoom, as a float: the same numpy functions on a 0-d value, not math's (libm's atan is not
+    numpy's to the last bit), without the array conversions."""
+    return float(np.degrees(2.0 * np.arctan(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref / zoom)))
+
+
 def focal_px(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
     """Focal length in pixels (square pixels): (w/2) / tan(HFOV/2), linear in zoom."""
     z = np.asarray(zoom, dtype=np.float64)

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from kurl_msgs.config import CameraConfig, GimbalConfig, KurlConfig
-from kurl_msgs.geometry import hfov_deg, wrap_180, wrap_deg
+from kurl_msgs.geometry import hfov_deg, hfov_deg_of_one, wrap_180, wrap_deg
 
 OBS_NAMES = ("x_over_w", "y_over_h", "zoom_over_zmax", "area_over_wh", "visible")
 OBS_DIM = len(OBS_NAMES)
@@ -174,6 +175,23 @@ class PolicyInputs:
     prior_tracking: np.ndarray | None = None  # [N] bool: it points with a track (not holding)
 
 
+Setpoint = tuple[float, float, float, float]  # pitch_deg, yaw_deg, roll_deg, zoom
+
+
+class PolicyInputsOfOne(NamedTuple):
+    """PolicyInputs of one camera, as Python scalars (build_observation_of_one)."""
+
+    x_px: float
+    y_px: float
+    area_px: float
+    reported: bool
+    gimbal: Setpoint  # measured
+    tracker_state: int = 0
+    frames_since_detection: int = 0
+    prior_setpoint: Setpoint | None = None
+    prior_tracking: bool = False
+
+
 PAPER = PolicyLayout("kurl-paper-v1", OBS_NAMES, ACTION_AXES, ((-2.0, -1.0, 0.0, 1.0, 2.0),) * 4, "measured")
 # residual levels: pitch and yaw in fractions of the horizontal field of view (0.01 of it is ~10 px), zoom as ln z
 _ANGLE_RESIDUALS = (-0.04, -0.01, 0.0, 0.01, 0.04)
@@ -199,6 +217,7 @@ FOV_STEPS = PolicyLayout("kurl_plus-ablation-fov-steps-v1", (*OBS_NAMES, *_TRACK
 KALMAN_RESIDUAL_PAPER_OBS = PolicyLayout("kurl_plus-ablation-residual-paper-obs-v1", (*OBS_NAMES, *_PRIOR_COLUMNS),
                                          _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
 LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL, FOV_STEPS, KALMAN_RESIDUAL_PAPER_OBS)}
+_TRACKER_SET, _PRIOR_SET = frozenset(_TRACKER_COLUMNS), frozenset(_PRIOR_COLUMNS)  # build_observation_of_one asks often
 
 
 def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraConfig) -> np.ndarray:
@@ -226,6 +245,32 @@ def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraCon
     return obs
 
 
+def build_observation_of_one(layout: PolicyLayout, inputs: PolicyInputsOfOne, cam: CameraConfig) -> tuple[float, ...]:
+    """build_observation's row for one camera, as floats (the float32 cast is the caller's); for the onboard
+    controller, where numpy's cost per call is many times the arithmetic. The same operations in the same order on
+    Python floats, numpy's own arctan and log on 0-d values (libm's differ in the last bit), so the float32 row is the
+    batched one bit for bit (tests/test_decision_scalar_path.py)."""
+    x = inputs
+    pitch, yaw, _, zoom = x.gimbal
+    paper = observation_of_one(x.x_px, x.y_px, x.area_px, x.reported, zoom, cam)
+    names = layout.obs_names
+    if names == OBS_NAMES:
+        return paper
+    columns = dict(zip(OBS_NAMES, paper))
+    if not _TRACKER_SET.isdisjoint(names):
+        for value, name in enumerate(_TRACKER_COLUMNS[:3], start=1):  # TRACKING, COASTING, SEARCHING
+            columns[name] = float(x.tracker_state == value)
+        columns["frames_since_detection"] = min(x.frames_since_detection / FRAMES_SCALE, 1.0)
+    if not _PRIOR_SET.isdisjoint(names):
+        prior_pitch, prior_yaw, _, prior_zoom = x.prior_setpoint
+        fov = hfov_deg_of_one(zoom, cam)
+        columns["prior_pitch_over_hfov"] = (prior_pitch - pitch) / fov
+        columns["prior_yaw_over_hfov"] = wrap_180(prior_yaw - yaw) / fov
+        columns["prior_log_zoom_ratio"] = float(np.log(prior_zoom / zoom))
+        columns["prior_tracking"] = float(x.prior_tracking)
+    return tuple(map(columns.__getitem__, names))
+
+
 def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.ndarray, prior: np.ndarray | None,
                     cfg: KurlConfig) -> np.ndarray:
     """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits): steps
@@ -240,6 +285,20 @@ def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.nda
     out[:, 1] += values[:, 1] * fov
     out[:, 3] *= np.exp(values[:, 2])
     return out
+
+
+def action_setpoint_of_one(layout: PolicyLayout, action_idx: tuple[int, ...], gimbal: Setpoint, prior: Setpoint | None,
+                           cfg: KurlConfig) -> Setpoint:
+    """action_setpoint for one camera, as floats: the same operations in the same order, numpy's own exp on a 0-d
+    value (bit for bit the batched result, tests/test_decision_scalar_path.py)."""
+    if layout.steps == "paper":
+        d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action_idx, gimbal[3], cfg)
+        return gimbal[0] + d_pitch, gimbal[1] + d_yaw, gimbal[2] + d_roll, gimbal[3] + d_zoom
+    fov = hfov_deg_of_one(gimbal[3], cfg.camera)
+    (pitch_levels, yaw_levels, zoom_levels), (i_pitch, i_yaw, i_zoom) = layout.levels, action_idx
+    pitch, yaw, roll, zoom = prior if layout.prior == "kalman" else gimbal
+    return (pitch + pitch_levels[i_pitch] * fov, yaw + yaw_levels[i_yaw] * fov, roll,
+            zoom * float(np.exp(zoom_levels[i_zoom])))  # fmt: skip
 
 
 def layout_of(metadata: dict[str, str]) -> PolicyLayout:

@@ -40,14 +40,13 @@ from kurl_msgs.layout import (
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
     PAPER,
-    PolicyInputs,
+    PolicyInputsOfOne,
     PolicyLayout,
-    action_increment_of_one,
-    action_setpoint,
-    build_observation,
+    Setpoint,
+    action_setpoint_of_one,
+    build_observation_of_one,
     contract_metadata,
     layout_of,
-    observation_of_one,
 )
 from kurl_msgs.wire import CameraState, ControllerId, UavState
 
@@ -196,6 +195,12 @@ def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlCon
     return np.clip(np.round(units), -half, half)
 
 
+def _floats(setpoint: np.ndarray) -> Setpoint:
+    """A decision's setpoint [4] as Python floats (the float64 values the batched layout functions would read)."""
+    pitch, yaw, roll, zoom = np.asarray(setpoint, dtype=np.float64).tolist()
+    return pitch, yaw, roll, zoom
+
+
 class OnnxPolicyController:
     """The KURL policy on board, with the Kalman controller as its fallback for non-finite outputs."""
 
@@ -233,44 +238,76 @@ class OnnxPolicyController:
         self.fallback_active = False  # the last step was commanded by the fallback
         self.last_fallback_reason = ""
         self.inference_time_s = 0.0  # wall time of the last sess.run (latency is measured, dynamics never are)
-        self._hold = tuple(int(i) for i in self.layout.hold_index)
-        self.last_logits = np.zeros((self.layout.heads, self.layout.n_levels), dtype=np.float32)
-        self.last_action = np.array(self._hold)  # level indices of the last policy step
+        self._hold = self.layout.hold_index  # the level index of "no change" per head
+        heads, levels = self.layout.heads, self.layout.n_levels
+        self.last_logits = np.zeros((heads, levels), dtype=np.float32)
+        self.last_action = self._hold.copy()  # level indices of the last policy step
         self._frames_since_detection = 0  # the residual layout observes it
-        self._h = np.zeros(self.hidden_shape, dtype=np.float32)
-        self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
         self._probe()
+        # The model reads and writes preallocated buffers (IOBinding): no feeds, no output arrays per step. Its outputs
+        # go to one row [logits | h_out], so one finiteness check covers both, and there are two rows: a run reads the
+        # recurrent state from the row of the last accepted run and writes the other, so a rejected output never
+        # replaces the state.
+        self._n_logits = heads * levels
+        self._obs = np.zeros((1, self.layout.obs_dim), dtype=np.float32)
+        self._prev_action = np.zeros((1, heads), dtype=np.float32)
+        self._outputs = np.zeros((2, self._n_logits + math.prod(self.hidden_shape)), dtype=np.float32)
+        self._bindings = [self._bind(row) for row in (0, 1)]
+        self._state_row = 0  # the row that holds the recurrent state
 
     @property
     def session_description(self) -> str:
-        return describe_session(self._session)
+        return f"{describe_session(self._session)}, inputs and outputs in preallocated buffers (IOBinding)"
 
     def _probe(self) -> None:
         """One step on zeros, to catch a model that loads but cannot run or returns other shapes."""
+        heads, levels = self.layout.heads, self.layout.n_levels
+        feeds = {ONNX_INPUT_OBS: np.zeros((1, self.layout.obs_dim), dtype=np.float32),
+                 ONNX_INPUT_PREV_ACTION: np.zeros((1, heads), dtype=np.float32),
+                 ONNX_INPUT_HIDDEN: np.zeros(self.hidden_shape, dtype=np.float32)}  # fmt: skip
         try:
-            logits, h_out = self._run(np.zeros((1, self.layout.obs_dim), dtype=np.float32))
+            logits, h_out = self._session.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN], feeds)
         except Exception as exc:
             raise ModelError(f"policy {self.model_path} fails on a probe step: {exc}") from exc
-        heads, levels = self.layout.heads, self.layout.n_levels
         if logits.shape != (1, heads, levels) or h_out.shape != self.hidden_shape:
             raise ModelError(
                 f"policy {self.model_path} returns logits {list(logits.shape)} and h_out {list(h_out.shape)}, "
                 f"the contract wants [1, {heads}, {levels}] and {list(self.hidden_shape)}"
             )
 
-    def _run(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        feeds = {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: self._prev_action, ONNX_INPUT_HIDDEN: self._h}
+    def _hidden(self, row: int) -> np.ndarray:
+        """The recurrent state in output row `row`, as the model's h [layers, 1, hidden] (a view)."""
+        return self._outputs[row, self._n_logits :].reshape(self.hidden_shape)
+
+    def _bind(self, row: int) -> ort.IOBinding:
+        """The binding of a run that writes output row `row`, reading the recurrent state from the other row."""
+        binding = self._session.io_binding()
+        binding.bind_cpu_input(ONNX_INPUT_OBS, self._obs)
+        binding.bind_cpu_input(ONNX_INPUT_PREV_ACTION, self._prev_action)
+        binding.bind_cpu_input(ONNX_INPUT_HIDDEN, self._hidden(1 - row))
+        logits = self._outputs[row, : self._n_logits]
+        binding.bind_output(ONNX_OUTPUT_LOGITS, "cpu", 0, np.float32, (1, self.layout.heads, self.layout.n_levels),
+                            logits.ctypes.data)  # fmt: skip
+        hidden = self._hidden(row)
+        binding.bind_output(ONNX_OUTPUT_HIDDEN, "cpu", 0, np.float32, self.hidden_shape, hidden.ctypes.data)
+        return binding
+
+    def _run(self, observation: tuple[float, ...]) -> np.ndarray:
+        """One model step on an observation row, the previous action and the recurrent state: the output row it wrote,
+        [logits | h_out] flat (its state becomes the current one when the step accepts it)."""
+        row = 1 - self._state_row
+        self._obs[0] = observation
         start = time.perf_counter()
         try:
-            logits, h_out = self._session.run([ONNX_OUTPUT_LOGITS, ONNX_OUTPUT_HIDDEN], feeds)
+            self._session.run_with_iobinding(self._bindings[row])
         finally:
             self.inference_time_s = time.perf_counter() - start
-        return logits, h_out
+        return self._outputs[row]
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
-        self._h = np.zeros(self.hidden_shape, dtype=np.float32)
-        self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
-        self.last_action = np.array(self._hold)
+        self._outputs[...] = 0.0
+        self._prev_action[...] = 0.0
+        self.last_action = self._hold.copy()
         self._frames_since_detection = 0
         self.fallback_active = False
         self.fallback.reset(camera_state, uav_state)
@@ -279,47 +316,42 @@ class OnnxPolicyController:
         """The policy's input [1, obs_dim] for this frame (`prior`: the Kalman-PID's decision, for the residual
         layout)."""
         c = camera_state
-        if self.layout is PAPER:
-            row = observation_of_one(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), c.zoom,
-                                     self.cfg.camera)  # fmt: skip
-            return np.array([row], dtype=np.float32)
-        inputs = PolicyInputs(
-            offset_px=c.target_offset_px[None], area_px=np.array([c.target_area_px]), reported=np.array([c.target_valid]),
-            gimbal=c.gimbal[None], tracker_state=np.array([c.tracker_state]),
-            frames_since_detection=np.array([self._frames_since_detection]),
-            prior_setpoint=None if prior is None else np.asarray(prior.setpoint, dtype=np.float64)[None],
-            prior_tracking=np.array([self.fallback.mode != "none"]),
-        )  # fmt: skip
-        return build_observation(self.layout, inputs, self.cfg.camera)
+        gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
+        row = self._observation_row(c, gimbal, None if prior is None else _floats(prior.setpoint))
+        return np.array([row], dtype=np.float32)
+
+    def _observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None) -> tuple[float, ...]:
+        """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
+        times the arithmetic."""
+        inputs = PolicyInputsOfOne(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), gimbal,
+                                   c.tracker_state, self._frames_since_detection, prior_setpoint,
+                                   self.fallback.mode != "none")  # fmt: skip
+        return build_observation_of_one(self.layout, inputs, self.cfg.camera)
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         # The fallback must know the target's track the moment it is needed, so it watches every frame.
         self.fallback.observe(camera_state, uav_state)
         c = camera_state
-        self._frames_since_detection = 0 if c.target_valid else self._frames_since_detection + 1
+        self._frames_since_detection = 0 if target_seen(c) else self._frames_since_detection + 1
         # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
         prior = self.fallback.command(c, uav_state) if self.layout.prior == "kalman" else None
+        gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
+        prior_setpoint = None if prior is None else _floats(prior.setpoint)
         try:
-            logits, h_out = self._run(self.observation(c, prior))
-            finite = bool(np.isfinite(logits).all() and np.isfinite(h_out).all())
+            outputs = self._run(self._observation_row(c, gimbal, prior_setpoint))
+            finite = bool(np.isfinite(outputs).all())
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
             finite, reason = False, f"policy run failed: {exc}"
         if finite:
             self.fallback_active = False
-            self.last_logits = logits[0]
-            # argmax of every head (the first of equal maxima, as np.argmax), on floats: a row per head
-            action = tuple(row.index(max(row)) for row in self.last_logits.tolist())
-            self.last_action = np.array(action)
-            self._h = h_out.astype(np.float32, copy=False)
-            self._prev_action = np.array([[a - h for a, h in zip(action, self._hold)]], dtype=np.float32)
-            if self.layout.steps == "paper":  # the paper's increments on the measured gimbal
-                d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action, c.zoom, self.cfg)
-                setpoint = np.array([c.pitch_deg + d_pitch, c.yaw_deg + d_yaw, c.roll_deg + d_roll, c.zoom + d_zoom])
-            else:
-                prior_setpoint = None if prior is None else np.asarray(prior.setpoint, dtype=np.float64)[None]
-                setpoint = action_setpoint(self.layout, np.array([action]), c.gimbal[None], prior_setpoint, self.cfg)[0]
-            return Decision(setpoint, tracking_state(c), centre_location_error(c))
+            self._state_row = 1 - self._state_row  # its h_out is the next run's h_in
+            self.last_logits = outputs[: self._n_logits].reshape(self.layout.heads, self.layout.n_levels).copy()
+            self.last_action = self.last_logits.argmax(axis=1)  # per head, the first of equal maxima
+            action = tuple(self.last_action.tolist())
+            self._prev_action[0] = self.last_action - self._hold
+            setpoint = action_setpoint_of_one(self.layout, action, gimbal, prior_setpoint, self.cfg)
+            return Decision(np.array(setpoint), tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.
         self.fallbacks += 1
@@ -328,11 +360,11 @@ class OnnxPolicyController:
             self.fallback.reset_pointing(c)
         self.fallback_active = True
         if prior is not None:  # the prior is the fallback's own command: the policy's memory is told "no residual"
-            self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
+            self._prev_action[...] = 0.0
             return prior
         decision = self.fallback.command(c, uav_state)
         if self.layout.steps == "paper":
-            self._prev_action = increments_as_actions(c.gimbal, decision.setpoint, self.cfg).astype(np.float32)[None]
+            self._prev_action[0] = increments_as_actions(c.gimbal, decision.setpoint, self.cfg)
         else:  # steps in fractions of the view: the memory is told "no step" (the camera state shows the move)
-            self._prev_action = np.zeros((1, self.layout.heads), dtype=np.float32)
+            self._prev_action[...] = 0.0
         return decision
