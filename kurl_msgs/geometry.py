@@ -273,10 +273,18 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     in float64, everything after it in float32 (errors ~1e-3 px at 400x, far below a pixel).
     Returns (offset_px [N, 2] float32, area_px [N] float32, visible [N]).
     """
+    rel = (target_pos - camera_pos).astype(np.float32)
+    return target_in_image_rel_f32(rel, target_heading_rad, pointing_deg, zoom, focal_per_zoom, half_w, half_h)
+
+
+def target_in_image_rel_f32(rel: np.ndarray, target_heading_rad: np.ndarray, pointing_deg: np.ndarray,
+                            zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """target_in_image_f32 from the target's position relative to the camera, `rel` [N, 3] float32 (for a caller
+    that needs it too)."""
     f32 = np.float32
     rad = np.radians(pointing_deg.astype(f32))
     c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
-    rel = (target_pos - camera_pos).astype(f32)
     dx, dy, dz = rel[:, 0], rel[:, 1], rel[:, 2]
     px = c1[0] * dx + c1[1] * dy + c1[2] * dz
     py = c2[0] * dx + c2[1] * dy + c2[2] * dz
@@ -284,7 +292,7 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     f = (focal_per_zoom * zoom).astype(f32)
     min_depth = f32(MIN_DEPTH_M)
     inv = f / np.maximum(pz, min_depth)
-    offset = np.empty((2, target_pos.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
+    offset = np.empty((2, rel.shape[0]), dtype=f32).T  # [N, 2] with contiguous columns
     offset[:, 0] = px * inv
     offset[:, 1] = py * inv
     visible = (pz > min_depth) & (np.abs(offset[:, 0]) <= half_w) & (np.abs(offset[:, 1]) <= half_h)

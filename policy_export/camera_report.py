@@ -74,41 +74,39 @@ class CameraReports:
         self.scene_latent[idx] = self.rng.standard_normal(len(self.rows[idx]))
 
     def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
-              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
+              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, rel: np.ndarray,
               heading: np.ndarray) -> Report:
         """One frame of environments `idx`: the gimbal's encoder states [k, 4], the vehicle's true image (centroid
         [k, 2], four-point area [k]), the signal loss [k], the camera's position [k, 3] and true pointing [k, 3]
-        (vibration included), the vehicle's position [k, 3] and heading [k] (rad)."""
-        k = lost.shape[0]
-        report = Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
-                        np.zeros(k, dtype=bool))
-        rows = self.rows[idx]
-        if lost.any():
-            self.tracker.no_frame(rows[lost])
-            self.gate_valid[rows[lost]] = False
-        framed = np.flatnonzero(~lost)
-        if framed.size == 0:
-            return report
-        if framed.size == k:  # the usual case: every environment has a frame (no copies)
-            sub, local = idx, slice(None)
-        else:
-            sub, local = rows[framed], framed
-        self._read(sub, local, gimbal[local], offset[local], area[local], cam_pos[local], pointing[local],
-                   target_pos[local], heading[local], report)
-        return report
+        (vibration included), the vehicle's position relative to the camera [k, 3] float32 and its heading [k]
+        (rad)."""
+        if lost.all():  # no video anywhere: every track misses the frame
+            k = lost.shape[0]
+            rows = self.rows[idx]
+            self.tracker.no_frame(rows)
+            self.gate_valid[rows] = False
+            return Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
+                          np.zeros(k, dtype=bool))
+        # every row is read, the ones without video as frames with nothing in them: a few wasted rows cost less than
+        # gathering the others (a training batch has some environment in a loss window at almost every step)
+        return self._read(idx, gimbal, offset, area, cam_pos, pointing, rel, heading,
+                          np.flatnonzero(lost) if lost.any() else None)
 
-    def _read(self, sub: np.ndarray | slice, local: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray,
-              area: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, target_pos: np.ndarray,
-              heading: np.ndarray, report: Report) -> None:
-        """The frames of tracks `sub` (rows `local` of `report`) that have video. The vehicle's report is computed
-        for every row and picked where it was found (cheaper than gathering the rows)."""
+    def _read(self, sub: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
+              cam_pos: np.ndarray, pointing: np.ndarray, rel: np.ndarray, heading: np.ndarray,
+              lost: np.ndarray | None) -> Report:
+        """The frames of tracks `sub`; the rows `lost` (indices; None: none) got no video: their tracks read nothing
+        and miss the frame (as TrackerModel.no_frame). The vehicle's report is computed for every row and picked
+        where it was found (cheaper than gathering the rows)."""
         tracker, det, cfg = self.tracker, self.detection, self.cfg
+        k = gimbal.shape[0]
         axes = geo.camera_axes_f32(gimbal)  # the encoders' pointing: the prediction's and the update's
         centroid, front, sigma_px, length, expected_area = tracker.predict(sub, gimbal, axes)
         gate, binning, valid = tracker.gate(sub, centroid, front, sigma_px, length)
-        self.gate[sub] = gate
+        if lost is not None:
+            valid[lost] = False
+        _put_rows(self.gate, sub, gate, lost)  # a frame without video keeps the last gate
         self.gate_valid[sub] = valid
-        rel = (target_pos - cam_pos).astype(np.float32)
         slant = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2)
         residual = self.residual[sub]
         view = view_terms(rel, heading)
@@ -116,15 +114,15 @@ class CameraReports:
         vehicle_area = det.area(area, binning, view, ~np.isnan(length), residual[:, 0])
         vehicle_box = det.box(np.sqrt(vehicle_area * np.float32(2.5)), binning, view)
         px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
-        centre = det.centroid(offset, px_per_m, np.zeros((offset.shape[0], 2), np.float32))
+        centre = det.centroid(offset, px_per_m, None)
         features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, centre, vehicle_box,
                                       tracker.focal_per_zoom, self.half, cfg.target.length_m)
         p_vehicle, p_other = det.outcome_probabilities(features)
         p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
-        u = self._outcome_draw(sub, gimbal.shape[0])
+        u = self._outcome_draw(sub, k, lost)
         vehicle = u < p_vehicle
         other = valid & ~vehicle & (u < p_vehicle + p_other)
-        other_px = np.zeros((gimbal.shape[0], 2))
+        out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
         holds = self.holds_other[sub]
         fresh = other
         if holds.any():  # a track on something else keeps it while it is in the gate and found again
@@ -133,37 +131,48 @@ class CameraReports:
                                          gate[h])
             keep = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
             kept = h[keep]
-            vehicle[kept], other[kept], other_px[kept] = False, True, seen[keep]
+            vehicle[kept], other[kept], out_centroid[kept] = False, True, seen[keep]
             fresh = other.copy()
             fresh[kept] = False
-        if fresh.any():  # something else in the gate took the track: a point of the gate, a ground object
-            f = np.flatnonzero(fresh)
+        f = np.flatnonzero(fresh)
+        if f.size:  # something else in the gate took the track: a point of the gate, a ground object
             pixel = self.rng.uniform(gate[f, :2], gate[f, 2:]) - np.array(self.half)
-            other_px[f] = pixel
+            out_centroid[f] = pixel
             self.other_pos[self.rows[sub][f]] = self._ground_points(pixel, cam_pos[f], pointing[f], gimbal[f, 3])
-        self.holds_other[sub] = np.where(vehicle, False, holds | other)
-        out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
-        if other.any():
-            out_centroid[other] = other_px[other]
+        self.holds_other[sub] = (holds | other) & ~vehicle
         out_area = np.where(vehicle, vehicle_area, np.where(np.isnan(expected_area), area, expected_area))
         seen_any = vehicle | other
         # the box the next gate is sized by: the vehicle's blob's, or (something else) the track's own shape
         box = vehicle_box
-        if other.any():
-            out_length = np.sqrt(out_area[other] * np.float32(2.5))
-            box[other] = out_length[:, None] * np.c_[tracker.box_ratio_x[sub], tracker.box_ratio_y[sub]][other]
+        o = np.flatnonzero(other)
+        if o.size:
+            out_length = np.sqrt(out_area[o] * np.float32(2.5))
+            box[o, 0] = out_length * tracker.box_ratio_x[sub][o]
+            box[o, 1] = out_length * tracker.box_ratio_y[sub][o]
         tracker.update(sub, seen_any, out_centroid, out_area, gimbal, axes, box_px=box)
-        report.reported[local], report.tracked[local] = seen_any, vehicle
-        report.centroid[local] = out_centroid
-        report.area[local] = np.where(seen_any, out_area, 0.0)
+        if lost is not None:
+            out_centroid[lost] = 0.0  # nothing reported without video
+        return Report(seen_any, out_centroid, np.where(seen_any, out_area, np.float32(0.0)), vehicle)
 
-    def _outcome_draw(self, sub: np.ndarray | slice, k: int) -> np.ndarray:
+    def _outcome_draw(self, sub: np.ndarray | slice, k: int, lost: np.ndarray | None = None) -> np.ndarray:
         """u [k], uniform on (0, 1) for each frame, shared by a scene's frames as the detection model's persistence
-        says (module docstring)."""
+        says (module docstring). The rows `lost` (indices) have no frame: they draw nothing and keep their scene
+        latent (their u is meaningless)."""
         rho, memory = self.detection.persistence_rho, self.scene_memory
-        eta = memory * self.scene_latent[sub] + np.sqrt(1.0 - memory * memory) * self.rng.standard_normal(k)
-        self.scene_latent[sub] = eta
-        return _normal_cdf(np.sqrt(rho) * eta + np.sqrt(1.0 - rho) * self.rng.standard_normal(k))
+        if lost is None:
+            scene, shot = self.rng.standard_normal(k), None
+        else:  # the framed rows' draws, in the same order as if only they were drawn for
+            framed = np.ones(k, dtype=bool)
+            framed[lost] = False
+            scene, shot = np.zeros(k), np.zeros(k)
+            scene[framed] = self.rng.standard_normal(k - lost.size)
+        eta = memory * self.scene_latent[sub] + np.sqrt(1.0 - memory * memory) * scene
+        _put_rows(self.scene_latent, sub, eta, lost)
+        if shot is None:
+            shot = self.rng.standard_normal(k)
+        else:
+            shot[framed] = self.rng.standard_normal(k - lost.size)
+        return _normal_cdf(np.sqrt(rho) * eta + np.sqrt(1.0 - rho) * shot)
 
     def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,6 +192,20 @@ class CameraReports:
         down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
         t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
+
+
+def _put_rows(array: np.ndarray, sub: np.ndarray | slice, values: np.ndarray, keep: np.ndarray | None) -> None:
+    """array[sub] = values, except that the rows `keep` (indices into `sub`; None: none) keep their own."""
+    if keep is None:
+        array[sub] = values
+    elif isinstance(sub, slice):  # few rows to keep: save and restore them rather than masking every row
+        view = array[sub]
+        kept = view[keep]
+        view[...] = values
+        view[keep] = kept
+    else:
+        rows = np.delete(sub, keep)
+        array[rows] = np.delete(values, keep, axis=0)
 
 
 def _normal_cdf(x: np.ndarray) -> np.ndarray:

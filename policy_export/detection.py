@@ -292,7 +292,7 @@ def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cos 2a, sin 2a, ln sin e) [N] float32 of the vehicle's aspect a (its heading from the bearing the camera sees it
     at) and the elevation e the camera sees it from (its NED position relative to the camera [N, 3])."""
-    rel = target_from_camera.astype(np.float32)
+    rel = np.asarray(target_from_camera, dtype=np.float32)
     horizontal = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2)
     inv = 1.0 / np.maximum(horizontal, np.float32(1e-6))
     cb, sb = rel[:, 0] * inv, rel[:, 1] * inv  # the bearing's cosine and sine
@@ -402,12 +402,15 @@ class ReportModel:
         reported = self.area(area_px, binning, terms, known, np.zeros(area_px.shape[0], np.float32))
         return self.box(np.sqrt(2.5 * reported).astype(np.float32), binning, terms)
 
-    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray | None) -> np.ndarray:
         """The centroid [N, 2] the tracker reports of the vehicle, from the geometric one; `residual` [N, 2] standard
-        normal, the scene's own."""
+        normal, the scene's own (None: zero, the blob's expected centre)."""
         out = np.empty((2, centroid_px.shape[0]), dtype=np.float32).T
         for axis in (0, 1):
-            shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
+            if residual is None:  # offset + σ·0, as one float64 number rather than an array of it
+                shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * 0.0
+            else:
+                shift = self.centroid_offset_m[axis] + self.centroid_sigma_m[axis] * residual[:, axis]
             out[:, axis] = centroid_px[:, axis] + px_per_m * shift
         return out
 

@@ -112,8 +112,8 @@ class TrackerModel:
         fits = (one + (pixels > budget) + two * (pixels > budget * (two * two))
                 + four * (pixels > budget * (four * four))).astype(np.float32)
         binning = np.minimum(fits, coarsest)
-        over = pixels > budget * binning * binning
-        if over.any():  # shrink to the budget at that binning
+        over = np.flatnonzero(pixels > budget * binning * binning)
+        if over.size:  # shrink to the budget at that binning
             half = 0.5 * np.sqrt(budget[over]) * binning[over]
             shrunk = _clipped(cx[over], cy[over], half, half, w, h)
             for edge, values in zip((x0, y0, x1, y1), shrunk):
@@ -186,7 +186,8 @@ def _wrap(angle_deg: np.ndarray) -> np.ndarray:
 def _put(array: np.ndarray, idx: np.ndarray | slice, where: np.ndarray, values: np.ndarray | float) -> None:
     """array[idx][where] = values[where], in place (a slice is a view: no gather or scatter)."""
     if isinstance(idx, slice):
-        np.copyto(array[idx], values, where=where, casting="unsafe")
+        # putmask is ~3x faster than copyto(where=); it casts only safely, so round to the array's type first
+        np.putmask(array[idx], where, np.asarray(values).astype(array.dtype, copy=False))
     else:
         array[idx] = np.where(where, values, array[idx])
 

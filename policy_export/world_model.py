@@ -254,12 +254,13 @@ class WorldModel(VectorEnv):
         self.t = np.zeros(n, dtype=np.int64)
         # loss windows [N, W]: the fixed one, then the random ones; -1 where a window is unused
         windows = 1 + sc.random_loss_windows
-        self.loss_start = np.full((n, windows), -1, dtype=np.int64)
-        self.loss_end = np.full((n, windows), -1, dtype=np.int64)
-        # the windows as a per-step table [N, steps + 1]: one gather per step instead of 2·W comparisons
-        self._lost_table = np.zeros((n, cfg.time.episode_steps + 1), dtype=bool)
-        self._steps = np.arange(cfg.time.episode_steps + 1)
-        self._rows = np.arange(n)
+        # stored window-major (contiguous rows for the per-step comparisons); loss_start, loss_end are [N, W] views
+        self._loss_start_w = np.full((windows, n), -1, dtype=np.int64)
+        self._loss_end_w = np.full((windows, n), -1, dtype=np.int64)
+        self.loss_start, self.loss_end = self._loss_start_w.T, self._loss_end_w.T
+        # the windows this scenario can open (the fixed one only with a protocol, the random ones with a probability)
+        fixed = sc.loss_start >= 0 and sc.loss_steps > 0
+        self._open_windows = ([0] if fixed else []) + (list(range(1, windows)) if sc.random_loss_prob > 0 else [])
         # the camera's tracker and what it holds, with the sensor's own random stream (the world's stays the same)
         self.reports = CameraReports(n, cfg, self.detection, np.random.default_rng([seed, _SENSOR_STREAM]))
         self.tracker = self.reports.tracker
@@ -313,11 +314,7 @@ class WorldModel(VectorEnv):
             start[:, 1:] = np.where(drawn, rng.integers(lo, hi + 1, (k, windows - 1)), -1)
             length[:, 1:] = rng.integers(sc.random_loss_steps[0], sc.random_loss_steps[1] + 1, (k, windows - 1))
         self.loss_start[idx] = start
-        self.loss_end[idx] = end = np.where(start >= 0, start + length, -1)
-        lost = np.zeros((k, self._steps.size), dtype=bool)
-        for w in range(windows):  # one window at a time: an any() over a short last axis is ~8x slower
-            lost |= (self._steps >= start[:, w:w + 1]) & (self._steps < end[:, w:w + 1])
-        self._lost_table[idx] = lost
+        self.loss_end[idx] = np.where(start >= 0, start + length, -1)
         # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
         pitch, yaw = geo.look_angles(self.target_pos[idx] - self._camera_pos(idx))
         if sc.aim_error_deg > 0:
@@ -369,9 +366,12 @@ class WorldModel(VectorEnv):
         pointing = gimbal[:, :3] + self.vib[idx]
         cam_pos = self._camera_pos(idx)
         target_pos = self.target_pos[idx]
+        rel = target_pos - cam_pos
+        rel32 = rel.T.astype(np.float32).T  # [k, 3] with contiguous columns
         if self.geometry == "fast":
-            offset, area, visible = geo.target_in_image_f32(target_pos, self.target_heading[idx], cam_pos, pointing,
-                                                   gimbal[:, 3], self._focal_per_zoom, self._half_w, self._half_h)
+            offset, area, visible = geo.target_in_image_rel_f32(rel32, self.target_heading[idx], pointing,
+                                                                gimbal[:, 3], self._focal_per_zoom, self._half_w,
+                                                                self._half_h)
         else:
             cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
             offset, area, visible = geo.target_in_image(target_pos, self.target_heading[idx], cam_pos, cam_to_world,
@@ -381,14 +381,16 @@ class WorldModel(VectorEnv):
             seen = visible & ~lost
             report = Report(seen, offset, area, seen)
         else:
-            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, target_pos,
+            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, rel32,
                                         self.target_heading[idx])
         frame = _Frame(None if isinstance(idx, slice) else idx, offset, area, visible, lost, report)
         frame.p = self._recognition(target_pos, gimbal, visible, report.tracked, idx)
         if self.detection is not None:  # the centre of the target's image: the blob's mean offset from the centroid
-            px_per_m = self._focal_per_zoom * gimbal[:, 3] / np.linalg.norm(target_pos - cam_pos, axis=1)
-            centre = offset + px_per_m[:, None] * self.detection.centroid_offset_m
-            frame.cle = np.hypot(centre[:, 0], centre[:, 1])
+            # np.linalg.norm(rel, axis=1) sums in this order, ~8x slower
+            slant = np.sqrt((rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]) + rel[:, 2] * rel[:, 2])
+            px_per_m = self._focal_per_zoom * gimbal[:, 3] / slant
+            shift = self.detection.centroid_offset_m
+            frame.cle = np.hypot(offset[:, 0] + px_per_m * shift[0], offset[:, 1] + px_per_m * shift[1])
         else:
             frame.cle = np.hypot(offset[:, 0], offset[:, 1])
         return frame
@@ -402,8 +404,12 @@ class WorldModel(VectorEnv):
         return np.where(tracked, self.srm(features), 0.0)
 
     def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """Whether the signal is lost at each environment's current step."""
-        return self._lost_table[self._rows[idx], self.t[idx]]
+        """Whether the signal is lost at each environment's current step (inside one of its loss windows)."""
+        t = self.t[idx]
+        lost = np.zeros(t.shape[0], dtype=bool)
+        for w in self._open_windows:
+            lost |= (t >= self._loss_start_w[w, idx]) & (t < self._loss_end_w[w, idx])
+        return lost
 
     def _true_observation(self, frame: _Frame, zoom: np.ndarray) -> np.ndarray:
         """kurl_msgs.layout.make_observation of the true image [k, 5] float32 (a perfect tracker's report, for a
