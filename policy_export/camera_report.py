@@ -178,8 +178,8 @@ class CameraReports:
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ground points [h, 3] in the image (px from its centre) and whether they lie in the gates [h, 4]."""
         rel = (points - cam_pos).astype(np.float32)
-        camera = np.c_[pointing, zoom]
-        offset, front = geo.world_pixel_f32((rel[:, 0], rel[:, 1], rel[:, 2]), camera, self.tracker.focal_per_zoom)
+        offset, front = geo.world_pixel_f32((rel[:, 0], rel[:, 1], rel[:, 2]), _camera(pointing, zoom),
+                                            self.tracker.focal_per_zoom)
         x, y = offset[:, 0] + self.half[0], offset[:, 1] + self.half[1]
         inside = front & (x >= gate[:, 0]) & (x < gate[:, 2]) & (y >= gate[:, 1]) & (y < gate[:, 3])
         return offset, inside
@@ -187,11 +187,18 @@ class CameraReports:
     def _ground_points(self, pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray
                        ) -> np.ndarray:
         """The ground points [f, 3] seen at pixel offsets [f, 2] (one far down the ray where it misses the ground)."""
-        dx, dy, dz = (d.astype(np.float64) for d in geo.pixel_direction_f32(pixel, np.c_[pointing, zoom],
+        dx, dy, dz = (d.astype(np.float64) for d in geo.pixel_direction_f32(pixel, _camera(pointing, zoom),
                                                                            self.tracker.focal_per_zoom))
         down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
         t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
+
+
+def _camera(pointing: np.ndarray, zoom: np.ndarray) -> np.ndarray:
+    """np.c_[pointing, zoom] [k, 4] (pitch, yaw, roll, zoom), without np.c_'s per-call cost."""
+    camera = np.empty((zoom.shape[0], 4))
+    camera[:, :3], camera[:, 3] = pointing, zoom
+    return camera
 
 
 def _put_rows(array: np.ndarray, sub: np.ndarray | slice, values: np.ndarray, keep: np.ndarray | None) -> None:
@@ -210,8 +217,21 @@ def _put_rows(array: np.ndarray, sub: np.ndarray | slice, values: np.ndarray, ke
 
 def _normal_cdf(x: np.ndarray) -> np.ndarray:
     """Φ(x) [N] (Abramowitz and Stegun 7.1.26 for erf: |error| < 1.5e-7), numpy has no erf."""
-    z = np.abs(x) * (1.0 / np.sqrt(2.0))
-    t = 1.0 / (1.0 + 0.3275911 * z)
-    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
-    erf = 1.0 - poly * np.exp(-z * z)
-    return 0.5 * (1.0 + np.where(x >= 0.0, erf, -erf))
+    # in place, in the order of t·(a1 + t·(a2 + t·(a3 + t·(a4 + t·a5)))) and 1 − poly·e^(−z²)
+    z = np.abs(x)
+    z *= 1.0 / np.sqrt(2.0)
+    t = np.multiply(z, 0.3275911)
+    t += 1.0
+    np.divide(1.0, t, out=t)
+    poly = t * 1.061405429
+    for a in (-1.453152027, 1.421413741, -0.284496736, 0.254829592):
+        poly += a
+        poly *= t
+    np.multiply(z, z, out=z)
+    np.negative(z, out=z)
+    poly *= np.exp(z, out=z)
+    erf = np.subtract(1.0, poly, out=poly)
+    out = np.where(x >= 0.0, erf, -erf)
+    out += 1.0
+    out *= 0.5
+    return out

@@ -76,24 +76,30 @@ def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.
     and height of the vehicle's blob as the tracker would measure it (ReportModel.centroid without the scene's
     residual, ReportModel.box)."""
     f32 = np.float32
+
+    def as32(a: np.ndarray) -> np.ndarray:  # no copy of what is float32 already
+        return np.asarray(a, dtype=f32)
+
     out = np.empty((len(FEATURE_NAMES), zoom.shape[0]), dtype=f32).T  # feature-major underneath: the network's layout
-    length = (f32(focal_per_zoom * length_m) * zoom.astype(f32)) / slant_range_m.astype(f32)
-    b = binning.astype(f32)
-    x0, y0, x1, y1 = (gate[:, i].astype(f32) for i in range(4))
+    columns = [out[:, i] for i in range(len(FEATURE_NAMES))]  # contiguous: the logarithms write into them
+    length = (f32(focal_per_zoom * length_m) * as32(zoom)) / as32(slant_range_m)
+    b = as32(binning)
+    x0, y0, x1, y1 = (as32(gate[:, i]) for i in range(4))
     b2 = b * b
-    out[:, 0] = np.log(length / b)
-    out[:, 1] = np.log(np.maximum(area_px.astype(f32), f32(MIN_AREA_PX)) / b2)
-    out[:, 2] = np.log(np.maximum((x1 - x0) * (y1 - y0) / b2, f32(1.0)))
+    np.log(length / b, out=columns[0])
+    np.log(np.maximum(as32(area_px), f32(MIN_AREA_PX)) / b2, out=columns[1])
+    np.log(np.maximum((x1 - x0) * (y1 - y0) / b2, f32(1.0)), out=columns[2])
     known = ~np.isnan(predicted_length_px)
-    out[:, 3] = known
-    out[:, 4] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
-    x = centroid_px[:, 0].astype(f32) + f32(half_size_px[0])
-    y = centroid_px[:, 1].astype(f32) + f32(half_size_px[1])
+    columns[3][...] = known
+    columns[4][...] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length),
+                               f32(0.0))
+    x = as32(centroid_px[:, 0]) + f32(half_size_px[0])
+    y = as32(centroid_px[:, 1]) + f32(half_size_px[1])
     inside_x, inside_y = np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y)
     inv = f32(1.0) / length
-    out[:, 5] = np.clip(np.minimum(inside_x, inside_y) * inv, -MARGIN_CLIP, MARGIN_CLIP)
-    half_w, half_h = f32(0.5) * box_px[:, 0].astype(f32), f32(0.5) * box_px[:, 1].astype(f32)
-    out[:, 6] = np.clip(np.minimum(inside_x - half_w, inside_y - half_h) * inv, -MARGIN_CLIP, MARGIN_CLIP)
+    np.clip(np.minimum(inside_x, inside_y) * inv, -MARGIN_CLIP, MARGIN_CLIP, out=columns[5])
+    half_w, half_h = f32(0.5) * as32(box_px[:, 0]), f32(0.5) * as32(box_px[:, 1])
+    np.clip(np.minimum(inside_x - half_w, inside_y - half_h) * inv, -MARGIN_CLIP, MARGIN_CLIP, out=columns[6])
     return out
 
 
@@ -283,9 +289,13 @@ def _box_basis(length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarra
     turns its long side across or along the image, the elevation foreshortens it), the blur and the binning's
     whole pixels (a small blob's box is wider than its length)."""
     cos2a, sin2a, ln_sin_elevation = view
-    length = np.maximum(length_px, 1e-3).astype(np.float32)
-    return np.stack([np.ones_like(length), cos2a, sin2a, ln_sin_elevation, 1.0 / length,
-                     np.log(binning).astype(np.float32)], axis=0)  # fmt: skip
+    length = np.maximum(length_px, 1e-3).astype(np.float32, copy=False)
+    terms = np.empty((BOX_TERMS, length.shape[0]), dtype=np.result_type(length, cos2a, sin2a, ln_sin_elevation))
+    terms[0] = 1.0
+    terms[1], terms[2], terms[3] = cos2a, sin2a, ln_sin_elevation
+    terms[4] = 1.0 / length
+    terms[5] = np.log(binning).astype(np.float32, copy=False)
+    return terms
 
 
 def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
@@ -372,19 +382,23 @@ class ReportModel:
         self.hold_coef = self.report["hold_coef"]
         self.box_coef = self.report.get("box_coef", np.zeros((2, BOX_TERMS)))
         self.persistence_rho = float(self.report.get("persistence_rho", 0.0))  # fit_persistence
+        self._area_coef32 = self.area_coef.astype(np.float32)
+        self._area_sigma32 = self.area_sigma.astype(np.float32)
+        self._box_coef32 = self.box_coef.astype(np.float32)
 
     def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
              known: np.ndarray, residual: np.ndarray) -> np.ndarray:
         """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
         (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
         track (module docstring). _area_basis's terms, summed without building them."""
-        c = self.area_coef.astype(np.float32)
-        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32)
-        ln_b = np.log(binning).astype(np.float32)
+        c = self._area_coef32
+        ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32, copy=False)
+        ln_b = np.log(binning).astype(np.float32, copy=False)
         k = known.astype(np.float32)
         cos2a, sin2a, ln_sin_elevation = view
         ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
-        ln += c[7] * ln_sin_elevation + c[8] * k + self.area_sigma.astype(np.float32)[known.astype(np.intp)] * residual
+        sigma = np.where(known, self._area_sigma32[1], self._area_sigma32[0])  # a new track's or a measured one's
+        ln += c[7] * ln_sin_elevation + c[8] * k + sigma * residual
         return np.exp(ln)
 
     def box(self, length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -392,7 +406,7 @@ class ReportModel:
         """The width and height [N, 2] of the box of the blob the tracker measures, for a reported length [N]
         (√(2.5·area)) at that binning and view (view_terms): what the tracker's next gate is sized by."""
         terms = _box_basis(length_px, binning, view)
-        return (length_px[:, None] * np.exp(self.box_coef.astype(np.float32) @ terms).T).astype(np.float32)
+        return (length_px[:, None] * np.exp(self._box_coef32 @ terms).T).astype(np.float32, copy=False)
 
     def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray
                      ) -> np.ndarray:

@@ -54,6 +54,11 @@ class TrackerModel:
         self.misses = np.zeros(n, dtype=np.int64)
         self.frames = np.zeros(n, dtype=np.int64)  # frames since the last update
         self.state = np.full(n, int(TrackerState.IDLE), dtype=np.int64)
+        self._prediction: tuple | None = None  # (idx, frames, pitch, yaw) of the last `predict`
+        # the gate's coarsest binning by the target's length: sizes from which each binning keeps min_target_px
+        # (float32, as the lengths are compared)
+        self._size_steps = np.array([b * self.cfg.min_target_px for b in BINNINGS[1:]], dtype=np.float32)
+        self._binnings = np.array(BINNINGS, dtype=np.float32)
 
     def designate(self, idx: np.ndarray | slice, gimbal: np.ndarray) -> None:
         """New tracks at the image centre of cameras `gimbal` [k, 4] (the operator's box; size unknown)."""
@@ -68,6 +73,7 @@ class TrackerModel:
         self.zoom[idx] = gimbal[:, 3]
         self.misses[idx] = self.frames[idx] = 0
         self.state[idx] = int(TrackerState.COASTING)
+        self._prediction = None
 
     # -- one frame ---------------------------------------------------------------------------------------------
     def predict(self, idx: np.ndarray | slice, gimbal: np.ndarray, axes: geo.Axes | None = None
@@ -79,6 +85,7 @@ class TrackerModel:
         frames = self.frames[idx].astype(np.float32)
         pitch = self.pitch[idx] + self.pitch_rate[idx] * frames
         yaw = self.yaw[idx] + self.yaw_rate[idx] * frames
+        self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
         centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
         c = self.cfg
         sigma = np.maximum(self.sigma_pitch[idx], self.sigma_yaw[idx])
@@ -103,9 +110,8 @@ class TrackerModel:
         x0, y0, x1, y1 = _clipped(cx, cy, half_x, half_y, w, h)
         # the coarsest binning that keeps the target min_target_px long (1 while its size is unknown) ...
         one, two, four = BINNINGS[:3]  # 1, 2, 4, 8: each step a factor two
-        coarsest = (one + (size >= two * c.min_target_px) + two * (size >= four * c.min_target_px)
-                    + four * (size >= BINNINGS[3] * c.min_target_px)).astype(np.float32)
-        budget = np.where(self.state[idx] == TrackerState.SEARCHING, np.float32(c.search_pixel_budget),
+        coarsest = self._binnings[np.searchsorted(self._size_steps, size, side="right")]
+        budget = np.where(self.state[idx] == _SEARCHING, np.float32(c.search_pixel_budget),
                           np.float32(c.pixel_budget))
         # ... and no finer than the budget allows: the finest binning whose pixels fit, else that coarsest one
         pixels = (x1 - x0) * (y1 - y0)
@@ -122,8 +128,10 @@ class TrackerModel:
         gate = np.empty((4, size.shape[0]), dtype=np.float32).T  # [k, 4] with contiguous columns
         inv = np.float32(1.0) / binning
         # whole binned pixels that cover the gate
-        gate[:, 0], gate[:, 1] = np.floor(x0 * inv) * binning, np.floor(y0 * inv) * binning
-        gate[:, 2], gate[:, 3] = np.ceil(x1 * inv) * binning, np.ceil(y1 * inv) * binning
+        for column, edge, rounding in ((0, x0, np.floor), (1, y0, np.floor), (2, x1, np.ceil), (3, y1, np.ceil)):
+            out = gate[:, column]
+            rounding(np.multiply(edge, inv, out=out), out=out)
+            out *= binning
         return gate, binning, valid
 
     def update(self, idx: np.ndarray | slice, detected: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray,
@@ -133,21 +141,29 @@ class TrackerModel:
         the track; elsewhere the frame is a miss."""
         c = self.cfg
         pitch_m, yaw_m = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom, axes)
-        frames = self.frames[idx].astype(np.float32)
+        prediction, self._prediction = self._prediction, None
+        if prediction is not None and prediction[0] is idx:  # the tracks `predict` has just predicted
+            frames, predictions = prediction[1], prediction[2:]
+        else:
+            frames, predictions = self.frames[idx].astype(np.float32), (None, None)
+        per_frame = np.maximum(frames, np.float32(1.0))
         misses = self.misses[idx]
         searched = misses > c.coast_frames  # re-acquired after a search: the old prediction says little
-        for angle, rate, sigma, measured, wrap in ((self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, False),
-                                                   (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, True)):
+        any_searched = searched.any()
+        alpha, beta, memory = np.float32(c.alpha), np.float32(c.beta), np.float32(c.innovation_memory)
+        for angle, rate, sigma, measured, predicted, wrap in (
+                (self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, predictions[0], False),
+                (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predictions[1], True)):
             old_rate, old_sigma = rate[idx], sigma[idx]
-            predicted = angle[idx] + old_rate * frames
+            if predicted is None:
+                predicted = angle[idx] + old_rate * frames
             innovation = measured - predicted
             if wrap:
                 innovation = _wrap(innovation)
-            new_angle = predicted + np.float32(c.alpha) * innovation
-            new_rate = old_rate + np.float32(c.beta) * innovation / np.maximum(frames, np.float32(1.0))
-            memory = np.float32(c.innovation_memory)
+            new_angle = predicted + alpha * innovation
+            new_rate = old_rate + beta * innovation / per_frame
             new_sigma = np.sqrt((1 - memory) * old_sigma * old_sigma + memory * innovation * innovation)
-            if searched.any():
+            if any_searched:
                 new_angle = np.where(searched, predicted + innovation, new_angle)
                 new_rate = np.where(searched, old_rate, new_rate)
                 new_sigma = np.where(searched, np.maximum(old_sigma, np.abs(innovation)), new_sigma)
@@ -171,10 +187,14 @@ class TrackerModel:
 
     def no_frame(self, idx: np.ndarray) -> None:
         """Tracks `idx` (indices) got no frame (the signal is lost): a frame that counts as a miss."""
+        self._prediction = None
         self.frames[idx] += 1
         self.misses[idx] += 1
         self.state[idx] = np.where(self.misses[idx] <= self.cfg.coast_frames, int(TrackerState.COASTING),
                                    int(TrackerState.SEARCHING))
+
+
+_SEARCHING = int(TrackerState.SEARCHING)  # a plain int: numpy compares with an IntEnum member ~3x slower
 
 
 def _wrap(angle_deg: np.ndarray) -> np.ndarray:

@@ -250,6 +250,7 @@ class WorldModel(VectorEnv):
         self.uav_pos = np.zeros((n, 3))
         self.uav_att = np.zeros((n, 3))  # roll, pitch, yaw rad
         self.gimbal = np.zeros((n, 4))
+        self._env_rows = np.arange(n)
         self.vib = np.zeros((n, 3))
         self.t = np.zeros(n, dtype=np.int64)
         # loss windows [N, W]: the fixed one, then the random ones; -1 where a window is unused
@@ -398,10 +399,21 @@ class WorldModel(VectorEnv):
     def _recognition(self, target_pos: np.ndarray, gimbal: np.ndarray, visible: np.ndarray, tracked: np.ndarray,
                      idx: np.ndarray | slice) -> np.ndarray:
         """The SRM's p where the tracker has the target (p̄ is computed on its blob), else 0."""
+        k = visible.shape[0]
         if self.srm is None:
-            return np.zeros(visible.shape[0])
-        features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
-        return np.where(tracked, self.srm(features), 0.0)
+            return np.zeros(k)
+        # evaluated on the tracked rows only (a third of them at the start of training); at least two of them: a
+        # batch of one runs the network's products as matrix-vector ones, which round differently
+        rows = np.flatnonzero(tracked)
+        if rows.size < min(2, k):
+            rows = np.sort(np.r_[rows, [i for i in range(min(3, k)) if i not in rows][:min(2, k) - rows.size]])
+        env_rows = self._env_rows[idx][rows]
+        features = srm_features(self.uav_pos[env_rows], target_pos[rows], gimbal[rows, 0], gimbal[rows, 3],
+                                visible[rows])
+        p = self.srm(features)
+        out = np.zeros(k, dtype=np.result_type(p, 0.0))
+        out[rows] = np.where(tracked[rows], p, 0.0)
+        return out
 
     def _lost(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Whether the signal is lost at each environment's current step (inside one of its loss windows)."""
