@@ -246,6 +246,9 @@ class WorldModel(VectorEnv):
         self._mirrored = False  # any clockwise UAV: skip the mirroring when there is none
         self.target_pos = np.zeros((n, 3))
         self.target_vel = np.zeros((n, 3))
+        for sl, vehicles in self._groups:  # the vehicles move in place: their states live in these rows (no gather)
+            self.target_pos[sl], self.target_vel[sl] = vehicles.pos, vehicles.vel
+            vehicles.pos, vehicles.vel = self.target_pos[sl], self.target_vel[sl]
         self.target_heading = np.zeros(n)
         self.uav_pos = np.zeros((n, 3))
         self.uav_att = np.zeros((n, 3))  # roll, pitch, yaw rad
@@ -334,13 +337,15 @@ class WorldModel(VectorEnv):
             vibration.reset(mask[sl])
         self.vib[idx] = 0.0
         self.t[idx] = 0
-        self._r_buffer[:, idx] = 0.0
-        self._r_sum[idx] = 0.0
+        self._r_sum[idx] = 0.0  # (the reward buffer keeps the last episode's: step() reads it only once it is this one's)
 
     def _gather_targets(self) -> None:
         for sl, vehicles in self._groups:
-            self.target_pos[sl] = vehicles.pos
-            self.target_vel[sl] = vehicles.vel
+            # positions and velocities are views of these rows (_build); copied only if a vehicle replaced its array
+            if vehicles.pos.base is not self.target_pos:
+                self.target_pos[sl] = vehicles.pos
+            if vehicles.vel.base is not self.target_vel:
+                self.target_vel[sl] = vehicles.vel
             self.target_heading[sl] = vehicles.heading_rad
 
     def _gather_uavs(self) -> None:
@@ -479,7 +484,10 @@ class WorldModel(VectorEnv):
         # the paper's reward: r_k on the tracker's blob, r_v on the true image (module docstring); its running sum
         true_obs = self._true_observation(frame, self.gimbal[:, 3])
         reward = tracking_reward(true_obs, frame.p, self._m, self._n)
-        self._r_sum += reward - self._r_buffer[self._slot]
+        # the reward that leaves the window: none while the episode is no longer than the window (the slot then still
+        # holds an earlier episode's; zeroing every reset's column instead costs more than this)
+        window = self._r_buffer.shape[0]
+        self._r_sum += reward - np.where(self.t > window, self._r_buffer[self._slot], 0.0)
         self._r_buffer[self._slot] = reward
         self._slot = (self._slot + 1) % self._r_buffer.shape[0]
         terminated = (self._r_sum < cfg.reward.terminate_below) if self.early_termination else np.zeros(n, dtype=bool)
