@@ -96,8 +96,8 @@ class CameraReports:
               cam_pos: np.ndarray, pointing: np.ndarray, rel: np.ndarray, heading: np.ndarray,
               lost: np.ndarray | None) -> Report:
         """The frames of tracks `sub`; the rows `lost` (indices; None: none) got no video: their tracks read nothing
-        and miss the frame (as TrackerModel.no_frame). The vehicle's report is computed for every row and picked
-        where it was found (cheaper than gathering the rows)."""
+        and miss the frame (as TrackerModel.no_frame). What the detector would find is computed where a gate is read
+        (the others find nothing), the report of the vehicle for every row and picked where it was found."""
         tracker, det, cfg = self.tracker, self.detection, self.cfg
         k = gimbal.shape[0]
         axes = geo.camera_axes_f32(gimbal)  # the encoders' pointing: the prediction's and the update's
@@ -109,16 +109,26 @@ class CameraReports:
         self.gate_valid[sub] = valid
         slant = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rel[:, 2] ** 2)
         residual = self.residual[sub]
-        view = view_terms(rel, heading)
-        # the vehicle's blob as the tracker would measure it: its area, and its box (what the gate must hold)
-        vehicle_area = det.area(area, binning, view, ~np.isnan(length), residual[:, 0])
-        vehicle_box = det.box(np.sqrt(vehicle_area * np.float32(2.5)), binning, view)
         px_per_m = (tracker.focal_per_zoom * gimbal[:, 3]) / slant
-        centre = det.centroid(offset, px_per_m, None)
-        features = detection_features(gimbal[:, 3], slant, area, length, gate, binning, centre, vehicle_box,
-                                      tracker.focal_per_zoom, self.half, cfg.target.length_m)
+        # where a gate is read: the vehicle's blob as the tracker would measure it (its area, and its box: what the
+        # gate must hold) and the detection model's features
+        r = product_rows(valid)
+        binning_r, area_r, length_r = binning[r], area[r], length[r]
+        view = view_terms(rel[r], heading[r])
+        vehicle_area_r = det.area(area_r, binning_r, view, ~np.isnan(length_r), residual[r, 0])
+        vehicle_box_r = det.box(np.sqrt(vehicle_area_r * np.float32(2.5)), binning_r, view)
+        centre = det.centroid(offset[r], px_per_m[r], None)
+        features_r = detection_features(gimbal[r, 3], slant[r], area_r, length_r, gate[r], binning_r, centre,
+                                        vehicle_box_r, tracker.focal_per_zoom, self.half, cfg.target.length_m)
+        # the network over every row (each row's output is its own; the products round as for the whole batch)
+        features = np.zeros((len(FEATURE_NAMES), k), dtype=np.float32).T
+        features[r] = features_r
         p_vehicle, p_other = det.outcome_probabilities(features)
-        p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
+        near = np.zeros(k, dtype=bool)
+        near[r] = features_r[:, MARGIN] > -GATE_REACH
+        p_vehicle = np.where(valid & near, p_vehicle, 0.0)
+        vehicle_area, vehicle_box = np.zeros(k, dtype=vehicle_area_r.dtype), np.zeros((k, 2), dtype=np.float32)
+        vehicle_area[r], vehicle_box[r] = vehicle_area_r, vehicle_box_r
         u = self._outcome_draw(sub, k, lost)
         vehicle = u < p_vehicle
         other = valid & ~vehicle & (u < p_vehicle + p_other)
@@ -192,6 +202,20 @@ class CameraReports:
         down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
         t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
+
+
+def product_rows(mask: np.ndarray) -> np.ndarray:
+    """The rows where `mask` [k] holds (indices), and another where that leaves one row of several: numpy runs a
+    matrix product over a batch of one as a matrix-vector product, which rounds differently from a column of a
+    larger batch. For the small products evaluated on such rows (the SRM's, the report model's box) every row of a
+    batch of two or more rounds as in any other batch (tests/test_world_model.py checks); the detection network's
+    does not (its kernel's column blocks depend on the batch), so it runs over every row."""
+    rows = np.flatnonzero(mask)
+    need = min(2, mask.shape[0])
+    if rows.size < need:
+        spare = [i for i in range(min(3, mask.shape[0])) if i not in rows]
+        rows = np.sort(np.r_[rows, spare[:need - rows.size]]).astype(np.intp)
+    return rows
 
 
 def _camera(pointing: np.ndarray, zoom: np.ndarray) -> np.ndarray:

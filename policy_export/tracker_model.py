@@ -58,6 +58,7 @@ class TrackerModel:
         # the gate's coarsest binning by the target's length: sizes from which each binning keeps min_target_px
         # (float32, as the lengths are compared)
         self._size_steps = np.array([b * self.cfg.min_target_px for b in BINNINGS[1:]], dtype=np.float32)
+        assert BINNINGS == (1, 2, 4, 8), "gate() counts the binning's steps of a factor two"
         self._binnings = np.array(BINNINGS, dtype=np.float32)
 
     def designate(self, idx: np.ndarray | slice, gimbal: np.ndarray) -> None:
@@ -109,14 +110,14 @@ class TrackerModel:
         cx, cy = centroid_px[:, 0] + w * np.float32(0.5), centroid_px[:, 1] + h * np.float32(0.5)
         x0, y0, x1, y1 = _clipped(cx, cy, half_x, half_y, w, h)
         # the coarsest binning that keeps the target min_target_px long (1 while its size is unknown) ...
-        one, two, four = BINNINGS[:3]  # 1, 2, 4, 8: each step a factor two
-        coarsest = self._binnings[np.searchsorted(self._size_steps, size, side="right")]
+        # (BINNINGS are 1, 2, 4, 8: the binning is BINNINGS[the number of steps passed])
+        steps = self._size_steps
+        coarsest = self._binnings.take(_count(size >= steps[0], size >= steps[1], size >= steps[2]))
         budget = np.where(self.state[idx] == _SEARCHING, np.float32(c.search_pixel_budget),
                           np.float32(c.pixel_budget))
         # ... and no finer than the budget allows: the finest binning whose pixels fit, else that coarsest one
         pixels = (x1 - x0) * (y1 - y0)
-        fits = (one + (pixels > budget) + two * (pixels > budget * (two * two))
-                + four * (pixels > budget * (four * four))).astype(np.float32)
+        fits = self._binnings.take(_count(pixels > budget, pixels > budget * 4, pixels > budget * 16))
         binning = np.minimum(fits, coarsest)
         over = np.flatnonzero(pixels > budget * binning * binning)
         if over.size:  # shrink to the budget at that binning
@@ -178,12 +179,15 @@ class TrackerModel:
             _put(self.box_ratio_x, idx, detected, box_px[:, 0] / safe)
             _put(self.box_ratio_y, idx, detected, box_px[:, 1] / safe)
         _put(self.zoom, idx, detected, gimbal[:, 3])
-        misses = np.where(detected, 0, misses + 1)
+        missed = ~detected
+        misses = (misses + 1) * missed  # integers: the products are where(detected, 0, misses + 1) exactly
         self.misses[idx] = misses
-        _put(self.frames, idx, detected, 0)
-        self.state[idx] = np.where(detected, int(TrackerState.TRACKING),
-                                   np.where(misses <= c.coast_frames, int(TrackerState.COASTING),
-                                            int(TrackerState.SEARCHING)))
+        if isinstance(idx, slice):
+            self.frames[idx] *= missed
+        else:
+            self.frames[idx] = self.frames[idx] * missed
+        # TRACKING where detected (its misses are 0), else COASTING while misses <= coast_frames, else SEARCHING
+        self.state[idx] = _STATES.take((misses <= c.coast_frames).view(np.int8) + detected.view(np.int8))
 
     def no_frame(self, idx: np.ndarray) -> None:
         """Tracks `idx` (indices) got no frame (the signal is lost): a frame that counts as a miss."""
@@ -195,6 +199,8 @@ class TrackerModel:
 
 
 _SEARCHING = int(TrackerState.SEARCHING)  # a plain int: numpy compares with an IntEnum member ~3x slower
+# the state after a frame by (misses <= coast_frames) + detected
+_STATES = np.array([TrackerState.SEARCHING, TrackerState.COASTING, TrackerState.TRACKING], dtype=np.int64)
 
 
 def _wrap(angle_deg: np.ndarray) -> np.ndarray:
@@ -216,5 +222,16 @@ def _clipped(cx: np.ndarray, cy: np.ndarray, half_x: np.ndarray, half_y: np.ndar
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The region floor(c - half) .. ceil(c + half) clipped to the image: (x0, y0, x1, y1), [k] each."""
     zero = np.float32(0.0)
-    return (np.maximum(np.floor(cx - half_x), zero), np.maximum(np.floor(cy - half_y), zero),
-            np.minimum(np.ceil(cx + half_x), w), np.minimum(np.ceil(cy + half_y), h))
+    x0, y0, x1, y1 = cx - half_x, cy - half_y, cx + half_x, cy + half_y
+    for edge, rounding, clip, limit in ((x0, np.floor, np.maximum, zero), (y0, np.floor, np.maximum, zero),
+                                        (x1, np.ceil, np.minimum, w), (y1, np.ceil, np.minimum, h)):
+        clip(rounding(edge, out=edge), limit, out=edge)
+    return x0, y0, x1, y1
+
+
+def _count(*conditions: np.ndarray) -> np.ndarray:
+    """How many of the boolean arrays hold, per element (int8)."""
+    total = conditions[0].view(np.int8).copy()
+    for condition in conditions[1:]:
+        total += condition.view(np.int8)
+    return total

@@ -77,7 +77,7 @@ from kurl_msgs import geometry as geo
 from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfig
 from kurl_msgs.layout import OBS_DIM, PAPER, PolicyLayout, apply_action, clamp_gimbal, tracking_reward
 from kurl_msgs.wire import TrackerState
-from policy_export.camera_report import CameraReports, Report
+from policy_export.camera_report import CameraReports, Report, product_rows
 from policy_export.setpoint_actions import SetpointActions
 from policy_export.srm import srm_features
 from sim_bridge.gimbal import CameraVibration
@@ -407,11 +407,7 @@ class WorldModel(VectorEnv):
         k = visible.shape[0]
         if self.srm is None:
             return np.zeros(k)
-        # evaluated on the tracked rows only (a third of them at the start of training); at least two of them: a
-        # batch of one runs the network's products as matrix-vector ones, which round differently
-        rows = np.flatnonzero(tracked)
-        if rows.size < min(2, k):
-            rows = np.sort(np.r_[rows, [i for i in range(min(3, k)) if i not in rows][:min(2, k) - rows.size]])
+        rows = product_rows(tracked)  # evaluated where the tracker has it (a third of the rows early in training)
         env_rows = self._env_rows[idx][rows]
         features = srm_features(self.uav_pos[env_rows], target_pos[rows], gimbal[rows, 0], gimbal[rows, 3],
                                 visible[rows])

@@ -407,3 +407,34 @@ def test_a_residual_policy_at_zero_flies_the_kalman_pid_of_the_onboard_loop(loss
     np.testing.assert_allclose(residual["cle_px"], firmware["cle_px"], atol=0.02)
     np.testing.assert_allclose(residual["zoom"], firmware["zoom"], rtol=1e-4)
     assert residual["tracked"].mean() > 0.5 and np.median(residual["zoom"][-1]) > 100  # it tracked and zoomed in
+
+
+def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more():
+    # the world model evaluates the SRM on the tracked rows and the report model's box where a gate is read
+    # (policy_export.camera_report.product_rows): each row must come out as it would in the whole batch
+    import torch
+
+    from policy_export.camera_report import product_rows
+    from policy_export.detection import ReportModel
+    from policy_export.srm import SrmNumpy, StateRecognitionModel, srm_features
+
+    torch.manual_seed(0)
+    srm = SrmNumpy.from_torch(StateRecognitionModel().eval())
+    rng = np.random.default_rng(0)
+    n = 700
+    features = srm_features(rng.uniform(-1500, 1500, (n, 3)) * [1, 1, 0] + [0, 0, -300],
+                            rng.uniform(-50, 50, (n, 3)) * [1, 1, 0], rng.uniform(-30, -5, n), rng.uniform(10, 400, n),
+                            rng.random(n) < 0.9)  # fmt: skip
+    report = ReportModel({"area_coef": np.zeros(10), "area_sigma": [0.1, 0.2], "centroid_offset_m": [0.0, 0.0],
+                          "centroid_sigma_m": [0.0, 0.0], "hold_coef": [0.0, 0.0],
+                          "box_coef": rng.normal(0.0, 0.5, (2, 6))})  # fmt: skip
+    length = rng.uniform(1.0, 60.0, n).astype(np.float32)
+    binning = rng.choice(np.array([1.0, 2.0, 4.0, 8.0], np.float32), n)
+    view = tuple(rng.normal(0.0, 1.0, n).astype(np.float32) for _ in range(3))
+    p, box = srm(features).copy(), report.box(length, binning, view)
+    for share in (0.0, 0.001, 0.3, 0.9, 1.0):
+        rows = product_rows(rng.random(n) < share)
+        assert rows.size >= 2
+        np.testing.assert_array_equal(srm(features[rows]), p[rows])
+        np.testing.assert_array_equal(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
+                                      box[rows])
