@@ -305,7 +305,7 @@ class WorldModel(VectorEnv):
         fleet.airspeed_mps[idx] = speed
         fleet.radius_m[idx] = radius
         fleet.reset(self.target_pos * self._mirror if self._mirrored else self.target_pos, mask)
-        self._gather_uavs()
+        self._gather_uavs(idx)  # only they moved
         # signal loss: the fixed protocol window, or a random one with the scenario's probability
         windows = self.loss_start.shape[1]
         start = np.full((k, windows), -1, dtype=np.int64)
@@ -348,9 +348,16 @@ class WorldModel(VectorEnv):
                 self.target_vel[sl] = vehicles.vel
             self.target_heading[sl] = vehicles.heading_rad
 
-    def _gather_uavs(self) -> None:
-        """The fleet's state, mirrored back to the world for clockwise orbits."""
-        fleet, sign = self.fleet, self._mirror[:, 1]
+    def _gather_uavs(self, idx: np.ndarray | None = None) -> None:
+        """The fleet's state, mirrored back to the world for clockwise orbits (of the UAVs `idx`; None: all)."""
+        fleet = self.fleet
+        if idx is not None:  # ±1 products: the same numbers as the copies and products below
+            self.uav_pos[idx] = fleet.pos[idx] * self._mirror[idx]
+            sign = self._mirror[idx, 1]
+            self.uav_att[idx, 0], self.uav_att[idx, 1] = fleet.roll_rad[idx] * sign, fleet.pitch_rad[idx]
+            self.uav_att[idx, 2] = fleet.yaw_rad[idx] * sign
+            return
+        sign = self._mirror[:, 1]
         self.uav_att[:, 1] = fleet.pitch_rad
         if self._mirrored:
             np.multiply(fleet.pos, self._mirror, out=self.uav_pos)
