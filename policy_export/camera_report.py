@@ -120,15 +120,15 @@ class CameraReports:
         centre = det.centroid(offset[r], px_per_m[r], None)
         features_r = detection_features(gimbal[r, 3], slant[r], area_r, length_r, gate[r], binning_r, centre,
                                         vehicle_box_r, tracker.focal_per_zoom, self.half, cfg.target.length_m)
-        # the network over every row (each row's output is its own; the products round as for the whole batch)
-        features = np.zeros((len(FEATURE_NAMES), k), dtype=np.float32).T
-        features[r] = features_r
+        if isinstance(r, slice):
+            features, vehicle_area, vehicle_box = features_r, vehicle_area_r, vehicle_box_r
+        else:  # the network over every row (each row's output is its own; the products round as for the whole batch)
+            features = np.zeros((len(FEATURE_NAMES), k), dtype=np.float32).T
+            features[r] = features_r
+            vehicle_area, vehicle_box = np.zeros(k, dtype=vehicle_area_r.dtype), np.zeros((k, 2), dtype=np.float32)
+            vehicle_area[r], vehicle_box[r] = vehicle_area_r, vehicle_box_r
         p_vehicle, p_other = det.outcome_probabilities(features)
-        near = np.zeros(k, dtype=bool)
-        near[r] = features_r[:, MARGIN] > -GATE_REACH
-        p_vehicle = np.where(valid & near, p_vehicle, 0.0)
-        vehicle_area, vehicle_box = np.zeros(k, dtype=vehicle_area_r.dtype), np.zeros((k, 2), dtype=np.float32)
-        vehicle_area[r], vehicle_box[r] = vehicle_area_r, vehicle_box_r
+        p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
         u = self._outcome_draw(sub, k, lost)
         vehicle = u < p_vehicle
         other = valid & ~vehicle & (u < p_vehicle + p_other)
@@ -204,17 +204,25 @@ class CameraReports:
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
 
 
-def product_rows(mask: np.ndarray) -> np.ndarray:
-    """The rows where `mask` [k] holds (indices), and another where that leaves one row of several: numpy runs a
-    matrix product over a batch of one as a matrix-vector product, which rounds differently from a column of a
-    larger batch. For the small products evaluated on such rows (the SRM's, the report model's box) every row of a
-    batch of two or more rounds as in any other batch (tests/test_world_model.py checks); the detection network's
-    does not (its kernel's column blocks depend on the batch), so it runs over every row."""
+SUBSET_MIN_ROWS = 1024  # below this, evaluating the rows that matter costs more in gathers than it saves
+SUBSET_MAX_SHARE = 0.75
+
+
+def product_rows(mask: np.ndarray) -> np.ndarray | slice:
+    """The rows worth evaluating where only those in `mask` [k] matter: slice(None) (every row) for a small batch or
+    most of one, else their indices, and another where that leaves one row of several: numpy runs a matrix product
+    over a batch of one as a matrix-vector product, which rounds differently from a column of a larger batch. For
+    the small products evaluated on such rows (the SRM's, the report model's box) every row of a batch of two or more
+    rounds as in any other batch (tests/test_world_model.py checks); the detection network's does not (its kernel's
+    column blocks depend on the batch), so it runs over every row."""
+    k = mask.shape[0]
+    if k < SUBSET_MIN_ROWS:
+        return slice(None)
     rows = np.flatnonzero(mask)
-    need = min(2, mask.shape[0])
-    if rows.size < need:
-        spare = [i for i in range(min(3, mask.shape[0])) if i not in rows]
-        rows = np.sort(np.r_[rows, spare[:need - rows.size]]).astype(np.intp)
+    if rows.size > SUBSET_MAX_SHARE * k:
+        return slice(None)
+    if rows.size < 2:
+        rows = np.sort(np.r_[rows, [i for i in range(3) if i not in rows][:2 - rows.size]]).astype(np.intp)
     return rows
 
 

@@ -415,6 +415,9 @@ class WorldModel(VectorEnv):
         if self.srm is None:
             return np.zeros(k)
         rows = product_rows(tracked)  # evaluated where the tracker has it (a third of the rows early in training)
+        if isinstance(rows, slice):
+            features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
+            return np.where(tracked, self.srm(features), 0.0)
         env_rows = self._env_rows[idx][rows]
         features = srm_features(self.uav_pos[env_rows], target_pos[rows], gimbal[rows, 0], gimbal[rows, 3],
                                 visible[rows])

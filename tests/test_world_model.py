@@ -421,7 +421,7 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more():
     torch.manual_seed(0)
     srm = SrmNumpy.from_torch(StateRecognitionModel().eval())
     rng = np.random.default_rng(0)
-    n = 700
+    n = 1500  # product_rows picks rows from SUBSET_MIN_ROWS on
     features = srm_features(rng.uniform(-1500, 1500, (n, 3)) * [1, 1, 0] + [0, 0, -300],
                             rng.uniform(-50, 50, (n, 3)) * [1, 1, 0], rng.uniform(-30, -5, n), rng.uniform(10, 400, n),
                             rng.random(n) < 0.9)  # fmt: skip
@@ -432,9 +432,9 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more():
     binning = rng.choice(np.array([1.0, 2.0, 4.0, 8.0], np.float32), n)
     view = tuple(rng.normal(0.0, 1.0, n).astype(np.float32) for _ in range(3))
     p, box = srm(features).copy(), report.box(length, binning, view)
-    for share in (0.0, 0.001, 0.3, 0.9, 1.0):
+    for share in (0.0, 0.001, 0.3, 0.7):
         rows = product_rows(rng.random(n) < share)
-        assert rows.size >= 2
+        assert isinstance(rows, np.ndarray) and rows.size >= 2
         np.testing.assert_array_equal(srm(features[rows]), p[rows])
         np.testing.assert_array_equal(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
                                       box[rows])
