@@ -234,6 +234,11 @@ def wrap_180(angle_deg: float) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 # float32 closed forms: the world model's hot path (thousands of cameras a step), tested against the above
 # ----------------------------------------------------------------------------------------------------------------
+# np.radians and np.degrees of float32 are one product by these constants (bit for bit), and ~7x slower as ufuncs
+_RAD_PER_DEG_F32 = np.radians(np.float32(1.0))
+_DEG_PER_RAD_F32 = np.degrees(np.float32(1.0))
+
+
 def _zyx_columns(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
     """Columns (c0, c1, c2), each (x, y, z), of Rz(yaw)·Ry(pitch)·Rx(roll); angles in radians."""
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
@@ -283,8 +288,8 @@ def target_in_image_rel_f32(rel: np.ndarray, target_heading_rad: np.ndarray, poi
     """target_in_image_f32 from the target's position relative to the camera, `rel` [N, 3] float32 (for a caller
     that needs it too)."""
     f32 = np.float32
-    rad = np.radians(pointing_deg.astype(f32))
-    c0, c1, c2 = _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    deg, r = pointing_deg.astype(f32), _RAD_PER_DEG_F32
+    c0, c1, c2 = _zyx_columns(deg[:, 2] * r, deg[:, 0] * r, deg[:, 1] * r)
     dx, dy, dz = rel[:, 0], rel[:, 1], rel[:, 2]
     px = c1[0] * dx + c1[1] * dy + c1[2] * dz
     py = c2[0] * dx + c2[1] * dy + c2[2] * dz
@@ -318,8 +323,8 @@ Axes = tuple[tuple[np.ndarray, ...], ...]  # camera axes as world columns (optic
 def camera_axes_f32(gimbal_deg: np.ndarray) -> Axes:
     """The axes of earth-stabilised cameras at gimbal states [N, ≥3] (pitch, yaw, roll deg) in float32: (c0, c1, c2),
     the optical axis, the image's right and its down as world vectors (the columns of camera_to_world, reordered)."""
-    rad = np.radians(gimbal_deg[:, :3].astype(np.float32))
-    return _zyx_columns(rad[:, 2], rad[:, 0], rad[:, 1])
+    deg, r = gimbal_deg.astype(np.float32), _RAD_PER_DEG_F32  # whole rows: a column slice casts ~4x slower
+    return _zyx_columns(deg[:, 2] * r, deg[:, 0] * r, deg[:, 1] * r)
 
 
 def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
@@ -330,7 +335,7 @@ def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per
     f32 = np.float32
     c0, c1, c2 = axes or camera_axes_f32(gimbal_deg)
     inv_f = f32(1.0) / (f32(focal_per_zoom) * gimbal_deg[:, 3].astype(f32))
-    u, v = offset_px[:, 0].astype(f32) * inv_f, offset_px[:, 1].astype(f32) * inv_f
+    u, v = np.asarray(offset_px[:, 0], dtype=f32) * inv_f, np.asarray(offset_px[:, 1], dtype=f32) * inv_f
     return c0[0] + u * c1[0] + v * c2[0], c0[1] + u * c1[1] + v * c2[1], c0[2] + u * c1[2] + v * c2[2]
 
 
@@ -339,7 +344,8 @@ def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_p
     """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
     (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] (as pixel_direction_f32)."""
     dx, dy, dz = pixel_direction_f32(offset_px, gimbal_deg, focal_per_zoom, axes)
-    return np.degrees(np.arctan2(-dz, np.sqrt(dx * dx + dy * dy))), np.degrees(np.arctan2(dy, dx))
+    degrees = _DEG_PER_RAD_F32
+    return np.arctan2(-dz, np.sqrt(dx * dx + dy * dy)) * degrees, np.arctan2(dy, dx) * degrees
 
 
 def world_pixel_f32(direction: tuple[np.ndarray, np.ndarray, np.ndarray], gimbal_deg: np.ndarray,
@@ -364,7 +370,7 @@ def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg
     """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
     sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_direction_f32);
     (offset_px [N, 2] float32, in_front [N])."""
-    f32 = np.float32
-    p, y = np.radians(pitch_deg.astype(f32)), np.radians(yaw_deg.astype(f32))
+    f32, r = np.float32, _RAD_PER_DEG_F32
+    p, y = np.asarray(pitch_deg, dtype=f32) * r, np.asarray(yaw_deg, dtype=f32) * r
     cp = np.cos(p)
     return world_pixel_f32((cp * np.cos(y), cp * np.sin(y), -np.sin(p)), gimbal_deg, focal_per_zoom, axes)
