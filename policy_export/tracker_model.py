@@ -213,7 +213,9 @@ def _put(array: np.ndarray, idx: np.ndarray | slice, where: np.ndarray, values: 
     """array[idx][where] = values[where], in place (a slice is a view: no gather or scatter)."""
     if isinstance(idx, slice):
         # putmask is ~3x faster than copyto(where=); it casts only safely, so round to the array's type first
-        np.putmask(array[idx], where, np.asarray(values).astype(array.dtype, copy=False))
+        if not (isinstance(values, np.ndarray) and values.dtype == array.dtype):
+            values = np.asarray(values).astype(array.dtype, copy=False)
+        np.putmask(array[idx], where, values)
     else:
         array[idx] = np.where(where, values, array[idx])
 
