@@ -61,7 +61,10 @@ it against the reference to 0.05 px);
 the general function builds and multiplies [N, 3, 3] float64 matrices and costs ~3 ms at N = 4096, the closed
 form ~0.2 ms. `geometry="reference"` uses kurl_msgs.geometry itself. numpy's float64 sin/cos are ~8x slower than
 float32's, which is why the trigonometry runs in float32. Keep OpenBLAS single-threaded (policy_export.train
-does): the SRM's and the correction model's small matrix products are much slower with threads.
+does): the SRM's and the correction model's small matrix products are much slower with threads. A step is mostly
+numpy's per-call cost, so every environment's frame is read in place (those in a loss window as frames with nothing in
+them) rather than gathering the others, and in large batches the SRM and the report model run only on the rows that
+need them (policy_export.camera_report.product_rows); the results are the same bit for bit either way.
 """
 
 from __future__ import annotations
