@@ -15,6 +15,12 @@ exist yet say so instead of printing a number.
 
 from __future__ import annotations
 
+import os
+
+# The world model runs as `just train` runs it: OpenBLAS single-threaded (policy_export.train says why). Set before
+# numpy loads OpenBLAS; nothing else in the table multiplies matrices large enough to use a second thread.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import sys
 from pathlib import Path
