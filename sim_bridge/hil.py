@@ -233,7 +233,7 @@ def print_summary(s: dict) -> None:
          f"{f('sim_seconds', '.1f')} / {f('loop_wall_seconds', '.2f')} / {f('wall_seconds', '.2f')}"),
         ("real-time factor, episodes / whole run", f"{ratio('sim_seconds', 'loop_wall_seconds', '.1f')}x / "
                                                    f"{ratio('sim_seconds', 'wall_seconds', '.0f')}x"),
-        ("waiting for the controller (% of the episodes)", ratio("command_wait_seconds", "loop_wall_seconds", ".1%")),
+        ("waiting for commands (% of episodes)", ratio("command_wait_seconds", "loop_wall_seconds", ".1%")),
     ]
     width = max(len(k) for k, _ in rows)
     print("-" * (width + 24))
