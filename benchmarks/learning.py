@@ -236,16 +236,14 @@ def bench_training(iterations: int) -> list[Row]:
         return [*rows, Row("training", "`just train` wall time", None, "", note=f"no {TRAIN_REPORT.relative_to(REPO_ROOT)}")]
     report = json.loads(TRAIN_REPORT.read_text())
     stages = {s["name"]: s["wall_s"] for s in report.get("stages", [])}
-    rows.append(
-        Row(
-            "training",
-            "`just train` wall time (whole chain, two policies)",
-            report.get("wall_s"),
-            "s",
-            "<= 600",
-            f"from {TRAIN_REPORT.relative_to(REPO_ROOT)}",
-        )
-    )
+    runs = len(report.get("metrics", {}).get("policies", []))
+    source = f"from {TRAIN_REPORT.relative_to(REPO_ROOT)}"
+    if runs > 3:  # --seeds K / --ablations: its own figure, not the one-seed chain's target
+        rows.append(Row("training", f"`just train` wall time, {runs} PPO runs (--seeds, --ablations)", report.get("wall_s"),
+                        "s", "", f"{source}; PPO runs two at a time on the local pool"))  # fmt: skip
+        return rows
+    rows.append(Row("training", "`just train` wall time (one training seed: kurl, kurl_nosrm, kurl_plus)",
+                    report.get("wall_s"), "s", "<= 900", source))  # fmt: skip
     to_kurl = sum(t for name, t in stages.items() if not name.endswith("nosrm") and name != "evaluation")
     if to_kurl:
         rows.append(
