@@ -171,6 +171,35 @@ def target_in_image(
     return offset, area, visible
 
 
+_AREA_POINT_SIGNS = np.array([[1.0], [1.0], [-1.0], [-1.0]]) * AREA_POINT_OFFSET_M  # ahead, right, behind, left
+_NEXT_CORNER = [1, 2, 3, 0]  # np.roll(·, -1) of the four area points, as an index (np.roll costs ~5 µs a call)
+
+
+def target_in_image_one(target_pos: np.ndarray, target_heading_rad: float, camera_pos: np.ndarray,
+                        cam_to_world: np.ndarray, zoom: float, cam: CameraConfig) -> tuple[np.ndarray, float, bool]:
+    """target_in_image of one camera and one target, bit for bit (the simulator's per-step call): `target_pos`,
+    `camera_pos` [3], `cam_to_world` [3, 3]; returns (offset_px [2], area_px, visible). The centre and the four area
+    points go through one world_to_camera and one project (the same element-wise arithmetic and einsum), and the
+    corners are formed by one product with their signs instead of four stacks."""
+    h = np.array([target_heading_rad], dtype=np.float64)
+    c, s = np.cos(h)[0], np.sin(h)[0]
+    target = np.asarray(target_pos, dtype=np.float64)
+    # the rows fwd, right, fwd, right (of area_points) scaled by +d, +d, -d, -d: the same products as d·fwd, -d·fwd
+    axes = np.array([[c, s, 0.0], [-s, c, 0.0], [c, s, 0.0], [-s, c, 0.0]])
+    points = np.empty((1, 5, 3))
+    points[0, 0] = target
+    np.add(target, _AREA_POINT_SIGNS * axes, out=points[0, 1:])
+    offset, front = project(world_to_camera(points, camera_pos[None], cam_to_world[None]), np.array([zoom]), cam)
+    centre = offset[0, 0]
+    visible = bool(front[0, 0] and abs(centre[0]) <= cam.image_width_px / 2.0
+                   and abs(centre[1]) <= cam.image_height_px / 2.0)
+    if not front[0, 1:].all():
+        return centre, 0.0, visible
+    x, y = offset[:, 1:, 0], offset[:, 1:, 1]
+    area = 0.5 * np.abs(np.sum(x * y[:, _NEXT_CORNER] - x[:, _NEXT_CORNER] * y, axis=-1))
+    return centre, float(area[0]), visible
+
+
 def look_angles(direction_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gimbal (pitch_deg, yaw_deg) that put a world direction [N, 3] on the optical axis (roll 0)."""
     d = np.asarray(direction_world, dtype=np.float64)

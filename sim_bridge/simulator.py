@@ -42,6 +42,7 @@ from sim_bridge.tracker import CameraTracker, Detection, TrackReport
 
 TRACKED_MARGIN = (2.0, 0.25)  # px, and a share of the box's size: how far outside its true box a report still counts
 _SENSOR_STREAM, _DISTRACTOR_STREAM = 1, 2
+_OPTICAL_AXIS = np.array([0.0, 0.0, 1.0])  # camera frame
 
 
 def reports_target(detection: Detection | None, target_image: VehicleImage | None, cam: CameraConfig) -> bool:
@@ -108,6 +109,7 @@ class Simulator:
         self._pending_uav: UavKinematics | None = None  # the aircraft after the current period (prefetch)
         self._reported_p = 0.0  # p̄ of the previous frame's tracker window: what the camera reports now
         self.truth: Truth | None = None
+        self._centre = np.array([cfg.camera.image_width_px / 2.0, cfg.camera.image_height_px / 2.0])  # image centre
 
     def _new_streams(self, seed: int) -> None:
         cfg = self.cfg
@@ -213,13 +215,13 @@ class Simulator:
         cam_pos = self._camera_pos(uav)
         target_pos = self.vehicle.pos[0].copy()
         heading = float(self.vehicle.heading_rad[0])
-        offset, area, visible = geo.target_in_image(
-            target_pos[None], np.array([heading]), cam_pos[None], cam_to_world, state[3:4], cam
-        )
-        offset, area_px, in_image = offset[0], float(area[0]), bool(visible[0])
+        # the one-target form: the same arithmetic as geo.target_in_image, a third of its numpy calls
+        offset, area_px, in_image = geo.target_in_image_one(target_pos, heading, cam_pos, cam_to_world[0],
+                                                            float(state[3]), cam)
         los = target_pos - cam_pos
-        axis = cam_to_world[0] @ np.array([0.0, 0.0, 1.0])
-        pointing_error = math.degrees(math.acos(np.clip(axis @ los / np.linalg.norm(los), -1.0, 1.0)))
+        axis = cam_to_world[0] @ _OPTICAL_AXIS
+        slant_range = np.linalg.norm(los)  # once: the pointing error and the slant range share it
+        pointing_error = math.degrees(math.acos(np.clip(axis @ los / slant_range, -1.0, 1.0)))
         # image motion of the target during the exposure, for motion blur
         if self._last_offset is None:
             image_rate_deg_s = 0.0
@@ -231,16 +233,15 @@ class Simulator:
             camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
             angular_rate_deg_s=image_rate_deg_s, target_pos=target_pos, target_heading_rad=heading,
             target_size_m=(self.cfg.target.length_m, self.cfg.target.width_m),
-            distractors=tuple((float(p[0]), float(p[1]), float(h))
-                              for p, h in zip(self.distractors.pos, self.distractors.heading_rad)),
+            distractors=tuple((p[0], p[1], h)  # tolist: the same floats, without a numpy scalar per element
+                              for p, h in zip(self.distractors.pos.tolist(), self.distractors.heading_rad.tolist())),
         )  # fmt: skip
         lost = self.cfg.loss.lost(self.step_id)
-        noise_offset = tuple(int(v) for v in self._sensor_rng.integers(0, NOISE_TILE_PX, size=2))
+        noise_offset = tuple(self._sensor_rng.integers(0, NOISE_TILE_PX, size=2).tolist())
         self.camera.expose(view, noise_offset)
         report = self.tracker.process(None if lost else self.camera.capture, state)
         image = self.camera.target_image()
-        centre = np.array([cam.image_width_px / 2.0, cam.image_height_px / 2.0])
-        box_offset = offset if image is None else 0.5 * (np.array(image.bbox[:2]) + image.bbox[2:]) - centre
+        box_offset = offset if image is None else 0.5 * (np.array(image.bbox[:2]) + image.bbox[2:]) - self._centre
         return Truth(
             step=self.step_id,
             sim_time_us=round(self.step_id * self.cfg.time.control_period_s * 1e6),
@@ -254,7 +255,7 @@ class Simulator:
             in_image=in_image,
             signal_lost=lost,
             pointing_error_deg=pointing_error,
-            slant_range_m=float(np.linalg.norm(los)),
+            slant_range_m=float(slant_range),
             tracker=report,
             tracked=reports_target(report.detection, image, cam),
             recognition_prob=None if report.detection is not None else 0.0,

@@ -33,6 +33,7 @@ Each frame:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -123,6 +124,7 @@ class _Candidate:
     polarity: float
 
 
+@functools.lru_cache(maxsize=256)  # a pure function of the gate's size: the same few sizes recur frame after frame
 def detection_threshold(false_alarms_per_frame: float, pixels: int) -> float:
     """τ with pixels·(1 − Φ(τ)) = false_alarms_per_frame: a Neyman-Pearson test per pixel at that frame rate."""
     return _NORMAL.inv_cdf(1.0 - false_alarms_per_frame / max(pixels, 1))
@@ -141,6 +143,8 @@ class CameraTracker:
         self.state = TrackerState.IDLE
         self._rotation_key: tuple[float, float, float] | None = None
         self._rotation_value = np.eye(3)[None]
+        self._focal_key: float | None = None
+        self._focal_value = 0.0
 
     # -- the track ---------------------------------------------------------------------------------------------
     def designate(self, gimbal: np.ndarray, centre_px: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -192,7 +196,11 @@ class CameraTracker:
 
     # -- geometry ----------------------------------------------------------------------------------------------
     def _focal(self, zoom: float) -> float:
-        return float(geo.focal_px(np.array(zoom), self.cam))
+        """Focal length (px) at `zoom`, once per zoom (prediction, gate and update of a frame share it)."""
+        zoom = float(zoom)
+        if zoom != self._focal_key:
+            self._focal_key, self._focal_value = zoom, float(geo.focal_px(np.array(zoom), self.cam))
+        return self._focal_value
 
     def _rotation(self, gimbal: np.ndarray) -> np.ndarray:
         """Camera → level frame [1, 3, 3] for the encoders' angles (once per frame: prediction and update share it)."""
@@ -203,16 +211,22 @@ class CameraTracker:
         return self._rotation_value
 
     def _angles(self, offset_px: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
+        # geo.pixel_ray then geo.look_angles, the same operations, with the frame's focal length and no stacking
         rotation = self._rotation(gimbal)
-        ray = geo.pixel_ray(offset_px[None], gimbal[None, 3], rotation, self.cam)
-        pitch, yaw = geo.look_angles(ray)
+        f = self._focal(gimbal[3])
+        ray = np.einsum("nij,nj->ni", rotation, np.array([[offset_px[0] / f, offset_px[1] / f, 1.0]]))
+        pitch, yaw = geo.look_angles(ray / np.linalg.norm(ray, axis=-1, keepdims=True))
         return np.array([pitch[0], yaw[0]])
 
     def _pixel(self, angles: np.ndarray, gimbal: np.ndarray) -> np.ndarray | None:
+        # geo.direction_pixel (its einsum, then project's f·x/depth of a point in front) with the frame's focal length
         rotation = self._rotation(gimbal)
-        offset, front = geo.direction_pixel(geo.look_direction(angles[None, 0], angles[None, 1]), gimbal[None, 3],
-                                            rotation, self.cam)
-        return offset[0] if front[0] else None
+        point = np.einsum("nji,nj->ni", rotation, geo.look_direction(angles[None, 0], angles[None, 1]))[0]
+        depth = point[2]
+        if not depth > geo.MIN_DEPTH_M:  # behind the camera (project's in_front)
+            return None
+        f = self._focal(gimbal[3])
+        return np.array([f * point[0] / depth, f * point[1] / depth])
 
     def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
         """Where the target should be in this frame, how sure that is, and how large it should look."""

@@ -230,3 +230,23 @@ def test_f32_line_of_sight_round_trip_matches_the_reference():
     back, front = geo.look_angles_pixel_f32(ref_pitch, ref_yaw, gimbal, _f(1.0))
     assert front.all()
     np.testing.assert_allclose(back, offset, atol=0.02)  # ~0.005 px in float32
+
+
+def test_one_target_form_is_target_in_image_bit_for_bit():
+    rng = np.random.default_rng(7)
+    for k in range(3000):
+        target = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), 0.0 if k % 2 else rng.normal()])
+        heading = float(rng.uniform(-4.0, 4.0))
+        cam_pos = np.array([rng.uniform(-1600, 1600), rng.uniform(-1600, 1600), -rng.uniform(0.0, 500.0)])
+        pitch, yaw = geo.look_angles((target - cam_pos)[None])
+        # around the target, and often far off it (behind the camera, corners behind it)
+        spread = 5.0 if k % 3 else 120.0
+        rot = geo.camera_to_world(pitch + rng.uniform(-spread, spread), yaw + rng.uniform(-spread, spread),
+                                  np.array([rng.uniform(-20, 20)]))
+        zoom = float(rng.uniform(CAM.zoom_min, CAM.zoom_max))
+        ref_offset, ref_area, ref_visible = geo.target_in_image(target[None], np.array([heading]), cam_pos[None], rot,
+                                                                np.array([zoom]), CAM)
+        offset, area, visible = geo.target_in_image_one(target, heading, cam_pos, rot[0], zoom, CAM)
+        assert offset.tobytes() == ref_offset[0].tobytes()
+        assert np.float64(area).tobytes() == np.float64(ref_area[0]).tobytes()
+        assert visible is bool(ref_visible[0])
