@@ -41,27 +41,39 @@ def wrap_rad(angle_rad: np.ndarray) -> np.ndarray:
 
 
 def _unit_field(
-    x: np.ndarray, y: np.ndarray, radius_m: float | np.ndarray, clockwise: bool
+    x: np.ndarray,
+    y: np.ndarray,
+    radius_m: float | np.ndarray,
+    clockwise: bool,
+    radius_terms: tuple[float | np.ndarray, float | np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unit field (north, east components) at relative position (x, y); column arrays keep it fast at large N.
 
     Written as f̂ = a·(x, y) + b·(y, −x) with a = −(d² − r²)/(d·(d² + r²)) and b = ∓2r/(d² + r²), which is
-    the module formula with the common factors folded (fewer passes over the batch).
+    the module formula with the common factors folded (fewer passes over the batch). radius_terms = (r², ∓2r)
+    may be passed in when the caller evaluates the field twice.
     """
     # augmented operators reuse this function's own temporaries (same operations in the same order)
     d2 = x * x
     d2 += y * y
-    r2 = radius_m * radius_m
+    if radius_terms is None:
+        radius_terms = _radius_terms(radius_m, clockwise)
+    r2, b_scale = radius_terms
     inv = 1.0 / (d2 + r2)
     a = r2 - d2
     a *= inv
     a /= np.maximum(np.sqrt(d2), _MIN_DISTANCE_M)
-    b = (-2.0 * radius_m if clockwise else 2.0 * radius_m) * inv
+    b = b_scale * inv
     fx = a * x
     fx += b * y
     fy = a * y
     fy -= b * x
     return fx, fy
+
+
+def _radius_terms(radius_m: float | np.ndarray, clockwise: bool) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """(r², ∓2r) of `_unit_field`."""
+    return radius_m * radius_m, (-2.0 * radius_m if clockwise else 2.0 * radius_m)
 
 
 def _course(
@@ -73,12 +85,14 @@ def _course(
     speed: np.ndarray,
     clockwise: bool,
     excess_speed2: np.ndarray | None = None,
+    radius_terms: tuple[float | np.ndarray, float | np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Desired ground velocity (north, east) with target-velocity compensation; see `standoff_velocity`.
 
-    excess_speed2 = V² − |v_t|² may be passed in when the caller evaluates the field twice.
+    excess_speed2 = V² − |v_t|² and radius_terms (see `_unit_field`) may be passed in when the caller evaluates
+    the field twice.
     """
-    fx, fy = _unit_field(x, y, radius_m, clockwise)
+    fx, fy = _unit_field(x, y, radius_m, clockwise, radius_terms)
     if excess_speed2 is None:
         excess_speed2 = speed * speed - (vtx * vtx + vty * vty)
     along = vtx * fx
@@ -173,9 +187,17 @@ def _guidance(
     horizon_s: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`standoff_guidance` on column arrays: [N, 2] slices cost ~10× more per element in numpy."""
-    excess = speed * speed - (vtx * vtx + vty * vty)
-    now_x, now_y = _course(x, y, vtx, vty, radius_m, speed, clockwise, excess)
-    ahead_x, ahead_y = _course(x + horizon_s * rvx, y + horizon_s * rvy, vtx, vty, radius_m, speed, clockwise, excess)
+    target2 = vtx * vtx
+    target2 += vty * vty
+    excess = speed * speed
+    excess -= target2
+    terms = _radius_terms(radius_m, clockwise)
+    now_x, now_y = _course(x, y, vtx, vty, radius_m, speed, clockwise, excess, terms)
+    ahead_x = horizon_s * rvx
+    ahead_x += x
+    ahead_y = horizon_s * rvy
+    ahead_y += y
+    ahead_x, ahead_y = _course(ahead_x, ahead_y, vtx, vty, radius_m, speed, clockwise, excess, terms)
     course = np.arctan2(now_y, now_x)
     # the signed angle between the two commanded velocities, without a second arctan2 and a wrap
     cross = now_x * ahead_y

@@ -114,7 +114,8 @@ class GroundVehicles:
         max_rate = math.radians(lim.max_turn_rate_deg_s)
         # min(ω_max, a/v) = a / max(v, a/ω_max): one operation fewer on N cars, and no division by zero
         lateral = lim.max_lateral_accel_mps2 / np.maximum(speed_mps, lim.max_lateral_accel_mps2 / max_rate)
-        return np.minimum(lateral, np.asarray(speed_mps) * (1.0 / lim.min_turn_radius_m))
+        lock = np.asarray(speed_mps) * (1.0 / lim.min_turn_radius_m)
+        return np.minimum(lateral, lock, out=lock) if lock.ndim else np.minimum(lateral, lock)
 
     # -- reset and step -----------------------------------------------------------------------------
 
@@ -160,14 +161,19 @@ class GroundVehicles:
             # the phase as a unit phasor turned by a fixed rotation: 6 multiply-adds instead of a float64 cos
             c, s = math.cos(self._s_curve_omega * dt), math.sin(self._s_curve_omega * dt)
             cos_p, sin_p = self.s_curve_cos, self.s_curve_sin
-            self.s_curve_cos, self.s_curve_sin = cos_p * c - sin_p * s, sin_p * c + cos_p * s
+            new_cos, new_sin = cos_p * c, sin_p * c
+            new_cos -= sin_p * s
+            new_sin += cos_p * s
+            self.s_curve_cos, self.s_curve_sin = new_cos, new_sin
             cmd = (math.radians(cfg.s_curve_amplitude_deg) * self._s_curve_omega) * self.s_curve_cos
         elif self.motion == "random":
             # exact discretisation of the OU process: the stationary variance does not depend on dt
             decay = math.exp(-dt / lim.random_turn_correlation_s)
             gain = math.radians(cfg.random_turn_rate_deg_s) * math.sqrt(1.0 - decay * decay) * _SQRT12
             self.random_turn_cmd_rad_s *= decay
-            self.random_turn_cmd_rad_s += gain * noise[row] - 0.5 * gain
+            innovation = gain * noise[row]
+            innovation -= 0.5 * gain
+            self.random_turn_cmd_rad_s += innovation
             cmd = self.random_turn_cmd_rad_s
             row += 1
         else:
@@ -176,16 +182,20 @@ class GroundVehicles:
         if self.disturbed:
             self._disturb_speed(noise[row], dt)
             limit = self.turn_rate_limit(self.speed_mps)
-            cmd = cmd + self._disturb_turn(dt, limit)
+            neg_limit = -limit  # negation is exact: one array for the three clips
+            turn = self._disturb_turn(dt, limit, neg_limit)
+            turn += cmd  # cmd + turn (IEEE addition commutes), in the fresh array
+            cmd = turn
         else:
             limit = self._nominal_turn_limit  # one scalar: the speed never changes
+            neg_limit = -limit
             if self.motion == "rectilinear":
                 self.pos += self.vel * dt
                 return
 
         # in-place on this step's own temporaries from here (the states themselves are replaced, never written:
         # a caller may hold them); the same operations in the same order
-        cmd = np.maximum(cmd, -limit)
+        cmd = np.maximum(cmd, neg_limit, out=cmd if self.disturbed else None)
         np.minimum(cmd, limit, out=cmd)
         old_rate = self.turn_rate_rad_s
         lag = math.exp(-dt / lim.steering_time_constant_s)
@@ -193,7 +203,7 @@ class GroundVehicles:
         cmd *= 1.0 - lag
         rate += cmd
         if self.disturbed:  # the tyres' limit holds for the turn already under way when the car speeds up
-            np.maximum(rate, -limit, out=rate)
+            np.maximum(rate, neg_limit, out=rate)
             np.minimum(rate, limit, out=rate)
         self.turn_rate_rad_s = rate
         heading = old_rate + rate
@@ -238,10 +248,11 @@ class GroundVehicles:
         accel += self.speed_mps
         self.speed_mps = np.maximum(accel, 0.0, out=accel)
 
-    def _disturb_turn(self, dt: float, limit: np.ndarray) -> np.ndarray:
-        """The pending disturbance turn's rate command [N] rad/s: at the turn limit, then settling exponentially."""
+    def _disturb_turn(self, dt: float, limit: np.ndarray, neg_limit: np.ndarray | None = None) -> np.ndarray:
+        """The pending disturbance turn's rate command [N] rad/s (a new array): at the turn limit, then settling
+        exponentially. neg_limit: −limit, when the caller has it."""
         turn_cmd = self.pending_turn_rad * (1.0 / self.limits.turn_settle_s)
-        np.maximum(turn_cmd, -limit, out=turn_cmd)
+        np.maximum(turn_cmd, -limit if neg_limit is None else neg_limit, out=turn_cmd)
         np.minimum(turn_cmd, limit, out=turn_cmd)
         self.pending_turn_rad -= turn_cmd * dt
         return turn_cmd
