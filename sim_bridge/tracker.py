@@ -367,6 +367,17 @@ NOISE_FLOOR_DN = 0.3  # below this the contrast's σ is quantisation, not a meas
 RING_PX = 4
 
 
+def _median(values: np.ndarray) -> np.floating:
+    """np.median of a float vector, bit for bit, without its Python-level wrapping (~12 -> 2.5 µs): the same
+    partition (numpy's own kth, the NaN slot included), the mean of the middle pair in the vector's dtype."""
+    n = values.size
+    k = n // 2
+    part = np.partition(values, [k - 1, k, -1] if n % 2 == 0 else [k, -1])
+    if np.isnan(part[-1]):  # np.median's NaN rule
+        return values.dtype.type(np.nan)
+    return part[k] if n % 2 else (part[k - 1] + part[k]) / values.dtype.type(2)
+
+
 def _ring(image: np.ndarray, r: int) -> np.ndarray:
     if min(image.shape) <= 2 * r:
         return image.ravel()
@@ -397,9 +408,9 @@ def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, pola
         ring_background = min(pixels.shape) < LOCAL_BACKGROUND_LENGTHS * scale
     if ring_background:
         ring = _ring(smooth, RING_PX)
-        background = np.float32(np.median(ring))
+        background = np.float32(_median(ring))
         contrast, measured = smooth - background, fine - background
-        sigma = max(1.4826 * float(np.median(np.abs(ring - background))), NOISE_FLOOR_DN)
+        sigma = max(1.4826 * float(_median(np.abs(ring - background))), NOISE_FLOOR_DN)
     else:
         k_bg = _odd(3.0 * scale + 9.0)
         background = cv2.blur(image, (k_bg, k_bg), borderType=cv2.BORDER_REFLECT)
