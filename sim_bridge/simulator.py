@@ -273,10 +273,10 @@ class Simulator:
             flags |= CameraFlags.EPISODE_START
         if last_step:
             flags |= CameraFlags.EPISODE_END
-        g = t.gimbal_state
+        pitch, yaw, roll, zoom = t.gimbal_state.tolist()  # the same floats as float(g[i]), in one call
         return CameraState(
             t.step, t.sim_time_us, episode=self.episode, flags=int(flags),
-            pitch_deg=float(g[0]), yaw_deg=float(g[1]), roll_deg=float(g[2]), zoom=float(g[3]),
+            pitch_deg=pitch, yaw_deg=yaw, roll_deg=roll, zoom=zoom,
             target_x_px=float(detection.centroid_px[0]) if detection else 0.0,
             target_y_px=float(detection.centroid_px[1]) if detection else 0.0,
             target_area_px=float(detection.area_px) if detection else 0.0,
@@ -287,10 +287,10 @@ class Simulator:
     def uav_state(self) -> UavState:
         t = self._require_truth()
         u = t.uav
+        (north, east, down), (vn, ve, vd) = u.pos_ned.tolist(), u.vel_ned.tolist()
         return UavState(
             t.step, t.sim_time_us, episode=self.episode,
-            north_m=float(u.pos_ned[0]), east_m=float(u.pos_ned[1]), down_m=float(u.pos_ned[2]),
-            vn_mps=float(u.vel_ned[0]), ve_mps=float(u.vel_ned[1]), vd_mps=float(u.vel_ned[2]),
+            north_m=north, east_m=east, down_m=down, vn_mps=vn, ve_mps=ve, vd_mps=vd,
             roll_rad=float(u.roll_rad), pitch_rad=float(u.pitch_rad), yaw_rad=float(geo.wrap_deg(math.degrees(u.yaw_rad)) * math.pi / 180),
             airspeed_mps=float(u.airspeed_mps), alt_agl_m=float(u.alt_agl_m),
         )
