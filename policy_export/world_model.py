@@ -249,7 +249,6 @@ class WorldModel(VectorEnv):
         self._mirrored = False  # any clockwise UAV: skip the mirroring when there is none
         self.target_pos = np.zeros((n, 3))
         self.target_vel = np.zeros((n, 3))
-        self._mirrored_target = (np.zeros((n, 3)), np.zeros((n, 3)))  # the fleet's input buffers (clockwise orbits)
         for sl, vehicles in self._groups:  # the vehicles move in place: their states live in these rows (no gather)
             self.target_pos[sl], self.target_vel[sl] = vehicles.pos, vehicles.vel
             vehicles.pos, vehicles.vel = self.target_pos[sl], self.target_vel[sl]
@@ -480,10 +479,7 @@ class WorldModel(VectorEnv):
         else:
             self.gimbal = apply_action(self.gimbal, actions, cfg)
         if self._mirrored:
-            pos, vel = self._mirrored_target
-            np.multiply(self.target_pos, self._mirror, out=pos)
-            np.multiply(self.target_vel, self._mirror, out=vel)
-            self.fleet.step(pos, vel, dt)
+            self.fleet.step(self.target_pos * self._mirror, self.target_vel * self._mirror, dt)
         else:
             self.fleet.step(self.target_pos, self.target_vel, dt)
         self._gather_uavs()

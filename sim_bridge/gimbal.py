@@ -195,23 +195,18 @@ class CameraVibration:
         if not self.enabled:
             return
         idx = slice(None) if mask is None else np.flatnonzero(mask)
-        draws = self.rng.standard_normal((self.n, 2))  # drawn for all: the mask shifts no stream
-        draws = draws[idx] * self.sigma_deg  # only the reset rows scaled (elementwise: the same numbers)
-        self.offset_deg[idx, PITCH] = draws[:, 0]
-        self.offset_deg[idx, ROLL] = draws[:, 1]
+        draws = self.rng.standard_normal((self.n, 2)) * self.sigma_deg  # drawn for all: the mask shifts no stream
+        self.offset_deg[idx, PITCH] = draws[idx, 0]
+        self.offset_deg[idx, ROLL] = draws[idx, 1]
 
     def step(self, dt: float) -> np.ndarray:
         """Advance dt seconds; returns offsets [N, 3] (pitch, yaw, roll) in degrees to add to the pointing."""
         if not self.enabled:
             return np.zeros((self.n, 3))
         decay = math.exp(-dt / self.correlation_s)
-        innovation = self.rng.standard_normal((self.n, 2))
-        innovation *= self.sigma_deg * math.sqrt(1.0 - decay * decay)
+        innovation = self.rng.standard_normal((self.n, 2)) * (self.sigma_deg * math.sqrt(1.0 - decay * decay))
         offset = np.zeros((self.n, 3))  # a new array: what the caller holds does not change under it
-        # decay·x + w written straight into the new array's columns (same operations, no temporaries)
-        for axis, column in ((PITCH, 0), (ROLL, 1)):
-            out = offset[:, axis]
-            np.multiply(self.offset_deg[:, axis], decay, out=out)
-            out += innovation[:, column]
+        offset[:, PITCH] = decay * self.offset_deg[:, PITCH] + innovation[:, 0]
+        offset[:, ROLL] = decay * self.offset_deg[:, ROLL] + innovation[:, 1]
         self.offset_deg = offset
         return offset

@@ -33,47 +33,22 @@ _TWO_PI = 2.0 * np.pi
 def wrap_rad(angle_rad: np.ndarray) -> np.ndarray:
     """Wrap angles to [−π, π) (floor-based: numpy's float modulo is ~8× slower at N = 4096)."""
     a = np.asarray(angle_rad, dtype=np.float64)
-    t = a + np.pi
-    t *= 1.0 / _TWO_PI
-    t = np.floor(t, out=t) if t.ndim else np.floor(t)  # numpy scalars have no buffer to write
-    t *= _TWO_PI
-    return a - t
+    return a - _TWO_PI * np.floor((a + np.pi) * (1.0 / _TWO_PI))
 
 
 def _unit_field(
-    x: np.ndarray,
-    y: np.ndarray,
-    radius_m: float | np.ndarray,
-    clockwise: bool,
-    radius_terms: tuple[float | np.ndarray, float | np.ndarray] | None = None,
+    x: np.ndarray, y: np.ndarray, radius_m: float | np.ndarray, clockwise: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unit field (north, east components) at relative position (x, y); column arrays keep it fast at large N.
 
     Written as f̂ = a·(x, y) + b·(y, −x) with a = −(d² − r²)/(d·(d² + r²)) and b = ∓2r/(d² + r²), which is
-    the module formula with the common factors folded (fewer passes over the batch). radius_terms = (r², ∓2r)
-    may be passed in when the caller evaluates the field twice.
+    the module formula with the common factors folded (fewer passes over the batch).
     """
-    # augmented operators reuse this function's own temporaries (same operations in the same order)
-    d2 = x * x
-    d2 += y * y
-    if radius_terms is None:
-        radius_terms = _radius_terms(radius_m, clockwise)
-    r2, b_scale = radius_terms
-    inv = 1.0 / (d2 + r2)
-    a = r2 - d2
-    a *= inv
-    a /= np.maximum(np.sqrt(d2), _MIN_DISTANCE_M)
-    b = b_scale * inv
-    fx = a * x
-    fx += b * y
-    fy = a * y
-    fy -= b * x
-    return fx, fy
-
-
-def _radius_terms(radius_m: float | np.ndarray, clockwise: bool) -> tuple[float | np.ndarray, float | np.ndarray]:
-    """(r², ∓2r) of `_unit_field`."""
-    return radius_m * radius_m, (-2.0 * radius_m if clockwise else 2.0 * radius_m)
+    d2 = x * x + y * y
+    inv = 1.0 / (d2 + radius_m * radius_m)
+    a = (radius_m * radius_m - d2) * inv / np.maximum(np.sqrt(d2), _MIN_DISTANCE_M)
+    b = (-2.0 * radius_m if clockwise else 2.0 * radius_m) * inv
+    return a * x + b * y, a * y - b * x
 
 
 def _course(
@@ -85,28 +60,17 @@ def _course(
     speed: np.ndarray,
     clockwise: bool,
     excess_speed2: np.ndarray | None = None,
-    radius_terms: tuple[float | np.ndarray, float | np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Desired ground velocity (north, east) with target-velocity compensation; see `standoff_velocity`.
 
-    excess_speed2 = V² − |v_t|² and radius_terms (see `_unit_field`) may be passed in when the caller evaluates
-    the field twice.
+    excess_speed2 = V² − |v_t|² may be passed in when the caller evaluates the field twice.
     """
-    fx, fy = _unit_field(x, y, radius_m, clockwise, radius_terms)
+    fx, fy = _unit_field(x, y, radius_m, clockwise)
     if excess_speed2 is None:
         excess_speed2 = speed * speed - (vtx * vtx + vty * vty)
-    along = vtx * fx
-    along += vty * fy
-    k = along * along
-    k += excess_speed2
-    k = np.sqrt(np.maximum(k, 0.0))
-    k -= along
-    # k·f + v_t is v_t + k·f (IEEE addition commutes): the products become the results
-    fx *= k
-    fx += vtx
-    fy *= k
-    fy += vty
-    return fx, fy
+    along = vtx * fx + vty * fy
+    k = np.sqrt(np.maximum(along * along + excess_speed2, 0.0)) - along
+    return vtx + k * fx, vty + k * fy
 
 
 def standoff_field(
@@ -187,27 +151,13 @@ def _guidance(
     horizon_s: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`standoff_guidance` on column arrays: [N, 2] slices cost ~10× more per element in numpy."""
-    target2 = vtx * vtx
-    target2 += vty * vty
-    excess = speed * speed
-    excess -= target2
-    terms = _radius_terms(radius_m, clockwise)
-    now_x, now_y = _course(x, y, vtx, vty, radius_m, speed, clockwise, excess, terms)
-    ahead_x = horizon_s * rvx
-    ahead_x += x
-    ahead_y = horizon_s * rvy
-    ahead_y += y
-    ahead_x, ahead_y = _course(ahead_x, ahead_y, vtx, vty, radius_m, speed, clockwise, excess, terms)
+    excess = speed * speed - (vtx * vtx + vty * vty)
+    now_x, now_y = _course(x, y, vtx, vty, radius_m, speed, clockwise, excess)
+    ahead_x, ahead_y = _course(x + horizon_s * rvx, y + horizon_s * rvy, vtx, vty, radius_m, speed, clockwise, excess)
     course = np.arctan2(now_y, now_x)
     # the signed angle between the two commanded velocities, without a second arctan2 and a wrap
-    cross = now_x * ahead_y
-    cross -= now_y * ahead_x
-    ahead_x *= now_x  # the dot product, in the look-ahead's own arrays
-    ahead_y *= now_y
-    ahead_x += ahead_y
-    turn = np.arctan2(cross, ahead_x)
-    turn *= 1.0 / horizon_s
-    return course, turn
+    turn = np.arctan2(now_x * ahead_y - now_y * ahead_x, now_x * ahead_x + now_y * ahead_y)
+    return course, turn * (1.0 / horizon_s)
 
 
 def course_rate_feedforward(
@@ -237,11 +187,9 @@ def bank_command(
     is flown out as a limited-bank turn rather than a spiral.
     """
     error = wrap_rad(np.asarray(desired_course_rad) - np.asarray(course_rad))
-    error *= gain  # the course rate, in the error's array
-    error += np.asarray(course_rate_ff_rad_s)
-    bank = np.asarray(ground_speed_mps) * error
-    bank /= GRAVITY_MPS2
-    return np.clip(np.arctan(bank), -max_bank_rad, max_bank_rad)
+    course_rate = gain * error + np.asarray(course_rate_ff_rad_s)
+    bank = np.arctan(np.asarray(ground_speed_mps) * course_rate / GRAVITY_MPS2)
+    return np.clip(bank, -max_bank_rad, max_bank_rad)
 
 
 def bank_command_scalar(
@@ -339,15 +287,6 @@ class KinematicUav:
         # to ~1e-7 rad (micrometres of track over an episode) and the heading itself stays float64
         psi = self.yaw_rad[idx].astype(np.float32)
         speed = self.airspeed_mps[idx]
-        if isinstance(idx, slice):  # every row: products and sums straight into the velocity's columns
-            cos = np.cos(psi)
-            np.sin(psi, out=psi)
-            vn, ve = self.vel[:, 0], self.vel[:, 1]
-            np.multiply(speed, cos, out=vn)
-            vn += self.wind_north_mps
-            np.multiply(speed, psi, out=ve)
-            ve += self.wind_east_mps
-            return
         self.vel[idx, 0] = speed * np.cos(psi) + self.wind_north_mps[idx]
         self.vel[idx, 1] = speed * np.sin(psi) + self.wind_east_mps[idx]
 
@@ -357,33 +296,19 @@ class KinematicUav:
         tv = np.asarray(target_vel, dtype=np.float64)
         vn, ve = self.vel[:, 0].copy(), self.vel[:, 1].copy()
         vtx, vty = tv[:, 0], tv[:, 1]
-        ground_speed = vn * vn
-        ground_speed += ve * ve
-        np.sqrt(ground_speed, out=ground_speed)
+        ground_speed = np.sqrt(vn * vn + ve * ve)
         course = np.arctan2(ve, vn)
         desired, ff = _guidance(
             self.pos[:, 0] - tp[:, 0], self.pos[:, 1] - tp[:, 1], vn - vtx, ve - vty, vtx, vty,
             self.radius_m, ground_speed, self.clockwise, 0.25,
         )  # fmt: skip
         bank_cmd = bank_command(course, desired, ground_speed, ff, self.max_bank_rad, self.course_gain)
-        # exact first-order lag over the step, and the turn rate at the step's mean bank (in-place on the
-        # step's own temporaries: the same operations in the same order)
-        roll_new = self.roll_rad - bank_cmd
-        roll_new *= math.exp(-dt / self.roll_time_constant_s)
-        roll_new += bank_cmd
-        turn_rate = self.roll_rad + roll_new
-        turn_rate *= 0.5
-        np.tan(turn_rate, out=turn_rate)
-        turn_rate *= GRAVITY_MPS2 / self.airspeed_mps
+        # exact first-order lag over the step, and the turn rate at the step's mean bank
+        roll_new = bank_cmd + (self.roll_rad - bank_cmd) * np.exp(-dt / self.roll_time_constant_s)
+        turn_rate = (GRAVITY_MPS2 / self.airspeed_mps) * np.tan(0.5 * (self.roll_rad + roll_new))
         self.roll_rad = roll_new
-        turn_rate *= dt
-        turn_rate += self.yaw_rad
-        self.yaw_rad = wrap_rad(turn_rate)
+        self.yaw_rad = wrap_rad(self.yaw_rad + turn_rate * dt)
         self._update_velocity()
         # trapezoidal position update: second-order accurate for the slow turns of an orbit
-        vn += self.vel[:, 0]
-        vn *= 0.5 * dt
-        self.pos[:, 0] += vn
-        ve += self.vel[:, 1]
-        ve *= 0.5 * dt
-        self.pos[:, 1] += ve
+        self.pos[:, 0] += (0.5 * dt) * (vn + self.vel[:, 0])
+        self.pos[:, 1] += (0.5 * dt) * (ve + self.vel[:, 1])

@@ -56,16 +56,6 @@ def _wrap(angle: np.ndarray) -> np.ndarray:
     return angle - _TWO_PI * np.floor((angle + math.pi) * (1.0 / _TWO_PI))
 
 
-def _wrap_owned(angle: np.ndarray) -> np.ndarray:
-    """`_wrap` of an array the caller owns, written into it (same operations, no temporaries)."""
-    t = angle + math.pi
-    t *= 1.0 / _TWO_PI
-    np.floor(t, out=t)
-    t *= _TWO_PI
-    angle -= t
-    return angle
-
-
 class GroundVehicles:
     """N ground vehicles on the ground plane (NED, down = 0).
 
@@ -114,8 +104,7 @@ class GroundVehicles:
         max_rate = math.radians(lim.max_turn_rate_deg_s)
         # min(ω_max, a/v) = a / max(v, a/ω_max): one operation fewer on N cars, and no division by zero
         lateral = lim.max_lateral_accel_mps2 / np.maximum(speed_mps, lim.max_lateral_accel_mps2 / max_rate)
-        lock = np.asarray(speed_mps) * (1.0 / lim.min_turn_radius_m)
-        return np.minimum(lateral, lock, out=lock) if lock.ndim else np.minimum(lateral, lock)
+        return np.minimum(lateral, np.asarray(speed_mps) * (1.0 / lim.min_turn_radius_m))
 
     # -- reset and step -----------------------------------------------------------------------------
 
@@ -124,29 +113,28 @@ class GroundVehicles:
         idx = slice(None) if mask is None else np.flatnonzero(mask)
         n, cfg = self.n, self.cfg
         draws = self.rng.random((3, n))  # heading, s-curve phase, OU start (same draws whatever the mask)
-        # ...but only the reset rows are turned into states (elementwise: the same numbers)
-        draws = draws[:, idx]
         heading = (draws[0] * 2.0 - 1.0) * math.pi
         phase = draws[1] * _TWO_PI
         ou_start = (draws[2] - 0.5) * (_SQRT12 * math.radians(cfg.random_turn_rate_deg_s))
         self.pos[idx] = 0.0
-        self.heading_rad[idx] = heading
+        self.heading_rad[idx] = heading[idx]
         self.speed_mps[idx] = cfg.speed_mps
         self.speed_target_mps[idx] = cfg.speed_mps
         self.pending_turn_rad[idx] = 0.0
-        self.s_curve_cos[idx] = np.cos(phase)
-        self.s_curve_sin[idx] = np.sin(phase)
-        self.random_turn_cmd_rad_s[idx] = ou_start
+        self.s_curve_cos[idx] = np.cos(phase[idx])
+        self.s_curve_sin[idx] = np.sin(phase[idx])
+        self.random_turn_cmd_rad_s[idx] = ou_start[idx]
         # start in the motion's own turn, not with a steering transient
         if self.motion == "s_curve":
             amplitude = math.radians(cfg.s_curve_amplitude_deg) * self._s_curve_omega
             self.turn_rate_rad_s[idx] = amplitude * self.s_curve_cos[idx]
         elif self.motion == "random":
-            self.turn_rate_rad_s[idx] = ou_start
+            self.turn_rate_rad_s[idx] = ou_start[idx]
         else:
             self.turn_rate_rad_s[idx] = 0.0
-        self.vel[idx, 0] = cfg.speed_mps * np.cos(heading)
-        self.vel[idx, 1] = cfg.speed_mps * np.sin(heading)
+        h = self.heading_rad[idx]
+        self.vel[idx, 0] = cfg.speed_mps * np.cos(h)
+        self.vel[idx, 1] = cfg.speed_mps * np.sin(h)
         self.vel[idx, 2] = 0.0
 
     def step(self, dt: float, noise: np.ndarray | None = None) -> None:
@@ -161,19 +149,14 @@ class GroundVehicles:
             # the phase as a unit phasor turned by a fixed rotation: 6 multiply-adds instead of a float64 cos
             c, s = math.cos(self._s_curve_omega * dt), math.sin(self._s_curve_omega * dt)
             cos_p, sin_p = self.s_curve_cos, self.s_curve_sin
-            new_cos, new_sin = cos_p * c, sin_p * c
-            new_cos -= sin_p * s
-            new_sin += cos_p * s
-            self.s_curve_cos, self.s_curve_sin = new_cos, new_sin
+            self.s_curve_cos, self.s_curve_sin = cos_p * c - sin_p * s, sin_p * c + cos_p * s
             cmd = (math.radians(cfg.s_curve_amplitude_deg) * self._s_curve_omega) * self.s_curve_cos
         elif self.motion == "random":
             # exact discretisation of the OU process: the stationary variance does not depend on dt
             decay = math.exp(-dt / lim.random_turn_correlation_s)
             gain = math.radians(cfg.random_turn_rate_deg_s) * math.sqrt(1.0 - decay * decay) * _SQRT12
             self.random_turn_cmd_rad_s *= decay
-            innovation = gain * noise[row]
-            innovation -= 0.5 * gain
-            self.random_turn_cmd_rad_s += innovation
+            self.random_turn_cmd_rad_s += gain * noise[row] - 0.5 * gain
             cmd = self.random_turn_cmd_rad_s
             row += 1
         else:
@@ -182,45 +165,29 @@ class GroundVehicles:
         if self.disturbed:
             self._disturb_speed(noise[row], dt)
             limit = self.turn_rate_limit(self.speed_mps)
-            neg_limit = -limit  # negation is exact: one array for the three clips
-            turn = self._disturb_turn(dt, limit, neg_limit)
-            turn += cmd  # cmd + turn (IEEE addition commutes), in the fresh array
-            cmd = turn
+            cmd = cmd + self._disturb_turn(dt, limit)
         else:
             limit = self._nominal_turn_limit  # one scalar: the speed never changes
-            neg_limit = -limit
             if self.motion == "rectilinear":
                 self.pos += self.vel * dt
                 return
 
-        # in-place on this step's own temporaries from here (the states themselves are replaced, never written:
-        # a caller may hold them); the same operations in the same order
-        cmd = np.maximum(cmd, neg_limit, out=cmd if self.disturbed else None)
-        np.minimum(cmd, limit, out=cmd)
+        cmd = np.minimum(np.maximum(cmd, -limit), limit)
         old_rate = self.turn_rate_rad_s
         lag = math.exp(-dt / lim.steering_time_constant_s)
-        rate = old_rate * lag
-        cmd *= 1.0 - lag
-        rate += cmd
+        self.turn_rate_rad_s = old_rate * lag + cmd * (1.0 - lag)
         if self.disturbed:  # the tyres' limit holds for the turn already under way when the car speeds up
-            np.maximum(rate, neg_limit, out=rate)
-            np.minimum(rate, limit, out=rate)
-        self.turn_rate_rad_s = rate
-        heading = old_rate + rate
-        heading *= 0.5 * dt
-        heading += self.heading_rad
-        self.heading_rad = _wrap_owned(heading)
+            self.turn_rate_rad_s = np.minimum(np.maximum(self.turn_rate_rad_s, -limit), limit)
+        self.heading_rad = _wrap(self.heading_rad + (0.5 * dt) * (old_rate + self.turn_rate_rad_s))
         # trapezoidal position update (exact for constant acceleration along a straight line), in two halves
-        half = np.multiply(self.vel, 0.5 * dt)
-        self.pos += half
+        self.pos += (0.5 * dt) * self.vel
         # float32 cos/sin: numpy's float64 ones are scalar loops, ~6× slower at N = 4096; the direction is good
         # to ~1e-7 rad, i.e. micrometres over an episode, and the heading itself stays float64
         h32 = self.heading_rad.astype(np.float32)
         speed = self.speed_mps if self.disturbed else cfg.speed_mps
         self.vel[:, 0] = speed * np.cos(h32)
-        self.vel[:, 1] = speed * np.sin(h32, out=h32)
-        np.multiply(self.vel, 0.5 * dt, out=half)
-        self.pos += half
+        self.vel[:, 1] = speed * np.sin(h32)
+        self.pos += (0.5 * dt) * self.vel
 
     def _disturb_speed(self, uniform: np.ndarray, dt: float) -> None:
         """Disturbance events, then the speed change within the acceleration limits.
@@ -240,20 +207,13 @@ class GroundVehicles:
             self.pending_turn_rad[hits[turns]] = (u[turns] * (2.0 / p_turn) - 1.0) * math.pi
             lo, hi = cfg.disturbed_speed_range_mps
             self.speed_target_mps[hits[speeds]] = lo + (u[speeds] - p_turn) * ((hi - lo) / p_speed)
-        accel = self.speed_target_mps - self.speed_mps
-        accel *= 1.0 / lim.speed_settle_s
-        np.maximum(accel, -lim.max_decel_mps2, out=accel)
-        np.minimum(accel, lim.max_accel_mps2, out=accel)
-        accel *= dt
-        accel += self.speed_mps
-        self.speed_mps = np.maximum(accel, 0.0, out=accel)
+        accel = (self.speed_target_mps - self.speed_mps) * (1.0 / lim.speed_settle_s)
+        accel = np.minimum(np.maximum(accel, -lim.max_decel_mps2), lim.max_accel_mps2)
+        self.speed_mps = np.maximum(self.speed_mps + accel * dt, 0.0)
 
-    def _disturb_turn(self, dt: float, limit: np.ndarray, neg_limit: np.ndarray | None = None) -> np.ndarray:
-        """The pending disturbance turn's rate command [N] rad/s (a new array): at the turn limit, then settling
-        exponentially. neg_limit: −limit, when the caller has it."""
-        turn_cmd = self.pending_turn_rad * (1.0 / self.limits.turn_settle_s)
-        np.maximum(turn_cmd, -limit if neg_limit is None else neg_limit, out=turn_cmd)
-        np.minimum(turn_cmd, limit, out=turn_cmd)
+    def _disturb_turn(self, dt: float, limit: np.ndarray) -> np.ndarray:
+        """The pending disturbance turn's rate command [N] rad/s: at the turn limit, then settling exponentially."""
+        turn_cmd = np.minimum(np.maximum(self.pending_turn_rad * (1.0 / self.limits.turn_settle_s), -limit), limit)
         self.pending_turn_rad -= turn_cmd * dt
         return turn_cmd
 
