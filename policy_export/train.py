@@ -394,7 +394,8 @@ class Chain:
         detection = self.detection()
         jobs = self.jobs()
         pool = self.pool or SweepPool.local(self.preset.workers)
-        if pool.kind == "ray" or (len(jobs) > 1 and (pool.cpus or 1) > 1):
+        local_cpus = pool.cpus if pool.cpus is not None else os.cpu_count() or 1  # SweepPool.local(None): every core
+        if pool.kind == "ray" or (len(jobs) > 1 and local_cpus > 1):
             done = self.policies_on(pool, jobs)
         else:
             done = [self.policy(job, srm, correction, detection) for job in jobs]

@@ -211,22 +211,16 @@ class CameraTracker:
         return self._rotation_value
 
     def _angles(self, offset_px: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
-        # geo.pixel_ray then geo.look_angles, the same operations, with the frame's focal length and no stacking
         rotation = self._rotation(gimbal)
-        f = self._focal(gimbal[3])
-        ray = np.einsum("nij,nj->ni", rotation, np.array([[offset_px[0] / f, offset_px[1] / f, 1.0]]))
-        pitch, yaw = geo.look_angles(ray / np.linalg.norm(ray, axis=-1, keepdims=True))
+        ray = geo.pixel_ray(offset_px[None], gimbal[None, 3], rotation, self.cam)
+        pitch, yaw = geo.look_angles(ray)
         return np.array([pitch[0], yaw[0]])
 
     def _pixel(self, angles: np.ndarray, gimbal: np.ndarray) -> np.ndarray | None:
-        # geo.direction_pixel (its einsum, then project's f·x/depth of a point in front) with the frame's focal length
         rotation = self._rotation(gimbal)
-        point = np.einsum("nji,nj->ni", rotation, geo.look_direction(angles[None, 0], angles[None, 1]))[0]
-        depth = point[2]
-        if not depth > geo.MIN_DEPTH_M:  # behind the camera (project's in_front)
-            return None
-        f = self._focal(gimbal[3])
-        return np.array([f * point[0] / depth, f * point[1] / depth])
+        offset, front = geo.direction_pixel(geo.look_direction(angles[None, 0], angles[None, 1]), gimbal[None, 3],
+                                            rotation, self.cam)
+        return offset[0] if front[0] else None
 
     def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
         """Where the target should be in this frame, how sure that is, and how large it should look."""
@@ -367,17 +361,6 @@ NOISE_FLOOR_DN = 0.3  # below this the contrast's σ is quantisation, not a meas
 RING_PX = 4
 
 
-def _median(values: np.ndarray) -> np.floating:
-    """np.median of a float vector, bit for bit, without its Python-level wrapping (~12 -> 2.5 µs): the same
-    partition (numpy's own kth, the NaN slot included), the mean of the middle pair in the vector's dtype."""
-    n = values.size
-    k = n // 2
-    part = np.partition(values, [k - 1, k, -1] if n % 2 == 0 else [k, -1])
-    if np.isnan(part[-1]):  # np.median's NaN rule
-        return values.dtype.type(np.nan)
-    return part[k] if n % 2 else (part[k - 1] + part[k]) / values.dtype.type(2)
-
-
 def _ring(image: np.ndarray, r: int) -> np.ndarray:
     if min(image.shape) <= 2 * r:
         return image.ravel()
@@ -408,9 +391,9 @@ def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, pola
         ring_background = min(pixels.shape) < LOCAL_BACKGROUND_LENGTHS * scale
     if ring_background:
         ring = _ring(smooth, RING_PX)
-        background = np.float32(_median(ring))
+        background = np.float32(np.median(ring))
         contrast, measured = smooth - background, fine - background
-        sigma = max(1.4826 * float(_median(np.abs(ring - background))), NOISE_FLOOR_DN)
+        sigma = max(1.4826 * float(np.median(np.abs(ring - background))), NOISE_FLOOR_DN)
     else:
         k_bg = _odd(3.0 * scale + 9.0)
         background = cv2.blur(image, (k_bg, k_bg), borderType=cv2.BORDER_REFLECT)

@@ -247,13 +247,3 @@ def test_the_bound_without_the_vibration_points_as_the_encoders_see(tmp_path) ->
         assert (max(map(abs, gaps)) > 0.01) == differs
     assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)
 
-
-def test_median_is_numpys_bit_for_bit():
-    from sim_bridge.tracker import _median
-
-    rng = np.random.default_rng(11)
-    for k in range(4000):
-        n = int(rng.integers(1, 700))
-        values = (rng.normal(size=n) * 40).astype(np.float32) if k % 2 else rng.integers(0, 6, n).astype(np.float32)
-        reference, fast = np.median(values), _median(values)
-        assert type(fast) is type(reference) and fast.tobytes() == reference.tobytes()

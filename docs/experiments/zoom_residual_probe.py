@@ -9,6 +9,7 @@ head and every other frame holds the Kalman-PID's command. In the world model it
 logits pick those levels; in the full simulator (in-process, no bus) on top of the onboard KalmanController. The two
 backends disagreeing on it is the point: a policy trained in the world model cannot find what only the full simulator
 rewards. Seeds: 7000 + i (full simulator), 123456 (world model); neither is an evaluation or training seed's range.
+The world model's half needs `just train`'s models/srm.npz, correction.npz and detection.npz.
 """
 
 from __future__ import annotations
@@ -52,13 +53,25 @@ def full_sim_episode(cfg: KurlConfig, seed: int, level: int | None) -> tuple[flo
     return float(np.mean(p)), metrics.lost_frames_percent(np.array(tracked)), metrics.first_step_reaching(np.array(p))
 
 
-def world_model_run(cfg: KurlConfig, motion: str, disturbance: str, level: int | None, envs: int) -> tuple[float, float]:
-    """(mean p, lost frames %) of the rule flown as a kurl_plus policy in the world model as `just train` builds it."""
+def trained_models(cfg: KurlConfig) -> tuple:
+    """The world model's SRM, correction and detection models from models/ (untrained stand-ins would give figures
+    of nothing: refused)."""
     from benchmarks.learning import training_models
+
+    srm, correction, detection, missing = training_models(cfg)
+    if missing or detection is None:
+        raise SystemExit("the world model needs the trained models/srm.npz, correction.npz and detection.npz "
+                         "(not in git): run `just train` first")
+    return srm, correction, detection
+
+
+def world_model_run(cfg: KurlConfig, models: tuple, motion: str, disturbance: str, level: int | None,
+                    envs: int) -> tuple[float, float]:
+    """(mean p, lost frames %) of the rule flown as a kurl_plus policy in the world model as `just train` builds it."""
     from policy_export.validation import greedy_truth
     from policy_export.world_model import WorldModel, evaluation_scenario
 
-    srm, correction, detection, _ = training_models(cfg)
+    srm, correction, detection = models
     names = KALMAN_RESIDUAL.obs_names
     i_tracking, i_visible = names.index("tracker_tracking"), names.index("visible")
     hold = KALMAN_RESIDUAL.hold_index
@@ -83,6 +96,7 @@ def main() -> None:
     p.add_argument("--wm-envs", type=int, default=200)
     args = p.parse_args()
     base = load_config()
+    models = trained_models(base)
     for motion, disturbance in SCENARIOS:
         cfg = base.with_overrides(target={"motion": motion, "disturbance": disturbance})
         runs = {name: [full_sim_episode(cfg, 7000 + i, level) for i in range(args.episodes)]
@@ -92,7 +106,7 @@ def main() -> None:
             mean_p = np.array([r[0] for r in runs[name]])
             test = "" if name == "kalman" else (
                 f", better in {(mean_p > kalman_p).sum()}/{len(mean_p)}, Wilcoxon p {wilcoxon(mean_p, kalman_p).pvalue:.3f}")
-            wm_p, wm_lost = world_model_run(cfg, motion, disturbance, level, args.wm_envs)
+            wm_p, wm_lost = world_model_run(cfg, models, motion, disturbance, level, args.wm_envs)
             print(f"{motion}/{disturbance} {name:7s} full simulator: mean p {mean_p.mean():.4f}{test}, lost "
                   f"{np.mean([r[1] for r in runs[name]]):.2f} %, first p >= 0.9 {[r[2] for r in runs[name]]}; "
                   f"world model: mean p {wm_p:.4f}, lost {wm_lost:.2f} %", flush=True)
