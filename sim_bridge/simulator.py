@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from kurl_msgs import geometry as geo
-from kurl_msgs.config import CameraConfig, KurlConfig
+from kurl_msgs.config import CameraConfig, KurlConfig, LossConfig
 from kurl_msgs.wire import CameraFlags, CameraState, UavState
 from sim_bridge.camera import Camera
 from sim_bridge.flight import JsbsimUav, UavKinematics
@@ -104,6 +104,7 @@ class Simulator:
         self._new_streams(0)
         self.step_id = 0
         self.episode = -1
+        self.loss = cfg.loss  # the signal-loss window of the current episode
         self._vib = np.zeros((1, 3))
         self._last_offset: np.ndarray | None = None
         self._pending_uav: UavKinematics | None = None  # the aircraft after the current period (prefetch)
@@ -122,9 +123,11 @@ class Simulator:
         self._distractor_rng = distractor_rng
 
     # -- episode -------------------------------------------------------------------------------------------------
-    def reset(self, seed: int, episode: int = 0) -> Truth:
+    def reset(self, seed: int, episode: int = 0, loss: LossConfig | None = None) -> Truth:
         """Start an episode: vehicle at the origin, UAV on its orbit, camera at 50x aimed at the vehicle, the tracker
-        designated at the image centre (as an operator starts a track)."""
+        designated at the image centre (as an operator starts a track). `loss`: this episode's signal-loss window
+        instead of the configuration's."""
+        self.loss = self.cfg.loss if loss is None else loss
         self._new_streams(seed)
         self.vehicle.reset()
         self.vibration.reset()
@@ -236,7 +239,7 @@ class Simulator:
             distractors=tuple((p[0], p[1], h)  # tolist: the same floats, without a numpy scalar per element
                               for p, h in zip(self.distractors.pos.tolist(), self.distractors.heading_rad.tolist())),
         )  # fmt: skip
-        lost = self.cfg.loss.lost(self.step_id)
+        lost = self.loss.lost(self.step_id)
         noise_offset = tuple(self._sensor_rng.integers(0, NOISE_TILE_PX, size=2).tolist())
         self.camera.expose(view, noise_offset)
         report = self.tracker.process(None if lost else self.camera.capture, state)

@@ -25,8 +25,9 @@ from typing import NamedTuple
 import numpy as np
 import onnxruntime as ort
 
-from firmware_sim.controllers.base import Decision, centre_location_error, target_seen, tracking_state
+from firmware_sim.controllers.base import Decision, centre_location_error, tracking_state
 from firmware_sim.controllers.kalman import KalmanController
+from firmware_sim.controllers.policy_view import PolicyView
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_deg
 from kurl_msgs.layout import (
@@ -40,11 +41,7 @@ from kurl_msgs.layout import (
     ONNX_OUTPUT_HIDDEN,
     ONNX_OUTPUT_LOGITS,
     PAPER,
-    PolicyInputsOfOne,
     PolicyLayout,
-    Setpoint,
-    action_setpoint_of_one,
-    build_observation_of_one,
     contract_metadata,
     layout_of,
 )
@@ -195,12 +192,6 @@ def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlCon
     return np.clip(np.round(units), -half, half)
 
 
-def _floats(setpoint: np.ndarray) -> Setpoint:
-    """A decision's setpoint [4] as Python floats (the float64 values the batched layout functions would read)."""
-    pitch, yaw, roll, zoom = np.asarray(setpoint, dtype=np.float64).tolist()
-    return pitch, yaw, roll, zoom
-
-
 class OnnxPolicyController:
     """The KURL policy on board, with the Kalman controller as its fallback for non-finite outputs."""
 
@@ -242,7 +233,7 @@ class OnnxPolicyController:
         heads, levels = self.layout.heads, self.layout.n_levels
         self.last_logits = np.zeros((heads, levels), dtype=np.float32)
         self.last_action = self._hold.copy()  # level indices of the last policy step
-        self._frames_since_detection = 0  # the residual layout observes it
+        self.view = PolicyView(cfg, self.layout, self.fallback)  # what the policy sees, and its action's setpoint
         self._probe()
         # The model reads and writes preallocated buffers (IOBinding): no feeds, no output arrays per step. Its outputs
         # go to one row [logits | h_out], so one finiteness check covers both, and there are two rows: a run reads the
@@ -308,37 +299,15 @@ class OnnxPolicyController:
         self._outputs[...] = 0.0
         self._prev_action[...] = 0.0
         self.last_action = self._hold.copy()
-        self._frames_since_detection = 0
         self.fallback_active = False
-        self.fallback.reset(camera_state, uav_state)
-
-    def observation(self, camera_state: CameraState, prior: Decision | None = None) -> np.ndarray:
-        """The policy's input [1, obs_dim] for this frame (`prior`: the Kalman-PID's decision, for the residual
-        layout)."""
-        c = camera_state
-        gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
-        row = self._observation_row(c, gimbal, None if prior is None else _floats(prior.setpoint))
-        return np.array([row], dtype=np.float32)
-
-    def _observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None) -> tuple[float, ...]:
-        """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
-        times the arithmetic."""
-        inputs = PolicyInputsOfOne(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), gimbal,
-                                   c.tracker_state, self._frames_since_detection, prior_setpoint,
-                                   self.fallback.mode != "none")  # fmt: skip
-        return build_observation_of_one(self.layout, inputs, self.cfg.camera)
+        self.view.reset(camera_state, uav_state)
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
-        # The fallback must know the target's track the moment it is needed, so it watches every frame.
-        self.fallback.observe(camera_state, uav_state)
         c = camera_state
-        self._frames_since_detection = 0 if target_seen(c) else self._frames_since_detection + 1
-        # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
-        prior = self.fallback.command(c, uav_state) if self.layout.prior == "kalman" else None
-        gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
-        prior_setpoint = None if prior is None else _floats(prior.setpoint)
+        frame = self.view.see(c, uav_state)
+        prior = frame.prior
         try:
-            outputs = self._run(self._observation_row(c, gimbal, prior_setpoint))
+            outputs = self._run(frame.observation)
             finite = bool(np.isfinite(outputs).all())
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
@@ -350,7 +319,7 @@ class OnnxPolicyController:
             self.last_action = self.last_logits.argmax(axis=1)  # per head, the first of equal maxima
             action = tuple(self.last_action.tolist())
             self._prev_action[0] = self.last_action - self._hold
-            setpoint = action_setpoint_of_one(self.layout, action, gimbal, prior_setpoint, self.cfg)
+            setpoint = self.view.setpoint(action, frame)
             return Decision(np.array(setpoint), tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
         # told the fallback's move in action units so it still knows where the camera went.

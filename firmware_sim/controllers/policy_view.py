@@ -1,0 +1,72 @@
+"""What a policy of a given layout sees of a frame, and what its action asks of the gimbal: the one implementation that
+the onboard controller (firmware_sim.controllers.onnx_policy) and the full-simulator training environment
+(policy_export.onboard_env) both run, so a policy is trained on exactly the inputs it is flown with.
+
+Per frame: the Kalman-PID observes it (it is the residual layouts' prior and every policy's fallback), the frames since
+the tracker last reported the target are counted, the prior's command is worked out where the layout has one, and the
+layout's observation row is built (kurl_msgs.layout.build_observation_of_one). An action's level indices then become
+a setpoint through kurl_msgs.layout.action_setpoint_of_one, on that frame's measured gimbal and prior.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from firmware_sim.controllers.base import Decision, target_seen
+from firmware_sim.controllers.kalman import KalmanController
+from kurl_msgs.config import KurlConfig
+from kurl_msgs.layout import PolicyInputsOfOne, PolicyLayout, Setpoint, action_setpoint_of_one, build_observation_of_one
+from kurl_msgs.wire import CameraState, UavState
+
+
+class PolicyFrame(NamedTuple):
+    """One frame as a policy sees it."""
+
+    observation: tuple[float, ...]  # the layout's observation row
+    gimbal: Setpoint  # the measured gimbal
+    prior: Decision | None  # the Kalman-PID's decision on this frame (layouts with the Kalman prior)
+    prior_setpoint: Setpoint | None  # ... its setpoint as Python floats
+
+
+def setpoint_floats(setpoint: np.ndarray) -> Setpoint:
+    """A decision's setpoint [4] as Python floats (the float64 values the batched layout functions would read)."""
+    pitch, yaw, roll, zoom = np.asarray(setpoint, dtype=np.float64).tolist()
+    return pitch, yaw, roll, zoom
+
+
+class PolicyView:
+    """A layout's view of the camera's frames, with the Kalman-PID `estimator` watching every one of them."""
+
+    def __init__(self, cfg: KurlConfig, layout: PolicyLayout, estimator: KalmanController) -> None:
+        self.cfg, self.layout, self.estimator = cfg, layout, estimator
+        self.frames_since_detection = 0  # the residual layout observes it
+
+    def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
+        self.frames_since_detection = 0
+        self.estimator.reset(camera_state, uav_state)
+
+    def see(self, camera_state: CameraState, uav_state: UavState | None) -> PolicyFrame:
+        """This frame, seen once: the estimator fuses it, and the observation row is built on its prior."""
+        c = camera_state
+        # the estimator must know the target's track the moment it is needed (the fallback), so it watches every frame
+        self.estimator.observe(c, uav_state)
+        self.frames_since_detection = 0 if target_seen(c) else self.frames_since_detection + 1
+        # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
+        prior = self.estimator.command(c, uav_state) if self.layout.prior == "kalman" else None
+        gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
+        prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
+        return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint)
+
+    def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None) -> tuple[float, ...]:
+        """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
+        times the arithmetic."""
+        inputs = PolicyInputsOfOne(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), gimbal,
+                                   c.tracker_state, self.frames_since_detection, prior_setpoint,
+                                   self.estimator.mode != "none")  # fmt: skip
+        return build_observation_of_one(self.layout, inputs, self.cfg.camera)
+
+    def setpoint(self, action: tuple[int, ...], frame: PolicyFrame) -> Setpoint:
+        """The setpoint that the action's level indices ask for on `frame` (the onboard loop clamps it)."""
+        return action_setpoint_of_one(self.layout, action, frame.gimbal, frame.prior_setpoint, self.cfg)
