@@ -14,7 +14,10 @@ model loses the target about as often (4.9 events per 1000 frames against 4.4) b
 average against 14.4: in the simulator a loss under vibration turns into a search (the Kalman-PID zooms out while
 coasting, and at the search zoom the vehicle is too small for the tracker to find again), in the world model the
 detection model finds it in the next frame or two. That is the world model's fidelity gap that keeps a learner from
-the zoom residual of docs/experiments/zoom_residual_probe.py.
+the zoom residual of docs/experiments/zoom_residual_probe.py. One such loss traced (simulator seed 7000, frame 199):
+the tracker found the vehicle on a frame the vibration had thrown 0.8° off, its α-β filter took that up as a line-of-
+sight rate of 0.17°/frame, the next frame the vibration swung back and the prediction ran away at that rate (1.7° off
+after six frames), so the gate never held the vehicle again; the world model's tracks rarely take up such a jump.
 """
 
 from __future__ import annotations
