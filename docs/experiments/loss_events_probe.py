@@ -13,7 +13,10 @@ Measured (2026-12-21, random motion, `uav` vibration, 8 simulator episodes, 200 
 model loses the target about as often (4.9 events per 1000 frames against 4.4) but regains it after 1.7 frames on
 average against 14.4: in the simulator a loss under vibration turns into a search (the Kalman-PID zooms out while
 coasting, and at the search zoom the vehicle is too small for the tracker to find again), in the world model the
-detection model finds it in the next frame or two. That is the world model's fidelity gap that keeps a learner from
+detection model finds it in the next frame or two. Counted over 16 simulator and 400 world-model episodes, losses
+longer than 10 frames happen 0.31 times per 1000 frames in the simulator (2 losses, 79 % of its lost frames) against
+0.031 in the world model (35 %): rare events, so the simulator's lost-frame figure under vibration swings with the
+episodes drawn (3.4 % over 16 episodes, 6.5 % over the first 8). That is the world model's fidelity gap that keeps a learner from
 the zoom residual of docs/experiments/zoom_residual_probe.py. One such loss traced (simulator seed 7000, frame 199):
 the tracker found the vehicle on a frame the vibration had thrown 0.8° off, its α-β filter took that up as a line-of-
 sight rate of 0.17°/frame, the next frame the vibration swung back and the prediction ran away at that rate (1.7° off
