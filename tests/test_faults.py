@@ -206,7 +206,8 @@ def test_one_way_outage_the_simulator_flies_the_failsafe_commands(tmp_path):
 
 # ---- a lossy, slow link ----------------------------------------------------------------------------------------------
 def test_relay_between_the_processes_drops_delays_and_the_loop_rides_it_out(tmp_path):
-    row = lossy_link_run(tmp_path / "lossy", drop=0.2, delay_ms=20.0, steps=80, rtf=2.0)
+    # at 1x real time (100 ms a period): at 2x a machine with two other busy processes missed 67 of 80 commands
+    row = lossy_link_run(tmp_path / "lossy", drop=0.2, delay_ms=20.0, steps=80, rtf=1.0)
     assert 0.12 < row["relay_dropped"] / row["relay_received"] < 0.28
     # a state or its command lost is a step without its own command: 1 - 0.8² = 36 % of them, and a few more whose
     # round trip (2 x 20 ms + the decision) does not fit the 50 ms period on a loaded machine
