@@ -210,7 +210,7 @@ def test_relay_between_the_processes_drops_delays_and_the_loop_rides_it_out(tmp_
     row = lossy_link_run(tmp_path / "lossy", drop=0.2, delay_ms=20.0, steps=80, rtf=1.0)
     assert 0.12 < row["relay_dropped"] / row["relay_received"] < 0.28
     # a state or its command lost is a step without its own command: 1 - 0.8² = 36 % of them, and a few more whose
-    # round trip (2 x 20 ms + the decision) does not fit the 50 ms period on a loaded machine
+    # round trip (2 x 20 ms + the decision) does not fit the 100 ms period on a loaded machine
     assert 0.2 * row["steps"] < row["commands_missed"] < 0.7 * row["steps"]
     assert row["lost_frames_percent"] < 10.0
 
