@@ -4,9 +4,8 @@ inputs it is flown with. sim_bridge.vec_env is the same for the paper's layout o
 docs/experiments/simulator_fine_tune.py fine-tunes kurl_plus here.
 
 Why it exists: the world model is where a policy learns (a thousand times faster), but what it cannot reproduce it
-cannot teach. Under the `uav` vibration its camera tracker loses the target about as often as the simulator's does but
-regains it within two frames where the real one searches for over a dozen (docs/experiments/loss_events_probe.py), so
-a residual that pays in the simulator (more zoom while the tracker holds the target) does not pay in the world model.
+cannot teach: more zoom while the tracker holds the target pays in the simulator under vibration and not in the world
+model (docs/experiments/zoom_residual_probe.py, docs/experiments/loss_events_probe.py).
 
 Every environment runs sim_bridge.simulator.Simulator (JSBSim, gimbal plant, rendered frames, the camera's tracker,
 the recognizer) and the onboard controller's own view of it (firmware_sim.controllers.policy_view: the Kalman-PID

@@ -78,3 +78,30 @@ def test_random_loss_windows_and_the_measured_layout(cfg):
         assert env.step(np.full((3, PAPER.heads), 2))[0].shape == (3, PAPER.obs_dim)
     finally:
         env.close()
+
+
+def test_loss_lengths_by_hand():
+    from policy_export.loss_events import loss_events, loss_lengths
+
+    t, c, s = 1, 2, 3  # TRACKING, COASTING, SEARCHING
+    states = np.array([[t, t], [c, t], [c, c], [t, s], [t, s], [c, s]])  # frames x episodes
+    # episode 0: lost at frame 1 for 2 frames, at frame 5 until the end (1); episode 1: lost at frame 2 to the end (4)
+    assert loss_lengths(states) == [2, 1, 4]
+    assert loss_lengths(np.full((5, 3), t)) == [] and loss_lengths(np.full((4, 1), c)) == []  # never tracked: no event
+    tracked = states == t
+    events = loss_events("simulator", "random", "uav", states, tracked)
+    assert events.frames == 12 and events.episodes == 2
+    assert events.events_per_1000_frames == pytest.approx(3000 / 12) and events.mean_length == pytest.approx(7 / 3)
+    assert events.long_per_1000_frames == 0.0 and events.lost_frames_percent == pytest.approx(100 * 7 / 12)
+
+
+def test_loss_events_in_both_backends(cfg):
+    from policy_export.loss_events import compare_loss_events
+    from tests.detection_fixtures import known_outcomes
+
+    rows = compare_loss_events(cfg, None, known_outcomes(0.9), (("random", "uav"),), simulator_episodes=1,
+                               world_model_episodes=8)  # fmt: skip
+    assert [r.backend for r in rows] == ["simulator", "world model"]
+    assert rows[0].frames == cfg.time.episode_steps - 1 and rows[1].frames == 8 * (cfg.time.episode_steps - 1)
+    # the world model's tracker misses a tenth of the frames it could see: it loses the target, and regains it
+    assert rows[1].events_per_1000_frames > 0 and 0 < rows[1].lost_frames_percent < 100
