@@ -10,6 +10,7 @@ Both rates are over the same frames after the designation.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -103,4 +104,86 @@ def _real_tracker(cfg: KurlConfig, frames: list[list[tuple[Any, np.ndarray]]], s
             camera.expose(view, tuple(int(v) for v in rng.integers(0, 1024, 2)))
             report = tracker.process(camera.capture, gimbal)
             out[k, e] = reports_target(report.detection, vehicle_image(view, cam), cam)
+    return out
+
+
+# ---- in closed loop ---------------------------------------------------------------------------------------------------
+CALIBRATION_SCENARIOS = (("random", "none"), ("random", "uav"))
+CALIBRATION_BINS = (0.0, 0.5, 0.8, 0.95, 0.99, 1.0)
+
+
+@dataclass(frozen=True)
+class ClosedLoopCalibration:
+    """The detection model on the frames the simulator's own tracker read while the Kalman-PID flew one scenario: the
+    probability of the vehicle the world model would draw for each frame against what the real tracker made of it."""
+
+    motion: str
+    disturbance: str
+    frames: int
+    predicted: float  # mean P(report = vehicle) of the world model
+    observed: float  # share of the frames whose report is the vehicle
+    bins: list[tuple[float, float, int, float, float]]  # (from, to) of P, frames, mean P, observed share
+
+
+def closed_loop_calibration(cfg: KurlConfig, detection: Any, episodes: int, seed: int,
+                            scenarios: tuple[tuple[str, str], ...] = CALIBRATION_SCENARIOS
+                            ) -> list[ClosedLoopCalibration]:
+    """Per scenario: `episodes` simulator episodes of the Kalman-PID (policy_export.onboard_env, every head of kurl_plus's
+    layout holding: the onboard controller bit for bit), and on every frame the tracker read a gate in, the detection
+    model's P(vehicle) from the geometry the world model would have (policy_export.camera_report's features, the scene
+    residuals at zero) against the real tracker's outcome.
+
+    The rate check above starts tracks afresh and holds the camera still; this one sees the frames a closed loop
+    makes (coasting through vibration, zooming while the track is uncertain), where a world model that finds the
+    vehicle too often or too rarely teaches a policy the wrong things."""
+    from kurl_msgs.layout import KALMAN_RESIDUAL
+    from policy_export.camera_report import GATE_REACH, MARGIN
+    from policy_export.detection import detection_features, view_terms
+    from policy_export.onboard_env import OnboardVecEnv
+
+    cam = cfg.camera
+    focal_per_zoom = float(geo.focal_px(1.0, cam))
+    half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
+    out = []
+    for motion, disturbance in scenarios:
+        env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=seed, combos=[(motion, disturbance)], loss_prob=0.0)
+        hold = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
+        frames: list[tuple] = []
+        try:
+            env.reset()
+            for _ in range(cfg.time.episode_steps - 1):
+                env.step(hold)
+                for sim in env.sims:
+                    t = sim.truth
+                    gate = t.tracker.gate
+                    if gate is None or t.signal_lost:
+                        continue
+                    length = t.tracker.predicted_length_px
+                    frames.append((float(t.gimbal_state[3]), *(t.target_pos - sim._camera_pos(t.uav)).tolist(),
+                                   t.target_heading_rad, t.area_px, math.nan if length is None else length,
+                                   gate.x0, gate.y0, gate.x1, gate.y1, t.tracker.binning, *t.offset_px.tolist(),
+                                   float(t.tracked)))  # fmt: skip
+        finally:
+            env.close()
+        f = np.array(frames, dtype=np.float64).reshape(-1, 15)
+        zoom, rel, heading, area, length = f[:, 0], f[:, 1:4], f[:, 4], f[:, 5], f[:, 6]
+        gates, binning, offset, observed = f[:, 7:11], f[:, 11], f[:, 12:14], f[:, 14] > 0.5
+        slant = np.linalg.norm(rel, axis=1)
+        view = view_terms(rel, heading)
+        f32 = np.float32
+        known = ~np.isnan(length)
+        vehicle_area = detection.area(area.astype(f32), binning.astype(f32), view, known, np.zeros(len(f), f32))
+        box = detection.box(np.sqrt(vehicle_area * f32(2.5)), binning.astype(f32), view)
+        centre = detection.centroid(offset.astype(f32), (focal_per_zoom * zoom / slant).astype(f32), None)
+        features = detection_features(zoom, slant, area, length.astype(f32), gates, binning, centre, box,
+                                      focal_per_zoom, half, cfg.target.length_m)  # fmt: skip
+        p_vehicle, _ = detection.outcome_probabilities(features)
+        p = np.where(features[:, MARGIN] > -GATE_REACH, p_vehicle, 0.0).astype(np.float64)
+        bins = []
+        for lo, hi in itertools.pairwise(CALIBRATION_BINS):
+            inside = (p >= lo) & ((p < hi) if hi < 1.0 else (p <= hi))
+            if inside.any():
+                bins.append((lo, hi, int(inside.sum()), float(p[inside].mean()), float(observed[inside].mean())))
+        out.append(ClosedLoopCalibration(motion, disturbance, len(f), float(p.mean()) if len(f) else math.nan,
+                                         float(observed.mean()) if len(f) else math.nan, bins))  # fmt: skip
     return out

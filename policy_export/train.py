@@ -87,6 +87,7 @@ LOSS_END = PAPER_SIGNAL_LOSS.start_step + PAPER_SIGNAL_LOSS.steps  # the step at
 DETECTION_SAMPLES = 40_000  # the default preset's detection data set (cost: `just train`'s "detection dataset" stage)
 DETECTION_SEED_OFFSET = 100  # its workers' seeds, apart from the SRM data set's
 SEED_STRIDE = 1000  # training seed k's environments draw from TRAIN_SEED + k·SEED_STRIDE (validation: likewise)
+CLOSED_LOOP_SEED_OFFSET = 300_000  # the detection model's closed-loop check: simulator episodes from CHECK_SEED + this
 MODEL_FILES = ("srm.npz", "correction.npz", "detection.npz")  # the data stages' models, which every PPO run uses
 
 
@@ -294,10 +295,11 @@ class Chain:
         return correction
 
     def detection(self) -> Any:
-        """The detection model: frames labelled by the camera's tracker, the fit, and the world model's detection rate
-        against zoom next to the real tracker's on the same episodes."""
+        """The detection model: frames labelled by the camera's tracker, the fit, the world model's detection rate
+        against zoom next to the real tracker's on the same episodes, and the model on the frames of the Kalman-PID's
+        closed loop in the simulator (policy_export.detection_check.closed_loop_calibration)."""
         from policy_export.detection import DetectionNumpy, DetectionTrainConfig, train_detection_model
-        from policy_export.detection_check import compare_detection_rates
+        from policy_export.detection_check import closed_loop_calibration, compare_detection_rates
 
         path = self.out / "detection.npz"
         start = time.perf_counter()
@@ -315,13 +317,17 @@ class Chain:
         rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
                                         world_model_episodes=40 * p.detection_check_episodes)
         metrics["rate_against_zoom"] = [dataclasses.asdict(r) for r in rates]
+        calibration = closed_loop_calibration(self.cfg, model, max(1, p.detection_check_episodes // 4),
+                                              CHECK_SEED + CLOSED_LOOP_SEED_OFFSET)  # fmt: skip
+        metrics["closed_loop"] = [dataclasses.asdict(c) for c in calibration]
         self.metrics["detection"] = metrics
         scores = metrics["holdout"]
         rate_note = ", ".join(f"{r.zoom:.0f}x {r.world_model:.2f}/{r.tracker:.2f}" for r in rates)
+        loop_note = ", ".join(f"{c.motion}/{c.disturbance} {c.predicted:.3f}/{c.observed:.3f}" for c in calibration)
         self._stage("detection", start, "held-out log-loss {:.3f} (zoom alone {:.3f}, a constant {:.3f}); reported "
-                    "rate, world model/tracker: {}".format(scores["chosen"]["log_loss"],
-                                                            scores["zoom alone"]["log_loss"],
-                                                            scores["constant"]["log_loss"], rate_note))
+                    "rate, world model/tracker: {}; in closed loop (the Kalman-PID in the simulator): {}".format(
+                        scores["chosen"]["log_loss"], scores["zoom alone"]["log_loss"], scores["constant"]["log_loss"],
+                        rate_note, loop_note))
         return model
 
     # -- the policies ---------------------------------------------------------------------------------------------

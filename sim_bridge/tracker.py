@@ -90,6 +90,7 @@ class TrackReport:
     detection: Detection | None
     gate: PixelRegion | None  # where it looked this frame (absolute full-resolution pixels), None without a frame
     binning: int
+    predicted_length_px: float | None = None  # the target's length it expected in this frame (None: not known yet)
 
 
 @dataclass
@@ -172,11 +173,11 @@ class CameraTracker:
             return self._missed(None, 1)
         found = self._detect(grab, gate, binning, prediction, track.polarity)
         if found is None:
-            return self._missed(gate, binning)
+            return self._missed(gate, binning, prediction.length_px)
         detection, polarity = found
         self._update(track, detection, polarity, g)
         self.state = TrackerState.TRACKING
-        return TrackReport(TrackerState.TRACKING, detection, gate, binning)
+        return TrackReport(TrackerState.TRACKING, detection, gate, binning, prediction.length_px)
 
     def recognize(self) -> float:
         """p̄ of the recognizer on the last detection's window (0 when this frame had none); call it before the next
@@ -188,11 +189,11 @@ class CameraTracker:
         pixels = window if grab is None else grab(window, 1)
         return self.recognizer.probability(np.ascontiguousarray(pixels))
 
-    def _missed(self, gate: PixelRegion | None, binning: int) -> TrackReport:
+    def _missed(self, gate: PixelRegion | None, binning: int, predicted_length_px: float | None = None) -> TrackReport:
         track = self._track
         track.misses += 1
         self.state = TrackerState.COASTING if track.misses <= self.cfg.coast_frames else TrackerState.SEARCHING
-        return TrackReport(self.state, None, gate, binning)
+        return TrackReport(self.state, None, gate, binning, predicted_length_px)
 
     # -- geometry ----------------------------------------------------------------------------------------------
     def _focal(self, zoom: float) -> float:

@@ -150,6 +150,8 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     detection = report["metrics"]["detection"]
     assert {"constant", "zoom alone", "chosen"} <= set(detection["holdout"])
     assert [r["zoom"] for r in detection["rate_against_zoom"]][:2] == [10.0, 15.0]
+    assert [(c["motion"], c["disturbance"]) for c in detection["closed_loop"]] == [("random", "none"), ("random", "uav")]
+    assert all(c["frames"] > 0 and 0.0 <= c["predicted"] <= 1.0 for c in detection["closed_loop"])
     assert report["metrics"]["srm"]["n_train"] + report["metrics"]["srm"]["n_holdout"] == 400
     kurl = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_policy.onnx")).metadata_props}
     nosrm = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_nosrm.onnx")).metadata_props}

@@ -105,3 +105,17 @@ def test_loss_events_in_both_backends(cfg):
     assert rows[0].frames == cfg.time.episode_steps - 1 and rows[1].frames == 8 * (cfg.time.episode_steps - 1)
     # the world model's tracker misses a tenth of the frames it could see: it loses the target, and regains it
     assert rows[1].events_per_1000_frames > 0 and 0 < rows[1].lost_frames_percent < 100
+
+
+def test_closed_loop_calibration_scores_the_detection_model_on_the_simulators_frames(cfg):
+    from policy_export.detection_check import closed_loop_calibration
+    from tests.detection_fixtures import known_outcomes
+
+    rows = closed_loop_calibration(cfg, known_outcomes(0.9), episodes=1, seed=SEED, scenarios=(("random", "none"),))
+    (row,) = rows
+    assert (row.motion, row.disturbance) == ("random", "none")
+    assert 0 < row.frames <= cfg.time.episode_steps - 1 and sum(b[2] for b in row.bins) == row.frames
+    # every gate the tracker reads holds the vehicle on this short, steady episode: the model's 0.9 on every frame,
+    # against the real tracker's (nearly) sure reports
+    assert row.bins[0][:2] == (0.8, 0.95) and row.predicted == pytest.approx(0.9, abs=1e-6)
+    assert row.observed > 0.9
