@@ -213,8 +213,9 @@ def product_rows(mask: np.ndarray) -> np.ndarray | slice:
     most of one, else their indices, and another where that leaves one row of several: numpy runs a matrix product
     over a batch of one as a matrix-vector product, which rounds differently from a column of a larger batch. For
     the small products evaluated on such rows (the SRM's, the report model's box) every row of a batch of two or more
-    rounds as in any other batch (tests/test_world_model.py checks); the detection network's does not (its kernel's
-    column blocks depend on the batch), so it runs over every row."""
+    rounds as in any other batch to a unit in the last place, and on many CPUs bit for bit (OpenBLAS picks its kernel
+    at run time; tests/test_world_model.py checks); the detection network's does not (its kernel's column blocks
+    depend on the batch), so it runs over every row."""
     k = mask.shape[0]
     if k < SUBSET_MIN_ROWS:
         return slice(None)

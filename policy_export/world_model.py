@@ -64,7 +64,9 @@ float32's, which is why the trigonometry runs in float32. Keep OpenBLAS single-t
 does): the SRM's and the correction model's small matrix products are much slower with threads. A step is mostly
 numpy's per-call cost, so every environment's frame is read in place (those in a loss window as frames with nothing in
 them) rather than gathering the others, and in large batches the SRM and the report model run only on the rows that
-need them (policy_export.camera_report.product_rows); the results are the same bit for bit either way.
+need them (policy_export.camera_report.product_rows); the results are the same either way to a unit in the last
+place of float32, and bit for bit where OpenBLAS's kernel for the CPU rounds a row alike in any batch (its choice at
+run time: on an AMD EPYC host one SRM row in 449 differed).
 """
 
 from __future__ import annotations

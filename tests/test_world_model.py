@@ -409,7 +409,7 @@ def test_a_residual_policy_at_zero_flies_the_kalman_pid_of_the_onboard_loop(loss
     assert residual["tracked"].mean() > 0.5 and np.median(residual["zoom"][-1]) > 100  # it tracked and zoomed in
 
 
-def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more():
+def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more_to_a_unit_in_the_last_place():
     # the world model evaluates the SRM on the tracked rows and the report model's box where a gate is read
     # (policy_export.camera_report.product_rows): each row must come out as it would in the whole batch
     import torch
@@ -435,6 +435,8 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more():
     for share in (0.0, 0.001, 0.3, 0.7):
         rows = product_rows(rng.random(n) < share)
         assert isinstance(rows, np.ndarray) and rows.size >= 2
-        np.testing.assert_array_equal(srm(features[rows]), p[rows])
-        np.testing.assert_array_equal(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
-                                      box[rows])
+        # bit for bit on some CPUs' OpenBLAS kernels (it is a runtime choice); on an AMD EPYC host one row in 449 came
+        # out a unit in the last place apart (OpenBLAS 0.3.31 chose its Haswell kernel there)
+        np.testing.assert_array_max_ulp(srm(features[rows]), p[rows], maxulp=2)
+        np.testing.assert_array_max_ulp(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
+                                        box[rows], maxulp=2)
