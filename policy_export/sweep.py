@@ -27,6 +27,8 @@ import importlib.util
 import math
 import os
 import queue
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -198,9 +200,22 @@ _task_index = -1
 _reports = 0  # sent by the task running now
 
 
-def _attach_local(channel: Any) -> None:
+ORPHAN_POLL_S = 0.5  # how often a local pool's worker checks that the process that started it is still there
+
+
+def _attach_local(channel: Any, parent_pid: int) -> None:
+    """A local pool's worker starts: its progress channel, and a watch on its parent. A parent killed outright
+    (SIGTERM, SIGKILL: no `finally` runs) leaves its workers to init, and a PPO task would go on using the cores for
+    many minutes: the worker ends itself as soon as it is orphaned."""
     global _channel
     _channel = channel
+    threading.Thread(target=_exit_when_orphaned, args=(parent_pid,), name="orphan-watch", daemon=True).start()
+
+
+def _exit_when_orphaned(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(ORPHAN_POLL_S)
+    os._exit(1)
 
 
 def _run_local(index: int, fn: Callable[..., Any], args: tuple[Any, ...]) -> tuple[int, Any]:
@@ -230,7 +245,8 @@ class _LocalRunner:
         ctx = get_context("spawn")
         self.channel = ctx.Queue()
         self.pool = ProcessPoolExecutor(
-            max_workers=min(slots, len(tasks)), mp_context=ctx, initializer=_attach_local, initargs=(self.channel,)
+            max_workers=min(slots, len(tasks)), mp_context=ctx, initializer=_attach_local,
+            initargs=(self.channel, os.getpid()),
         )
 
     def capacity(self) -> float:

@@ -62,3 +62,12 @@ def node_at_meeting(folder: str, name: str, count: int) -> str:
     if not meet(folder, name, count):
         raise RuntimeError(f"{name}: the other tasks never ran at the same time")
     return ray.get_runtime_context().get_node_id()
+
+
+def write_pid_and_wait(path: str, wait_s: float) -> int:
+    """Writes this worker's pid to `path` (the test's readiness token), then idles for `wait_s` (bounded: a worker that
+    is not stopped still ends)."""
+    Path(path + ".tmp").write_text(str(os.getpid()))
+    os.replace(path + ".tmp", path)
+    time.sleep(wait_s)
+    return os.getpid()

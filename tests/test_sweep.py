@@ -77,3 +77,42 @@ def test_the_default_paths_never_import_ray():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def _running(pid: int) -> bool:
+    """Whether process `pid` still runs (a zombie nobody reaped has ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_local_pools_workers_end_when_the_caller_is_killed(tmp_path):
+    """SIGTERM to a `just train` or `just eval` (no `finally` runs) must not leave its workers on the cores."""
+    import signal
+    import time
+
+    token = tmp_path / "worker.pid"
+    driver = subprocess.Popen(
+        [sys.executable, "-c", "import sys\nfrom policy_export.sweep import SweepPool, Task, run_tasks\n"
+         "from tests.sweep_helpers import write_pid_and_wait\n"
+         "run_tasks([Task('idle', write_pid_and_wait, (sys.argv[1], 60.0))], SweepPool.local(1))", str(token)],
+        cwd=REPO_ROOT,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60.0
+        while not token.exists():  # the worker is up and running its task
+            assert driver.poll() is None and time.monotonic() < deadline, "the task never started"
+            time.sleep(0.05)
+        worker = int(token.read_text())
+        assert _running(worker)
+        driver.send_signal(signal.SIGTERM)
+        driver.wait(timeout=10)
+        deadline = time.monotonic() + 10.0
+        while _running(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(worker), "the worker outlived the process that started it"
+    finally:
+        driver.kill()
+        driver.wait()
