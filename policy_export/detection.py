@@ -132,19 +132,27 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: Repo
 
 def _features(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel, keep: np.ndarray) -> np.ndarray:
     """detection_features of the frames `keep` [N] bool of a data set."""
+    gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
+    return frame_features(report, cfg, data["zoom"][keep], data["slant_range_m"][keep], data["area_px"][keep],
+                          data["predicted_length_px"][keep], gate, data["binning"][keep],
+                          np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], _data_view(data)[keep])
+
+
+def frame_features(report: ReportModel, cfg: KurlConfig, zoom: np.ndarray, slant_range_m: np.ndarray,
+                   area_px: np.ndarray, predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray,
+                   centroid_px: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """detection_features [N, F] of tracker frames as the fit sees them: the vehicle's geometry (zoom, slant range, the
+    four-point area, the geometric centroid [N, 2] from the image centre, view_terms' columns [N, 3]), what the track
+    expected (its length, NaN: not measured) and the gate it read [N, 4] at its binning; the blob's box and centre are
+    the report model's, the scene's residuals at zero."""
     from kurl_msgs import geometry as geo
 
     cam = cfg.camera
-    gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
-    zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
-    box = report.expected_box(data["area_px"][keep], data["binning"][keep], _data_view(data)[keep],
-                              np.isfinite(data["predicted_length_px"][keep]))
-    centre = report.centroid(np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep],
-                             geo.focal_px(zoom, cam) / slant, np.zeros((len(zoom), 2)))
+    box = report.expected_box(area_px, binning, view, np.isfinite(predicted_length_px))
+    centre = report.centroid(centroid_px, geo.focal_px(zoom, cam) / slant_range_m, np.zeros((len(zoom), 2)))
     return detection_features(
-        zoom, slant, data["area_px"][keep], data["predicted_length_px"][keep], gate, data["binning"][keep],
-        centre, box, float(geo.focal_px(1.0, cam)), (cam.image_width_px / 2.0, cam.image_height_px / 2.0),
-        cfg.target.length_m,
+        zoom, slant_range_m, area_px, predicted_length_px, gate, binning, centre, box, float(geo.focal_px(1.0, cam)),
+        (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
     )  # fmt: skip
 
 

@@ -128,62 +128,49 @@ class ClosedLoopCalibration:
 def closed_loop_calibration(cfg: KurlConfig, detection: Any, episodes: int, seed: int,
                             scenarios: tuple[tuple[str, str], ...] = CALIBRATION_SCENARIOS
                             ) -> list[ClosedLoopCalibration]:
-    """Per scenario: `episodes` simulator episodes of the Kalman-PID (policy_export.onboard_env, every head of kurl_plus's
-    layout holding: the onboard controller bit for bit), and on every frame the tracker read a gate in, the detection
-    model's P(vehicle) from the geometry the world model would have (policy_export.camera_report's features, the scene
-    residuals at zero) against the real tracker's outcome.
+    """Per scenario: `episodes` simulator episodes of the Kalman-PID (policy_export.onboard_env.fly_kalman_pid), and on
+    every frame the tracker read a gate in, the detection model's P(vehicle) from the features the fit defines
+    (policy_export.detection.frame_features; none where the vehicle lies beyond the gate's reach, as the world model
+    has it) against the real tracker's outcome.
 
     The rate check above starts tracks afresh and holds the camera still; this one sees the frames a closed loop
     makes (coasting through vibration, zooming while the track is uncertain), where a world model that finds the
     vehicle too often or too rarely teaches a policy the wrong things."""
-    from kurl_msgs.layout import KALMAN_RESIDUAL
     from policy_export.camera_report import GATE_REACH, MARGIN
-    from policy_export.detection import detection_features, view_terms
-    from policy_export.onboard_env import OnboardVecEnv
+    from policy_export.detection import frame_features, view_terms
+    from policy_export.onboard_env import fly_kalman_pid
 
-    cam = cfg.camera
-    focal_per_zoom = float(geo.focal_px(1.0, cam))
-    half = (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
     out = []
     for motion, disturbance in scenarios:
-        env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=seed, combos=[(motion, disturbance)], loss_prob=0.0)
-        hold = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
-        frames: list[tuple] = []
-        try:
-            env.reset()
-            for _ in range(cfg.time.episode_steps - 1):
-                env.step(hold)
-                for sim in env.sims:
-                    t = sim.truth
-                    gate = t.tracker.gate
-                    if gate is None or t.signal_lost:
-                        continue
-                    length = t.tracker.predicted_length_px
-                    frames.append((float(t.gimbal_state[3]), *(t.target_pos - sim._camera_pos(t.uav)).tolist(),
-                                   t.target_heading_rad, t.area_px, math.nan if length is None else length,
-                                   gate.x0, gate.y0, gate.x1, gate.y1, t.tracker.binning, *t.offset_px.tolist(),
-                                   float(t.tracked)))  # fmt: skip
-        finally:
-            env.close()
-        f = np.array(frames, dtype=np.float64).reshape(-1, 15)
-        zoom, rel, heading, area, length = f[:, 0], f[:, 1:4], f[:, 4], f[:, 5], f[:, 6]
-        gates, binning, offset, observed = f[:, 7:11], f[:, 11], f[:, 12:14], f[:, 14] > 0.5
-        slant = np.linalg.norm(rel, axis=1)
-        view = view_terms(rel, heading)
-        f32 = np.float32
-        known = ~np.isnan(length)
-        vehicle_area = detection.area(area.astype(f32), binning.astype(f32), view, known, np.zeros(len(f), f32))
-        box = detection.box(np.sqrt(vehicle_area * f32(2.5)), binning.astype(f32), view)
-        centre = detection.centroid(offset.astype(f32), (focal_per_zoom * zoom / slant).astype(f32), None)
-        features = detection_features(zoom, slant, area, length.astype(f32), gates, binning, centre, box,
-                                      focal_per_zoom, half, cfg.target.length_m)  # fmt: skip
-        p_vehicle, _ = detection.outcome_probabilities(features)
+        columns: dict[str, list] = {key: [] for key in ("zoom", "rel", "heading", "area", "length", "gate", "binning",
+                                                        "centroid", "tracked")}  # fmt: skip
+        for sims in fly_kalman_pid(cfg, motion, disturbance, episodes, seed):
+            for t in (sim.truth for sim in sims):
+                gate = t.tracker.gate
+                if gate is None or t.signal_lost:
+                    continue
+                length = t.tracker.predicted_length_px
+                for key, value in (("zoom", t.gimbal_state[3]), ("rel", t.target_pos - t.camera_pos),
+                                   ("heading", t.target_heading_rad), ("area", t.area_px),
+                                   ("length", math.nan if length is None else length),
+                                   ("gate", (gate.x0, gate.y0, gate.x1, gate.y1)), ("binning", t.tracker.binning),
+                                   ("centroid", t.offset_px), ("tracked", t.tracked)):  # fmt: skip
+                    columns[key].append(value)
+        c = {key: np.array(values, dtype=np.float64) for key, values in columns.items()}
+        observed = c["tracked"] > 0.5
+        if not observed.size:
+            out.append(ClosedLoopCalibration(motion, disturbance, 0, math.nan, math.nan, []))
+            continue
+        view = np.stack(view_terms(c["rel"], c["heading"]), axis=1)
+        features = frame_features(detection, cfg, c["zoom"], np.linalg.norm(c["rel"], axis=1), c["area"],
+                                  c["length"], c["gate"], c["binning"], c["centroid"], view)  # fmt: skip
+        p_vehicle, _ = detection.outcome_probabilities(np.ascontiguousarray(features))
         p = np.where(features[:, MARGIN] > -GATE_REACH, p_vehicle, 0.0).astype(np.float64)
         bins = []
         for lo, hi in itertools.pairwise(CALIBRATION_BINS):
             inside = (p >= lo) & ((p < hi) if hi < 1.0 else (p <= hi))
             if inside.any():
                 bins.append((lo, hi, int(inside.sum()), float(p[inside].mean()), float(observed[inside].mean())))
-        out.append(ClosedLoopCalibration(motion, disturbance, len(f), float(p.mean()) if len(f) else math.nan,
-                                         float(observed.mean()) if len(f) else math.nan, bins))  # fmt: skip
+        out.append(ClosedLoopCalibration(motion, disturbance, int(observed.size), float(p.mean()),
+                                         float(observed.mean()), bins))  # fmt: skip
     return out

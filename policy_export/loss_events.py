@@ -72,20 +72,12 @@ def loss_events(backend: str, motion: str, disturbance: str, tracker_states: np.
 
 def simulator_loss_events(cfg: KurlConfig, motion: str, disturbance: str, episodes: int) -> LossEvents:
     """The Kalman-PID in `episodes` full-simulator episodes."""
-    from policy_export.onboard_env import OnboardVecEnv
+    from policy_export.onboard_env import fly_kalman_pid
 
-    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=SIMULATOR_SEED, combos=[(motion, disturbance)],
-                        loss_prob=0.0)  # fmt: skip
-    hold = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
     states, tracked = [], []
-    try:
-        env.reset()
-        for _ in range(cfg.time.episode_steps - 1):
-            env.step(hold)
-            states.append([int(sim.truth.tracker.state) for sim in env.sims])
-            tracked.append([sim.truth.tracked for sim in env.sims])
-    finally:
-        env.close()
+    for sims in fly_kalman_pid(cfg, motion, disturbance, episodes, SIMULATOR_SEED):
+        states.append([int(sim.truth.tracker.state) for sim in sims])
+        tracked.append([sim.truth.tracked for sim in sims])
     return loss_events("simulator", motion, disturbance, np.array(states), np.array(tracked))
 
 

@@ -26,6 +26,7 @@ shorter ones), or environment i always has `losses[i]`. Episode seeds count up f
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ import numpy as np
 from firmware_sim.controllers.kalman import KalmanController
 from firmware_sim.controllers.policy_view import PolicyFrame, PolicyView
 from kurl_msgs.config import DISTURBANCES, MOTIONS, KurlConfig, LossConfig
-from kurl_msgs.layout import PolicyInputsOfOne, PolicyLayout, build_observation_of_one, clamp_gimbal_of_one
+from kurl_msgs.layout import KALMAN_RESIDUAL, PolicyLayout, clamp_gimbal_of_one, tracking_reward
 from sim_bridge.simulator import Simulator
 
 LOSS_START = (40, 300)  # steps, uniform (inclusive)
@@ -85,24 +86,17 @@ class OnboardVecEnv:
 
     def _see(self, i: int) -> tuple[tuple[float, ...], tuple[float, ...], dict[str, float]]:
         sim, view = self.sims[i], self.views[i]
-        frame = view.see(sim.camera_state(), sim.uav_state())
+        camera_state = sim.camera_state()
+        frame = view.see(camera_state, sim.uav_state())
         self.frames[i] = frame
         t = sim.truth
         assert t is not None and t.recognition_prob is not None
-        true_inputs = PolicyInputsOfOne(float(t.offset_px[0]), float(t.offset_px[1]), float(t.area_px),
-                                        bool(t.in_image), frame.gimbal, int(t.tracker.state),
-                                        view.frames_since_detection, frame.prior_setpoint,
-                                        view.estimator.mode != "none")  # fmt: skip
-        true_obs = build_observation_of_one(self.layout, true_inputs, self.cfg.camera)
+        x, y = t.offset_px.tolist()
+        true_obs = view.observation_row(camera_state, frame.gimbal, frame.prior_setpoint,
+                                        report=(x, y, float(t.area_px), bool(t.in_image)))  # fmt: skip
         info = {"p": t.recognition_prob, "visible": float(t.in_image), "tracked": float(t.tracked),
                 "cle_px": t.cle_px, "zoom": float(t.gimbal_state[3]), "lost": float(t.signal_lost)}  # fmt: skip
         return frame.observation, true_obs, info
-
-    def _reward(self, true_obs: tuple[float, ...], p: float) -> float:
-        """kurl_msgs.layout.tracking_reward of one frame: its first five columns are the paper's s_t."""
-        if true_obs[4] <= 0.5:  # r_k = 0, r_v = -1
-            return -self._n
-        return self._m * p + self._n * -float(np.hypot(true_obs[0], true_obs[1]))
 
     # -- the batch -----------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -113,9 +107,8 @@ class OnboardVecEnv:
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One control period of every environment with action indices [N, heads]."""
         cfg, n = self.cfg, self.num_envs
-        reward = np.zeros(n)
         truncated = np.zeros(n, dtype=bool)
-        results, finals = [], {}
+        results, finals, scored = [], {}, []
         for i, (sim, view) in enumerate(zip(self.sims, self.views)):
             frame = self.frames[i]
             assert frame is not None
@@ -123,13 +116,16 @@ class OnboardVecEnv:
             sim.step(np.array(clamp_gimbal_of_one(pitch, yaw, roll, zoom, cfg.gimbal, cfg.camera)))
             sim.recognize()  # the reward needs p̄ of the new frame
             seen = self._see(i)
-            reward[i] = self._reward(seen[1], seen[2]["p"])
+            scored.append(seen)
             if sim.truth is not None and sim.truth.step >= cfg.time.episode_steps:
                 truncated[i] = True
                 finals[i] = seen
                 seen = self._start(i)
             results.append(seen)
         obs, info = self._stack(results)
+        # the paper's reward on the true image's observation (its first five columns are the paper's s_t)
+        true_obs = np.array([r[1] for r in scored])[:, :5]
+        reward = tracking_reward(true_obs, np.array([r[2]["p"] for r in scored]), self._m, self._n)
         if finals:
             done = truncated
             final = self._stack([finals.get(i, results[i]) for i in range(n)])
@@ -146,3 +142,18 @@ class OnboardVecEnv:
 
     def close(self) -> None:
         self._tmp.cleanup()
+
+
+def fly_kalman_pid(cfg: KurlConfig, motion: str, disturbance: str, episodes: int, seed: int) -> Iterator[list[Simulator]]:
+    """The Kalman-PID (kurl_plus's layout with every head holding: the onboard controller bit for bit) flown for one
+    episode in each of `episodes` simulators of one scenario, without signal losses, episode seeds from `seed`: yields
+    the simulators after every step (their `truth` is that frame's), the episodes' last frames included."""
+    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=seed, combos=[(motion, disturbance)], loss_prob=0.0)
+    hold = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
+    try:
+        env.reset()
+        for _ in range(cfg.time.episode_steps - 1):  # the last step would start the next episodes
+            env.step(hold)
+            yield env.sims
+    finally:
+        env.close()

@@ -65,6 +65,7 @@ class Truth:
     step: int
     sim_time_us: int
     uav: UavKinematics
+    camera_pos: np.ndarray  # [3] NED, the camera's (the UAV's position plus its mount offset)
     target_pos: np.ndarray  # [3] NED
     target_heading_rad: float
     gimbal_state: np.ndarray  # [4] measured pitch, yaw, roll, zoom
@@ -249,6 +250,7 @@ class Simulator:
             step=self.step_id,
             sim_time_us=round(self.step_id * self.cfg.time.control_period_s * 1e6),
             uav=uav,
+            camera_pos=cam_pos,
             target_pos=target_pos,
             target_heading_rad=heading,
             gimbal_state=state,

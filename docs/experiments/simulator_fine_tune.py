@@ -148,15 +148,22 @@ def zoom_head_while_tracking(model: ActorCritic, cfg: KurlConfig, episodes: int 
     layout = model.layout
     env = OnboardVecEnv(episodes, cfg, layout, seed=4_700_000, combos=[("random", "uav")], loss_prob=0.0)
     step = torch_step(model)
-    policy = GreedyPolicy(step, (model.layers, model.hidden), episodes, layout)
+    zoom_logits: list[np.ndarray] = []
+
+    def recorded(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_out = step(obs, prev, h)
+        zoom_logits.append(logits[:, 2])
+        return logits, h_out
+
+    policy = GreedyPolicy(recorded, (model.layers, model.hidden), episodes, layout)
     tracking = layout.obs_names.index("tracker_tracking")
     rows = []
     try:
         obs, _ = env.reset()
         for _ in range(steps):
-            logits, _ = step(obs.astype(np.float32), policy.prev, policy.h)
-            rows.append(torch.softmax(torch.from_numpy(logits[:, 2]), -1).numpy()[obs[:, tracking] > 0.5])
-            obs, *_ = env.step(policy(obs))
+            action = policy(obs)
+            rows.append(torch.softmax(torch.from_numpy(zoom_logits[-1]), -1).numpy()[obs[:, tracking] > 0.5])
+            obs, *_ = env.step(action)
     finally:
         env.close()
     return np.concatenate(rows).mean(axis=0)

@@ -59,12 +59,14 @@ class PolicyView:
         prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
         return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint)
 
-    def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None) -> tuple[float, ...]:
+    def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None,
+                        report: tuple[float, float, float, bool] | None = None) -> tuple[float, ...]:
         """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
-        times the arithmetic."""
-        inputs = PolicyInputsOfOne(c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c), gimbal,
-                                   c.tracker_state, self.frames_since_detection, prior_setpoint,
-                                   self.estimator.mode != "none")  # fmt: skip
+        times the arithmetic. `report` (x_px, y_px, area_px, seen) replaces the tracker's (training's privileged
+        critic observes the true image so)."""
+        x, y, area, seen = report or (c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c))
+        inputs = PolicyInputsOfOne(x, y, area, seen, gimbal, c.tracker_state, self.frames_since_detection,
+                                   prior_setpoint, self.estimator.mode != "none")  # fmt: skip
         return build_observation_of_one(self.layout, inputs, self.cfg.camera)
 
     def setpoint(self, action: tuple[int, ...], frame: PolicyFrame) -> Setpoint:
