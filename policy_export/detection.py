@@ -6,7 +6,9 @@ with the pixels that geometry would give: whether its report on a frame is the v
 and, when it is the vehicle, the centroid and area it reports. The tracker's own state (its prediction, gate and
 binning) is not modelled but run (policy_export.tracker_model); this model gives the outcome of one frame given it.
 
-Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset):
+Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset) and, for the outcome, on the
+frames the real tracker read in flown episodes (policy_export.closed_loop_frames: tracks held for minutes, which the
+rendered data set's two-frame tracks are not):
   * P(report = vehicle), P(report = something else) | features: a small network, three-way softmax (vehicle, other,
     none), cross-entropy, torch to fit, numpy forward (DetectionNumpy) for the world model's thousands of frames.
   * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + the aspect and elevation terms
@@ -361,6 +363,17 @@ def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
             "n_other": int(other.sum()), "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0}
 
 
+REPORT_KEYS = ("label", "reported", "zoom", "slant_range_m", "area_px", "centroid_x_px", "centroid_y_px", "gate_x0",
+               "gate_y0", "gate_x1", "gate_y1", "target_pos_n", "target_pos_e", "camera_pos", "target_heading_rad",
+               "predicted_length_px", "binning", "reported_area_px", "reported_x_px", "reported_y_px", "box_w_px",
+               "box_h_px", "relocked")  # fmt: skip
+
+
+def _with_frames(data: dict[str, np.ndarray], frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The keys fit_report reads, of both data sets, one after the other."""
+    return {key: np.concatenate([data[key], frames[key]]) for key in REPORT_KEYS}
+
+
 def _logistic(x: np.ndarray, y: np.ndarray, iterations: int = 25) -> np.ndarray:
     """(a, b) of P(y) = 1 / (1 + exp(-(a + b·x))) by Newton's method (a ridge keeps a separable sample finite)."""
     coef = np.zeros(2)
@@ -514,11 +527,20 @@ class DetectionNumpy(ReportModel):
 
 
 def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
-                          train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
-                          ) -> tuple[DetectionNumpy, dict[str, Any]]:
-    """The whole fit from a detection data set: the outcome network and the report model; (model, metrics)."""
-    report = fit_report(data, cfg)
+                          train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True,
+                          closed_loop: dict[str, np.ndarray] | None = None) -> tuple[DetectionNumpy, dict[str, Any]]:
+    """The whole fit from a detection data set: the outcome network and the report model; (model, metrics).
+    `closed_loop` (policy_export.closed_loop_frames) adds the frames of flown tracks to both (the persistence is the
+    rendered data set's alone: it needs its pairs of frames of one scene). A flown track's reports are what the world
+    model's tracks must reproduce: at 400x without vibration the real tracker reported areas 0.19 below (in ln A) what
+    the rendered data set's fit predicts, under vibration at binning 8 0.20 above, and the world model's tracks,
+    expecting the wrong size, lost the vehicle where the real ones do not."""
+    report = fit_report(_with_frames(data, closed_loop) if closed_loop else data, cfg)
     columns, outcome = candidate_columns(data, cfg, ReportModel(report))
+    if closed_loop:
+        flown, flown_outcome = candidate_columns(closed_loop, cfg, ReportModel(report))
+        columns = {name: np.concatenate([columns[name], flown[name]]) for name in columns}
+        outcome = np.concatenate([outcome, flown_outcome])
     network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
     persistence = fit_persistence(data, cfg, DetectionNumpy.from_torch(network, report))
     report["persistence_rho"] = persistence["rho"]

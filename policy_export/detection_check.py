@@ -128,44 +128,29 @@ class ClosedLoopCalibration:
 def closed_loop_calibration(cfg: KurlConfig, detection: Any, episodes: int, seed: int,
                             scenarios: tuple[tuple[str, str], ...] = CALIBRATION_SCENARIOS
                             ) -> list[ClosedLoopCalibration]:
-    """Per scenario: `episodes` simulator episodes of the Kalman-PID (policy_export.onboard_env.fly_kalman_pid), and on
-    every frame the tracker read a gate in, the detection model's P(vehicle) from the features the fit defines
-    (policy_export.detection.frame_features; none where the vehicle lies beyond the gate's reach, as the world model
-    has it) against the real tracker's outcome.
+    """Per scenario: `episodes` simulator episodes of the Kalman-PID without signal losses
+    (policy_export.closed_loop_frames), and on every frame the tracker read a gate in, the detection model's
+    P(vehicle) from the features the fit defines (none where the vehicle lies beyond the gate's reach, as the world
+    model has it) against the real tracker's outcome.
 
     The rate check above starts tracks afresh and holds the camera still; this one sees the frames a closed loop
     makes (coasting through vibration, zooming while the track is uncertain), where a world model that finds the
     vehicle too often or too rarely teaches a policy the wrong things."""
     from policy_export.camera_report import GATE_REACH, MARGIN
-    from policy_export.detection import frame_features, view_terms
-    from policy_export.onboard_env import fly_kalman_pid
+    from policy_export.closed_loop_frames import closed_loop_frames
+    from policy_export.detection import FEATURE_NAMES, TARGET, candidate_columns
 
     out = []
     for motion, disturbance in scenarios:
-        columns: dict[str, list] = {key: [] for key in ("zoom", "rel", "heading", "area", "length", "gate", "binning",
-                                                        "centroid", "tracked")}  # fmt: skip
-        for sims in fly_kalman_pid(cfg, motion, disturbance, episodes, seed):
-            for t in (sim.truth for sim in sims):
-                gate = t.tracker.gate
-                if gate is None or t.signal_lost:
-                    continue
-                length = t.tracker.predicted_length_px
-                for key, value in (("zoom", t.gimbal_state[3]), ("rel", t.target_pos - t.camera_pos),
-                                   ("heading", t.target_heading_rad), ("area", t.area_px),
-                                   ("length", math.nan if length is None else length),
-                                   ("gate", (gate.x0, gate.y0, gate.x1, gate.y1)), ("binning", t.tracker.binning),
-                                   ("centroid", t.offset_px), ("tracked", t.tracked)):  # fmt: skip
-                    columns[key].append(value)
-        c = {key: np.array(values, dtype=np.float64) for key, values in columns.items()}
-        observed = c["tracked"] > 0.5
-        if not observed.size:
+        frames = closed_loop_frames(cfg, [(motion, disturbance)], episodes, seed, explore=False, losses=False)
+        if not frames:
             out.append(ClosedLoopCalibration(motion, disturbance, 0, math.nan, math.nan, []))
             continue
-        view = np.stack(view_terms(c["rel"], c["heading"]), axis=1)
-        features = frame_features(detection, cfg, c["zoom"], np.linalg.norm(c["rel"], axis=1), c["area"],
-                                  c["length"], c["gate"], c["binning"], c["centroid"], view)  # fmt: skip
-        p_vehicle, _ = detection.outcome_probabilities(np.ascontiguousarray(features))
+        columns, outcome = candidate_columns(frames, cfg, detection)
+        features = np.ascontiguousarray(np.stack([columns[name] for name in FEATURE_NAMES], axis=1))
+        p_vehicle, _ = detection.outcome_probabilities(features)
         p = np.where(features[:, MARGIN] > -GATE_REACH, p_vehicle, 0.0).astype(np.float64)
+        observed = outcome == TARGET
         bins = []
         for lo, hi in itertools.pairwise(CALIBRATION_BINS):
             inside = (p >= lo) & ((p < hi) if hi < 1.0 else (p <= hi))

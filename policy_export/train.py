@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
+from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.layout import FOV_STEPS, KALMAN_RESIDUAL, KALMAN_RESIDUAL_PAPER_OBS, LAYOUTS, PAPER
 from kurl_msgs.paths import MODELS_DIR
 from policy_export.ppo import PPO, PPOConfig
@@ -88,6 +88,7 @@ DETECTION_SAMPLES = 40_000  # the default preset's detection data set (cost: `ju
 DETECTION_SEED_OFFSET = 100  # its workers' seeds, apart from the SRM data set's
 SEED_STRIDE = 1000  # training seed k's environments draw from TRAIN_SEED + k·SEED_STRIDE (validation: likewise)
 CLOSED_LOOP_SEED_OFFSET = 300_000  # the detection model's closed-loop check: simulator episodes from CHECK_SEED + this
+FLIGHT_SEED = 4_000_000  # the detection data's closed-loop episodes: from FLIGHT_SEED + SEED_STRIDE·(data seed)
 MODEL_FILES = ("srm.npz", "correction.npz", "detection.npz")  # the data stages' models, which every PPO run uses
 
 
@@ -143,6 +144,7 @@ class Preset:
     srm_epochs: int = 40
     correction_epochs: int = 60
     detection_epochs: int = 60
+    detection_flights: int = 96  # simulator episodes whose frames join the detection model's data (closed loop)
     detection_check_episodes: int = 24  # episodes per zoom the real tracker flies in the detection rate check (the
     # world model 40 times as many)
     dataset_workers: int = 2
@@ -159,7 +161,8 @@ PRESETS = {
         ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3), eval_episodes=200,
     ),
     "tiny": Preset(
-        srm_samples=400, correction_samples=200, detection_samples=300, detection_epochs=2, detection_check_episodes=2,
+        srm_samples=400, correction_samples=200, detection_samples=300, detection_epochs=2, detection_flights=2,
+        detection_check_episodes=2,
         ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
                       epochs=1, hidden=16, checkpoint_every=1),
         eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
@@ -186,6 +189,45 @@ def _dataset_part(kind: str, n: int, seed: int) -> dict[str, np.ndarray]:
     return {key: value for key, value in data.items() if value.ndim > 0}
 
 
+def _flights_part(cfg: KurlConfig, episodes: int, seed: int) -> dict[str, np.ndarray]:
+    """One worker's share of the detection model's closed-loop frames (a top-level function: it runs in a spawned
+    process)."""
+    from policy_export.closed_loop_frames import closed_loop_frames
+
+    return closed_loop_frames(cfg, [(m, d) for m in MOTIONS for d in DISTURBANCES], episodes, seed)
+
+
+def _in_processes(part: Any, args: list[tuple[Any, ...]]) -> list[dict[str, np.ndarray]]:
+    """part(*a) for each of `args`, one spawned process each (in this process for one); the non-empty results."""
+    if len(args) == 1:
+        parts = [part(*args[0])]
+    else:
+        # spawn, not fork: this process may already hold onnxruntime or torch threads, which a fork does not copy
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(len(args), mp_context=multiprocessing.get_context("spawn")) as pool:
+            parts = list(pool.map(part, *zip(*args)))
+    return [p for p in parts if p]
+
+
+def _concatenate(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else {}
+
+
+def _shares(n: int, workers: int) -> list[int]:
+    return [n // workers + (1 if w < n % workers else 0) for w in range(workers)]
+
+
+def build_closed_loop_frames(cfg: KurlConfig, episodes: int, seed: int, workers: int) -> dict[str, np.ndarray]:
+    """The frames the tracker read in `episodes` simulator episodes of the Kalman-PID and of random zoom residuals
+    on it, every motion × disturbance (policy_export.closed_loop_frames), episode seeds from `seed`; the episodes split
+    over processes (the same frames for any split)."""
+    shares = _shares(episodes, workers)
+    return _concatenate(_in_processes(_flights_part, [(cfg, share, seed + sum(shares[:w]))
+                                                      for w, share in enumerate(shares) if share]))  # fmt: skip
+
+
 def build_dataset(kind: str, n: int, seed: int, workers: int, seed_offset: int = 0) -> dict[str, np.ndarray]:
     """A rendered data set ("srm": recognizer-labelled, "detection": labelled by the camera's tracker); rendering is
     the slow part, so it is split over processes.
@@ -193,18 +235,8 @@ def build_dataset(kind: str, n: int, seed: int, workers: int, seed_offset: int =
     Each worker draws from its own seed (seed·1000 + seed_offset + worker), so the data set depends on the worker
     count.
     """
-    shares = [n // workers + (1 if w < n % workers else 0) for w in range(workers)]
-    if workers == 1:
-        parts = [_dataset_part(kind, shares[0], seed * 1000 + seed_offset)]
-    else:
-        # spawn, not fork: this process may already hold onnxruntime or torch threads, which a fork does not copy
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            seeds = [seed * 1000 + seed_offset + w for w in range(workers)]
-            parts = list(pool.map(_dataset_part, [kind] * workers, shares, seeds))
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return _concatenate(_in_processes(_dataset_part, [(kind, share, seed * 1000 + seed_offset + w)
+                                                      for w, share in enumerate(_shares(n, workers))]))  # fmt: skip
 
 
 @dataclass
@@ -295,9 +327,10 @@ class Chain:
         return correction
 
     def detection(self) -> Any:
-        """The detection model: frames labelled by the camera's tracker, the fit, the world model's detection rate
-        against zoom next to the real tracker's on the same episodes, and the model on the frames of the Kalman-PID's
-        closed loop in the simulator (policy_export.detection_check.closed_loop_calibration)."""
+        """The detection model: rendered frames labelled by the camera's tracker and the frames it read in flown
+        simulator episodes (policy_export.closed_loop_frames), the fit, the world model's detection rate against zoom
+        next to the real tracker's on the same episodes, and the model on the frames of the Kalman-PID's closed loop
+        in the simulator on other seeds (policy_export.detection_check.closed_loop_calibration)."""
         from policy_export.detection import DetectionNumpy, DetectionTrainConfig, train_detection_model
         from policy_export.detection_check import closed_loop_calibration, compare_detection_rates
 
@@ -311,8 +344,17 @@ class Chain:
         self._stage("detection dataset", start, f"{len(data['label'])} frames labelled by the camera's tracker, its "
                     f"report the vehicle in {100 * float(np.mean(data['label'])):.0f} %")
         start = time.perf_counter()
+        flight_seed = FLIGHT_SEED + SEED_STRIDE * self.data_seed
+        assert disjoint_from_evaluation([flight_seed]) and p.detection_flights <= SEED_STRIDE
+        flown = build_closed_loop_frames(self.cfg, p.detection_flights, flight_seed, p.dataset_workers)
+        n_flown = len(flown.get("label", ()))
+        self._stage("detection flights", start, f"{n_flown} frames of {p.detection_flights} simulator episodes "
+                    f"(Kalman-PID and zoom residuals), the report the vehicle in "
+                    f"{100 * float(np.mean(flown['label'])) if n_flown else math.nan:.1f} %")
+        start = time.perf_counter()
         model, metrics = train_detection_model(data, self.cfg, DetectionTrainConfig(epochs=p.detection_epochs),
-                                               seed=self.data_seed)
+                                               seed=self.data_seed, closed_loop=flown)
+        metrics["closed_loop_frames"] = n_flown
         model.save(path)
         rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
                                         world_model_episodes=40 * p.detection_check_episodes)
