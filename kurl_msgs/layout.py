@@ -11,6 +11,8 @@ observation and decodes exactly that action, or refuses a model whose layout it 
   the target, and the Kalman-PID's proposed setpoint relative to the measured gimbal; three heads (pitch, yaw, zoom)
   whose levels are residuals on the Kalman-PID's setpoint: angles in fractions of the field of view, the zoom as a
   factor. With every head at its middle level the policy flies the Kalman-PID exactly.
+* `KALMAN_RESIDUAL_TRACKING`: the same, the residual acting only on frames the camera tracker reports TRACKING on
+  (through coasting and searching the Kalman-PID's own command).
 * The ablations of kurl_plus, each without one ingredient: `FOV_STEPS` (no Kalman prior: the same levels as steps
   from the measured gimbal, the tracker's state observed) and `KALMAN_RESIDUAL_PAPER_OBS` (the residual without the
   tracker's state and frames since detection).
@@ -131,6 +133,8 @@ class PolicyLayout:
     levels: tuple[tuple[float, ...], ...]  # per head, the value of each level (index i → levels[head][i])
     prior: str  # "measured": steps from the measured gimbal | "kalman": residuals on the Kalman-PID's setpoint
     steps: str = "paper"  # "paper": α·a/z on the angles, β·a on the zoom | "fov": a·HFOV on the angles, zoom × e^a
+    residual_while: str = "always"  # "tracking": the residual acts only on frames the camera tracker reports
+    # TRACKING on; on the others (coasting, searching) the prior's command stands: its search
 
     @property
     def obs_dim(self) -> int:
@@ -214,9 +218,15 @@ KALMAN_RESIDUAL = PolicyLayout("kurl_plus-kalman-residual-v1", (*OBS_NAMES, *_TR
                                _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
 FOV_STEPS = PolicyLayout("kurl_plus-ablation-fov-steps-v1", (*OBS_NAMES, *_TRACKER_COLUMNS), _FOV_AXES, _FOV_LEVELS,
                          "measured", "fov")
+# kurl_plus's residual only while the camera tracker holds the target: through a coast and a search the Kalman-PID
+# flies its own search (the world model does not reproduce how searches at high zoom under vibration fail in the
+# simulator, so a policy trained there learns to keep zooming in through them)
+KALMAN_RESIDUAL_TRACKING = PolicyLayout("kurl_plus-kalman-residual-tracking-v1", KALMAN_RESIDUAL.obs_names, _FOV_AXES,
+                                        _FOV_LEVELS, "kalman", "fov", "tracking")
 KALMAN_RESIDUAL_PAPER_OBS = PolicyLayout("kurl_plus-ablation-residual-paper-obs-v1", (*OBS_NAMES, *_PRIOR_COLUMNS),
                                          _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
-LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL, FOV_STEPS, KALMAN_RESIDUAL_PAPER_OBS)}
+LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL, KALMAN_RESIDUAL_TRACKING, FOV_STEPS,
+                                              KALMAN_RESIDUAL_PAPER_OBS)}
 _TRACKER_SET, _PRIOR_SET = frozenset(_TRACKER_COLUMNS), frozenset(_PRIOR_COLUMNS)  # build_observation_of_one asks often
 
 
@@ -272,13 +282,18 @@ def build_observation_of_one(layout: PolicyLayout, inputs: PolicyInputsOfOne, ca
 
 
 def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.ndarray, prior: np.ndarray | None,
-                    cfg: KurlConfig) -> np.ndarray:
+                    cfg: KurlConfig, tracking: np.ndarray | None = None) -> np.ndarray:
     """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits): steps
-    from the measured gimbal, or residuals on `prior` (the Kalman-PID's setpoint [N, 4]) for a layout with that prior."""
+    from the measured gimbal, or residuals on `prior` (the Kalman-PID's setpoint [N, 4]) for a layout with that prior;
+    `tracking` [N] bool (the camera tracker's state is TRACKING) where the layout's residual acts only then."""
     gimbal = np.asarray(gimbal, dtype=np.float64)
     if layout.steps == "paper":
         return gimbal + action_increment(action_idx, gimbal[:, 3], cfg)
     values = layout.level_values(action_idx)
+    if layout.residual_while == "tracking":
+        if tracking is None:
+            raise ValueError(f"layout {layout.name} needs the tracker's state to decode an action")
+        values[~np.asarray(tracking, dtype=bool)] = 0.0  # exactly the prior: + 0·HFOV, × e^0
     fov = hfov_deg(gimbal[:, 3], cfg.camera)
     out = np.array(prior if layout.prior == "kalman" else gimbal, dtype=np.float64, copy=True)
     out[:, 0] += values[:, 0] * fov
@@ -288,12 +303,17 @@ def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.nda
 
 
 def action_setpoint_of_one(layout: PolicyLayout, action_idx: tuple[int, ...], gimbal: Setpoint, prior: Setpoint | None,
-                           cfg: KurlConfig) -> Setpoint:
+                           cfg: KurlConfig, tracking: bool | None = None) -> Setpoint:
     """action_setpoint for one camera, as floats: the same operations in the same order, numpy's own exp on a 0-d
     value (bit for bit the batched result, tests/test_decision_scalar_path.py)."""
     if layout.steps == "paper":
         d_pitch, d_yaw, d_roll, d_zoom = action_increment_of_one(action_idx, gimbal[3], cfg)
         return gimbal[0] + d_pitch, gimbal[1] + d_yaw, gimbal[2] + d_roll, gimbal[3] + d_zoom
+    if layout.residual_while == "tracking":
+        if tracking is None:
+            raise ValueError(f"layout {layout.name} needs the tracker's state to decode an action")
+        if not tracking:
+            action_idx = tuple(row.index(0.0) for row in layout.levels)  # the prior's own command
     fov = hfov_deg_of_one(gimbal[3], cfg.camera)
     (pitch_levels, yaw_levels, zoom_levels), (i_pitch, i_yaw, i_zoom) = layout.levels, action_idx
     pitch, yaw, roll, zoom = prior if layout.prior == "kalman" else gimbal

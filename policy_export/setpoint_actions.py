@@ -14,6 +14,7 @@ import numpy as np
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import PolicyInputs, PolicyLayout, action_setpoint, build_observation, clamp_gimbal
+from kurl_msgs.wire import TrackerState
 from policy_export.kalman_batch import MODE_NONE, BatchKalman
 from sim_bridge.gimbal import GimbalPlant
 
@@ -26,7 +27,8 @@ class SetpointActions:
         self.kalman = BatchKalman(cfg, n) if layout.prior == "kalman" else None
         self.plant = GimbalPlant(n, cfg.gimbal, cfg.camera)
         self.setpoint = np.zeros((n, 4))  # the prior of the current observation
-        self.tracking = np.zeros(n, dtype=bool)
+        self.tracking = np.zeros(n, dtype=bool)  # the Kalman-PID points with a track
+        self.tracker_tracking = np.zeros(n, dtype=bool)  # the camera tracker's state is TRACKING (the observed frame)
         self.frames_since_detection = np.zeros(n)
 
     def reset(self, mask: np.ndarray, gimbal: np.ndarray) -> None:
@@ -39,7 +41,7 @@ class SetpointActions:
     def move(self, actions: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
         """The gimbal [N, 4] after one period of the setpoints the actions ask for (held to the limits as the onboard
         loop holds them)."""
-        setpoint = action_setpoint(self.layout, actions, gimbal, self.setpoint, self.cfg)
+        setpoint = action_setpoint(self.layout, actions, gimbal, self.setpoint, self.cfg, self.tracker_tracking)
         clamped = clamp_gimbal(setpoint, self.cfg.gimbal, self.cfg.camera)
         return self.plant.step(clamped, self.cfg.time.control_period_s, self.cfg.time.substeps).copy()
 
@@ -54,6 +56,7 @@ class SetpointActions:
                                    np.ones(self.n, dtype=bool))  # fmt: skip
             self.setpoint, self.tracking = out.setpoint, out.mode != MODE_NONE
         self.frames_since_detection = np.where(reported, 0.0, self.frames_since_detection + 1.0)
+        self.tracker_tracking = tracker_state == TrackerState.TRACKING
         return self.observation(gimbal, reported, centroid, area, tracker_state)
 
     def observation(self, gimbal: np.ndarray, reported: np.ndarray, centroid: np.ndarray, area: np.ndarray,

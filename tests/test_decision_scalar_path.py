@@ -145,11 +145,16 @@ def test_setpoint_of_one_is_action_setpoint(layout: PolicyLayout) -> None:
     idx = np.repeat(np.arange(count), pick.shape[1])
     states, action = pick.ravel(), actions[idx]
     gimbal, prior = x.gimbal[states], x.prior_setpoint[states]
-    got = np.array([action_setpoint_of_one(layout, tuple(a.tolist()), tuple(g.tolist()), tuple(p.tolist()), CFG)
-                    for a, g, p in zip(action, gimbal, prior)])  # fmt: skip
-    assert_bitwise_equal(got, action_setpoint(layout, action, gimbal, prior, CFG))
-    one = [action_setpoint(layout, action[i : i + 1], gimbal[i : i + 1], prior[i : i + 1], CFG) for i in range(400)]
+    tracking = x.tracker_state[states] == TrackerState.TRACKING
+    got = np.array([action_setpoint_of_one(layout, tuple(a.tolist()), tuple(g.tolist()), tuple(p.tolist()), CFG,
+                                           bool(t)) for a, g, p, t in zip(action, gimbal, prior, tracking)])  # fmt: skip
+    assert_bitwise_equal(got, action_setpoint(layout, action, gimbal, prior, CFG, tracking))
+    one = [action_setpoint(layout, action[i : i + 1], gimbal[i : i + 1], prior[i : i + 1], CFG, tracking[i : i + 1])
+           for i in range(400)]  # fmt: skip
     assert_bitwise_equal(got[:400], np.concatenate(one))
+    if layout.residual_while == "tracking":  # off TRACKING every action is the prior's command
+        assert tracking.any() and not tracking.all()
+        np.testing.assert_array_equal(got[~tracking], prior[~tracking])  # (a prior's -0.0 + 0.0 is +0.0)
 
 
 # -- the controller on recorded camera states ---------------------------------------------------------------------
@@ -210,7 +215,8 @@ def reference_decisions(path: Path, layout: PolicyLayout, states: list, cfg: Kur
                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})  # fmt: skip
         action = logits[0].argmax(axis=1)
         prev = (action - layout.hold_index)[None].astype(np.float32)
-        setpoint = action_setpoint(layout, action[None], c.gimbal[None], prior, cfg)[0]
+        setpoint = action_setpoint(layout, action[None], c.gimbal[None], prior, cfg,
+                                   np.array([c.tracker_state == TrackerState.TRACKING]))[0]
         out.append({"obs": obs, "logits": logits[0], "h": h, "action": action, "setpoint": setpoint})
     return out
 

@@ -18,7 +18,7 @@ from firmware_sim.controllers.base import Decision, target_seen
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import PolicyInputsOfOne, PolicyLayout, Setpoint, action_setpoint_of_one, build_observation_of_one
-from kurl_msgs.wire import CameraState, UavState
+from kurl_msgs.wire import CameraState, TrackerState, UavState
 
 
 class PolicyFrame(NamedTuple):
@@ -28,6 +28,7 @@ class PolicyFrame(NamedTuple):
     gimbal: Setpoint  # the measured gimbal
     prior: Decision | None  # the Kalman-PID's decision on this frame (layouts with the Kalman prior)
     prior_setpoint: Setpoint | None  # ... its setpoint as Python floats
+    tracking: bool = False  # the camera tracker's state on this frame is TRACKING
 
 
 def setpoint_floats(setpoint: np.ndarray) -> Setpoint:
@@ -57,7 +58,8 @@ class PolicyView:
         prior = self.estimator.command(c, uav_state) if self.layout.prior == "kalman" else None
         gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
         prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
-        return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint)
+        return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint,
+                           c.tracker_state == TrackerState.TRACKING)
 
     def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None,
                         report: tuple[float, float, float, bool] | None = None) -> tuple[float, ...]:
@@ -71,4 +73,4 @@ class PolicyView:
 
     def setpoint(self, action: tuple[int, ...], frame: PolicyFrame) -> Setpoint:
         """The setpoint that the action's level indices ask for on `frame` (the onboard loop clamps it)."""
-        return action_setpoint_of_one(self.layout, action, frame.gimbal, frame.prior_setpoint, self.cfg)
+        return action_setpoint_of_one(self.layout, action, frame.gimbal, frame.prior_setpoint, self.cfg, frame.tracking)
