@@ -19,6 +19,7 @@ from kurl_msgs.layout import (
     contract_metadata,
     layout_of,
 )
+from kurl_msgs.wire import TrackerState
 
 CFG = load_config()
 CAM = CFG.camera
@@ -63,6 +64,21 @@ def test_the_residual_layout_observes_the_kalman_setpoint_and_holds_it_at_its_mi
     setpoint = action_setpoint(KALMAN_RESIDUAL, far, x.gimbal[:1], x.prior_setpoint[:1], CFG)
     np.testing.assert_allclose(setpoint[0], [-11.0 + 0.04 * hfov_200, 30.5 - 0.04 * hfov_200, 0.0,
                                              220.0 * math.exp(0.3)], rtol=1e-9)  # fmt: skip
+
+
+def test_the_tracking_residual_acts_only_while_the_tracker_tracks() -> None:
+    from kurl_msgs.layout import KALMAN_RESIDUAL_TRACKING
+
+    x = inputs()  # the first camera tracking, the second searching
+    tracking = x.tracker_state == TrackerState.TRACKING
+    assert tracking.tolist() == [True, False]
+    far = np.array([[4, 0, 4], [4, 0, 4]])
+    got = action_setpoint(KALMAN_RESIDUAL_TRACKING, far, x.gimbal, x.prior_setpoint, CFG, tracking)
+    ungated = action_setpoint(KALMAN_RESIDUAL, far, x.gimbal, x.prior_setpoint, CFG)
+    np.testing.assert_array_equal(got[0], ungated[0])
+    np.testing.assert_array_equal(got[1], x.prior_setpoint[1])  # searching: the Kalman-PID's own search
+    with pytest.raises(ValueError, match="needs the tracker's state"):
+        action_setpoint(KALMAN_RESIDUAL_TRACKING, far, x.gimbal, x.prior_setpoint, CFG)
 
 
 def test_a_model_names_its_layout_and_an_unknown_one_is_refused() -> None:
