@@ -199,6 +199,8 @@ def _flights_part(cfg: KurlConfig, episodes: int, seed: int) -> dict[str, np.nda
 
 def _in_processes(part: Any, args: list[tuple[Any, ...]]) -> list[dict[str, np.ndarray]]:
     """part(*a) for each of `args`, one spawned process each (in this process for one); the non-empty results."""
+    if not args:
+        return []
     if len(args) == 1:
         parts = [part(*args[0])]
     else:
