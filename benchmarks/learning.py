@@ -21,6 +21,16 @@ BEST_ACTOR = CHECKPOINTS_DIR / "kurl" / "best.pt"
 TRAIN_REPORT = CHECKPOINTS_DIR / "train_report.json"
 
 
+def trained_models(cfg: Any) -> tuple[Any, Any, Any]:
+    """(srm, correction, detection) from models/ for a command that needs them trained (figures of untrained
+    stand-ins would be figures of nothing): exits with the reason when one is missing."""
+    srm, correction, detection, missing = training_models(cfg)
+    if missing or detection is None:
+        raise SystemExit("the world model needs the trained models/srm.npz, correction.npz and detection.npz "
+                         "(not in git): run `just train` first")
+    return srm, correction, detection
+
+
 def training_models(cfg: Any) -> tuple[Any, Any, Any, str]:
     """The world model's learnt parts as `just train` gives them to PPO, from models/: (srm, correction, detection,
     note). Without its file the SRM or the correction model is the same network with initial weights (the same cost);

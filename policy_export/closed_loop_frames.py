@@ -31,22 +31,20 @@ import numpy as np
 from kurl_msgs.config import KurlConfig, LossConfig
 from kurl_msgs.layout import KALMAN_RESIDUAL
 from kurl_msgs.wire import TrackerState
+from policy_export.onboard_env import LOSS_START, LOSS_STEPS, ZOOM_HEAD, fly_onboard
 
 if TYPE_CHECKING:
     from sim_bridge.render import PixelRegion
-    from sim_bridge.simulator import Truth
+    from sim_bridge.simulator import Simulator, Truth
 
 EXPLORE_SHARE = 0.5  # episodes that add random zoom residuals ...
 EXPLORE_STEP_PROB = 0.3  # ... on this share of their steps, a level drawn uniformly
 LOSS_PROB = 0.6  # episodes with a signal loss, its start and length as the onboard environment draws them
-ZOOM_HEAD = KALMAN_RESIDUAL.action_axes.index("zoom")
 
 
 def _episode_plan(seeds: list[int], episode_steps: int) -> tuple[list[LossConfig], np.ndarray]:
     """Per episode, from its own seed: its signal-loss window, and [episodes, steps] the zoom level of each step
     (the hold level where it adds no residual)."""
-    from policy_export.onboard_env import LOSS_START, LOSS_STEPS
-
     hold = int(KALMAN_RESIDUAL.hold_index[ZOOM_HEAD])
     losses, zoom_levels = [], np.full((len(seeds), episode_steps), hold)
     for e, seed in enumerate(seeds):
@@ -67,31 +65,18 @@ def closed_loop_frames(cfg: KurlConfig, combos: list[tuple[str, str]], episodes:
     """The frames of `episodes` simulator episodes (episode seeds seed, seed + 1, ...; the episode of seed s flies
     combos[s % len(combos)], so that a split of the seeds flies the same episodes) as detection data (module
     docstring); without `explore` every episode is the Kalman-PID's, without `losses` none has a signal loss."""
-    from policy_export.onboard_env import OnboardVecEnv
-
     seeds = [seed + e for e in range(episodes)]
-    steps = cfg.time.episode_steps
-    loss_plan, zoom_levels = _episode_plan(seeds, steps)
-    if not explore:
-        zoom_levels[...] = KALMAN_RESIDUAL.hold_index[ZOOM_HEAD]
-    if not losses:
-        loss_plan = [LossConfig()] * episodes
-    # one environment per episode; OnboardVecEnv gives environment i the i-th episode seed and combo
-    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=seed, combos=[combos[s % len(combos)] for s in seeds],
-                        losses=loss_plan)  # fmt: skip
+    loss_plan, zoom_levels = _episode_plan(seeds, cfg.time.episode_steps)
     rows: list[dict[str, float]] = []
-    actions = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
-    try:
-        env.reset()
-        for k in range(1, steps):  # the last step would start the next episodes
-            actions[:, ZOOM_HEAD] = zoom_levels[:, k]
-            env.step(actions)
-            for e, sim in enumerate(env.sims):
-                t = sim.truth
-                if t.tracker.gate is not None and not t.signal_lost:  # a frame read (without, the track keeps what
-                    rows.append(_row(t, t.tracker.gate) | {"episode_seed": float(seeds[e])})  # it holds)
-    finally:
-        env.close()
+
+    def record(step: int, sims: list[Simulator]) -> None:
+        for e, sim in enumerate(sims):
+            t = sim.truth
+            if t.tracker.gate is not None and not t.signal_lost:  # a frame read (without, the track keeps what it holds)
+                rows.append(_row(t, t.tracker.gate) | {"episode_seed": float(seeds[e])})
+
+    fly_onboard(cfg, [combos[s % len(combos)] for s in seeds], seed, record, loss_plan if losses else None,
+                zoom_levels if explore else None)
     if not rows:
         return {}
     data = {key: np.array([row[key] for row in rows]) for key in rows[0] if not key.startswith("camera_pos")}
@@ -136,5 +121,4 @@ def _row(t: Truth, gate: PixelRegion) -> dict[str, float]:
         "predicted_length_px": nan if length is None else float(length), "primed_on_target": 1.0,
         "gate_x0": float(gate.x0), "gate_y0": float(gate.y0), "gate_x1": float(gate.x1), "gate_y1": float(gate.y1),
         "binning": float(t.tracker.binning), "searching": float(t.tracker.state == TrackerState.SEARCHING),
-        "step": float(t.step),
     }  # fmt: skip

@@ -6,9 +6,9 @@ with the pixels that geometry would give: whether its report on a frame is the v
 and, when it is the vehicle, the centroid and area it reports. The tracker's own state (its prediction, gate and
 binning) is not modelled but run (policy_export.tracker_model); this model gives the outcome of one frame given it.
 
-Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset) and, for the outcome, on the
-frames the real tracker read in flown episodes (policy_export.closed_loop_frames: tracks held for minutes, which the
-rendered data set's two-frame tracks are not):
+Fitted on rendered frames labelled by the real tracker (policy_export.detection_dataset) and on the frames the real
+tracker read in flown episodes (policy_export.closed_loop_frames: tracks held for minutes, which the rendered data
+set's two-frame tracks are not; the persistence is the rendered set's alone):
   * P(report = vehicle), P(report = something else) | features: a small network, three-way softmax (vehicle, other,
     none), cross-entropy, torch to fit, numpy forward (DetectionNumpy) for the world model's thousands of frames.
   * The reported area: ln A = polynomial in (ln of the four-point area, ln binning) + the aspect and elevation terms

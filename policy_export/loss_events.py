@@ -72,12 +72,15 @@ def loss_events(backend: str, motion: str, disturbance: str, tracker_states: np.
 
 def simulator_loss_events(cfg: KurlConfig, motion: str, disturbance: str, episodes: int) -> LossEvents:
     """The Kalman-PID in `episodes` full-simulator episodes."""
-    from policy_export.onboard_env import fly_kalman_pid
+    from policy_export.onboard_env import fly_onboard
 
     states, tracked = [], []
-    for sims in fly_kalman_pid(cfg, motion, disturbance, episodes, SIMULATOR_SEED):
+
+    def record(step: int, sims: list[Any]) -> None:
         states.append([int(sim.truth.tracker.state) for sim in sims])
         tracked.append([sim.truth.tracked for sim in sims])
+
+    fly_onboard(cfg, [(motion, disturbance)] * episodes, SIMULATOR_SEED, record)
     return loss_events("simulator", motion, disturbance, np.array(states), np.array(tracked))
 
 

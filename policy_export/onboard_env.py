@@ -26,7 +26,7 @@ shorter ones), or environment i always has `losses[i]`. Episode seeds count up f
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -144,16 +144,30 @@ class OnboardVecEnv:
         self._tmp.cleanup()
 
 
-def fly_kalman_pid(cfg: KurlConfig, motion: str, disturbance: str, episodes: int, seed: int) -> Iterator[list[Simulator]]:
+ZOOM_HEAD = KALMAN_RESIDUAL.action_axes.index("zoom")
+
+
+def fly_onboard(cfg: KurlConfig, combos: list[tuple[str, str]], seed: int, record: Callable[[int, list[Simulator]], None],
+                losses: list[LossConfig] | None = None, zoom_levels: np.ndarray | None = None) -> None:
     """The Kalman-PID (kurl_plus's layout with every head holding: the onboard controller bit for bit) flown for one
-    episode in each of `episodes` simulators of one scenario, without signal losses, episode seeds from `seed`: yields
-    the simulators after every step (their `truth` is that frame's), the episodes' last frames included."""
-    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=seed, combos=[(motion, disturbance)], loss_prob=0.0)
-    hold = np.tile(KALMAN_RESIDUAL.hold_index, (episodes, 1))
+    episode in each of len(combos) simulators through policy_export.rollout.fly: episode e flies combos[e] with the
+    signal loss losses[e] (default: none), episode seed seed + e; `zoom_levels` [episodes, steps] gives the zoom head's
+    level of every step (default: holding). `record(step, simulators)` sees every frame after the first (their `truth`
+    is that frame's), the episodes' last frames included."""
+    from policy_export.rollout import fly
+
+    n = len(combos)
+    env = OnboardVecEnv(n, cfg, KALMAN_RESIDUAL, seed=seed, combos=combos, losses=losses or [LossConfig()] * n)
+    hold = np.tile(KALMAN_RESIDUAL.hold_index, (n, 1))
+
+    def act(obs: np.ndarray, info: dict[str, Any], step: int) -> np.ndarray:
+        if zoom_levels is None:
+            return hold
+        actions = hold.copy()
+        actions[:, ZOOM_HEAD] = zoom_levels[:, step + 1]  # the action that makes frame step + 1
+        return actions
+
     try:
-        env.reset()
-        for _ in range(cfg.time.episode_steps - 1):  # the last step would start the next episodes
-            env.step(hold)
-            yield env.sims
+        fly(env, act, cfg.time.episode_steps, lambda step, info: record(step, env.sims) if step else None)
     finally:
         env.close()

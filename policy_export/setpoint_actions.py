@@ -28,7 +28,8 @@ class SetpointActions:
         self.plant = GimbalPlant(n, cfg.gimbal, cfg.camera)
         self.setpoint = np.zeros((n, 4))  # the prior of the current observation
         self.tracking = np.zeros(n, dtype=bool)  # the Kalman-PID points with a track
-        self.tracker_tracking = np.zeros(n, dtype=bool)  # the camera tracker's state is TRACKING (the observed frame)
+        # the camera tracker's state is TRACKING on the observed frame, where the layout's residual depends on it
+        self.tracker_tracking = np.zeros(n, dtype=bool) if layout.residual_while == "tracking" else None
         self.frames_since_detection = np.zeros(n)
 
     def reset(self, mask: np.ndarray, gimbal: np.ndarray) -> None:
@@ -56,7 +57,8 @@ class SetpointActions:
                                    np.ones(self.n, dtype=bool))  # fmt: skip
             self.setpoint, self.tracking = out.setpoint, out.mode != MODE_NONE
         self.frames_since_detection = np.where(reported, 0.0, self.frames_since_detection + 1.0)
-        self.tracker_tracking = tracker_state == TrackerState.TRACKING
+        if self.tracker_tracking is not None:  # a layout whose residual acts only while tracking
+            self.tracker_tracking = tracker_state == TrackerState.TRACKING
         return self.observation(gimbal, reported, centroid, area, tracker_state)
 
     def observation(self, gimbal: np.ndarray, reported: np.ndarray, centroid: np.ndarray, area: np.ndarray,

@@ -60,11 +60,12 @@ def test_the_frames_of_an_episode_are_the_same_however_the_episodes_are_split(cf
 
 def test_the_holding_episodes_are_the_kalman_pids_frames_as_the_detection_fit_reads_them(cfg):
     from policy_export.detection import FEATURE_NAMES, TARGET, candidate_columns
-    from policy_export.onboard_env import fly_kalman_pid
+    from policy_export.onboard_env import fly_onboard
     from tests.detection_fixtures import known_outcomes
 
     frames = closed_loop_frames(cfg, [("random", "none")], 1, SEED, explore=False, losses=False)
-    zooms = [sims[0].truth.gimbal_state[3] for sims in fly_kalman_pid(cfg, "random", "none", 1, SEED)]
+    zooms = []
+    fly_onboard(cfg, [("random", "none")], SEED, lambda step, sims: zooms.append(sims[0].truth.gimbal_state[3]))
     # a steady episode: every frame after the designation read a gate, none held something else
     assert len(frames["zoom"]) == cfg.time.episode_steps - 1
     np.testing.assert_array_equal(frames["zoom"], zooms)

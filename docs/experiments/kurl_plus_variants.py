@@ -50,10 +50,7 @@ FLIGHT_SEED = 5_100_000
 
 
 def train_variant(models: Path, layout: str, zoom_hold_logit: float, seed: int) -> Path:
-    """The preset's kurl_plus PPO run with this layout and zoom prior; its ONNX file."""
-    from policy_export.correction import CorrectionNumpy
-    from policy_export.detection import DetectionNumpy
-    from policy_export.srm import SrmNumpy
+    """The preset's kurl_plus PPO run with this layout and zoom prior; its ONNX file (a finished run is reused)."""
     from policy_export.train import POLICIES, PRESETS, Chain, PolicyJob
 
     run = next(r for r in POLICIES if r.name == "kurl_plus")
@@ -62,9 +59,8 @@ def train_variant(models: Path, layout: str, zoom_hold_logit: float, seed: int) 
     tag = f"{layout}-z{zoom_hold_logit:g}-s{seed}"
     out = models / "variants"
     job = PolicyJob(run, seed, out / f"{tag}.onnx", out / "checkpoints" / tag, tag)
-    chain = Chain(PRESETS["default"], models, seed=seed)
-    chain.policy(job, SrmNumpy.load(models / "srm.npz"), CorrectionNumpy.load(models / "correction.npz"),
-                 DetectionNumpy.load(models / "detection.npz"))
+    chain = Chain(PRESETS["default"], models, seed=seed, resume=True)  # the data stages' models of `models`
+    chain.policy(job, chain.srm(), chain.correction(), chain.detection())
     return job.onnx_path
 
 

@@ -30,17 +30,14 @@ SCENARIOS = (("random", "none"), ("random", "uav"), ("s_curve", "both"))
 
 
 def main() -> None:
-    from benchmarks.learning import training_models
+    from benchmarks.learning import trained_models
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--wm-envs", type=int, default=400)
     args = p.parse_args()
     cfg = load_config()
-    srm, _, detection, missing = training_models(cfg)
-    if missing or detection is None:
-        raise SystemExit("the world model needs the trained models/srm.npz and detection.npz (not in git): run "
-                         "`just train` first")
+    srm, _, detection = trained_models(cfg)
     for r in compare_loss_events(cfg, srm, detection, SCENARIOS, args.episodes, args.wm_envs):
         print(f"{r.motion}/{r.disturbance} {r.backend:11s} ({r.episodes} episodes): {r.events_per_1000_frames:.2f} "
               f"loss events per 1000 frames, regained after {r.mean_length:.1f} frames on average, "

@@ -53,18 +53,6 @@ def full_sim_episode(cfg: KurlConfig, seed: int, level: int | None) -> tuple[flo
     return float(np.mean(p)), metrics.lost_frames_percent(np.array(tracked)), metrics.first_step_reaching(np.array(p))
 
 
-def trained_models(cfg: KurlConfig) -> tuple:
-    """The world model's SRM, correction and detection models from models/ (untrained stand-ins would give figures
-    of nothing: refused)."""
-    from benchmarks.learning import training_models
-
-    srm, correction, detection, missing = training_models(cfg)
-    if missing or detection is None:
-        raise SystemExit("the world model needs the trained models/srm.npz, correction.npz and detection.npz "
-                         "(not in git): run `just train` first")
-    return srm, correction, detection
-
-
 def world_model_run(cfg: KurlConfig, models: tuple, motion: str, disturbance: str, level: int | None,
                     envs: int) -> tuple[float, float]:
     """(mean p, lost frames %) of the rule flown as a kurl_plus policy in the world model as `just train` builds it."""
@@ -96,6 +84,8 @@ def main() -> None:
     p.add_argument("--wm-envs", type=int, default=200)
     args = p.parse_args()
     base = load_config()
+    from benchmarks.learning import trained_models
+
     models = trained_models(base)
     for motion, disturbance in SCENARIOS:
         cfg = base.with_overrides(target={"motion": motion, "disturbance": disturbance})
