@@ -129,7 +129,7 @@ class CameraReports:
             vehicle_area[r], vehicle_box[r] = vehicle_area_r, vehicle_box_r
         p_vehicle, p_other = det.outcome_probabilities(features)
         p_vehicle = np.where(valid & (features[:, MARGIN] > -GATE_REACH), p_vehicle, 0.0)
-        u = self._outcome_draw(sub, k, lost)
+        u = self._outcome_draw(sub, k, r, lost)
         vehicle = u < p_vehicle
         other = valid & ~vehicle & (u < p_vehicle + p_other)
         out_centroid = det.centroid(offset, px_per_m, residual[:, 1:])
@@ -164,10 +164,13 @@ class CameraReports:
             out_centroid[lost] = 0.0  # nothing reported without video
         return Report(seen_any, out_centroid, np.where(seen_any, out_area, np.float32(0.0)), vehicle)
 
-    def _outcome_draw(self, sub: np.ndarray | slice, k: int, lost: np.ndarray | None = None) -> np.ndarray:
+    def _outcome_draw(self, sub: np.ndarray | slice, k: int, read: np.ndarray | slice, lost: np.ndarray | None = None
+                      ) -> np.ndarray:
         """u [k], uniform on (0, 1) for each frame, shared by a scene's frames as the detection model's persistence
-        says (module docstring). The rows `lost` (indices) have no frame: they draw nothing and keep their scene
-        latent (their u is meaningless)."""
+        says (module docstring), at the rows `read` (indices or a slice: those whose gate is read, and any others); 1
+        (a draw that finds nothing) at the others, which skip Φ (most rows in training: their tracks are searching).
+        The rows `lost` (indices) have no frame: they draw nothing and keep their scene latent (their u is
+        meaningless)."""
         rho, memory = self.detection.persistence_rho, self.scene_memory
         if lost is None:
             scene, shot = self.rng.standard_normal(k), None
@@ -182,7 +185,11 @@ class CameraReports:
             shot = self.rng.standard_normal(k)
         else:
             shot[framed] = self.rng.standard_normal(k - lost.size)
-        return _normal_cdf(np.sqrt(rho) * eta + np.sqrt(1.0 - rho) * shot)
+        if isinstance(read, slice):
+            return _normal_cdf(np.sqrt(rho) * eta + np.sqrt(1.0 - rho) * shot)
+        u = np.ones(k)
+        u[read] = _normal_cdf(np.sqrt(rho) * eta[read] + np.sqrt(1.0 - rho) * shot[read])
+        return u
 
     def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
                  gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

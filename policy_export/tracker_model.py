@@ -54,6 +54,7 @@ class TrackerModel:
         self.misses = np.zeros(n, dtype=np.int64)
         self.frames = np.zeros(n, dtype=np.int64)  # frames since the last update
         self.state = np.full(n, int(TrackerState.IDLE), dtype=np.int64)
+        self._rows = np.arange(n)
         self._prediction: tuple | None = None  # (idx, frames, pitch, yaw) of the last `predict`
         # the gate's coarsest binning by the target's length: sizes from which each binning keeps min_target_px
         # (float32, as the lengths are compared)
@@ -141,44 +142,19 @@ class TrackerModel:
         `centroid_px` [k, 2] with `area_px` [k] (and its box's width and height `box_px` [k, 2], when known) updates
         the track; elsewhere the frame is a miss."""
         c = self.cfg
-        pitch_m, yaw_m = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom, axes)
         prediction, self._prediction = self._prediction, None
-        if prediction is not None and prediction[0] is idx:  # the tracks `predict` has just predicted
-            frames, predictions = prediction[1], prediction[2:]
-        else:
-            frames, predictions = self.frames[idx].astype(np.float32), (None, None)
-        per_frame = np.maximum(frames, np.float32(1.0))
         misses = self.misses[idx]
-        searched = misses > c.coast_frames  # re-acquired after a search: the old prediction says little
-        any_searched = searched.any()
-        alpha, beta, memory = np.float32(c.alpha), np.float32(c.beta), np.float32(c.innovation_memory)
-        for angle, rate, sigma, measured, predicted, wrap in (
-                (self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, predictions[0], False),
-                (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predictions[1], True)):
-            old_rate, old_sigma = rate[idx], sigma[idx]
-            if predicted is None:
-                predicted = angle[idx] + old_rate * frames
-            innovation = measured - predicted
-            if wrap:
-                innovation = _wrap(innovation)
-            new_angle = predicted + alpha * innovation
-            new_rate = old_rate + beta * innovation / per_frame
-            new_sigma = np.sqrt((1 - memory) * old_sigma * old_sigma + memory * innovation * innovation)
-            if any_searched:
-                new_angle = np.where(searched, predicted + innovation, new_angle)
-                new_rate = np.where(searched, old_rate, new_rate)
-                new_sigma = np.where(searched, np.maximum(old_sigma, np.abs(innovation)), new_sigma)
-            _put(angle, idx, detected, _wrap(new_angle) if wrap else new_angle)
-            _put(rate, idx, detected, new_rate)
-            _put(sigma, idx, detected, new_sigma)
-        _put(self.area, idx, detected, area_px)
-        length = np.sqrt(area_px * np.float32(2.5))
-        _put(self.length, idx, detected, length)
-        if box_px is not None:
-            safe = np.maximum(length, np.float32(1e-6))
-            _put(self.box_ratio_x, idx, detected, box_px[:, 0] / safe)
-            _put(self.box_ratio_y, idx, detected, box_px[:, 1] / safe)
-        _put(self.zoom, idx, detected, gimbal[:, 3])
+        # only the detected tracks' filters change, and a frame finds few of them (a fifth of the rows in training):
+        # their measurement (two arctangents each) is worked out for them alone
+        hit = np.flatnonzero(detected)
+        if hit.size:
+            if prediction is not None and prediction[0] is idx:  # the tracks `predict` has just predicted
+                predicted = tuple(values[hit] for values in prediction[1:])
+            else:
+                predicted = (self.frames[idx][hit].astype(np.float32), None, None)
+            self._measure(self._rows[idx][hit], predicted, misses[hit], centroid_px[hit], area_px[hit], gimbal[hit],
+                          None if axes is None else tuple(tuple(a[hit] for a in column) for column in axes),
+                          None if box_px is None else box_px[hit])
         missed = ~detected
         misses = (misses + 1) * missed  # integers: the products are where(detected, 0, misses + 1) exactly
         self.misses[idx] = misses
@@ -188,6 +164,46 @@ class TrackerModel:
             self.frames[idx] = self.frames[idx] * missed
         # TRACKING where detected (its misses are 0), else COASTING while misses <= coast_frames, else SEARCHING
         self.state[idx] = _STATES.take((misses <= c.coast_frames).view(np.int8) + detected.view(np.int8))
+
+    def _measure(self, tracks: np.ndarray, predicted: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
+                 misses: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray, gimbal: np.ndarray,
+                 axes: geo.Axes | None, box_px: np.ndarray | None) -> None:
+        """The α-β update of the detected tracks `tracks` (indices) with their reports; `predicted`: the frames since
+        their last update (float32) and, when `predict` has them, their predicted pitch and yaw (else None)."""
+        c = self.cfg
+        pitch_m, yaw_m = geo.pixel_look_angles_f32(centroid_px, gimbal, self.focal_per_zoom, axes)
+        frames = predicted[0]
+        per_frame = np.maximum(frames, np.float32(1.0))
+        searched = misses > c.coast_frames  # re-acquired after a search: the old prediction says little
+        any_searched = searched.any()
+        alpha, beta, memory = np.float32(c.alpha), np.float32(c.beta), np.float32(c.innovation_memory)
+        for angle, rate, sigma, measured, prediction, wrap in (
+                (self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, predicted[1], False),
+                (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True)):
+            old_rate, old_sigma = rate[tracks], sigma[tracks]
+            if prediction is None:
+                prediction = angle[tracks] + old_rate * frames
+            innovation = measured - prediction
+            if wrap:
+                innovation = _wrap(innovation)
+            new_angle = prediction + alpha * innovation
+            new_rate = old_rate + beta * innovation / per_frame
+            new_sigma = np.sqrt((1 - memory) * old_sigma * old_sigma + memory * innovation * innovation)
+            if any_searched:
+                new_angle = np.where(searched, prediction + innovation, new_angle)
+                new_rate = np.where(searched, old_rate, new_rate)
+                new_sigma = np.where(searched, np.maximum(old_sigma, np.abs(innovation)), new_sigma)
+            angle[tracks] = _wrap(new_angle) if wrap else new_angle
+            rate[tracks] = new_rate
+            sigma[tracks] = new_sigma
+        self.area[tracks] = area_px
+        length = np.sqrt(area_px * np.float32(2.5))
+        self.length[tracks] = length
+        if box_px is not None:
+            safe = np.maximum(length, np.float32(1e-6))
+            self.box_ratio_x[tracks] = box_px[:, 0] / safe
+            self.box_ratio_y[tracks] = box_px[:, 1] / safe
+        self.zoom[tracks] = gimbal[:, 3]
 
     def no_frame(self, idx: np.ndarray) -> None:
         """Tracks `idx` (indices) got no frame (the signal is lost): a frame that counts as a miss."""
@@ -207,17 +223,6 @@ def _wrap(angle_deg: np.ndarray) -> np.ndarray:
     """kurl_msgs.geometry.wrap_deg with a floor instead of a modulo (several times faster in numpy)."""
     f32 = np.float32
     return angle_deg - f32(360.0) * np.floor((angle_deg + f32(180.0)) * f32(1.0 / 360.0))
-
-
-def _put(array: np.ndarray, idx: np.ndarray | slice, where: np.ndarray, values: np.ndarray | float) -> None:
-    """array[idx][where] = values[where], in place (a slice is a view: no gather or scatter)."""
-    if isinstance(idx, slice):
-        # putmask is ~3x faster than copyto(where=); it casts only safely, so round to the array's type first
-        if not (isinstance(values, np.ndarray) and values.dtype == array.dtype):
-            values = np.asarray(values).astype(array.dtype, copy=False)
-        np.putmask(array[idx], where, values)
-    else:
-        array[idx] = np.where(where, values, array[idx])
 
 
 def _clipped(cx: np.ndarray, cy: np.ndarray, half_x: np.ndarray, half_y: np.ndarray, w: np.float32, h: np.float32
