@@ -216,6 +216,7 @@ class CorrectionNumpy:
         self.layers = [np.ascontiguousarray(w, np.float32) for w in layers]
         self.cfg = cfg
         self.continuous_yaw = _continuous_yaw(cfg)
+        self._zeros: dict[int, np.ndarray] = {}  # the ReLUs' other operand by batch size (_forward)
 
     @classmethod
     def from_torch(cls, model: CorrectionModel) -> CorrectionNumpy:
@@ -261,10 +262,20 @@ class CorrectionNumpy:
             x[11] = state[1]
         x[-1] = 1.0
         h = x.T
+        zeros = self._relu_zeros(h.shape[0])
         for w in self.layers[:-1]:
             h = h @ w
-            np.maximum(h, 0.0, out=h)
+            np.maximum(h, zeros[:, : h.shape[1]], out=h)
         return state + inc, h @ self.layers[-1]
+
+    def _relu_zeros(self, n: int) -> np.ndarray:
+        """Zeros [n, widest hidden layer]: the ReLU against an array runs numpy's SIMD loop for maximum, which a
+        scalar operand does not (~4x slower over [4096, 17])."""
+        if n not in self._zeros:
+            if len(self._zeros) > 8:
+                self._zeros.clear()
+            self._zeros[n] = np.zeros((n, max(w.shape[1] for w in self.layers[:-1])), np.float32)
+        return self._zeros[n]
 
     def residual(self, gimbal_state: np.ndarray, action_idx: np.ndarray) -> np.ndarray:
         """The learnt residual [N, 4] (deg, deg, deg, ln z)."""

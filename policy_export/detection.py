@@ -467,7 +467,7 @@ class DetectionNumpy(ReportModel):
         if self.n_inputs != len(FEATURE_NAMES):
             raise ValueError(f"a detection model of {self.n_inputs} inputs; this build's features are "
                              f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}): fit it again (`just train`)")
-        self._buffers: dict[int, list[np.ndarray]] = {}
+        self._buffers: dict[int, tuple[np.ndarray, list[np.ndarray], np.ndarray]] = {}
 
     @classmethod
     def from_torch(cls, model: DetectionNetwork, report: dict[str, Any]) -> DetectionNumpy:
@@ -499,23 +499,26 @@ class DetectionNumpy(ReportModel):
     def n_inputs(self) -> int:
         return self.layers[0].shape[1] - 1
 
-    def _scratch(self, n: int) -> list[np.ndarray]:
+    def _scratch(self, n: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """A batch of n's input [F + 1, n], each layer's output and zeros as wide as the widest hidden layer."""
         if n not in self._buffers:
             if len(self._buffers) > 8:
                 self._buffers.clear()
-            self._buffers[n] = [np.empty((self.n_inputs + 1, n), np.float32),
-                                *[np.empty((w.shape[0], n), np.float32) for w in self.layers]]  # fmt: skip
+            self._buffers[n] = (np.empty((self.n_inputs + 1, n), np.float32),
+                                [np.empty((w.shape[0], n), np.float32) for w in self.layers],
+                                np.zeros((max(w.shape[0] for w in self.layers[:-1]), n), np.float32))  # fmt: skip
         return self._buffers[n]
 
     def outcome_probabilities(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """features [N, F] (detection_features) → (P(vehicle), P(something else)), each [N] float32 (new arrays)."""
-        x, *outs = self._scratch(features.shape[0])
+        x, outs, zeros = self._scratch(features.shape[0])
         np.copyto(x[:-1], features.T)  # contiguous rows when the features are detection_features'
         x[-1] = 1.0
         h = x
         for w, out in zip(self.layers[:-1], outs[:-1]):
             np.matmul(w, h, out=out)
-            np.maximum(out, 0.0, out=out)
+            # the ReLU against an array of zeros: numpy's maximum has no SIMD loop for a scalar (~5x slower here)
+            np.maximum(out, zeros[: out.shape[0]], out=out)
             h = out
         logits = np.matmul(self.layers[-1], h, out=outs[-1])
         # softmax relative to "nothing": e_k = exp(l_k - l_none), p_k = e_k / (1 + e_vehicle + e_other)

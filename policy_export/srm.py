@@ -137,7 +137,7 @@ class SrmNumpy:
     def __init__(self, layers: list[np.ndarray]) -> None:
         self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [inputs, outputs] each
         self._feature_major = [np.ascontiguousarray(w.T) for w in self.layers]
-        self._buffers: dict[int, list[np.ndarray]] = {}
+        self._buffers: dict[int, tuple[np.ndarray, list[np.ndarray], np.ndarray]] = {}
 
     @classmethod
     def from_torch(cls, model: StateRecognitionModel) -> SrmNumpy:
@@ -183,18 +183,20 @@ class SrmNumpy:
         with np.load(path) as data:
             return cls([data[f"layer{i}"] for i in range(len(data.files))])
 
-    def _scratch(self, n: int) -> list[np.ndarray]:
+    def _scratch(self, n: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """A batch of n's input [6, n], each layer's output and zeros as wide as the widest hidden layer."""
         if n not in self._buffers:
             if len(self._buffers) > 8:
                 self._buffers.clear()
-            self._buffers[n] = [np.empty((STATE_INPUTS + 2, n), np.float32),
-                                *[np.empty((w.shape[0], n), np.float32) for w in self._feature_major]]
+            self._buffers[n] = (np.empty((STATE_INPUTS + 2, n), np.float32),
+                                [np.empty((w.shape[0], n), np.float32) for w in self._feature_major],
+                                np.zeros((max(w.shape[0] for w in self._feature_major[:-1]), n), np.float32))
         return self._buffers[n]
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
         """features [N, 5] (srm_features) → p [N] float32 in [0, 1] (a new array)."""
         features = np.asarray(features, dtype=np.float32)
-        x, *outs = self._scratch(features.shape[0])
+        x, outs, zeros = self._scratch(features.shape[0])
         # feature-major activations [width, N]: every ufunc runs over contiguous rows
         np.copyto(x[:STATE_INPUTS], features[:, :STATE_INPUTS].T)
         np.log(x[0], out=x[0])
@@ -205,7 +207,8 @@ class SrmNumpy:
         layers = self._feature_major
         for w, out in zip(layers[:-1], outs[:-1]):
             np.matmul(w, h, out=out)
-            np.maximum(out, 0.0, out=out)
+            # the ReLU against an array of zeros: numpy's maximum has no SIMD loop for a scalar (~4x slower here)
+            np.maximum(out, zeros[: out.shape[0]], out=out)
             h = out
         logit = np.matmul(layers[-1], h, out=outs[-1])[0]
         with np.errstate(over="ignore"):  # exp(large) = inf → p = 0, as it should
