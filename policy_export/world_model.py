@@ -282,14 +282,15 @@ class WorldModel(VectorEnv):
         """Start every environment (re-seeded when `seed` is given); returns (obs [N, 5], info)."""
         if seed is not None:
             self._build(seed)
-        self._reset_envs(np.ones(self.num_envs, dtype=bool))
-        frame = self._look(slice(None))
+        cam_pos = self._reset_envs(np.ones(self.num_envs, dtype=bool))
+        frame = self._look(slice(None), cam_pos)
         info = self._info(frame, np.zeros(self.num_envs, dtype=bool))
         obs, info["true_obs"] = self._observations(frame, info)
         return obs, info
 
-    def _reset_envs(self, mask: np.ndarray) -> None:
-        """New episodes for the environments in `mask` [N] bool."""
+    def _reset_envs(self, mask: np.ndarray) -> np.ndarray:
+        """New episodes for the environments in `mask` [N] bool; returns their cameras' positions [k, 3] (what their
+        first frame sees from: the UAVs do not move until the next step)."""
         cfg, sc, rng = self.cfg, self.scenario, self.rng
         idx = np.flatnonzero(mask)
         k = idx.size
@@ -325,7 +326,8 @@ class WorldModel(VectorEnv):
         self.loss_start[idx] = start
         self.loss_end[idx] = np.where(start >= 0, start + length, -1)
         # the camera: 50x, aimed at the vehicle (as the simulator starts), within an optional aim error
-        pitch, yaw = geo.look_angles(self.target_pos[idx] - self._camera_pos(idx))
+        cam_pos = self._camera_pos(idx)
+        pitch, yaw = geo.look_angles(self.target_pos[idx] - cam_pos)
         if sc.aim_error_deg > 0:
             error = rng.normal(0.0, sc.aim_error_deg, (k, 2))
             pitch, yaw = pitch + error[:, 0], yaw + error[:, 1]
@@ -343,6 +345,7 @@ class WorldModel(VectorEnv):
         self.vib[idx] = 0.0
         self.t[idx] = 0
         self._r_sum[idx] = 0.0  # (the reward buffer keeps the last episode's: step() reads it only once it is this one's)
+        return cam_pos
 
     def _gather_targets(self) -> None:
         for sl, vehicles in self._groups:
@@ -377,12 +380,14 @@ class WorldModel(VectorEnv):
     def _camera_pos(self, idx: np.ndarray | slice) -> np.ndarray:
         return geo.camera_position_f32(self.uav_pos[idx], self.uav_att[idx], self.cfg.camera.mount_offset_body_m)
 
-    def _look(self, idx: np.ndarray | slice) -> _Frame:
-        """What the camera sees in environments `idx`, and what its tracker reports of it."""
+    def _look(self, idx: np.ndarray | slice, cam_pos: np.ndarray | None = None) -> _Frame:
+        """What the camera sees in environments `idx`, and what its tracker reports of it (`cam_pos`: the cameras'
+        positions [k, 3] where the caller has them)."""
         cam = self.cfg.camera
         gimbal = self.gimbal[idx]
         pointing = gimbal[:, :3] + self.vib[idx]
-        cam_pos = self._camera_pos(idx)
+        if cam_pos is None:
+            cam_pos = self._camera_pos(idx)
         target_pos = self.target_pos[idx]
         rel = target_pos - cam_pos
         rel32 = rel.T.astype(np.float32).T  # [k, 3] with contiguous columns
@@ -512,9 +517,9 @@ class WorldModel(VectorEnv):
         if done.any():
             info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(),
                         **{f"final_{key}": info[key].copy() for key in _FRAME_INFO})
-            self._reset_envs(done)
+            cam_pos = self._reset_envs(done)
             idx = np.flatnonzero(done)
-            first = self._look(idx)
+            first = self._look(idx, cam_pos)
             zoom = self.gimbal[idx, 3]
             true_obs[idx] = self._true_observation(first, zoom)
             obs[idx] = self._observation(first, zoom)
@@ -535,9 +540,9 @@ class WorldModel(VectorEnv):
                                                          frame.report.area, info["tracker_state"]),
                         final_true_obs=self.setpoints.observation(self.gimbal, frame.visible, frame.offset, frame.area,
                                                               info["tracker_state"]))  # fmt: skip
-            self._reset_envs(done)
+            cam_pos = self._reset_envs(done)
             idx = np.flatnonzero(done)
-            first = self._look(idx)
+            first = self._look(idx, cam_pos)
             for name in ("offset", "area", "visible", "lost", "p", "cle"):
                 getattr(frame, name)[idx] = getattr(first, name)
             for name in ("reported", "centroid", "area", "tracked"):
