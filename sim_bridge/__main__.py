@@ -22,6 +22,8 @@ from kurl_msgs.security import SecurityError, check_mavlink_url, security_config
 from sim_bridge.bound import truth_pointing
 from sim_bridge.cli import add_scenario_args, config_from_args
 from sim_bridge.episodes import EpisodeRunner, Pacing, episode_line
+from sim_bridge.flight import JsbsimUav
+from sim_bridge.flight_process import FlightProcess, FlightProcessError
 from sim_bridge.node import PeerError, SimNode, zenoh_transport
 from sim_bridge.recorder import RunRecorder
 from sim_bridge.simulator import Simulator
@@ -85,9 +87,16 @@ def run(args: argparse.Namespace) -> int:
             node.close()
         return 2
     recorder = RunRecorder(Path(args.out) if args.out else None, cfg)
-    sim = Simulator(cfg, output_dir=tempfile.mkdtemp(prefix="kurl-jsbsim-"), wind_kt=args.wind,
-                    wind_from_deg=args.wind_from)
-    autopilot = _autopilot_link(cfg, sim.uav)
+    jsbsim_dir = tempfile.mkdtemp(prefix="kurl-jsbsim-")
+    if args.flight_in_process:
+        from sim_bridge.mavlink_autopilot import autopilot_link
+
+        uav = JsbsimUav(cfg, output_dir=jsbsim_dir)
+        autopilot = autopilot_link(cfg, uav)
+    else:  # the aircraft and its MAVLink link fly on another core, a period ahead (sim_bridge.flight_process)
+        uav = FlightProcess(cfg, jsbsim_dir, mavlink=True)
+        autopilot = None
+    sim = Simulator(cfg, wind_kt=args.wind, wind_from_deg=args.wind_from, uav=uav)
     step_times = np.full((args.episodes * cfg.time.episode_steps, 2), np.nan) if args.step_times else None
     runner = EpisodeRunner(sim, node, recorder, pacing, autopilot, step_times, video,
                            partial(truth_pointing, knows_vibration=not args.bound_without_vibration) if args.bound
@@ -96,16 +105,16 @@ def run(args: argparse.Namespace) -> int:
     loop_start_unix = time.time()
     # The first frame pays one-time initialisation (the recognizer's, ~1 s): spend it before step 0, while the
     # controller connects, not inside a real-time period. reset() reseeds everything, so runs stay bit-identical.
-    sim.reset(seed=args.seed, episode=0)
-    sim.recognize()
     try:
+        sim.reset(seed=args.seed, episode=0)
+        sim.recognize()
         if node is not None:
             node.wait_for_controller(cfg.network.peer_wait_timeout_s)
         loop_start, loop_start_unix = time.perf_counter(), time.time()
         for ep in range(args.episodes):
             metrics, missed = runner.fly_episode(ep, args.seed + ep)
             print(episode_line(metrics, missed if args.realtime else None), flush=True)
-    except PeerError as exc:
+    except (PeerError, FlightProcessError) as exc:
         print(f"sim: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
@@ -126,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
             np.save(args.step_times, step_times[:runner.steps_done])
         if autopilot is not None:
             autopilot.close()
+        uav.close()
         if node is not None:
             node.close()
     return 0
@@ -176,17 +186,6 @@ def _camera_video(args: argparse.Namespace, cfg: KurlConfig):
         raise ValueError(str(exc)) from None
 
 
-def _autopilot_link(cfg: KurlConfig, aircraft):
-    """The autopilot on MAVLink; its parameters retune `aircraft`. Signed with $KURL_MAVLINK_KEY when it is set."""
-    url = cfg.network.mavlink_out
-    if not url or url == "none":
-        return None
-    from kurl_msgs.mavlink import signing_key_from
-    from sim_bridge.mavlink_autopilot import AutopilotLink
-
-    return AutopilotLink(url, cfg.network.mavlink_system_id, signing_key=signing_key_from(None), aircraft=aircraft)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge", description=__doc__.split("\n\n")[0])
     add_scenario_args(p)
@@ -204,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
     p.add_argument("--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0")
     p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
+    p.add_argument("--flight-in-process", action="store_true",
+                   help="fly the aircraft in this process (one core) instead of a child process a period ahead")
     p.add_argument("--step-times", default=None, metavar="FILE.npy",
                    help="save per-step wall times [steps, 2] (step, wait for the command; s) for soak analysis")
     g = cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control",

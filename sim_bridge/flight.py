@@ -183,6 +183,7 @@ class JsbsimUav:
         self._loops = _LoopState()
         self._guidance = _Guidance()
         self.kinematics: UavKinematics | None = None
+        self._next: UavKinematics | None = None  # start_step's period, until finish_step
 
     def _load_model(self) -> None:
         fdm = jsbsim.FGFDMExec(None)
@@ -243,8 +244,12 @@ class JsbsimUav:
     ) -> UavKinematics:
         """In-air start on the standoff circle around the target at a random bearing, tangent heading,
         cruise airspeed, engines running, trimmed for level flight in the given steady wind."""
+        return self.reset_on_bearing(rng.uniform(-math.pi, math.pi), target_pos, target_vel, wind_kt, wind_from_deg)
+
+    def reset_on_bearing(self, bearing: float, target_pos: np.ndarray, target_vel: np.ndarray, wind_kt: float = 0.0,
+                         wind_from_deg: float = 0.0) -> UavKinematics:  # fmt: skip
+        """`reset` at a given bearing (radians, from the target to the UAV)."""
         target_pos = np.asarray(target_pos, dtype=np.float64)
-        bearing = rng.uniform(-math.pi, math.pi)
         pos_ne, heading = orbit_start(target_pos[None, :2], np.array([bearing]), self.radius_m, self.clockwise)
         north, east = float(pos_ne[0, 0]), float(pos_ne[0, 1])
         heading_rad = float(heading[0])
@@ -257,6 +262,7 @@ class JsbsimUav:
         if not self._fresh:
             self._load_model()
         self._fresh = False
+        self._next = None
         self.episode += 1
         fdm = self.fdm
         fdm["ic/terrain-elevation-ft"] = HOME_GROUND_MSL_M * M_TO_FT
@@ -327,6 +333,19 @@ class JsbsimUav:
             self.fdm.run()
         self.kinematics = self._read_kinematics()
         return self.kinematics
+
+    flies_ahead = False  # start_step flies the period at once: the simulator asks for each one when it is due
+
+    def start_step(self, target_pos: np.ndarray, target_vel: np.ndarray) -> None:
+        """`step`, collected by `finish_step`: the interface sim_bridge.flight_process.FlightProcess flies ahead with
+        (here the period is flown at once)."""
+        self._next = self.step(target_pos, target_vel)
+
+    def finish_step(self) -> UavKinematics:
+        next_kinematics, self._next = self._next, None
+        if next_kinematics is None:
+            raise RuntimeError("JsbsimUav.finish_step without start_step")
+        return next_kinematics
 
     def _update_guidance(self, target_pos: np.ndarray, target_vel: np.ndarray) -> None:
         kin = self.kinematics

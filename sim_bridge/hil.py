@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicles", type=cli.positive(int), default=None, metavar="N",
                    help="a fleet: N simulator and controller pairs through one Zenoh router, vehicle k as uav<k>, "
                         "MAVLink system --system-id + k - 1, seeds --seed + (k - 1) * 1000, in <out>/uav<k>/")
+    p.add_argument("--flight-in-process", action="store_true",
+                   help="each simulator flies its aircraft in its own process instead of a child a period ahead (as a "
+                        "fleet does: its simulators already keep every core busy)")
     p.add_argument("--video", action="store_true", help="write the camera's video, camera.mp4, in the run folder")
     p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=None,
                    help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
@@ -115,6 +118,8 @@ def vehicle_commands(args: argparse.Namespace, controller: str, vehicle: Vehicle
            "--out", str(vehicle.out), "--label", controller, "--mavlink-out", mavlink_out]  # fmt: skip
     if args.video:
         sim += ["--video", str(vehicle.out / "camera.mp4")]
+    if args.flight_in_process or args.vehicles is not None:
+        sim.append("--flight-in-process")
     return fw, sim
 
 

@@ -32,6 +32,7 @@ from sim_bridge.flight import HOME_GROUND_MSL_M, HOME_LAT_DEG, HOME_LON_DEG
 from sim_bridge.payload_battery import CELLS, PayloadBattery
 
 if TYPE_CHECKING:
+    from kurl_msgs.config import KurlConfig
     from sim_bridge.autopilot_parameters import FlightTargets
     from sim_bridge.flight import UavKinematics
 
@@ -267,3 +268,14 @@ class AutopilotLink(VehicleComponent):
             self._mav.mission_ack_send(*source, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)
         else:
             self._mav.mission_ack_send(*source, mavlink.MAV_MISSION_ACCEPTED, mission_type)  # nothing to clear
+
+
+def autopilot_link(cfg: KurlConfig, aircraft: FlightTargets) -> AutopilotLink | None:
+    """The autopilot on cfg.network.mavlink_out (None: 'none' or unset); its parameters retune `aircraft`. Signed with
+    $KURL_MAVLINK_KEY when it is set."""
+    url = cfg.network.mavlink_out
+    if not url or url == "none":
+        return None
+    from kurl_msgs.mavlink import signing_key_from
+
+    return AutopilotLink(url, cfg.network.mavlink_system_id, signing_key=signing_key_from(None), aircraft=aircraft)

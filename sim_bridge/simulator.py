@@ -16,6 +16,8 @@ A period has two phases. `prefetch` runs the recognizer on the tracker's window 
 the gimbal command cannot change (the aircraft, the vehicles, the vibration); `step` then moves the gimbal and looks
 again. The simulator process calls `prefetch` right after publishing state k, so that work overlaps the controller's
 decision; the recognizer's p̄ therefore reaches the controller one frame late, as a real detector pipeline's would.
+An aircraft that flies elsewhere (sim_bridge.flight_process, the simulator process's default) is asked for period
+k + 1 as soon as the vehicle's state of k + 1 is known, in `prefetch` of period k, and flies it on another core.
 
 Random streams, per episode seed: the world (vehicles, vibration, the UAV's start), the sensor's noise and the
 distractors each have their own, so the scene an episode flies is the same whatever the controller does.
@@ -27,6 +29,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +42,9 @@ from sim_bridge.gimbal import CameraVibration, GimbalPlant
 from sim_bridge.render import NOISE_TILE_PX, CameraView, VehicleImage
 from sim_bridge.target import GroundVehicles
 from sim_bridge.tracker import CameraTracker, Detection, TrackReport
+
+if TYPE_CHECKING:
+    from sim_bridge.flight_process import FlightProcess
 
 TRACKED_MARGIN = (2.0, 0.25)  # px, and a share of the box's size: how far outside its true box a report still counts
 _SENSOR_STREAM, _DISTRACTOR_STREAM = 1, 2
@@ -94,11 +100,13 @@ class Simulator:
     """One simulated UAV, its gimbal camera and its ground target (and the vehicles around it)."""
 
     def __init__(self, cfg: KurlConfig, output_dir: str | Path | None = None, wind_kt: float = 0.0,
-                 wind_from_deg: float = 270.0) -> None:
+                 wind_from_deg: float = 270.0, uav: JsbsimUav | FlightProcess | None = None) -> None:
+        """`uav`: the aircraft (default: a JsbsimUav in this process, writing JSBSim's files to `output_dir`); the
+        simulator's process flies a sim_bridge.flight_process.FlightProcess, a period ahead on another core."""
         self.cfg = cfg
         self.wind_kt = wind_kt
         self.wind_from_deg = wind_from_deg
-        self.uav = JsbsimUav(cfg, output_dir=output_dir)
+        self.uav = JsbsimUav(cfg, output_dir=output_dir) if uav is None else uav
         self.plant = GimbalPlant(1, cfg.gimbal, cfg.camera)
         self.camera = Camera(cfg.camera)
         self.tracker = CameraTracker(cfg.camera)
@@ -108,7 +116,9 @@ class Simulator:
         self.loss = cfg.loss  # the signal-loss window of the current episode
         self._vib = np.zeros((1, 3))
         self._last_offset: np.ndarray | None = None
-        self._pending_uav: UavKinematics | None = None  # the aircraft after the current period (prefetch)
+        self._prefetched = False  # the current period's recognizer, aircraft, vehicles and vibration are done
+        self._flight_asked = False  # the current period's flight is asked for (flown ahead during the last period)
+        self._pending_uav: UavKinematics | None = None  # the aircraft after the current period, once collected
         self._reported_p = 0.0  # p̄ of the previous frame's tracker window: what the camera reports now
         self.truth: Truth | None = None
         self._centre = np.array([cfg.camera.image_width_px / 2.0, cfg.camera.image_height_px / 2.0])  # image centre
@@ -142,6 +152,7 @@ class Simulator:
         self.step_id = 0
         self.episode = episode
         self._last_offset = None
+        self._prefetched = self._flight_asked = False
         self._pending_uav = None
         self._reported_p = 0.0
         self.truth = self._observe(uav)
@@ -172,16 +183,22 @@ class Simulator:
     def prefetch(self) -> None:
         """The part of the period the gimbal command cannot change: recognizer, aircraft, vehicles, vibration."""
         self._require_truth()
-        if self._pending_uav is not None:
+        if self._prefetched:
             return
-        self.recognize()
+        self._prefetched = True
         dt = self.cfg.time.control_period_s
-        target_pos, target_vel = self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy()
-        self._pending_uav = self.uav.step(target_pos, target_vel)
+        if not self._flight_asked:
+            self.uav.start_step(self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy())
+        self.recognize()
         self.vehicle.step(dt)
         if self.distractors.n:
             self.distractors.step(dt)
         self._vib = self.vibration.step(dt)
+        # The flight depends on the vehicle's truth only, so an aircraft that flies elsewhere (a FlightProcess) gets
+        # the next period now and has the whole of this one to fly it.
+        self._flight_asked = self.uav.flies_ahead
+        if self._flight_asked:
+            self.uav.start_step(self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy())
 
     def step(self, setpoint: np.ndarray) -> Truth:
         """Apply a gimbal setpoint [4] for one control period (the plant stops at its own end stops); returns the truth
@@ -189,7 +206,8 @@ class Simulator:
         self.prefetch()
         setpoint = np.asarray(setpoint, dtype=np.float64).reshape(1, 4)
         self.plant.step(setpoint, self.cfg.time.control_period_s, self.cfg.time.substeps)
-        uav, self._pending_uav = self._pending_uav, None
+        uav = self._next_uav()
+        self._prefetched, self._pending_uav = False, None
         self.step_id += 1
         self.truth = self._observe(uav)
         return self.truth
@@ -199,12 +217,18 @@ class Simulator:
         frame, the vibration the encoders do not see taken out (unless not `knows_vibration`): the truth-fed bound
         points with it (sim_bridge.bound)."""
         self.prefetch()
-        cam_pos = self._camera_pos(self._pending_uav)
+        cam_pos = self._camera_pos(self._next_uav())
         centre = self.vehicle.pos[0] - np.array([0.0, 0.0, 0.5 * self.camera.rc.vehicle_height_m])
         pitch, yaw = geo.look_angles((centre - cam_pos)[None])
         if not knows_vibration:
             return float(pitch[0]), float(geo.wrap_deg(yaw[0]))
         return float(pitch[0] - self._vib[0, 0]), float(geo.wrap_deg(yaw[0] - self._vib[0, 1]))
+
+    def _next_uav(self) -> UavKinematics:
+        """The aircraft after the current period (flying since `prefetch`)."""
+        if self._pending_uav is None:
+            self._pending_uav = self.uav.finish_step()
+        return self._pending_uav
 
     # -- sensing -------------------------------------------------------------------------------------------------
     def _camera_pos(self, uav: UavKinematics) -> np.ndarray:
