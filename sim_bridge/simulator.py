@@ -17,7 +17,7 @@ the gimbal command cannot change (the aircraft, the vehicles, the vibration); `s
 again. The simulator process calls `prefetch` right after publishing state k, so that work overlaps the controller's
 decision; the recognizer's p̄ therefore reaches the controller one frame late, as a real detector pipeline's would.
 An aircraft that flies elsewhere (sim_bridge.flight_process, the simulator process's default) is asked for period
-k + 1 as soon as the vehicle's state of k + 1 is known, in `prefetch` of period k, and flies it on another core.
+k + 1 when the command of period k has come, and flies it on another core while this one renders and tracks.
 
 Random streams, per episode seed: the world (vehicles, vibration, the UAV's start), the sensor's noise and the
 distractors each have their own, so the scene an episode flies is the same whatever the controller does.
@@ -194,17 +194,18 @@ class Simulator:
         if self.distractors.n:
             self.distractors.step(dt)
         self._vib = self.vibration.step(dt)
-        # The flight depends on the vehicle's truth only, so an aircraft that flies elsewhere (a FlightProcess) gets
-        # the next period now and has the whole of this one to fly it.
-        self._flight_asked = self.uav.flies_ahead
-        if self._flight_asked:
-            self.uav.start_step(self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy())
 
     def step(self, setpoint: np.ndarray) -> Truth:
         """Apply a gimbal setpoint [4] for one control period (the plant stops at its own end stops); returns the truth
         of the next step."""
         self.prefetch()
         setpoint = np.asarray(setpoint, dtype=np.float64).reshape(1, 4)
+        # The flight depends on the vehicle's truth only, so an aircraft that flies elsewhere (a FlightProcess) gets
+        # the next period now: it flies it while this core renders and tracks, and is done before the controller,
+        # which may share its core, decides the next command.
+        self._flight_asked = self.uav.flies_ahead
+        if self._flight_asked:
+            self.uav.start_step(self.vehicle.pos[0].copy(), self.vehicle.vel[0].copy())
         self.plant.step(setpoint, self.cfg.time.control_period_s, self.cfg.time.substeps)
         uav = self._next_uav()
         self._prefetched, self._pending_uav = False, None
