@@ -247,3 +247,16 @@ def test_the_bound_without_the_vibration_points_as_the_encoders_see(tmp_path) ->
         assert (max(map(abs, gaps)) > 0.01) == differs
     assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)
 
+
+
+def test_the_detectors_median_is_numpys_bit_for_bit():
+    from sim_bridge.tracker import _median_f32
+
+    rng = np.random.default_rng(3)
+    samples = [np.array([2.0, -1.0, 7.0], np.float32), np.array([-0.0, -0.0], np.float32),
+               np.array([-0.0], np.float32), np.array([1.0, 3.0, 2.0, 5.0], np.float32)]
+    samples += [np.round(rng.normal(0.0, s, int(n))).astype(np.float32)
+                for n, s in zip(rng.integers(1, 2000, 200), rng.uniform(0.01, 50.0, 200))]  # ties and signed zeros
+    for values in samples:
+        assert _median_f32(values).tobytes() == np.median(values).tobytes(), values
+    assert _median_f32(np.array([1.0, 3.0, 2.0, 5.0], np.float32)) == np.float32(2.5)  # the two middle values' mean
