@@ -9,7 +9,9 @@ world's random stream stays in the simulator (the start bearing is drawn there a
 
 The protocol is a pipe of small pickled tuples: ("reset", bearing, target_pos, target_vel, wind_kt, wind_from_deg)
 and ("step", target_pos, target_vel) are each answered by ("ok", UavKinematics) or ("error", message); ("close",)
-ends the child. A child that dies is a `FlightProcessError`, never a hang: every reply is read with a timeout.
+ends the child. A child that dies is a `FlightProcessError`, never a hang: every reply is read with a timeout. The
+child is spawned (not forked: the simulator's process runs Zenoh's threads), so a script that starts one needs the
+usual `if __name__ == "__main__":` guard.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import contextlib
 import math
 import multiprocessing
 import os
+import signal
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -34,11 +37,22 @@ class FlightProcessError(RuntimeError):
     """The flight process stopped, or did not answer."""
 
 
+def _answer(conn: Connection, kind: str, value: object) -> bool:
+    """Send a reply; False when the simulator is gone."""
+    try:
+        conn.send((kind, value))
+    except OSError:
+        return False
+    return True
+
+
 def serve(conn: Connection, cfg: KurlConfig, output_dir: str | None, mavlink: bool) -> None:
     """The child's loop: fly what the simulator asks, then send the autopilot's telemetry of the period."""
     # Below the controller's priority: on two cores the flight shares one with the controller, whose answer the
     # lockstep waits for, while the flight is only needed after the camera's work of the period.
     os.nice(FLIGHT_NICENESS)
+    # Ctrl-C reaches the whole process group: the simulator stops, and closes this child (or its pipe ends)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         uav = JsbsimUav(cfg, output_dir=output_dir)
         autopilot = None
@@ -47,29 +61,35 @@ def serve(conn: Connection, cfg: KurlConfig, output_dir: str | None, mavlink: bo
 
             autopilot = autopilot_link(cfg, uav)
     except Exception as exc:  # a wrong aircraft name, an unreachable MAVLink address: the simulator says why
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        _answer(conn, "error", f"{type(exc).__name__}: {exc}")
         return
-    conn.send(("ok", None))
+    if not _answer(conn, "ok", None):
+        return
     step = 0
     try:
         while True:
             try:
                 request = conn.recv()
-            except EOFError:  # the simulator is gone
+            except (EOFError, OSError):  # the simulator is gone (closed its end, with or without replies unread)
                 return
             if request[0] == "close":
                 return
             try:
                 if request[0] == "reset":
                     _, bearing, target_pos, target_vel, wind_kt, wind_from_deg = request
-                    conn.send(("ok", uav.reset_on_bearing(bearing, target_pos, target_vel, wind_kt, wind_from_deg)))
-                    step = 0
-                    continue
-                _, target_pos, target_vel = request
-                flown_from = uav.kinematics
-                conn.send(("ok", uav.step(target_pos, target_vel)))
+                    reply = uav.reset_on_bearing(bearing, target_pos, target_vel, wind_kt, wind_from_deg)
+                else:
+                    _, target_pos, target_vel = request
+                    flown_from = uav.kinematics
+                    reply = uav.step(target_pos, target_vel)
             except Exception as exc:
-                conn.send(("error", f"{type(exc).__name__}: {exc}"))
+                if not _answer(conn, "error", f"{type(exc).__name__}: {exc}"):
+                    return
+                continue
+            if not _answer(conn, "ok", reply):
+                return
+            if request[0] == "reset":
+                step = 0
                 continue
             if autopilot is not None:  # after the answer: the telemetry is off the simulator's critical path
                 # the time and the state of the camera frame this period starts from (Truth.sim_time_us, Truth.uav)
@@ -89,7 +109,7 @@ class FlightProcess:
 
     def __init__(self, cfg: KurlConfig, output_dir: str | Path | None = None, *, mavlink: bool = False) -> None:
         self.cfg = cfg
-        ctx = multiprocessing.get_context("spawn")  # not fork: the simulator's process runs Zenoh's threads
+        ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(target=serve, args=(child_conn, cfg, None if output_dir is None else str(output_dir),
                                                      mavlink), name="kurl-flight", daemon=True)  # fmt: skip
