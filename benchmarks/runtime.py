@@ -21,38 +21,32 @@ POLICY = DEFAULT_POLICIES["kurl"]
 
 
 def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
+    """`just hil` per controller (the aircraft in its flight process, sim_bridge.flight_process), and kalman with the
+    aircraft in the simulator's process (--flight-in-process) beside it: the repeats alternate between the two, so
+    the machine's load falls on both alike."""
     rows = []
     controllers = ["kalman", "pid"] + [name for name in ("kurl", "kurl_plus") if DEFAULT_POLICIES[name].exists()]
-    for controller in controllers:
-        rtfs, per_episode, waits, busy = [], [], [], []
-        for _ in range(repeats):
+    runs = [(name, ()) for name in controllers]
+    runs.insert(1, ("kalman", ("--flight-in-process",)))
+    figures = {run: ([], [], [], []) for run in runs}
+    for _ in range(repeats):
+        for controller, extra in runs:
             with tempfile.TemporaryDirectory() as tmp:
-                subprocess.run(
-                    [
-                        PY,
-                        "-m",
-                        "sim_bridge.hil",
-                        "--controller",
-                        controller,
-                        "--episodes",
-                        str(episodes),
-                        "--out",
-                        tmp,
-                        "--no-tlog",
-                        "--quiet",
-                        "--mavlink-out",
-                        "none",
-                    ],
-                    check=True,
-                    capture_output=True,
-                    text=True,
-                    timeout=600,
-                )
+                subprocess.run([PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes),
+                                "--out", tmp, "--no-tlog", "--quiet", "--mavlink-out", "none", *extra],
+                               check=True, capture_output=True, text=True, timeout=600)  # fmt: skip
                 s = json.loads((Path(tmp) / "summary.json").read_text())
+            rtfs, per_episode, waits, busy = figures[(controller, extra)]
             rtfs.append(s["sim_seconds"] / s["loop_wall_seconds"])
             per_episode.append(s["loop_wall_seconds"] / s["episodes"])
             waits.append(s["command_wait_seconds"] / s["steps"])
             busy.append((s["loop_wall_seconds"] - s["command_wait_seconds"]) / s["steps"])
+    for (controller, extra), (rtfs, per_episode, waits, busy) in figures.items():
+        if extra:
+            rows.append(Row("lockstep over Zenoh", f"real-time factor ({controller}, flight in process)", median(rtfs),
+                            "x", "", f"--flight-in-process: JSBSim in the simulator's process; median of {repeats}, "
+                            "alternating with the runs above"))  # fmt: skip
+            continue
         rows.append(
             Row(
                 "lockstep over Zenoh",
@@ -75,7 +69,7 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
         rows.append(Row("lockstep over Zenoh", f"per step: simulator working / waiting for the command ({controller})",
                         median(busy) * 1e3, "ms", "",
                         f"waiting {median(waits) * 1e3:.3f} ms: the bus round trip and the decision, less the "
-                        "recognizer and flight that overlap them (summary.json's command_wait_seconds)"))  # fmt: skip
+                        "recognizer that overlaps them (summary.json's command_wait_seconds)"))  # fmt: skip
     return rows
 
 
