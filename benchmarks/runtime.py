@@ -168,8 +168,10 @@ def recorded_payloads(steps: int, seeds: tuple[int, ...] = (3, 5)) -> tuple[list
     return payloads, sim_step
 
 
-def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: int) -> tuple[np.ndarray, np.ndarray, str]:
-    """(decision µs, whole on_camera_state µs, note) of the onboard loop answering the recorded payloads, replayed
+def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:  # fmt: skip
+    """(decision µs, whole on_camera_state µs, after_command µs, note) of the onboard loop answering the recorded
+    payloads, replayed
     `repeats` times, for controller `name` (the policies: the onnx controller with that policy, its Kalman fallback
     observing every frame as it does in flight; kurl_plus's prior is that same filter's command)."""
     from firmware_sim.controllers import make_controller
@@ -181,7 +183,7 @@ def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: in
     controller = make_controller("onnx", cfg, policy) if policy else make_controller(name, cfg)
     note = f"Kalman fallback warm; ONNX Runtime {controller.session_description}" if policy else ""
     onboard = OnboardController(cfg, controller)
-    decision, whole = [], []
+    decision, whole, after = [], [], []
     now = 0.0
     for _ in range(repeats):
         for camera, uav in payloads:  # every episode starts with EPISODE_START: the replay resets as a flight does
@@ -190,10 +192,13 @@ def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: in
             t0 = time.perf_counter()
             command = onboard.on_camera_state(camera, now=now)
             whole.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            onboard.after_command()  # as the onboard loop does once the command is out
+            after.append(time.perf_counter() - t0)
             if command is None or onboard.counters.controller_faults:
                 raise RuntimeError(f"{name}: the replay was refused or faulted ({onboard.last_rejection})")
             decision.append(onboard.last_decision_us)
-    return np.array(decision), np.array(whole) * 1e6, note
+    return np.array(decision), np.array(whole) * 1e6, np.array(after) * 1e6, note
 
 
 def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
@@ -203,7 +208,7 @@ def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
     rows = []
     names = ["pid", "kalman"] + [n for n in ("kurl", "kurl_nosrm", "kurl_plus") if DEFAULT_POLICIES[n].exists()]
     for name in names:
-        decision, whole, note = replay_decisions(name, payloads, repeats)
+        decision, whole, after, note = replay_decisions(name, payloads, repeats)
         gated = name != "pid"
         span = f"{len(decision)} states"
         rows += [
@@ -214,6 +219,10 @@ def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
             Row("controller", f"camera state to command p50 ({name})", float(np.percentile(whole, 50)), "us", "",
                 "decode, step gate, decision, clamp, command"),
         ]  # fmt: skip
+        if DEFAULT_POLICIES.get(name):
+            rows.append(Row("controller", f"after the command p50 ({name})", float(np.percentile(after, 50)), "us", "",
+                            "the Kalman fallback fusing the frame once the command is out, where the policy does not "
+                            "read it (not kurl_plus: its prior is the filter's command)"))
     rows.append(Row("simulator", "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
                     float(np.percentile(np.array(sim_step) * 1e6, 50)), "us"))  # fmt: skip
     return rows

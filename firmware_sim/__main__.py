@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
                 if cmd is not None:
                     cmd_pub.put(cmd.encode())
                     status_pub.put(onboard.status().encode())
+                    onboard.after_command()
                 # the reason first, then the telemetry that shows it
                 report_events(onboard, link.component if link is not None else None)
                 if cmd is not None and link is not None:

@@ -186,6 +186,20 @@ class OnboardController:
         self.cle_px = decision.cle_px
         return setpoint, decision.tracking
 
+    def after_command(self) -> None:
+        """Once the command has gone out: the controller's work on this frame that the command did not wait for (a
+        policy's fallback fusing it). A fault there is counted and reported as one in the decision, and the controller
+        starts afresh from this frame; the command that went out stands."""
+        try:
+            self.controller.after_command()
+        except Exception as exc:
+            self.counters.controller_faults += 1
+            if self.counters.controller_faults <= REJECTIONS_LOGGED:
+                self.events.append(("warning", f"controller fault after the command: {type(exc).__name__}: {exc}"[:200]))
+            if self.last_camera is not None:
+                with contextlib.suppress(Exception):
+                    self.controller.reset(self.last_camera, self.last_uav)
+
     def _report_fallback(self) -> None:
         active = self.controller.fallback_active
         if active and not self._fallback_was_active:

@@ -10,6 +10,7 @@ moves for one period.
 from __future__ import annotations
 
 import math
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -612,6 +613,41 @@ def test_onnx_falls_back_only_while_output_is_not_finite(cfg: KurlConfig, tmp_pa
     state = world.camera_state()
     controller.step(state, world.uav_state())
     assert not controller.fallback_active and controller.fallbacks == 20
+
+
+def _fused(kalman: KalmanController) -> bytes:
+    """Everything a Kalman controller holds of the frames it has seen."""
+    return pickle.dumps({k: v for k, v in vars(kalman).items() if k not in ("cfg", "tuning", "_k")})
+
+
+def test_the_fallback_fuses_each_frame_once_the_command_is_out_and_flies_the_same(cfg: KurlConfig,
+                                                                                  tmp_path: Path) -> None:
+    # A paper-layout policy leaves its fallback's fusion of a frame until its command is out (after_command). The
+    # fallback still fuses every frame: after each one it holds what a Kalman filter watching the same frames holds,
+    # and the commands (the policy's, then the fallback's through a loss) are those of a controller whose
+    # after_command is never called (it catches up when the next frame comes).
+    hold = np.zeros((ACTION_HEADS, ACTION_LEVELS))
+    hold[:, ACTION_LEVELS // 2] = 50.0
+    policy = build_gru_policy(tmp_path / "nan_when_lost.onnx", cfg, nan_output="when_lost", logit_bias=hold)
+    later, never = OnnxPolicyController(cfg, policy.path), OnnxPolicyController(cfg, policy.path)
+    watcher = KalmanController(cfg)
+    world = OrbitWorld(cfg, seed=4)
+    for controller in (later, never, watcher):
+        controller.reset(world.camera_state(), world.uav_state())
+    deferred = 0
+    for k in range(60):
+        state, uav = world.camera_state(lost=30 <= k < 50), world.uav_state()
+        decision, reference = later.step(state, uav), never.step(state, uav)
+        np.testing.assert_array_equal(decision.setpoint, reference.setpoint)
+        unfused = _fused(later.fallback)
+        later.after_command()
+        deferred += _fused(later.fallback) != unfused
+        if k < 30:  # the policy in control: the fallback has only watched
+            watcher.observe(state, uav)
+            assert _fused(later.fallback) == _fused(watcher)
+        world.advance(decision.setpoint)
+    assert later.fallbacks == never.fallbacks == 20
+    assert deferred >= 30  # the frames the policy commanded were fused after their command
 
 
 def test_a_residual_layout_policy_flies_the_kalman_pid_plus_its_residual(cfg: KurlConfig, tmp_path: Path) -> None:

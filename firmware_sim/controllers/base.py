@@ -63,6 +63,11 @@ class Controller(Protocol):
         """The gimbal setpoint for this camera state."""
         ...
 
+    def after_command(self) -> None:
+        """Work on this frame that the command did not wait for (a policy's fallback fusing it), done once the command
+        has gone out; nothing for most controllers."""
+        ...
+
 
 class WithoutFallback:
     """The fallback state of a controller that commands every step itself."""
@@ -70,6 +75,9 @@ class WithoutFallback:
     fallback_active = False
     fallbacks = 0
     last_fallback_reason = ""
+
+    def after_command(self) -> None:
+        """Nothing waits: the controller's step did all of its work."""
 
 
 def target_seen(camera_state: CameraState) -> bool:

@@ -201,6 +201,7 @@ class OnnxPolicyController:
     @property
     def estimator(self) -> KalmanController:
         """The fallback's estimate: it watches every frame, so the failsafe can point with it."""
+        self.view.catch_up()
         return self.fallback
 
     def __init__(self, cfg: KurlConfig, model_path: str | Path, fallback: KalmanController | None = None) -> None:
@@ -295,6 +296,10 @@ class OnnxPolicyController:
             self.inference_time_s = time.perf_counter() - start
         return self._outputs[row]
 
+    def after_command(self) -> None:
+        """Once the command is out: the fallback fuses this frame, so it is warm for the next one."""
+        self.view.catch_up()
+
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
         self._outputs[...] = 0.0
         self._prev_action[...] = 0.0
@@ -304,7 +309,8 @@ class OnnxPolicyController:
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         c = camera_state
-        frame = self.view.see(c, uav_state)
+        # the fallback fuses the frame after the command has gone (after_command), where the policy does not read it
+        frame = self.view.see(c, uav_state, fuse_later=True)
         prior = frame.prior
         try:
             outputs = self._run(frame.observation)
@@ -325,6 +331,7 @@ class OnnxPolicyController:
         # told the fallback's move in action units so it still knows where the camera went.
         self.fallbacks += 1
         self.last_fallback_reason = reason
+        self.view.catch_up()  # the fallback commands on this frame: it fuses it first
         if not self.fallback_active:
             self.fallback.reset_pointing(c)
         self.fallback_active = True

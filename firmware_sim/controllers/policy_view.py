@@ -43,16 +43,26 @@ class PolicyView:
     def __init__(self, cfg: KurlConfig, layout: PolicyLayout, estimator: KalmanController) -> None:
         self.cfg, self.layout, self.estimator = cfg, layout, estimator
         self.frames_since_detection = 0  # the residual layout observes it
+        self._unfused: tuple[CameraState, UavState | None] | None = None  # a frame `see` left to `catch_up`
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
+        self.catch_up()
         self.frames_since_detection = 0
         self.estimator.reset(camera_state, uav_state)
 
-    def see(self, camera_state: CameraState, uav_state: UavState | None) -> PolicyFrame:
-        """This frame, seen once: the estimator fuses it, and the observation row is built on its prior."""
+    def see(self, camera_state: CameraState, uav_state: UavState | None, *, fuse_later: bool = False) -> PolicyFrame:
+        """This frame, seen once: the estimator fuses it, and the observation row is built on its prior.
+
+        `fuse_later` (a layout without the Kalman prior): the estimator fuses the frame at `catch_up`, which the onboard loop
+        calls once the command has gone out; the policy's observation does not read it, and whatever reads the
+        estimate (the fallback's command, the failsafe, the next frame) catches up first."""
         c = camera_state
+        self.catch_up()
         # the estimator must know the target's track the moment it is needed (the fallback), so it watches every frame
-        self.estimator.observe(c, uav_state)
+        if fuse_later and self.layout.prior != "kalman":
+            self._unfused = (c, uav_state)
+        else:
+            self.estimator.observe(c, uav_state)
         self.frames_since_detection = 0 if target_seen(c) else self.frames_since_detection + 1
         # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
         prior = self.estimator.command(c, uav_state) if self.layout.prior == "kalman" else None
@@ -60,6 +70,12 @@ class PolicyView:
         prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
         return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint,
                            c.tracker_state == TrackerState.TRACKING)
+
+    def catch_up(self) -> None:
+        """The estimator fuses the frame `see` left to it, if any."""
+        if self._unfused is not None:
+            (c, uav_state), self._unfused = self._unfused, None
+            self.estimator.observe(c, uav_state)
 
     def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None,
                         report: tuple[float, float, float, bool] | None = None) -> tuple[float, ...]:
