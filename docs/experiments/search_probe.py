@@ -7,8 +7,9 @@ in the world model, for the Kalman-PID and for a kurl_plus policy.
 DIR holds `just train`'s data-stage models (srm.npz, correction.npz, detection.npz); the policy is a
 kurl_plus-kalman-residual-v1 ONNX file (without one, the Kalman-PID alone: in the world model as the residual layout
 with every head at "no residual"). Per backend and scenario: mean p, lost frames, the share of frames the tracker is
-SEARCHING, the searches started per episode, the share of searches that end TRACKING the vehicle, and the mean zoom
-while searching. Seeds: 5,100,000 + i (simulator, in-process), 123456 (world model); neither an evaluation nor a
+SEARCHING, the searches started per episode, the share of searches that end TRACKING the vehicle, the mean zoom
+while searching, and how misses follow one another (the chance of a miss after a TRACKING frame, after one miss and
+after two: a third miss starts a search). Seeds: 5,100,000 + i (simulator, in-process), 123456 (world model); neither an evaluation nor a
 training seed's range.
 
 Measured (2026-12-21; runs/r6's data-stage models, the ones kurl_plus_variants.py's figures were measured on; the
@@ -24,6 +25,14 @@ simulator's Kalman-PID on 12 episodes, the world model's on 200):
     episode, none found again (400x while searching), lost 23.7 %, p 0.746, world model 0.015, lost 1.4 %, p 0.974;
     s_curve/both simulator 0.17, none found again (400x), lost 30.7 %, p 0.676, world model 0.035, lost 1.5 %, p 0.973;
     random/none simulator no search, p 0.977, world model 0.09, p 0.964.
+
+How misses follow one another (Kalman-PID; a miss after a TRACKING frame, then after one miss, after two):
+  random/uav: simulator 0.0051, 0.52, 0.67 (23 first misses); world model 0.0024, 0.15, 0.29 (186).
+  s_curve/both: simulator 0.0039, 0.35, 0.67 (17); world model 0.0023, 0.19, 0.54 (180).
+  random/none: simulator 0.0106, 0.10, 0 (50); world model 0.0058, 0.53, 0.54 (456).
+Under vibration the simulator's misses come in runs (a burst blurs several frames) and the world model's mostly do
+not; without it the other way round. The detection model's inputs (policy_export.detection.detection_features) carry
+nothing of the image's motion, and the world model draws each frame's outcome given only that frame's features.
 
 The world model's track loss does not depend on the vibration as the simulator's does: under vibration the simulator's
 tracker starts a search some thirty times as often as the world model's, whatever flies; without it the world model
@@ -76,6 +85,19 @@ def search_figures(state: np.ndarray, tracked: np.ndarray, zoom: np.ndarray) -> 
             "zoom_while_searching": float(np.mean(zooms)) if zooms else float("nan")}  # fmt: skip
 
 
+def miss_persistence(state: np.ndarray, reported: np.ndarray) -> dict[str, float]:
+    """How misses follow one another, frames [steps, episodes]: the chance of a miss after a TRACKING frame, after one
+    miss that followed TRACKING, and after two (a third is a search)."""
+    tracking = state[:-1] == int(TrackerState.TRACKING)
+    miss = ~reported[1:]
+    first = tracking[:-1] & miss[:-1]  # frame k - 1 TRACKING, frame k missed
+    second = first[:-1] & miss[1:-1]
+    return {"miss_after_tracking": float(miss[tracking].mean()),
+            "miss_after_one_miss": float(miss[1:][first].mean()) if first.any() else float("nan"),
+            "miss_after_two_misses": float(miss[2:][second].mean()) if second.any() else float("nan"),
+            "first_misses": float(first.sum())}  # fmt: skip
+
+
 def simulator_run(cfg: KurlConfig, make_controller: Callable[[], object], episodes: int) -> dict[str, float]:
     """The figures of `episodes` in-process simulator episodes."""
     frames = []
@@ -85,17 +107,19 @@ def simulator_run(cfg: KurlConfig, make_controller: Callable[[], object], episod
             sim.reset(seed=FLIGHT_SEED + i)
             controller = make_controller()
             controller.reset(sim.camera_state(), sim.uav_state())
-            episode = [(sim.recognize(), sim.truth.tracked, int(sim.truth.tracker.state), sim.truth.gimbal_state[3])]
+            t = sim.truth
+            episode = [(sim.recognize(), t.tracked, int(t.tracker.state), t.gimbal_state[3], t.target_reported)]
             for _ in range(cfg.time.episode_steps - 1):
                 setpoint = np.array(controller.step(sim.camera_state(), sim.uav_state()).setpoint, dtype=float)
                 sim.prefetch()
-                truth = sim.step(setpoint)
-                episode.append((sim.recognize(), truth.tracked, int(truth.tracker.state), truth.gimbal_state[3]))
+                t = sim.step(setpoint)
+                episode.append((sim.recognize(), t.tracked, int(t.tracker.state), t.gimbal_state[3], t.target_reported))
             sim.uav.close()
         frames.append(episode)
-    p, tracked, state, zoom = np.array(frames, dtype=float).transpose(2, 1, 0)  # each [steps, episodes]
+    p, tracked, state, zoom, reported = np.array(frames, dtype=float).transpose(2, 1, 0)  # each [steps, episodes]
     return {"p": float(p.mean()), "lost_percent": metrics.lost_frames_percent(tracked > 0.5),
-            **search_figures(state.astype(int), tracked > 0.5, zoom)}  # fmt: skip
+            **search_figures(state.astype(int), tracked > 0.5, zoom),
+            **miss_persistence(state.astype(int), reported > 0.5)}  # fmt: skip
 
 
 def world_model_run(cfg: KurlConfig, models: Path, motion: str, disturbance: str, policy: Path | None,
@@ -121,17 +145,17 @@ def world_model_run(cfg: KurlConfig, models: Path, motion: str, disturbance: str
         layers, _, hidden = next(i for i in session.get_inputs() if i.name == "h_in").shape
         act = GreedyPolicy(onnx_step(session), (layers, hidden), envs, KALMAN_RESIDUAL)
     steps = cfg.time.episode_steps
-    record = {key: np.zeros((steps, envs)) for key in ("p", "tracked", "tracker_state", "zoom")}
+    record = {key: np.zeros((steps, envs)) for key in ("p", "tracked", "tracker_state", "reported", "zoom")}
 
     def keep(t: int, info: dict) -> None:
-        for key in ("p", "tracked", "tracker_state"):
+        for key in ("p", "tracked", "tracker_state", "reported"):
             record[key][t] = info[key]
         record["zoom"][t] = env.gimbal[:, 3]
 
     fly(env, act, steps, keep)
-    tracked = record["tracked"] > 0.5
+    tracked, state = record["tracked"] > 0.5, record["tracker_state"].astype(int)
     return {"p": float(record["p"].mean()), "lost_percent": metrics.lost_frames_percent(tracked),
-            **search_figures(record["tracker_state"].astype(int), tracked, record["zoom"])}  # fmt: skip
+            **search_figures(state, tracked, record["zoom"]), **miss_persistence(state, record["reported"] > 0.5)}
 
 
 def main() -> None:
