@@ -32,7 +32,9 @@ How misses follow one another (Kalman-PID; a miss after a TRACKING frame, then a
   random/none: simulator 0.0106, 0.10, 0 (50); world model 0.0058, 0.53, 0.54 (456).
 Under vibration the simulator's misses come in runs (a burst blurs several frames) and the world model's mostly do
 not; without it the other way round. The detection model's inputs (policy_export.detection.detection_features) carry
-nothing of the image's motion, and the world model draws each frame's outcome given only that frame's features.
+nothing of the image's motion, and the persistence of the world model's outcomes (policy_export.camera_report: a
+scene latent shared by a track's frames, ρ = 0.8 measured on rendered frame pairs, an AR(1) of 2 s) is the same with
+and without vibration.
 
 The world model's track loss does not depend on the vibration as the simulator's does: under vibration the simulator's
 tracker starts a search some thirty times as often as the world model's, whatever flies; without it the world model
