@@ -175,12 +175,7 @@ class OnboardController:
             if setpoint.shape != (4,) or not np.isfinite(setpoint).all():
                 raise ValueError(f"non-finite or misshapen setpoint {setpoint!r}")
         except Exception as exc:  # see above: counted, reported, and the gimbal holds
-            self.counters.controller_faults += 1
-            if self.counters.controller_faults <= REJECTIONS_LOGGED:
-                self.events.append(("warning", f"controller fault, holding: {type(exc).__name__}: {exc}"[:200]))
-            # Its memory may hold what made it fail (a NaN in a filter): start it afresh from this frame.
-            with contextlib.suppress(Exception):
-                self.controller.reset(camera, uav)
+            self._controller_fault("controller fault, holding", exc, camera, uav)
             self.cle_px = None
             return (self.last_setpoint if self.last_setpoint is not None else measured), TrackingState.COASTING
         self.cle_px = decision.cle_px
@@ -193,12 +188,17 @@ class OnboardController:
         try:
             self.controller.after_command()
         except Exception as exc:
-            self.counters.controller_faults += 1
-            if self.counters.controller_faults <= REJECTIONS_LOGGED:
-                self.events.append(("warning", f"controller fault after the command: {type(exc).__name__}: {exc}"[:200]))
-            if self.last_camera is not None:
-                with contextlib.suppress(Exception):
-                    self.controller.reset(self.last_camera, self.last_uav)
+            self._controller_fault("controller fault after the command", exc, self.last_camera, self.last_uav)
+
+    def _controller_fault(self, what: str, exc: Exception, camera: CameraState | None, uav: UavState | None) -> None:
+        """A controller raised: counted, reported (the first few), and the controller started afresh from `camera`,
+        since its memory may hold what made it fail (a NaN in a filter)."""
+        self.counters.controller_faults += 1
+        if self.counters.controller_faults <= REJECTIONS_LOGGED:
+            self.events.append(("warning", f"{what}: {type(exc).__name__}: {exc}"[:200]))
+        if camera is not None:
+            with contextlib.suppress(Exception):
+                self.controller.reset(camera, uav)
 
     def _report_fallback(self) -> None:
         active = self.controller.fallback_active

@@ -107,6 +107,8 @@ class FlightProcess:
     `mavlink`: the child also runs the autopilot's MAVLink link (sim_bridge.mavlink_autopilot) on
     cfg.network.mavlink_out, so that a ground station's parameters retune the aircraft where it flies."""
 
+    flies_ahead = True  # start_step returns at once: the simulator asks for the next period as soon as it can
+
     def __init__(self, cfg: KurlConfig, output_dir: str | Path | None = None, *, mavlink: bool = False) -> None:
         self.cfg = cfg
         ctx = multiprocessing.get_context("spawn")
@@ -118,8 +120,6 @@ class FlightProcess:
         self._started = False  # its ready answer is read with the first request: the start overlaps the caller's
         self._in_flight = 0  # periods asked for and not collected
         self.kinematics: UavKinematics | None = None
-
-    flies_ahead = True  # start_step returns at once: the simulator asks for the next period as soon as it can
 
     def _reply(self) -> object:
         if not self._conn.poll(REPLY_TIMEOUT_S):

@@ -10,7 +10,8 @@ with every head at "no residual"). Per backend and scenario: mean p, lost frames
 SEARCHING, the searches started per episode, the share of searches that end TRACKING the vehicle, the mean zoom
 while searching, and how misses follow one another (the chance of a miss after a TRACKING frame, after one miss and
 after two: a third miss starts a search). Seeds: 5,100,000 + i (simulator, in-process), 123456 (world model); neither an evaluation nor a
-training seed's range.
+training seed's range. Both backends fly through policy_export.rollout.fly, the simulator as
+policy_export.onboard_env.OnboardVecEnv flies it (the onboard controller's own view, prior and safety clamp).
 
 Measured (2026-12-21; runs/r6's data-stage models, the ones kurl_plus_variants.py's figures were measured on; the
 simulator's Kalman-PID on 12 episodes, the world model's on 200):
@@ -46,23 +47,21 @@ vibration that the simulator never starts.
 from __future__ import annotations
 
 import argparse
-import tempfile
 from collections.abc import Callable
-from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from firmware_sim.controllers import KalmanController
-from firmware_sim.controllers.onnx_policy import OnnxPolicyController
-from kurl_msgs.config import KurlConfig, load_config
+from kurl_msgs.config import KurlConfig, LossConfig, load_config
 from kurl_msgs.layout import KALMAN_RESIDUAL
 from kurl_msgs.wire import TrackerState
+from policy_export.rollout import Act, GreedyPolicy, VectorEnv, fly, onnx_step
 from sim_bridge import metrics
-from sim_bridge.simulator import Simulator
 
 SCENARIOS = (("random", "uav"), ("s_curve", "both"), ("random", "none"))
 FLIGHT_SEED = 5_100_000
+FRAME_KEYS = ("p", "tracked", "tracker_state", "reported", "zoom")
 
 
 def search_figures(state: np.ndarray, tracked: np.ndarray, zoom: np.ndarray) -> dict[str, float]:
@@ -100,64 +99,68 @@ def miss_persistence(state: np.ndarray, reported: np.ndarray) -> dict[str, float
             "first_misses": float(first.sum())}  # fmt: skip
 
 
-def simulator_run(cfg: KurlConfig, make_controller: Callable[[], object], episodes: int) -> dict[str, float]:
-    """The figures of `episodes` in-process simulator episodes."""
-    frames = []
-    for i in range(episodes):
-        with tempfile.TemporaryDirectory() as tmp:
-            sim = Simulator(cfg, output_dir=tmp)
-            sim.reset(seed=FLIGHT_SEED + i)
-            controller = make_controller()
-            controller.reset(sim.camera_state(), sim.uav_state())
-            t = sim.truth
-            episode = [(sim.recognize(), t.tracked, int(t.tracker.state), t.gimbal_state[3], t.target_reported)]
-            for _ in range(cfg.time.episode_steps - 1):
-                setpoint = np.array(controller.step(sim.camera_state(), sim.uav_state()).setpoint, dtype=float)
-                sim.prefetch()
-                t = sim.step(setpoint)
-                episode.append((sim.recognize(), t.tracked, int(t.tracker.state), t.gimbal_state[3], t.target_reported))
-            sim.uav.close()
-        frames.append(episode)
-    p, tracked, state, zoom, reported = np.array(frames, dtype=float).transpose(2, 1, 0)  # each [steps, episodes]
-    return {"p": float(p.mean()), "lost_percent": metrics.lost_frames_percent(tracked > 0.5),
-            **search_figures(state.astype(int), tracked > 0.5, zoom),
-            **miss_persistence(state.astype(int), reported > 0.5)}  # fmt: skip
+def figures(env: VectorEnv, act: Act, steps: int, frame: Callable[[dict[str, Any]], dict[str, np.ndarray]]
+            ) -> dict[str, float]:  # fmt: skip
+    """Fly `act` for an episode in every environment of `env`; `frame(info)` reads FRAME_KEYS [N] of each frame."""
+    frames = {key: np.zeros((steps, env.num_envs)) for key in FRAME_KEYS}
+
+    def keep(t: int, info: dict[str, Any]) -> None:
+        for key, values in frame(info).items():
+            frames[key][t] = values
+
+    fly(env, act, steps, keep)
+    tracked, state = frames["tracked"] > 0.5, frames["tracker_state"].astype(int)
+    return {"p": float(frames["p"].mean()), "lost_percent": metrics.lost_frames_percent(tracked),
+            **search_figures(state, tracked, frames["zoom"]), **miss_persistence(state, frames["reported"] > 0.5)}
 
 
-def world_model_run(cfg: KurlConfig, models: Path, motion: str, disturbance: str, policy: Path | None,
-                    envs: int) -> dict[str, float]:  # fmt: skip
-    """The figures of `envs` world-model episodes as `just eval` flies them (no early termination)."""
+def policy_act(policy: Path | None, envs: int) -> Act:
+    """The policy flown greedily, or (None) the Kalman-PID: the residual layout with every head at "no residual"."""
+    if policy is None:
+        hold = np.tile(KALMAN_RESIDUAL.hold_index, (envs, 1))
+        return lambda obs, info, t: hold
     import onnxruntime as ort
 
+    session = ort.InferenceSession(str(policy))
+    layers, _, hidden = next(i for i in session.get_inputs() if i.name == "h_in").shape
+    return GreedyPolicy(onnx_step(session), (layers, hidden), envs, KALMAN_RESIDUAL)
+
+
+def simulator_run(cfg: KurlConfig, policy: Path | None, episodes: int) -> dict[str, float]:
+    """`episodes` simulator episodes, seeds FLIGHT_SEED + i, as the onboard controller flies them."""
+    from policy_export.onboard_env import OnboardVecEnv
+
+    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=FLIGHT_SEED,
+                        combos=[(cfg.target.motion, cfg.target.disturbance)], losses=[LossConfig()] * episodes)
+
+    def frame(info: dict[str, Any]) -> dict[str, np.ndarray]:
+        truths = [sim.truth for sim in env.sims]
+        return {"p": info["p"], "tracked": info["tracked"], "zoom": info["zoom"],
+                "tracker_state": np.array([int(t.tracker.state) for t in truths]),
+                "reported": np.array([t.target_reported for t in truths])}  # fmt: skip
+
+    try:
+        return figures(env, policy_act(policy, episodes), cfg.time.episode_steps, frame)
+    finally:
+        env.close()
+
+
+def world_model_run(cfg: KurlConfig, models: Path, policy: Path | None, envs: int) -> dict[str, float]:
+    """`envs` world-model episodes as `just eval` flies them (no early termination)."""
     from policy_export.correction import CorrectionNumpy
     from policy_export.detection import DetectionNumpy
-    from policy_export.rollout import GreedyPolicy, fly, onnx_step
     from policy_export.srm import SrmNumpy
     from policy_export.world_model import WorldModel, evaluation_scenario
 
-    env = WorldModel(envs, cfg, evaluation_scenario(motion, disturbance), srm=SrmNumpy.load(models / "srm.npz"),
-                     correction=CorrectionNumpy.load(models / "correction.npz"),
+    env = WorldModel(envs, cfg, evaluation_scenario(cfg.target.motion, cfg.target.disturbance),
+                     srm=SrmNumpy.load(models / "srm.npz"), correction=CorrectionNumpy.load(models / "correction.npz"),
                      detection=DetectionNumpy.load(models / "detection.npz"), early_termination=False, seed=123456,
                      layout=KALMAN_RESIDUAL)  # fmt: skip
-    if policy is None:
-        hold = np.tile(KALMAN_RESIDUAL.hold_index, (envs, 1))
-        act = lambda obs, info, t: hold  # noqa: E731
-    else:
-        session = ort.InferenceSession(str(policy))
-        layers, _, hidden = next(i for i in session.get_inputs() if i.name == "h_in").shape
-        act = GreedyPolicy(onnx_step(session), (layers, hidden), envs, KALMAN_RESIDUAL)
-    steps = cfg.time.episode_steps
-    record = {key: np.zeros((steps, envs)) for key in ("p", "tracked", "tracker_state", "reported", "zoom")}
 
-    def keep(t: int, info: dict) -> None:
-        for key in ("p", "tracked", "tracker_state", "reported"):
-            record[key][t] = info[key]
-        record["zoom"][t] = env.gimbal[:, 3]
+    def frame(info: dict[str, Any]) -> dict[str, np.ndarray]:
+        return {**{key: info[key] for key in ("p", "tracked", "tracker_state", "reported")}, "zoom": env.gimbal[:, 3]}
 
-    fly(env, act, steps, keep)
-    tracked, state = record["tracked"] > 0.5, record["tracker_state"].astype(int)
-    return {"p": float(record["p"].mean()), "lost_percent": metrics.lost_frames_percent(tracked),
-            **search_figures(state, tracked, record["zoom"]), **miss_persistence(state, record["reported"] > 0.5)}
+    return figures(env, policy_act(policy, envs), cfg.time.episode_steps, frame)
 
 
 def main() -> None:
@@ -170,11 +173,9 @@ def main() -> None:
     name = "Kalman-PID" if args.policy is None else args.policy.name
     for motion, disturbance in SCENARIOS:
         cfg = load_config().with_overrides(target={"motion": motion, "disturbance": disturbance})
-        make = partial(KalmanController, cfg) if args.policy is None else partial(OnnxPolicyController, cfg, args.policy)
-        for backend, figures in (("simulator", simulator_run(cfg, make, args.episodes)),
-                                 ("world model", world_model_run(cfg, args.models, motion, disturbance, args.policy,
-                                                                 args.wm_envs))):  # fmt: skip
-            print(f"{name} {motion}/{disturbance} {backend}: " + ", ".join(f"{k} {v:.4g}" for k, v in figures.items()),
+        for backend, result in (("simulator", simulator_run(cfg, args.policy, args.episodes)),
+                                ("world model", world_model_run(cfg, args.models, args.policy, args.wm_envs))):
+            print(f"{name} {motion}/{disturbance} {backend}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.items()),
                   flush=True)
 
 
