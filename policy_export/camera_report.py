@@ -5,7 +5,8 @@ module is where the truth meets it, as the rendered pixels meet the real tracker
 
 * No frame (a signal loss): a miss.
 * A frame: the gate is read only if the prediction is in front of the camera and the gate holds image pixels. The
-  detection model (policy_export.detection) gives P(the vehicle), P(something else) for this gate and this geometry; a
+  detection model (policy_export.detection) gives P(the vehicle), P(something else) for this gate, this geometry and
+  the ground the vehicle drives on (the simulator's own ground texture, as it renders it); a
   vehicle whose centroid lies more than `GATE_REACH` vehicle lengths outside the gate is not in the pixels read.
 * Frames of one scene are not independent draws: the outcome is drawn from u = Φ(√ρ·η + √(1−ρ)·ε), ε the frame's,
   η the track's scene latent (AR(1), SCENE_TIME_S) and ρ the detection model's measured persistence; each frame keeps
@@ -30,6 +31,7 @@ from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
 from policy_export.detection import FEATURE_NAMES, detection_features, view_terms
 from policy_export.tracker_model import TrackerModel
+from sim_bridge.render import ground_albedo
 
 GATE_REACH = 0.5  # vehicle lengths: a centroid this far outside the gate still leaves part of its blob inside
 # the scene's share of a frame's outcome (the detection model's persistence ρ) drifts as the vehicle drives over other
@@ -118,8 +120,9 @@ class CameraReports:
         vehicle_area_r = det.area(area_r, binning_r, view, ~np.isnan(length_r), residual[r, 0])
         vehicle_box_r = det.box(np.sqrt(vehicle_area_r * np.float32(2.5)), binning_r, view)
         centre = det.centroid(offset[r], px_per_m[r], None)
+        albedo = ground_albedo(cam_pos[r, 0] + rel[r, 0], cam_pos[r, 1] + rel[r, 1])  # under the vehicle
         features_r = detection_features(gimbal[r, 3], slant[r], area_r, length_r, gate[r], binning_r, centre,
-                                        vehicle_box_r, tracker.focal_per_zoom, self.half, cfg.target.length_m)
+                                        vehicle_box_r, albedo, tracker.focal_per_zoom, self.half, cfg.target.length_m)
         if isinstance(r, slice):
             features, vehicle_area, vehicle_box = features_r, vehicle_area_r, vehicle_box_r
         else:  # the network over every row (each row's output is its own; the products round as for the whole batch)

@@ -32,7 +32,14 @@ fit scores again; the gate's size and the camera's pitch added nothing once thes
   clearance/L: the background the gate leaves beside the vehicle's blob on its tightest side (the blob's box from the
     report model; negative: the edge cuts the blob), in vehicle lengths. A steady track's gate is tight around a
     centred blob (margin ~0.4, clearance > 0: found), a target near a wide gate's edge is cut (the same margin,
-    clearance < 0): margin alone cannot tell them apart.
+    clearance < 0): margin alone cannot tell them apart;
+  ln(albedo/albedo_vehicle): the ground's albedo under the vehicle (sim_bridge.render.ground_albedo: the sand's darker
+    and lighter patches, the tracks) over the vehicle's. The vehicle is dark; on a dark patch its blob hardly stands
+    out, and a track read at a coarse binning (a wide gate under vibration) misses it frame after frame for as long as
+    it drives there: in the simulator's random/uav Kalman-PID episodes, 3.3 % of the frames with the vehicle well
+    inside the gate missed over the darkest tenth of the ground, none over the lightest half. Without this input the
+    model gives such a frame the average ground's P(vehicle) ≈ 0.998, and the world model's misses are scattered
+    where the simulator's come in runs and end in searches.
 """
 
 from __future__ import annotations
@@ -49,20 +56,23 @@ from torch import nn
 
 from kurl_msgs.config import KurlConfig
 from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
+from sim_bridge.render import DEFAULT_RENDER, ground_albedo
 
 TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
 OUTCOMES = 3
 MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
 MIN_AREA_PX = 1e-2  # the four-point area's floor (a vehicle seen edge-on has none)
+VEHICLE_ALBEDO = DEFAULT_RENDER.vehicle_albedo  # what the ground's albedo is compared with (ln_contrast)
 FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin",
-                 "clearance")
+                 "clearance", "ln_contrast")
 # the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
 FEATURE_SETS = {
     "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
     "the SRM's camera state": ("ln_range", "pitch", "ln_zoom"),
     "target size, pixels read, known": FEATURE_NAMES[:4],
     "+ size ratio, margin, without the area": tuple(n for n in FEATURE_NAMES if n != "ln_area_binned"),
-    "without the clearance": FEATURE_NAMES[:-1],
+    "without the clearance": tuple(n for n in FEATURE_NAMES if n != "clearance"),
+    "without the ground's albedo": FEATURE_NAMES[:-1],
     "chosen": FEATURE_NAMES,
     "chosen + gate size, pitch": (*FEATURE_NAMES, "ln_gate", "pitch"),
 }
@@ -70,13 +80,13 @@ FEATURE_SETS = {
 
 def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.ndarray,
                        predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray,
-                       box_px: np.ndarray, focal_per_zoom: float, half_size_px: tuple[float, float], length_m: float
-                       ) -> np.ndarray:
-    """The model's input [N, 7] float32 (module docstring). `area_px` is the vehicle's four-point area;
+                       box_px: np.ndarray, albedo: np.ndarray, focal_per_zoom: float,
+                       half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
+    """The model's input [N, 8] float32 (module docstring). `area_px` is the vehicle's four-point area;
     `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
     absolute pixels; `centroid_px` [N, 2] and `box_px` [N, 2] are the centre (from the image centre) and the box's width
     and height of the vehicle's blob as the tracker would measure it (ReportModel.centroid without the scene's
-    residual, ReportModel.box)."""
+    residual, ReportModel.box); `albedo` [N] the ground's under the vehicle (sim_bridge.render.ground_albedo)."""
     f32 = np.float32
 
     def as32(a: np.ndarray) -> np.ndarray:  # no copy of what is float32 already
@@ -102,6 +112,7 @@ def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.
     np.clip(np.minimum(inside_x, inside_y) * inv, -MARGIN_CLIP, MARGIN_CLIP, out=columns[5])
     half_w, half_h = f32(0.5) * as32(box_px[:, 0]), f32(0.5) * as32(box_px[:, 1])
     np.clip(np.minimum(inside_x - half_w, inside_y - half_h) * inv, -MARGIN_CLIP, MARGIN_CLIP, out=columns[6])
+    np.log(as32(albedo) * f32(1.0 / VEHICLE_ALBEDO), out=columns[7])
     return out
 
 
@@ -137,23 +148,25 @@ def _features(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel,
     gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
     return frame_features(report, cfg, data["zoom"][keep], data["slant_range_m"][keep], data["area_px"][keep],
                           data["predicted_length_px"][keep], gate, data["binning"][keep],
-                          np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], _data_view(data)[keep])
+                          np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], _data_view(data)[keep],
+                          ground_albedo(data["target_pos_n"][keep], data["target_pos_e"][keep]))
 
 
 def frame_features(report: ReportModel, cfg: KurlConfig, zoom: np.ndarray, slant_range_m: np.ndarray,
                    area_px: np.ndarray, predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray,
-                   centroid_px: np.ndarray, view: np.ndarray) -> np.ndarray:
+                   centroid_px: np.ndarray, view: np.ndarray, albedo: np.ndarray) -> np.ndarray:
     """detection_features [N, F] of tracker frames as the fit sees them: the vehicle's geometry (zoom, slant range, the
-    four-point area, the geometric centroid [N, 2] from the image centre, view_terms' columns [N, 3]), what the track
-    expected (its length, NaN: not measured) and the gate it read [N, 4] at its binning; the blob's box and centre are
-    the report model's, the scene's residuals at zero."""
+    four-point area, the geometric centroid [N, 2] from the image centre, view_terms' columns [N, 3], the ground's
+    albedo under it [N]), what the track expected (its length, NaN: not measured) and the gate it read [N, 4] at its
+    binning; the blob's box and centre are the report model's, the scene's residuals at zero."""
     from kurl_msgs import geometry as geo
 
     cam = cfg.camera
     box = report.expected_box(area_px, binning, view, np.isfinite(predicted_length_px))
     centre = report.centroid(centroid_px, geo.focal_px(zoom, cam) / slant_range_m, np.zeros((len(zoom), 2)))
     return detection_features(
-        zoom, slant_range_m, area_px, predicted_length_px, gate, binning, centre, box, float(geo.focal_px(1.0, cam)),
+        zoom, slant_range_m, area_px, predicted_length_px, gate, binning, centre, box, albedo,
+        float(geo.focal_px(1.0, cam)),
         (cam.image_width_px / 2.0, cam.image_height_px / 2.0), cfg.target.length_m,
     )  # fmt: skip
 

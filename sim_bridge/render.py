@@ -531,6 +531,37 @@ def _ground_radiance(h_ground: np.ndarray, log2_footprint: np.ndarray, rc: Rende
     return radiance
 
 
+BACKGROUND_FOOTPRINT_M = 4.0  # about a vehicle's length: the ground its blob is told apart from
+
+
+def ground_albedo(north_m: np.ndarray, east_m: np.ndarray, rc: RenderConfig = DEFAULT_RENDER,
+                  footprint_m: float = BACKGROUND_FOOTPRINT_M) -> np.ndarray:
+    """The ground's albedo [N] float32 at world points (north_m, east_m [N] each): the macro layer (the sand, its
+    darker and lighter patches, the tracks) averaged over `footprint_m` (the mip level of that texel size, bilinear,
+    wrapped), what the frames render there. The micro layer (grain, ripples, shrubs) averages to about one over a
+    vehicle's size and is left out. A dark vehicle on a dark patch has little contrast: where the camera's tracker
+    loses it, and for as long as it drives there."""
+    macro, _ = _textures(rc)
+    level = min(max(round(math.log2(footprint_m / macro.texel_m)), 0), len(macro.levels) - 1)
+    rows, cols = macro.levels[level].shape
+    padded = macro.padded[level]  # the tile with its wrap-around: a texel's right and lower neighbours need no wrap
+    flat, width = padded.reshape(-1), padded.shape[1]
+    m = macro.to_texel[level]
+    north, east = np.asarray(north_m, dtype=np.float64), np.asarray(east_m, dtype=np.float64)
+    u = m[0, 0] * north + m[0, 1] * east + m[0, 2]  # column
+    v = m[1, 0] * north + m[1, 1] * east + m[1, 2]  # row
+    u0, v0 = np.floor(u), np.floor(v)
+    fu, fv = (u - u0).astype(np.float32), (v - v0).astype(np.float32)
+    u0 -= cols * np.floor(u0 * (1.0 / cols))  # into the tile
+    v0 -= rows * np.floor(v0 * (1.0 / rows))
+    index = ((v0 + TEXTURE_MARGIN) * width + (u0 + TEXTURE_MARGIN)).astype(np.intp)
+    a, b = np.take(flat, index).astype(np.float32), np.take(flat, index + 1).astype(np.float32)
+    c, d = np.take(flat, index + width).astype(np.float32), np.take(flat, index + width + 1).astype(np.float32)
+    top = a + fu * (b - a)
+    bottom = c + fu * (d - c)
+    return (top + fv * (bottom - top)) * np.float32(macro.scale)
+
+
 def _supersampling(vehicle: VehicleImage, rc: RenderConfig) -> int:
     """Supersampling factor for the vehicle's polygons: full for a target of a few pixels (where partial pixels
     decide what is seen), less for a large one (whose edges are a small part of it). Depends on the view only."""

@@ -44,7 +44,8 @@ def test_features_by_hand():
     gate = np.array([[412.0, 284.0, 612.0, 484.0], [412.0, 284.0, 612.0, 484.0]])
     f = detection_features(np.array([100.0, 100.0]), np.array([1500.0, 1500.0]), np.array([40.0, 40.0]),
                            np.array([np.nan, 20.0]), gate, np.array([2.0, 2.0]), np.array([[10.0, 0.0], [-150.0, 0.0]]),
-                           np.array([[150.0, 20.0], [4.0, 4.0]]), focal_per_zoom, (512.0, 384.0), 4.5)  # fmt: skip
+                           np.array([[150.0, 20.0], [4.0, 4.0]]), np.array([0.55, 0.22]), focal_per_zoom,
+                           (512.0, 384.0), 4.5)  # fmt: skip
     length = 4.5 * focal_per_zoom * 100.0 / 1500.0
     assert f.shape == (2, len(FEATURE_NAMES)) and f.dtype == np.float32
     np.testing.assert_allclose(f[:, 0], math.log(length / 2.0), rtol=1e-5)
@@ -55,6 +56,8 @@ def test_features_by_hand():
     # the second centroid is 50 px outside the gate's left edge, its 4 px blob 52 px
     np.testing.assert_allclose(f[:, 5], [3.0, -50.0 / length], rtol=1e-5)
     np.testing.assert_allclose(f[:, 6], [15.0 / length, -52.0 / length], rtol=1e-5)
+    # the vehicle's albedo is 0.22: sand of 0.55 is 2.5 times as bright, ground as dark as the vehicle has no contrast
+    np.testing.assert_allclose(f[:, 7], [math.log(2.5), 0.0], atol=1e-6)
 
 
 def test_labels_are_the_real_trackers_reports():
@@ -158,11 +161,14 @@ def test_a_detection_model_fitted_on_more_frames_follows_the_real_tracker_at_eve
 
 
 def test_the_candidate_features_do_not_include_the_trackers_own_truth():
-    # The model is the simulator's stand-in (it may use the geometry); its inputs are what the world model has: no
-    # rendered pixel, no true box of the renderer.
+    # The model is the simulator's stand-in (it may use the geometry and the scene's ground); its inputs are what the
+    # world model has: no rendered pixel, no true box of the renderer. Of the simulator it reads the ground's albedo
+    # (the texture the scene is rendered with) and the vehicle's, nothing else.
     source = (REPO / "policy_export" / "detection.py").read_text()
-    imported = {node.module for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom)}
-    assert not any(m and m.startswith("sim_bridge") for m in imported)
+    imported = {(node.module, alias.name) for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom)
+                for alias in node.names}
+    from_simulator = {(m, name) for m, name in imported if m and m.startswith("sim_bridge")}
+    assert from_simulator == {("sim_bridge.render", "ground_albedo"), ("sim_bridge.render", "DEFAULT_RENDER")}
     data = detection_data()
     columns, outcome = candidate_columns(data, CFG, ReportModel(fit_report(data, CFG)))
     assert set(FEATURE_NAMES) <= set(columns) and len(outcome) == len(columns["margin"])

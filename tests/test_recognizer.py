@@ -16,8 +16,11 @@ from sim_bridge.camera import proposal_region, recognition_prob
 from sim_bridge.frames_demo import save_frames
 from sim_bridge.recognizer import Recognizer, johnson_ttpf
 from sim_bridge.render import (
+    BACKGROUND_FOOTPRINT_M,
+    DEFAULT_RENDER,
     PixelRegion,
     RenderConfig,
+    ground_albedo,
     psf,
     render_frame,
     render_radiance,
@@ -25,6 +28,7 @@ from sim_bridge.render import (
     standoff_view,
     vehicle_image,
 )
+from sim_bridge.render import _textures as render_textures
 
 CFG = load_config()
 CAM = CFG.camera
@@ -101,6 +105,27 @@ def test_full_frame_has_sky_above_the_horizon_and_ground_below() -> None:
     top, bottom = frame[:40].astype(float), frame[-40:].astype(float)
     assert top.mean() > bottom.mean() + 20  # bright haze/sky above, textured sand below
     assert bottom.std() > top.std()
+
+
+def test_ground_albedo_is_the_macro_layer_sampled_bilinearly_at_the_vehicles_scale() -> None:
+    macro, _ = render_textures(DEFAULT_RENDER)
+    level = round(math.log2(BACKGROUND_FOOTPRINT_M / macro.texel_m))  # 4 m texels
+    tile, to_texel = macro.levels[level], macro.to_texel[level]
+    inverse = np.linalg.inv(to_texel)
+
+    def world(u: float, v: float) -> tuple[float, float]:  # texel (column u, row v) -> (north, east)
+        north, east, _ = inverse @ np.array([u, v, 1.0])
+        return north, east
+
+    points = [world(10.0, 20.0), world(10.5, 20.0), world(10.0, 20.5), world(10.0 + tile.shape[1], 20.0 - tile.shape[0]),
+              world(tile.shape[1] - 0.5, 3.0)]
+    albedo = ground_albedo(np.array([p[0] for p in points]), np.array([p[1] for p in points]))
+    value = tile.astype(np.float64) * macro.scale
+    expected = [value[20, 10], (value[20, 10] + value[20, 11]) / 2, (value[20, 10] + value[21, 10]) / 2,
+                value[20, 10],  # a whole tile away: the same ground
+                (value[3, -1] + value[3, 0]) / 2]  # between the tile's last column and its first (it wraps)
+    np.testing.assert_allclose(albedo, expected, rtol=1e-5)
+    assert albedo.dtype == np.float32
 
 
 def test_motion_blur_length_is_rate_times_exposure_times_focal() -> None:

@@ -440,3 +440,28 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more_to_a_u
         np.testing.assert_array_max_ulp(srm(features[rows]), p[rows], maxulp=2)
         np.testing.assert_array_max_ulp(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
                                         box[rows], maxulp=2)
+
+
+def test_the_detection_model_sees_the_ground_under_the_vehicle_as_the_simulator_renders_it():
+    # The world model's frames read the same ground texture as the simulator's: the contrast input of each frame is
+    # the ground's albedo at the vehicle's true position over the vehicle's own.
+    from policy_export.detection import FEATURE_NAMES, VEHICLE_ALBEDO
+    from sim_bridge.render import ground_albedo
+
+    detection = known_outcomes(1.0)
+    seen: list[np.ndarray] = []
+    outcome_probabilities = detection.outcome_probabilities
+
+    def spy(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        seen.append(features.copy())
+        return outcome_probabilities(features)
+
+    detection.outcome_probabilities = spy
+    env = WorldModel(8, CFG, quiet_scenario(), srm=constant_p(0.4), detection=detection, seed=5)
+    env.reset()
+    for _ in range(3):
+        seen.clear()
+        env.step(hold(8))
+        expected = np.log(ground_albedo(env.target_pos[:, 0], env.target_pos[:, 1]) / VEHICLE_ALBEDO)
+        np.testing.assert_allclose(seen[-1][:, FEATURE_NAMES.index("ln_contrast")], expected, rtol=1e-5, atol=1e-6)
+    assert np.ptp(expected) > 0.0  # the vehicles drive over different ground
