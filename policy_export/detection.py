@@ -20,8 +20,9 @@ set's two-frame tracks are not; the persistence is the rendered set's alone):
     ones) in ln A and 0.28 m (x), 0.19 m (y) across scenes, in the default preset's fit. The world model draws them once per track (policy_export.camera_report) and keeps them.
   * Whether a track that took something else holds it the next frame: a logistic in ln zoom.
 
-Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which every
-fit scores again; the gate's size and the camera's pitch added nothing once these are in):
+Features (`detection_features`; chosen by held-out log-loss against the alternatives of FEATURE_SETS, which
+`just train --compare-detection-features` scores again; the gate's size and the camera's pitch added nothing once these
+are in):
   ln(L/b): the vehicle's length L = length·focal/range in the pixels the detector reads (binning b);
   ln(A/b²): its four-point area in those pixels (the foreshortening: the vehicle seen from low elevations);
   ln n: the pixels read (the CFAR threshold grows with them);

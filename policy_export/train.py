@@ -1,7 +1,7 @@
 """`just train`: the whole KURL chain in one command.
 
     python -m policy_export.train [--preset default|tiny] [--out DIR] [--seeds K] [--ablations] [--resume]
-                                  [--workers N] [--ray | --ray-address HOST:PORT]
+                                  [--compare-detection-features] [--workers N] [--ray | --ray-address HOST:PORT]
 
 SRM dataset (recognizer-labelled) → SRM → gimbal samples → correction model → detection dataset (labelled by the
 camera's tracker) → detection model → the policies, PPO in the world model with the SRM reward, each exported to
@@ -265,12 +265,13 @@ class Chain:
 
     def __init__(self, preset: Preset, out: Path, seed: int = 0, resume: bool = False, progress: bool = True,
                  cfg: KurlConfig | None = None, seeds: int = 1, ablations: bool = False,
-                 pool: SweepPool | None = None) -> None:
+                 pool: SweepPool | None = None, compare_features: bool = False) -> None:
         self.preset, self.out, self.resume, self.progress = preset, out, resume, progress
         self.pool = pool  # where the PPO runs go (default: a local pool of preset.workers; one: in this process)
         self.data_seed = seed  # the data stages' (and a single-seed run's training seed)
         self.seeds = list(range(seed, seed + seeds))
         self.ablations = ablations
+        self.compare_features = compare_features  # the detection model's alternative feature sets too
         cfg = cfg or load_config()
         if preset.episode_steps is not None:
             cfg = cfg.with_overrides(time={"episode_steps": preset.episode_steps})
@@ -355,7 +356,8 @@ class Chain:
                     f"{100 * float(np.mean(flown['label'])) if n_flown else math.nan:.1f} %")
         start = time.perf_counter()
         model, metrics = train_detection_model(data, self.cfg, DetectionTrainConfig(epochs=p.detection_epochs),
-                                               seed=self.data_seed, closed_loop=flown)
+                                               seed=self.data_seed, compare=self.compare_features,
+                                               closed_loop=flown)
         metrics["closed_loop_frames"] = n_flown
         model.save(path)
         rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
@@ -598,6 +600,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=1, help="training seeds of kurl and kurl_plus (default 1)")
     parser.add_argument("--ablations", action="store_true", help="also train the ablations of kurl_plus")
     parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
+    parser.add_argument("--compare-detection-features", action="store_true",
+                        help="also fit the detection model on each alternative of policy_export.detection.FEATURE_SETS "
+                             "and report their held-out scores (3 minutes more)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or table")
     add_pool_arguments(parser, "PPO runs at once on the local process pool or a local Ray instance, one CPU each "
                                "(default: the preset's, 2; 1 runs them one after another in this process)")
@@ -611,7 +616,7 @@ def main(argv: list[str] | None = None) -> int:
     pool = pool_from_arguments(args, default_cpus=preset.workers)
     try:
         Chain(preset, Path(args.out), args.seed, args.resume, progress=not args.quiet, seeds=args.seeds,
-              ablations=args.ablations, pool=pool).run()
+              ablations=args.ablations, pool=pool, compare_features=args.compare_detection_features).run()
     except SweepError as exc:
         print(f"train: {exc}\ntrain: the finished runs are kept; --resume continues", file=sys.stderr)
         return 1

@@ -24,6 +24,11 @@ training seed 0, 12 episodes per scenario, mean p Kalman-PID → variant, episod
   tracking-v1, zoom logit 0: no long losses, but it holds the zoom near 320x where the Kalman-PID holds 400x, which
     costs p under vibration in the simulator (random/uav 0.9494 → 0.9335, better in 1 of 12, p = 0.001) while the
     world model scored it best (selection score 2.75 against the prior's 4.29).
+Measured again (2026-12-22, the detection model with the ground's albedo as an input, `just train`'s data stages of
+seed 0, training seed 0): v1, zoom logit 1.5 never leaves the prior; v1, zoom logit 0.75: random/none 0.9769 → 0.9792
+(10/12, p = 0.04), first p ≥ 0.9 at 5.9 against 8.8; rectilinear/vehicle 0.9754 → 0.9782 (10/12, p = 0.016);
+random/uav 0.9472 → 0.8215 (lost 2.6 → 16.1 %), s_curve/both 0.9463 → 0.8254 (2.7 → 15.5 %). Its lost episodes are
+tracks taken by ground clutter after the tracker measured the vehicle short (docs/experiments/search_probe.py).
 Each variant is the world model's answer to a question the simulator answers differently: the first two where
 searches at high zoom under vibration fail (the world model finds the vehicle again), the last where p̄ depends on the
 zoom under vibration (the world model's SRM reward did not charge the lower zoom).

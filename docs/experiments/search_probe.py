@@ -13,7 +13,7 @@ after two: a third miss starts a search). Seeds: 5,100,000 + i (simulator, in-pr
 training seed's range. Both backends fly through policy_export.rollout.fly, the simulator as
 policy_export.onboard_env.OnboardVecEnv flies it (the onboard controller's own view, prior and safety clamp).
 
-Measured (2026-12-21; runs/r6's data-stage models, the ones kurl_plus_variants.py's figures were measured on; the
+Measured (2026-12-21, before the detection model saw the ground; runs/r6's data-stage models, the ones kurl_plus_variants.py's figures were measured on; the
 simulator's Kalman-PID on 12 episodes, the world model's on 200):
 
   Kalman-PID, random/uav: simulator 0.50 searches per episode (1 in 3 found again, zoom 113x while searching), lost
@@ -37,11 +37,42 @@ nothing of the image's motion, and the persistence of the world model's outcomes
 scene latent shared by a track's frames, ρ = 0.8 measured on rendered frame pairs, an AR(1) of 2 s) is the same with
 and without vibration.
 
-The world model's track loss does not depend on the vibration as the simulator's does: under vibration the simulator's
-tracker starts a search some thirty times as often as the world model's, whatever flies; without it the world model
-searches and the simulator does not. A policy trained in it has almost no searches under vibration to learn what one
-costs at 400x (which is why the v1 policy learnt to stay zoomed in through them), and is charged for searches without
-vibration that the simulator never starts.
+What the simulator's misses are (the Kalman-PID's first misses from TRACKING in 24 random/uav episodes, the detection
+model's P(vehicle) on each): 17 of 24 are the vibration throwing the vehicle out of the gate (P ≈ 0: the model knows
+them; the world model has as many, 0.7 per episode, and recovers from more of them: still missing a frame later 9 %
+against the simulator's 18 %). The other 7 are misses with the vehicle well inside the gate at binning 8 where the
+model said 0.998, and 6 of them lie in one episode, on a patch of ground darker than any other in the drive area
+(albedo 0.24-0.33 against the sand's 0.55, the vehicle's 0.22), where it searched. So the detection
+model got the ground's albedo under the vehicle as an input (policy_export.detection's ln_contrast). With it
+(`just train`'s data stages of 2026-12-22), the world model's Kalman-PID (before; the simulator's):
+  random/uav: lost 1.30 % (0.84; 2.58), p 0.969 (0.974; 0.947), 0.02 searches per episode (0.010; 0.50), a miss after
+    one miss 0.17 (0.15; 0.52).
+  s_curve/both: lost 0.96 % (0.88; 2.67), p 0.973 (0.973; 0.946), 0.025 searches per episode (0.015; 0.25).
+  random/none: lost 1.37 % (2.7; 1.15), p 0.970 (0.956; 0.977), 0.025 searches per episode (0.12; none), a miss
+    after one miss 0.46 (0.53; 0.10).
+Without vibration the world model is now close to the simulator; under vibration it still loses half the frames the
+simulator does and starts a search a twenty-fifth as often. The data sets hold almost no dark ground (54 of 40,000
+rendered frames and 43 of 36,815 flown ones darker than 0.35; no flown frame at binning 8 darker than 0.30), so the
+model's P(vehicle) at binning 8 falls only to 0.91 at albedo 0.27, where the simulator's tracker found the vehicle in
+3 of that episode's 17 frames darker than 0.30. (15 % of the rendered samples placed on dark ground did not fix it:
+those frames are read at fine binnings, and the fit lost calibration elsewhere, P(vehicle) 0.985 on the Kalman-PID's
+random/none frames where the tracker found 0.993.) A policy trained in this world model still meets few searches
+under vibration to learn what one costs at 400x.
+
+The losses of kurl_plus_variants.py's v1 policy with the zoom logit at 0.75 (trained again on these models: random/uav
+mean p 0.8215 against the Kalman-PID's 0.9472, lost 16.1 %) are mostly not searches but tracks taken by something
+else (a report that is not the vehicle; the figures `held_other` adds): in the simulator 11.6 % of its random/uav
+frames and 12.7 % of s_curve/both, 0.5 and 0.42 runs of over 10 frames per episode; in the world model 0.01 % and
+0.005 %, none over 10 frames (the Kalman-PID: simulator 0.08 %, world model 0.38 %). Traced (episode seed 5,100,005,
+random/uav): the policy is at 400x by step 15 (the Kalman-PID by step 38); at binning 8 the tracker measures the
+vehicle 29 % short in one frame (59 px long where it is 70), expects that size next, accepts a blob 28 px long (the
+association takes what is within a factor of four of the expected area), then one of 20 px, a ground object: from
+step 21 to the end it tracks clutter and the camera follows it. The world model cannot do this. Its reported area
+has a per-track residual and no frame-to-frame noise, where on the flown frames (`just train`'s 96 episodes) ln A
+changes from frame to frame by σ 0.026, 0.056, 0.099 and 0.093 at binnings 1, 2, 4 and 8, and falls below half the
+last frame's in 0.24 % (binning 4) and 0.04 % (binning 8) of them; and its outcome network gives P(something else)
+0.004 (P(vehicle) 0.39) on the frame where the real tracker took the clutter: the data sets hold almost none (the
+flown frames after a track took something else are left out, and the Kalman-PID's tracks seldom shrink).
 """
 
 from __future__ import annotations
@@ -99,6 +130,20 @@ def miss_persistence(state: np.ndarray, reported: np.ndarray) -> dict[str, float
             "first_misses": float(first.sum())}  # fmt: skip
 
 
+def held_other(reported: np.ndarray, tracked: np.ndarray) -> dict[str, float]:
+    """How a track holds something else (a report that is not the vehicle), frames [steps, episodes]: the share of
+    such frames, the runs of them per episode and those longer than 10 frames (a track taken for good)."""
+    other = reported & ~tracked
+    lengths = []
+    for e in range(other.shape[1]):
+        starts = np.flatnonzero(np.diff(np.r_[0, other[:, e].astype(np.int8), 0]) == 1)
+        ends = np.flatnonzero(np.diff(np.r_[0, other[:, e].astype(np.int8), 0]) == -1)
+        lengths.extend((ends - starts).tolist())
+    episodes = other.shape[1]
+    return {"other_frames_percent": 100.0 * float(other.mean()), "other_runs_per_episode": len(lengths) / episodes,
+            "other_runs_over_10_per_episode": sum(n > 10 for n in lengths) / episodes}  # fmt: skip
+
+
 def figures(env: VectorEnv, act: Act, steps: int, frame: Callable[[dict[str, Any]], dict[str, np.ndarray]]
             ) -> dict[str, float]:  # fmt: skip
     """Fly `act` for an episode in every environment of `env`; `frame(info)` reads FRAME_KEYS [N] of each frame."""
@@ -111,7 +156,8 @@ def figures(env: VectorEnv, act: Act, steps: int, frame: Callable[[dict[str, Any
     fly(env, act, steps, keep)
     tracked, state = frames["tracked"] > 0.5, frames["tracker_state"].astype(int)
     return {"p": float(frames["p"].mean()), "lost_percent": metrics.lost_frames_percent(tracked),
-            **search_figures(state, tracked, frames["zoom"]), **miss_persistence(state, frames["reported"] > 0.5)}
+            **search_figures(state, tracked, frames["zoom"]), **miss_persistence(state, frames["reported"] > 0.5),
+            **held_other(frames["reported"] > 0.5, tracked)}
 
 
 def policy_act(policy: Path | None, envs: int) -> Act:
