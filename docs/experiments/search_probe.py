@@ -72,7 +72,12 @@ has a per-track residual and no frame-to-frame noise, where on the flown frames 
 changes from frame to frame by σ 0.026, 0.056, 0.099 and 0.093 at binnings 1, 2, 4 and 8, and falls below half the
 last frame's in 0.24 % (binning 4) and 0.04 % (binning 8) of them; and its outcome network gives P(something else)
 0.004 (P(vehicle) 0.39) on the frame where the real tracker took the clutter: the data sets hold almost none (the
-flown frames after a track took something else are left out, and the Kalman-PID's tracks seldom shrink).
+flown frames after a track took something else are left out, and the Kalman-PID's tracks seldom shrink). The
+flown frames also show the real tracker measuring the vehicle at the scale it expects: ln A's residual grows by
+0.48-0.65 per unit of ln(L_pred/L) below 0 at every binning (flat above). That term alone, added to the report
+model's area regression (fitted: 1.06) and tried, does not make the chain: the world model's v1 policy then holds
+something else on 0.20 % of its random/uav frames (0.01 % without; the simulator's 11.6 %), while its Kalman-PID
+loses fewer frames under vibration (random/uav 0.82 %, further from the simulator's 2.58), so it was not kept.
 """
 
 from __future__ import annotations
