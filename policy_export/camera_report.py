@@ -14,7 +14,8 @@ module is where the truth meets it, as the rendered pixels meet the real tracker
 * A track that holds something else (clutter it took, a static ground object) keeps it while the object is in its
   gate and the detector finds it again (the model's hold probability); only otherwise is the frame drawn afresh.
 * The report: the vehicle's centroid, area and blob box from the report model (around the geometric centroid and
-  four-point area, with the scene's residuals drawn once per track), or the other object's pixel and the track's
+  four-point area, with the scene's residuals drawn once per track, and the area's own noise and drops drawn per
+  frame; the area follows the size the track expects), or the other object's pixel and the track's
   expected area and shape; the track is updated with it (the box sizes its next gate, as the blob's box sizes the
   real tracker's). Nothing: a miss.
 
@@ -29,7 +30,7 @@ import numpy as np
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import KurlConfig
-from policy_export.detection import FEATURE_NAMES, detection_features, view_terms
+from policy_export.detection import FEATURE_NAMES, detection_features, length_shortfall, view_terms
 from policy_export.tracker_model import TrackerModel
 from sim_bridge.render import ground_albedo
 
@@ -117,7 +118,10 @@ class CameraReports:
         r = product_rows(valid)
         binning_r, area_r, length_r = binning[r], area[r], length[r]
         view = view_terms(rel[r], heading[r])
-        vehicle_area_r = det.area(area_r, binning_r, view, ~np.isnan(length_r), residual[r, 0])
+        shortfall = length_shortfall(length_r, px_per_m[r] * np.float32(cfg.target.length_m))
+        rows_r = binning_r.shape[0]
+        frame_term = det.frame_term(binning_r, self.rng.standard_normal(rows_r), self.rng.random((rows_r, 2)))
+        vehicle_area_r = det.area(area_r, binning_r, view, ~np.isnan(length_r), residual[r, 0], shortfall, frame_term)
         vehicle_box_r = det.box(np.sqrt(vehicle_area_r * np.float32(2.5)), binning_r, view)
         centre = det.centroid(offset[r], px_per_m[r], None)
         albedo = ground_albedo(cam_pos[r, 0] + rel[r, 0], cam_pos[r, 1] + rel[r, 1])  # under the vehicle

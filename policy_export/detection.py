@@ -57,7 +57,7 @@ from torch import nn
 
 from kurl_msgs.config import KurlConfig
 from policy_export.fitting import FitConfig, fit, fit_facts, holdout_split
-from sim_bridge.render import DEFAULT_RENDER, ground_albedo
+from sim_bridge.render import BINNINGS, DEFAULT_RENDER, ground_albedo
 
 TARGET, OTHER, NOTHING = 0, 1, 2  # the outcomes of a frame
 OUTCOMES = 3
@@ -163,8 +163,10 @@ def frame_features(report: ReportModel, cfg: KurlConfig, zoom: np.ndarray, slant
     from kurl_msgs import geometry as geo
 
     cam = cfg.camera
-    box = report.expected_box(area_px, binning, view, np.isfinite(predicted_length_px))
-    centre = report.centroid(centroid_px, geo.focal_px(zoom, cam) / slant_range_m, np.zeros((len(zoom), 2)))
+    px_per_m = geo.focal_px(zoom, cam) / slant_range_m
+    shortfall = length_shortfall(predicted_length_px, cfg.target.length_m * px_per_m)
+    box = report.expected_box(area_px, binning, view, np.isfinite(predicted_length_px), shortfall)
+    centre = report.centroid(centroid_px, px_per_m, np.zeros((len(zoom), 2)))
     return detection_features(
         zoom, slant_range_m, area_px, predicted_length_px, gate, binning, centre, box, albedo,
         float(geo.focal_px(1.0, cam)),
@@ -294,14 +296,71 @@ def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
 # ----------------------------------------------------------------------------------------------------------------
 # what the tracker reports of the vehicle, and whether it holds something else
 # ----------------------------------------------------------------------------------------------------------------
+AREA_TERMS = 11
+DROP_RANGE = (0.25, 0.5)  # a frame's blob measured at this share of its area, uniformly in ln (ReportModel.frame_term)
+
+
+def length_shortfall(predicted_length_px: np.ndarray, length_px: np.ndarray) -> np.ndarray:
+    """ln of the length a track expects over the vehicle's, where it expects less (0 where it expects more or has not
+    measured the vehicle: NaN) [N] float32: the area regression's last term."""
+    known = np.isfinite(predicted_length_px)
+    ratio = np.where(known, predicted_length_px, length_px) / length_px
+    return np.minimum(np.log(ratio), 0.0).astype(np.float32)
+
+
 def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-                known: np.ndarray) -> np.ndarray:
-    """The area regression's terms [10, N]: the four-point area and the binning (quadratic in their logarithms), the
-    view (`view_terms`: the vehicle's aspect, its sides and its shadow's share, and the elevation), and whether the
-    track knew the size (a new track's detector measures the blob otherwise). DetectionNumpy.area sums the same."""
+                known: np.ndarray, shortfall: np.ndarray) -> np.ndarray:
+    """The area regression's terms [AREA_TERMS, N]: the four-point area and the binning (quadratic in their
+    logarithms), the view (`view_terms`: the vehicle's aspect, its sides and its shadow's share, and the elevation),
+    whether the track knew the size (a new track's detector measures the blob otherwise), and how much shorter than
+    the vehicle the track expects it (`length_shortfall`: the detector measures the blob at the scale it expects, so
+    a track that expects the vehicle short measures it short; on the flown frames ln A's residual grows by 0.48-0.65
+    per unit of ln(L_pred/L) below 0 at every binning, and is flat above). DetectionNumpy.area sums the same."""
     cos2a, sin2a, ln_sin_elevation = view
     return np.stack([np.ones_like(ln_area), ln_area, ln_area**2, ln_binning, ln_binning * ln_area, cos2a, sin2a,
-                     ln_sin_elevation, known, known * ln_area], axis=0)  # fmt: skip
+                     ln_sin_elevation, known, known * ln_area, shortfall], axis=0)  # fmt: skip
+
+
+def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict[str, Any]) -> dict[str, list[float]]:
+    """The reported area's frame-to-frame noise, per binning (BINNINGS), from flown frames (in time order within each
+    episode, `episode_seed`): on consecutive frames of one track that both found the vehicle at the same binning, the
+    change of ln A's residual (against `report`'s area model) beyond a scene's: σ of a frame's own residual (the
+    changes' σ / √2, those of a drop left out), and the share of frames whose blob is measured at under half the
+    last frame's area (a drop: the vibration smears it, the gate cuts it), which the report model draws as a share
+    of DROP_RANGE. A still scene's frames differ by a few percent (the rendered pairs); a flown track's by 2.6 % at
+    binning 1 and 9-10 % at binnings 4 and 8, with drops in 0.24 % (binning 4) and 0.04 % (binning 8) of the frames:
+    a track that takes a short measurement as the size it expects measures short again (`length_shortfall`), and
+    can end on a ground object of that size."""
+    from kurl_msgs import geometry as geo
+
+    model = ReportModel(report)
+    order = np.argsort(frames["episode_seed"], kind="stable")
+    f = {key: np.asarray(frames[key])[order] for key in ("episode_seed", "label", "binning", "reported_area_px",
+                                                          "area_px", "zoom", "slant_range_m", "predicted_length_px",
+                                                          "target_pos_n", "target_pos_e", "camera_pos",
+                                                          "target_heading_rad")}  # fmt: skip
+    on = f["label"] == 1
+    target = np.c_[f["target_pos_n"], f["target_pos_e"], np.zeros(len(on))]
+    view = view_terms(target - f["camera_pos"], f["target_heading_rad"])
+    length = cfg.target.length_m * geo.focal_px(f["zoom"], cfg.camera) / f["slant_range_m"]
+    expected = model.area(f["area_px"].astype(np.float32), f["binning"].astype(np.float32), view,
+                          np.isfinite(f["predicted_length_px"]), np.zeros(len(on), np.float32),
+                          length_shortfall(f["predicted_length_px"], length))  # fmt: skip
+    with np.errstate(invalid="ignore", divide="ignore"):
+        residual = np.log(f["reported_area_px"]) - np.log(expected)
+    pair = (f["episode_seed"][1:] == f["episode_seed"][:-1]) & on[1:] & on[:-1] & (f["binning"][1:] == f["binning"][:-1])
+    change = residual[1:] - residual[:-1]
+    sigma, drop = [], []
+    for b in BINNINGS:
+        m = pair & (f["binning"][1:] == b)
+        if m.sum() < 20:
+            sigma.append(0.0)
+            drop.append(0.0)
+            continue
+        drops = change[m] < -math.log(2.0)
+        sigma.append(float(np.std(change[m][np.abs(change[m]) < math.log(2.0)]) / math.sqrt(2.0)))
+        drop.append(float(drops.mean()))
+    return {"frame_sigma": sigma, "frame_drop": drop}
 
 
 BOX_TERMS = 6
@@ -356,7 +415,8 @@ def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
     view = view_terms(target - data["camera_pos"][on], data["target_heading_rad"][on])
     ln_area = np.log(np.maximum(data["area_px"][on], 1e-3))
     known = np.isfinite(data["predicted_length_px"][on]).astype(np.float64)
-    basis = _area_basis(ln_area, np.log(data["binning"][on]), view, known)
+    shortfall = length_shortfall(data["predicted_length_px"][on], length[on])
+    basis = _area_basis(ln_area, np.log(data["binning"][on]), view, known, shortfall)
     ln_reported = np.log(data["reported_area_px"][on])
     area_coef, *_ = np.linalg.lstsq(basis.T, ln_reported, rcond=None)
     residual = ln_reported - area_coef @ basis
@@ -411,6 +471,12 @@ class ReportModel:
     def __init__(self, report: dict[str, Any]) -> None:
         self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
         self.area_coef = self.report["area_coef"]
+        if self.area_coef.shape != (AREA_TERMS,):
+            raise ValueError(f"a report model of {self.area_coef.size} area terms; this build's are {AREA_TERMS}: fit it "
+                             "again (`just train`)")
+        # a frame's own area noise per binning (fit_frame_noise; none without flown frames)
+        self.frame_sigma = np.broadcast_to(self.report.get("frame_sigma", 0.0), (len(BINNINGS),)).astype(np.float32)
+        self.frame_drop = np.broadcast_to(self.report.get("frame_drop", 0.0), (len(BINNINGS),)).astype(np.float64)
         self.area_sigma = np.broadcast_to(self.report["area_sigma"], (2,))  # a new track's, a measured track's
         self.centroid_offset_m = self.report["centroid_offset_m"]
         self.centroid_sigma_m = self.report["centroid_sigma_m"]
@@ -422,10 +488,13 @@ class ReportModel:
         self._box_coef32 = self.box_coef.astype(np.float32)
 
     def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-             known: np.ndarray, residual: np.ndarray) -> np.ndarray:
+             known: np.ndarray, residual: np.ndarray, shortfall: np.ndarray | None = None,
+             frame: np.ndarray | None = None) -> np.ndarray:
         """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
-        (view_terms) and whether the track knew the size; `residual` [N] standard normal: the scene's own, kept for a
-        track (module docstring). _area_basis's terms, summed without building them."""
+        (view_terms), whether the track knew the size and how much shorter it expects the vehicle (length_shortfall;
+        None: not at all); `residual` [N] standard normal: the scene's own, kept for a track (module docstring);
+        `frame` [N] the frame's own term of ln A (frame_term; None: the expected report). _area_basis's terms, summed
+        without building them."""
         c = self._area_coef32
         ln_a = np.log(np.maximum(area_px, 1e-3)).astype(np.float32, copy=False)
         ln_b = np.log(binning).astype(np.float32, copy=False)
@@ -434,7 +503,22 @@ class ReportModel:
         ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
         sigma = np.where(known, self._area_sigma32[1], self._area_sigma32[0])  # a new track's or a measured one's
         ln += c[7] * ln_sin_elevation + c[8] * k + sigma * residual
+        if shortfall is not None:
+            ln += c[10] * shortfall
+        if frame is not None:
+            ln += frame
         return np.exp(ln)
+
+    def frame_term(self, binning: np.ndarray, normal: np.ndarray, uniform: np.ndarray) -> np.ndarray:
+        """A frame's own term of ln A [N] float32 at its binning, from a standard normal and two uniforms per frame
+        ([N] and [N, 2]): σ(binning)·normal, and with the binning's drop share a drop into DROP_RANGE."""
+        column = np.searchsorted(np.asarray(BINNINGS, dtype=np.float32), binning)
+        term = self.frame_sigma[column] * normal.astype(np.float32)
+        drop = uniform[:, 0] < self.frame_drop[column]
+        if drop.any():
+            lo, hi = math.log(DROP_RANGE[0]), math.log(DROP_RANGE[1])
+            term[drop] += (lo + (hi - lo) * uniform[drop, 1]).astype(np.float32)
+        return term
 
     def box(self, length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
             ) -> np.ndarray:
@@ -443,12 +527,12 @@ class ReportModel:
         terms = _box_basis(length_px, binning, view)
         return (length_px[:, None] * np.exp(self._box_coef32 @ terms).T).astype(np.float32, copy=False)
 
-    def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray
-                     ) -> np.ndarray:
+    def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray,
+                     shortfall: np.ndarray | None = None) -> np.ndarray:
         """The box [N, 2] of the vehicle's blob as the tracker would measure it (the scene's residual at 0), from the
-        four-point area; `view` [N, 3] (view_terms' columns)."""
+        four-point area; `view` [N, 3] (view_terms' columns), `shortfall` as for `area`."""
         terms = (view[:, 0], view[:, 1], view[:, 2])
-        reported = self.area(area_px, binning, terms, known, np.zeros(area_px.shape[0], np.float32))
+        reported = self.area(area_px, binning, terms, known, np.zeros(area_px.shape[0], np.float32), shortfall)
         return self.box(np.sqrt(2.5 * reported).astype(np.float32), binning, terms)
 
     def centroid(self, centroid_px: np.ndarray, px_per_m: np.ndarray, residual: np.ndarray | None) -> np.ndarray:
@@ -558,6 +642,8 @@ def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
         flown, flown_outcome = candidate_columns(closed_loop, cfg, ReportModel(report))
         columns = {name: np.concatenate([columns[name], flown[name]]) for name in columns}
         outcome = np.concatenate([outcome, flown_outcome])
+    if closed_loop:
+        report |= fit_frame_noise(closed_loop, cfg, report)
     network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
     persistence = fit_persistence(data, cfg, DetectionNumpy.from_torch(network, report))
     report["persistence_rho"] = persistence["rho"]

@@ -23,8 +23,8 @@ Recipe of the `default` preset and why (world-model figures with the greedy poli
     iteration, 4 epochs, 256 chunks of 32 steps per minibatch, GRU 64, 6M steps in the training scenario
     (policy_export.world_model.training_scenario: all motions × disturbances, two random loss windows per episode
     drawn with probability 0.6, randomised orbits). The ablation: the same with m = 0, 2M steps.
-  * kurl_plus: the same PPO with each head's "no residual" level favoured at the start (logits 6, 6, 1.5 for pitch,
-    yaw, zoom: 99 %, 99 %, 53 %; it starts at the Kalman-PID and explores its zoom around it: _PLUS says why), half
+  * kurl_plus: the same PPO with each head's "no residual" level favoured at the start (logits 6, 6, 0.75 for pitch,
+    yaw, zoom: 99 %, 99 %, 35 %; it starts at the Kalman-PID and explores its zoom around it: _PLUS says why), half
     the steps (it starts from a good controller).
   * Best-iterate selection (BestPolicy): with a constant learning rate successive iterates differ a lot on the loss
     protocol (one run: Ro 0 % at 5.2M steps, 13 % at 6M); every second iteration of the last 60 % the greedy actor
@@ -110,10 +110,12 @@ class PolicyRun:
 
 
 # the pointing heads start at 99 % "no residual" (the Kalman-PID's pointing is what the gimbal allows), the zoom head
-# at 53 %: in the world model (3M steps, seed 0, 100 validation episodes) hold logits (3, 3, 3) and (1.5, 1.5, 1.5) ended
-# with a greedy policy that never left the prior; (6, 6, 1.5) learned a zoom residual (lost frames 4.07 % against the
-# Kalman-PID's 4.31 %), (6, 6, 0) one that zooms on every step (2.90 %, with a lower mean p in the full simulator)
-_PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": (6.0, 6.0, 1.5)}
+# at 35 % (logit 0.75). On the world model whose reported area follows the track's expected size and has each frame's
+# own noise (policy_export.detection.fit_frame_noise), (6, 6, 0.75) learns a zoom residual with a higher mean p than the
+# Kalman-PID's in the full simulator in every scenario probed (docs/experiments/kurl_plus_variants.py, 12 episodes each, training
+# seed 0: random/none, random/uav, s_curve/both, rectilinear/vehicle); (6, 6, 1.5) never left the prior on the
+# earlier world models, and (6, 6, 0.75) on them zoomed in through vibration until clutter took the track
+_PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": (6.0, 6.0, 0.75)}
 POLICIES = (
     PolicyRun("kurl", "kurl_policy.onnx", {"layout": PAPER.name}, per_seed=True),
     PolicyRun("nosrm", "kurl_nosrm.onnx", {"layout": PAPER.name}, use_srm=False, steps_share=1 / 3),

@@ -10,7 +10,7 @@ import numpy as np
 from kurl_msgs.config import load_config
 from policy_export.detection import FEATURE_NAMES, OUTCOMES, DetectionNumpy, DetectionTrainConfig
 
-EXACT_REPORT = {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "area_sigma": [0.0, 0.0], "centroid_offset_m": [0.0, 0.0],
+EXACT_REPORT = {"area_coef": [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "area_sigma": [0.0, 0.0], "centroid_offset_m": [0.0, 0.0],
                 "centroid_sigma_m": [0.0, 0.0], "hold_coef": [-50.0, 0.0]}  # fmt: skip
 FITTED_SAMPLES = 3000
 

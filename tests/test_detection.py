@@ -24,12 +24,14 @@ from policy_export.detection import (
     ReportModel,
     candidate_columns,
     detection_features,
+    fit_frame_noise,
     fit_report,
+    length_shortfall,
     train_detection_model,
     view_terms,
 )
 from policy_export.detection_check import compare_detection_rates
-from tests.detection_fixtures import FITTED_SAMPLES, detection_data, fitted_detection
+from tests.detection_fixtures import EXACT_REPORT, FITTED_SAMPLES, detection_data, fitted_detection
 
 CFG = load_config()
 CAM = CFG.camera
@@ -163,12 +165,13 @@ def test_a_detection_model_fitted_on_more_frames_follows_the_real_tracker_at_eve
 def test_the_candidate_features_do_not_include_the_trackers_own_truth():
     # The model is the simulator's stand-in (it may use the geometry and the scene's ground); its inputs are what the
     # world model has: no rendered pixel, no true box of the renderer. Of the simulator it reads the ground's albedo
-    # (the texture the scene is rendered with) and the vehicle's, nothing else.
+    # (the texture the scene is rendered with) and the vehicle's, and the sensor's binnings, nothing else.
     source = (REPO / "policy_export" / "detection.py").read_text()
     imported = {(node.module, alias.name) for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom)
                 for alias in node.names}
     from_simulator = {(m, name) for m, name in imported if m and m.startswith("sim_bridge")}
-    assert from_simulator == {("sim_bridge.render", "ground_albedo"), ("sim_bridge.render", "DEFAULT_RENDER")}
+    assert from_simulator == {("sim_bridge.render", "ground_albedo"), ("sim_bridge.render", "DEFAULT_RENDER"),
+                              ("sim_bridge.render", "BINNINGS")}
     data = detection_data()
     columns, outcome = candidate_columns(data, CFG, ReportModel(fit_report(data, CFG)))
     assert set(FEATURE_NAMES) <= set(columns) and len(outcome) == len(columns["margin"])
@@ -185,3 +188,37 @@ def test_the_reported_vehicle_is_the_targets_image(zoom):
                               np.zeros((on.sum(), 2)))
     error = np.hypot(centroid[:, 0] - data["reported_x_px"][on], centroid[:, 1] - data["reported_y_px"][on])
     assert np.median(error) < max(1.5, 0.3 * np.median(px_per_m) * CFG.target.length_m)
+
+
+def test_a_track_that_expects_the_vehicle_short_measures_it_short():
+    # the area regression's last term: ln(expected / true length) where the track expects less, else nothing
+    shortfall = length_shortfall(np.array([40.0, 60.0, np.nan]), np.array([50.0, 50.0, 50.0]))
+    np.testing.assert_allclose(shortfall, [math.log(0.8), 0.0, 0.0], rtol=1e-6)
+    assert shortfall.dtype == np.float32
+
+
+def test_a_frames_own_area_noise_is_drawn_per_binning_with_its_drops():
+    report = dict(EXACT_REPORT, frame_sigma=[0.0, 0.1, 0.2, 0.3], frame_drop=[0.0, 0.0, 0.5, 1.0])
+    model = ReportModel(report)
+    binning = np.array([1.0, 2.0, 4.0, 4.0, 8.0], np.float32)
+    normal = np.ones(5)
+    uniform = np.array([[0.9, 0.0], [0.9, 0.0], [0.9, 0.0], [0.1, 1.0], [0.99, 0.5]])
+    term = model.frame_term(binning, normal, uniform)
+    # σ·1 at each binning; binning 4's second frame and binning 8's (drop share 1) drop, to ¼ and to ¼·√2 of the area
+    np.testing.assert_allclose(term, [0.0, 0.1, 0.2, 0.2 + math.log(0.5), 0.3 + math.log(0.25 * math.sqrt(2.0))],
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_the_frame_noise_is_fitted_on_consecutive_frames_of_one_track():
+    rng = np.random.default_rng(0)
+    n = 4000
+    ln_frame = rng.normal(0.0, 0.1, n)  # each frame's own residual, σ 0.1, at binning 8
+    ln_frame[rng.random(n) < 0.01] += math.log(0.3)  # and 1 % of them measured at under half
+    frames = {"episode_seed": np.repeat(np.arange(4), n // 4).astype(float), "label": np.ones(n),
+              "binning": np.full(n, 8.0), "area_px": np.full(n, 400.0), "reported_area_px": 400.0 * np.exp(ln_frame),
+              "zoom": np.full(n, 400.0), "slant_range_m": np.full(n, 1500.0), "predicted_length_px": np.full(n, np.nan),
+              "target_pos_n": np.zeros(n), "target_pos_e": np.zeros(n), "camera_pos": np.tile([-1000.0, 0.0, -300.0], (n, 1)),
+              "target_heading_rad": np.zeros(n)}  # fmt: skip
+    noise = fit_frame_noise(frames, CFG, dict(EXACT_REPORT))
+    assert noise["frame_sigma"][:3] == [0.0, 0.0, 0.0] and abs(noise["frame_sigma"][3] - 0.1) < 0.01
+    assert 0.005 < noise["frame_drop"][3] < 0.015

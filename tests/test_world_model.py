@@ -415,7 +415,7 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more_to_a_u
     import torch
 
     from policy_export.camera_report import product_rows
-    from policy_export.detection import ReportModel
+    from policy_export.detection import AREA_TERMS, ReportModel
     from policy_export.srm import SrmNumpy, StateRecognitionModel, srm_features
 
     torch.manual_seed(0)
@@ -425,7 +425,7 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more_to_a_u
     features = srm_features(rng.uniform(-1500, 1500, (n, 3)) * [1, 1, 0] + [0, 0, -300],
                             rng.uniform(-50, 50, (n, 3)) * [1, 1, 0], rng.uniform(-30, -5, n), rng.uniform(10, 400, n),
                             rng.random(n) < 0.9)  # fmt: skip
-    report = ReportModel({"area_coef": np.zeros(10), "area_sigma": [0.1, 0.2], "centroid_offset_m": [0.0, 0.0],
+    report = ReportModel({"area_coef": np.zeros(AREA_TERMS), "area_sigma": [0.1, 0.2], "centroid_offset_m": [0.0, 0.0],
                           "centroid_sigma_m": [0.0, 0.0], "hold_coef": [0.0, 0.0],
                           "box_coef": rng.normal(0.0, 0.5, (2, 6))})  # fmt: skip
     length = rng.uniform(1.0, 60.0, n).astype(np.float32)
