@@ -29,6 +29,11 @@ seed 0, training seed 0): v1, zoom logit 1.5 never leaves the prior; v1, zoom lo
 (10/12, p = 0.04), first p ≥ 0.9 at 5.9 against 8.8; rectilinear/vehicle 0.9754 → 0.9782 (10/12, p = 0.016);
 random/uav 0.9472 → 0.8215 (lost 2.6 → 16.1 %), s_curve/both 0.9463 → 0.8254 (2.7 → 15.5 %). Its lost episodes are
 tracks taken by ground clutter after the tracker measured the vehicle short (docs/experiments/search_probe.py).
+And on the world model whose reported area follows the track's expected size and has each frame's own noise
+(policy_export.detection.fit_frame_noise; the data stages of runs/r11, training seed 0), v1, zoom logit 0.75:
+random/none 0.9769 → 0.9800 (11/12, p = 0.001), random/uav 0.9472 → 0.9494 (11/12, p = 0.034; lost 2.58 → 2.92 %),
+s_curve/both 0.9463 → 0.9593 (12/12, p = 0.0005; lost 2.67 → 1.69 %), rectilinear/vehicle 0.9754 → 0.9788 (11/12,
+p = 0.001); first p ≥ 0.9 at 5.9 against 8.8. `just train`'s kurl_plus now starts from that prior.
 Each variant is the world model's answer to a question the simulator answers differently: the first two where
 searches at high zoom under vibration fail (the world model finds the vehicle again), the last where p̄ depends on the
 zoom under vibration (the world model's SRM reward did not charge the lower zoom).

@@ -77,7 +77,14 @@ flown frames also show the real tracker measuring the vehicle at the scale it ex
 0.48-0.65 per unit of ln(L_pred/L) below 0 at every binning (flat above). That term alone, added to the report
 model's area regression (fitted: 1.06) and tried, does not make the chain: the world model's v1 policy then holds
 something else on 0.20 % of its random/uav frames (0.01 % without; the simulator's 11.6 %), while its Kalman-PID
-loses fewer frames under vibration (random/uav 0.82 %, further from the simulator's 2.58), so it was not kept.
+loses fewer frames under vibration (random/uav 0.82 %, further from the simulator's 2.58). With each frame's own
+area noise and drops as well (policy_export.detection.fit_frame_noise, fitted on the flown frames' consecutive
+reports), both are kept: the world model's Kalman-PID loses 2.70 % of its random/uav frames (simulator 2.58), 3.67 %
+of s_curve/both (2.67) and 1.06 % of random/none (1.15), mean p 0.955, 0.946, 0.973 (simulator 0.947, 0.946,
+0.977); it now holds something else on 1.1-1.3 % of its frames under vibration where the simulator's holds 0.08 %,
+and the v1 policy trained before on 0.74 % where the simulator's holds 11.6 %: the chain's mechanism is still not
+the simulator's, but the v1 policy trained on this world model (kurl_plus_variants.py) beats the Kalman-PID in the
+simulator on mean p in all four of that probe's scenarios.
 """
 
 from __future__ import annotations
