@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import signal
 import socket
 import sys
@@ -30,10 +31,34 @@ from sim_bridge.router import ROUTER_READY_LINE
 ROUTER_READY_TIMEOUT_S = 30.0
 
 
+EPHEMERAL_PORTS = Path("/proc/sys/net/ipv4/ip_local_port_range")
+LOWEST_FREE_PORT = 10000
+
+
+def _ephemeral_port_start() -> int:
+    try:
+        return int(EPHEMERAL_PORTS.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152  # the IANA range, which macOS and Windows use
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port on 127.0.0.1 that was free a moment ago, for a child process that must be given a number up front.
+
+    Drawn below the kernel's ephemeral range: a port from that range can become the source port of an outgoing
+    connection before its listener starts - a client retrying a port nobody listens on yet even connects to itself
+    (TCP simultaneous open) and holds it, and the listener then fails with "address in use"."""
+    start = _ephemeral_port_start()
+    rng = random.SystemRandom()
+    for _ in range(100):
+        port = rng.randrange(LOWEST_FREE_PORT, start) if start > LOWEST_FREE_PORT + 1000 else 0
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise OSError(f"no free port on 127.0.0.1 between {LOWEST_FREE_PORT} and {start}")
 
 
 def default_controller() -> str:

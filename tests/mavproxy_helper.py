@@ -24,6 +24,7 @@ import numpy as np
 
 from kurl_msgs import geometry
 from sim_bridge.flight import UavKinematics
+from sim_bridge.hil import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
@@ -36,9 +37,7 @@ TARGET_SPEED_MPS = 8.0
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago (for subprocesses that need a number up front)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_DGRAM)
 
 
 def target_position(t_s: float) -> np.ndarray:

@@ -158,3 +158,18 @@ def test_a_client_without_its_router_and_tls_through_a_router_are_clear_errors(t
         security_config("tls/localhost:7447", identity, zenoh_mode="client")
     with pytest.raises(SecurityError, match="through a Zenoh router"):
         security_config("tcp/127.0.0.1:7447", None, ("controller",), zenoh_mode="client")
+
+
+@pytest.mark.parametrize("kind", [socket.SOCK_STREAM, socket.SOCK_DGRAM])
+def test_free_ports_lie_below_the_ephemeral_range_so_no_outgoing_connection_can_hold_them(kind, monkeypatch, tmp_path):
+    from sim_bridge import hil
+
+    start = hil._ephemeral_port_start()
+    ports = {free_port(kind) for _ in range(20)}
+    assert all(hil.LOWEST_FREE_PORT <= p < start for p in ports) and len(ports) > 1
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", ports.pop()))  # free when handed out
+    ranges = tmp_path / "ip_local_port_range"
+    ranges.write_text("10500\t60999\n")  # no room below: the kernel picks one
+    monkeypatch.setattr(hil, "EPHEMERAL_PORTS", ranges)
+    assert free_port(kind) >= 1024
