@@ -340,8 +340,7 @@ def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict
                                                           "target_pos_n", "target_pos_e", "camera_pos",
                                                           "target_heading_rad")}  # fmt: skip
     on = f["label"] == 1
-    target = np.c_[f["target_pos_n"], f["target_pos_e"], np.zeros(len(on))]
-    view = view_terms(target - f["camera_pos"], f["target_heading_rad"])
+    view = tuple(_data_view(f).T)
     length = cfg.target.length_m * geo.focal_px(f["zoom"], cfg.camera) / f["slant_range_m"]
     expected = model.area(f["area_px"].astype(np.float32), f["binning"].astype(np.float32), view,
                           np.isfinite(f["predicted_length_px"]), np.zeros(len(on), np.float32),

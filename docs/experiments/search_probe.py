@@ -148,8 +148,8 @@ def held_other(reported: np.ndarray, tracked: np.ndarray) -> dict[str, float]:
     other = reported & ~tracked
     lengths = []
     for e in range(other.shape[1]):
-        starts = np.flatnonzero(np.diff(np.r_[0, other[:, e].astype(np.int8), 0]) == 1)
-        ends = np.flatnonzero(np.diff(np.r_[0, other[:, e].astype(np.int8), 0]) == -1)
+        edges = np.diff(np.r_[0, other[:, e].astype(np.int8), 0])
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
         lengths.extend((ends - starts).tolist())
     episodes = other.shape[1]
     return {"other_frames_percent": 100.0 * float(other.mean()), "other_runs_per_episode": len(lengths) / episodes,
