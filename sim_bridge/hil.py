@@ -32,7 +32,9 @@ ROUTER_READY_TIMEOUT_S = 30.0
 
 
 EPHEMERAL_PORTS = Path("/proc/sys/net/ipv4/ip_local_port_range")
-LOWEST_FREE_PORT = 10000
+# above Ray's worker ports (10002-19999 by default): a port handed out here must not be one a child process
+# (a Ray node) takes for itself
+LOWEST_FREE_PORT = 20000
 
 
 def _ephemeral_port_start() -> int:

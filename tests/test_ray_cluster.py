@@ -80,7 +80,11 @@ class TwoNodeCluster:
             for node in self.nodes:
                 if node.poll() is not None:
                     raise RuntimeError(f"a Ray node exited with {node.returncode}: {self.logs()}")
-            out = subprocess.run([sys.executable, "-c", probe], env=self.env, capture_output=True, text=True)
+            try:  # a driver can hang connecting to a head that is not up yet
+                out = subprocess.run([sys.executable, "-c", probe], env=self.env, capture_output=True, text=True,
+                                     timeout=max(1.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                continue
             if out.returncode == 0 and out.stdout.strip() == str(count):
                 return
             time.sleep(0.5)
