@@ -127,15 +127,12 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: Repo
                       ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Every candidate feature of a detection data set's usable frames (by name, [M] float32 each) and the outcome
     [M] (TARGET, OTHER or NOTHING); the vehicle's blob is the one `report` (fitted on the same data) expects."""
-    from kurl_msgs import geometry as geo
-
-    cam = cfg.camera
     keep = _usable(data)
     chosen = _features(data, cfg, report, keep)
     columns = {name: chosen[:, i] for i, name in enumerate(FEATURE_NAMES)}
     gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
     zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
-    length = cfg.target.length_m * geo.focal_px(zoom, cam) / slant
+    length = vehicle_length_px(cfg, zoom, slant)
     half = 0.5 * np.minimum(gate[:, 2] - gate[:, 0], gate[:, 3] - gate[:, 1])
     extra = {"ln_zoom": np.log(zoom), "ln_range": np.log(slant), "pitch": data["camera_pitch_deg"][keep] / 30.0,
              "ln_gate": np.log(np.maximum(half, 1.0) / length)}
@@ -300,6 +297,13 @@ AREA_TERMS = 11
 DROP_RANGE = (0.25, 0.5)  # a frame's blob measured at this share of its area, uniformly in ln (ReportModel.frame_term)
 
 
+def vehicle_length_px(cfg: KurlConfig, zoom: np.ndarray, slant_range_m: np.ndarray) -> np.ndarray:
+    """The vehicle's length in the image [N] px: its length times the focal length at `zoom` over the slant range."""
+    from kurl_msgs import geometry as geo
+
+    return cfg.target.length_m * geo.focal_px(zoom, cfg.camera) / slant_range_m
+
+
 def length_shortfall(predicted_length_px: np.ndarray, length_px: np.ndarray) -> np.ndarray:
     """ln of the length a track expects over the vehicle's, where it expects less (0 where it expects more or has not
     measured the vehicle: NaN) [N] float32: the area regression's last term."""
@@ -331,8 +335,6 @@ def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict
     binning 1 and 9-10 % at binnings 4 and 8, with drops in 0.24 % (binning 4) and 0.04 % (binning 8) of the frames:
     a track that takes a short measurement as the size it expects measures short again (`length_shortfall`), and
     can end on a ground object of that size."""
-    from kurl_msgs import geometry as geo
-
     model = ReportModel(report)
     order = np.argsort(frames["episode_seed"], kind="stable")
     f = {key: np.asarray(frames[key])[order] for key in ("episode_seed", "label", "binning", "reported_area_px",
@@ -341,7 +343,7 @@ def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict
                                                           "target_heading_rad")}  # fmt: skip
     on = f["label"] == 1
     view = tuple(_data_view(f).T)
-    length = cfg.target.length_m * geo.focal_px(f["zoom"], cfg.camera) / f["slant_range_m"]
+    length = vehicle_length_px(cfg, f["zoom"], f["slant_range_m"])
     expected = model.area(f["area_px"].astype(np.float32), f["binning"].astype(np.float32), view,
                           np.isfinite(f["predicted_length_px"]), np.zeros(len(on), np.float32),
                           length_shortfall(f["predicted_length_px"], length))  # fmt: skip
@@ -403,7 +405,7 @@ def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
     from kurl_msgs import geometry as geo
 
     cam = cfg.camera
-    length = cfg.target.length_m * geo.focal_px(data["zoom"], cam) / data["slant_range_m"]
+    length = vehicle_length_px(cfg, data["zoom"], data["slant_range_m"])
     x = data["centroid_x_px"] + cam.image_width_px / 2.0
     y = data["centroid_y_px"] + cam.image_height_px / 2.0
     with np.errstate(invalid="ignore"):  # NaN gates: no frame read
@@ -476,6 +478,7 @@ class ReportModel:
         # a frame's own area noise per binning (fit_frame_noise; none without flown frames)
         self.frame_sigma = np.broadcast_to(self.report.get("frame_sigma", 0.0), (len(BINNINGS),)).astype(np.float32)
         self.frame_drop = np.broadcast_to(self.report.get("frame_drop", 0.0), (len(BINNINGS),)).astype(np.float64)
+        self._binnings32 = np.asarray(BINNINGS, dtype=np.float32)  # frame_term's columns, once
         self.area_sigma = np.broadcast_to(self.report["area_sigma"], (2,))  # a new track's, a measured track's
         self.centroid_offset_m = self.report["centroid_offset_m"]
         self.centroid_sigma_m = self.report["centroid_sigma_m"]
@@ -487,11 +490,10 @@ class ReportModel:
         self._box_coef32 = self.box_coef.astype(np.float32)
 
     def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-             known: np.ndarray, residual: np.ndarray, shortfall: np.ndarray | None = None,
+             known: np.ndarray, residual: np.ndarray, shortfall: np.ndarray,
              frame: np.ndarray | None = None) -> np.ndarray:
         """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
-        (view_terms), whether the track knew the size and how much shorter it expects the vehicle (length_shortfall;
-        None: not at all); `residual` [N] standard normal: the scene's own, kept for a track (module docstring);
+        (view_terms), whether the track knew the size and how much shorter it expects the vehicle (length_shortfall); `residual` [N] standard normal: the scene's own, kept for a track (module docstring);
         `frame` [N] the frame's own term of ln A (frame_term; None: the expected report). _area_basis's terms, summed
         without building them."""
         c = self._area_coef32
@@ -502,8 +504,7 @@ class ReportModel:
         ln = c[0] + ln_a * (c[1] + c[2] * ln_a + c[4] * ln_b + c[9] * k) + c[3] * ln_b + c[5] * cos2a + c[6] * sin2a
         sigma = np.where(known, self._area_sigma32[1], self._area_sigma32[0])  # a new track's or a measured one's
         ln += c[7] * ln_sin_elevation + c[8] * k + sigma * residual
-        if shortfall is not None:
-            ln += c[10] * shortfall
+        ln += c[10] * shortfall
         if frame is not None:
             ln += frame
         return np.exp(ln)
@@ -511,7 +512,7 @@ class ReportModel:
     def frame_term(self, binning: np.ndarray, normal: np.ndarray, uniform: np.ndarray) -> np.ndarray:
         """A frame's own term of ln A [N] float32 at its binning, from a standard normal and two uniforms per frame
         ([N] and [N, 2]): σ(binning)·normal, and with the binning's drop share a drop into DROP_RANGE."""
-        column = np.searchsorted(np.asarray(BINNINGS, dtype=np.float32), binning)
+        column = np.searchsorted(self._binnings32, binning)
         term = self.frame_sigma[column] * normal.astype(np.float32)
         drop = uniform[:, 0] < self.frame_drop[column]
         if drop.any():
@@ -527,7 +528,7 @@ class ReportModel:
         return (length_px[:, None] * np.exp(self._box_coef32 @ terms).T).astype(np.float32, copy=False)
 
     def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray,
-                     shortfall: np.ndarray | None = None) -> np.ndarray:
+                     shortfall: np.ndarray) -> np.ndarray:
         """The box [N, 2] of the vehicle's blob as the tracker would measure it (the scene's residual at 0), from the
         four-point area; `view` [N, 3] (view_terms' columns), `shortfall` as for `area`."""
         terms = (view[:, 0], view[:, 1], view[:, 2])
@@ -641,7 +642,6 @@ def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
         flown, flown_outcome = candidate_columns(closed_loop, cfg, ReportModel(report))
         columns = {name: np.concatenate([columns[name], flown[name]]) for name in columns}
         outcome = np.concatenate([outcome, flown_outcome])
-    if closed_loop:
         report |= fit_frame_noise(closed_loop, cfg, report)
     network, metrics = train_detection(columns, outcome, train_cfg, seed, compare)
     persistence = fit_persistence(data, cfg, DetectionNumpy.from_torch(network, report))

@@ -51,12 +51,12 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     connection before its listener starts - a client retrying a port nobody listens on yet even connects to itself
     (TCP simultaneous open) and holds it, and the listener then fails with "address in use"."""
     start = _ephemeral_port_start()
+    room = start > LOWEST_FREE_PORT + 1000  # else the kernel's choice (port 0), the best there is
     rng = random.SystemRandom()
     for _ in range(100):
-        port = rng.randrange(LOWEST_FREE_PORT, start) if start > LOWEST_FREE_PORT + 1000 else 0
         with socket.socket(socket.AF_INET, kind) as s:
             try:
-                s.bind(("127.0.0.1", port))
+                s.bind(("127.0.0.1", rng.randrange(LOWEST_FREE_PORT, start) if room else 0))
             except OSError:
                 continue
             return s.getsockname()[1]

@@ -28,6 +28,7 @@ from policy_export.detection import (
     fit_report,
     length_shortfall,
     train_detection_model,
+    vehicle_length_px,
     view_terms,
 )
 from policy_export.detection_check import compare_detection_rates
@@ -121,7 +122,9 @@ def test_the_report_model_reads_like_the_tracker():
     target = np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(len(on))][on]
     view = view_terms(target - data["camera_pos"][on], data["target_heading_rad"][on])
     known = np.isfinite(data["predicted_length_px"][on])
-    predicted = model.area(data["area_px"][on], data["binning"][on], view, known, np.zeros(on.sum()))
+    shortfall = length_shortfall(data["predicted_length_px"][on],
+                                 vehicle_length_px(CFG, data["zoom"][on], data["slant_range_m"][on]))
+    predicted = model.area(data["area_px"][on], data["binning"][on], view, known, np.zeros(on.sum()), shortfall)
     ln_error = np.log(data["reported_area_px"][on]) - np.log(predicted)
     assert abs(ln_error.mean()) < 0.1 and ln_error.std() < 0.6
     assert np.corrcoef(np.log(predicted), np.log(data["reported_area_px"][on]))[0, 1] > 0.9

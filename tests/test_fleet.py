@@ -170,6 +170,6 @@ def test_free_ports_lie_below_the_ephemeral_range_so_no_outgoing_connection_can_
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", ports.pop()))  # free when handed out
     ranges = tmp_path / "ip_local_port_range"
-    ranges.write_text("20500\t60999\n")  # no room below: the kernel picks one
+    ranges.write_text("20500\t60999\n")  # no room below: the kernel picks one, from its own ephemeral range
     monkeypatch.setattr(hil, "EPHEMERAL_PORTS", ranges)
-    assert free_port(kind) >= 1024
+    assert free_port(kind) >= start

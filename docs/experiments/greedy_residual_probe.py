@@ -27,7 +27,7 @@ from kurl_msgs.layout import KALMAN_RESIDUAL
 from policy_export.correction import CorrectionNumpy
 from policy_export.detection import DetectionNumpy
 from policy_export.export import onnx_hidden_shape, session
-from policy_export.rollout import GreedyPolicy, fly, onnx_step
+from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
 from policy_export.srm import SrmNumpy
 from policy_export.world_model import Scenario, WorldModel
 
@@ -54,6 +54,17 @@ def zoom_figures(logits: np.ndarray) -> dict[str, object]:
     }  # fmt: skip
 
 
+def recording(policy_step: PolicyStep, logged: list[np.ndarray]) -> PolicyStep:
+    """`policy_step` that also appends each step's logits to `logged`."""
+
+    def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_out = policy_step(obs, prev, h)
+        logged.append(logits)
+        return logits, h_out
+
+    return step
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", type=Path, required=True, help="srm.npz, correction.npz, detection.npz")
@@ -66,14 +77,8 @@ def main() -> None:
     detection = DetectionNumpy.load(args.models / "detection.npz")
     for path in args.policies:
         sess = session(path.read_bytes())
-        policy_step, logged = onnx_step(sess), []
-
-        def step(obs: np.ndarray, prev: np.ndarray, h: np.ndarray, policy_step=policy_step, logged=logged
-                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-            logits, h_out = policy_step(obs, prev, h)
-            logged.append(logits)
-            return logits, h_out
-
+        logged: list[np.ndarray] = []
+        step = recording(onnx_step(sess), logged)
         for motion, disturbance in SCENARIOS:
             logged.clear()
             env = WorldModel(args.envs, cfg, Scenario(motions=(motion,), disturbances=(disturbance,)), srm=srm,
