@@ -113,8 +113,10 @@ class PolicyRun:
 # at 35 % (logit 0.75). On the world model whose reported area follows the track's expected size and has each frame's
 # own noise (policy_export.detection.fit_frame_noise), (6, 6, 0.75) learns a zoom residual with a higher mean p than
 # the Kalman-PID's in the full simulator in every scenario probed (docs/experiments/kurl_plus_variants.py, 12 episodes
-# each, training seed 0: random/none, random/uav, s_curve/both, rectilinear/vehicle); (6, 6, 1.5) never left the prior
-# on the earlier world models, and (6, 6, 0.75) on them zoomed in through vibration until clutter took the track
+# each, training seed 0: random/none, random/uav, s_curve/both, rectilinear/vehicle). Over 5 training seeds 3 do so
+# (`just eval`: better in 10 of 10 normal-scenario episodes), and what they learn is a faster zoom on an episode's
+# first 5-8 steps (docs/experiments/greedy_residual_probe.py); 2 never leave the prior. (6, 6, 1.5) never left the
+# prior on the earlier world models, and (6, 6, 0.75) on them zoomed in through vibration until clutter took the track
 _PLUS = {"layout": KALMAN_RESIDUAL.name, "hold_logit": (6.0, 6.0, 0.75)}
 POLICIES = (
     PolicyRun("kurl", "kurl_policy.onnx", {"layout": PAPER.name}, per_seed=True),
