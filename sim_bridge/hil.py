@@ -152,8 +152,11 @@ def vehicle_commands(args: argparse.Namespace, controller: str, vehicle: Vehicle
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    # SIGTERM stops the run as Ctrl-C does: every child is stopped, none is left running
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # SIGTERM stops the run as Ctrl-C does: every child is stopped, none is left running. SIGINT is set too: a process
+    # started in the background of a non-interactive shell inherits it ignored, and Python then never raises
+    # KeyboardInterrupt, so neither Ctrl-C nor `kill -INT` would stop the run
+    for stop_signal in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(stop_signal, signal.default_int_handler)
     controller = args.controller or default_controller()
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     try:

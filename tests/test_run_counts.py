@@ -4,6 +4,8 @@ faults in summary.json, from the controller itself (its --counters-out, written 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 
@@ -35,3 +37,29 @@ def test_hil_summary_and_stop_line_count_fallback_steps_watchdog_trips_and_fault
     }  # fmt: skip
     assert f"50 commands, 0 rejected, 0 watchdog trips, 0 controller faults, {LOSS_STEPS} fallback steps" in hil.stderr
     assert f"fallback steps / watchdog trips / faults  {LOSS_STEPS} / 0 / 0" in hil.stdout
+
+
+def test_hil_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path):
+    # a non-interactive shell starts background jobs with SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt: hil must still stop on Ctrl-C / kill -INT, its children with it
+    hil = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.hil", "--controller", "kalman", "--episodes", "50", "--out", str(tmp_path),
+         "--no-tlog", "--gcs", "none"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )  # fmt: skip
+    try:
+        lines = []
+        for line in hil.stdout:  # in its episodes' loop once the first episode's line is out
+            lines.append(line)
+            if line.startswith("episode   0"):
+                break
+        assert hil.poll() is None, "".join(lines)
+        hil.send_signal(signal.SIGINT)
+        output, _ = hil.communicate(timeout=60)
+    finally:
+        if hil.poll() is None:  # it hung: its process group, children included
+            os.killpg(hil.pid, signal.SIGKILL)
+            hil.wait()
+    assert hil.returncode == 130, output
+    assert "hil: interrupted, stopping" in output and "firmware: stopped" in output
