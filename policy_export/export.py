@@ -22,7 +22,6 @@ import argparse
 import hashlib
 import io
 import json
-import subprocess
 import sys
 import warnings
 from dataclasses import dataclass
@@ -36,9 +35,9 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from kurl_msgs import layout
+from kurl_msgs import layout, paths
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
-from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES, REPO_ROOT
+from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES
 from policy_export.ppo import ActorCritic, load_model, policy_input
 from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
 
@@ -77,15 +76,9 @@ class ParityReport:
         return self.closed_loop_action_mismatches == 0
 
 
-def source_revision(repo: Path = REPO_ROOT) -> str:
+def source_revision() -> str:
     """git revision of the training code, "+dirty" when policy_export/, kurl_msgs/ or config/ has local changes."""
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "policy_export", "kurl_msgs", "config"], cwd=repo,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return rev + ("+dirty" if dirty else "")
+    return paths.source_revision(dirty_paths=("policy_export", "kurl_msgs", "config"))
 
 
 def weights_sha256(model: onnx.ModelProto) -> str:

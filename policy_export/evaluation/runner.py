@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import os
 import platform
-import subprocess
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from kurl_msgs.config import load_config
-from kurl_msgs.paths import REPO_ROOT
+from kurl_msgs.paths import REPO_ROOT, source_revision
 from policy_export.evaluation.jobs import make_jobs, run_jobs
 from policy_export.evaluation.model_files import ModelFiles, file_digest
 from policy_export.evaluation.protocols import Plan
@@ -61,7 +60,7 @@ def run_evaluation(
         "command": command,
         "wall_s_this_run": round(time.perf_counter() - t0, 1),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
-        "revision": _revision(),
+        "revision": source_revision(short=True),
         "models": _model_meta(originals, models),
         "srm": file_digest(models.srm),
         "correction": file_digest(models.correction),
@@ -94,10 +93,3 @@ def _model_meta(originals: ModelFiles, snapshot: ModelFiles) -> dict[str, Any]:
     }
 
 
-def _revision() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
