@@ -13,8 +13,8 @@ time, CLE). The policies (POLICIES):
     (kurl_msgs.layout.KALMAN_RESIDUAL);
   * with --ablations, one run per ingredient of kurl_plus left out (ABLATIONS), DIR/ablations/<name>.onnx.
 `--seeds K` trains kurl and kurl_plus K times (training seeds 0 .. K-1; the data stages and the other policies once)
-under DIR/seeds/seed<k>/, and copies the one the selection rule picks (the best selection score on the validation
-seeds, policy_export.validation) to DIR/; DIR/seeds/selection.json says which. Artefacts: srm.npz, correction.npz,
+under DIR/seeds/seed<k>/, and copies the one the selection rule picks (the best selection score, every seed on the
+same validation episodes: policy_export.validation.SEED_SELECTION_SEED) to DIR/; DIR/seeds/selection.json says which. Artefacts: srm.npz, correction.npz,
 detection.npz, checkpoints/<run>/ (checkpoint.pt, best.pt, train_log.csv), checkpoints/train_report.json. `--resume`
 reuses finished stages and continues PPO from its checkpoints.
 
@@ -73,12 +73,14 @@ from policy_export.sweep import (
 )
 from policy_export.validation import (
     CHECK_SEED,
+    SEED_SELECTION_SEED,
     TRAIN_SEED,
     VALIDATION_SEED,
     BestPolicy,
     EvalResult,
     disjoint_from_evaluation,
     evaluate,
+    selection_score,
 )
 from policy_export.world_model import WorldModel, training_scenario
 from sim_bridge import metrics
@@ -457,7 +459,7 @@ class Chain:
             done = [self.policy(job, srm, correction, detection) for job in jobs]
         self.metrics["policies"] = done
         if len(self.seeds) > 1:
-            self.metrics["seed_selection"] = self.select_seeds(done)
+            self.metrics["seed_selection"] = self.select_seeds(done, srm, correction, detection)
         from policy_export.export import onnx_hidden_shape, session
 
         start = time.perf_counter()
@@ -505,18 +507,35 @@ class Chain:
 
         return [outcome.summary for outcome in run_tasks(tasks, pool, on_result=store)]
 
-    def select_seeds(self, done: list[dict[str, Any]]) -> dict[str, Any]:
-        """The selection rule over training seeds: per per-seed policy, the seed whose selected iterate scored best on
-        its validation seeds; its file is copied to the output folder (what `just hil` and `just eval` fly)."""
+    def select_seeds(self, done: list[dict[str, Any]], srm: Any, correction: Any, detection: Any) -> dict[str, Any]:
+        """The selection rule over training seeds: per per-seed policy, the seed whose exported policy scores best
+        (`selection_score`) on the same validation episodes as every other seed's (SEED_SELECTION_SEED); its file is
+        copied to the output folder (what `just hil` and `just eval` fly). Each run's own validation seeds, which
+        picked its iterate, are not comparable across seeds: the Kalman-PID itself scores 1.41 to 2.96 on those of
+        five training seeds."""
+        from policy_export.export import onnx_hidden_shape, session
+
+        assert disjoint_from_evaluation([SEED_SELECTION_SEED, SEED_SELECTION_SEED + 1])
         picked = {}
+        episodes = self.preset.select_episodes
         for run in POLICIES:
             if not run.per_seed:
                 continue
-            rows = [d for d in done if d["run"] == run.name]
-            best = min(rows, key=lambda d: d["selection_score"])
+            rows = sorted((d for d in done if d["run"] == run.name), key=lambda d: d["seed"])
+            layout = LAYOUTS[run.ppo(self.preset, 0).layout]
+            scores = {}
+            for d in rows:
+                sess = session(Path(d["onnx"]).read_bytes())
+                result = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction, detection,
+                                  episodes, SEED_SELECTION_SEED, layout)  # fmt: skip
+                scores[d["seed"]] = selection_score(result)
+            best = min(rows, key=lambda d: (scores[d["seed"]], d["seed"]))
             shutil.copyfile(best["onnx"], self.out / run.onnx)
-            picked[run.name] = {"seed": best["seed"], "rule": "lowest selection score on the validation seeds",
-                                "scores": {str(d["seed"]): d["selection_score"] for d in rows}}
+            picked[run.name] = {"seed": best["seed"],
+                                "rule": f"lowest selection score on the common selection seeds ({SEED_SELECTION_SEED}, "
+                                        f"{episodes} episodes per scenario)",
+                                "scores": {str(seed): score for seed, score in scores.items()},
+                                "own_validation_scores": {str(d["seed"]): d["selection_score"] for d in rows}}  # fmt: skip
         path = self.out / "seeds" / "selection.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(picked, indent=1))

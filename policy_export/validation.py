@@ -31,6 +31,9 @@ from sim_bridge import metrics
 TRAIN_SEED = 3_000_000
 VALIDATION_SEED = 2_000_000
 CHECK_SEED = 2_500_000
+# the world-model seeds every training seed's policy is scored on when one is picked to ship (`just train --seeds`):
+# the same episodes for all, apart from each run's own validation seeds (VALIDATION_SEED + 1000·k and + 1)
+SEED_SELECTION_SEED = VALIDATION_SEED + 500
 EVALUATION_SEEDS_BELOW = 1_100_000  # Protocol.seed < 1,000,000, plus at most this many episodes
 
 

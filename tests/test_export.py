@@ -177,3 +177,25 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     Chain(PRESETS["tiny"], tmp_path, seed=0, resume=True, progress=False).run()
     assert (tmp_path / "checkpoints/kurl/train_log.csv").read_text() == log
     assert (tmp_path / "srm.npz").read_bytes() == srm_bytes
+
+
+def test_seed_selection_scores_every_seed_on_the_same_episodes(tmp_path):
+    # the same policy trained as two seeds must score the same: each run's own validation seeds differ (their
+    # scores picked a seed by its episodes), the selection's do not
+    from kurl_msgs.layout import KALMAN_RESIDUAL, PAPER
+    from policy_export.train import PRESETS, Chain
+    from tests.onnx_fixtures import build_gru_policy
+
+    cfg = load_config()
+    chain = Chain(PRESETS["tiny"], tmp_path, seed=0, seeds=2, progress=False)
+    done = []
+    for run, layout, seed_scores in (("kurl", PAPER, (9.0, 1.0)), ("kurl_plus", KALMAN_RESIDUAL, (1.0, 9.0))):
+        for seed, own_score in enumerate(seed_scores):
+            path = build_gru_policy(tmp_path / f"{run}{seed}.onnx", cfg, layout=layout, seed=3).path
+            done.append({"run": run, "seed": seed, "onnx": str(path), "selection_score": own_score})
+    picked = chain.select_seeds(done, None, None, None)
+    for run in ("kurl", "kurl_plus"):
+        scores = picked[run]["scores"]
+        assert scores["0"] == scores["1"], scores  # one policy, one score
+        assert picked[run]["seed"] == 0  # a tie goes to the first seed, whatever the runs' own validation said
+    assert picked["kurl"]["own_validation_scores"] == {"0": 9.0, "1": 1.0}  # kept beside, for the record
