@@ -14,9 +14,9 @@ time, CLE). The policies (POLICIES):
   * with --ablations, one run per ingredient of kurl_plus left out (ABLATIONS), DIR/ablations/<name>.onnx.
 `--seeds K` trains kurl and kurl_plus K times (training seeds 0 .. K-1; the data stages and the other policies once)
 under DIR/seeds/seed<k>/, and copies the one the selection rule picks (the best selection score, every seed on the
-same validation episodes: policy_export.validation.SEED_SELECTION_SEED) to DIR/; DIR/seeds/selection.json says which. Artefacts: srm.npz, correction.npz,
-detection.npz, checkpoints/<run>/ (checkpoint.pt, best.pt, train_log.csv), checkpoints/train_report.json. `--resume`
-reuses finished stages and continues PPO from its checkpoints.
+same validation episodes: policy_export.validation.SEED_SELECTION_SEED) to DIR/; DIR/seeds/selection.json says which.
+Artefacts: srm.npz, correction.npz, detection.npz, checkpoints/<run>/ (checkpoint.pt, best.pt, train_log.csv),
+checkpoints/train_report.json. `--resume` reuses finished stages and continues PPO from its checkpoints.
 
 Recipe of the `default` preset and why (world-model figures with the greedy policy, ONNX Runtime, 200 episodes):
   * PPO with learning rates 1e-3 (policy_export.ppo explains the deviation), 512 environments × 128 steps per
