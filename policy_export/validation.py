@@ -54,6 +54,7 @@ class EvalResult:
     lost_frames_percent: float  # normal scenario
     cle_px_median: float  # normal scenario, tracked frames
     cle_px_p90: float
+    p_mean: float  # mean p over every step and episode of the normal scenario
     p_start: float  # mean p at step 0 of the normal scenario
     p_step_reaching_0_9: int | None  # first step at which the mean p is at least 0.9
     p_by_step: list[float] = field(repr=False)  # mean p per step (normal scenario)
@@ -103,6 +104,7 @@ def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlCo
         lost_frames_percent=metrics.lost_frames_percent(normal["tracked"]),
         cle_px_median=math.nan if cle_median is None else cle_median,
         cle_px_p90=math.nan if cle_p90 is None else cle_p90,
+        p_mean=float(normal["p"].mean()),
         p_start=float(p_by_step[0]),
         p_step_reaching_0_9=metrics.first_step_reaching(p_by_step),
         p_by_step=p_by_step.round(4).tolist(),
@@ -122,9 +124,12 @@ def single_torch_thread() -> Iterator[None]:
 
 
 def selection_score(result: EvalResult) -> float:
-    """Lower is better: frames lost after a signal loss and in normal tracking, then how fast p reaches 0.9."""
+    """Lower is better, in percent of frames: those lost after a signal loss (Ro) and in normal tracking, those whose
+    target goes unrecognised in normal tracking (100·(1 − mean p): what the reward trains for and the evaluation
+    judges first; without it a policy that recognises the target better but loses one more frame ranks below its
+    prior), and a twentieth of the step at which p reaches 0.9."""
     reach = result.p_step_reaching_0_9 if result.p_step_reaching_0_9 is not None else len(result.p_by_step)
-    return result.ro_percent + result.lost_frames_percent + 0.05 * reach
+    return result.ro_percent + result.lost_frames_percent + 100.0 * (1.0 - result.p_mean) + 0.05 * reach
 
 
 class BestPolicy:

@@ -29,7 +29,7 @@ from policy_export.export import (
     weights_sha256,
 )
 from policy_export.ppo import ActorCritic
-from policy_export.validation import disjoint_from_evaluation
+from policy_export.validation import EvalResult, disjoint_from_evaluation, selection_score
 
 CFG = load_config()
 
@@ -177,6 +177,19 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     Chain(PRESETS["tiny"], tmp_path, seed=0, resume=True, progress=False).run()
     assert (tmp_path / "checkpoints/kurl/train_log.csv").read_text() == log
     assert (tmp_path / "srm.npz").read_bytes() == srm_bytes
+
+
+def test_selection_score_weighs_recognition_against_lost_frames():
+    # in percent of frames each: half a point more of mean p outweighs a tenth of a point more lost frames, and the
+    # score adds up its terms as its docstring says (Ro 2 + lost 0.5 + unrecognised 2 + step 10 / 20)
+    def result(lost: float, p_mean: float) -> EvalResult:
+        return EvalResult(episodes=10, ro_percent=2.0, infov=9, outfov=1, zoom_at_loss=300.0, lost_frames_percent=lost,
+                          cle_px_median=3.0, cle_px_p90=9.0, p_mean=p_mean, p_start=0.5, p_step_reaching_0_9=10,
+                          p_by_step=[0.5] * 10 + [0.99] * 390, zoom_by_step=[300.0] * 400)  # fmt: skip
+
+    prior, learner = result(lost=0.5, p_mean=0.98), result(lost=0.6, p_mean=0.985)
+    assert selection_score(prior) == pytest.approx(2.0 + 0.5 + 2.0 + 0.5)
+    assert selection_score(learner) < selection_score(prior)
 
 
 def test_seed_selection_scores_every_seed_on_the_same_episodes(tmp_path):
