@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import platform
 import re
 import statistics
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from kurl_msgs.paths import source_revision
+from kurl_msgs.provenance import machine_description, source_revision
 
 
 @dataclass
@@ -51,25 +49,12 @@ def print_table(rows: list[Row]) -> None:
         print(f"  {r.name:<{width}}  {value:>12} {r.unit:<8} {r.target:<12} {met:<4} {r.note}")
 
 
-def cpu_model() -> str:
-    """The processor's name ("AMD EPYC", ...): figures of two bench.json files compare only on the same one."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def write_json(rows: list[Row], path: Path, quick: bool) -> None:
     """bench.json: when and from which revision it was measured, on what machine, whether the run was quick, and
     every row with its verdict."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    machine = {"platform": platform.platform(), "cpu": cpu_model(), "cpus": os.cpu_count(),
-               "python": platform.python_version()}  # fmt: skip
     rows_json = [asdict(r) | {"met": r.met()} for r in rows]
     created = datetime.now(UTC).isoformat(timespec="seconds")
     revision = source_revision(short=True, dirty_paths=(".",))
-    path.write_text(json.dumps({"created": created, "revision": revision, "machine": machine, "quick": quick,
+    path.write_text(json.dumps({"created": created, "revision": revision, "machine": machine_description(), "quick": quick,
                                 "rows": rows_json}, indent=2) + "\n")  # fmt: skip

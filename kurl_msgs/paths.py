@@ -3,7 +3,6 @@ reports and the run folders. Computed once here, so a module never works out the
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -25,15 +24,3 @@ CONTROLLER_NAMES = ("kurl", "kurl_nosrm", "kurl_plus", "onnx", "kalman", "pid")
 # flown when its policy file is there (else the Kalman-PID)
 DEFAULT_CONTROLLER = "kurl_plus"
 
-
-def source_revision(*, short: bool = False, dirty_paths: tuple[str, ...] = ()) -> str:
-    """The checkout's git revision ("unknown" outside a git checkout), "+dirty" when a file under `dirty_paths` has
-    local changes: what an artefact (a policy, a report, a benchmark table) was made from."""
-    try:
-        rev = subprocess.run(["git", "rev-parse", *(["--short"] if short else []), "HEAD"], cwd=REPO_ROOT,
-                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-        dirty = dirty_paths and subprocess.run(["git", "status", "--porcelain", "--", *dirty_paths], cwd=REPO_ROOT,
-                                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return rev + ("+dirty" if dirty else "")

@@ -35,7 +35,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
-from kurl_msgs import layout, paths
+from kurl_msgs import layout, provenance
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES
 from policy_export.ppo import ActorCritic, load_model, policy_input
@@ -78,7 +78,7 @@ class ParityReport:
 
 def source_revision() -> str:
     """git revision of the training code, "+dirty" when policy_export/, kurl_msgs/ or config/ has local changes."""
-    return paths.source_revision(dirty_paths=("policy_export", "kurl_msgs", "config"))
+    return provenance.source_revision(dirty_paths=("policy_export", "kurl_msgs", "config"))
 
 
 def weights_sha256(model: onnx.ModelProto) -> str:

@@ -4,15 +4,14 @@ experiment, results.json, seeds.json and the report."""
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from kurl_msgs.config import load_config
-from kurl_msgs.paths import REPO_ROOT, source_revision
+from kurl_msgs.paths import REPO_ROOT
+from kurl_msgs.provenance import machine_description, source_revision
 from policy_export.evaluation.jobs import make_jobs, run_jobs
 from policy_export.evaluation.model_files import ModelFiles, file_digest
 from policy_export.evaluation.protocols import Plan
@@ -59,7 +58,7 @@ def run_evaluation(
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": command,
         "wall_s_this_run": round(time.perf_counter() - t0, 1),
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "machine": machine_description(),
         "revision": source_revision(short=True),
         "models": _model_meta(originals, models),
         "srm": file_digest(models.srm),

@@ -1,0 +1,41 @@
+"""What an artefact (a policy, a report, a benchmark table) was made from and where: the checkout's revision and
+the machine's description, written the same way by every process that records them."""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+from kurl_msgs.paths import REPO_ROOT
+
+
+def source_revision(*, short: bool = False, dirty_paths: tuple[str, ...] = ()) -> str:
+    """The checkout's git revision ("unknown" outside a git checkout), "+dirty" when a file under `dirty_paths` has
+    local changes: what an artefact (a policy, a report, a benchmark table) was made from."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", *(["--short"] if short else []), "HEAD"], cwd=REPO_ROOT,
+                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+        dirty = dirty_paths and subprocess.run(["git", "status", "--porcelain", "--", *dirty_paths], cwd=REPO_ROOT,
+                                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
+
+
+def cpu_model() -> str:
+    """The processor's name ("AMD EPYC", ...): timings of two runs compare only on the same one."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_description() -> dict[str, object]:
+    """The machine a run measured: platform, processor, CPU count, Python version."""
+    return {"platform": platform.platform(), "cpu": cpu_model(), "cpus": os.cpu_count(),
+            "python": platform.python_version()}  # fmt: skip
