@@ -84,7 +84,8 @@ def extract_series(contents: TlogContents, system_id: int = 1) -> Series:
             series.uav.append((t, msg.lat / 1e7, msg.lon / 1e7, msg.relative_alt / 1000.0))
         elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
             roll, pitch, yaw = quaternion_to_euler_deg(msg.q)
-            series.gimbal.append((t, pitch, yaw, roll))
+            if math.isfinite(pitch):  # a quaternion that is not a rotation says nothing about the gimbal
+                series.gimbal.append((t, pitch, yaw, roll))
         elif kind == "CAMERA_SETTINGS" and math.isfinite(msg.zoomLevel):
             series.zoom.append((t, msg.zoomLevel))
         elif kind == "CAMERA_TRACKING_IMAGE_STATUS":

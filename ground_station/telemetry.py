@@ -169,6 +169,9 @@ class TelemetryState:
         self, msg: mavlink.MAVLink_message, _link: ComponentLink, _now: float
     ) -> None:
         roll, pitch, yaw = quaternion_to_euler_deg(msg.q)
+        if not math.isfinite(pitch):  # not a rotation (a gimbal that has no attitude yet): unknown, not garbage
+            self.gimbal_roll_deg = self.gimbal_pitch_deg = self.gimbal_yaw_deg = None
+            return
         if not msg.flags & mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME and self.yaw_deg is not None:
             yaw += self.yaw_deg  # vehicle-frame yaw: make it a bearing like everything else on the screen
         self.gimbal_roll_deg, self.gimbal_pitch_deg, self.gimbal_yaw_deg = roll, pitch, (yaw + 180.0) % 360.0 - 180.0

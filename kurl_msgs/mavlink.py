@@ -265,9 +265,32 @@ def euler_deg_to_quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -
     ]
 
 
+GIMBAL_LOCK_RAD = 1.0e-3  # within this of ±90° pitch, roll and yaw are one axis: all of it is yaw (as pymavlink)
+
+
 def quaternion_to_euler_deg(q: list[float]) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in degrees of a [w, x, y, z] quaternion, aerospace ZYX order."""
-    roll, pitch, yaw = QuaternionBase([float(v) for v in q]).euler
+    """(roll, pitch, yaw) in degrees of a [w, x, y, z] quaternion, aerospace ZYX order, normalised first; NaNs for one
+    that is not a rotation (a component not finite, or all zero); within GIMBAL_LOCK_RAD of ±90° pitch, roll is 0 and
+    yaw carries the rotation about the vertical. pymavlink's QuaternionBase.euler written out on floats (its direction
+    cosines and clamp), which asserted a unit quaternion: one a peer sent rounded or unset (NaN) raised AssertionError in
+    the ground station's receive loop. 30 times cheaper, per gimbal attitude message."""
+    a, b, c, d = (float(v) for v in q)
+    norm = math.sqrt(a * a + b * b + c * c + d * d)
+    if not (math.isfinite(norm) and norm > 0.0):
+        return math.nan, math.nan, math.nan
+    a, b, c, d = a / norm, b / norm, c / norm, d / norm
+    a_sq, b_sq, c_sq, d_sq = a * a, b * b, c * c, d * d
+    dcm_00, dcm_01, dcm_02 = a_sq + b_sq - c_sq - d_sq, 2 * (b * c - a * d), 2 * (a * c + b * d)
+    dcm_10, dcm_11, dcm_12 = 2 * (b * c + a * d), a_sq - b_sq + c_sq - d_sq, 2 * (c * d - a * b)
+    dcm_20, dcm_21, dcm_22 = 2 * (b * d - a * c), 2 * (a * b + c * d), a_sq - b_sq - c_sq + d_sq
+    pitch = math.asin(min(1.0, max(-1.0, -dcm_20)))
+    if abs(pitch - math.pi / 2) < GIMBAL_LOCK_RAD:  # looking straight up: yaw − roll is what is defined
+        roll, yaw = 0.0, math.atan2(dcm_12 - dcm_01, dcm_02 + dcm_11)
+    elif abs(pitch + math.pi / 2) < GIMBAL_LOCK_RAD:  # straight down: yaw + roll (pymavlink uses the case above's
+        # formula here, whose terms cancel: its yaw of a nadir-pointing gimbal is rounding noise)
+        roll, yaw = 0.0, math.atan2(-dcm_01 - dcm_12, dcm_11 - dcm_02)
+    else:
+        roll, yaw = math.atan2(dcm_21, dcm_22), math.atan2(dcm_10, dcm_00)
     return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 

@@ -232,6 +232,37 @@ def test_vehicle_endpoint_sends_a_step_as_one_datagram():
     assert all(m.get_msgbuf()[2] & mavlink.MAVLINK_IFLAG_SIGNED for m in good)  # incompat_flags: signed
 
 
+def test_quaternion_to_euler_agrees_with_pymavlink_and_survives_what_a_peer_sends():
+    from pymavlink.quaternion import QuaternionBase
+
+    # hand-computed: a 90° yaw is (cos 45°, 0, 0, sin 45°); straight down is pitch −90° (the gimbal-lock case: all yaw)
+    half = math.sqrt(0.5)
+    assert quaternion_to_euler_deg([half, 0.0, 0.0, half]) == pytest.approx((0.0, 0.0, 90.0))
+    assert quaternion_to_euler_deg([half, 0.0, -half, 0.0]) == pytest.approx((0.0, -90.0, 0.0), abs=1e-6)
+    for roll, pitch, yaw in ((2.0, -35.0, 120.0), (-170.0, 80.0, -95.0), (30.0, -89.9, 45.0), (10.0, 89.99, 40.0)):
+        q = euler_deg_to_quaternion(roll, pitch, yaw)
+        expected = [math.degrees(v) for v in QuaternionBase(q).euler]
+        assert quaternion_to_euler_deg(q) == pytest.approx(expected, abs=1e-6)
+    # at ±90° only yaw ∓ roll is defined; pymavlink's yaw straight down is rounding noise (its terms cancel)
+    assert quaternion_to_euler_deg(euler_deg_to_quaternion(10.0, 90.0, 40.0)) == pytest.approx((0.0, 90.0, 30.0), abs=1e-4)
+    for roll, yaw in ((0.0, 170.0), (10.0, 40.0), (-30.0, -100.0)):
+        got = quaternion_to_euler_deg(euler_deg_to_quaternion(roll, -90.0, yaw))
+        assert got == pytest.approx((0.0, -90.0, yaw + roll), abs=1e-4)
+    # a quaternion a peer rounded or scaled is the same rotation; one that is not a rotation is NaNs, not an exception
+    assert quaternion_to_euler_deg([2.0 * v for v in euler_deg_to_quaternion(2.0, -35.0, 120.0)]) == pytest.approx(
+        (2.0, -35.0, 120.0))
+    for garbage in ([math.nan] * 4, [0.0] * 4, [math.inf, 0.0, 0.0, 0.0]):
+        assert all(math.isnan(v) for v in quaternion_to_euler_deg(garbage))
+    # the ground station's telemetry: an unset attitude is unknown, and the next good one is read
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_GIMBAL)
+    state = TelemetryState(system_id=1)
+    for q, pitch in (([math.nan] * 4, None), (euler_deg_to_quaternion(0.0, -40.0, 10.0), -40.0)):
+        msg = mavlink.MAVLink_gimbal_device_attitude_status_message(1, 0, 0, mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME,
+                                                                    q, 0, 0, 0, 0, 0)  # fmt: skip
+        state.apply(mav.parse_char(msg.pack(mav)), 1.0)
+        assert state.gimbal_pitch_deg == (None if pitch is None else pytest.approx(pitch, abs=1e-4))
+
+
 def test_encodings_round_trip():
     for state in TRACKING_STATES:
         assert tracking_state(tracking_status_flags(state)) == state
