@@ -39,6 +39,7 @@ from firmware_sim.mavlink_camera import CONTROLLER_NAMES, CameraComponent
 from firmware_sim.onboard import OnboardController
 from firmware_sim.settings import settings_from_args
 from ground_station.link import mavlink
+from ground_station.telemetry import TelemetryState
 from ground_station.tlog import read_tlog
 from kurl_msgs.config import ConfigError, KurlConfig, load_config
 from kurl_msgs.security import SecurityError
@@ -492,6 +493,54 @@ def check_model_file(data: bytes) -> None:
 
 
 test_onnx_model_files, test_onnx_model_files_100k = check_model_file
+
+
+# ---- well-formed MAVLink with any field values, into the ground station's state, dashboard and summary ---------------
+_INT_RANGES = {"uint8_t": (0, 2**8 - 1), "int8_t": (-(2**7), 2**7 - 1), "uint16_t": (0, 2**16 - 1),
+               "int16_t": (-(2**15), 2**15 - 1), "uint32_t": (0, 2**32 - 1), "int32_t": (-(2**31), 2**31 - 1),
+               "uint64_t": (0, 2**64 - 1), "int64_t": (-(2**63), 2**63 - 1)}  # fmt: skip
+# every message kind the ground station reads a field of (TelemetryState's handlers, the summary's series)
+_GCS_KINDS = sorted({name[4:] for name in dir(TelemetryState) if name.startswith("_on_")}
+                    | {"global_position_int", "gimbal_device_attitude_status", "camera_settings",
+                       "camera_tracking_image_status", "named_value_float", "system_time"})  # fmt: skip
+
+
+def _field_values(kind: str, draw: st.DrawFn) -> list[object]:
+    """Values for every field of a `kind` message, in its constructor's order: any float (NaN and ±inf included),
+    any integer its type holds, any bytes its char array holds."""
+    cls = getattr(mavlink, f"MAVLink_{kind}_message")
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+    floats = st.floats(width=32, allow_nan=True, allow_infinity=True)
+    values = []
+    for name, kind_of in zip(cls.fieldnames, cls.fieldtypes):
+        n = lengths[name]
+        if kind_of == "char":
+            values.append(draw(st.binary(max_size=max(n, 1))))
+            continue
+        one = floats if kind_of in ("float", "double") else st.integers(*_INT_RANGES[kind_of])
+        values.append(draw(st.lists(one, min_size=n, max_size=n)) if n else draw(one))
+    return values
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_the_ground_station_reads_any_field_values_without_raising(data):
+    # a peer's encoding is valid, its values are anything: the state, the dashboard and the summary never raise
+    from ground_station.dashboard import dashboard_text
+    from ground_station.summary import compute_metrics, extract_series
+    from ground_station.tlog import parse_tlog
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_GIMBAL)
+    state, tlog = TelemetryState(system_id=1), b""
+    for k in range(data.draw(st.integers(1, 6))):
+        kind = data.draw(st.sampled_from(_GCS_KINDS))
+        msg = getattr(mavlink, f"MAVLink_{kind}_message")(*_field_values(kind, data.draw))
+        packed = msg.pack(mav)
+        state.apply(mav.parse_char(packed), float(k))
+        tlog += struct.pack(">Q", 1_000_000 * (k + 1)) + packed
+    dashboard_text(state, now_s=10.0)
+    contents = parse_tlog(tlog)
+    compute_metrics(contents, extract_series(contents))
 
 
 # ---- random bytes on the ground station's port, through the recorder process -----------------------------------------
