@@ -64,7 +64,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def default_controller() -> str:
-    """The best-measured controller (kurl_msgs.paths.DEFAULT_CONTROLLER) when its policy file is there, else kalman."""
+    """The committed learned policy (kurl_msgs.paths.DEFAULT_CONTROLLER) when its file is there, else kalman."""
     policy = DEFAULT_POLICIES.get(DEFAULT_CONTROLLER)
     return DEFAULT_CONTROLLER if policy is None or policy.exists() else "kalman"
 
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="just hil", description=__doc__.split("\n\n")[0])
     add_scenario_args(p)
     p.add_argument("--controller", default=None, choices=CONTROLLER_NAMES,
-                   help=f"onboard controller (default: {DEFAULT_CONTROLLER}, the best measured, when its policy file "
+                   help=f"onboard controller (default: {DEFAULT_CONTROLLER}, the committed learned policy, when its file "
                         "exists, else kalman)")
     p.add_argument("--model", default=None, help="ONNX policy for --controller onnx")
     p.add_argument("--out", default=None, help="run folder (default runs/hil-<time>)")

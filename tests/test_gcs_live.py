@@ -32,7 +32,7 @@ AUTOPILOT, CAMERA = 1, 100
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    # a committed policy, named: the run's default follows the best measured controller, this test the protocol
+    # a committed policy, named: the run's default is the committed learned policy, this test follows the protocol
     run = LiveRun(tmp_path_factory.mktemp("live"), extra=("--controller", "kurl"))
     try:
         run.wait_ready()
