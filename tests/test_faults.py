@@ -153,8 +153,11 @@ def test_simulator_killed_controller_failsafes_then_resumes_with_a_new_one(tmp_p
         killed = time.monotonic()
         tripped = listen_until(ground, lambda: state.tracking == "FAILSAFE", 5.0)
         listen_until(ground, lambda: any(t.startswith("failsafe: no camera state for") for t in texts()), 1.0)
-        second = subprocess.run(sim_cmd(endpoint, tmp_path / "second", 60, rtf), cwd=REPO, capture_output=True,
-                                text=True, timeout=120)  # fmt: skip
+        # the new simulator flies lockstep: whether control resumes is the question here, not whether a loaded machine
+        # keeps 4x real time's 25 ms a command (a deadline: `just bench` and the soak measure those, tests do not)
+        lockstep = [a for a in sim_cmd(endpoint, tmp_path / "second", 60, rtf) if a != "--realtime"]
+        lockstep[lockstep.index("--rtf"):lockstep.index("--rtf") + 2] = []
+        second = subprocess.run(lockstep, cwd=REPO, capture_output=True, text=True, timeout=120)
         listen_until(ground, lambda: any(t.startswith("camera states back after") for t in texts()), 5.0)
     assert tripped - killed < 1.0  # 75 ms of watchdog at rtf 4, plus telemetry on sim time
     assert second.returncode == 0, second.stderr
