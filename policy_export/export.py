@@ -26,7 +26,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnx
@@ -40,6 +40,9 @@ from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES
 from policy_export.ppo import ActorCritic, load_model, policy_input
 from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
+
+if TYPE_CHECKING:
+    from policy_export.validation import EvalResult
 
 OPSET = 17
 # the graph's ports, in the contract's order
@@ -149,6 +152,17 @@ def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:
     """(layers, hidden) of an exported policy's recurrent state."""
     shape = sess.get_inputs()[2].shape
     return int(shape[0]), int(shape[2])
+
+
+def evaluate_policy_file(path: Path, cfg: KurlConfig, srm: Any, correction: Any, detection: Any, episodes: int,
+                         seed: int, policy_layout: layout.PolicyLayout) -> EvalResult:
+    """policy_export.validation.evaluate of an exported policy file, run with ONNX Runtime as the onboard controller
+    runs it."""
+    from policy_export.validation import evaluate
+
+    sess = session(Path(path).read_bytes())
+    return evaluate(onnx_step(sess), onnx_hidden_shape(sess), cfg, srm, correction, detection, episodes, seed,
+                    policy_layout)
 
 
 def torch_step(model: ActorCritic) -> PolicyStep:

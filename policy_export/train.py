@@ -61,7 +61,6 @@ from kurl_msgs.config import DISTURBANCES, MOTIONS, PAPER_SIGNAL_LOSS, KurlConfi
 from kurl_msgs.layout import FOV_STEPS, KALMAN_RESIDUAL, KALMAN_RESIDUAL_PAPER_OBS, LAYOUTS, PAPER
 from kurl_msgs.paths import MODELS_DIR
 from policy_export.ppo import PPO, PPOConfig
-from policy_export.rollout import onnx_step
 from policy_export.sweep import (
     SweepError,
     SweepPool,
@@ -79,7 +78,6 @@ from policy_export.validation import (
     BestPolicy,
     EvalResult,
     disjoint_from_evaluation,
-    evaluate,
     selection_score,
 )
 from policy_export.world_model import WorldModel, training_scenario
@@ -460,17 +458,15 @@ class Chain:
         self.metrics["policies"] = done
         if len(self.seeds) > 1:
             self.metrics["seed_selection"] = self.select_seeds(done, srm, correction, detection)
-        from policy_export.export import onnx_hidden_shape, session
+        from policy_export.export import evaluate_policy_file
 
         start = time.perf_counter()
         results = {}
         for run in POLICIES:
-            path = self.out / run.onnx
-            sess = session(path.read_bytes())
             layout = LAYOUTS[run.ppo(self.preset, 0).layout]
-            results[METHOD_OF_RUN[run.name]] = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm,
-                                                        correction, detection, self.preset.eval_episodes, CHECK_SEED,
-                                                        layout)  # fmt: skip
+            results[METHOD_OF_RUN[run.name]] = evaluate_policy_file(self.out / run.onnx, self.cfg, srm, correction,
+                                                                    detection, self.preset.eval_episodes, CHECK_SEED,
+                                                                    layout)  # fmt: skip
         self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
         total = time.perf_counter() - t0
         report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
@@ -513,7 +509,7 @@ class Chain:
         copied to the output folder (what `just hil` and `just eval` fly). Each run's own validation seeds, which
         picked its iterate, are not comparable across seeds: the Kalman-PID itself scores 1.41 to 2.96 on those of
         five training seeds."""
-        from policy_export.export import onnx_hidden_shape, session
+        from policy_export.export import evaluate_policy_file
 
         assert disjoint_from_evaluation([SEED_SELECTION_SEED, SEED_SELECTION_SEED + 1])
         picked = {}
@@ -525,9 +521,8 @@ class Chain:
             layout = LAYOUTS[run.ppo(self.preset, 0).layout]
             scores = {}
             for d in rows:
-                sess = session(Path(d["onnx"]).read_bytes())
-                result = evaluate(onnx_step(sess), onnx_hidden_shape(sess), self.cfg, srm, correction, detection,
-                                  episodes, SEED_SELECTION_SEED, layout)  # fmt: skip
+                result = evaluate_policy_file(Path(d["onnx"]), self.cfg, srm, correction, detection, episodes,
+                                              SEED_SELECTION_SEED, layout)  # fmt: skip
                 scores[d["seed"]] = selection_score(result)
             best = min(rows, key=lambda d: (scores[d["seed"]], d["seed"]))
             shutil.copyfile(best["onnx"], self.out / run.onnx)

@@ -34,9 +34,11 @@ REPO = Path(__file__).resolve().parents[1]
 MAX_RECORD = 8 + 280  # tlog stamp + the longest signed MAVLink 2 packet
 
 
-def sim_cmd(endpoint: str, out: Path, steps: int, rtf: float, *extra: str) -> list[str]:
-    return [PY, "-m", "sim_bridge", "--realtime", "--rtf", str(rtf), "--steps", str(steps), "--seed", "11",
-            "--endpoint", endpoint, "--out", str(out), "--mavlink-out", "none", *extra]  # fmt: skip
+def sim_cmd(endpoint: str, out: Path, steps: int, rtf: float | None, *extra: str) -> list[str]:
+    """The simulator's command: real time at `rtf`, or lockstep (it waits for each command) with rtf None."""
+    pacing = [] if rtf is None else ["--realtime", "--rtf", str(rtf)]
+    return [PY, "-m", "sim_bridge", *pacing, "--steps", str(steps), "--seed", "11", "--endpoint", endpoint,
+            "--out", str(out), "--mavlink-out", "none", *extra]  # fmt: skip
 
 
 class StepWatcher:
@@ -155,9 +157,8 @@ def test_simulator_killed_controller_failsafes_then_resumes_with_a_new_one(tmp_p
         listen_until(ground, lambda: any(t.startswith("failsafe: no camera state for") for t in texts()), 1.0)
         # the new simulator flies lockstep: whether control resumes is the question here, not whether a loaded machine
         # keeps 4x real time's 25 ms a command (a deadline: `just bench` and the soak measure those, tests do not)
-        lockstep = [a for a in sim_cmd(endpoint, tmp_path / "second", 60, rtf) if a != "--realtime"]
-        lockstep[lockstep.index("--rtf"):lockstep.index("--rtf") + 2] = []
-        second = subprocess.run(lockstep, cwd=REPO, capture_output=True, text=True, timeout=120)
+        second = subprocess.run(sim_cmd(endpoint, tmp_path / "second", 60, None), cwd=REPO, capture_output=True,
+                                text=True, timeout=120)  # fmt: skip
         listen_until(ground, lambda: any(t.startswith("camera states back after") for t in texts()), 5.0)
     assert tripped - killed < 1.0  # 75 ms of watchdog at rtf 4, plus telemetry on sim time
     assert second.returncode == 0, second.stderr

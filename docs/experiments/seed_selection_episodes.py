@@ -21,11 +21,10 @@ from kurl_msgs.config import load_config
 from kurl_msgs.layout import LAYOUTS
 from policy_export.correction import CorrectionNumpy
 from policy_export.detection import DetectionNumpy
-from policy_export.export import onnx_hidden_shape, session
-from policy_export.rollout import onnx_step
+from policy_export.export import evaluate_policy_file
 from policy_export.srm import SrmNumpy
 from policy_export.train import POLICIES, PRESETS
-from policy_export.validation import SEED_SELECTION_SEED, evaluate, selection_score
+from policy_export.validation import SEED_SELECTION_SEED, selection_score
 
 
 def main(run: Path, episodes: int) -> None:
@@ -35,9 +34,8 @@ def main(run: Path, episodes: int) -> None:
     detection = DetectionNumpy.load(run / "detection.npz")
     for folder in sorted((run / "seeds").glob("seed*")):
         start = time.perf_counter()
-        sess = session((folder / "kurl_plus.onnx").read_bytes())
-        r = evaluate(onnx_step(sess), onnx_hidden_shape(sess), cfg, srm, correction, detection, episodes,
-                     SEED_SELECTION_SEED, layout)  # fmt: skip
+        r = evaluate_policy_file(folder / "kurl_plus.onnx", cfg, srm, correction, detection, episodes,
+                                 SEED_SELECTION_SEED, layout)  # fmt: skip
         print(f"{folder.name}: score {selection_score(r):.3f}  Ro {r.ro_percent:.3f}  lost {r.lost_frames_percent:.3f}  "
               f"1 - p {100 * (1 - r.p_mean):.3f}  first step p >= 0.9 {r.p_step_reaching_0_9}  "
               f"({time.perf_counter() - start:.0f} s)", flush=True)
