@@ -155,7 +155,9 @@ class Preset:
     episode_steps: int | None = None  # override of cfg.time.episode_steps (tiny only)
     select_every: int = 2  # iterations between evaluations for the best-policy selection
     select_from: float = 0.4  # ... from this fraction of the run on
-    select_episodes: int = 100
+    select_episodes: int = 100  # per scenario, each time an iterate is scored
+    seed_select_episodes: int = 1_000  # per scenario, once per seed for the seed that ships: at 100 the seeds' scores
+    # differ by less than the episodes' noise (docs/experiments/seed_selection_episodes.py), at 1,000 they take 8 s a seed
     workers: int = 2  # PPO runs at once, each in its own process (1: one after another, in this process)
 
 
@@ -171,7 +173,7 @@ PRESETS = {
                       epochs=1, hidden=16, checkpoint_every=1),
         eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
         episode_steps=160,  # still past the end of the paper's signal loss (LOSS_END)
-        select_every=1, select_episodes=4, workers=1,
+        select_every=1, select_episodes=4, seed_select_episodes=4, workers=1,
     ),
 }
 
@@ -513,7 +515,7 @@ class Chain:
 
         assert disjoint_from_evaluation([SEED_SELECTION_SEED, SEED_SELECTION_SEED + 1])
         picked = {}
-        episodes = self.preset.select_episodes
+        episodes = self.preset.seed_select_episodes
         for run in POLICIES:
             if not run.per_seed:
                 continue
