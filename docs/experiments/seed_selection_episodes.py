@@ -1,17 +1,24 @@
 """The seed selection's score of every training seed's kurl_plus file at a given number of selection episodes per
-scenario (`Chain.select_seeds` uses Preset.select_episodes, 100): does the rule tell the seeds apart?
+scenario (`Chain.select_seeds` uses Preset.seed_select_episodes, 1,000): does the rule tell the seeds apart?
 
     python docs/experiments/seed_selection_episodes.py RUN_DIR EPISODES
 
 RUN_DIR holds srm.npz, correction.npz, detection.npz and seeds/seed<k>/kurl_plus.onnx (`just train --seeds 5 --out
-RUN_DIR`). Measured on runs/r16 (the committed models, 2026-12-23; 8 s a seed at 1,000): at 100 episodes the scores
-are 6.08, 5.79, 5.79, 5.74, 5.90 for seeds 0-4 (seed 3 first, the shipped one); at 1,000 they are 4.85, 4.95, 4.95,
-5.10, 4.70 (seed 4 first, seed 3 last). The learners' mean p is not above the prior's at 1,000 (1 − p 2.30-2.40 %
-against 2.33 %, seed 0 the only one better); seeds 4 and 0 rank first on Ro after the signal loss (0.85, 1.09 %
-against 1.37 %). 100 episodes cannot rank these seeds.
+RUN_DIR`). Measured on runs/r16 (the committed models, 2026-12-24, one BLAS thread as `just train` runs it; 8 s a seed
+at 1,000): at 100 episodes the scores are 6.08, 5.79, 5.79, 5.74, 5.90 for seeds 0-4 (seed 3 first); at 1,000 they are
+4.85, 4.95, 4.95, 5.10, 4.79 (seed 4 first, seed 3 last), which is why the rule now uses 1,000 and seed 4 ships. The
+learners' mean p is not above the prior's at 1,000 (1 − p 2.30-2.40 % against 2.33 %, seed 0 the only one better);
+seeds 4 and 0 rank first on Ro after the signal loss (0.94, 1.09 % against 1.37 %).
 """
 
 from __future__ import annotations
+
+import os
+
+# as `just train` runs it (policy_export.train): the world model's matrix products differ in the last bit with the
+# BLAS's thread count, and a policy with near-equal logits turns that into other episodes (seed 4 scores 4.79 on one
+# thread, 4.70 on two)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import sys
 import time
