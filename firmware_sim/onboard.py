@@ -5,8 +5,10 @@ Watchdog and failsafe. When no valid camera state has arrived for three control 
 mode, `--watchdog-s` of wall clock in lockstep), the controller enters failsafe: once per control period it sends a
 GimbalCmd with mode FAILSAFE that points at where its estimator predicts the target now (firmware_sim.failsafe) and
 zooms out to the widest view to search. It reports TrackingState.FAILSAFE and `watchdog_trips` in ControllerStatus,
-and leaves failsafe by itself on the next valid camera state. Malformed, stale or repeated payloads are counted
-(`rx_rejected`) and never feed the watchdog nor reach a controller.
+and leaves failsafe by itself on the next valid camera state. The last camera state of an episode (EPISODE_END)
+disarms the watchdog until the next state arrives: between episodes and after the run's last one the simulator is
+silent by design. Malformed, stale or repeated payloads are counted (`rx_rejected`) and never feed the watchdog nor
+reach a controller.
 
 The safety clamp. Controllers, the operator's pointing and the failsafe say where they want the gimbal; every command
 that leaves goes through `OnboardController.safe_setpoint`, which holds it to the configured limits (pitch, roll and
@@ -130,6 +132,10 @@ class OnboardController:
         self.last_decision_us = (time.perf_counter() - t0) * 1e6
         self.tracking = tracking
         self._report_fallback()
+        if camera.episode_end:
+            # the episode's last frame: the simulator resets, or the run ends, and says so; silence until the next
+            # episode's first frame is not a lost link (a stream that stops mid-episode still trips the watchdog)
+            self.watchdog.disarm()
         return self._command(camera.step_id, camera.sim_time_us, camera.episode, self.mode, setpoint)
 
     def _check_time(self, camera: CameraState) -> None:

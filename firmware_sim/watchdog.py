@@ -7,7 +7,8 @@ import math
 
 class Watchdog:
     """Trips when no valid camera state has been fed for `timeout_s` (monotonic seconds). Armed by the first feed:
-    a controller waiting for its simulator to start is not failing."""
+    a controller waiting for its simulator to start is not failing; disarmed (`disarm`) when the stream says it stops,
+    until the next feed."""
 
     def __init__(self, timeout_s: float) -> None:
         if not (math.isfinite(timeout_s) and timeout_s > 0):
@@ -17,6 +18,10 @@ class Watchdog:
 
     def feed(self, now: float) -> None:
         self.last_feed = now
+
+    def disarm(self) -> None:
+        """No camera state is due until the next one arrives (it re-arms the watchdog)."""
+        self.last_feed = None
 
     def silence_s(self, now: float) -> float:
         """Seconds since the last feed (0 before the first)."""

@@ -191,6 +191,10 @@ class CameraState(Message):
     def episode_start(self) -> bool:
         return bool(self.flags & CameraFlags.EPISODE_START)
 
+    @property
+    def episode_end(self) -> bool:
+        return bool(self.flags & CameraFlags.EPISODE_END)
+
 
 @dataclass(frozen=True)
 class UavState(Message):

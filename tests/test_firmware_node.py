@@ -115,6 +115,24 @@ def test_failsafe_points_at_the_prediction_zooms_out_and_resumes(cfg, simulator)
     assert onboard.counters.watchdog_trips == 1
 
 
+def test_an_episode_end_disarms_the_watchdog_until_the_next_episode(cfg, simulator):
+    # between episodes and after a run's last one the simulator is silent by design: no failsafe, no trip; the next
+    # episode's first state re-arms the watchdog, and a stream that stops mid-episode still trips it
+    sim = simulator
+    sim.reset(seed=5)
+    onboard = OnboardController(cfg, make_controller("kalman", cfg), time_scale=1.0)
+    t = fly(sim, onboard, 10, t=0.0)
+    onboard.on_uav_state(sim.uav_state().encode())
+    cmd = onboard.on_camera_state(sim.camera_state(last_step=True).encode(), now=t)
+    assert cmd is not None and cmd.mode == GimbalMode.TRACK
+    assert all(onboard.poll_watchdog(t + s) is None for s in (0.31, 1.0, 60.0))
+    assert not onboard.in_failsafe and onboard.counters.watchdog_trips == 0 and onboard.wait_s(t + 60.0) > 0
+    sim.reset(seed=6, episode=1)
+    t = fly(sim, onboard, 3, t=t + 60.0) - 0.1
+    assert onboard.poll_watchdog(t + 0.29) is None
+    assert onboard.poll_watchdog(t + 0.31).mode == GimbalMode.FAILSAFE and onboard.counters.watchdog_trips == 1
+
+
 def test_without_an_estimate_the_failsafe_holds_the_bearing_and_zooms_out(cfg, simulator):
     sim = simulator
     sim.reset(seed=4)

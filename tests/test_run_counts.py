@@ -39,6 +39,20 @@ def test_hil_summary_and_stop_line_count_fallback_steps_watchdog_trips_and_fault
     assert f"fallback steps / watchdog trips / faults  {LOSS_STEPS} / 0 / 0" in hil.stdout
 
 
+def test_a_paced_run_ends_its_episodes_without_tripping_the_watchdog(tmp_path):
+    # at 10x real time the watchdog is 30 ms: the reset between two episodes and the end of the run are longer, and
+    # used to trip it (a FAILSAFE on the ground station at every run's end); the episode's last state now says so
+    out = tmp_path / "run"
+    hil = subprocess.run(
+        [sys.executable, "-m", "sim_bridge.hil", "--controller", "kalman", "--steps", "30", "--episodes", "2",
+         "--rtf", "10", "--out", str(out), "--gcs", "none"],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert hil.returncode == 0, hil.stderr
+    assert json.loads((out / "controller_counters.json").read_text())["watchdog_trips"] == 0, hil.stderr
+    assert "failsafe" not in hil.stderr and "60 commands, 0 rejected, 0 watchdog trips" in hil.stderr
+
+
 def test_hil_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path):
     # a non-interactive shell starts background jobs with SIGINT ignored, and Python then never raises
     # KeyboardInterrupt: hil must still stop on Ctrl-C / kill -INT, its children with it
