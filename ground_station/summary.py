@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 EARTH_RADIUS_M = 6_378_137.0
 EPISODE_RESET_S = 1.0  # simulation time going back by more than this starts a new episode
 HOLD_MAX_S = 1.0  # a tracking status counts until the next one, at most this long (gaps are not "coasting")
+SETTINGS_HOLD_MAX_S = 1.5  # CAMERA_SETTINGS comes at least once a second: a longer silence breaks the zoom's line
 
 
 class MissionClock:
@@ -230,7 +231,7 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
     if series.cle or series.tracking:
         fig, ax = plt.subplots(figsize=(9, 3.8))
         if series.cle:
-            t, v = _with_gaps(series.cle)
+            t, v = with_gaps(series.cle)
             ax.plot(t, v, lw=1.0, label="CLE")
         _shade_states(ax, series)
         ax.set(xlabel="simulation time [s]", ylabel="CLE [px]", title="Centre location error")
@@ -241,11 +242,13 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
     if series.zoom or series.prob:
         fig, (ax_zoom, ax_p) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
         if series.zoom:
-            t, v = _with_gaps(series.zoom)
-            ax_zoom.plot(t, v, lw=1.0, color="C2")
+            # CAMERA_SETTINGS goes out when the zoom moves and once a second while it holds: a sample holds until the
+            # next one, and only a silence longer than that cadence is a gap
+            t, v = with_gaps(series.zoom, longest_s=SETTINGS_HOLD_MAX_S)
+            ax_zoom.plot(t, v, lw=1.0, color="C2", drawstyle="steps-post")
         ax_zoom.set(ylabel="zoom [% of range]", title="Zoom and recognition probability")
         if series.prob:
-            t, v = _with_gaps(series.prob)
+            t, v = with_gaps(series.prob)
             ax_p.plot(t, v, lw=1.0, color="C1")
         ax_p.set(xlabel="simulation time [s]", ylabel="p", ylim=(0.0, 1.0))
         for ax in (ax_zoom, ax_p):
@@ -255,12 +258,14 @@ def write_plots(series: Series, out_dir: Path, cam: CameraConfig, zoom_range: tu
     return written
 
 
-def _with_gaps(samples: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
-    """(t, value) with NaN inserted where samples are missing, so a plot breaks the line instead of bridging a gap."""
+def with_gaps(samples: list[tuple[float, float]], longest_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(t, value) with NaN inserted where samples are missing, so a plot breaks the line instead of bridging a gap: a
+    gap is longer than 1.5 median intervals (a periodic stream), or than `longest_s` for a stream sent when its value
+    changes and at least that often."""
     t, v = (np.array(c, dtype=float) for c in zip(*samples))
     if len(t) < 3:
         return t, v
-    gap = np.diff(t) > 1.5 * np.median(np.diff(t))
+    gap = np.diff(t) > (1.5 * np.median(np.diff(t)) if longest_s is None else longest_s)
     return np.insert(t, np.flatnonzero(gap) + 1, np.nan), np.insert(v, np.flatnonzero(gap) + 1, np.nan)
 
 

@@ -19,7 +19,7 @@ from firmware_sim.mavlink_camera import CameraComponent
 from ground_station.__main__ import main as gs_main
 from ground_station.dashboard import dashboard_text
 from ground_station.link import GroundLink
-from ground_station.summary import estimate_target_track, extract_series, summarize
+from ground_station.summary import estimate_target_track, extract_series, summarize, with_gaps
 from ground_station.telemetry import TelemetryState, alerts
 from ground_station.tlog import STAMP, TlogWriter, parse_tlog, read_tlog
 from kurl_msgs.config import load_config
@@ -319,6 +319,16 @@ def test_summary_of_a_recorded_flight_writes_metrics_and_plots(tmp_path, capsys)
     assert metrics["duration_sim_s"] == pytest.approx(29.9, abs=1e-6) and metrics["episodes"] == 1
     assert metrics["messages"]["GLOBAL_POSITION_INT"] == 300 and metrics["link_losses"] == 0
     assert all(info["lost"] == 0 for info in metrics["components"].values())
+
+
+def test_plots_break_a_line_only_where_its_stream_went_silent():
+    periodic = [(0.1 * k, 1.0) for k in range(10)] + [(2.0, 1.0), (2.1, 1.0)]
+    t, _ = with_gaps(periodic)  # 10 Hz: the 1.1 s without a sample is a gap
+    assert np.isnan(t).sum() == 1 and np.isnan(t[10]) and t[11] == 2.0
+    # CAMERA_SETTINGS: at every zoom move and once a second while the zoom holds; a hold is not a gap, a silence is
+    on_change = [(0.0, 10.0), (0.1, 20.0), (0.2, 30.0), (1.2, 30.0), (2.2, 30.0), (5.0, 40.0)]
+    t, v = with_gaps(on_change, longest_s=1.5)
+    assert np.isnan(t).sum() == 1 and np.isnan(t[5]) and list(v[:5]) == [10.0, 20.0, 30.0, 30.0, 30.0]
 
 
 def test_target_track_from_telemetry_lands_on_the_true_target(tmp_path):
