@@ -35,6 +35,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
+from firmware_sim.controllers.onnx_policy import open_session
 from kurl_msgs import layout, provenance
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES
@@ -140,12 +141,8 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
 
 
 def session(model_bytes: bytes) -> ort.InferenceSession:
-    """An ONNX Runtime session configured as the onboard controller's (one thread, sequential)."""
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    return ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+    """An ONNX Runtime session configured as the onboard controller's (firmware_sim's open_session)."""
+    return open_session(model_bytes)
 
 
 def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:

@@ -161,15 +161,17 @@ def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort], layout: Pol
     return problems, hidden_shape
 
 
-def open_session(path: Path) -> ort.InferenceSession:
-    """A single-threaded, sequential CPU session: for a model this small, threads only add jitter."""
+def open_session(model: Path | bytes) -> ort.InferenceSession:
+    """A single-threaded, sequential CPU session of a model file (or its bytes): for a model this small, threads only
+    add jitter. The one configuration every policy runs with, on board and in training's checks alike."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.log_severity_level = 3  # errors only: ModelError carries the reason
-    return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, sess_options=options, providers=["CPUExecutionProvider"])
 
 
 def describe_session(session: ort.InferenceSession) -> str:
