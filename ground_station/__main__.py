@@ -13,7 +13,7 @@ from pathlib import Path
 from ground_station import commands
 from ground_station.link import DEFAULT_LISTEN, GroundLink
 from ground_station.telemetry import LINK_TIMEOUT_S, FleetState, TelemetryState
-from ground_station.tlog import TlogWriter, read_tlog
+from ground_station.tlog import TlogError, TlogWriter, read_tlog
 from kurl_msgs.mavlink import SIGNING_KEY_ENV, VEHICLE_SYSTEM_ID, signing_key_from
 
 DEFAULT_RECORD_DIR = Path("runs/gs")
@@ -116,7 +116,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.speed < 0:
         print("error: --speed must be >= 0 (0: as fast as possible)", file=sys.stderr)
         return EXIT_USAGE
-    contents = read_tlog(args.file)
+    try:
+        contents = read_tlog(args.file)
+    except TlogError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     state = FleetState()
     title = f"KURL ground station  replay {args.file}  x{args.speed:g}" if args.speed else f"replay {args.file}"
     if not contents.records:
@@ -151,7 +155,11 @@ def cmd_summary(args: argparse.Namespace) -> int:
 
     from ground_station.summary import metrics_table, summarize
 
-    metrics, plots = summarize(args.file, args.out, args.system)
+    try:
+        metrics, plots = summarize(args.file, args.out, args.system)
+    except TlogError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     console = Console()
     console.print(metrics_table(metrics))
     for path in plots:

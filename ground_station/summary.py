@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ground_station.telemetry import TelemetryState, tracking_label
-from ground_station.tlog import TlogContents, read_tlog
+from ground_station.tlog import TlogContents, TlogError, read_tlog
 from kurl_msgs import geometry
 from kurl_msgs.config import CameraConfig, load_config
 from kurl_msgs.mavlink import quaternion_to_euler_deg
@@ -288,6 +288,11 @@ def summarize(tlog: str | Path, out_dir: str | Path | None = None, system_id: in
     default = f"{tlog.stem}_summary" if system_id == 1 else f"{tlog.stem}_sys{system_id}_summary"
     out = Path(out_dir) if out_dir is not None else tlog.with_name(default)
     contents = read_tlog(tlog)
+    systems = sorted({record.msg.get_srcSystem() for record in contents.records})
+    if not systems:  # nothing is written for a file that is not a tlog (or holds no readable record)
+        raise TlogError(f"{tlog}: no MAVLink records ({contents.bad_records} unreadable): is it a tlog?")
+    if system_id not in systems:
+        raise TlogError(f"{tlog}: no messages from system {system_id} (it holds system {', '.join(map(str, systems))})")
     series = extract_series(contents, system_id)
     cfg = load_config()
     zoom_range = (cfg.camera.zoom_min, cfg.camera.zoom_max)

@@ -126,5 +126,14 @@ def _resync(data: bytes, offset: int, last_stamp: int | None) -> int:
     return len(data)
 
 
+class TlogError(ValueError):
+    """A tlog that cannot be read or holds nothing to read; the message says which and why."""
+
+
 def read_tlog(path: str | Path) -> TlogContents:
-    return parse_tlog(Path(path).read_bytes())
+    """Every record of the tlog at `path`; TlogError when the file cannot be read."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise TlogError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    return parse_tlog(data)

@@ -235,6 +235,25 @@ def test_truncated_and_corrupt_tlogs_are_read_up_to_the_damage(tmp_path):
     assert result.returncode == 0 and "truncated" in result.stderr
 
 
+def test_replay_and_summary_refuse_what_is_not_a_tlog_clearly_and_write_nothing(tmp_path, capsys):
+    text = tmp_path / "notes.txt"
+    text.write_text("not a tlog\n" * 50)
+    tlog = tmp_path / "run.tlog"
+    record_link(5, path=tlog)
+    missing = str(tmp_path / "missing.tlog")
+    cases = [
+        (["replay", missing], "cannot read"),
+        (["summary", missing], "cannot read"),
+        (["summary", str(text)], "no MAVLink records"),
+        (["replay", str(text), "--speed", "0"], "no MAVLink records"),
+        (["summary", str(tlog), "--system", "7"], "no messages from system 7 (it holds system 1)"),
+    ]
+    for argv, reason in cases:
+        assert gs_main(argv) == 1, argv
+        assert reason in capsys.readouterr().err, argv
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "run.tlog"]  # no summary folder for either
+
+
 @pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
 def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
     port, path = free_udp_port(), tmp_path / "rec.tlog"
