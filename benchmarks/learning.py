@@ -183,12 +183,12 @@ def bench_inference(steps: int) -> list[Row]:
     import torch
 
     from policy_export.export import OnnxActor
-    from policy_export.ppo import load_model
+    from policy_export.ppo import load_model, read_checkpoint
 
     torch.set_num_threads(1)
     model, _, _ = load_model(CHECKPOINT)
     if BEST_ACTOR.exists():  # the iterate that was exported (policy_export.train.BestPolicy)
-        model.load_state_dict(torch.load(BEST_ACTOR, weights_only=False)["model"])
+        model.load_state_dict(read_checkpoint(BEST_ACTOR, ("model",))["model"])
     actor = OnnxActor(model).eval()  # the module that was exported: same inputs, same outputs
     obs, prev, h = (torch.from_numpy(feeds[k]) for k in (ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION, ONNX_INPUT_HIDDEN))
     h = torch.zeros_like(h)

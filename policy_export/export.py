@@ -39,7 +39,7 @@ from firmware_sim.controllers.onnx_policy import open_session
 from kurl_msgs import layout, provenance
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig, load_config
 from kurl_msgs.paths import CHECKPOINTS_DIR, DEFAULT_POLICIES
-from policy_export.ppo import ActorCritic, load_model, policy_input
+from policy_export.ppo import ActorCritic, CheckpointError, load_model, policy_input
 from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
 
 if TYPE_CHECKING:
@@ -285,7 +285,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
     args = parser.parse_args(argv)
     cfg = load_config(args.config)
-    model, ppo_cfg, train_config = load_model(args.checkpoint)
+    try:
+        model, ppo_cfg, train_config = load_model(args.checkpoint)
+    except CheckpointError as exc:
+        print(f"export: {exc}", file=sys.stderr)
+        return 2
     train_config = {"ppo": json.loads(ppo_cfg.to_json()), **train_config}
     report = export_policy(model, args.out, cfg, train_config, check=not args.no_check)
     print(f"wrote {args.out} ({Path(args.out).stat().st_size} bytes)")

@@ -47,6 +47,7 @@ import csv
 import dataclasses
 import json
 import math
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -622,7 +623,7 @@ class PPO:
 
     def load(self, path: str | Path) -> None:
         """Resume from `save`. The environments start fresh episodes (seeded by the iteration count)."""
-        state = torch.load(path, weights_only=False)
+        state = read_checkpoint(path, ("ppo_config", "model", "opt_actor", "opt_critic", "iteration"))
         saved = PPOConfig(**state["ppo_config"])
         for name in ("hidden", "layers", "num_envs"):
             if getattr(saved, name) != getattr(self.cfg, name):
@@ -638,12 +639,37 @@ class PPO:
         self._started = False
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (missing, unreadable, not a KURL checkpoint, other networks); says why."""
+
+
+def read_checkpoint(path: str | Path, keys: tuple[str, ...] = ("ppo_config", "model")) -> dict[str, Any]:
+    """What a checkpoint file (PPO.save, or a selected iterate's best.pt) holds, with `keys` checked present. Tensors
+    and plain values only (weights_only): a file cannot run code when it is read."""
+    try:
+        state = torch.load(path, weights_only=True)
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint not found: {path}") from exc
+    except pickle.UnpicklingError as exc:  # torch's advice in this message (weights_only=False) is not for a foreign file
+        raise CheckpointError(f"cannot read checkpoint {path}: not a PyTorch file of tensors and plain values") from exc
+    except Exception as exc:  # torch raises its own and zipfile's errors for damaged files
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"cannot read checkpoint {path}: {reason}") from exc
+    missing = [key for key in keys if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise CheckpointError(f"{path} is not a KURL checkpoint: no {', '.join(missing)}")
+    return state
+
+
 def load_model(path: str | Path) -> tuple[ActorCritic, PPOConfig, dict[str, Any]]:
-    """The trained networks of a checkpoint, with its PPO and training configuration."""
-    state = torch.load(path, weights_only=False)
-    cfg = PPOConfig(**state["ppo_config"])
-    model = ActorCritic(LAYOUTS[cfg.layout], cfg.hidden, cfg.layers)
-    model.load_state_dict(state["model"])
+    """The trained networks of a checkpoint, with its PPO and training configuration; CheckpointError if unusable."""
+    state = read_checkpoint(path)
+    try:
+        cfg = PPOConfig(**state["ppo_config"])
+        model = ActorCritic(LAYOUTS[cfg.layout], cfg.hidden, cfg.layers)
+        model.load_state_dict(state["model"])
+    except (TypeError, KeyError, RuntimeError) as exc:  # another build's configuration, layout or networks
+        raise CheckpointError(f"checkpoint {path} does not fit this build: {exc}") from exc
     model.eval()
     return model, cfg, state.get("train_config", {})
 

@@ -23,7 +23,7 @@ import torch
 
 from kurl_msgs.config import PAPER_SIGNAL_LOSS, KurlConfig
 from kurl_msgs.layout import PAPER, PolicyLayout
-from policy_export.ppo import PPO
+from policy_export.ppo import PPO, read_checkpoint
 from policy_export.rollout import GreedyPolicy, InfoRecorder, PolicyStep, fly
 from policy_export.world_model import WorldModel, evaluation_scenario
 from sim_bridge import metrics
@@ -147,7 +147,7 @@ class BestPolicy:
         self.every, self.start_iteration, self.episodes, self.seed = every, start_iteration, episodes, seed
         self.score, self.iteration = math.inf, None
         if path.exists():
-            saved = torch.load(path, weights_only=False)
+            saved = read_checkpoint(path, ("model", "score", "iteration"))
             self.score, self.iteration = saved["score"], saved["iteration"]
 
     def __call__(self, stats: Any) -> None:
@@ -173,4 +173,4 @@ class BestPolicy:
     def load_best(self) -> None:
         """Put the best actor (and its critic) into the PPO's model."""
         if self.path.exists():
-            self.ppo.model.load_state_dict(torch.load(self.path, weights_only=False)["model"])
+            self.ppo.model.load_state_dict(read_checkpoint(self.path, ("model",))["model"])

@@ -14,6 +14,7 @@ from kurl_msgs.config import load_config
 from policy_export.ppo import (
     PPO,
     ActorCritic,
+    CheckpointError,
     PPOConfig,
     chunk_index,
     gae,
@@ -165,6 +166,29 @@ def test_resume_refuses_another_network_shape(tmp_path):
     other = make_ppo(dataclasses.replace(TINY, hidden=8))
     with pytest.raises(ValueError, match="hidden"):
         other.load(tmp_path / "checkpoint.pt")
+
+
+def test_an_unusable_checkpoint_is_refused_with_the_reason(tmp_path):
+    ppo = make_ppo(out_dir=tmp_path)
+    ppo.train(progress=False)
+    good = (tmp_path / "checkpoint.pt").read_bytes()
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    (tmp_path / "cut.pt").write_bytes(good[: len(good) // 2])
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    state["ppo_config"]["layout"] = "kurl-from-the-future-v9"
+    torch.save(state, tmp_path / "future.pt")
+    cases = {"missing.pt": "checkpoint not found", "text.pt": "not a PyTorch file", "cut.pt": "cannot read checkpoint",
+             "foreign.pt": "not a KURL checkpoint: no ppo_config, model", "future.pt": "does not fit this build"}
+    for name, reason in cases.items():
+        with pytest.raises(CheckpointError, match=reason):
+            load_model(tmp_path / name)
+    with pytest.raises(CheckpointError, match="not a PyTorch file"):
+        make_ppo().load(tmp_path / "text.pt")
+    from policy_export.export import main as export_main
+
+    assert export_main(["--checkpoint", str(tmp_path / "cut.pt"), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert not (tmp_path / "x.onnx").exists()
 
 
 def test_time_limit_is_bootstrapped_with_the_value_of_the_final_observation():
