@@ -11,9 +11,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ground_station import commands
-from ground_station.link import DEFAULT_LISTEN, GroundLink
+from ground_station.link import DEFAULT_LISTEN, GroundLink, parse_udp_url
 from ground_station.telemetry import LINK_TIMEOUT_S, FleetState, TelemetryState
 from ground_station.tlog import TlogError, TlogWriter, read_tlog
+from kurl_msgs import cli
 from kurl_msgs.mavlink import SIGNING_KEY_ENV, VEHICLE_SYSTEM_ID, signing_key_from
 
 DEFAULT_RECORD_DIR = Path("runs/gs")
@@ -193,21 +194,30 @@ def cmd_command(args: argparse.Namespace) -> int:
     return EXIT_TIMEOUT if outcome.reply is None else EXIT_REFUSED
 
 
+def udp_url(text: str) -> str:
+    """An argument that must be udpin:HOST:PORT or udpout:HOST:PORT (ground_station.link.parse_udp_url)."""
+    try:
+        parse_udp_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kurl-gs", description="KURL ground station (MAVLink 2)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     listen = argparse.ArgumentParser(add_help=False)
     listen.add_argument(
-        "--listen", default=DEFAULT_LISTEN, help=f"where the vehicle sends to (default {DEFAULT_LISTEN})"
+        "--listen", type=udp_url, default=DEFAULT_LISTEN, help=f"where the vehicle sends to (default {DEFAULT_LISTEN})"
     )
     listen.add_argument(
-        "--out", "--forward", dest="out", action="append", default=[], metavar="udpout:HOST:PORT",
+        "--out", "--forward", dest="out", type=udp_url, action="append", default=[], metavar="udpout:HOST:PORT",
         help="relay telemetry to another ground station and route its commands to the vehicle (repeatable)",
     )  # fmt: skip
     timeout = argparse.ArgumentParser(add_help=False)
     timeout.add_argument(
-        "--link-timeout", type=float, default=LINK_TIMEOUT_S, help="seconds without heartbeat = link lost"
+        "--link-timeout", type=cli.seconds, default=LINK_TIMEOUT_S, help="seconds without heartbeat = link lost"
     )
 
     p = sub.add_parser("monitor", parents=[listen, timeout], help="live dashboard (records while it runs)")
@@ -228,18 +238,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("summary", help="metrics table and PNG plots of a .tlog")
     p.add_argument("file")
     p.add_argument("--out", help="output folder (default <tlog>_summary next to the tlog)")
-    p.add_argument("--system", type=int, default=VEHICLE_SYSTEM_ID, help="the vehicle of a fleet's tlog (default 1)")
+    p.add_argument("--system", type=cli.system_id, default=VEHICLE_SYSTEM_ID,
+                   help="the vehicle of a fleet's tlog (default 1)")
     p.set_defaults(run=cmd_summary)
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
-        "--target", default=DEFAULT_LISTEN, help="udpin:HOST:PORT (listen for the vehicle) or udpout:HOST:PORT"
+        "--target", type=udp_url, default=DEFAULT_LISTEN,
+        help="udpin:HOST:PORT (listen for the vehicle) or udpout:HOST:PORT",
     )
-    common.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the acknowledgement")
+    common.add_argument("--timeout", type=cli.seconds, default=3.0, help="seconds to wait for the acknowledgement")
     common.add_argument(
         "--signing-key", metavar="HEX", help=f"32-byte MAVLink 2 signing key (default ${SIGNING_KEY_ENV})"
     )
-    common.add_argument("--system", type=int, default=VEHICLE_SYSTEM_ID, help="target system id")
+    common.add_argument("--system", type=cli.system_id, default=VEHICLE_SYSTEM_ID, help="target system id")
     p = sub.add_parser("cmd", help="send a command to the camera and wait for its ACK")
     actions = p.add_subparsers(dest="action", required=True)
     a = actions.add_parser("track", parents=[common], help="start tracking at an image point (default centre)")

@@ -254,6 +254,20 @@ def test_replay_and_summary_refuse_what_is_not_a_tlog_clearly_and_write_nothing(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "run.tlog"]  # no summary folder for either
 
 
+@pytest.mark.parametrize("argv, reason", [
+    (["monitor", "--listen", "garbage"], "--listen: expected udpin:HOST:PORT or udpout:HOST:PORT"),
+    (["record", "x.tlog", "--forward", "udpout:host"], "--out/--forward: expected udpin:HOST:PORT"),
+    (["monitor", "--link-timeout", "-1"], "--link-timeout: must be a finite number of seconds > 0"),
+    (["cmd", "zoom", "50", "--timeout", "nan"], "--timeout: must be a finite number of seconds > 0"),
+    (["cmd", "zoom", "50", "--target", "udp:1"], "--target: expected udpin:HOST:PORT"),
+    (["summary", "x.tlog", "--system", "0"], "--system: must be in 1..254"),
+])  # fmt: skip
+def test_the_command_line_refuses_bad_addresses_and_numbers_before_it_opens_anything(argv, reason, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        gs_main(argv)
+    assert exit_info.value.code == 2 and reason in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
 def test_recorder_loses_nothing_it_received_when_stopped(tmp_path, stop_signal):
     port, path = free_udp_port(), tmp_path / "rec.tlog"
