@@ -22,6 +22,7 @@ from datetime import datetime
 from pathlib import Path
 
 from kurl_msgs import cli
+from kurl_msgs.config import ConfigError, load_config
 from kurl_msgs.paths import CONTROLLER_NAMES, DEFAULT_CONTROLLER, DEFAULT_POLICIES, RUNS_DIR
 from sim_bridge.child_processes import Child, ChildProcesses
 from sim_bridge.cli import add_scenario_args
@@ -160,8 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     controller = args.controller or default_controller()
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     try:
+        load_config(args.config)  # every child reads it: a bad file is said once, before anything starts
         vehicles = _vehicles(args, out)
-    except ValueError as exc:
+    except (ConfigError, ValueError) as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return 2
     for v in vehicles:

@@ -53,6 +53,17 @@ def test_a_paced_run_ends_its_episodes_without_tripping_the_watchdog(tmp_path):
     assert "failsafe" not in hil.stderr and "60 commands, 0 rejected, 0 watchdog trips" in hil.stderr
 
 
+def test_hil_refuses_a_bad_configuration_before_it_starts_anything(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[camera]\nzoom_max = "big"\n')
+    for config, reason in ((bad, "[camera] zoom_max: expected a finite number, got 'big'"),
+                           (tmp_path / "missing.toml", "configuration file not found")):  # fmt: skip
+        hil = subprocess.run([sys.executable, "-m", "sim_bridge.hil", "--config", str(config), "--out",
+                              str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert hil.returncode == 2 and reason in hil.stderr and "firmware" not in hil.stderr, hil.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_hil_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path):
     # a non-interactive shell starts background jobs with SIGINT ignored, and Python then never raises
     # KeyboardInterrupt: hil must still stop on Ctrl-C / kill -INT, its children with it
