@@ -239,6 +239,22 @@ def test_bad_pool_arguments_are_refused_before_anything_runs(argv, message, caps
     assert message in capsys.readouterr().err
 
 
+def test_damaged_model_files_are_refused_before_anything_runs(tmp_path, capsys):
+    from policy_export.evaluation.__main__ import main
+
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "srm.npz").write_bytes(b"PK\x03\x04" + bytes(200))  # a zip's start, and nothing after it
+    (models / "kurl_plus.onnx").write_bytes(b"not a model")
+    cache = tmp_path / "cache"
+    argv = ["--quick", "--models-dir", str(models), "--cache", str(cache), "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"eval: {models / 'srm.npz'}: cannot be loaded (" in err
+    assert f"eval: kurl_plus: cannot load policy {models / 'kurl_plus.onnx'}" in err
+    assert not cache.exists() and not (tmp_path / "out").exists()
+
+
 def test_simulator_vec_env_resets_finished_episodes_in_the_same_step(tmp_path, cfg):
     short = cfg.with_overrides(time={"episode_steps": 3})
     env = SimulatorVecEnv(2, short, work_dir=tmp_path, seed=0)

@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from kurl_msgs.config import ConfigError, load_config
 from kurl_msgs.paths import MODELS_DIR, REPORTS_DIR, RUNS_DIR
 from policy_export.evaluation.model_files import ModelFiles
 from policy_export.evaluation.protocols import BACKENDS, METHODS, POLICY_METHODS, make_plan
@@ -125,11 +126,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget,
                      limit=not args.no_limit, seeds=not args.no_seeds, ablations=not args.no_ablations)
+    models = ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection, args.models_dir)
+    try:
+        problems = models.problems(load_config(args.config))
+    except ConfigError as exc:
+        problems = [str(exc)]
+    if problems:
+        print("\n".join(f"eval: {problem}" for problem in problems), file=sys.stderr)
+        return 2
     pool = pool_from_arguments(args)
     try:
         run_evaluation(
             plan,
-            ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection, args.models_dir),
+            models,
             cache=args.cache or RUNS_DIR / ("eval-cache-quick" if args.quick else "eval-cache"),
             out=args.out or (RUNS_DIR / "eval-quick" if args.quick else REPORTS_DIR),
             config_path=args.config,

@@ -14,6 +14,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from kurl_msgs.config import KurlConfig
 from kurl_msgs.paths import DEFAULT_POLICIES, MODELS_DIR
 from policy_export.evaluation.protocols import SEEDED_METHODS, ablation_method, seed_method
 
@@ -50,6 +51,29 @@ class ModelFiles:
         selection = folder / "seeds" / "selection.json"
         return cls(policies, *(path if path.exists() else None for path in found),
                    selection if selection.exists() else None)  # fmt: skip
+
+    def problems(self, cfg: KurlConfig) -> list[str]:
+        """Every file here that its runs could not use, and why: each model loaded as the world model loads it, each
+        policy as the onboard controller does (firmware_sim's ModelError). An evaluation refuses them before it starts
+        a run, instead of failing its tasks minutes in."""
+        from firmware_sim.controllers.onnx_policy import ModelError, OnnxPolicyController
+        from policy_export.correction import CorrectionNumpy
+        from policy_export.detection import DetectionNumpy
+        from policy_export.srm import SrmNumpy
+
+        found = []
+        for path, model in ((self.srm, SrmNumpy), (self.correction, CorrectionNumpy), (self.detection, DetectionNumpy)):
+            if path is not None:
+                try:
+                    model.load(path)
+                except Exception as exc:  # numpy and zipfile raise their own types for damaged files
+                    found.append(f"{path}: cannot be loaded ({type(exc).__name__}: {exc})")
+        for name, path in self.policies.items():
+            try:
+                OnnxPolicyController(cfg, path)
+            except ModelError as exc:
+                found.append(f"{name}: {exc}")
+        return found
 
     def snapshot(self, folder: Path) -> ModelFiles:
         """Copies of every file under `folder`, named by content, for the runs to read.
