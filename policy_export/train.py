@@ -51,6 +51,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -296,9 +297,9 @@ class Chain:
 
         path = self.out / "srm.npz"
         start = time.perf_counter()
-        if self.resume and path.exists():
-            self._stage("srm", start, f"reused {path}")
-            return SrmNumpy.load(path)
+        reused = self._reused("srm", path, SrmNumpy.load, start)
+        if reused is not None:
+            return reused
         data = build_dataset("srm", self.preset.srm_samples, self.data_seed, self.preset.dataset_workers)
         self._stage("srm dataset", start, f"{len(data['labels'])} recognizer-labelled frames, mean p̄ "
                     f"{float(np.mean(data['labels'])):.3f}")
@@ -321,9 +322,9 @@ class Chain:
 
         path = self.out / "correction.npz"
         start = time.perf_counter()
-        if self.resume and path.exists():
-            self._stage("correction", start, f"reused {path}")
-            return CorrectionNumpy.load(path)
+        reused = self._reused("correction", path, CorrectionNumpy.load, start)
+        if reused is not None:
+            return reused
         samples = collect_gimbal_samples(self.preset.correction_samples, self.cfg, np.random.default_rng(self.data_seed + 1))
         model, metrics = train_correction(samples, CorrectionTrainConfig(epochs=self.preset.correction_epochs),
                                           seed=self.data_seed, config=self.cfg)
@@ -345,9 +346,9 @@ class Chain:
 
         path = self.out / "detection.npz"
         start = time.perf_counter()
-        if self.resume and path.exists():
-            self._stage("detection", start, f"reused {path}")
-            return DetectionNumpy.load(path)
+        reused = self._reused("detection", path, DetectionNumpy.load, start)
+        if reused is not None:
+            return reused
         p = self.preset
         data = build_dataset("detection", p.detection_samples, self.data_seed, p.dataset_workers, DETECTION_SEED_OFFSET)
         self._stage("detection dataset", start, f"{len(data['label'])} frames labelled by the camera's tracker, its "
@@ -380,6 +381,19 @@ class Chain:
                     "rate, world model/tracker: {}; in closed loop (the Kalman-PID in the simulator): {}".format(
                         scores["chosen"]["log_loss"], scores["zoom alone"]["log_loss"], scores["constant"]["log_loss"],
                         rate_note, loop_note))
+        return model
+
+    def _reused(self, stage: str, path: Path, load: Callable[[Path], Any], start: float) -> Any:
+        """Resuming, the finished artefact at `path`, loaded; None to build it: not resuming, not there, or damaged (a
+        run killed while writing it, a bad copy), which is said and rebuilt rather than failing the chain."""
+        if not (self.resume and path.exists()):
+            return None
+        try:
+            model = load(path)
+        except Exception as exc:  # numpy and zipfile raise their own types for damaged files
+            print(f"[{stage}] {path} cannot be loaded ({type(exc).__name__}: {exc}): building it again", file=sys.stderr, flush=True)
+            return None
+        self._stage(stage, start, f"reused {path}")
         return model
 
     # -- the policies ---------------------------------------------------------------------------------------------

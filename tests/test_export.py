@@ -132,7 +132,7 @@ def test_export_cli_from_a_checkpoint(tmp_path, capsys):
     np.testing.assert_equal(len(meta["weights_sha256"]), 64)
 
 
-def test_tiny_training_chain_end_to_end(tmp_path):
+def test_tiny_training_chain_end_to_end(tmp_path, capsys):
     from firmware_sim.controllers.onnx_policy import OnnxPolicyController
     from policy_export.train import PRESETS, Chain
 
@@ -172,11 +172,15 @@ def test_tiny_training_chain_end_to_end(tmp_path):
     assert again["weights_sha256"] == kurl["weights_sha256"]
 
     # --resume reuses the finished stages and the finished PPO runs: nothing is trained again
+    # (a damaged artefact, here a correction model cut short, is said and built again: the same bytes, same seed)
     log = (tmp_path / "checkpoints/kurl/train_log.csv").read_text()
-    srm_bytes = (tmp_path / "srm.npz").read_bytes()
+    srm_bytes, correction_bytes = (tmp_path / "srm.npz").read_bytes(), (tmp_path / "correction.npz").read_bytes()
+    (tmp_path / "correction.npz").write_bytes(correction_bytes[:100])
     Chain(PRESETS["tiny"], tmp_path, seed=0, resume=True, progress=False).run()
     assert (tmp_path / "checkpoints/kurl/train_log.csv").read_text() == log
     assert (tmp_path / "srm.npz").read_bytes() == srm_bytes
+    assert (tmp_path / "correction.npz").read_bytes() == correction_bytes
+    assert f"[correction] {tmp_path / 'correction.npz'} cannot be loaded" in capsys.readouterr().err
 
 
 def test_selection_score_weighs_recognition_against_lost_frames():
