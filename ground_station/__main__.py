@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NoReturn
 
 from ground_station import commands
 from ground_station.link import DEFAULT_LISTEN, GroundLink, parse_udp_url
@@ -203,8 +204,16 @@ def udp_url(text: str) -> str:
     return text
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits EXIT_USAGE on bad arguments: its own status, 2, is `cmd`'s timeout."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="kurl-gs", description="KURL ground station (MAVLink 2)")
+    parser = _Parser(prog="kurl-gs", description="KURL ground station (MAVLink 2)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     listen = argparse.ArgumentParser(add_help=False)

@@ -265,7 +265,7 @@ def test_replay_and_summary_refuse_what_is_not_a_tlog_clearly_and_write_nothing(
 def test_the_command_line_refuses_bad_addresses_and_numbers_before_it_opens_anything(argv, reason, capsys):
     with pytest.raises(SystemExit) as exit_info:
         gs_main(argv)
-    assert exit_info.value.code == 2 and reason in capsys.readouterr().err
+    assert exit_info.value.code == 64 and reason in capsys.readouterr().err  # 2 is `cmd`'s timeout
 
 
 @pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
