@@ -391,7 +391,8 @@ class Chain:
         try:
             model = load(path)
         except Exception as exc:  # numpy and zipfile raise their own types for damaged files
-            print(f"[{stage}] {path} cannot be loaded ({type(exc).__name__}: {exc}): building it again", file=sys.stderr, flush=True)
+            print(f"[{stage}] {path} cannot be loaded ({type(exc).__name__}: {exc}): building it again",
+                  file=sys.stderr, flush=True)  # fmt: skip
             return None
         self._stage(stage, start, f"reused {path}")
         return model
