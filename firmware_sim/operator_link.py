@@ -7,6 +7,7 @@ import math
 import time
 
 from firmware_sim.controllers import ModelError, make_controller
+from firmware_sim.controllers.base import Controller
 from firmware_sim.onboard import OnboardController
 from firmware_sim.settings import resolve_controller
 from kurl_msgs.config import KurlConfig
@@ -14,6 +15,11 @@ from kurl_msgs.wire import GimbalMode, TrackingState
 
 TRACKING_NAMES = {TrackingState.IDLE: "idle", TrackingState.TRACKING: "tracking",
                   TrackingState.COASTING: "coasting", TrackingState.FAILSAFE: "failsafe"}  # fmt: skip
+
+
+def controller_announcement(controller: Controller) -> str:
+    """What the operator is told flies: "controller kalman", "controller onnx: <layout> (<file>)"."""
+    return f"controller {controller.name}" + (f": {controller.description}" if controller.description else "")
 
 
 class OperatorLink:
@@ -40,6 +46,7 @@ class OperatorLink:
                                     image_size=(cam.image_width_px, cam.image_height_px),
                                     gimbal_limits=GimbalLimits.from_config(cfg.gimbal),
                                     controllers=("pid", "kalman", "onnx") if policy else ("pid", "kalman"))  # fmt: skip
+        onboard.events.append(("info", controller_announcement(onboard.controller)))  # the first STATUSTEXT it sends
         return cls(onboard, component, policy)
 
     def step(self) -> None:
@@ -85,7 +92,7 @@ class OperatorLink:
             self.onboard.set_controller(make_controller(kind, cfg, model))
         except (ModelError, ValueError) as exc:
             return f"controller {name} refused: {exc}"
-        return f"controller {name}"
+        return controller_announcement(self.onboard.controller)
 
     def close(self) -> None:
         self.component.close()

@@ -112,7 +112,10 @@ def test_connection_sequence_of_qgroundcontrol_and_mission_planner(live):
     assert echo is not None and echo.param_value == 30.0  # out of its limits: refused, the held value echoed
     # the controller choice, byte-wise as declared: to the Kalman filter and back to the policy the run started with
     int8 = mavlink.MAV_PARAM_TYPE_INT8
-    for index, event in ((1, "controller kalman"), (2, "controller onnx")):
+    # the controller the run started with, announced at start: which policy the onnx controller flies
+    start = station.wait_for(lambda m: m.get_type() == "STATUSTEXT" and char_field(m.text).startswith("controller"))
+    assert start is not None and char_field(start.text) == "controller onnx: kurl-paper-v1 (kurl_policy.onnx)"
+    for index, event in ((1, "controller kalman"), (2, "controller onnx: kurl-paper-v1 (kurl_policy.onnx)")):
         echo = station.set_parameter(CAMERA, "KURL_CTRL", encode_param_value(index, int8), int8)
         assert echo is not None and decode_param_value(echo.param_value, echo.param_type) == index
         text = station.wait_for(lambda m: m.get_type() == "STATUSTEXT" and char_field(m.text).startswith("controller"))

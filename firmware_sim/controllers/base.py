@@ -46,6 +46,7 @@ class Controller(Protocol):
 
     controller_id: ControllerId
     name: str
+    description: str  # what it flies, for the operator: a policy's layout and file ("" for a classical controller)
     fallback_active: bool  # the last step was commanded by a fallback, not by the controller itself
     fallbacks: int  # steps commanded by the fallback, in total
     last_fallback_reason: str  # why the fallback last took over ("" if it never did)
@@ -72,6 +73,7 @@ class Controller(Protocol):
 class WithoutFallback:
     """The fallback state of a controller that commands every step itself."""
 
+    description = ""
     fallback_active = False
     fallbacks = 0
     last_fallback_reason = ""

@@ -250,6 +250,11 @@ class OnnxPolicyController:
         self._state_row = 0  # the row that holds the recurrent state
 
     @property
+    def description(self) -> str:
+        """The policy it flies: its layout (the model's metadata) and file."""
+        return f"{self.layout.name} ({self.model_path.name})"
+
+    @property
     def session_description(self) -> str:
         return f"{describe_session(self._session)}, inputs and outputs in preallocated buffers (IOBinding)"
 
