@@ -260,7 +260,7 @@ def print_summary(s: dict) -> None:
         ("pointing error median (deg)", f("pointing_error_deg_median", ".3f")),
         ("lost frames (%)", f("lost_frames_percent")),
         ("Ro (%)", f("ro_percent")),
-        ("inFoV / outFoV", f"{s.get('infov', '-')} / {s.get('outfov', '-')}"),
+        ("inFoV / outFoV", f"{f('infov', 'd')} / {f('outfov', 'd')}"),
         ("never re-acquired (%)", f("never_reacquired_percent", ".1f")),
         ("mean p", f("recognition_p_mean", ".3f")),
         ("mean zoom", f("zoom_mean", ".0f")),
