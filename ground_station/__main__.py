@@ -195,13 +195,7 @@ def cmd_command(args: argparse.Namespace) -> int:
     return EXIT_TIMEOUT if outcome.reply is None else EXIT_REFUSED
 
 
-def udp_url(text: str) -> str:
-    """An argument that must be udpin:HOST:PORT or udpout:HOST:PORT (ground_station.link.parse_udp_url)."""
-    try:
-        parse_udp_url(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
+udp_url = cli.checked_by(parse_udp_url)  # udpin:HOST:PORT or udpout:HOST:PORT
 
 
 class _Parser(argparse.ArgumentParser):

@@ -74,13 +74,21 @@ def probability(text: str) -> float:
     return value
 
 
-def uav_id(text: str) -> str:
-    """An id that makes valid Zenoh key expressions."""
-    try:
-        keys.controller_alive(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
+def checked_by(check: Callable[[str], object]) -> Callable[[str], str]:
+    """An argument type that keeps the text `check` accepts, and makes the ValueError it raises a usage error with
+    its reason."""
+
+    def parse(text: str) -> str:
+        try:
+            check(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return text
+
+    return parse
+
+
+uav_id = checked_by(keys.controller_alive)  # an id that makes valid Zenoh key expressions
 
 
 def system_id(text: str) -> int:
@@ -102,13 +110,7 @@ def add_vehicle_args(group: argparse._ArgumentGroup | argparse.ArgumentParser) -
     group.add_argument("--system-id", type=system_id, default=None, help="this vehicle's MAVLink system id (default 1)")
 
 
-def endpoint(text: str) -> str:
-    """A Zenoh endpoint proto/host:port."""
-    try:
-        endpoint_protocol(text)
-    except SecurityError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
+endpoint = checked_by(endpoint_protocol)  # a Zenoh endpoint proto/host:port (SecurityError is a ValueError)
 
 
 def add_tls_args(parser: argparse.ArgumentParser, title: str, ca_help: str, cert_help: str) -> argparse._ArgumentGroup:
