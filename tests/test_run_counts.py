@@ -40,12 +40,14 @@ def test_hil_summary_and_stop_line_count_fallback_steps_watchdog_trips_and_fault
 
 
 def test_a_paced_run_ends_its_episodes_without_tripping_the_watchdog(tmp_path):
-    # at 10x real time the watchdog is 30 ms: the reset between two episodes and the end of the run are longer, and
-    # used to trip it (a FAILSAFE on the ground station at every run's end); the episode's last state now says so
+    # at 3x real time the watchdog is 100 ms: the reset between two episodes and the end of the run are longer, and
+    # used to trip it (a FAILSAFE on the ground station at every run's end; without the episode-end disarm this run
+    # trips once); the episode's last state now says so. 3x, not faster: a shorter watchdog would read a loaded
+    # machine's scheduling stalls as lost links
     out = tmp_path / "run"
     hil = subprocess.run(
         [sys.executable, "-m", "sim_bridge.hil", "--controller", "kalman", "--steps", "30", "--episodes", "2",
-         "--rtf", "10", "--out", str(out), "--gcs", "none"],
+         "--rtf", "3", "--out", str(out), "--gcs", "none"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert hil.returncode == 0, hil.stderr
