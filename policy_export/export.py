@@ -140,11 +140,6 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
     return proto
 
 
-def session(model_bytes: bytes) -> ort.InferenceSession:
-    """An ONNX Runtime session configured as the onboard controller's (firmware_sim's open_session)."""
-    return open_session(model_bytes)
-
-
 def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:
     """(layers, hidden) of an exported policy's recurrent state."""
     shape = sess.get_inputs()[2].shape
@@ -157,7 +152,7 @@ def evaluate_policy_file(path: Path, cfg: KurlConfig, srm: Any, correction: Any,
     runs it."""
     from policy_export.validation import evaluate
 
-    sess = session(Path(path).read_bytes())
+    sess = open_session(Path(path))
     return evaluate(onnx_step(sess), onnx_hidden_shape(sess), cfg, srm, correction, detection, episodes, seed,
                     policy_layout)
 
@@ -259,7 +254,7 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
     data = proto.SerializeToString()
     report = None
     if check:
-        sess = session(data)
+        sess = open_session(data)
         d_logits, d_hidden = single_step_parity(model, sess)
         episodes = 4
         loop = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction,

@@ -10,6 +10,7 @@ import onnx
 import pytest
 import torch
 
+from firmware_sim.controllers.onnx_policy import open_session
 from kurl_msgs.config import load_config
 from kurl_msgs.layout import (
     ONNX_INPUT_HIDDEN,
@@ -23,7 +24,6 @@ from policy_export.export import (
     closed_loop_parity,
     export_policy,
     main,
-    session,
     single_step_parity,
     to_onnx,
     weights_sha256,
@@ -88,7 +88,7 @@ def test_weights_hash_changes_with_the_weights():
 
 def test_single_step_parity_and_dynamic_batch(exported):
     model, path, _ = exported
-    sess = session(path.read_bytes())
+    sess = open_session(path)
     for batch in (1, 3, 64):
         d_logits, d_hidden = single_step_parity(model, sess, batch=batch, seed=batch)
         assert d_logits < 1e-4 and d_hidden < 1e-4
@@ -96,14 +96,14 @@ def test_single_step_parity_and_dynamic_batch(exported):
 
 def test_closed_loop_400_steps_choose_identical_actions(exported):
     model, path, _ = exported
-    sess = session(path.read_bytes())
+    sess = open_session(path)
     assert closed_loop_parity(model, sess, CFG, episodes=3, steps=400, seed=3).mismatches == 0
 
 
 def test_closed_loop_parity_detects_a_different_policy(exported):
     _, path, _ = exported
     other = trained_looking_model(seed=5)
-    assert closed_loop_parity(other, session(path.read_bytes()), CFG, episodes=2, steps=50).mismatches > 0
+    assert closed_loop_parity(other, open_session(path), CFG, episodes=2, steps=50).mismatches > 0
 
 
 def test_the_onboard_controller_accepts_the_export(exported):

@@ -22,11 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.controllers.onnx_policy import open_session
 from kurl_msgs.config import load_config
 from kurl_msgs.layout import KALMAN_RESIDUAL
 from policy_export.correction import CorrectionNumpy
 from policy_export.detection import DetectionNumpy
-from policy_export.export import onnx_hidden_shape, session
+from policy_export.export import onnx_hidden_shape
 from policy_export.rollout import GreedyPolicy, PolicyStep, fly, onnx_step
 from policy_export.srm import SrmNumpy
 from policy_export.world_model import Scenario, WorldModel
@@ -76,7 +77,7 @@ def main() -> None:
     srm, correction = SrmNumpy.load(args.models / "srm.npz"), CorrectionNumpy.load(args.models / "correction.npz")
     detection = DetectionNumpy.load(args.models / "detection.npz")
     for path in args.policies:
-        sess = session(path.read_bytes())
+        sess = open_session(path)
         logged: list[np.ndarray] = []
         step = recording(onnx_step(sess), logged)
         for motion, disturbance in SCENARIOS:
