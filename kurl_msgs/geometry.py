@@ -22,6 +22,8 @@ UAV attitude (as JSBSim and MAVLink ATTITUDE give it).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from kurl_msgs.config import CameraConfig
@@ -258,6 +260,66 @@ def wrap_deg(angle_deg: np.ndarray) -> np.ndarray:
 def wrap_180(angle_deg: float) -> float:
     """wrap_deg of one float, as a float (Python's float % has numpy's sign convention, so the two agree exactly)."""
     return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# one camera, one direction, as Python floats: the camera payload's tracker runs these a few times a frame, where the
+# batched forms' array handling costs many times their arithmetic. Each equals its batched form bit for bit
+# (tests/test_geometry.py) for a rotation of camera_to_world: the same products and sums in the same order (einsum's
+# order, which follows its operands' memory layout, where it sums), and numpy's transcendental functions (math's may
+# differ from them in the last bit on another CPU's numpy build).
+# ----------------------------------------------------------------------------------------------------------------
+Vec3 = tuple[float, float, float]
+Rows = tuple[Vec3, Vec3, Vec3]
+
+
+def focal_px_of_one(zoom: float, cam: CameraConfig) -> float:
+    """focal_px of one zoom."""
+    return (cam.image_width_px / 2.0) * zoom / (float(np.tan(math.radians(cam.half_fov_ref_deg))) * cam.zoom_ref)
+
+
+def camera_to_world_of_one(pitch_deg: float, yaw_deg: float, roll_deg: float) -> Rows:
+    """camera_to_world of one gimbal, as rows."""
+    p, y, r = math.radians(pitch_deg), math.radians(yaw_deg), math.radians(roll_deg)
+    cr, sr = float(np.cos(r)), float(np.sin(r))
+    cp, sp = float(np.cos(p)), float(np.sin(p))
+    cy, sy = float(np.cos(y)), float(np.sin(y))
+    # _zyx's elements, its columns permuted as camera_to_world's [1, 2, 0]
+    return ((cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, cy * cp),
+            (sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, sy * cp),
+            (cp * sr, cp * cr, -sp))  # fmt: skip
+
+
+def pixel_ray_of_one(x_px: float, y_px: float, focal: float, cam_to_world: Rows) -> Vec3:
+    """pixel_ray of one pixel offset, `focal` = focal_px(zoom)."""
+    u, v = x_px / focal, y_px / focal
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cam_to_world
+    x, y, z = a0 * u + a1 * v + a2, b0 * u + b1 * v + b2, c0 * u + c1 * v + c2  # the ray's z is 1
+    norm = math.sqrt(x * x + y * y + z * z)
+    return x / norm, y / norm, z / norm
+
+
+def look_angles_of_one(dx: float, dy: float, dz: float) -> tuple[float, float]:
+    """look_angles of one direction: (pitch_deg, yaw_deg)."""
+    horizontal = float(np.hypot(dx, dy))
+    return math.degrees(float(np.arctan2(-dz, horizontal))), math.degrees(float(np.arctan2(dy, dx)))
+
+
+def look_direction_of_one(pitch_deg: float, yaw_deg: float) -> Vec3:
+    """look_direction of one line of sight."""
+    p, y = math.radians(pitch_deg), math.radians(yaw_deg)
+    cp = float(np.cos(p))
+    return cp * float(np.cos(y)), cp * float(np.sin(y)), -float(np.sin(p))
+
+
+def direction_pixel_of_one(direction: Vec3, focal: float, cam_to_world: Rows) -> tuple[tuple[float, float], bool]:
+    """direction_pixel of one direction, `focal` = focal_px(zoom): ((x_px, y_px), in front)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cam_to_world
+    d0, d1, d2 = direction
+    # on camera_to_world's matrices, einsum("nji,nj->ni") sums the three products as (first + last) + middle
+    x, y, depth = (a0 * d0 + c0 * d2) + b0 * d1, (a1 * d0 + c1 * d2) + b1 * d1, (a2 * d0 + c2 * d2) + b2 * d1
+    safe = max(depth, MIN_DEPTH_M)
+    return (focal * x / safe, focal * y / safe), depth > MIN_DEPTH_M
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -95,9 +95,10 @@ class TrackReport:
 
 @dataclass
 class _Track:
-    angles_deg: np.ndarray  # line of sight (pitch, yaw) at the last update
-    rate_deg: np.ndarray  # per frame
-    sigma_deg: np.ndarray  # prediction error σ (pitch, yaw), learnt from the innovations
+    # (pitch, yaw) pairs of Python floats: a frame's filter arithmetic is a few dozen operations on them
+    angles_deg: tuple[float, float]  # line of sight at the last update
+    rate_deg: tuple[float, float]  # per frame
+    sigma_deg: tuple[float, float]  # prediction error σ, learnt from the innovations
     length_px: float | None  # target's length (√area·√2.5, the vehicle's aspect) at `zoom`; None until measured
     area_px: float | None
     extent_px: tuple[float, float] | None  # the blob's box (width, height) at `zoom`
@@ -143,7 +144,7 @@ class CameraTracker:
         self._proposal: tuple[FrameGrabber | None, np.ndarray | PixelRegion] | None = None
         self.state = TrackerState.IDLE
         self._rotation_key: tuple[float, float, float] | None = None
-        self._rotation_value = np.eye(3)[None]
+        self._rotation_value: geo.Rows = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
         self._focal_key: float | None = None
         self._focal_value = 0.0
 
@@ -151,9 +152,9 @@ class CameraTracker:
     def designate(self, gimbal: np.ndarray, centre_px: tuple[float, float] = (0.0, 0.0)) -> None:
         """Start a track at a pixel the operator points at (the image centre by default), size unknown."""
         g = np.asarray(gimbal, dtype=np.float64)
-        angles = self._angles(np.asarray(centre_px, dtype=np.float64), g)
-        sigma = self.cfg.designation_half_px / self.cfg.gate_sigma / self._focal(g[3])
-        self._track = _Track(angles, np.zeros(2), np.full(2, math.degrees(sigma)), None, None, None, float(g[3]))
+        angles = self._angles(centre_px, g)
+        sigma = math.degrees(self.cfg.designation_half_px / self.cfg.gate_sigma / self._focal(g[3]))
+        self._track = _Track(angles, (0.0, 0.0), (sigma, sigma), None, None, None, float(g[3]))
         self._proposal = None
         self.state = TrackerState.COASTING
 
@@ -200,34 +201,33 @@ class CameraTracker:
         """Focal length (px) at `zoom`, once per zoom (prediction, gate and update of a frame share it)."""
         zoom = float(zoom)
         if zoom != self._focal_key:
-            self._focal_key, self._focal_value = zoom, float(geo.focal_px(np.array(zoom), self.cam))
+            self._focal_key, self._focal_value = zoom, geo.focal_px_of_one(zoom, self.cam)
         return self._focal_value
 
-    def _rotation(self, gimbal: np.ndarray) -> np.ndarray:
-        """Camera → level frame [1, 3, 3] for the encoders' angles (once per frame: prediction and update share it)."""
+    def _rotation(self, gimbal: np.ndarray) -> geo.Rows:
+        """Camera → level frame for the encoders' angles (once per frame: prediction and update share it)."""
         key = (float(gimbal[0]), float(gimbal[1]), float(gimbal[2]))
         if key != self._rotation_key:
             self._rotation_key = key
-            self._rotation_value = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+            self._rotation_value = geo.camera_to_world_of_one(*key)
         return self._rotation_value
 
-    def _angles(self, offset_px: np.ndarray, gimbal: np.ndarray) -> np.ndarray:
-        rotation = self._rotation(gimbal)
-        ray = geo.pixel_ray(offset_px[None], gimbal[None, 3], rotation, self.cam)
-        pitch, yaw = geo.look_angles(ray)
-        return np.array([pitch[0], yaw[0]])
+    # the geometry of one line of sight in Python floats (kurl_msgs.geometry's *_of_one, bit for bit the batched forms)
+    def _angles(self, offset_px: tuple[float, float], gimbal: np.ndarray) -> tuple[float, float]:
+        ray = geo.pixel_ray_of_one(float(offset_px[0]), float(offset_px[1]), self._focal(gimbal[3]),
+                                   self._rotation(gimbal))
+        return geo.look_angles_of_one(*ray)
 
-    def _pixel(self, angles: np.ndarray, gimbal: np.ndarray) -> np.ndarray | None:
-        rotation = self._rotation(gimbal)
-        offset, front = geo.direction_pixel(geo.look_direction(angles[None, 0], angles[None, 1]), gimbal[None, 3],
-                                            rotation, self.cam)
-        return offset[0] if front[0] else None
+    def _pixel(self, angles: tuple[float, float], gimbal: np.ndarray) -> np.ndarray | None:
+        direction = geo.look_direction_of_one(*angles)
+        offset, front = geo.direction_pixel_of_one(direction, self._focal(gimbal[3]), self._rotation(gimbal))
+        return np.array(offset) if front else None
 
     def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
         """Where the target should be in this frame, how sure that is, and how large it should look."""
-        angles = track.angles_deg + track.rate_deg * track.frames
+        angles = _predicted_angles(track)
         focal = self._focal(gimbal[3])
-        sigma_deg = math.hypot(float(np.max(track.sigma_deg)), self.cfg.miss_growth_deg * (track.frames - 1))
+        sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
         scale = gimbal[3] / track.zoom  # the image scales with the zoom
         return _Prediction(
@@ -322,18 +322,18 @@ class CameraTracker:
     # -- the filter --------------------------------------------------------------------------------------------
     def _update(self, track: _Track, detection: Detection, polarity: float, gimbal: np.ndarray) -> None:
         c = self.cfg
-        measured = self._angles(np.asarray(detection.centroid_px), gimbal)
-        predicted = track.angles_deg + track.rate_deg * track.frames
-        innovation = measured - predicted
-        innovation[1] = geo.wrap_deg(innovation[1])
+        (mp, my), (pp, py) = self._angles(detection.centroid_px, gimbal), _predicted_angles(track)
+        ip, iy = mp - pp, geo.wrap_180(my - py)  # the innovation
         if track.misses > c.coast_frames:  # re-acquired after a search: the old prediction says little
-            track.angles_deg, track.sigma_deg = measured, np.maximum(track.sigma_deg, np.abs(innovation))
+            track.angles_deg = (mp, my)
+            track.sigma_deg = (max(track.sigma_deg[0], abs(ip)), max(track.sigma_deg[1], abs(iy)))
         else:
-            track.angles_deg = predicted + c.alpha * innovation
-            track.rate_deg = track.rate_deg + c.beta * innovation / track.frames
-            track.sigma_deg = np.sqrt((1 - c.innovation_memory) * track.sigma_deg**2
-                                      + c.innovation_memory * innovation**2)
-        track.angles_deg[1] = geo.wrap_deg(track.angles_deg[1])
+            track.angles_deg = (pp + c.alpha * ip, py + c.alpha * iy)
+            track.rate_deg = (track.rate_deg[0] + c.beta * ip / track.frames, track.rate_deg[1] + c.beta * iy / track.frames)
+            keep, m = 1 - c.innovation_memory, c.innovation_memory
+            sp, sy = track.sigma_deg
+            track.sigma_deg = (math.sqrt(keep * (sp * sp) + m * (ip * ip)), math.sqrt(keep * (sy * sy) + m * (iy * iy)))
+        track.angles_deg = (track.angles_deg[0], geo.wrap_180(track.angles_deg[1]))
         track.polarity = polarity
         track.area_px = detection.area_px
         track.length_px = math.sqrt(detection.area_px * 2.5)
@@ -341,6 +341,12 @@ class CameraTracker:
         track.zoom = float(gimbal[3])
         track.misses = 0
         track.frames = 0
+
+
+def _predicted_angles(track: _Track) -> tuple[float, float]:
+    """The α-β filter's line of sight `track.frames` frames after its last update."""
+    (pitch, yaw), (rate_pitch, rate_yaw) = track.angles_deg, track.rate_deg
+    return pitch + rate_pitch * track.frames, yaw + rate_yaw * track.frames
 
 
 def _odd(n: float) -> int:

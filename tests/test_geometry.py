@@ -250,3 +250,46 @@ def test_one_target_form_is_target_in_image_bit_for_bit():
         assert offset.tobytes() == ref_offset[0].tobytes()
         assert np.float64(area).tobytes() == np.float64(ref_area[0]).tobytes()
         assert visible is bool(ref_visible[0])
+
+
+def test_one_line_of_sight_forms_are_the_batched_ones_bit_for_bit():
+    """The camera tracker's *_of_one geometry against the batched functions, on camera_to_world's rotations (the
+    einsum sums in an order that follows its operands' layout): a last-bit difference would change every run."""
+    rng = np.random.default_rng(11)
+    for k in range(3000):
+        gimbal = np.array([rng.uniform(-90.0, 10.0), rng.uniform(-400.0, 400.0), rng.uniform(-5.0, 5.0) * (k % 2),
+                           rng.uniform(CAM.zoom_min, CAM.zoom_max)])
+        focal = geo.focal_px_of_one(float(gimbal[3]), CAM)
+        assert np.float64(focal).tobytes() == geo.focal_px(gimbal[None, 3], CAM)[0].tobytes()
+        rot = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])
+        rows = geo.camera_to_world_of_one(*gimbal[:3].tolist())
+        assert np.array(rows).tobytes() == rot[0].tobytes()
+        offset = rng.uniform(-700.0, 700.0, 2) * (0.01 if k % 3 else 1.0)
+        ray = geo.pixel_ray(offset[None], gimbal[None, 3], rot, CAM)
+        ray_one = geo.pixel_ray_of_one(float(offset[0]), float(offset[1]), focal, rows)
+        assert np.array(ray_one).tobytes() == ray[0].tobytes()
+        pitch, yaw = geo.look_angles(ray)
+        assert np.array(geo.look_angles_of_one(*ray_one)).tobytes() == np.array([pitch[0], yaw[0]]).tobytes()
+        # a line of sight near the ray, or far off it (behind the camera)
+        los = (float(pitch[0]) + rng.normal(0.0, 1.0 if k % 4 else 100.0), float(yaw[0]) + rng.normal(0.0, 1.0))
+        direction = geo.look_direction(np.array([los[0]]), np.array([los[1]]))
+        direction_one = geo.look_direction_of_one(*los)
+        assert np.array(direction_one).tobytes() == direction[0].tobytes()
+        pixel, front = geo.direction_pixel(direction, gimbal[None, 3], rot, CAM)
+        pixel_one, front_one = geo.direction_pixel_of_one(direction_one, focal, rows)
+        assert np.array(pixel_one).tobytes() == pixel[0].tobytes()
+        assert front_one is bool(front[0])
+
+
+def test_one_line_of_sight_forms_by_hand():
+    """Looking north and level at 50x: a pixel 100 px right is atan(100 / f) east of north, and back."""
+    focal = geo.focal_px_of_one(50.0, CAM)
+    assert focal == pytest.approx(_f(50.0))
+    rows = geo.camera_to_world_of_one(0.0, 0.0, 0.0)
+    pitch, yaw = geo.look_angles_of_one(*geo.pixel_ray_of_one(100.0, 0.0, focal, rows))
+    assert pitch == pytest.approx(0.0, abs=1e-12)
+    assert yaw == pytest.approx(math.degrees(math.atan(100.0 / focal)))
+    (x, y), front = geo.direction_pixel_of_one(geo.look_direction_of_one(pitch, yaw), focal, rows)
+    assert front and x == pytest.approx(100.0) and y == pytest.approx(0.0, abs=1e-9)
+    _, front = geo.direction_pixel_of_one(geo.look_direction_of_one(0.0, 180.0), focal, rows)
+    assert not front
