@@ -302,10 +302,14 @@ def _vehicle_axes(heading_rad: float) -> np.ndarray:
 
 def _to_pixels(points: np.ndarray, view: CameraView, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points [K, 3] → absolute pixel coordinates [K, 2] (continuous; pixel i spans [i, i+1)) and in-front."""
-    pc = geo.world_to_camera(points[None], view.camera_pos[None], view.cam_to_world[None])
-    offset, front = geo.project(pc, np.array([view.zoom]), cam)
-    centre = np.array([cam.image_width_px / 2.0, cam.image_height_px / 2.0])
-    return offset[0] + centre, front[0]
+    pc = geo.world_to_camera(points[None], view.camera_pos[None], view.cam_to_world[None])[0]
+    # geo.project's arithmetic for one camera, its focal length a float
+    depth, focal = pc[:, 2], geo.focal_px_of_one(view.zoom, cam)
+    safe = np.maximum(depth, geo.MIN_DEPTH_M)
+    px = np.empty((pc.shape[0], 2))
+    np.add(focal * pc[:, 0] / safe, cam.image_width_px / 2.0, out=px[:, 0])
+    np.add(focal * pc[:, 1] / safe, cam.image_height_px / 2.0, out=px[:, 1])
+    return px, depth > geo.MIN_DEPTH_M
 
 
 @dataclass(frozen=True)
@@ -361,8 +365,9 @@ def vehicle_image_at(view: CameraView, cam: CameraConfig, position: np.ndarray, 
         return None
     normals = model.normals @ axes
     facing = ((view.camera_pos - base - model.face_centres @ axes) * normals).sum(axis=1) > 0
-    light = rc.ambient + (1.0 - rc.ambient) * np.maximum(normals @ sun, 0.0)
-    polys = tuple((px[first:first + 4], float((rc.glass_albedo if glass else rc.vehicle_albedo) * light[face]))
+    light = (rc.ambient + (1.0 - rc.ambient) * np.maximum(normals @ sun, 0.0)).tolist()
+    facing = facing.tolist()
+    polys = tuple((px[first:first + 4], (rc.glass_albedo if glass else rc.vehicle_albedo) * light[face])
                   for face, first, glass in model.polygons if facing[face])
     outline = cv2.convexHull(px[:8].astype(np.float32))[:, 0, :].astype(np.float64)
     shadow = cv2.convexHull(np.concatenate([px[:4], px[n:n + 4]]).astype(np.float32))[:, 0, :].astype(np.float64)
