@@ -425,19 +425,20 @@ def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, pola
         seeds = np.flatnonzero(signed >= threshold)
         if seeds.size == 0:
             continue
-        seeds = seeds[np.argsort(signed.ravel()[seeds])[::-1]]  # strongest first
-        taken = np.zeros((h + 2, w + 2), np.uint8)  # floodFill's mask: every blob found so far
+        strength = signed.ravel()[seeds]
         values = pol * measured
         while seeds.size:
-            y, x = divmod(int(seeds[0]), w)
+            # the strongest seed left (a large target's blob takes thousands of seeds at once: one argmax per blob
+            # costs less than sorting them all; among equal peaks the blob found is the same)
+            strongest = int(strength.argmax())
+            y, x = divmod(int(seeds[strongest]), w)
             peak = float(signed[y, x])
             # the blob: pixels connected to the seed whose matched-filter output is above half the threshold
-            mask = np.zeros_like(taken)
+            mask = np.zeros((h + 2, w + 2), np.uint8)
             flags = 8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | 255 << 8
             _, _, _, (bx, by, bw, bh) = cv2.floodFill(signed, mask, (x, y), 0, peak - 0.5 * threshold, 1e9, flags)
-            taken |= mask
-            sy, sx = np.divmod(seeds, w)
-            seeds = seeds[taken[sy + 1, sx + 1] == 0]  # the seeds not in a blob found so far
+            left = np.ascontiguousarray(mask[1:-1, 1:-1]).ravel()[seeds] == 0  # the seeds not in this blob (nor,
+            seeds, strength = seeds[left], strength[left]  # as they were taken out, in any found before)
             inside = mask[by + 1:by + bh + 1, bx + 1:bx + bw + 1] > 0
             roi = np.where(inside, values[by:by + bh, bx:bx + bw], 0.0)
             # at half its peak contrast, on the lightly smoothed pixels: the blob's area and weighted centroid
