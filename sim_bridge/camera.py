@@ -104,6 +104,8 @@ class Camera:
     def read(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
         """The same pixels as `capture`, not counted as the tracker's reads (a recording of the exposure)."""
         view, cam, rc, vehicles, spread = self._binned(binning)
+        if region.x0 < 0 or region.y0 < 0 or region.x1 > cam.image_width_px or region.y1 > cam.image_height_px:
+            vehicles = None  # the frame's list leaves out what cannot reach the image: this read's region gets its own
         return render_region(view, cam, None, region, rc, vehicles, spread, self._noise_offset)
 
     def frame(self, binning: int = 1) -> np.ndarray:
@@ -116,10 +118,12 @@ class Camera:
         optics = self._optics.get(binning)
         if optics is None:
             view, cam, rc = binned(self._view, self.cam, self.rc, binning)
+            spread = psf(view, cam, rc)
+            drawn = PixelRegion.full(cam).padded(spread.radius)  # a read's region and the blur's border around it
             if binning == 1:  # the target's projection is shared with the scoring
                 target = self.target_image()
-                vehicles = ([target] if target is not None else []) + vehicle_images(view, cam, rc, distractors_only=True)
+                vehicles = ([target] if target is not None else []) + vehicle_images(view, cam, rc, True, drawn)
             else:
-                vehicles = vehicle_images(view, cam, rc)
-            optics = self._optics[binning] = (view, cam, rc, vehicles, psf(view, cam, rc))
+                vehicles = vehicle_images(view, cam, rc, within=drawn)
+            optics = self._optics[binning] = (view, cam, rc, vehicles, spread)
         return optics

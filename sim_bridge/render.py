@@ -343,11 +343,47 @@ def vehicle_image(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAUL
 
 
 def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER,
-                   distractors_only: bool = False) -> list[VehicleImage]:
-    """Every vehicle of the view in front of the camera: the target first (when it is), then the distractors."""
+                   distractors_only: bool = False, within: PixelRegion | None = None) -> list[VehicleImage]:
+    """Every vehicle of the view in front of the camera: the target first (when it is), then the distractors.
+
+    `within`: the pixels that will be drawn; a distractor that surely draws none of them is left out unprojected (the
+    drawing would skip it: at high zoom most are far outside the view, and projecting one costs more than the bound)."""
     images = [] if distractors_only else [vehicle_image(view, cam, rc)]
-    images += [vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc) for n, e, h in view.distractors]
+    reach = _vehicle_reach_m(*view.target_size_m, rc)
+    images += [vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc) for n, e, h in view.distractors
+               if within is None or not _surely_outside((n, e, 0.0), reach, view, cam, within)]
     return [v for v in images if v is not None]
+
+
+@lru_cache(maxsize=16)
+def _vehicle_reach_m(length: float, width: float, rc: RenderConfig) -> float:
+    """How far from its ground position any point drawn for a vehicle can be: a box corner, or its shadow's."""
+    _, shadow_offset = _sun(rc)
+    return math.sqrt((length / 2) ** 2 + (width / 2) ** 2 + rc.vehicle_height_m**2) + float(np.linalg.norm(shadow_offset))
+
+
+def _surely_outside(position: tuple[float, float, float], reach_m: float, view: CameraView, cam: CameraConfig,
+                    region: PixelRegion) -> bool:
+    """Whether every point within `reach_m` of `position` projects more than a few pixels outside `region` (False when
+    the ball comes near the camera's plane: the projection decides). Each camera coordinate of a point in the ball is
+    within reach_m of the centre's, which bounds the point's image coordinates; a vehicle's drawn box spans its points
+    and one pixel more."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = view.cam_to_world.tolist()
+    cx, cy, cz = view.camera_pos.tolist()
+    dx, dy, dz = position[0] - cx, position[1] - cy, position[2] - cz
+    x, y, z = r00 * dx + r10 * dy + r20 * dz, r01 * dx + r11 * dy + r21 * dz, r02 * dx + r12 * dy + r22 * dz
+    near, far = z - reach_m, z + reach_m
+    if near <= 1.0:
+        return False
+    f, margin = geo.focal_px_of_one(view.zoom, cam), 4.0
+
+    def span(c: float, centre_px: float) -> tuple[float, float]:
+        lo, hi = c - reach_m, c + reach_m  # the extremes of c / depth over the ball
+        return centre_px + f * lo / (far if lo >= 0 else near), centre_px + f * hi / (near if hi >= 0 else far)
+
+    (u0, u1), (v0, v1) = span(x, cam.image_width_px / 2.0), span(y, cam.image_height_px / 2.0)
+    return (u1 < region.x0 - margin or u0 > region.x1 + margin or v1 < region.y0 - margin
+            or v0 > region.y1 + margin)  # fmt: skip
 
 
 def vehicle_image_at(view: CameraView, cam: CameraConfig, position: np.ndarray, heading_rad: float,
@@ -639,7 +675,7 @@ def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc
     log2_footprint *= np.float32(1.5)
     log2_footprint += np.float32(math.log2(-view.camera_pos[2] / f))
     radiance = _ground_radiance(h_ground, log2_footprint, rc)
-    for vehicle in vehicle_images(view, cam, rc) if vehicles is None else vehicles:
+    for vehicle in vehicle_images(view, cam, rc, within=region) if vehicles is None else vehicles:
         _composite_vehicle(radiance, region, vehicle, rc)
     airlight = np.float32(rc.airlight)
     radiance -= airlight  # L·t + A·(1 − t) = (L − A)·t + A

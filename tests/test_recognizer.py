@@ -12,7 +12,7 @@ import pytest
 
 from kurl_msgs import geometry as geo
 from kurl_msgs.config import load_config
-from sim_bridge.camera import proposal_region, recognition_prob
+from sim_bridge.camera import Camera, proposal_region, recognition_prob
 from sim_bridge.frames_demo import save_frames
 from sim_bridge.recognizer import Recognizer, johnson_ttpf
 from sim_bridge.render import (
@@ -20,6 +20,7 @@ from sim_bridge.render import (
     DEFAULT_RENDER,
     PixelRegion,
     RenderConfig,
+    binned,
     ground_albedo,
     psf,
     render_frame,
@@ -27,6 +28,7 @@ from sim_bridge.render import (
     render_region,
     standoff_view,
     vehicle_image,
+    vehicle_images,
 )
 from sim_bridge.render import _textures as render_textures
 
@@ -85,6 +87,32 @@ def test_window_pixels_equal_the_full_frame(zoom: float, fields: dict) -> None:
     crop = full[region.y0:region.y1, region.x0:region.x1]
     assert window.shape == crop.shape and window.dtype == np.uint8
     assert np.abs(window.astype(int) - crop).max() <= 1
+
+
+@pytest.mark.parametrize("zoom", [20.0, 50.0, 150.0, 400.0])
+def test_distractors_that_cannot_reach_the_frame_are_left_out_and_change_no_pixel(zoom: float) -> None:
+    """The camera leaves a distractor unprojected when its every point lands outside the frame and the blur's border
+    (sim_bridge.render.vehicle_images' `within`): frames and binned windows are the same as with every vehicle drawn."""
+    rng = np.random.default_rng(int(zoom))
+    left_out = 0
+    for case in range(3):
+        bearing = rng.uniform(0.0, 2.0 * math.pi, 4)
+        distance = np.array([2.0, 12.0, 60.0, 300.0]) * rng.uniform(0.8, 1.2, 4)
+        distractors = tuple((float(d * math.cos(b)), float(d * math.sin(b)), float(rng.uniform(-3.0, 3.0)))
+                            for d, b in zip(distance, bearing))
+        view = standoff_view(CFG, zoom, bearing_deg=float(rng.uniform(0, 360)), target_heading_deg=40.0 * case,
+                             aim_offset_deg=tuple(rng.normal(0.0, 0.3, 2)), distractors=distractors)
+        camera = Camera(CAM)
+        camera.expose(view, (17 * case, 29 * case))
+        for binning in (1, 4):
+            view_b, cam_b, rc_b = binned(view, CAM, DEFAULT_RENDER, binning)
+            spread, region = psf(view_b, cam_b, rc_b), PixelRegion.full(cam_b)
+            every = vehicle_images(view_b, cam_b, rc_b)  # nothing left out
+            left_out += len(every) - len(vehicle_images(view_b, cam_b, rc_b, within=region.padded(spread.radius)))
+            drawn_all = render_region(view_b, cam_b, None, region, rc_b, every, spread, (17 * case, 29 * case))
+            assert np.array_equal(camera.frame(binning), drawn_all)
+    if zoom >= 150.0:  # at high zoom most of them are far outside the view
+        assert left_out > 0
 
 
 def test_frames_are_deterministic_given_the_rng_and_noisy_across_draws() -> None:
