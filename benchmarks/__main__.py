@@ -1,7 +1,7 @@
 """`just bench`: one table of every speed, memory and tracking figure of the project, each with its target, written to
 reports/bench.json.
 
-    python -m benchmarks [--quick] [--soak SIM_SECONDS] [--no-faults] [--out reports/bench.json]
+    python -m benchmarks [--quick] [--soak SIM_SECONDS] [--no-faults] [--against REV] [--out reports/bench.json]
 
 Speed and memory are measured in this run, on this machine, side by side (the machines are shared and noisy: medians
 of repeats and ratios of things measured together): lockstep over Zenoh, a fleet's aggregate steps/s through one
@@ -10,7 +10,8 @@ and memory, the world model against the full simulator, PPO training, ONNX Runti
 (benchmarks.runtime, benchmarks.learning). Figures that take longer than a benchmark should are read from the
 artefacts that measured them, and the row says so: `just train`'s wall time (models/checkpoints/train_report.json)
 and the tracking targets of `just eval` (reports/results.json, benchmarks.tracking). Rows whose artefact does not
-exist yet say so instead of printing a number.
+exist yet say so instead of printing a number. `--against REV` adds lockstep at another revision, flown in turn
+with this tree's (benchmarks.against): the way to measure a change to the step on a noisy machine.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from benchmarks.against import RevisionError, bench_against, resolve_revision
 from benchmarks.learning import bench_inference, bench_training, bench_world_model
 from benchmarks.runtime import (
     bench_batch_kalman,
@@ -51,13 +53,27 @@ def main(argv: list[str] | None = None) -> int:
                         "`just test-slow`'s")  # fmt: skip
     p.add_argument("--no-faults", dest="faults", action="store_false",
                    help="skip timing the watchdog's failsafe detection (camera states stopped 5 times)")
+    p.add_argument("--against", metavar="REV", default=None,
+                   help="also fly lockstep at this git revision and here in turn (kalman and kurl_plus): their ratio")
     p.add_argument("--out", type=Path, default=REPORTS_DIR / "bench.json")
     args = p.parse_args(argv)
     quick = args.quick
+    if args.against:
+        try:
+            args.against = resolve_revision(args.against)  # before a minute of measurements, not after
+        except RevisionError as exc:
+            print(f"bench: --against: {exc}", file=sys.stderr)
+            return 2
     if args.soak is None:
         args.soak = 0.0 if quick else 600.0
     rows: list[Row] = []
     rows += bench_lockstep(episodes=1 if quick else 3, repeats=1 if quick else 3)
+    if args.against:
+        try:
+            rows += bench_against(args.against, episodes=1 if quick else 3, repeats=1 if quick else 5)
+        except RevisionError as exc:  # the worktree could not be made (a path in use, a damaged repository)
+            print(f"bench: --against: {exc}", file=sys.stderr)
+            return 2
     rows += bench_step_breakdown(steps=100 if quick else 400)
     rows += bench_bus_round_trip(messages=200 if quick else 2000)
     rows += bench_tracker(frames=20 if quick else 200)

@@ -48,3 +48,29 @@ def test_tracking_rows_are_the_evaluations_own_checks():
     p = rows["KURL beats kalman on recognition_p_mean (better, Wilcoxon p < 0.05)"]
     assert (p.value, p.met()) == (1, "no")
     assert {r.section for r in rows.values()} == {"tracking (just eval, full simulator)"}
+
+
+def test_against_a_revision_flies_it_and_this_tree_in_turn():
+    """`just bench --against REV`: REV checked out in a temporary worktree, flown with this .venv, and this tree, the
+    ratio of their lockstep real-time factors; the worktree is gone afterwards."""
+    import subprocess
+
+    from benchmarks.against import bench_against
+    from kurl_msgs.paths import REPO_ROOT
+
+    def worktrees() -> int:
+        listed = subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "list"], capture_output=True, text=True)
+        return len(listed.stdout.splitlines())
+
+    before = worktrees()
+    (row,) = bench_against("HEAD", controllers=("pid",), episodes=1, repeats=1, steps=30)
+    assert row.name.startswith("lockstep real-time factor (pid), this tree / ") and row.value > 0
+    assert "1 runs each, in turn, of 1 x 30 steps" in row.note
+    assert worktrees() == before
+
+
+def test_against_a_revision_that_is_none_is_a_clear_error(capsys):
+    from benchmarks.__main__ import main
+
+    assert main(["--quick", "--against", "no-such-revision-xyz"]) == 2
+    assert "not a revision" in capsys.readouterr().err
