@@ -27,8 +27,11 @@ class RevisionError(RuntimeError):
 
 def resolve_revision(revision: str) -> str:
     """The short commit id of `revision` in this checkout (RevisionError if there is none)."""
-    found = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "--verify", f"{revision}^{{commit}}"],
-                           capture_output=True, text=True)  # fmt: skip
+    try:
+        found = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "--verify",
+                                f"{revision}^{{commit}}"], capture_output=True, text=True)  # fmt: skip
+    except FileNotFoundError as exc:
+        raise RevisionError(f"{revision!r} cannot be checked out without git ({exc})") from exc
     if found.returncode != 0:
         raise RevisionError(f"{revision!r} is not a revision of {REPO_ROOT} ({found.stderr.strip()})")
     return found.stdout.strip()
