@@ -8,17 +8,13 @@ processes start their children from their own tree); its committed models fly wi
 
 from __future__ import annotations
 
-import json
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
-from statistics import median
 
-from benchmarks.table import Row
+from benchmarks.runtime import lockstep_summary, real_time_factor
+from benchmarks.table import Row, median
 from kurl_msgs.paths import REPO_ROOT
-
-PY = sys.executable
 
 
 class RevisionError(RuntimeError):
@@ -37,18 +33,6 @@ def resolve_revision(revision: str) -> str:
     return found.stdout.strip()
 
 
-def lockstep_rtf(tree: Path, controller: str, episodes: int, steps: int | None = None) -> float:
-    """`sim_seconds / loop_wall_seconds` of one lockstep `python -m sim_bridge.hil` run from `tree`."""
-    with tempfile.TemporaryDirectory() as out:
-        cmd = [PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes), "--out", out,
-               "--no-tlog", "--quiet", "--mavlink-out", "none"]  # fmt: skip
-        if steps is not None:
-            cmd += ["--steps", str(steps)]
-        subprocess.run(cmd, cwd=tree, check=True, capture_output=True, text=True, timeout=600)
-        summary = json.loads((Path(out) / "summary.json").read_text())
-    return summary["sim_seconds"] / summary["loop_wall_seconds"]
-
-
 def bench_against(revision: str, controllers: tuple[str, ...] = ("kalman", "kurl_plus"), episodes: int = 3,
                   repeats: int = 5, steps: int | None = None) -> list[Row]:
     """Per controller, the medians of `repeats` lockstep runs at `revision` and at this tree, the two alternating, and
@@ -65,7 +49,8 @@ def bench_against(revision: str, controllers: tuple[str, ...] = ("kalman", "kurl
             for _ in range(repeats):
                 for controller in controllers:
                     for side, tree in (("base", base), ("here", REPO_ROOT)):
-                        rtf.setdefault((controller, side), []).append(lockstep_rtf(tree, controller, episodes, steps))
+                        summary = lockstep_summary(controller, episodes, tree=tree, steps=steps)
+                        rtf.setdefault((controller, side), []).append(real_time_factor(summary))
         finally:
             subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "remove", "--force", str(base)],
                            capture_output=True)  # fmt: skip

@@ -14,10 +14,27 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.table import Row, median
-from kurl_msgs.paths import DEFAULT_POLICIES
+from kurl_msgs.paths import DEFAULT_POLICIES, REPO_ROOT
 
 PY = sys.executable
 POLICY = DEFAULT_POLICIES["kurl"]
+
+
+def lockstep_summary(controller: str, episodes: int, extra: tuple[str, ...] = (), tree: Path = REPO_ROOT,
+                     steps: int | None = None) -> dict:
+    """summary.json of one lockstep `python -m sim_bridge.hil` run (no tlog, no MAVLink) from `tree` (a checkout
+    whose packages `python -m` imports first: another revision's worktree runs its own code with this .venv)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes), "--out", tmp,
+               "--no-tlog", "--quiet", "--mavlink-out", "none", *extra]  # fmt: skip
+        if steps is not None:
+            cmd += ["--steps", str(steps)]
+        subprocess.run(cmd, cwd=tree, check=True, capture_output=True, text=True, timeout=600)
+        return json.loads((Path(tmp) / "summary.json").read_text())
+
+
+def real_time_factor(summary: dict) -> float:
+    return summary["sim_seconds"] / summary["loop_wall_seconds"]
 
 
 def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
@@ -31,13 +48,9 @@ def bench_lockstep(episodes: int, repeats: int) -> list[Row]:
     figures = {run: ([], [], [], []) for run in runs}
     for _ in range(repeats):
         for controller, extra in runs:
-            with tempfile.TemporaryDirectory() as tmp:
-                subprocess.run([PY, "-m", "sim_bridge.hil", "--controller", controller, "--episodes", str(episodes),
-                                "--out", tmp, "--no-tlog", "--quiet", "--mavlink-out", "none", *extra],
-                               check=True, capture_output=True, text=True, timeout=600)  # fmt: skip
-                s = json.loads((Path(tmp) / "summary.json").read_text())
+            s = lockstep_summary(controller, episodes, extra)
             rtfs, per_episode, waits, busy = figures[(controller, extra)]
-            rtfs.append(s["sim_seconds"] / s["loop_wall_seconds"])
+            rtfs.append(real_time_factor(s))
             per_episode.append(s["loop_wall_seconds"] / s["episodes"])
             waits.append(s["command_wait_seconds"] / s["steps"])
             busy.append((s["loop_wall_seconds"] - s["command_wait_seconds"]) / s["steps"])

@@ -121,7 +121,9 @@ def project(points_cam: np.ndarray, zoom: np.ndarray, cam: CameraConfig) -> tupl
     depth = points_cam[..., 2]
     f = focal_px(zoom, cam).reshape(-1, *([1] * (depth.ndim - 1)))
     safe = np.maximum(depth, MIN_DEPTH_M)
-    offset = np.stack([f * points_cam[..., 0] / safe, f * points_cam[..., 1] / safe], axis=-1)
+    offset = np.empty((*depth.shape, 2))  # written in place: np.stack costs more than the arithmetic on a few points
+    np.divide(f * points_cam[..., 0], safe, out=offset[..., 0])
+    np.divide(f * points_cam[..., 1], safe, out=offset[..., 1])
     return offset, depth > MIN_DEPTH_M
 
 
@@ -312,12 +314,17 @@ def look_direction_of_one(pitch_deg: float, yaw_deg: float) -> Vec3:
     return cp * float(np.cos(y)), cp * float(np.sin(y)), -float(np.sin(p))
 
 
-def direction_pixel_of_one(direction: Vec3, focal: float, cam_to_world: Rows) -> tuple[tuple[float, float], bool]:
-    """direction_pixel of one direction, `focal` = focal_px(zoom): ((x_px, y_px), in front)."""
+def camera_coordinates_of_one(direction: Vec3, cam_to_world: Rows) -> Vec3:
+    """A world vector in camera axes (x right, y down, z along the optical axis): Rᵀ·d, as direction_pixel forms it."""
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cam_to_world
     d0, d1, d2 = direction
     # on camera_to_world's matrices, einsum("nji,nj->ni") sums the three products as (first + last) + middle
-    x, y, depth = (a0 * d0 + c0 * d2) + b0 * d1, (a1 * d0 + c1 * d2) + b1 * d1, (a2 * d0 + c2 * d2) + b2 * d1
+    return (a0 * d0 + c0 * d2) + b0 * d1, (a1 * d0 + c1 * d2) + b1 * d1, (a2 * d0 + c2 * d2) + b2 * d1
+
+
+def direction_pixel_of_one(direction: Vec3, focal: float, cam_to_world: Rows) -> tuple[tuple[float, float], bool]:
+    """direction_pixel of one direction, `focal` = focal_px(zoom): ((x_px, y_px), in front)."""
+    x, y, depth = camera_coordinates_of_one(direction, cam_to_world)
     safe = max(depth, MIN_DEPTH_M)
     return (focal * x / safe, focal * y / safe), depth > MIN_DEPTH_M
 

@@ -102,10 +102,11 @@ class Camera:
         return pixels
 
     def read(self, region: PixelRegion, binning: int = 1) -> np.ndarray:
-        """The same pixels as `capture`, not counted as the tracker's reads (a recording of the exposure)."""
+        """The same pixels as `capture`, not counted as the tracker's reads (a recording of the exposure). The region
+        must lie on the sensor (ValueError): the exposure's vehicles leave out those that cannot reach it."""
         view, cam, rc, vehicles, spread = self._binned(binning)
-        if region.x0 < 0 or region.y0 < 0 or region.x1 > cam.image_width_px or region.y1 > cam.image_height_px:
-            vehicles = None  # the frame's list leaves out what cannot reach the image: this read's region gets its own
+        if not (0 <= region.x0 <= region.x1 <= cam.image_width_px and 0 <= region.y0 <= region.y1 <= cam.image_height_px):
+            raise ValueError(f"{region} is not a region of the {cam.image_width_px} x {cam.image_height_px} sensor")
         return render_region(view, cam, None, region, rc, vehicles, spread, self._noise_offset)
 
     def frame(self, binning: int = 1) -> np.ndarray:

@@ -302,14 +302,11 @@ def _vehicle_axes(heading_rad: float) -> np.ndarray:
 
 def _to_pixels(points: np.ndarray, view: CameraView, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     """World points [K, 3] → absolute pixel coordinates [K, 2] (continuous; pixel i spans [i, i+1)) and in-front."""
-    pc = geo.world_to_camera(points[None], view.camera_pos[None], view.cam_to_world[None])[0]
-    # geo.project's arithmetic for one camera, its focal length a float
-    depth, focal = pc[:, 2], geo.focal_px_of_one(view.zoom, cam)
-    safe = np.maximum(depth, geo.MIN_DEPTH_M)
-    px = np.empty((pc.shape[0], 2))
-    np.add(focal * pc[:, 0] / safe, cam.image_width_px / 2.0, out=px[:, 0])
-    np.add(focal * pc[:, 1] / safe, cam.image_height_px / 2.0, out=px[:, 1])
-    return px, depth > geo.MIN_DEPTH_M
+    pc = geo.world_to_camera(points[None], view.camera_pos[None], view.cam_to_world[None])
+    offset, front = geo.project(pc, np.array([view.zoom]), cam)
+    px = offset[0]
+    px += (cam.image_width_px / 2.0, cam.image_height_px / 2.0)
+    return px, front[0]
 
 
 @dataclass(frozen=True)
@@ -368,10 +365,9 @@ def _surely_outside(position: tuple[float, float, float], reach_m: float, view: 
     the ball comes near the camera's plane: the projection decides). Each camera coordinate of a point in the ball is
     within reach_m of the centre's, which bounds the point's image coordinates; a vehicle's drawn box spans its points
     and one pixel more."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = view.cam_to_world.tolist()
     cx, cy, cz = view.camera_pos.tolist()
-    dx, dy, dz = position[0] - cx, position[1] - cy, position[2] - cz
-    x, y, z = r00 * dx + r10 * dy + r20 * dz, r01 * dx + r11 * dy + r21 * dz, r02 * dx + r12 * dy + r22 * dz
+    x, y, z = geo.camera_coordinates_of_one((position[0] - cx, position[1] - cy, position[2] - cz),
+                                            view.cam_to_world.tolist())
     near, far = z - reach_m, z + reach_m
     if near <= 1.0:
         return False

@@ -437,8 +437,9 @@ def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, pola
             mask = np.zeros((h + 2, w + 2), np.uint8)
             flags = 8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | 255 << 8
             _, _, _, (bx, by, bw, bh) = cv2.floodFill(signed, mask, (x, y), 0, peak - 0.5 * threshold, 1e9, flags)
-            left = np.ascontiguousarray(mask[1:-1, 1:-1]).ravel()[seeds] == 0  # the seeds not in this blob (nor,
-            seeds, strength = seeds[left], strength[left]  # as they were taken out, in any found before)
+            # the seeds not in this blob (those of the blobs found before were taken out with them)
+            left = np.ascontiguousarray(mask[1:-1, 1:-1]).ravel()[seeds] == 0
+            seeds, strength = seeds[left], strength[left]
             inside = mask[by + 1:by + bh + 1, bx + 1:bx + bw + 1] > 0
             roi = np.where(inside, values[by:by + bh, bx:bx + bw], 0.0)
             # at half its peak contrast, on the lightly smoothed pixels: the blob's area and weighted centroid

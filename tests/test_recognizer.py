@@ -115,6 +115,16 @@ def test_distractors_that_cannot_reach_the_frame_are_left_out_and_change_no_pixe
         assert left_out > 0
 
 
+def test_the_camera_reads_no_pixels_outside_its_sensor() -> None:
+    camera = Camera(CAM)
+    camera.expose(standoff_view(CFG, 100.0), (0, 0))
+    assert camera.read(PixelRegion(0, 0, 8, 8)).shape == (8, 8)
+    for region, binning in ((PixelRegion(-1, 0, 8, 8), 1), (PixelRegion(0, 0, CAM.image_width_px + 1, 8), 1),
+                            (PixelRegion(0, 0, 8, CAM.image_height_px // 4 + 1), 4)):
+        with pytest.raises(ValueError, match="not a region of the"):
+            camera.read(region, binning)
+
+
 def test_frames_are_deterministic_given_the_rng_and_noisy_across_draws() -> None:
     view = standoff_view(CFG, 100.0)
     a = render_frame(view, CAM, np.random.default_rng(1), window=64)
