@@ -403,6 +403,32 @@ def test_training_speed_curves_and_figure(tmp_path):
     assert "more environment steps per second in the world model" in "\n".join(training_section(results))
 
 
+def test_eval_time_section_sums_each_kind_of_run():
+    from policy_export.report.tables import eval_time_section
+
+    def run(episodes: int, wall_s: float) -> dict:
+        return {"summary": {"episodes": episodes}, "wall_s": wall_s}
+
+    results = {
+        "meta": {"wall_s_this_run": 120.0, "workers": "local process pool, 2 CPUs"},
+        "plan": {"methods": ["kalman", "kurl_plus"]},
+        "runs": {"full_sim": {"a": {"kalman": run(10, 30.0), "kurl_plus": run(10, 20.0)}, "b": {"kalman": run(5, 10.0)}}},
+        "limit": {"full_sim": {"a": run(10, 15.0)}},
+        "variants": {"full_sim": {"a": {"kurl_plus@seed1": run(10, 25.0), "ablation:kurl_plus-no_srm": run(10, 5.0)}}},
+    }
+    lines = eval_time_section(results)
+    assert "took 2.0 min of wall-clock time" in lines[2]
+    table = [[cell.strip() for cell in line.split("|")[1:-1]] for line in lines if line.startswith("| full")]
+    rows = {cells[1]: cells[2:] for cells in table}
+    # runs, episodes, summed minutes, seconds per episode, share of the backend's 105 s
+    assert rows["Kalman-PID"] == ["2", "15", "0.7", "2.67", "38 %"]
+    assert rows["KURL+"] == ["1", "10", "0.3", "2.00", "19 %"]
+    assert rows["limit (truth-fed bound)"] == ["1", "10", "0.2", "1.50", "14 %"]
+    assert rows["training seeds"] == ["1", "10", "0.4", "2.50", "24 %"]
+    assert rows["ablations"] == ["1", "10", "0.1", "0.50", "5 %"]
+    assert rows["**all**"] == ["6", "55", "1.8", "1.91", "100 %"]
+
+
 def test_stability_report_from_world_model_runs(tmp_path, cfg, policies):
     from policy_export.report.document import write_report
 

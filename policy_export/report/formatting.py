@@ -35,6 +35,15 @@ def short_backend(backend: str) -> str:
     return BACKEND_LABELS[backend].split(" (")[0]
 
 
+def workers_text(workers: object) -> str:
+    """Where the evaluation's jobs ran, as results.json's meta says it (a description, or older forms of it)."""
+    if isinstance(workers, str):
+        return workers
+    if isinstance(workers, dict):
+        return f"{workers['world_model']} world-model runs and {workers['full_sim']} hil runs at a time"
+    return f"{workers} runs at a time"
+
+
 def fmt(value: float | None, spec: str = ".2f", unit: str = "") -> str:
     """A number with its unit, "–" for none."""
     if value is None or (isinstance(value, float) and math.isnan(value)):

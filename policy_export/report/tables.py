@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from kurl_msgs.config import PAPER_SIGNAL_LOSS as LOSS
+from policy_export.evaluation.protocols import ABLATION_PREFIX, LIMIT
 from policy_export.report import query
 from policy_export.report.formatting import (
     BACKEND_LABELS,
@@ -21,6 +22,7 @@ from policy_export.report.formatting import (
     p_value_text,
     section,
     short_backend,
+    workers_text,
 )
 from sim_bridge.metrics import RECOGNISED_P, first_step_reaching
 
@@ -360,3 +362,48 @@ def training_section(results: dict[str, Any]) -> list[str]:
         lines.append("")
     lines += ["![training speed](fig8_training_speed.png)", ""]
     return lines
+
+
+def _time_groups(results: dict[str, Any], backend: str) -> dict[str, list[dict[str, Any]]]:
+    """The backend's runs by what they fly: each method, the limit, the training seeds' and the ablations' policies."""
+    groups: dict[str, list[dict[str, Any]]] = {m: [] for m in query.rows(results)}
+    groups.update({"training seeds": [], "ablations": []})
+    for by_method in results["runs"].get(backend, {}).values():
+        for method, run in by_method.items():
+            groups.setdefault(method, []).append(run)
+    for run in results.get("limit", {}).get(backend, {}).values():
+        groups.setdefault(LIMIT, []).append(run)
+    for by_variant in results.get("variants", {}).get(backend, {}).values():
+        for name, run in by_variant.items():
+            groups["ablations" if name.startswith(ABLATION_PREFIX) else "training seeds"].append(run)
+    return {name: runs for name, runs in groups.items() if runs}
+
+
+def eval_time_section(results: dict[str, Any]) -> list[str]:
+    """Where the evaluation's time went: per backend and what a run flies, its runs, episodes and their run time."""
+    meta = results["meta"]
+    lines = section(
+        "Where the evaluation's time went",
+        f"This evaluation took {meta['wall_s_this_run'] / 60:.1f} min of wall-clock time for what was not cached "
+        f"({workers_text(meta['workers'])}). Each row sums its runs' own wall time (a cached run's as measured "
+        "when it ran): the pool runs several at once, so a backend's sum is more than the wall time it took, and a "
+        "run's seconds per episode include its share of the cores. The training-speed experiment (the section "
+        "before) adds its two runs' budget to every evaluation that does not find it cached.",
+    )
+    rows = []
+    for backend in query.backends(results):
+        groups = _time_groups(results, backend)
+        total_s = sum(r["wall_s"] for runs in groups.values() for r in runs)
+        for name, runs in groups.items():
+            episodes = sum(r["summary"]["episodes"] for r in runs)
+            wall_s = sum(r["wall_s"] for r in runs)
+            rows.append([short_backend(backend), METHOD_LABELS.get(name, name), str(len(runs)), f"{episodes:,}",
+                         f"{wall_s / 60:.1f}", fmt(wall_s / max(episodes, 1), ".2f"),
+                         f"{100 * wall_s / max(total_s, 1e-9):.0f} %"])  # fmt: skip
+        episodes = sum(r["summary"]["episodes"] for runs in groups.values() for r in runs)
+        rows.append([short_backend(backend), "**all**", str(sum(map(len, groups.values()))), f"{episodes:,}",
+                     f"{total_s / 60:.1f}", fmt(total_s / max(episodes, 1), ".2f"), "100 %"])  # fmt: skip
+    return lines + markdown_table(
+        ["backend", "flies", "runs", "episodes", "run time (min, summed)", "s per episode", "share of the backend"],
+        rows,
+    )
