@@ -131,6 +131,23 @@ def test_paired_wilcoxon_ties_shifts_and_missing_pairs():
     assert stats.paired_wilcoxon([None], [None], lower_is_better=True)["p_value"] is None
 
 
+def test_paired_wilcoxon_direction_is_the_rank_sums_not_the_mean():
+    # 9 episodes a little better (+0.01 .. +0.09 of mean p), one collapse (-0.75): the mean says worse, the ranks
+    # (1..9 against 10: W+ = 45, W- = 10) say better, and the p-value is the evidence for that side
+    other = [0.9] * 10
+    kurl = [0.9 + 0.01 * k for k in range(1, 10)] + [0.15]
+    test = stats.paired_wilcoxon(kurl, other, lower_is_better=False)
+    assert test["mean_diff"] == pytest.approx((0.45 - 0.75) / 10)
+    assert (test["rank_sum_positive"], test["rank_sum_negative"]) == (45.0, 10.0)
+    assert test["kurl_better"] is True
+    assert test["p_value"] == pytest.approx(0.083984375)  # exact: P(min(W+, W-) <= 10) for n = 10, two-sided
+    # the same pairs where lower is better: worse, by the same ranks
+    assert stats.paired_wilcoxon(kurl, other, lower_is_better=True)["kurl_better"] is False
+    # zero differences are left out of the ranks, as the test leaves them out; equal sums: no side
+    even = stats.paired_wilcoxon([1.0, 3.0, 2.0, 5.0], [1.0, 2.0, 3.0, 5.0], lower_is_better=True)
+    assert (even["rank_sum_positive"], even["rank_sum_negative"], even["kurl_better"]) == (1.5, 1.5, None)
+
+
 def test_sim_to_sim_gap_is_relative_with_a_floor():
     assert stats.sim_to_sim_gap(0.9, 1.0)["rel"] == pytest.approx(0.1)
     assert stats.sim_to_sim_gap(0.0, 0.1, floor=1.0)["rel"] == pytest.approx(0.1)
@@ -401,6 +418,23 @@ def test_training_speed_curves_and_figure(tmp_path):
     results = {"training_speed": {"spec": {"budget_s": 0.2}, "runs": runs}}
     assert plot_training_speed(results, tmp_path / "fig8.png").read_bytes()[:4] == b"\x89PNG"
     assert "more environment steps per second in the world model" in "\n".join(training_section(results))
+
+
+def test_rederived_statistics_are_those_of_the_evaluation(tmp_path, cfg, policies):
+    from policy_export.evaluation.results import rederive_statistics
+
+    plan = protocols.make_plan(episodes=3, methods=["kurl", "kurl_plus", "kalman"], backends=["world_model"],
+                               protocol_prefixes=["stability/random/none", "loss/paper"], train_budget_s=0)  # fmt: skip
+    models = ModelFiles({m: policies[m] for m in ("kurl", "kurl_plus")}, None, None)
+    planned, notes = jobs.make_jobs(plan, cfg, models)
+    records = {job: wmb.run_world_model(job.method, job.protocol, job.episodes, cfg, models) for job in planned}
+    meta = {"command": "test", "created": "now", "revision": "x", "machine": {"cpus": 2}, "workers": 1,
+            "wall_s_this_run": 0.0}  # fmt: skip
+    results = json.loads(json.dumps(build_results(plan, planned, records, notes, None, meta)))
+    again = rederive_statistics(results)
+    assert set(again["meta"]) - set(results["meta"]) == {"statistics_rederived"}
+    for key in ("wilcoxon", "gap", "kurl_plus", "checks", "runs", "limit", "protocols"):
+        assert again[key] == results[key], key
 
 
 def test_eval_time_section_sums_each_kind_of_run():

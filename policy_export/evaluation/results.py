@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from kurl_msgs.provenance import source_revision
 from policy_export.evaluation.jobs import Job
 from policy_export.evaluation.plus_comparison import plus_comparison
 from policy_export.evaluation.protocols import LIMIT, Plan, Protocol, is_variant
@@ -132,6 +133,20 @@ def build_results(
     }
     results["checks"] = target_checks(results)
     return results
+
+
+def rederive_statistics(results: dict[str, Any]) -> dict[str, Any]:
+    """`results` with every figure derived from its runs worked out again by this code (the Wilcoxon tests, the
+    sim-to-sim gap, KURL+ against Kalman-PID and the limit, the target checks): for a change to how the statistics
+    are computed, without flying the runs again. The runs, the limit and the variants are kept as they are."""
+    fields = {f.name for f in dataclasses.fields(Protocol)}
+    protocols = [Protocol(**{k: v for k, v in p.items() if k in fields}) for p in results["protocols"]]
+    runs, limit = results["runs"], results.get("limit", {})
+    out = results | {"wilcoxon": wilcoxon_tests(runs, protocols), "gap": sim_to_sim_gaps(runs, protocols),
+                     "kurl_plus": plus_comparison(runs, limit, protocols), "targets": TARGETS}  # fmt: skip
+    out["checks"] = target_checks(out)
+    out["meta"] = results["meta"] | {"statistics_rederived": {"revision": source_revision(short=True)}}
+    return out
 
 
 def wilcoxon_tests(runs: dict[str, Any], protocols: list[Protocol]) -> dict[str, Any]:

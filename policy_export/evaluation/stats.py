@@ -39,20 +39,27 @@ def paired_wilcoxon(kurl: list[float | None], other: list[float | None], lower_i
     """Wilcoxon signed-rank test of KURL against another method, episodes paired by seed.
 
     Returns the two-sided p-value (1.0 when every pair is tied, None without pairs), the number of pairs, the
-    median and mean of the differences (KURL − other) and whether KURL is the better one (by the mean difference,
-    which also decides when the median is 0)."""
-    from scipy.stats import wilcoxon
+    median and mean of the differences (KURL − other), the signed-rank sums of the positive and the negative
+    differences (zero differences left out, as the test leaves them out), and whether KURL is the better one: by
+    which rank sum is larger, the side the test's evidence is on (None when they are equal). The mean difference
+    can point the other way: one large loss outweighs many small gains in the mean, not in the ranks; the report
+    shows both."""
+    from scipy.stats import rankdata, wilcoxon
 
     pairs = [
         (k, o) for k, o in zip(kurl, other) if k is not None and o is not None and math.isfinite(k) and math.isfinite(o)
     ]
     if not pairs:
-        return {"p_value": None, "n": 0, "median_diff": None, "mean_diff": None, "kurl_better": None}
+        return {"p_value": None, "n": 0, "median_diff": None, "mean_diff": None, "rank_sum_positive": None,
+                "rank_sum_negative": None, "kurl_better": None}  # fmt: skip
     d = np.array([k - o for k, o in pairs])
     p = 1.0 if np.all(d == 0) else float(wilcoxon(d).pvalue)
-    mean = float(d.mean())
-    better = None if mean == 0 else (mean < 0) == lower_is_better
-    return {"p_value": p, "n": len(pairs), "median_diff": float(np.median(d)), "mean_diff": mean, "kurl_better": better}
+    nonzero = d[d != 0]
+    ranks = rankdata(np.abs(nonzero))  # ties share their mean rank, as in the test's statistic
+    positive, negative = float(ranks[nonzero > 0].sum()), float(ranks[nonzero < 0].sum())
+    better = None if positive == negative else (negative > positive) == lower_is_better
+    return {"p_value": p, "n": len(pairs), "median_diff": float(np.median(d)), "mean_diff": float(d.mean()),
+            "rank_sum_positive": positive, "rank_sum_negative": negative, "kurl_better": better}  # fmt: skip
 
 
 def sim_to_sim_gap(world_model: float | None, full_sim: float | None, floor: float = 0.0) -> dict[str, float | None]:
