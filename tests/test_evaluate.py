@@ -420,7 +420,7 @@ def test_training_speed_curves_and_figure(tmp_path):
     assert "more environment steps per second in the world model" in "\n".join(training_section(results))
 
 
-def test_rederived_statistics_are_those_of_the_evaluation(tmp_path, cfg, policies):
+def test_rederived_statistics_are_those_of_the_evaluation(cfg, policies):
     from policy_export.evaluation.results import rederive_statistics
 
     plan = protocols.make_plan(episodes=3, methods=["kurl", "kurl_plus", "kalman"], backends=["world_model"],

@@ -122,9 +122,7 @@ def build_results(
         "runs": runs,
         "limit": limit,
         "variants": variants,
-        "wilcoxon": wilcoxon_tests(runs, protocols),
-        "gap": sim_to_sim_gaps(runs, protocols),
-        "kurl_plus": plus_comparison(runs, limit, protocols),
+        **statistics_of_runs(runs, limit, protocols),
         "seeds": seed_spread(variants, plan, selection,
                              {name: m["sha256_16"] for name, m in meta.get("models", {}).items()}),
         "training_speed": training,
@@ -135,17 +133,23 @@ def build_results(
     return results
 
 
+def statistics_of_runs(runs: dict[str, Any], limit: dict[str, Any], protocols: list[Protocol]) -> dict[str, Any]:
+    """What results.json derives from the methods' and the limit's runs: the Wilcoxon tests, the sim-to-sim gap and
+    KURL+ against Kalman-PID and the limit (the target checks then read these)."""
+    return {"wilcoxon": wilcoxon_tests(runs, protocols), "gap": sim_to_sim_gaps(runs, protocols),
+            "kurl_plus": plus_comparison(runs, limit, protocols)}  # fmt: skip
+
+
 def rederive_statistics(results: dict[str, Any]) -> dict[str, Any]:
-    """`results` with every figure derived from its runs worked out again by this code (the Wilcoxon tests, the
-    sim-to-sim gap, KURL+ against Kalman-PID and the limit, the target checks): for a change to how the statistics
-    are computed, without flying the runs again. The runs, the limit and the variants are kept as they are."""
+    """`results` with its statistics (statistics_of_runs and the target checks) worked out again by this code from its
+    runs: for a change to how they are computed, without flying the runs again. The runs, the limit, the variants and
+    what is derived from the variants (seeds) are kept as they are."""
     fields = {f.name for f in dataclasses.fields(Protocol)}
     protocols = [Protocol(**{k: v for k, v in p.items() if k in fields}) for p in results["protocols"]]
-    runs, limit = results["runs"], results.get("limit", {})
-    out = results | {"wilcoxon": wilcoxon_tests(runs, protocols), "gap": sim_to_sim_gaps(runs, protocols),
-                     "kurl_plus": plus_comparison(runs, limit, protocols), "targets": TARGETS}  # fmt: skip
+    out = results | statistics_of_runs(results["runs"], results.get("limit", {}), protocols) | {"targets": TARGETS}
     out["checks"] = target_checks(out)
-    out["meta"] = results["meta"] | {"statistics_rederived": {"revision": source_revision(short=True)}}
+    revision = source_revision(short=True, dirty_paths=("policy_export",))  # the code that worked them out
+    out["meta"] = results["meta"] | {"statistics_rederived": {"revision": revision}}
     return out
 
 

@@ -392,17 +392,14 @@ def eval_time_section(results: dict[str, Any]) -> list[str]:
     )
     rows = []
     for backend in query.backends(results):
-        groups = _time_groups(results, backend)
-        total_s = sum(r["wall_s"] for runs in groups.values() for r in runs)
-        for name, runs in groups.items():
-            episodes = sum(r["summary"]["episodes"] for r in runs)
-            wall_s = sum(r["wall_s"] for r in runs)
-            rows.append([short_backend(backend), METHOD_LABELS.get(name, name), str(len(runs)), f"{episodes:,}",
+        # per kind of run: runs, episodes, summed wall time
+        sums = {name: (len(runs), sum(r["summary"]["episodes"] for r in runs), sum(r["wall_s"] for r in runs))
+                for name, runs in _time_groups(results, backend).items()}  # fmt: skip
+        total = tuple(sum(column) for column in zip(*sums.values()))
+        for name, (n, episodes, wall_s) in [*sums.items(), ("**all**", total)]:
+            rows.append([short_backend(backend), METHOD_LABELS.get(name, name), str(n), f"{episodes:,}",
                          f"{wall_s / 60:.1f}", fmt(wall_s / max(episodes, 1), ".2f"),
-                         f"{100 * wall_s / max(total_s, 1e-9):.0f} %"])  # fmt: skip
-        episodes = sum(r["summary"]["episodes"] for runs in groups.values() for r in runs)
-        rows.append([short_backend(backend), "**all**", str(sum(map(len, groups.values()))), f"{episodes:,}",
-                     f"{total_s / 60:.1f}", fmt(total_s / max(episodes, 1), ".2f"), "100 %"])  # fmt: skip
+                         f"{100 * wall_s / max(total[2], 1e-9):.0f} %"])  # fmt: skip
     return lines + markdown_table(
         ["backend", "flies", "runs", "episodes", "run time (min, summed)", "s per episode", "share of the backend"],
         rows,
