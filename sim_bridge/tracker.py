@@ -21,7 +21,8 @@ Each frame:
    P_fa per frame = n·(1 − Φ(τ)) over the n gate pixels; connected blobs above τ/2 whose peak passes τ and whose
    polarity is the target's are the candidates.
 4. **Association.** The candidate nearest the prediction (within the gate, and of a size within a factor of four of
-   the predicted one) is the target: a vehicle passing through the gate can take the track, as on a real payload.
+   the predicted one) is the target, or (`TrackerConfig.association = "likelihood"`) the one most likely by position
+   and size together: a vehicle passing through the gate can take the track, as on a real payload.
 5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, on the pixels the
    gate was read at (a binned blob's area counts b² pixels each). A full-resolution window around the blob, with a
    background ring, is the recognizer's region proposal: p̄ is computed on it (`recognize`) while the controller
@@ -67,6 +68,12 @@ class TrackerConfig:
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
     designation_half_px: int = 64  # the operator's box at the image centre that starts a track
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
+    # Association: "nearest" takes the candidate nearest the prediction (in σ of its error); "likelihood" weighs the
+    # size as well: distance² + (ln(area / predicted area) / size_sigma_ln)², the joint log-likelihood of a Gaussian
+    # position error and a log-normal size error. A gate that vibration has grown to hundreds of pixels holds clutter
+    # blobs nearer the prediction than the target, and only the size tells them apart.
+    association: str = "nearest"
+    size_sigma_ln: float = 0.25  # σ of ln(measured / predicted area) of the target (its 1-99 % spread is ±0.18)
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
@@ -308,15 +315,18 @@ class CameraTracker:
 
     def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
                    area_b: float | None) -> _Candidate | None:
-        """The candidate nearest the prediction, of a plausible size."""
+        """The candidate of a plausible size nearest the prediction, or most likely by position and size together
+        (TrackerConfig.association; a new track, whose size is not known, by position alone)."""
         limit = self.cfg.size_ratio_limit
-        best, best_d = None, math.inf
+        by_size = self.cfg.association == "likelihood" and area_b is not None
+        best, best_cost = None, math.inf
         for k in candidates:
             if area_b is not None and not (area_b / limit <= k.area <= area_b * limit):
                 continue
             d = math.hypot(k.centroid[0] - predicted_b[0], k.centroid[1] - predicted_b[1]) / max(sigma_b, 1e-9)
-            if d < best_d:
-                best, best_d = k, d
+            cost = d * d + (math.log(k.area / area_b) / self.cfg.size_sigma_ln) ** 2 if by_size else d
+            if cost < best_cost:
+                best, best_cost = k, cost
         return best
 
     # -- the filter --------------------------------------------------------------------------------------------

@@ -187,6 +187,41 @@ def test_on_synthetic_pixels_with_no_renderer_at_all() -> None:
         assert math.dist(report.detection.centroid_px, (x - 512.0, y - 384.0)) < 1.0
 
 
+def _synthetic_grab(blobs: list[tuple[int, int, int, int]], rng: np.random.Generator):
+    """A FrameGrabber of a flat frame with noise and dark boxes (centre x, y, half-width, half-height)."""
+    frame = np.full((CAM.image_height_px, CAM.image_width_px), 140.0) + rng.normal(0.0, 2.0, (CAM.image_height_px,
+                                                                                           CAM.image_width_px))
+    for x, y, hw, hh in blobs:
+        frame[y - hh:y + hh, x - hw:x + hw] -= 60.0
+    frame = np.clip(frame, 0, 255).astype(np.uint8)
+
+    def grab(region: PixelRegion, binning: int) -> np.ndarray:
+        crop = frame[region.y0 * binning:region.y1 * binning, region.x0 * binning:region.x1 * binning]
+        return crop.reshape(region.height, binning, region.width, binning).mean(axis=(1, 3)).astype(np.uint8)
+
+    return grab
+
+
+@pytest.mark.parametrize("association, takes_target", [("nearest", False), ("likelihood", True)])
+def test_in_a_gate_vibration_has_grown_the_size_tells_the_target_from_a_nearer_smaller_blob(association, takes_target
+                                                                                            ) -> None:  # fmt: skip
+    # The target jumps 40 px either side of the centre frame after frame (vibration the encoders do not report), so
+    # the prediction's σ grows to ~60 px. Then the target comes 70 px right of the prediction and a blob of 40 % of
+    # its area 20 px left of it: nearest-neighbour takes the blob; position and size together keep the target.
+    rng = np.random.default_rng(6)
+    gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
+    tracker = CameraTracker(CAM, TrackerConfig(association=association))
+    tracker.designate(gimbal)
+    for k in range(30):
+        report = tracker.process(_synthetic_grab([(512 + (40 if k % 2 else -40), 384, 9, 4)], rng), gimbal)
+        assert report.state == TrackerState.TRACKING
+    x = 512.0 + 15.4  # where the α-β filter predicts the target after the last jump (its σ is ~63 px)
+    report = tracker.process(_synthetic_grab([(round(x + 70), 384, 9, 4), (round(x - 20), 384, 5, 2)], rng), gimbal)
+    target_x = round(x + 70) - 512.0
+    assert report.state == TrackerState.TRACKING
+    assert (abs(report.detection.centroid_px[0] - target_x) < 2.0) == takes_target
+
+
 def test_the_tracker_module_cannot_reach_the_truth() -> None:
     # What it imports: pixels arrive through a FrameGrabber; nothing that knows the scene is in reach.
     source = Path(__file__).resolve().parent.parent / "sim_bridge" / "tracker.py"

@@ -1,0 +1,142 @@
+"""A probe, not product code: the camera tracker's association rule (sim_bridge.tracker.TrackerConfig.association) in
+closed loop, on validation seeds, per scenario and pointing: mean p, lost frames and the episodes that lose more than
+a fifth of their frames (collapses).
+
+    .venv/bin/python docs/experiments/association_probe.py [--episodes 30] [--pointing kalman,bound]
+        [--rules nearest,likelihood:0.5] [--protocols s_curve/both,random/none+3]
+
+Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
+controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
+know the vibration the encoders miss). Rules: `nearest`, `likelihood[:σ]` (position and size together, σ of ln area)
+or `ratio:R` (nearest, with the size gate at a factor R). The simulator runs in process, as
+benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to, not
+equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
+
+Measured (2026-12-24, 945749a, 30 episodes per scenario; mean p, lost %, collapses):
+
+  scenario          pointing     nearest                likelihood:0.25        likelihood:0.5         ratio:2
+  rectilinear/both  Kalman-PID   0.9690 0.30 % 0        same                   -                      0.9675 0.46 % 0
+                    bound        0.9786 1.47 % 1        same                   -                      0.9506 4.27 % 2
+  s_curve/uav       Kalman-PID   0.9710 0.24 % 0        same                   same                   0.9568 1.72 % 1
+                    bound        0.9825 1.09 % 1        0.9925 0.09 % 0        0.9925 0.09 % 0        0.9920 0.13 % 0
+  s_curve/both      Kalman-PID   0.9640 0.82 % 0        0.9609 1.21 % 1        0.9609 1.21 % 1        -
+                    bound        0.9785 1.48 % 1        0.9922 0.12 % 0        0.9922 0.12 % 0        -
+  random/none+3     Kalman-PID   0.9462 4.16 % 1        0.9133 7.48 % 2        same as nearest        -
+                    bound        0.9524 4.06 % 1        0.9193 7.38 % 2        same as nearest        -
+  rectilinear/both  KURL+        0.9642 0.94 % 0        -                      0.9588 1.57 % 1        -
+  s_curve/both      KURL+        0.9657 0.82 % 0        -                      same                   -
+  s_curve/uav       KURL+        0.9726 0.27 % 0        -                      same                   -
+  random/none+3     KURL+        0.9490 4.06 % 1        -                      same                   -
+  ("same": every episode equal to nearest's. Under likelihood:0.25 random/uav, random/none and s_curve/vehicle are
+  the same for both pointings, rectilinear/uav and random/both for the Kalman-PID; the bound's differ in one episode
+  each, by less than 0.0001 of the scenario's mean p.)
+
+What it says: under vibration the bound's collapses are the association's (a clutter blob of a third of the target's
+area nearer the prediction, in a gate the vibration has grown to hundreds of pixels), and weighing the size removes
+them; the Kalman-PID's are not (a long miss while searching), and weighing the size makes one of them longer, as it
+makes one of KURL+'s in rectilinear/both (19.8 % of the frames lost to 38.7 %). With
+three vehicles like the target a tight size term prefers another vehicle whose blob happens to match better; at
+σ = 0.5 it no longer does. The hard size gate at 2 instead of 4 rejects the target when its blob changes size (a
+change of binning): worse for the Kalman-PID in both scenarios it was flown in, and for the bound in rectilinear/both.
+None of the rules is better for the controllers, so the tracker keeps `nearest`. (The Kalman-PID and bound rows were
+measured with this loop in a scratch script before it was written up here; the KURL+ rows with this file.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from multiprocessing import Pool
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+SEED = 2_010_000
+PROTOCOLS = ("rectilinear/both", "random/uav", "s_curve/uav", "s_curve/both", "rectilinear/uav", "random/both",
+             "random/none", "s_curve/vehicle", "random/none+3")  # fmt: skip
+
+
+def tracker_config(rule: str):
+    """TrackerConfig of a rule spec (see the module docstring)."""
+    from sim_bridge.tracker import TrackerConfig
+
+    name, _, value = rule.partition(":")
+    if name == "ratio":
+        return TrackerConfig(association="nearest", size_ratio_limit=float(value))
+    return TrackerConfig(association=name, **({"size_sigma_ln": float(value)} if value else {}))
+
+
+def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
+    """Lost frames % and mean p of each episode of one (protocol, pointing, rule)."""
+    protocol, pointing, rule, episodes = job
+    from firmware_sim.controllers import make_controller
+    from kurl_msgs.config import load_config
+    from sim_bridge import tracker
+    from sim_bridge.bound import truth_pointing
+    from sim_bridge.flight import JsbsimUav
+    from sim_bridge.simulator import Simulator
+
+    chosen = tracker_config(rule)
+    make_tracker = tracker.CameraTracker.__init__
+
+    def with_rule(self, cam, cfg=None, recognizer=None) -> None:  # the simulator builds its tracker with the default
+        make_tracker(self, cam, chosen, recognizer)
+
+    tracker.CameraTracker.__init__ = with_rule  # a process per job (maxtasksperchild=1): nothing else sees it
+    scenario, _, distractors = protocol.partition("+")
+    motion, disturbance = scenario.split("/")
+    overrides = {"target": {"motion": motion, "disturbance": disturbance}}
+    if distractors:
+        overrides["scene"] = {"distractors": int(distractors)}
+    cfg = load_config().with_overrides(**overrides)
+    sim = Simulator(cfg, uav=JsbsimUav(cfg, output_dir=tempfile.mkdtemp()))
+    lost, mean_p = [], []
+    for episode in range(episodes):
+        sim.reset(seed=SEED + episode, episode=episode)
+        if pointing.startswith("bound"):
+            controller = None
+        elif pointing in ("kalman", "pid"):
+            controller = make_controller(pointing, cfg)
+        else:
+            controller = make_controller("onnx", cfg, ROOT / "models" / f"{pointing}.onnx")
+        tracked, p = 0, []
+        for k in range(cfg.time.episode_steps):
+            camera, uav = sim.camera_state(), sim.uav_state()
+            if controller is not None and k == 0:
+                controller.reset(camera, uav)
+            sim.prefetch()
+            p.append(sim.truth.recognition_prob)
+            tracked += bool(sim.truth.tracked)
+            if controller is None:
+                setpoint = truth_pointing(sim, knows_vibration=pointing == "bound")
+            else:
+                setpoint = controller.step(camera, uav).setpoint
+                getattr(controller, "after_command", lambda: None)()
+            sim.step(setpoint)
+        lost.append(100.0 * (1.0 - tracked / cfg.time.episode_steps))
+        mean_p.append(float(np.mean(p)))
+    return protocol, pointing, rule, lost, mean_p
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--pointing", default="kalman,bound")
+    p.add_argument("--rules", default="nearest,likelihood:0.5")
+    p.add_argument("--protocols", default=",".join(PROTOCOLS))
+    args = p.parse_args()
+    jobs = [(protocol, pointing, rule, args.episodes) for protocol in args.protocols.split(",")
+            for pointing in args.pointing.split(",") for rule in args.rules.split(",")]  # fmt: skip
+    with Pool(2, maxtasksperchild=1) as pool:
+        for protocol, pointing, rule, lost, mean_p in pool.imap(fly, jobs):
+            lost_a = np.array(lost)
+            print(f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
+                  f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
