@@ -258,6 +258,23 @@ def _variant(ro: float, p: float, first: int | None) -> dict:
                         "lost_frames_percent": 1.0}, "first_step_p": first, "wall_s": 0.0}  # fmt: skip
 
 
+def test_a_policy_exported_again_by_another_revision_is_the_same_policy(tmp_path):
+    # The selected seed's file and models/'s differ in the metadata's source revision when `just train` ran at
+    # another revision than the committed file's: the same graph and weights, so the same policy.
+    import onnx
+
+    from kurl_msgs.paths import DEFAULT_POLICIES
+    from policy_export.evaluation.model_files import file_digest, policy_digest
+
+    model = onnx.load(str(DEFAULT_POLICIES["kurl_plus"]))
+    onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props}, "source_revision": "0" * 7})
+    again = tmp_path / "again.onnx"
+    onnx.save(model, str(again))
+    assert file_digest(again) != file_digest(DEFAULT_POLICIES["kurl_plus"])
+    assert policy_digest(again) == policy_digest(DEFAULT_POLICIES["kurl_plus"])
+    assert policy_digest(DEFAULT_POLICIES["kurl"]) != policy_digest(DEFAULT_POLICIES["kurl_plus"])
+
+
 def test_seed_spread_and_its_sections(cfg):
     plan = protocols.make_plan(methods=["kurl_plus"], protocol_prefixes=["loss/paper", "stability/random/none"])
     variants = {"world_model": {
@@ -286,7 +303,7 @@ def test_seed_spread_and_its_sections(cfg):
                    {"name": n, "family": PROTOCOLS[n].family, "distractors": 0}
                    for n in ("loss/paper", "stability/random/none")]}  # fmt: skip
     text = "\n".join(seeds_section(results))
-    assert "| Ro (%), loss/paper | 3.00 [" in text and "seed 1 (selected)" in text and "models/ holds its file" in text
+    assert "| Ro (%), loss/paper | 3.00 [" in text and "seed 1 (selected)" in text and "models/ holds its policy" in text
     assert "| first step with mean p ≥ 0.9, stability/random/none | 35 [" in text
     ablations = "\n".join(ablations_section(results))
     assert "kurl_plus-no_prior: no Kalman-PID prior" in ablations

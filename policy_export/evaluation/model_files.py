@@ -26,6 +26,18 @@ def file_digest(path: Path | None) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path is not None else None
 
 
+def policy_digest(path: Path | None) -> str | None:
+    """file_digest of an ONNX policy's graph and weights, its metadata left out: the same policy exported by another
+    revision (the metadata records the revision) has the same policy digest and another file digest."""
+    if path is None:
+        return None
+    import onnx
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    return hashlib.sha256(model.SerializeToString(deterministic=True)).hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class ModelFiles:
     """The trained artefacts an evaluation uses (None where absent)."""

@@ -13,7 +13,7 @@ from kurl_msgs.config import load_config
 from kurl_msgs.paths import REPO_ROOT
 from kurl_msgs.provenance import machine_description, source_revision
 from policy_export.evaluation.jobs import make_jobs, run_jobs
-from policy_export.evaluation.model_files import ModelFiles, file_digest
+from policy_export.evaluation.model_files import ModelFiles, file_digest, policy_digest
 from policy_export.evaluation.protocols import Plan
 from policy_export.evaluation.results import build_results, dumps_compact
 from policy_export.evaluation.training_speed import run_training_speed
@@ -82,11 +82,13 @@ def run_evaluation(
 
 
 def _model_meta(originals: ModelFiles, snapshot: ModelFiles) -> dict[str, Any]:
-    """Each policy's given path (relative to the repository where it lies in it) and the digest every run flew."""
+    """Each policy's given path (relative to the repository where it lies in it), the digest of the file every run
+    flew and of its policy (graph and weights, without the metadata)."""
     return {
         name: {
             "path": str(path.relative_to(REPO_ROOT)) if path.is_relative_to(REPO_ROOT) else str(path),
             "sha256_16": file_digest(snapshot.policies[name]),
+            "policy_sha256_16": policy_digest(snapshot.policies[name]),
         }
         for name, path in originals.policies.items()
     }

@@ -52,8 +52,9 @@ def seed_spread(variants: dict[str, Any], plan: Plan, selection: dict[str, Any] 
                 digests: dict[str, str | None]) -> dict[str, Any]:  # fmt: skip
     """seeds.json: {"interval", "figures", "stability_scenarios", "methods": method → {"seeds": seed → backend →
     figures, "spread": backend → figure → t_interval, "selection": its entry of selection.json or None,
-    "committed_is_selected": whether the committed policy's digest is the selected seed's}}; `digests`: the policy
-    files' digests by method name."""
+    "committed_is_selected": whether the committed policy's digest is the selected seed's}}; `digests`: the
+    policies' digests by method name (model_files.policy_digest: graph and weights, so a file exported again by
+    another revision is still the selected seed's policy)."""
     stability = [p.name for p in plan.protocols if p.family == "stability" and not p.distractors]
     methods: dict[str, Any] = {}
     for backend, by_protocol in variants.items():

@@ -49,8 +49,8 @@ def seeds_section(results: dict[str, Any]) -> list[str]:
         selected = str(picked["seed"]) if picked else None
         if picked:
             scores = ", ".join(f"seed {k}: {v:.3g}" for k, v in picked.get("scores", {}).items())
-            copy = {True: "models/ holds its file", False: "**models/ holds another file**", None: "its file was not "
-                    "evaluated"}[entry.get("committed_is_selected")]  # fmt: skip
+            copy = {True: "models/ holds its policy (graph and weights)", False: "**models/ holds another policy**",
+                    None: "its file was not evaluated"}[entry.get("committed_is_selected")]  # fmt: skip
             lines += [f"{METHOD_LABELS[method]}: the selection rule ({picked['rule']}) picked seed {selected} "
                       f"({scores}); {copy}.", ""]  # fmt: skip
         else:
