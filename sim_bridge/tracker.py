@@ -74,6 +74,10 @@ class TrackerConfig:
     # blobs nearer the prediction than the target, and only the size tells them apart.
     association: str = "nearest"
     size_sigma_ln: float = 0.25  # σ of ln(measured / predicted area) of the target (its 1-99 % spread is ±0.18)
+    # How many frames of a miss the α-β filter's rate is carried for (None: every frame of it). Carried through a long
+    # search, a rate learnt before the loss walks the prediction, and the gate with it, off the image while the
+    # controller keeps the target near the centre.
+    rate_frames_limit: int | None = None
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
@@ -232,7 +236,7 @@ class CameraTracker:
 
     def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
         """Where the target should be in this frame, how sure that is, and how large it should look."""
-        angles = _predicted_angles(track)
+        angles = _predicted_angles(track, self.cfg.rate_frames_limit)
         focal = self._focal(gimbal[3])
         sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
@@ -332,7 +336,7 @@ class CameraTracker:
     # -- the filter --------------------------------------------------------------------------------------------
     def _update(self, track: _Track, detection: Detection, polarity: float, gimbal: np.ndarray) -> None:
         c = self.cfg
-        (mp, my), (pp, py) = self._angles(detection.centroid_px, gimbal), _predicted_angles(track)
+        (mp, my), (pp, py) = self._angles(detection.centroid_px, gimbal), _predicted_angles(track, c.rate_frames_limit)
         ip, iy = mp - pp, geo.wrap_180(my - py)  # the innovation
         if track.misses > c.coast_frames:  # re-acquired after a search: the old prediction says little
             track.angles_deg = (mp, my)
@@ -353,10 +357,12 @@ class CameraTracker:
         track.frames = 0
 
 
-def _predicted_angles(track: _Track) -> tuple[float, float]:
-    """The α-β filter's line of sight `track.frames` frames after its last update."""
+def _predicted_angles(track: _Track, rate_frames_limit: int | None = None) -> tuple[float, float]:
+    """The α-β filter's line of sight `track.frames` frames after its last update (its rate carried for at most
+    `rate_frames_limit` of them)."""
     (pitch, yaw), (rate_pitch, rate_yaw) = track.angles_deg, track.rate_deg
-    return pitch + rate_pitch * track.frames, yaw + rate_yaw * track.frames
+    frames = track.frames if rate_frames_limit is None else min(track.frames, rate_frames_limit)
+    return pitch + rate_pitch * frames, yaw + rate_yaw * frames
 
 
 def _odd(n: float) -> int:

@@ -222,6 +222,27 @@ def test_in_a_gate_vibration_has_grown_the_size_tells_the_target_from_a_nearer_s
     assert (abs(report.detection.centroid_px[0] - target_x) < 2.0) == takes_target
 
 
+@pytest.mark.parametrize("limit", [None, 5])
+def test_through_a_miss_the_rate_is_carried_for_at_most_its_limit_of_frames(limit) -> None:
+    # A target crossing the image at 6 px a frame, then 12 frames without video: the prediction walks on with the
+    # rate for every frame of the miss, or for `rate_frames_limit` of them and then holds.
+    rng = np.random.default_rng(7)
+    gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
+    tracker = CameraTracker(CAM, TrackerConfig(rate_frames_limit=limit))
+    tracker.designate(gimbal)
+    for k in range(20):
+        assert tracker.process(_synthetic_grab([(452 + 6 * k, 384, 9, 4)], rng), gimbal).state == TrackerState.TRACKING
+    last = tracker.process(_synthetic_grab([(452 + 6 * 20, 384, 9, 4)], rng), gimbal).detection.centroid_px[0]
+    positions = []
+    for _ in range(12):
+        tracker.process(None, gimbal)
+        positions.append(tracker._predict(tracker._track, gimbal).centroid_px[0])
+    steps = np.diff([last, *positions])  # the prediction's move per missed frame (frame 1 predicts one ahead)
+    moving = 12 if limit is None else limit
+    assert np.all(np.abs(steps[1:moving] - 6.0) < 1.0)
+    assert np.all(np.abs(steps[moving:]) < 1e-9)
+
+
 def test_the_tracker_module_cannot_reach_the_truth() -> None:
     # What it imports: pixels arrive through a FrameGrabber; nothing that knows the scene is in reach.
     source = Path(__file__).resolve().parent.parent / "sim_bridge" / "tracker.py"

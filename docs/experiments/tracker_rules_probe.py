@@ -1,14 +1,15 @@
-"""A probe, not product code: the camera tracker's association rule (sim_bridge.tracker.TrackerConfig.association) in
-closed loop, on validation seeds, per scenario and pointing: mean p, lost frames and the episodes that lose more than
-a fifth of their frames (collapses).
+"""A probe, not product code: rules of the camera tracker (sim_bridge.tracker.TrackerConfig: its association, how long
+it carries its rate through a miss) in closed loop, on validation seeds, per scenario and pointing: mean p, lost
+frames and the episodes that lose more than a fifth of their frames (collapses).
 
-    .venv/bin/python docs/experiments/association_probe.py [--episodes 30] [--pointing kalman,bound]
+    .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,bound]
         [--rules nearest,likelihood:0.5] [--protocols s_curve/both,random/none+3]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
-know the vibration the encoders miss). Rules: `nearest`, `likelihood[:σ]` (position and size together, σ of ln area)
-or `ratio:R` (nearest, with the size gate at a factor R). The simulator runs in process, as
+know the vibration the encoders miss). Rules: `nearest`, `likelihood[:σ]` (position and size together, σ of ln area),
+`ratio:R` (nearest, with the size gate at a factor R) or `rate:N` (nearest, the α-β rate carried for at most N frames
+of a miss: `TrackerConfig.rate_frames_limit`). The simulator runs in process, as
 benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to, not
 equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
 
@@ -40,6 +41,29 @@ three vehicles like the target a tight size term prefers another vehicle whose b
 change of binning): worse for the Kalman-PID in both scenarios it was flown in, and for the bound in rectilinear/both.
 None of the rules is better for the controllers, so the tracker keeps `nearest`. (The Kalman-PID and bound rows were
 measured with this loop in a scratch script before it was written up here; the KURL+ rows with this file.)
+
+The rate through a search (2026-12-24, the same episodes, `rate:5`: carried through the coast's 5 frames, then held).
+The Kalman-PID's long loss in s_curve/both (validation episode 26) is the tracker's rate carried through a search: its
+prediction walks 440 px above the image's top while the filter keeps the target within 30 px of the centre, and the
+gate, clipped to the top 120 rows, never holds it for 150 frames. Holding the rate after the coast:
+
+  scenario          pointing     nearest                rate:5
+  s_curve/both      Kalman-PID   0.9640 0.82 % 0        0.9700 0.27 % 0 (worst 18.8 % to 2.2 %)
+  rectilinear/both  bound        0.9786 1.47 % 1        0.9905 0.27 % 0 (its long miss, 38.5 %, gone)
+  rectilinear/uav   Kalman-PID   0.9699 0.57 % 0        0.9652 1.04 % 1 (worst 7.3 % to 22.5 %)
+                    bound        0.9887 0.46 % 0        0.9848 0.85 % 1 (worst 10.3 % to 22.0 %)
+  s_curve/vehicle   Kalman-PID   0.9746 1.33 % 0        0.9748 1.31 % 0
+                    bound        0.9797 1.34 % 0        0.9800 1.31 % 0
+  rectilinear/both  KURL+        0.9642 0.94 % 0        0.9700 0.38 % 0 (worst 19.8 % to 3.0 %)
+  s_curve/both      KURL+        0.9657 0.82 % 0        0.9717 0.27 % 0 (worst 19.0 % to 2.2 %)
+  rectilinear/uav   KURL+        0.9715 0.59 % 0        0.9668 1.07 % 1 (worst 7.0 % to 22.3 %)
+  (The Kalman-PID's and the bound's other scenarios of the nine: the same mean p, lost frames and collapses; the
+  bound's association collapses in s_curve/uav and s_curve/both stay.)
+
+It mends the stale prediction where the target stopped turning in the image and makes a loss longer where it kept
+turning (rectilinear/uav), for the three pointings alike: a prediction that is either carried or held is wrong for one
+of them. What a search should do instead (grow the gate in the image's pixels, or look where the controller points)
+is the next thing to measure; the switch stays off.
 """
 
 from __future__ import annotations
@@ -67,6 +91,8 @@ def tracker_config(rule: str):
     name, _, value = rule.partition(":")
     if name == "ratio":
         return TrackerConfig(association="nearest", size_ratio_limit=float(value))
+    if name == "rate":
+        return TrackerConfig(rate_frames_limit=int(value))
     return TrackerConfig(association=name, **({"size_sigma_ln": float(value)} if value else {}))
 
 
