@@ -78,6 +78,9 @@ class TrackerConfig:
     # search, a rate learnt before the loss walks the prediction, and the gate with it, off the image while the
     # controller keeps the target near the centre.
     rate_frames_limit: int | None = None
+    # While searching, centre the gate on the image centre (where the controller points the camera: at its own estimate
+    # of the target) instead of the α-β prediction. False: the prediction, the behaviour before this switch.
+    search_at_boresight: bool = False
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
@@ -241,8 +244,11 @@ class CameraTracker:
         sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
         scale = gimbal[3] / track.zoom  # the image scales with the zoom
+        centre = self._pixel(angles, gimbal)
+        if self.cfg.search_at_boresight and self.state == TrackerState.SEARCHING:
+            centre = np.zeros(2)
         return _Prediction(
-            self._pixel(angles, gimbal), sigma_px,
+            centre, sigma_px,
             None if track.length_px is None else track.length_px * scale,
             None if track.area_px is None else track.area_px * scale**2,
             None if track.extent_px is None else (track.extent_px[0] * scale, track.extent_px[1] * scale),

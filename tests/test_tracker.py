@@ -222,16 +222,22 @@ def test_in_a_gate_vibration_has_grown_the_size_tells_the_target_from_a_nearer_s
     assert (abs(report.detection.centroid_px[0] - target_x) < 2.0) == takes_target
 
 
+def _crossing_track(cfg: TrackerConfig, seed: int) -> tuple[CameraTracker, np.ndarray, np.random.Generator]:
+    """A tracker that has followed a target crossing the image at 6 px a frame for 20 frames (synthetic pixels)."""
+    rng = np.random.default_rng(seed)
+    gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
+    tracker = CameraTracker(CAM, cfg)
+    tracker.designate(gimbal)
+    for k in range(20):
+        assert tracker.process(_synthetic_grab([(452 + 6 * k, 384, 9, 4)], rng), gimbal).state == TrackerState.TRACKING
+    return tracker, gimbal, rng
+
+
 @pytest.mark.parametrize("limit", [None, 5])
 def test_through_a_miss_the_rate_is_carried_for_at_most_its_limit_of_frames(limit) -> None:
     # A target crossing the image at 6 px a frame, then 12 frames without video: the prediction walks on with the
     # rate for every frame of the miss, or for `rate_frames_limit` of them and then holds.
-    rng = np.random.default_rng(7)
-    gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
-    tracker = CameraTracker(CAM, TrackerConfig(rate_frames_limit=limit))
-    tracker.designate(gimbal)
-    for k in range(20):
-        assert tracker.process(_synthetic_grab([(452 + 6 * k, 384, 9, 4)], rng), gimbal).state == TrackerState.TRACKING
+    tracker, gimbal, rng = _crossing_track(TrackerConfig(rate_frames_limit=limit), 7)
     last = tracker.process(_synthetic_grab([(452 + 6 * 20, 384, 9, 4)], rng), gimbal).detection.centroid_px[0]
     positions = []
     for _ in range(12):
@@ -241,6 +247,19 @@ def test_through_a_miss_the_rate_is_carried_for_at_most_its_limit_of_frames(limi
     moving = 12 if limit is None else limit
     assert np.all(np.abs(steps[1:moving] - 6.0) < 1.0)
     assert np.all(np.abs(steps[moving:]) < 1e-9)
+
+
+@pytest.mark.parametrize("at_boresight", [False, True])
+def test_a_search_looks_around_its_prediction_or_at_the_image_centre(at_boresight) -> None:
+    # A target crossing at 6 px a frame is lost for 12 frames (a search): the gate is centred where the α-β filter
+    # carried it, or, with search_at_boresight, where the controller points the camera.
+    tracker, gimbal, rng = _crossing_track(TrackerConfig(search_at_boresight=at_boresight), 8)
+    for _ in range(12):
+        tracker.process(None, gimbal)
+    report = tracker.process(_synthetic_grab([], rng), gimbal)
+    assert report.state == TrackerState.SEARCHING
+    gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
+    assert abs(gate_centre_x - 512.0) < 4.0 if at_boresight else gate_centre_x > 512.0 + 6 * 20
 
 
 def test_the_tracker_module_cannot_reach_the_truth() -> None:

@@ -1,5 +1,5 @@
 """A probe, not product code: rules of the camera tracker (sim_bridge.tracker.TrackerConfig: its association, how long
-it carries its rate through a miss) in closed loop, on validation seeds, per scenario and pointing: mean p, lost
+it carries its rate through a miss, where it searches) in closed loop, on validation seeds, per scenario and pointing: mean p, lost
 frames and the episodes that lose more than a fifth of their frames (collapses).
 
     .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,bound]
@@ -8,8 +8,8 @@ frames and the episodes that lose more than a fifth of their frames (collapses).
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
 know the vibration the encoders miss). Rules: `nearest`, `likelihood[:σ]` (position and size together, σ of ln area),
-`ratio:R` (nearest, with the size gate at a factor R) or `rate:N` (nearest, the α-β rate carried for at most N frames
-of a miss: `TrackerConfig.rate_frames_limit`). The simulator runs in process, as
+`ratio:R` (nearest, with the size gate at a factor R), `rate:N` (nearest, the α-β rate carried for at most N frames
+of a miss: `TrackerConfig.rate_frames_limit`) or `boresight` (the search's gate at the image centre). The simulator runs in process, as
 benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to, not
 equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
 
@@ -62,8 +62,25 @@ gate, clipped to the top 120 rows, never holds it for 150 frames. Holding the ra
 
 It mends the stale prediction where the target stopped turning in the image and makes a loss longer where it kept
 turning (rectilinear/uav), for the three pointings alike: a prediction that is either carried or held is wrong for one
-of them. What a search should do instead (grow the gate in the image's pixels, or look where the controller points)
-is the next thing to measure; the switch stays off.
+of them; the switch stays off.
+
+A search at the image centre (`boresight`: while SEARCHING the gate is centred where the controller points the camera,
+at its own estimate of the target, not at the α-β prediction; TrackerConfig.search_at_boresight):
+
+  scenario          pointing     nearest                boresight
+  s_curve/both      Kalman-PID   0.9640 0.82 % 0        0.9704 0.24 % 0 (worst 18.8 % to 1.5 %)
+  rectilinear/both  bound        0.9786 1.47 % 1        0.9908 0.24 % 0 (worst 38.5 % to 2.2 %)
+  rectilinear/uav   bound        0.9887 0.46 % 0        0.9897 0.37 % 0 (worst 10.3 % to 7.5 %)
+  rectilinear/both  KURL+        0.9642 0.94 % 0        0.9702 0.36 % 0 (worst 19.8 % to 2.7 %)
+  s_curve/both      KURL+        0.9657 0.82 % 0        0.9721 0.24 % 0 (worst 19.0 % to 1.5 %)
+  (Every other scenario of the nine for the Kalman-PID and the bound, and rectilinear/uav and random/none+3 for
+  KURL+: the same mean p, lost frames and collapses. The association collapses, the bound's in s_curve/uav and
+  s_curve/both and the three-vehicle ones, stay.)
+
+It mends every long search of these runs and worsens nothing. It is off because the evaluation's figures and the
+committed policies are of the search at the prediction: turning it on is a change of the sensing chain for every
+method, with the world model's twin of the tracker (policy_export/tracker_model.py) to follow, the detection model
+fitted again, and `just train --seeds 5 --ablations` and `just eval` again.
 """
 
 from __future__ import annotations
@@ -93,6 +110,8 @@ def tracker_config(rule: str):
         return TrackerConfig(association="nearest", size_ratio_limit=float(value))
     if name == "rate":
         return TrackerConfig(rate_frames_limit=int(value))
+    if name == "boresight":
+        return TrackerConfig(search_at_boresight=True)
     return TrackerConfig(association=name, **({"size_sigma_ln": float(value)} if value else {}))
 
 
