@@ -4,7 +4,8 @@ sim_bridge.tracker.CameraTracker is the payload's tracker in the full simulator;
 environments at once, with its settings (TrackerConfig) and the same rules:
 
 * Designation: a track starts at a pixel (the image centre) with a prediction error of the operator's box and no size.
-* Prediction: the line of sight (level-frame pitch, yaw) of the last update plus its α-β rate times the frames since;
+* Prediction: the line of sight (level-frame pitch, yaw) of the last update plus its α-β rate times the frames since
+  (at most `rate_frames_limit` of them); while searching with `search_at_boresight`, the image centre instead;
   σ grows by `miss_growth_deg` per missed frame; the predicted size scales with the zoom since the last update. Seen
   through the gimbal's encoders (the camera's own pan, tilt and zoom; never the vibration the encoders do not see),
   it is the gate's centre.
@@ -85,11 +86,16 @@ class TrackerModel:
         length_px [k] (NaN: unknown), area_px [k])."""
         self.frames[idx] += 1
         frames = self.frames[idx].astype(np.float32)
-        pitch = self.pitch[idx] + self.pitch_rate[idx] * frames
-        yaw = self.yaw[idx] + self.yaw_rate[idx] * frames
+        c = self.cfg
+        carried = frames if c.rate_frames_limit is None else np.minimum(frames, np.float32(c.rate_frames_limit))
+        pitch = self.pitch[idx] + self.pitch_rate[idx] * carried
+        yaw = self.yaw[idx] + self.yaw_rate[idx] * carried
         self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
         centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
-        c = self.cfg
+        if c.search_at_boresight:  # a search reads around the image centre, where the controller points
+            searching = self.state[idx] == _SEARCHING
+            centroid[searching] = 0.0
+            front = front | searching
         sigma = np.maximum(self.sigma_pitch[idx], self.sigma_yaw[idx])
         growth = np.float32(c.miss_growth_deg) * (frames - 1)
         zoom = gimbal[:, 3].astype(np.float32)
@@ -182,7 +188,8 @@ class TrackerModel:
                 (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True)):
             old_rate, old_sigma = rate[tracks], sigma[tracks]
             if prediction is None:
-                prediction = angle[tracks] + old_rate * frames
+                carried = frames if c.rate_frames_limit is None else np.minimum(frames, np.float32(c.rate_frames_limit))
+                prediction = angle[tracks] + old_rate * carried
             innovation = measured - prediction
             if wrap:
                 innovation = _wrap(innovation)

@@ -10,7 +10,7 @@ from kurl_msgs.config import load_config
 from kurl_msgs.wire import TrackerState
 from policy_export.tracker_model import TrackerModel
 from sim_bridge.render import PixelRegion
-from sim_bridge.tracker import CameraTracker
+from sim_bridge.tracker import CameraTracker, TrackerConfig
 
 CAM = load_config().camera
 
@@ -34,12 +34,12 @@ def synthetic_frames(seed: int, blob: tuple[int, int], path: list[tuple[float, f
         yield grab
 
 
-def run_both(path, gimbals, blob, seed=0):
+def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
     """The real tracker on synthetic frames and the batched one (N = 1) fed its detections; per frame:
     (real report, batched gate, binning, valid, state)."""
-    real = CameraTracker(CAM)
+    real = CameraTracker(CAM, cfg)
     real.designate(gimbals[0])
-    model = TrackerModel(1, CAM)
+    model = TrackerModel(1, CAM, cfg)
     model.designate(slice(None), gimbals[0][None])
     out = []
     for grab, gimbal in zip(synthetic_frames(seed, blob, path), gimbals):
@@ -59,15 +59,17 @@ def run_both(path, gimbals, blob, seed=0):
     return out
 
 
-def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search():
+@pytest.mark.parametrize("cfg", [TrackerConfig(), TrackerConfig(rate_frames_limit=5),
+                                 TrackerConfig(search_at_boresight=True)], ids=["committed", "rate_limit", "boresight"])
+def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
-    # vehicle again, found by the search
+    # vehicle again, found by the search; under every rule of TrackerConfig's switches
     frames = 40
     path = [(512.0 + 6.0 * k, 384.0 - 2.0 * k) for k in range(frames)]
     for k in range(12, 24):
         path[k] = None
     gimbals = [np.array([-12.0 - 0.01 * k, 30.0 + 0.02 * k, 0.0, 200.0 + 2.0 * k]) for k in range(frames)]
-    runs = run_both(path, gimbals, blob=(24, 12))
+    runs = run_both(path, gimbals, blob=(24, 12), cfg=cfg)
     states, binnings = set(), set()
     for k, (report, gate, binning, valid, state) in enumerate(runs):
         assert state == report.state, k
