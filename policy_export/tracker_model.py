@@ -87,7 +87,7 @@ class TrackerModel:
         self.frames[idx] += 1
         frames = self.frames[idx].astype(np.float32)
         c = self.cfg
-        carried = frames if c.rate_frames_limit is None else np.minimum(frames, np.float32(c.rate_frames_limit))
+        carried = self._rate_frames(frames)
         pitch = self.pitch[idx] + self.pitch_rate[idx] * carried
         yaw = self.yaw[idx] + self.yaw_rate[idx] * carried
         self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
@@ -103,6 +103,11 @@ class TrackerModel:
         scale = zoom / self.zoom[idx]
         return centroid, front, np.maximum(sigma_px, c.min_sigma_px), self.length[idx] * scale, self.area[idx] * (
             scale * scale)
+
+    def _rate_frames(self, frames: np.ndarray) -> np.ndarray:
+        """Of `frames` since the last update, those the α-β rate is carried for (TrackerConfig.rate_frames_limit)."""
+        limit = self.cfg.rate_frames_limit
+        return frames if limit is None else np.minimum(frames, np.float32(limit))
 
     def gate(self, idx: np.ndarray | slice, centroid_px: np.ndarray, front: np.ndarray, sigma_px: np.ndarray,
              length_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -188,8 +193,7 @@ class TrackerModel:
                 (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True)):
             old_rate, old_sigma = rate[tracks], sigma[tracks]
             if prediction is None:
-                carried = frames if c.rate_frames_limit is None else np.minimum(frames, np.float32(c.rate_frames_limit))
-                prediction = angle[tracks] + old_rate * carried
+                prediction = angle[tracks] + old_rate * self._rate_frames(frames)
             innovation = measured - prediction
             if wrap:
                 innovation = _wrap(innovation)

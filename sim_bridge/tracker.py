@@ -53,6 +53,7 @@ FrameGrabber = Callable[[PixelRegion, int], np.ndarray]
 """(region in the binned image's pixel indices, binning) → the camera's pixels of that region (uint8 [h, w])."""
 
 _NORMAL = NormalDist()
+ASSOCIATIONS = ("nearest", "likelihood")  # TrackerConfig.association's rules
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,12 @@ class TrackerConfig:
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
     min_sigma_px: float = 1.5  # the prediction error's floor, in pixels at the current zoom
     fine_margin_px: int = 8  # background ring around the measured blob (the recognizer's ring and the blur)
+
+    def __post_init__(self) -> None:
+        if self.association not in ASSOCIATIONS:
+            raise ValueError(f"TrackerConfig.association is {self.association!r}; it is one of {', '.join(ASSOCIATIONS)}")
+        if self.rate_frames_limit is not None and self.rate_frames_limit < 0:
+            raise ValueError(f"TrackerConfig.rate_frames_limit is {self.rate_frames_limit}; it is None or >= 0")
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ from sim_bridge.camera import Camera
 from sim_bridge.render import PixelRegion, standoff_view, vehicle_image
 from sim_bridge.simulator import Simulator, reports_target
 from sim_bridge.tracker import CameraTracker, TrackerConfig, detection_threshold, find_blobs
+from tests.synthetic_frames import synthetic_grab
 
 CFG = load_config()
 CAM = CFG.camera
@@ -171,35 +172,11 @@ def test_on_synthetic_pixels_with_no_renderer_at_all() -> None:
     gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
     tracker = CameraTracker(CAM, TrackerConfig())
     tracker.designate(gimbal)
-    image = np.full((CAM.image_height_px, CAM.image_width_px), 140.0)
     for k in range(15):
         x, y = 512 + 3 * k, 384 - 2 * k
-        frame = image + rng.normal(0.0, 2.0, image.shape)
-        frame[y - 4:y + 4, x - 9:x + 9] -= 60.0
-        frame = np.clip(frame, 0, 255).astype(np.uint8)
-
-        def grab(region: PixelRegion, binning: int, frame=frame) -> np.ndarray:
-            crop = frame[region.y0 * binning:region.y1 * binning, region.x0 * binning:region.x1 * binning]
-            return crop.reshape(region.height, binning, region.width, binning).mean(axis=(1, 3)).astype(np.uint8)
-
-        report = tracker.process(grab, gimbal)
+        report = tracker.process(synthetic_grab([(x, y, 9, 4)], rng), gimbal)
         assert report.state == TrackerState.TRACKING
         assert math.dist(report.detection.centroid_px, (x - 512.0, y - 384.0)) < 1.0
-
-
-def _synthetic_grab(blobs: list[tuple[int, int, int, int]], rng: np.random.Generator):
-    """A FrameGrabber of a flat frame with noise and dark boxes (centre x, y, half-width, half-height)."""
-    frame = np.full((CAM.image_height_px, CAM.image_width_px), 140.0) + rng.normal(0.0, 2.0, (CAM.image_height_px,
-                                                                                           CAM.image_width_px))
-    for x, y, hw, hh in blobs:
-        frame[y - hh:y + hh, x - hw:x + hw] -= 60.0
-    frame = np.clip(frame, 0, 255).astype(np.uint8)
-
-    def grab(region: PixelRegion, binning: int) -> np.ndarray:
-        crop = frame[region.y0 * binning:region.y1 * binning, region.x0 * binning:region.x1 * binning]
-        return crop.reshape(region.height, binning, region.width, binning).mean(axis=(1, 3)).astype(np.uint8)
-
-    return grab
 
 
 @pytest.mark.parametrize("association, takes_target", [("nearest", False), ("likelihood", True)])
@@ -213,10 +190,10 @@ def test_in_a_gate_vibration_has_grown_the_size_tells_the_target_from_a_nearer_s
     tracker = CameraTracker(CAM, TrackerConfig(association=association))
     tracker.designate(gimbal)
     for k in range(30):
-        report = tracker.process(_synthetic_grab([(512 + (40 if k % 2 else -40), 384, 9, 4)], rng), gimbal)
+        report = tracker.process(synthetic_grab([(512 + (40 if k % 2 else -40), 384, 9, 4)], rng), gimbal)
         assert report.state == TrackerState.TRACKING
     x = 512.0 + 15.4  # where the α-β filter predicts the target after the last jump (its σ is ~63 px)
-    report = tracker.process(_synthetic_grab([(round(x + 70), 384, 9, 4), (round(x - 20), 384, 5, 2)], rng), gimbal)
+    report = tracker.process(synthetic_grab([(round(x + 70), 384, 9, 4), (round(x - 20), 384, 5, 2)], rng), gimbal)
     target_x = round(x + 70) - 512.0
     assert report.state == TrackerState.TRACKING
     assert (abs(report.detection.centroid_px[0] - target_x) < 2.0) == takes_target
@@ -229,7 +206,7 @@ def _crossing_track(cfg: TrackerConfig, seed: int) -> tuple[CameraTracker, np.nd
     tracker = CameraTracker(CAM, cfg)
     tracker.designate(gimbal)
     for k in range(20):
-        assert tracker.process(_synthetic_grab([(452 + 6 * k, 384, 9, 4)], rng), gimbal).state == TrackerState.TRACKING
+        assert tracker.process(synthetic_grab([(452 + 6 * k, 384, 9, 4)], rng), gimbal).state == TrackerState.TRACKING
     return tracker, gimbal, rng
 
 
@@ -238,7 +215,7 @@ def test_through_a_miss_the_rate_is_carried_for_at_most_its_limit_of_frames(limi
     # A target crossing the image at 6 px a frame, then 12 frames without video: the prediction walks on with the
     # rate for every frame of the miss, or for `rate_frames_limit` of them and then holds.
     tracker, gimbal, rng = _crossing_track(TrackerConfig(rate_frames_limit=limit), 7)
-    last = tracker.process(_synthetic_grab([(452 + 6 * 20, 384, 9, 4)], rng), gimbal).detection.centroid_px[0]
+    last = tracker.process(synthetic_grab([(452 + 6 * 20, 384, 9, 4)], rng), gimbal).detection.centroid_px[0]
     positions = []
     for _ in range(12):
         tracker.process(None, gimbal)
@@ -256,10 +233,17 @@ def test_a_search_looks_around_its_prediction_or_at_the_image_centre(at_boresigh
     tracker, gimbal, rng = _crossing_track(TrackerConfig(search_at_boresight=at_boresight), 8)
     for _ in range(12):
         tracker.process(None, gimbal)
-    report = tracker.process(_synthetic_grab([], rng), gimbal)
+    report = tracker.process(synthetic_grab([], rng), gimbal)
     assert report.state == TrackerState.SEARCHING
     gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
     assert abs(gate_centre_x - 512.0) < 4.0 if at_boresight else gate_centre_x > 512.0 + 6 * 20
+
+
+def test_a_tracker_rule_it_does_not_know_is_refused() -> None:
+    with pytest.raises(ValueError, match="association"):
+        TrackerConfig(association="likelyhood")
+    with pytest.raises(ValueError, match="rate_frames_limit"):
+        TrackerConfig(rate_frames_limit=-1)
 
 
 def test_the_tracker_module_cannot_reach_the_truth() -> None:

@@ -9,8 +9,8 @@ import pytest
 from kurl_msgs.config import load_config
 from kurl_msgs.wire import TrackerState
 from policy_export.tracker_model import TrackerModel
-from sim_bridge.render import PixelRegion
 from sim_bridge.tracker import CameraTracker, TrackerConfig
+from tests.synthetic_frames import synthetic_grab
 
 CAM = load_config().camera
 
@@ -19,19 +19,7 @@ def synthetic_frames(seed: int, blob: tuple[int, int], path: list[tuple[float, f
     """Grabbers of frames with a dark blob (half-sizes `blob`) at each pixel of `path` (None: no frame arrives)."""
     rng = np.random.default_rng(seed)
     for centre in path:
-        if centre is None:
-            yield None
-            continue
-        frame = 140.0 + rng.normal(0.0, 2.0, (CAM.image_height_px, CAM.image_width_px))
-        x, y = round(centre[0]), round(centre[1])
-        frame[y - blob[1]:y + blob[1], x - blob[0]:x + blob[0]] -= 60.0
-        frame = np.clip(frame, 0, 255).astype(np.uint8)
-
-        def grab(region: PixelRegion, binning: int, frame=frame) -> np.ndarray:
-            crop = frame[region.y0 * binning:region.y1 * binning, region.x0 * binning:region.x1 * binning]
-            return crop.reshape(region.height, binning, region.width, binning).mean(axis=(1, 3)).astype(np.uint8)
-
-        yield grab
+        yield None if centre is None else synthetic_grab([(round(centre[0]), round(centre[1]), *blob)], rng)
 
 
 def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):

@@ -123,6 +123,7 @@ def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], lis
     from sim_bridge import tracker
     from sim_bridge.bound import truth_pointing
     from sim_bridge.flight import JsbsimUav
+    from sim_bridge.metrics import lost_frames_percent
     from sim_bridge.simulator import Simulator
 
     chosen = tracker_config(rule)
@@ -148,21 +149,21 @@ def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], lis
             controller = make_controller(pointing, cfg)
         else:
             controller = make_controller("onnx", cfg, ROOT / "models" / f"{pointing}.onnx")
-        tracked, p = 0, []
+        tracked, p = [], []
         for k in range(cfg.time.episode_steps):
             camera, uav = sim.camera_state(), sim.uav_state()
             if controller is not None and k == 0:
                 controller.reset(camera, uav)
             sim.prefetch()
             p.append(sim.truth.recognition_prob)
-            tracked += bool(sim.truth.tracked)
+            tracked.append(bool(sim.truth.tracked))
             if controller is None:
                 setpoint = truth_pointing(sim, knows_vibration=pointing == "bound")
             else:
                 setpoint = controller.step(camera, uav).setpoint
                 getattr(controller, "after_command", lambda: None)()
             sim.step(setpoint)
-        lost.append(100.0 * (1.0 - tracked / cfg.time.episode_steps))
+        lost.append(lost_frames_percent(np.array(tracked)))
         mean_p.append(float(np.mean(p)))
     return protocol, pointing, rule, lost, mean_p
 
