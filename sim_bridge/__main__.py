@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -87,7 +86,9 @@ def run(args: argparse.Namespace) -> int:
             node.close()
         return 2
     recorder = RunRecorder(Path(args.out) if args.out else None, cfg)
-    jsbsim_dir = tempfile.mkdtemp(prefix="kurl-jsbsim-")
+    # JSBSim's own output files (the aircraft's CSV, one per episode) only when asked for: nothing reads them, and
+    # every run used to leave ~1 MB an episode in a temporary folder nobody removed
+    jsbsim_dir = args.jsbsim_output
     if args.flight_in_process:
         from sim_bridge.mavlink_autopilot import autopilot_link
 
@@ -205,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
     p.add_argument("--flight-in-process", action="store_true",
                    help="fly the aircraft in this process (one core) instead of a child process a period ahead")
+    p.add_argument("--jsbsim-output", default=None, metavar="DIR",
+                   help="write JSBSim's own output files (the aircraft model's CSV, one per episode) to DIR")
     p.add_argument("--step-times", default=None, metavar="FILE.npy",
                    help="save per-step wall times [steps, 2] (step, wait for the command; s) for soak analysis")
     g = cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control",

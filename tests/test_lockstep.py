@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -85,3 +86,19 @@ def test_controller_dying_mid_run_is_a_clear_error(tmp_path):
     _, err = sim.communicate(timeout=60)
     assert sim.returncode == 3
     assert "no gimbal command" in err and "liveliness token is gone" in err
+
+
+def test_a_simulator_run_leaves_nothing_behind_unless_asked_for_jsbsim_files(tmp_path):
+    # The bound flies without the bus: a simulator run alone, its flight on a child process as in every run.
+    scratch, jsb = tmp_path / "tmp", tmp_path / "jsbsim"
+    scratch.mkdir()
+    env = {**os.environ, "TMPDIR": str(scratch)}
+    base = [sys.executable, "-m", "sim_bridge", "--bound", "--episodes", "2", "--steps", "5", "--mavlink-out", "none"]
+    subprocess.run([*base, "--out", str(tmp_path / "a")], check=True, env=env, timeout=120, capture_output=True)
+    assert list(scratch.iterdir()) == []
+    subprocess.run([*base, "--out", str(tmp_path / "b"), "--jsbsim-output", str(jsb)], check=True, env=env,
+                   timeout=120, capture_output=True)  # fmt: skip
+    assert list(scratch.iterdir()) == []
+    # one per reset: the warm-up frame's before step 0, then one per episode
+    assert sorted(p.name for p in jsb.iterdir()) == [f"JSBout172B_{i:04d}.csv" for i in range(3)]
+    assert (tmp_path / "a" / "episodes.csv").read_bytes() == (tmp_path / "b" / "episodes.csv").read_bytes()
