@@ -363,7 +363,9 @@ def config_text(draw) -> str:
     return text
 
 
-_CONFIG_PATH = Path(tempfile.mkdtemp(prefix="kurl-fuzz-")) / "kurl.toml"
+# module-level (hypothesis's tests take no function-scoped fixtures); a TemporaryDirectory is removed at exit
+_CONFIG_DIR = tempfile.TemporaryDirectory(prefix="kurl-fuzz-")
+_CONFIG_PATH = Path(_CONFIG_DIR.name) / "kurl.toml"
 
 
 def _check_loaded(cfg: KurlConfig) -> None:
@@ -471,7 +473,8 @@ test_simulator_command_line, test_simulator_command_line_100k = check_sim_cli
 
 
 # ---- ONNX model files ------------------------------------------------------------------------------------------------
-_MODEL_DIR = Path(tempfile.mkdtemp(prefix="kurl-fuzz-onnx-"))
+_MODEL_SCRATCH = tempfile.TemporaryDirectory(prefix="kurl-fuzz-onnx-")
+_MODEL_DIR = Path(_MODEL_SCRATCH.name)
 _VALID_MODEL = build_gru_policy(_MODEL_DIR / "valid.onnx", CFG).path.read_bytes()
 _CAMERA = CameraState(0, 0, flags=int(CameraFlags.TARGET_VALID | CameraFlags.EPISODE_START), pitch_deg=-11.0,
                       zoom=50.0, target_x_px=3.0, target_y_px=-2.0, target_area_px=4.0)  # fmt: skip
