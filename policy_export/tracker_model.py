@@ -4,8 +4,8 @@ sim_bridge.tracker.CameraTracker is the payload's tracker in the full simulator;
 environments at once, with its settings (TrackerConfig) and the same rules:
 
 * Designation: a track starts at a pixel (the image centre) with a prediction error of the operator's box and no size.
-* Prediction: the line of sight (level-frame pitch, yaw) of the last update plus its α-β rate times the frames since
-  (at most `rate_frames_limit` of them); while searching with `search_at_boresight`, the image centre instead;
+* Prediction: the line of sight (level-frame pitch, yaw) of the last update plus its α-β rate times the frames since;
+  while searching with `search_at_boresight`, the image centre instead;
   σ grows by `miss_growth_deg` per missed frame; the predicted size scales with the zoom since the last update. Seen
   through the gimbal's encoders (the camera's own pan, tilt and zoom; never the vibration the encoders do not see),
   it is the gate's centre.
@@ -87,9 +87,8 @@ class TrackerModel:
         self.frames[idx] += 1
         frames = self.frames[idx].astype(np.float32)
         c = self.cfg
-        carried = self._rate_frames(frames)
-        pitch = self.pitch[idx] + self.pitch_rate[idx] * carried
-        yaw = self.yaw[idx] + self.yaw_rate[idx] * carried
+        pitch = self.pitch[idx] + self.pitch_rate[idx] * frames
+        yaw = self.yaw[idx] + self.yaw_rate[idx] * frames
         self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
         centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
         if c.search_at_boresight:  # a search reads around the image centre, where the controller points
@@ -103,11 +102,6 @@ class TrackerModel:
         scale = zoom / self.zoom[idx]
         return centroid, front, np.maximum(sigma_px, c.min_sigma_px), self.length[idx] * scale, self.area[idx] * (
             scale * scale)
-
-    def _rate_frames(self, frames: np.ndarray) -> np.ndarray:
-        """Of `frames` since the last update, those the α-β rate is carried for (TrackerConfig.rate_frames_limit)."""
-        limit = self.cfg.rate_frames_limit
-        return frames if limit is None else np.minimum(frames, np.float32(limit))
 
     def gate(self, idx: np.ndarray | slice, centroid_px: np.ndarray, front: np.ndarray, sigma_px: np.ndarray,
              length_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,7 +187,7 @@ class TrackerModel:
                 (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True)):
             old_rate, old_sigma = rate[tracks], sigma[tracks]
             if prediction is None:
-                prediction = angle[tracks] + old_rate * self._rate_frames(frames)
+                prediction = angle[tracks] + old_rate * frames
             innovation = measured - prediction
             if wrap:
                 innovation = _wrap(innovation)

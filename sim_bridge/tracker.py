@@ -21,8 +21,7 @@ Each frame:
    P_fa per frame = n·(1 − Φ(τ)) over the n gate pixels; connected blobs above τ/2 whose peak passes τ and whose
    polarity is the target's are the candidates.
 4. **Association.** The candidate nearest the prediction (within the gate, and of a size within a factor of four of
-   the predicted one) is the target, or (`TrackerConfig.association = "likelihood"`) the one most likely by position
-   and size together: a vehicle passing through the gate can take the track, as on a real payload.
+   the predicted one) is the target: a vehicle passing through the gate can take the track, as on a real payload.
 5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, on the pixels the
    gate was read at (a binned blob's area counts b² pixels each). A full-resolution window around the blob, with a
    background ring, is the recognizer's region proposal: p̄ is computed on it (`recognize`) while the controller
@@ -53,7 +52,6 @@ FrameGrabber = Callable[[PixelRegion, int], np.ndarray]
 """(region in the binned image's pixel indices, binning) → the camera's pixels of that region (uint8 [h, w])."""
 
 _NORMAL = NormalDist()
-ASSOCIATIONS = ("nearest", "likelihood")  # TrackerConfig.association's rules
 
 
 @dataclass(frozen=True)
@@ -69,30 +67,17 @@ class TrackerConfig:
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
     designation_half_px: int = 64  # the operator's box at the image centre that starts a track
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
-    # Association: "nearest" takes the candidate nearest the prediction (in σ of its error); "likelihood" weighs the
-    # size as well: distance² + (ln(area / predicted area) / size_sigma_ln)², the joint log-likelihood of a Gaussian
-    # position error and a log-normal size error. A gate that vibration has grown to hundreds of pixels holds clutter
-    # blobs nearer the prediction than the target, and only the size tells them apart.
-    association: str = "nearest"
-    size_sigma_ln: float = 0.25  # σ of ln(measured / predicted area) of the target (its 1-99 % spread is ±0.18)
-    # How many frames of a miss the α-β filter's rate is carried for (None: every frame of it). Carried through a long
-    # search, a rate learnt before the loss walks the prediction, and the gate with it, off the image while the
-    # controller keeps the target near the centre.
-    rate_frames_limit: int | None = None
-    # While searching, centre the gate on the image centre (where the controller points the camera: at its own estimate
-    # of the target) instead of the α-β prediction. False: the prediction, the behaviour before this switch.
+    # While searching, centre the gate on the image centre instead of the α-β prediction. It mends the searches whose
+    # rate, learnt before a miss, walks the gate away from a target the controller keeps centred (vibration), but it
+    # assumes the controller points at the target: after a signal loss the PID, which holds its pointing, never finds
+    # the target again (its Ro 0.56 to 76 % on the paper's protocol), and the Kalman-PID loses more of the long losses
+    # with another vehicle. Off: a payload's tracker cannot know where the controller points.
     search_at_boresight: bool = False
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
     min_sigma_px: float = 1.5  # the prediction error's floor, in pixels at the current zoom
     fine_margin_px: int = 8  # background ring around the measured blob (the recognizer's ring and the blur)
-
-    def __post_init__(self) -> None:
-        if self.association not in ASSOCIATIONS:
-            raise ValueError(f"TrackerConfig.association is {self.association!r}; it is one of {', '.join(ASSOCIATIONS)}")
-        if self.rate_frames_limit is not None and self.rate_frames_limit < 0:
-            raise ValueError(f"TrackerConfig.rate_frames_limit is {self.rate_frames_limit}; it is None or >= 0")
 
 
 @dataclass(frozen=True)
@@ -246,7 +231,7 @@ class CameraTracker:
 
     def _predict(self, track: _Track, gimbal: np.ndarray) -> _Prediction:
         """Where the target should be in this frame, how sure that is, and how large it should look."""
-        angles = _predicted_angles(track, self.cfg.rate_frames_limit)
+        angles = _predicted_angles(track)
         focal = self._focal(gimbal[3])
         sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
@@ -332,24 +317,21 @@ class CameraTracker:
 
     def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
                    area_b: float | None) -> _Candidate | None:
-        """The candidate of a plausible size nearest the prediction, or most likely by position and size together
-        (TrackerConfig.association; a new track, whose size is not known, by position alone)."""
+        """The candidate nearest the prediction, of a plausible size."""
         limit = self.cfg.size_ratio_limit
-        by_size = self.cfg.association == "likelihood" and area_b is not None
-        best, best_cost = None, math.inf
+        best, best_d = None, math.inf
         for k in candidates:
             if area_b is not None and not (area_b / limit <= k.area <= area_b * limit):
                 continue
             d = math.hypot(k.centroid[0] - predicted_b[0], k.centroid[1] - predicted_b[1]) / max(sigma_b, 1e-9)
-            cost = d * d + (math.log(k.area / area_b) / self.cfg.size_sigma_ln) ** 2 if by_size else d
-            if cost < best_cost:
-                best, best_cost = k, cost
+            if d < best_d:
+                best, best_d = k, d
         return best
 
     # -- the filter --------------------------------------------------------------------------------------------
     def _update(self, track: _Track, detection: Detection, polarity: float, gimbal: np.ndarray) -> None:
         c = self.cfg
-        (mp, my), (pp, py) = self._angles(detection.centroid_px, gimbal), _predicted_angles(track, c.rate_frames_limit)
+        (mp, my), (pp, py) = self._angles(detection.centroid_px, gimbal), _predicted_angles(track)
         ip, iy = mp - pp, geo.wrap_180(my - py)  # the innovation
         if track.misses > c.coast_frames:  # re-acquired after a search: the old prediction says little
             track.angles_deg = (mp, my)
@@ -370,12 +352,10 @@ class CameraTracker:
         track.frames = 0
 
 
-def _predicted_angles(track: _Track, rate_frames_limit: int | None = None) -> tuple[float, float]:
-    """The α-β filter's line of sight `track.frames` frames after its last update (its rate carried for at most
-    `rate_frames_limit` of them)."""
+def _predicted_angles(track: _Track) -> tuple[float, float]:
+    """The α-β filter's line of sight `track.frames` frames after its last update."""
     (pitch, yaw), (rate_pitch, rate_yaw) = track.angles_deg, track.rate_deg
-    frames = track.frames if rate_frames_limit is None else min(track.frames, rate_frames_limit)
-    return pitch + rate_pitch * frames, yaw + rate_yaw * frames
+    return pitch + rate_pitch * track.frames, yaw + rate_yaw * track.frames
 
 
 def _odd(n: float) -> int:

@@ -179,24 +179,22 @@ def test_on_synthetic_pixels_with_no_renderer_at_all() -> None:
         assert math.dist(report.detection.centroid_px, (x - 512.0, y - 384.0)) < 1.0
 
 
-@pytest.mark.parametrize("association, takes_target", [("nearest", False), ("likelihood", True)])
-def test_in_a_gate_vibration_has_grown_the_size_tells_the_target_from_a_nearer_smaller_blob(association, takes_target
-                                                                                            ) -> None:  # fmt: skip
+def test_in_a_gate_vibration_has_grown_a_nearer_smaller_blob_takes_the_track() -> None:
     # The target jumps 40 px either side of the centre frame after frame (vibration the encoders do not report), so
     # the prediction's σ grows to ~60 px. Then the target comes 70 px right of the prediction and a blob of 40 % of
-    # its area 20 px left of it: nearest-neighbour takes the blob; position and size together keep the target.
+    # its area 20 px left of it: nearest-neighbour association takes the blob (the collapses under vibration start so;
+    # weighing the size as well was measured to lengthen other losses, and was left out).
     rng = np.random.default_rng(6)
     gimbal = np.array([-12.0, 30.0, 0.0, 100.0])
-    tracker = CameraTracker(CAM, TrackerConfig(association=association))
+    tracker = CameraTracker(CAM, TrackerConfig())
     tracker.designate(gimbal)
     for k in range(30):
         report = tracker.process(synthetic_grab([(512 + (40 if k % 2 else -40), 384, 9, 4)], rng), gimbal)
         assert report.state == TrackerState.TRACKING
     x = 512.0 + 15.4  # where the α-β filter predicts the target after the last jump (its σ is ~63 px)
     report = tracker.process(synthetic_grab([(round(x + 70), 384, 9, 4), (round(x - 20), 384, 5, 2)], rng), gimbal)
-    target_x = round(x + 70) - 512.0
     assert report.state == TrackerState.TRACKING
-    assert (abs(report.detection.centroid_px[0] - target_x) < 2.0) == takes_target
+    assert abs(report.detection.centroid_px[0] - (round(x - 20) - 512.0)) < 2.0
 
 
 def _crossing_track(cfg: TrackerConfig, seed: int) -> tuple[CameraTracker, np.ndarray, np.random.Generator]:
@@ -210,26 +208,10 @@ def _crossing_track(cfg: TrackerConfig, seed: int) -> tuple[CameraTracker, np.nd
     return tracker, gimbal, rng
 
 
-@pytest.mark.parametrize("limit", [None, 5])
-def test_through_a_miss_the_rate_is_carried_for_at_most_its_limit_of_frames(limit) -> None:
-    # A target crossing the image at 6 px a frame, then 12 frames without video: the prediction walks on with the
-    # rate for every frame of the miss, or for `rate_frames_limit` of them and then holds.
-    tracker, gimbal, rng = _crossing_track(TrackerConfig(rate_frames_limit=limit), 7)
-    last = tracker.process(synthetic_grab([(452 + 6 * 20, 384, 9, 4)], rng), gimbal).detection.centroid_px[0]
-    positions = []
-    for _ in range(12):
-        tracker.process(None, gimbal)
-        positions.append(tracker._predict(tracker._track, gimbal).centroid_px[0])
-    steps = np.diff([last, *positions])  # the prediction's move per missed frame (frame 1 predicts one ahead)
-    moving = 12 if limit is None else limit
-    assert np.all(np.abs(steps[1:moving] - 6.0) < 1.0)
-    assert np.all(np.abs(steps[moving:]) < 1e-9)
-
-
 @pytest.mark.parametrize("at_boresight", [False, True])
 def test_a_search_looks_around_its_prediction_or_at_the_image_centre(at_boresight) -> None:
     # A target crossing at 6 px a frame is lost for 12 frames (a search): the gate is centred where the α-β filter
-    # carried it, or, with search_at_boresight, where the controller points the camera.
+    # carried it at its rate, or, with search_at_boresight, at the image centre.
     tracker, gimbal, rng = _crossing_track(TrackerConfig(search_at_boresight=at_boresight), 8)
     for _ in range(12):
         tracker.process(None, gimbal)
@@ -237,13 +219,6 @@ def test_a_search_looks_around_its_prediction_or_at_the_image_centre(at_boresigh
     assert report.state == TrackerState.SEARCHING
     gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
     assert abs(gate_centre_x - 512.0) < 4.0 if at_boresight else gate_centre_x > 512.0 + 6 * 20
-
-
-def test_a_tracker_rule_it_does_not_know_is_refused() -> None:
-    with pytest.raises(ValueError, match="association"):
-        TrackerConfig(association="likelyhood")
-    with pytest.raises(ValueError, match="rate_frames_limit"):
-        TrackerConfig(rate_frames_limit=-1)
 
 
 def test_the_tracker_module_cannot_reach_the_truth() -> None:

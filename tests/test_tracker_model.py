@@ -47,8 +47,8 @@ def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
     return out
 
 
-@pytest.mark.parametrize("cfg", [TrackerConfig(), TrackerConfig(rate_frames_limit=5),
-                                 TrackerConfig(search_at_boresight=True)], ids=["committed", "rate_limit", "boresight"])
+@pytest.mark.parametrize("cfg", [TrackerConfig(), TrackerConfig(search_at_boresight=True)],
+                         ids=["search_at_prediction", "search_at_boresight"])
 def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
     # vehicle again, found by the search; under every rule of TrackerConfig's switches

@@ -19,6 +19,7 @@ from policy_export.world_model import (
     evaluation_scenario,
     training_scenario,
 )
+from sim_bridge.tracker import TrackerConfig
 from tests.detection_fixtures import known_outcomes
 
 CFG = load_config()
@@ -322,11 +323,29 @@ def test_detections_are_drawn_from_the_model_and_something_else_is_reported_but_
     assert env.reports.holds_other[other].all() and not env.reports.holds_other[info["tracked"]].any()
 
 
-def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_once_it_is_back_inside():
-    # The camera keeps the target centred through a 20-step loss; the tracker's belief is 2.8° off (142 px at 50x):
-    # when the video returns the target is in the image but outside the gate, which grows while the track searches.
+def _off_belief_through_a_loss(search_at_boresight: bool) -> WorldModel:
+    # The camera keeps the target centred through a 20-step loss; at step 10 the tracker's belief is moved 2.8° off
+    # (142 px at 50x; its line-of-sight rate stays right).
     env = WorldModel(6, CFG, quiet_scenario(loss_start=10, loss_steps=20), detection=known_outcomes(1.0),
                      early_termination=False, seed=4)
+    env.tracker.cfg = TrackerConfig(search_at_boresight=search_at_boresight)
+    return env
+
+
+def test_a_search_at_the_image_centre_finds_the_target_the_camera_kept_centred_when_the_video_returns():
+    env = _off_belief_through_a_loss(True)
+    _, info = env.reset()
+    for step in range(1, 31):
+        if step == 10:
+            env.tracker.yaw += 2.8
+        _, _, _, _, info = env.step(follow(env, info))
+    assert info["visible"].all() and info["tracked"].all()  # step 30: the first frame back
+
+
+def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_once_it_is_back_inside():
+    # A search around the tracker's prediction (the default): when the video returns the target is in the image but
+    # outside the gate, which grows while the track searches.
+    env = _off_belief_through_a_loss(False)
     _, info = env.reset()
     outside_in_view = reported_after = 0
     for step in range(1, 80):

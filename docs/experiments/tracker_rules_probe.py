@@ -3,13 +3,15 @@ it carries its rate through a miss, where it searches) in closed loop, on valida
 frames and the episodes that lose more than a fifth of their frames (collapses).
 
     .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,bound]
-        [--rules nearest,likelihood:0.5] [--protocols s_curve/both,random/none+3]
+        [--rules prediction,boresight] [--protocols s_curve/both,random/none+3]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
-know the vibration the encoders miss). Rules: `nearest`, `likelihood[:σ]` (position and size together, σ of ln area),
-`ratio:R` (nearest, with the size gate at a factor R), `rate:N` (nearest, the α-β rate carried for at most N frames
-of a miss: `TrackerConfig.rate_frames_limit`) or `boresight` (the search's gate at the image centre). The simulator runs in process, as
+know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the
+default), `boresight` (at the image centre, TrackerConfig.search_at_boresight) or `ratio:R` (the default, with the
+size gate at a factor R). The first two tables' `likelihood[:σ]` (position and size together, σ of ln area) and
+`rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at 9e2640b, removed
+since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process, as
 benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to, not
 equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
 
@@ -77,10 +79,18 @@ at its own estimate of the target, not at the α-β prediction; TrackerConfig.se
   KURL+: the same mean p, lost frames and collapses. The association collapses, the bound's in s_curve/uav and
   s_curve/both and the three-vehicle ones, stay.)
 
-It mends every long search of these runs and worsens nothing. It is off because the evaluation's figures and the
-committed policies are of the search at the prediction: turning it on is a change of the sensing chain for every
-method, with the world model's twin of the tracker (policy_export/tracker_model.py) to follow, the detection model
-fitted again, and `just train --seeds 5 --ablations` and `just eval` again.
+It mends every long search of these runs and worsens nothing here; but these runs have no signal loss and no PID.
+The full plan's Kalman-PID, PID and limit runs with it (2026-12-24, `just eval --methods kalman,pid --backends
+full_sim`, the committed report's episodes) show what it breaks: a search at the image centre finds the target only
+where the controller points at it. The PID holds its pointing through a signal loss, the target drives on (212 px off
+the centre at 50x when the video returns, in one episode traced), and the gate at the centre never reaches it: the
+PID's Ro on the paper's loss protocol goes from 0.56 to 76 %, 46 of 50 episodes worse, and 0.05 to 87 % with another
+vehicle. The Kalman-PID's loss/vehicle-long60 goes from Ro 2.40 to 12.0 % (4 of 30 episodes worse) and
+loss/paper+3vehicles 12.2 to 14.1 %, while its random/uav goes from 0.9515 to 0.9669 (the long search of episode
+index 7, 39 % of the frames lost, to 1.5 %) and the limit's from 0.9759 to 0.9884; the other protocols of the three
+change in at most two episodes. A payload's tracker cannot know where the controller points, so the switch stays
+off: the walk of the carried rate wants a fix inside the tracker (a search that covers both, or a rate that decays
+with the miss), measured on the loss protocols and the PID as well as here.
 """
 
 from __future__ import annotations
@@ -107,12 +117,10 @@ def tracker_config(rule: str):
 
     name, _, value = rule.partition(":")
     if name == "ratio":
-        return TrackerConfig(association="nearest", size_ratio_limit=float(value))
-    if name == "rate":
-        return TrackerConfig(rate_frames_limit=int(value))
-    if name == "boresight":
-        return TrackerConfig(search_at_boresight=True)
-    return TrackerConfig(association=name, **({"size_sigma_ln": float(value)} if value else {}))
+        return TrackerConfig(size_ratio_limit=float(value))
+    if name in ("prediction", "boresight"):
+        return TrackerConfig(search_at_boresight=name == "boresight")
+    raise SystemExit(f"unknown rule {rule!r}: prediction, boresight or ratio:R")
 
 
 def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
@@ -172,7 +180,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--pointing", default="kalman,bound")
-    p.add_argument("--rules", default="nearest,likelihood:0.5")
+    p.add_argument("--rules", default="prediction,boresight")
     p.add_argument("--protocols", default=",".join(PROTOCOLS))
     args = p.parse_args()
     jobs = [(protocol, pointing, rule, args.episodes) for protocol in args.protocols.split(",")
