@@ -2,8 +2,8 @@
 it carries its rate through a miss, where it searches) in closed loop, on validation seeds, per scenario and pointing: mean p, lost
 frames and the episodes that lose more than a fifth of their frames (collapses).
 
-    .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,bound]
-        [--rules prediction,boresight] [--protocols s_curve/both,random/none+3]
+    .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,pid,bound]
+        [--rules prediction,boresight] [--protocols s_curve/both,random/none+3,random/none@100:20]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
@@ -90,14 +90,15 @@ loss/paper+3vehicles 12.2 to 14.1 %, while its random/uav goes from 0.9515 to 0.
 index 7, 39 % of the frames lost, to 1.5 %) and the limit's from 0.9759 to 0.9884; the other protocols of the three
 change in at most two episodes. A payload's tracker cannot know where the controller points, so the switch stays
 off: the walk of the carried rate wants a fix inside the tracker (a search that covers both, or a rate that decays
-with the miss), measured on the loss protocols and the PID as well as here.
+with the miss), measured on the loss protocols and the PID as well as here. The probe flies losses since
+(`random/none@100:20` is the paper's protocol); 4 validation episodes of it for the PID: prediction mean p 0.1644,
+5.25 % lost, no collapse; boresight 0.1022, 40.0 % lost, 2 collapses.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from multiprocessing import Pool
 from pathlib import Path
 
@@ -107,8 +108,10 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 SEED = 2_010_000
+# motion/disturbance[+other vehicles][@loss start:steps]; a rule of the search must be flown through the losses too
 PROTOCOLS = ("rectilinear/both", "random/uav", "s_curve/uav", "s_curve/both", "rectilinear/uav", "random/both",
-             "random/none", "s_curve/vehicle", "random/none+3")  # fmt: skip
+             "random/none", "s_curve/vehicle", "random/none+3", "random/none@100:20", "random/none@100:60",
+             "random/vehicle@100:60")  # fmt: skip
 
 
 def tracker_config(rule: str):
@@ -141,13 +144,17 @@ def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], lis
         make_tracker(self, cam, chosen, recognizer)
 
     tracker.CameraTracker.__init__ = with_rule  # a process per job (maxtasksperchild=1): nothing else sees it
-    scenario, _, distractors = protocol.partition("+")
+    scene, _, loss = protocol.partition("@")
+    scenario, _, distractors = scene.partition("+")
     motion, disturbance = scenario.split("/")
     overrides = {"target": {"motion": motion, "disturbance": disturbance}}
     if distractors:
         overrides["scene"] = {"distractors": int(distractors)}
+    if loss:  # a signal loss: @start:steps (the paper's protocol is random/none@100:20)
+        start, steps = loss.split(":")
+        overrides["loss"] = {"start_step": int(start), "steps": int(steps)}
     cfg = load_config().with_overrides(**overrides)
-    sim = Simulator(cfg, uav=JsbsimUav(cfg, output_dir=tempfile.mkdtemp()))
+    sim = Simulator(cfg, uav=JsbsimUav(cfg))
     lost, mean_p = [], []
     for episode in range(episodes):
         sim.reset(seed=SEED + episode, episode=episode)
@@ -173,13 +180,14 @@ def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], lis
             sim.step(setpoint)
         lost.append(lost_frames_percent(np.array(tracked)))
         mean_p.append(float(np.mean(p)))
+    sim.uav.close()  # JSBSim's scratch folder
     return protocol, pointing, rule, lost, mean_p
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--pointing", default="kalman,bound")
+    p.add_argument("--pointing", default="kalman,pid,bound")
     p.add_argument("--rules", default="prediction,boresight")
     p.add_argument("--protocols", default=",".join(PROTOCOLS))
     args = p.parse_args()
