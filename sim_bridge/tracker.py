@@ -236,9 +236,8 @@ class CameraTracker:
         sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
         scale = gimbal[3] / track.zoom  # the image scales with the zoom
-        centre = self._pixel(angles, gimbal)
-        if self.cfg.search_at_boresight and self.state == TrackerState.SEARCHING:
-            centre = np.zeros(2)
+        at_centre = self.cfg.search_at_boresight and self.state == TrackerState.SEARCHING
+        centre = np.zeros(2) if at_centre else self._pixel(angles, gimbal)
         return _Prediction(
             centre, sigma_px,
             None if track.length_px is None else track.length_px * scale,

@@ -51,7 +51,7 @@ def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
                          ids=["search_at_prediction", "search_at_boresight"])
 def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
-    # vehicle again, found by the search; under every rule of TrackerConfig's switches
+    # vehicle again, found by the search; around the prediction and at the image centre
     frames = 40
     path = [(512.0 + 6.0 * k, 384.0 - 2.0 * k) for k in range(frames)]
     for k in range(12, 24):

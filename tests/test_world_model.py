@@ -4,6 +4,7 @@ camera's tracker: its report is the observation, found only inside its own gate.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -19,7 +20,6 @@ from policy_export.world_model import (
     evaluation_scenario,
     training_scenario,
 )
-from sim_bridge.tracker import TrackerConfig
 from tests.detection_fixtures import known_outcomes
 
 CFG = load_config()
@@ -328,7 +328,8 @@ def _off_belief_through_a_loss(search_at_boresight: bool) -> WorldModel:
     # (142 px at 50x; its line-of-sight rate stays right).
     env = WorldModel(6, CFG, quiet_scenario(loss_start=10, loss_steps=20), detection=known_outcomes(1.0),
                      early_termination=False, seed=4)
-    env.tracker.cfg = TrackerConfig(search_at_boresight=search_at_boresight)
+    # only the search's rule changes: nothing the tracker model derived from its settings when it was built reads it
+    env.tracker.cfg = dataclasses.replace(env.tracker.cfg, search_at_boresight=search_at_boresight)
     return env
 
 
