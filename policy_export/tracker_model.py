@@ -5,7 +5,7 @@ environments at once, with its settings (TrackerConfig) and the same rules:
 
 * Designation: a track starts at a pixel (the image centre) with a prediction error of the operator's box and no size.
 * Prediction: the line of sight (level-frame pitch, yaw) of the last update plus its α-β rate times the frames since;
-  while searching with `search_at_boresight`, the image centre instead;
+  while searching, the image centre instead where `search_centre` says so (every frame, or every other);
   σ grows by `miss_growth_deg` per missed frame; the predicted size scales with the zoom since the last update. Seen
   through the gimbal's encoders (the camera's own pan, tilt and zoom; never the vibration the encoders do not see),
   it is the gate's centre.
@@ -91,8 +91,10 @@ class TrackerModel:
         yaw = self.yaw[idx] + self.yaw_rate[idx] * frames
         self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
         centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
-        if c.search_at_boresight:  # a search reads around the image centre, where the controller points
+        if c.search_centre != "prediction":  # a search reads around the image centre, where the controller points
             searching = self.state[idx] == _SEARCHING
+            if c.search_centre == "alternate":  # on even misses (TrackerConfig.searches_at_centre)
+                searching &= self.misses[idx] % 2 == 0
             centroid[searching] = 0.0
             front = front | searching
         sigma = np.maximum(self.sigma_pitch[idx], self.sigma_yaw[idx])

@@ -52,6 +52,7 @@ FrameGrabber = Callable[[PixelRegion, int], np.ndarray]
 """(region in the binned image's pixel indices, binning) → the camera's pixels of that region (uint8 [h, w])."""
 
 _NORMAL = NormalDist()
+SEARCH_CENTRES = ("prediction", "boresight", "alternate")
 
 
 @dataclass(frozen=True)
@@ -67,17 +68,27 @@ class TrackerConfig:
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
     designation_half_px: int = 64  # the operator's box at the image centre that starts a track
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
-    # While searching, centre the gate on the image centre instead of the α-β prediction. It mends the searches whose
-    # rate, learnt before a miss, walks the gate away from a target the controller keeps centred (vibration), but it
-    # assumes the controller points at the target: after a signal loss the PID, which holds its pointing, never finds
-    # the target again (its Ro 0.56 to 76 % on the paper's protocol), and the Kalman-PID loses more of the long losses
-    # with another vehicle. Off: a payload's tracker cannot know where the controller points.
-    search_at_boresight: bool = False
+    # Where a search (SEARCHING) centres its gate: "prediction", the α-β prediction (the rate learnt before the miss
+    # carried on); "boresight", the image centre, where the controller points at its own estimate of the target;
+    # "alternate", the two frame by frame (the prediction on odd misses), each read as the other would be. The
+    # prediction walks away from a target the controller keeps centred when the rate it carries was learnt under
+    # vibration; the centre never finds a target the controller did not point at (the PID holds its pointing through a
+    # signal loss: its Ro on the paper's protocol 0.56 to 76 % at the centre). A payload's tracker cannot know which
+    # of the two holds.
+    search_centre: str = "prediction"
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
     min_sigma_px: float = 1.5  # the prediction error's floor, in pixels at the current zoom
     fine_margin_px: int = 8  # background ring around the measured blob (the recognizer's ring and the blur)
+
+    def __post_init__(self) -> None:
+        if self.search_centre not in SEARCH_CENTRES:
+            raise ValueError(f"search_centre must be one of {SEARCH_CENTRES}, not {self.search_centre!r}")
+
+    def searches_at_centre(self, misses: int) -> bool:
+        """Whether a search frame after `misses` misses centres its gate on the image centre."""
+        return self.search_centre == "boresight" or (self.search_centre == "alternate" and misses % 2 == 0)
 
 
 @dataclass(frozen=True)
@@ -236,7 +247,7 @@ class CameraTracker:
         sigma_deg = math.hypot(max(track.sigma_deg), self.cfg.miss_growth_deg * (track.frames - 1))
         sigma_px = max(math.radians(sigma_deg) * focal, self.cfg.min_sigma_px)
         scale = gimbal[3] / track.zoom  # the image scales with the zoom
-        at_centre = self.cfg.search_at_boresight and self.state == TrackerState.SEARCHING
+        at_centre = self.state == TrackerState.SEARCHING and self.cfg.searches_at_centre(track.misses)
         centre = np.zeros(2) if at_centre else self._pixel(angles, gimbal)
         return _Prediction(
             centre, sigma_px,

@@ -208,17 +208,27 @@ def _crossing_track(cfg: TrackerConfig, seed: int) -> tuple[CameraTracker, np.nd
     return tracker, gimbal, rng
 
 
-@pytest.mark.parametrize("at_boresight", [False, True])
-def test_a_search_looks_around_its_prediction_or_at_the_image_centre(at_boresight) -> None:
+@pytest.mark.parametrize("search_centre", ["prediction", "boresight", "alternate"])
+def test_a_search_looks_around_its_prediction_or_at_the_image_centre(search_centre) -> None:
     # A target crossing at 6 px a frame is lost for 12 frames (a search): the gate is centred where the α-β filter
-    # carried it at its rate, or, with search_at_boresight, at the image centre.
-    tracker, gimbal, rng = _crossing_track(TrackerConfig(search_at_boresight=at_boresight), 8)
+    # carried it at its rate, or at the image centre, or (alternate) the two frame by frame.
+    tracker, gimbal, rng = _crossing_track(TrackerConfig(search_centre=search_centre), 8)
     for _ in range(12):
         tracker.process(None, gimbal)
-    report = tracker.process(synthetic_grab([], rng), gimbal)
-    assert report.state == TrackerState.SEARCHING
-    gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
-    assert abs(gate_centre_x - 512.0) < 4.0 if at_boresight else gate_centre_x > 512.0 + 6 * 20
+    at_centre = []
+    for misses in (12, 13):  # the misses before each of the two frames
+        report = tracker.process(synthetic_grab([], rng), gimbal)
+        assert report.state == TrackerState.SEARCHING
+        gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
+        assert abs(gate_centre_x - 512.0) < 4.0 or gate_centre_x > 512.0 + 6 * 20, misses
+        at_centre.append(abs(gate_centre_x - 512.0) < 4.0)
+    assert at_centre == {"prediction": [False, False], "boresight": [True, True], "alternate": [True, False]}[
+        search_centre]
+
+
+def test_an_unknown_search_centre_is_refused() -> None:
+    with pytest.raises(ValueError, match="search_centre"):
+        TrackerConfig(search_centre="centre")
 
 
 def test_the_tracker_module_cannot_reach_the_truth() -> None:

@@ -9,7 +9,7 @@ import pytest
 from kurl_msgs.config import load_config
 from kurl_msgs.wire import TrackerState
 from policy_export.tracker_model import TrackerModel
-from sim_bridge.tracker import CameraTracker, TrackerConfig
+from sim_bridge.tracker import SEARCH_CENTRES, CameraTracker, TrackerConfig
 from tests.synthetic_frames import synthetic_grab
 
 CAM = load_config().camera
@@ -47,8 +47,7 @@ def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
     return out
 
 
-@pytest.mark.parametrize("cfg", [TrackerConfig(), TrackerConfig(search_at_boresight=True)],
-                         ids=["search_at_prediction", "search_at_boresight"])
+@pytest.mark.parametrize("cfg", [TrackerConfig(search_centre=rule) for rule in SEARCH_CENTRES], ids=SEARCH_CENTRES)
 def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
     # vehicle again, found by the search; around the prediction and at the image centre

@@ -323,18 +323,18 @@ def test_detections_are_drawn_from_the_model_and_something_else_is_reported_but_
     assert env.reports.holds_other[other].all() and not env.reports.holds_other[info["tracked"]].any()
 
 
-def _off_belief_through_a_loss(search_at_boresight: bool) -> WorldModel:
+def _off_belief_through_a_loss(search_centre: str) -> WorldModel:
     # The camera keeps the target centred through a 20-step loss; at step 10 the tracker's belief is moved 2.8° off
     # (142 px at 50x; its line-of-sight rate stays right).
     env = WorldModel(6, CFG, quiet_scenario(loss_start=10, loss_steps=20), detection=known_outcomes(1.0),
                      early_termination=False, seed=4)
     # only the search's rule changes: nothing the tracker model derived from its settings when it was built reads it
-    env.tracker.cfg = dataclasses.replace(env.tracker.cfg, search_at_boresight=search_at_boresight)
+    env.tracker.cfg = dataclasses.replace(env.tracker.cfg, search_centre=search_centre)
     return env
 
 
 def test_a_search_at_the_image_centre_finds_the_target_the_camera_kept_centred_when_the_video_returns():
-    env = _off_belief_through_a_loss(True)
+    env = _off_belief_through_a_loss("boresight")
     _, info = env.reset()
     for step in range(1, 31):
         if step == 10:
@@ -343,10 +343,26 @@ def test_a_search_at_the_image_centre_finds_the_target_the_camera_kept_centred_w
     assert info["visible"].all() and info["tracked"].all()  # step 30: the first frame back
 
 
+@pytest.mark.parametrize("search_centre", ["alternate", "prediction"])
+def test_a_search_that_alternates_finds_the_target_the_camera_kept_centred_within_two_frames_of_the_video(
+        search_centre):
+    # the belief 5° off (250 px at 50x): far outside the prediction's gate when the video returns
+    env = _off_belief_through_a_loss(search_centre)
+    _, info = env.reset()
+    found = np.zeros(env.num_envs, dtype=bool)
+    for step in range(1, 32):
+        if step == 10:
+            env.tracker.yaw += 5.0
+        _, _, _, _, info = env.step(follow(env, info))
+        if step >= 30:  # the video is back: the first frame at one of the two centres, the second at the other
+            found |= info["tracked"]
+    assert found.all() if search_centre == "alternate" else not found.any()
+
+
 def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_once_it_is_back_inside():
     # A search around the tracker's prediction (the default): when the video returns the target is in the image but
     # outside the gate, which grows while the track searches.
-    env = _off_belief_through_a_loss(False)
+    env = _off_belief_through_a_loss("prediction")
     _, info = env.reset()
     outside_in_view = reported_after = 0
     for step in range(1, 80):

@@ -8,7 +8,8 @@ frames and the episodes that lose more than a fifth of their frames (collapses).
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
 know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the
-default), `boresight` (at the image centre, TrackerConfig.search_at_boresight) or `ratio:R` (the default, with the
+default), `boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre) or
+`ratio:R` (the default, with the
 size gate at a factor R). The first two tables' `likelihood[:σ]` (position and size together, σ of ln area) and
 `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at 9e2640b, removed
 since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process, as
@@ -67,7 +68,7 @@ turning (rectilinear/uav), for the three pointings alike: a prediction that is e
 of them; the switch stays off.
 
 A search at the image centre (`boresight`: while SEARCHING the gate is centred where the controller points the camera,
-at its own estimate of the target, not at the α-β prediction; TrackerConfig.search_at_boresight):
+at its own estimate of the target, not at the α-β prediction; TrackerConfig.search_centre = "boresight"):
 
   scenario          pointing     nearest                boresight
   s_curve/both      Kalman-PID   0.9640 0.82 % 0        0.9704 0.24 % 0 (worst 18.8 % to 1.5 %)
@@ -116,14 +117,14 @@ PROTOCOLS = ("rectilinear/both", "random/uav", "s_curve/uav", "s_curve/both", "r
 
 def tracker_config(rule: str):
     """TrackerConfig of a rule spec (see the module docstring)."""
-    from sim_bridge.tracker import TrackerConfig
+    from sim_bridge.tracker import SEARCH_CENTRES, TrackerConfig
 
     name, _, value = rule.partition(":")
     if name == "ratio":
         return TrackerConfig(size_ratio_limit=float(value))
-    if name in ("prediction", "boresight"):
-        return TrackerConfig(search_at_boresight=name == "boresight")
-    raise SystemExit(f"unknown rule {rule!r}: prediction, boresight or ratio:R")
+    if name in SEARCH_CENTRES:
+        return TrackerConfig(search_centre=name)
+    raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)} or ratio:R")
 
 
 def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
