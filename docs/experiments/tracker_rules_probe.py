@@ -3,18 +3,17 @@ it carries its rate through a miss, where it searches) in closed loop, on valida
 frames and the episodes that lose more than a fifth of their frames (collapses).
 
     .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,pid,bound]
-        [--rules prediction,boresight] [--protocols s_curve/both,random/none+3,random/none@100:20]
+        [--rules prediction,alternate] [--protocols s_curve/both,random/none+3,random/none@100:20]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
-know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the
-default), `boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre) or
-`ratio:R` (the default, with the
-size gate at a factor R). The first two tables' `likelihood[:σ]` (position and size together, σ of ln area) and
-`rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at 9e2640b, removed
-since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process, as
-benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to, not
-equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
+know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
+`boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre) or `ratio:R`
+(the default, with the size gate at a factor R). The first two tables' `likelihood[:σ]` (position and size together, σ
+of ln area) and `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at
+9e2640b, removed since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process,
+as benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to,
+not equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
 
 Measured (2026-12-24, 945749a, 30 episodes per scenario; mean p, lost %, collapses):
 
@@ -94,6 +93,32 @@ off: the walk of the carried rate wants a fix inside the tracker (a search that 
 with the miss), measured on the loss protocols and the PID as well as here. The probe flies losses since
 (`random/none@100:20` is the paper's protocol); 4 validation episodes of it for the PID: prediction mean p 0.1644,
 5.25 % lost, no collapse; boresight 0.1022, 40.0 % lost, 2 collapses.
+
+A search that looks at both (`alternate`: while SEARCHING the gate is centred on the image centre on even misses and on
+the α-β prediction on odd ones, each frame read as its rule reads it; TrackerConfig.search_centre), 2026-12-24 at
+979f4a9, the default protocols, 30 episodes each, for the Kalman-PID, the PID and the bound:
+
+  scenario              pointing     prediction             alternate
+  rectilinear/both      bound        0.9786 1.47 % 1        0.9907 0.25 % 0 (worst 38.5 % to 2.5 %)
+  s_curve/both          Kalman-PID   0.9640 0.82 % 0        0.9704 0.24 % 0 (worst 18.8 % to 1.5 %)
+  rectilinear/uav       bound        0.9887 0.46 % 0        0.9897 0.37 % 0 (worst 10.2 % to 7.5 %)
+  random/none           PID          0.1562 0.92 % 0        0.1563 0.88 % 0
+  s_curve/vehicle       PID          0.1565 1.03 % 0        0.1565 1.05 % 0
+  random/none+3         PID          0.1462 6.76 % 2        0.1462 6.72 % 2
+  random/none@100:20    PID          0.1479 5.80 % 0        0.1476 6.07 % 0
+  random/none@100:60    PID          0.0847 45.24 % 15      0.0844 45.38 % 15
+  random/vehicle@100:60 PID          0.0898 43.23 % 14      0.0896 43.37 % 14
+  (Every other row of the 36: the same mean p, lost frames and collapses, the losses of the Kalman-PID and the
+  bound included: random/vehicle@100:60, where the search at the centre lost the Kalman-PID 4 episodes in the full
+  plan, is 0.8222 16.33 % 2 under both rules.)
+
+It mends the long searches the centre mended (the Kalman-PID's and the bound's, worst 18.8-38.5 % of the frames lost
+to 1.5-2.5 %) and keeps the PID's re-acquisitions after a loss: the first frame back from a 20- or 60-step loss (20 or
+60 misses, even) is read at the centre, the second at the prediction, so the PID finds the target one frame later
+than it did, 0.1-0.3 % more of its frames lost in the three loss protocols. The bound's association collapses
+(s_curve/uav, s_curve/both, the three-vehicle scenario) are not a search's and stay. Not yet the default: the policies
+are trained on the world model's twin of the tracker, so a change of its default comes with their retraining and the
+full plan's evaluation (`just train --seeds 5 --ablations`, about 95 min on 2 cores, then `just eval`, about 75).
 """
 
 from __future__ import annotations
@@ -189,7 +214,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--pointing", default="kalman,pid,bound")
-    p.add_argument("--rules", default="prediction,boresight")
+    p.add_argument("--rules", default="prediction,alternate")
     p.add_argument("--protocols", default=",".join(PROTOCOLS))
     args = p.parse_args()
     jobs = [(protocol, pointing, rule, args.episodes) for protocol in args.protocols.split(",")
