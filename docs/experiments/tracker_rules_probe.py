@@ -84,8 +84,8 @@ The full plan's Kalman-PID, PID and limit runs with it (2026-12-24, `just eval -
 full_sim`, the committed report's episodes) show what it breaks: a search at the image centre finds the target only
 where the controller points at it. The PID holds its pointing through a signal loss, the target drives on (212 px off
 the centre at 50x when the video returns, in one episode traced), and the gate at the centre never reaches it: the
-PID's Ro on the paper's loss protocol goes from 0.56 to 76 %, 46 of 50 episodes worse, and 0.05 to 87 % with another
-vehicle. The Kalman-PID's loss/vehicle-long60 goes from Ro 2.40 to 12.0 % (4 of 30 episodes worse) and
+PID's Ro on the paper's loss protocol goes from 0.56 to 76 %, 46 of 50 episodes worse, and 0.05 to 87 % while the vehicle
+manoeuvres (loss/vehicle). The Kalman-PID's loss/vehicle-long60 goes from Ro 2.40 to 12.0 % (4 of 30 episodes worse) and
 loss/paper+3vehicles 12.2 to 14.1 %, while its random/uav goes from 0.9515 to 0.9669 (the long search of episode
 index 7, 39 % of the frames lost, to 1.5 %) and the limit's from 0.9759 to 0.9884; the other protocols of the three
 change in at most two episodes. A payload's tracker cannot know where the controller points, so the switch stays
