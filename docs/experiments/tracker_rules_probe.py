@@ -118,7 +118,7 @@ to 1.5-2.5 %) and keeps the PID's re-acquisitions after a loss: the first frame 
 than it did, 0.1-0.3 % more of its frames lost in the three loss protocols. The bound's association collapses
 (s_curve/uav, s_curve/both, the three-vehicle scenario) are not a search's and stay. Not yet the default: the policies
 are trained on the world model's twin of the tracker, so a change of its default comes with their retraining and the
-full plan's evaluation (`just train --seeds 5 --ablations`, about 95 min on 2 cores, then `just eval`, about 75).
+full plan's evaluation (`just train --seeds 5 --ablations`, 60-75 min on 2 cores, then `just eval`, about 75).
 """
 
 from __future__ import annotations
