@@ -116,9 +116,17 @@ It mends the long searches the centre mended (the Kalman-PID's and the bound's, 
 to 1.5-2.5 %) and keeps the PID's re-acquisitions after a loss: the first frame back from a 20- or 60-step loss (20 or
 60 misses, even) is read at the centre, the second at the prediction, so the PID finds the target one frame later
 than it did, 0.1-0.3 % more of its frames lost in the three loss protocols. The bound's association collapses
-(s_curve/uav, s_curve/both, the three-vehicle scenario) are not a search's and stay. Not yet the default: the policies
-are trained on the world model's twin of the tracker, so a change of its default comes with their retraining and the
-full plan's evaluation (`just train --seeds 5 --ablations`, 60-75 min on 2 cores, then `just eval`, about 75).
+(s_curve/uav, s_curve/both, the three-vehicle scenario) are not a search's and stay.
+
+Flown through the full plan (2026-12-24: the policies retrained with it as the default, `just train --seeds 5
+--ablations`, 75 min; `just eval`, stopped after its first runs), the paper's loss among 3 other vehicles, which this
+probe did not fly, breaks it as it broke the search at the centre: loss/paper+3vehicles, 50 episodes, Ro
+prediction → alternate: the PID 9.39 → 58.92 % (the centre: 76.8 %), the Kalman-PID 12.16 → 14.13 % (the centre's
+figure to the digit), the limit 6.41 → 6.40 %, KURL+ 12.33 → 12.26 %; the paper's loss without them: the PID 0.56 →
+0.82 %, the Kalman-PID 1.23 → 1.23 %, KURL+ 1.18 → 1.19 %. The likely mechanism (not traced): a gate read at the
+image centre after a loss, where the controller held its pointing or coasted on its own estimate, can hold another
+vehicle nearer its centre than the target, and nothing in a blob of the same size tells them apart. It stays off; the probe flies a loss among other vehicles
+since (`random/none+3@100:20`).
 """
 
 from __future__ import annotations
@@ -134,10 +142,11 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 SEED = 2_010_000
-# motion/disturbance[+other vehicles][@loss start:steps]; a rule of the search must be flown through the losses too
+# motion/disturbance[+other vehicles][@loss start:steps]; a rule of the search must be flown through the losses too,
+# and through a loss among other vehicles (where the full plan's PID lost most to a search that reads the image centre)
 PROTOCOLS = ("rectilinear/both", "random/uav", "s_curve/uav", "s_curve/both", "rectilinear/uav", "random/both",
              "random/none", "s_curve/vehicle", "random/none+3", "random/none@100:20", "random/none@100:60",
-             "random/vehicle@100:60")  # fmt: skip
+             "random/vehicle@100:60", "random/none+3@100:20")  # fmt: skip
 
 
 def tracker_config(rule: str):
