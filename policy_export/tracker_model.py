@@ -92,9 +92,7 @@ class TrackerModel:
         self._prediction = (idx, frames, pitch, yaw)  # what `update` of the same tracks predicts again
         centroid, front = geo.look_angles_pixel_f32(pitch, yaw, gimbal, self.focal_per_zoom, axes)
         if c.search_centre != "prediction":  # a search reads around the image centre, where the controller points
-            searching = self.state[idx] == _SEARCHING
-            if c.search_centre == "alternate":  # on even misses (TrackerConfig.searches_at_centre)
-                searching &= self.misses[idx] % 2 == 0
+            searching = (self.state[idx] == _SEARCHING) & c.searches_at_centre(self.misses[idx])
             centroid[searching] = 0.0
             front = front | searching
         sigma = np.maximum(self.sigma_pitch[idx], self.sigma_yaw[idx])

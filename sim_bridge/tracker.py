@@ -70,8 +70,8 @@ class TrackerConfig:
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
     # Where a search (SEARCHING) centres its gate: "prediction", the α-β prediction (the rate learnt before the miss
     # carried on); "boresight", the image centre, where the controller points at its own estimate of the target;
-    # "alternate", the two frame by frame (the prediction on odd misses), each read as the other would be. The
-    # prediction walks away from a target the controller keeps centred when the rate it carries was learnt under
+    # "alternate", the two frame by frame (the prediction on odd misses), each gate sized and read by the same rules.
+    # The prediction walks away from a target the controller keeps centred when the rate it carries was learnt under
     # vibration; the centre never finds a target the controller did not point at (the PID holds its pointing through a
     # signal loss: its Ro on the paper's protocol 0.56 to 76 % at the centre). A payload's tracker cannot know which
     # of the two holds.
@@ -86,8 +86,9 @@ class TrackerConfig:
         if self.search_centre not in SEARCH_CENTRES:
             raise ValueError(f"search_centre must be one of {SEARCH_CENTRES}, not {self.search_centre!r}")
 
-    def searches_at_centre(self, misses: int) -> bool:
-        """Whether a search frame after `misses` misses centres its gate on the image centre."""
+    def searches_at_centre(self, misses: int | np.ndarray) -> bool | np.ndarray:
+        """Whether a search frame after `misses` misses centres its gate on the image centre (element-wise for the
+        world model's tracks)."""
         return self.search_centre == "boresight" or (self.search_centre == "alternate" and misses % 2 == 0)
 
 
