@@ -21,6 +21,7 @@ from firmware_sim.settings import CONTROLLERS, policy_model, settings_from_args
 from kurl_msgs import cli, keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError
+from kurl_msgs.parent_watch import end_with_parent
 from kurl_msgs.security import SecurityError
 from kurl_msgs.wire import HEADER
 
@@ -151,7 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    end_with_parent()  # started by `just hil` or an evaluation: ends with it (its SIGTERM, when that one is killed)
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from ground_station.telemetry import LINK_TIMEOUT_S, FleetState, TelemetryState
 from ground_station.tlog import TlogError, TlogWriter, read_tlog
 from kurl_msgs import cli
 from kurl_msgs.mavlink import SIGNING_KEY_ENV, VEHICLE_SYSTEM_ID, signing_key_from
+from kurl_msgs.parent_watch import end_with_parent
 
 DEFAULT_RECORD_DIR = Path("runs/gs")
 REFRESH_HZ = 4.0
@@ -275,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    end_with_parent()  # `just hil`'s recorder ends with it (its SIGTERM: the tlog is closed), even when it is killed
     return int(args.run(args))
 
 

@@ -27,13 +27,13 @@ import importlib.util
 import math
 import os
 import queue
-import threading
-import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any
+
+from kurl_msgs.parent_watch import watch_parent
 
 RAY_MISSING = "Ray is not installed here: pip install -c constraints.txt -e '.[ray]' (or just setup-dev)"
 POLL_S = 0.25  # how often progress reports are read while tasks run
@@ -141,9 +141,12 @@ def run_tasks(
         return []
     runner = _RayRunner(pool) if pool.kind == "ray" else _LocalRunner(pool, tasks)
     try:
-        return _schedule(tasks, runner, on_result, on_progress)
-    finally:
-        runner.close()
+        results = _schedule(tasks, runner, on_result, on_progress)
+    except BaseException:  # Ctrl-C, SIGTERM or a failed caller's callback: the running tasks are not waited for
+        runner.close(abandon=True)
+        raise
+    runner.close()
+    return results
 
 
 def _schedule(
@@ -200,22 +203,13 @@ _task_index = -1
 _reports = 0  # sent by the task running now
 
 
-ORPHAN_POLL_S = 0.5  # how often a local pool's worker checks that the process that started it is still there
-
-
 def _attach_local(channel: Any, parent_pid: int) -> None:
     """A local pool's worker starts: its progress channel, and a watch on its parent. A parent killed outright
     (SIGTERM, SIGKILL: no `finally` runs) leaves its workers to init, and a PPO task would go on using the cores for
-    many minutes: the worker ends itself as soon as it is orphaned."""
+    many minutes: the worker ends itself as soon as it is orphaned (and a `just hil` it started, with it)."""
     global _channel
     _channel = channel
-    threading.Thread(target=_exit_when_orphaned, args=(parent_pid,), name="orphan-watch", daemon=True).start()
-
-
-def _exit_when_orphaned(parent_pid: int) -> None:
-    while os.getppid() == parent_pid:
-        time.sleep(ORPHAN_POLL_S)
-    os._exit(1)
+    watch_parent(parent_pid)
 
 
 def _run_local(index: int, fn: Callable[..., Any], args: tuple[Any, ...]) -> tuple[int, Any]:
@@ -273,7 +267,17 @@ class _LocalRunner:
                 raise RuntimeError("a task's progress reports were lost") from None
             return reports
 
-    def close(self) -> None:
+    def close(self, abandon: bool = False) -> None:
+        """Shut the pool down; `abandon`: the running tasks are stopped, not waited for (a `just eval` interrupted
+        mid-run would otherwise wait minutes for its running tasks). A worker's children (a `just hil` run) end with
+        it (kurl_msgs.parent_watch)."""
+        if abandon:
+            terminate = getattr(self.pool, "terminate_workers", None)  # Python 3.14; before it, no public way
+            if terminate is not None:
+                terminate()
+            else:
+                for worker in list((self.pool._processes or {}).values()):
+                    worker.terminate()
         self.pool.shutdown(wait=True, cancel_futures=True)
         self.channel.close()
 
@@ -319,6 +323,9 @@ class _RayRunner:
             raise RuntimeError("a task's progress reports were lost")
         return self.channel.get_nowait_batch(size) if size else []
 
-    def close(self) -> None:
+    def close(self, abandon: bool = False) -> None:
+        """A local instance stops its workers at shutdown, and a cluster a driver's running tasks when the driver
+        leaves, finished or not (`abandon` changes nothing here); a worker's children end with it
+        (kurl_msgs.parent_watch)."""
         self.channel.shutdown()
         self.ray.shutdown()

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from kurl_msgs import cli
 from kurl_msgs.config import ConfigError, load_config
+from kurl_msgs.parent_watch import child_env, end_with_parent
 from kurl_msgs.paths import CONTROLLER_NAMES, DEFAULT_CONTROLLER, DEFAULT_POLICIES, RUNS_DIR
 from sim_bridge.child_processes import Child, ChildProcesses
 from sim_bridge.cli import add_scenario_args
@@ -158,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     # KeyboardInterrupt, so neither Ctrl-C nor `kill -INT` would stop the run
     for stop_signal in (signal.SIGTERM, signal.SIGINT):
         signal.signal(stop_signal, signal.default_int_handler)
+    end_with_parent()  # started by an evaluation's worker: a SIGTERM of its own once that worker is gone
     controller = args.controller or default_controller()
     out = Path(args.out) if args.out else RUNS_DIR / f"hil-{datetime.now():%Y%m%d-%H%M%S}"
     try:
@@ -170,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         v.out.mkdir(parents=True, exist_ok=True)
     is_fleet = args.vehicles is not None
     endpoint = args.endpoint or f"tcp/127.0.0.1:{free_port()}"
-    children = ChildProcesses({**os.environ, "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"})
+    # every child ends with this process, even when it is killed outright (kurl_msgs.parent_watch)
+    children = ChildProcesses(child_env({**os.environ, "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"}))
     sims: list[Child] = []
     tlog = None
     what = f"{len(vehicles)} vehicles through the Zenoh router {endpoint}" if is_fleet else f"Zenoh {endpoint}"

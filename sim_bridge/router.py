@@ -14,6 +14,7 @@ import threading
 
 from kurl_msgs import cli
 from kurl_msgs.bus import zenoh_config
+from kurl_msgs.parent_watch import end_with_parent
 
 ROUTER_READY_LINE = "router: listening on"
 
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    end_with_parent()  # a fleet's router ends with its `just hil`, even a killed one
     import zenoh
 
     try:

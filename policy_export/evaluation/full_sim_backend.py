@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kurl_msgs.parent_watch import child_env
 from kurl_msgs.paths import CONTROLLER_NAMES, REPO_ROOT
 from policy_export.evaluation.model_files import RunInputs
 from policy_export.evaluation.protocols import LIMIT, Protocol
@@ -105,7 +106,7 @@ def run_full_sim(
     seed = protocol.seed if seed is None else seed
     cmd = hil_command(method, protocol, episodes, run_dir, model, steps, seed, config)
     t0 = time.perf_counter()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = child_env({**os.environ, "PYTHONUNBUFFERED": "1"})  # the run ends with this worker, even a killed one
     with (run_dir / "hil.log").open("w") as log:
         log.write(" ".join(cmd) + "\n")
         proc = subprocess.Popen(
