@@ -16,6 +16,8 @@ environments at once, with its settings (TrackerConfig) and the same rules:
   at that one; aligned to whole binned pixels.
 * Update: the α-β filter on the measured line of sight; after a search the measurement replaces the prediction.
 * States: TRACKING, COASTING (up to `coast_frames` misses), SEARCHING; a frame that does not arrive is a miss.
+* Merges (`merge_area_ratio`) need a vehicle-sized blob seen beside the target: the world model draws one outcome per
+  frame and has no other vehicles, so its tracks never merge and the setting changes nothing here.
 
 What the tracker makes of the pixels inside its gate is the detection model's (policy_export.detection): the world
 model draws the outcome. Nothing here reads the truth: the track changes only through its own reports and the

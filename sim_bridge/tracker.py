@@ -22,6 +22,8 @@ Each frame:
    polarity is the target's are the candidates.
 4. **Association.** The candidate nearest the prediction (within the gate, and of a size within a factor of four of
    the predicted one) is the target: a vehicle passing through the gate can take the track, as on a real payload.
+   A vehicle that merges with the target into one blob pulls the track towards itself unless merges are recognised
+   (`TrackerConfig.merge_area_ratio`, off by default): then the track follows its prediction through the merge.
 5. **Measurement.** Centroid (contrast-weighted) and area of the blob at half its peak contrast, on the pixels the
    gate was read at (a binned blob's area counts b² pixels each). A full-resolution window around the blob, with a
    background ring, is the recognizer's region proposal: p̄ is computed on it (`recognize`) while the controller
@@ -76,6 +78,15 @@ class TrackerConfig:
     # signal loss: its Ro on the paper's protocol 0.56 to 76 % at the centre). A payload's tracker cannot know which
     # of the two holds.
     search_centre: str = "prediction"
+    # Merges: a vehicle seen beside the target and then one blob more than `merge_area_ratio` times the predicted area
+    # that covers where both should be is the two merged (one passing the other): its centroid lies between them, and
+    # a filter updated with it follows the pair and, when they part, takes whichever is nearer. With a ratio set, the
+    # track reports and follows its own prediction through up to `coast_frames` such frames, keeping the size it had,
+    # then takes the blob again. A neighbour is a blob of the last frame of at least `merge_neighbour_share` of the
+    # target's area (clutter, under vibration, is smaller; a blob the vibration's blur has grown has none). None:
+    # every associated blob updates the track (the default).
+    merge_area_ratio: float | None = None
+    merge_neighbour_share: float = 0.5
     alpha: float = 0.6  # α-β filter on the line of sight's angles
     beta: float = 0.2
     innovation_memory: float = 0.2  # weight of each new innovation in the prediction-error variance
@@ -85,6 +96,9 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if self.search_centre not in SEARCH_CENTRES:
             raise ValueError(f"search_centre must be one of {SEARCH_CENTRES}, not {self.search_centre!r}")
+        if self.merge_area_ratio is not None and not self.merge_area_ratio > 1.0:
+            raise ValueError(f"merge_area_ratio must be > 1 (a blob larger than the predicted area), not "
+                             f"{self.merge_area_ratio}")
 
     def searches_at_centre(self, misses: int | np.ndarray) -> bool | np.ndarray:
         """Whether a search frame after `misses` misses centres its gate on the image centre (element-wise for the
@@ -124,6 +138,9 @@ class _Track:
     polarity: float = 0.0  # sign of the target's contrast (0: not known yet)
     misses: int = 0
     frames: int = field(default=0)  # frames since the last update (1 on the next frame)
+    merged: int = 0  # frames followed on the prediction since the last update, the blob merged (merge_area_ratio)
+    # the other vehicle-sized blobs of the last update: offsets (x, y) from the target, full-resolution px at `zoom`
+    neighbours: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -133,6 +150,7 @@ class _Prediction:
     length_px: float | None  # the target's expected length, area and box at this zoom (None until measured)
     area_px: float | None
     extent_px: tuple[float, float] | None
+    zoom_scale: float = 1.0  # this frame's image scale over the last update's (the zoom's ratio)
 
 
 @dataclass
@@ -193,8 +211,12 @@ class CameraTracker:
         found = self._detect(grab, gate, binning, prediction, track.polarity)
         if found is None:
             return self._missed(gate, binning, prediction.length_px)
-        detection, polarity = found
-        self._update(track, detection, polarity, g)
+        detection, polarity, merged, neighbours = found
+        if merged:  # the target is in the blob, where its prediction says: no update, the track coasts on
+            track.merged += 1
+        else:
+            self._update(track, detection, polarity, g)
+            track.neighbours = neighbours
         self.state = TrackerState.TRACKING
         return TrackReport(TrackerState.TRACKING, detection, gate, binning, prediction.length_px)
 
@@ -255,6 +277,7 @@ class CameraTracker:
             None if track.length_px is None else track.length_px * scale,
             None if track.area_px is None else track.area_px * scale**2,
             None if track.extent_px is None else (track.extent_px[0] * scale, track.extent_px[1] * scale),
+            float(scale),
         )  # fmt: skip
 
     def _gate(self, prediction: _Prediction) -> tuple[PixelRegion | None, int]:
@@ -289,7 +312,7 @@ class CameraTracker:
 
     # -- detection ---------------------------------------------------------------------------------------------
     def _detect(self, grab: FrameGrabber, gate: PixelRegion, binning: int, prediction: _Prediction, polarity: float
-                ) -> tuple[Detection, float] | None:
+                ) -> tuple[Detection, float, bool, tuple[tuple[float, float], ...]] | None:
         b = binning
         size_px = prediction.length_px
         region_b = PixelRegion(gate.x0 // b, gate.y0 // b, gate.x1 // b, gate.y1 // b)
@@ -310,10 +333,21 @@ class CameraTracker:
         x, y, bw, bh = pick.box
         box = PixelRegion((region_b.x0 + x) * b, (region_b.y0 + y) * b, (region_b.x0 + x + bw) * b,
                           (region_b.y0 + y + bh) * b)
-        detection = Detection(
-            centroid_px=((region_b.x0 + pick.centroid[0]) * b - w / 2.0, (region_b.y0 + pick.centroid[1]) * b - h / 2.0),
-            area_px=pick.area * b * b, box=box, peak_z=pick.peak_z,
-        )  # fmt: skip
+        merged, neighbours = False, ()
+        if self.cfg.merge_area_ratio is not None:
+            merged = self._merged(pick, pred_b, area_b, prediction, b)
+            neighbours = tuple(((k.centroid[0] - pick.centroid[0]) * b, (k.centroid[1] - pick.centroid[1]) * b)
+                               for k in candidates
+                               if k is not pick and k.area >= self.cfg.merge_neighbour_share * pick.area)  # fmt: skip
+        if merged:  # reported where the prediction is, at the size the track had
+            detection = Detection(centroid_px=(float(predicted[0]), float(predicted[1])), area_px=prediction.area_px,
+                                  box=box, peak_z=pick.peak_z)  # fmt: skip
+        else:
+            detection = Detection(
+                centroid_px=((region_b.x0 + pick.centroid[0]) * b - w / 2.0,
+                             (region_b.y0 + pick.centroid[1]) * b - h / 2.0),
+                area_px=pick.area * b * b, box=box, peak_z=pick.peak_z,
+            )  # fmt: skip
         # the recognizer's proposal: the blob with a background ring, at full resolution; read when p̄ is asked for
         # (after the report went out), from the gate's own pixels when those are full resolution
         window = box.padded(self.cfg.fine_margin_px).clipped(self.cam)
@@ -324,7 +358,24 @@ class CameraTracker:
             self._proposal = (None, crop)
         else:
             self._proposal = (grab, window)
-        return detection, pick.polarity
+        return detection, pick.polarity, merged, neighbours
+
+    def _merged(self, pick: _Candidate, predicted_b: tuple[float, float], area_b: float | None,
+                prediction: _Prediction, b: int) -> bool:
+        """Whether the associated blob is the target merged with a neighbour of the last update (merge_area_ratio)."""
+        track = self._track
+        if area_b is None or not track.neighbours or track.merged >= self.cfg.coast_frames:
+            return False
+        if pick.area <= self.cfg.merge_area_ratio * area_b:
+            return False
+        x, y, w, h = pick.box
+        scale = prediction.zoom_scale / b  # the last update's full-resolution px, in this frame's binned ones
+        margin = 0.5 * (prediction.length_px or 0.0) / b
+        for dx, dy in track.neighbours:
+            nx, ny = predicted_b[0] + dx * scale, predicted_b[1] + dy * scale
+            if x - margin <= nx <= x + w + margin and y - margin <= ny <= y + h + margin:
+                return True
+        return False
 
     def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
                    area_b: float | None) -> _Candidate | None:
@@ -361,6 +412,7 @@ class CameraTracker:
         track.zoom = float(gimbal[3])
         track.misses = 0
         track.frames = 0
+        track.merged = 0
 
 
 def _predicted_angles(track: _Track) -> tuple[float, float]:

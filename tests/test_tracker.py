@@ -231,6 +231,45 @@ def test_an_unknown_search_centre_is_refused() -> None:
         TrackerConfig(search_centre="centre")
 
 
+def _past_a_parked_vehicle(cfg: TrackerConfig) -> tuple[list, list[float]]:
+    """The crossing target (6 px a frame along row 384) drives past a vehicle of its size parked 30 px ahead, its
+    box touching the target's path (rows 388-395): the reports of 10 frames and the target's true x."""
+    tracker, gimbal, rng = _crossing_track(cfg, 8)
+    reports, truth = [], []
+    for k in range(20, 30):
+        x = 452 + 6 * k
+        reports.append(tracker.process(synthetic_grab([(x, 384, 9, 4), (452 + 6 * 20 + 30, 392, 9, 4)], rng), gimbal))
+        truth.append(x - 512.0)
+    return reports, truth
+
+
+def test_a_vehicle_seen_beside_the_target_and_merged_with_it_does_not_pull_the_track() -> None:
+    # Seen apart in the first frames, then one blob of both: by default its centroid, between the two, is the report
+    # and updates the filter (9 px behind the target); with merges recognised the report is the prediction, on the
+    # target, through the merged frames, and the track keeps the target's size.
+    reports, truth = _past_a_parked_vehicle(TrackerConfig())
+    merged_frames = range(2, 5)
+    assert max(abs(reports[i].detection.centroid_px[0] - truth[i]) for i in merged_frames) > 5.0
+    reports, truth = _past_a_parked_vehicle(TrackerConfig(merge_area_ratio=1.6))
+    assert all(r.state == TrackerState.TRACKING for r in reports)
+    for i in merged_frames:
+        assert abs(reports[i].detection.centroid_px[0] - truth[i]) < 0.5, i
+        assert reports[i].detection.area_px == pytest.approx(144.0, rel=0.05)  # the target's, not the pair's
+
+
+def test_a_blob_that_grows_with_no_vehicle_beside_it_is_the_target() -> None:
+    # No neighbour was seen: a blob twice the predicted area (a target that grew, blur) updates the track as before.
+    cfg = TrackerConfig(merge_area_ratio=1.6)
+    for config in (cfg, TrackerConfig()):
+        tracker, gimbal, rng = _crossing_track(config, 8)
+        report = tracker.process(synthetic_grab([(452 + 6 * 20, 384, 13, 6)], rng), gimbal)
+        assert report.state == TrackerState.TRACKING
+        assert report.detection.area_px > 1.6 * 144.0
+        assert tracker._track.merged == 0
+    with pytest.raises(ValueError, match="merge_area_ratio"):
+        TrackerConfig(merge_area_ratio=1.0)
+
+
 def test_the_tracker_module_cannot_reach_the_truth() -> None:
     # What it imports: pixels arrive through a FrameGrabber; nothing that knows the scene is in reach.
     source = Path(__file__).resolve().parent.parent / "sim_bridge" / "tracker.py"

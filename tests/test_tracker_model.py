@@ -47,7 +47,8 @@ def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
     return out
 
 
-@pytest.mark.parametrize("cfg", [TrackerConfig(search_centre=rule) for rule in SEARCH_CENTRES], ids=SEARCH_CENTRES)
+@pytest.mark.parametrize("cfg", [*(TrackerConfig(search_centre=rule) for rule in SEARCH_CENTRES),
+                                 TrackerConfig(merge_area_ratio=1.6)], ids=[*SEARCH_CENTRES, "merges"])
 def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
     # vehicle again, found by the search; around the prediction and at the image centre

@@ -156,9 +156,12 @@ def tracker_config(rule: str):
     name, _, value = rule.partition(":")
     if name == "ratio":
         return TrackerConfig(size_ratio_limit=float(value))
+    if name == "merge":  # merge:R or merge:R:S (the neighbour's share of the target's area)
+        ratio, _, share = value.partition(":")
+        return TrackerConfig(merge_area_ratio=float(ratio), merge_neighbour_share=float(share or 0.5))
     if name in SEARCH_CENTRES:
         return TrackerConfig(search_centre=name)
-    raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)} or ratio:R")
+    raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)}, ratio:R or merge:R[:S]")
 
 
 def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
