@@ -8,8 +8,9 @@ frames and the episodes that lose more than a fifth of their frames (collapses).
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
 know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
-`boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre) or `ratio:R`
-(the default, with the size gate at a factor R). The first two tables' `likelihood[:σ]` (position and size together, σ
+`boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre), `ratio:R`
+(the default, with the size gate at a factor R) or `merge:R[:S]` (merges recognised: TrackerConfig.merge_area_ratio R,
+merge_neighbour_share S, default 0.5). The first two tables' `likelihood[:σ]` (position and size together, σ
 of ln area) and `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at
 9e2640b, removed since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process,
 as benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to,
@@ -127,6 +128,39 @@ figure to the digit), the limit 6.41 → 6.40 %, KURL+ 12.33 → 12.26 %; the pa
 image centre after a loss, where the controller held its pointing or coasted on its own estimate, can hold another
 vehicle nearer its centre than the target, and nothing in a blob of the same size tells them apart. It stays off; the probe flies a loss among other vehicles
 since (`random/none+3@100:20`).
+
+Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area), 2026-12-24
+at b4da50d, the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+
+(models/kurl_plus.onnx, trained without the rule), 55 min on 2 cores. Traced first: the three-vehicle collapse of the
+last tables (validation episode 10, the same episode for the Kalman-PID, the bound and KURL+, worst 90.8 %) is
+another vehicle passing the target at 400x while it is TRACKING: two blobs 37 px apart (1087 and 597 px), then one
+blob of 1.7-2.7 times the target's area for six frames whose centroid the filter followed, then two again, and the
+track took the other, nearer its prediction. With the rule the track follows its prediction through the merge, keeps
+the target's size, and takes the target when they part:
+
+  scenario              pointing     prediction             merge:1.6
+  random/none+3         Kalman-PID   0.9462 4.16 % 1        0.9759 1.18 % 0 (worst 90.8 % to 4.0 %)
+                        bound        0.9524 4.06 % 1        0.9826 1.04 % 0 (worst 90.8 % to 3.0 %)
+                        KURL+        0.9490 4.06 % 1        0.9791 1.05 % 0 (worst 90.8 % to 4.0 %)
+                        PID          0.1462 6.76 % 2        0.1461 6.78 % 2
+  random/none+3@100:20  Kalman-PID   0.8977 9.01 % 1        0.9263 6.15 % 0 (worst 90.8 % to 8.0 %)
+                        bound        0.9044 8.87 % 1        0.9329 6.02 % 0 (worst 90.8 % to 8.0 %)
+                        KURL+        0.8994 9.02 % 1        0.9279 6.17 % 0 (worst 90.8 % to 8.2 %)
+                        PID          0.1385 11.30 % 2       0.1384 11.31 % 2
+  rectilinear/both      bound        0.9786 1.47 % 1        0.9785 1.48 % 1
+  (Every other row of the 52: the same mean p, lost frames and collapses, under vibration included, where a blob the
+  blur has grown has no neighbour beside it: a first version without the neighbour, an area ratio alone, cost the
+  Kalman-PID's rectilinear/both 0.30 → 4.37 % of its frames and two collapses.)
+
+Among three other vehicles the three pointings that zoom in now score what they score without them (random/none: the
+Kalman-PID 0.9764, the bound 0.9827, KURL+ 0.9780). The evidence is one traced event: on these seeds every
+three-vehicle collapse is the same episode. The PID's losses among vehicles at 50x are not merges and stay. A
+neighbour is remembered where it was, relative to the target, at the last update: a target that drives past it moves
+away from that place, which leaves the merged blob after a few frames, and the rest of the merge is followed as before
+(tests/test_tracker.py's parked vehicle: three merged frames on the prediction, then the pair's centroid for six).
+Following each neighbour's own motion would close that. Not yet the default: turning it on changes
+the full simulator's runs among other vehicles (and any with a vehicle-sized clutter blob beside the target), so it
+lands with a full `just eval`.
 """
 
 from __future__ import annotations
