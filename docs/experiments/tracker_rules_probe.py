@@ -131,7 +131,7 @@ since (`random/none+3@100:20`).
 
 Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area), 2026-12-24
 at b4da50d, the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+
-(models/kurl_plus.onnx, trained without the rule), 55 min on 2 cores. Traced first: the three-vehicle collapse of the
+(models/kurl_plus.onnx, trained without the rule), 44 min on 2 cores. Traced first: the three-vehicle collapse of the
 last tables (validation episode 10, the same episode for the Kalman-PID, the bound and KURL+, worst 90.8 %) is
 another vehicle passing the target at 400x while it is TRACKING: two blobs 37 px apart (1087 and 597 px), then one
 blob of 1.7-2.7 times the target's area for six frames whose centroid the filter followed, then two again, and the
