@@ -81,8 +81,8 @@ class TrackerConfig:
     # Merges: a vehicle seen beside the target and then one blob more than `merge_area_ratio` times the predicted area
     # that covers where both should be is the two merged (one passing the other): its centroid lies between them, and
     # a filter updated with it follows the pair and, when they part, takes whichever is nearer. With a ratio set, the
-    # track reports and follows its own prediction through up to `coast_frames` such frames, keeping the size it had,
-    # then takes the blob again. A neighbour is a blob of the last frame of at least `merge_neighbour_share` of the
+    # track reports and follows its own prediction (when the blob holds it) through up to `coast_frames` such frames,
+    # keeping the size it had, then takes the blob again. A neighbour is a blob of the last frame of at least `merge_neighbour_share` of the
     # target's area (clutter, under vibration, is smaller; a blob the vibration's blur has grown has none). None:
     # every associated blob updates the track (the default).
     merge_area_ratio: float | None = None
@@ -362,20 +362,24 @@ class CameraTracker:
 
     def _merged(self, pick: _Candidate, predicted_b: tuple[float, float], area_b: float | None,
                 prediction: _Prediction, b: int) -> bool:
-        """Whether the associated blob is the target merged with a neighbour of the last update (merge_area_ratio)."""
+        """Whether the associated blob is the target merged with a neighbour of the last update (merge_area_ratio): larger
+        than the ratio allows, and its box (grown by half the target's length) holds both the prediction and where a
+        neighbour should be."""
         track = self._track
         if area_b is None or not track.neighbours or track.merged >= self.cfg.coast_frames:
             return False
         if pick.area <= self.cfg.merge_area_ratio * area_b:
             return False
         x, y, w, h = pick.box
-        scale = prediction.zoom_scale / b  # the last update's full-resolution px, in this frame's binned ones
         margin = 0.5 * (prediction.length_px or 0.0) / b
-        for dx, dy in track.neighbours:
-            nx, ny = predicted_b[0] + dx * scale, predicted_b[1] + dy * scale
-            if x - margin <= nx <= x + w + margin and y - margin <= ny <= y + h + margin:
-                return True
-        return False
+
+        def covers(px: float, py: float) -> bool:
+            return x - margin <= px <= x + w + margin and y - margin <= py <= y + h + margin
+
+        if not covers(*predicted_b):  # the prediction is not in the blob: the track is not reported there
+            return False
+        scale = prediction.zoom_scale / b  # the last update's full-resolution px, in this frame's binned ones
+        return any(covers(predicted_b[0] + dx * scale, predicted_b[1] + dy * scale) for dx, dy in track.neighbours)
 
     def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
                    area_b: float | None) -> _Candidate | None:

@@ -129,9 +129,10 @@ image centre after a loss, where the controller held its pointing or coasted on 
 vehicle nearer its centre than the target, and nothing in a blob of the same size tells them apart. It stays off; the probe flies a loss among other vehicles
 since (`random/none+3@100:20`).
 
-Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area), 2026-12-24
-at b4da50d, the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+
-(models/kurl_plus.onnx, trained without the rule), 44 min on 2 cores. Traced first: the three-vehicle collapse of the
+Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area), 2026-12-24,
+the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+ (models/kurl_plus.onnx,
+trained without the rule): at b4da50d (44 min on 2 cores), then the rule as it is now, which also asks the merged blob
+to hold the prediction (the merge column again, 38 min beside a training). Traced first: the three-vehicle collapse of the
 last tables (validation episode 10, the same episode for the Kalman-PID, the bound and KURL+, worst 90.8 %) is
 another vehicle passing the target at 400x while it is TRACKING: two blobs 37 px apart (1087 and 597 px), then one
 blob of 1.7-2.7 times the target's area for six frames whose centroid the filter followed, then two again, and the
@@ -147,10 +148,10 @@ the target's size, and takes the target when they part:
                         bound        0.9044 8.87 % 1        0.9329 6.02 % 0 (worst 90.8 % to 8.0 %)
                         KURL+        0.8994 9.02 % 1        0.9279 6.17 % 0 (worst 90.8 % to 8.2 %)
                         PID          0.1385 11.30 % 2       0.1384 11.31 % 2
-  rectilinear/both      bound        0.9786 1.47 % 1        0.9785 1.48 % 1
   (Every other row of the 52: the same mean p, lost frames and collapses, under vibration included, where a blob the
-  blur has grown has no neighbour beside it: a first version without the neighbour, an area ratio alone, cost the
-  Kalman-PID's rectilinear/both 0.30 → 4.37 % of its frames and two collapses.)
+  blur has grown has no neighbour beside it. At b4da50d, without the prediction's test, the bound's rectilinear/both
+  moved too, 1.47 → 1.48 % of its frames lost; a first version without the neighbour, an area ratio alone, cost the
+  Kalman-PID's rectilinear/both 0.30 → 4.37 % and two collapses.)
 
 Among three other vehicles the three pointings that zoom in now score what they score without them (random/none: the
 Kalman-PID 0.9764, the bound 0.9827, KURL+ 0.9780). The evidence is one traced event: on these seeds every
