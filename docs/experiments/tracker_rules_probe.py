@@ -129,11 +129,11 @@ image centre after a loss, where the controller held its pointing or coasted on 
 vehicle nearer its centre than the target, and nothing in a blob of the same size tells them apart. It stays off; the probe flies a loss among other vehicles
 since (`random/none+3@100:20`).
 
-Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area), 2026-12-24,
-the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+ (models/kurl_plus.onnx,
-trained without the rule): at b4da50d (44 min on 2 cores), then the rule as it is now, which also asks the merged blob
-to hold the prediction (the merge column again, 38 min beside a training). Traced first: the three-vehicle collapse of the
-last tables (validation episode 10, the same episode for the Kalman-PID, the bound and KURL+, worst 90.8 %) is
+Merges (`merge:1.6`: TrackerConfig.merge_area_ratio = 1.6, a neighbour of at least half the target's area),
+2026-12-24, the thirteen default protocols, 30 episodes each, for the Kalman-PID, the PID, the bound and KURL+
+(models/kurl_plus.onnx, trained without the rule): at b4da50d (44 min on 2 cores), then the rule as it is now, which
+also asks the merged blob to hold the prediction (the merge column again, 39 min, its first 27 beside a training).
+Traced first: the three-vehicle collapse of the last tables (validation episode 10, the same episode for the Kalman-PID, the bound and KURL+, worst 90.8 %) is
 another vehicle passing the target at 400x while it is TRACKING: two blobs 37 px apart (1087 and 597 px), then one
 blob of 1.7-2.7 times the target's area for six frames whose centroid the filter followed, then two again, and the
 track took the other, nearer its prediction. With the rule the track follows its prediction through the merge, keeps
