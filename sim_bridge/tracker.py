@@ -82,9 +82,10 @@ class TrackerConfig:
     # that covers where both should be is the two merged (one passing the other): its centroid lies between them, and
     # a filter updated with it follows the pair and, when they part, takes whichever is nearer. With a ratio set, the
     # track reports and follows its own prediction (when the blob holds it) through up to `coast_frames` such frames,
-    # keeping the size it had, then takes the blob again. A neighbour is a blob of the last frame of at least `merge_neighbour_share` of the
-    # target's area (clutter, under vibration, is smaller; a blob the vibration's blur has grown has none). None:
-    # every associated blob updates the track (the default).
+    # keeping the size it had, then takes the blob again. A neighbour is a blob of the last update (the last frame not
+    # taken for a merge) of at least `merge_neighbour_share` of the target's area, remembered where it was relative to
+    # the target (clutter, under vibration, is smaller; a blob the vibration's blur has grown has none). None: every
+    # associated blob updates the track (the default).
     merge_area_ratio: float | None = None
     merge_neighbour_share: float = 0.5
     alpha: float = 0.6  # α-β filter on the line of sight's angles

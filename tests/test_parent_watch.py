@@ -130,18 +130,13 @@ def test_a_local_pools_workers_end_when_the_caller_is_killed(tmp_path):
         cwd=REPO_ROOT,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 60.0
-        while not token.exists():  # the worker is up and running its task
-            assert driver.poll() is None and time.monotonic() < deadline, "the task never started"
-            time.sleep(0.05)
+        _wait_until(lambda: token.exists() or driver.poll() is not None, 60.0, "the task never started")
+        assert token.exists(), "the sweep ended before its task started"  # the worker is up and running its task
         worker = int(token.read_text())
         assert _running(worker)
         driver.send_signal(signal.SIGTERM)
         driver.wait(timeout=10)
-        deadline = time.monotonic() + 10.0
-        while _running(worker) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not _running(worker), "the worker outlived the process that started it"
+        _wait_until(lambda: not _running(worker), 10.0, "the worker outlived the process that started it")
     finally:
         driver.kill()
         driver.wait()
@@ -160,6 +155,7 @@ def test_an_interrupted_sweep_stops_its_running_tasks_instead_of_waiting_for_the
     worker = 0
     try:
         _wait_until(lambda: token.exists() or driver.poll() is not None, 60.0, "the task never started")
+        assert token.exists(), "the sweep ended before its task started"
         worker = int(token.read_text())
         driver.send_signal(signal.SIGINT)
         out, _ = driver.communicate(timeout=30.0)  # the task alone would take 120 s
