@@ -9,9 +9,10 @@ Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
 know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
 `boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre), `ratio:R`
-(the default, with the size gate at a factor R) or `merge:R[:S]` (merges recognised: TrackerConfig.merge_area_ratio R,
-merge_neighbour_share S, default 0.5). The first two tables' `likelihood[:σ]` (position and size together, σ
-of ln area) and `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at
+(the default, with the size gate at a factor R), `merge:R[:S]` (merges recognised: TrackerConfig.merge_area_ratio R,
+merge_neighbour_share S, default 0.5) or `designation:N` (TrackerConfig.designation_half_px N, the operator's box at
+the image centre that starts a track, 2N px wide). The first two tables' `likelihood[:σ]` (position and size together,
+σ of ln area) and `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at
 9e2640b, removed since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process,
 as benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to,
 not equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
@@ -159,9 +160,10 @@ three-vehicle collapse is the same episode. The PID's losses among vehicles at 5
 neighbour is remembered where it was, relative to the target, at the last update: a target that drives past it moves
 away from that place, which leaves the merged blob after a few frames, and the rest of the merge is followed as before
 (tests/test_tracker.py's parked vehicle: three merged frames on the prediction, then the pair's centroid for six).
-Following each neighbour's own motion would close that. Not yet the default: turning it on changes
-the full simulator's runs among other vehicles (and any with a vehicle-sized clutter blob beside the target), so it
-lands with a full `just eval`.
+Following each neighbour's own motion would close that. Flown through the first nine runs of the full plan it mends
+none of the evaluation's three-vehicle collapses and makes three, and on 100 validation episodes per scenario
+(`--episodes 100 --episode-list`) it mends 9 of 600 and makes none: it stays off
+(docs/tracking_investigations.md, which also sorts the three-vehicle collapses by cause, and measures `designation:N`).
 """
 
 from __future__ import annotations
@@ -191,12 +193,14 @@ def tracker_config(rule: str):
     name, _, value = rule.partition(":")
     if name == "ratio":
         return TrackerConfig(size_ratio_limit=float(value))
+    if name == "designation":  # designation:N, the operator's box of 2N px
+        return TrackerConfig(designation_half_px=int(value))
     if name == "merge":  # merge:R or merge:R:S (the neighbour's share of the target's area)
         ratio, _, share = value.partition(":")
         return TrackerConfig(merge_area_ratio=float(ratio), merge_neighbour_share=float(share or 0.5))
     if name in SEARCH_CENTRES:
         return TrackerConfig(search_centre=name)
-    raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)}, ratio:R or merge:R[:S]")
+    raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)}, ratio:R, merge:R[:S] or designation:N")
 
 
 def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
@@ -263,6 +267,7 @@ def main() -> None:
     p.add_argument("--pointing", default="kalman,pid,bound")
     p.add_argument("--rules", default="prediction,alternate")
     p.add_argument("--protocols", default=",".join(PROTOCOLS))
+    p.add_argument("--episode-list", action="store_true", help="also list each job's collapsed and lossy episodes")
     args = p.parse_args()
     jobs = [(protocol, pointing, rule, args.episodes) for protocol in args.protocols.split(",")
             for pointing in args.pointing.split(",") for rule in args.rules.split(",")]  # fmt: skip
@@ -271,6 +276,9 @@ def main() -> None:
             lost_a = np.array(lost)
             print(f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
                   f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)", flush=True)
+            if args.episode_list:  # which episodes collapse, and each episode's lost frames beyond 5 %
+                print(f"    collapsed: {np.flatnonzero(lost_a > 20).tolist()}; lost % > 5: "
+                      f"{ {i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }", flush=True)
 
 
 if __name__ == "__main__":
