@@ -68,7 +68,10 @@ class TrackerConfig:
     pixel_budget: int = 24_576  # pixels the detector reads per frame (the gate at its binning) ...
     search_pixel_budget: int = 98_304  # ... and while searching
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
-    designation_half_px: int = 64  # the operator's box at the image centre that starts a track
+    # The operator's box at the image centre that starts a track, 2 × this wide. 32 mends a first frame that starts
+    # the track on another vehicle, and among other vehicles re-deals which episodes collapse about as often as it
+    # mends one (docs/tracking_investigations.md).
+    designation_half_px: int = 64
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
     # Where a search (SEARCHING) centres its gate: "prediction", the α-β prediction (the rate learnt before the miss
     # carried on); "boresight", the image centre, where the controller points at its own estimate of the target;

@@ -4,6 +4,7 @@ frames and the episodes that lose more than a fifth of their frames (collapses).
 
     .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,pid,bound]
         [--rules prediction,alternate] [--protocols s_curve/both,random/none+3,random/none@100:20]
+        [--first-episode 0] [--episode-list]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
@@ -15,7 +16,8 @@ the image centre that starts a track, 2N px wide). The first two tables' `likeli
 σ of ln area) and `rate:N` (the α-β rate carried for at most N frames of a miss) were switches of TrackerConfig at
 9e2640b, removed since as measured not to help; `nearest` there is `prediction` here. The simulator runs in process,
 as benchmarks.runtime.recorded_payloads flies it: no bus, no clamp of the onboard loop, so its figures are close to,
-not equal to, the evaluation's. Seeds 2,010,000 + i: the validation range, apart from every evaluation seed.
+not equal to, the evaluation's. Seeds 2,010,000 + i (i from --first-episode on): the validation range, apart from
+every evaluation seed.
 
 Measured (2026-12-24, 945749a, 30 episodes per scenario; mean p, lost %, collapses):
 
@@ -203,9 +205,9 @@ def tracker_config(rule: str):
     raise SystemExit(f"unknown rule {rule!r}: {', '.join(SEARCH_CENTRES)}, ratio:R, merge:R[:S] or designation:N")
 
 
-def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], list[float]]:
-    """Lost frames % and mean p of each episode of one (protocol, pointing, rule)."""
-    protocol, pointing, rule, episodes = job
+def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float], list[float]]:
+    """Lost frames % and mean p of each episode of one (protocol, pointing, rule, episodes, first episode)."""
+    protocol, pointing, rule, episodes, first = job
     from firmware_sim.controllers import make_controller
     from kurl_msgs.config import load_config
     from sim_bridge import tracker
@@ -233,7 +235,7 @@ def fly(job: tuple[str, str, str, int]) -> tuple[str, str, str, list[float], lis
     cfg = load_config().with_overrides(**overrides)
     sim = Simulator(cfg, uav=JsbsimUav(cfg))
     lost, mean_p = [], []
-    for episode in range(episodes):
+    for episode in range(first, first + episodes):
         sim.reset(seed=SEED + episode, episode=episode)
         if pointing.startswith("bound"):
             controller = None
@@ -267,9 +269,11 @@ def main() -> None:
     p.add_argument("--pointing", default="kalman,pid,bound")
     p.add_argument("--rules", default="prediction,alternate")
     p.add_argument("--protocols", default=",".join(PROTOCOLS))
+    p.add_argument("--first-episode", type=int, default=0, help="the first episode: seed 2,010,000 + this")
     p.add_argument("--episode-list", action="store_true", help="also list each job's collapsed and lossy episodes")
     args = p.parse_args()
-    jobs = [(protocol, pointing, rule, args.episodes) for protocol in args.protocols.split(",")
+    first = args.first_episode
+    jobs = [(protocol, pointing, rule, args.episodes, first) for protocol in args.protocols.split(",")
             for pointing in args.pointing.split(",") for rule in args.rules.split(",")]  # fmt: skip
     with Pool(2, maxtasksperchild=1) as pool:
         for protocol, pointing, rule, lost, mean_p in pool.imap(fly, jobs):
@@ -277,8 +281,8 @@ def main() -> None:
             print(f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
                   f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)", flush=True)
             if args.episode_list:  # which episodes collapse, and each episode's lost frames beyond 5 %
-                print(f"    collapsed: {np.flatnonzero(lost_a > 20).tolist()}; lost % > 5: "
-                      f"{ {i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }", flush=True)
+                print(f"    collapsed: {(first + np.flatnonzero(lost_a > 20)).tolist()}; lost % > 5: "
+                      f"{ {first + i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }", flush=True)
 
 
 if __name__ == "__main__":
