@@ -69,8 +69,9 @@ class TrackerConfig:
     search_pixel_budget: int = 98_304  # ... and while searching
     min_target_px: float = 6.0  # the target's length in binned pixels the detector still finds it at
     # The operator's box at the image centre that starts a track, 2 × this wide. 32 mends a first frame that starts
-    # the track on another vehicle, and among other vehicles re-deals which episodes collapse about as often as it
-    # mends one (docs/tracking_investigations.md).
+    # the track on another vehicle (5 of the Kalman-PID's 300 validation episodes among three), but every later
+    # gate moves a little, and the limit collapsed in 2 of the evaluation's 80 such episodes
+    # (docs/tracking_investigations.md).
     designation_half_px: int = 64
     size_ratio_limit: float = 4.0  # a candidate of more than this factor off the predicted area is not the target
     # Where a search (SEARCHING) centres its gate: "prediction", the α-β prediction (the rate learnt before the miss
