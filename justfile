@@ -82,6 +82,7 @@ bench *ARGS: setup-dev
 # fast test suite (CI)
 test *ARGS: setup-dev
     {{python}} -m ruff check .
+    {{python}} -m ruff format --check .
     {{python}} -m pytest -q {{ARGS}}
 
 # long tests: soak, 100k-case fuzzing, full-size runs

@@ -51,10 +51,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--soak", type=float, default=None,
                    help="simulated seconds of the lockstep soak (default 600, --quick 0: none); the hour-long one is "
                         "`just test-slow`'s")  # fmt: skip
-    p.add_argument("--no-faults", dest="faults", action="store_false",
-                   help="skip timing the watchdog's failsafe detection (camera states stopped 5 times)")
-    p.add_argument("--against", metavar="REV", default=None,
-                   help="also fly lockstep at this git revision and here in turn (kalman and kurl_plus): their ratio")
+    p.add_argument(
+        "--no-faults",
+        dest="faults",
+        action="store_false",
+        help="skip timing the watchdog's failsafe detection (camera states stopped 5 times)",
+    )
+    p.add_argument(
+        "--against",
+        metavar="REV",
+        default=None,
+        help="also fly lockstep at this git revision and here in turn (kalman and kurl_plus): their ratio",
+    )
     p.add_argument("--out", type=Path, default=REPORTS_DIR / "bench.json")
     args = p.parse_args(argv)
     quick = args.quick

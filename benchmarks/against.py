@@ -33,8 +33,13 @@ def resolve_revision(revision: str) -> str:
     return found.stdout.strip()
 
 
-def bench_against(revision: str, controllers: tuple[str, ...] = ("kalman", "kurl_plus"), episodes: int = 3,
-                  repeats: int = 5, steps: int | None = None) -> list[Row]:
+def bench_against(
+    revision: str,
+    controllers: tuple[str, ...] = ("kalman", "kurl_plus"),
+    episodes: int = 3,
+    repeats: int = 5,
+    steps: int | None = None,
+) -> list[Row]:
     """Per controller, the medians of `repeats` lockstep runs at `revision` and at this tree, the two alternating, and
     their ratio (this tree's real-time factor over the revision's)."""
     revision = resolve_revision(revision)
@@ -57,8 +62,15 @@ def bench_against(revision: str, controllers: tuple[str, ...] = ("kalman", "kurl
     rows = []
     for controller in controllers:
         before, after = median(rtf[(controller, "base")]), median(rtf[(controller, "here")])
-        rows.append(Row(f"against {revision}", f"lockstep real-time factor ({controller}), this tree / {revision}",
-                        after / before, "x", "",
-                        f"medians {after:.1f}x here / {before:.1f}x at {revision}: {repeats} runs each, in turn, of "
-                        f"{episodes} x {steps or 400} steps"))
+        rows.append(
+            Row(
+                f"against {revision}",
+                f"lockstep real-time factor ({controller}), this tree / {revision}",
+                after / before,
+                "x",
+                "",
+                f"medians {after:.1f}x here / {before:.1f}x at {revision}: {repeats} runs each, in turn, of "
+                f"{episodes} x {steps or 400} steps",
+            )
+        )
     return rows

@@ -258,7 +258,9 @@ def lossy_link_run(
                  *(["--blackout", *map(str, blackout)] if blackout else [])],
                 stdout=relay_log, stderr=subprocess.STDOUT, cwd=REPO_ROOT,
             ))  # fmt: skip
-        fw = start_firmware(downstream, out / "fw.log", "--rtf", str(rtf), "--mavlink-out", "none", controller=controller)
+        fw = start_firmware(
+            downstream, out / "fw.log", "--rtf", str(rtf), "--mavlink-out", "none", controller=controller
+        )
         children.append(fw)
         sim = subprocess.run(
             [PY, "-m", "sim_bridge", "--realtime", "--rtf", str(rtf), "--steps", str(steps), "--seed", str(seed),

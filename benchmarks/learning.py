@@ -26,8 +26,10 @@ def trained_models(cfg: Any) -> tuple[Any, Any, Any]:
     stand-ins would be figures of nothing): exits with the reason when one is missing."""
     srm, correction, detection, missing = training_models(cfg)
     if missing or detection is None:
-        raise SystemExit("the world model needs the trained models/srm.npz, correction.npz and detection.npz "
-                         "(not in git): run `just train` first")
+        raise SystemExit(
+            "the world model needs the trained models/srm.npz, correction.npz and detection.npz "
+            "(not in git): run `just train` first"
+        )
     return srm, correction, detection
 
 
@@ -95,16 +97,32 @@ def bench_world_model(seconds: float) -> list[Row]:
     rows.append(Row("world model", "full simulator (gymnasium env, N = 1)", full, "steps/s"))
     srm, correction, detection, note = training_models(cfg)
     if detection is None:
-        return [*rows, Row("world model", "world model steps/s, training configuration", None, "",
-                           note="no models/detection.npz (run `just train`)")]
+        return [
+            *rows,
+            Row(
+                "world model",
+                "world model steps/s, training configuration",
+                None,
+                "",
+                note="no models/detection.npz (run `just train`)",
+            ),
+        ]
     for n in (1, 256, 4096):
         wm = WorldModel(n, cfg, training_scenario(), srm=srm, correction=correction, detection=detection, seed=0)
         wm.reset(seed=0)
         actions = rng.integers(0, 5, (n, 4))
         wm_rate = rate(lambda wm=wm, actions=actions: wm.step(actions), n)
         target = ">= 2000000" if n == 4096 else ""
-        rows.append(Row("world model", f"world model steps/s (N = {n}), training configuration", wm_rate, "steps/s",
-                        target, "training scenario, SRM, correction and detection models, random actions" + note))
+        rows.append(
+            Row(
+                "world model",
+                f"world model steps/s (N = {n}), training configuration",
+                wm_rate,
+                "steps/s",
+                target,
+                "training scenario, SRM, correction and detection models, random actions" + note,
+            )
+        )
         if n == 4096:
             rows.append(
                 Row(
@@ -142,8 +160,16 @@ def bench_srm(repeats: int) -> list[Row]:
     if TRAIN_REPORT.exists():
         stages = {s["name"]: s for s in json.loads(TRAIN_REPORT.read_text())["stages"]}
         if "srm dataset" in stages:
-            rows.append(Row("training", "SRM dataset (24,000 rendered, recognizer-labelled frames)",
-                            stages["srm dataset"]["wall_s"], "s", "<= 60", "from models/checkpoints/train_report.json"))
+            rows.append(
+                Row(
+                    "training",
+                    "SRM dataset (24,000 rendered, recognizer-labelled frames)",
+                    stages["srm dataset"]["wall_s"],
+                    "s",
+                    "<= 60",
+                    "from models/checkpoints/train_report.json",
+                )
+            )
     return rows
 
 
@@ -223,8 +249,9 @@ def bench_training(iterations: int) -> list[Row]:
     cfg = load_config()
     srm, correction, detection, _ = training_models(cfg)
     ppo_cfg = dataclasses.replace(PRESETS["default"].ppo, total_steps=10**12)
-    wm = WorldModel(ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, detection=detection,
-                    seed=0)
+    wm = WorldModel(
+        ppo_cfg.num_envs, cfg, training_scenario(), srm=srm, correction=correction, detection=detection, seed=0
+    )
     ppo = PPO(wm, ppo_cfg)
     ppo.update(ppo.collect()[0])  # warm-up: allocations, first-call overheads
     t0 = time.perf_counter()
@@ -243,7 +270,10 @@ def bench_training(iterations: int) -> list[Row]:
         )
     ]
     if not TRAIN_REPORT.exists():
-        return [*rows, Row("training", "`just train` wall time", None, "", note=f"no {TRAIN_REPORT.relative_to(REPO_ROOT)}")]
+        return [
+            *rows,
+            Row("training", "`just train` wall time", None, "", note=f"no {TRAIN_REPORT.relative_to(REPO_ROOT)}"),
+        ]
     report = json.loads(TRAIN_REPORT.read_text())
     stages = {s["name"]: s["wall_s"] for s in report.get("stages", [])}
     runs = len(report.get("metrics", {}).get("policies", []))

@@ -20,8 +20,9 @@ PY = sys.executable
 POLICY = DEFAULT_POLICIES["kurl"]
 
 
-def lockstep_summary(controller: str, episodes: int, extra: tuple[str, ...] = (), tree: Path = REPO_ROOT,
-                     steps: int | None = None) -> dict:
+def lockstep_summary(
+    controller: str, episodes: int, extra: tuple[str, ...] = (), tree: Path = REPO_ROOT, steps: int | None = None
+) -> dict:
     """summary.json of one lockstep `python -m sim_bridge.hil` run (no tlog, no MAVLink) from `tree` (a checkout
     whose packages `python -m` imports first: another revision's worktree runs its own code with this .venv)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -150,8 +151,16 @@ def bench_fleet(episodes: int, vehicle_counts: tuple[int, ...] = (1, 2, 4)) -> l
                 facts = json.loads((Path(tmp) / "fleet.json").read_text())
                 wall, rate = facts["wall_seconds"], facts["aggregate_steps_per_s"]
                 name = f"aggregate simulated steps/s, {n} vehicle{'s' * (n > 1)}"
-        rows.append(Row("fleet on one Zenoh router", name, rate, "steps/s", "",
-                        f"{controller}, {episodes} x 400 steps per vehicle, lockstep, {wall:.1f} s"))
+        rows.append(
+            Row(
+                "fleet on one Zenoh router",
+                name,
+                rate,
+                "steps/s",
+                "",
+                f"{controller}, {episodes} x 400 steps per vehicle, lockstep, {wall:.1f} s",
+            )
+        )
     return rows
 
 
@@ -233,9 +242,17 @@ def bench_decision_time(steps: int, repeats: int = 3) -> list[Row]:
                 "decode, step gate, decision, clamp, command"),
         ]  # fmt: skip
         if DEFAULT_POLICIES.get(name):
-            rows.append(Row("controller", f"after the command p50 ({name})", float(np.percentile(after, 50)), "us", "",
-                            "the Kalman fallback fusing the frame once the command is out, where the policy does not "
-                            "read it (not kurl_plus: its prior is the filter's command)"))
+            rows.append(
+                Row(
+                    "controller",
+                    f"after the command p50 ({name})",
+                    float(np.percentile(after, 50)),
+                    "us",
+                    "",
+                    "the Kalman fallback fusing the frame once the command is out, where the policy does not "
+                    "read it (not kurl_plus: its prior is the filter's command)",
+                )
+            )
     rows.append(Row("simulator", "full-simulator step p50 (JSBSim 12 substeps, plant, camera, recognizer)",
                     float(np.percentile(np.array(sim_step) * 1e6, 50)), "us"))  # fmt: skip
     return rows
@@ -260,7 +277,9 @@ def orbit_frames(n: int, steps: int, seed: int = 0) -> list[dict[str, np.ndarray
         t = k * period
         target = velocity * t
         angle = phase + rate * t
-        uav = target + np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full(n, -cfg.uav.altitude_agl_m)], 1)
+        uav = target + np.stack(
+            [radius * np.cos(angle), radius * np.sin(angle), np.full(n, -cfg.uav.altitude_agl_m)], 1
+        )
         uav_vel = velocity + airspeed * np.stack([-np.sin(angle), np.cos(angle), np.zeros(n)], 1)
         att = np.stack([np.full(n, np.arctan2(airspeed * rate, 9.81)), np.zeros(n),
                         np.arctan2(uav_vel[:, 1], uav_vel[:, 0])], 1)  # fmt: skip
@@ -269,9 +288,19 @@ def orbit_frames(n: int, steps: int, seed: int = 0) -> list[dict[str, np.ndarray
         gimbal = np.stack([pitch + rng.normal(0, 0.02, n), yaw + rng.normal(0, 0.02, n), np.zeros(n), zoom], 1)
         rotation = geo.camera_to_world(gimbal[:, 0], gimbal[:, 1], gimbal[:, 2])
         offset, _, visible = geo.target_in_image(target, heading, camera_pos, rotation, zoom, cam)
-        frames.append({"gimbal": gimbal, "target_valid": visible & (rng.random(n) > 0.05), "offset_px": offset,
-                       "sim_time_us": round(t * 1e6), "uav_pos": uav, "uav_vel": uav_vel, "uav_att": att,
-                       "uav_agl": np.full(n, cfg.uav.altitude_agl_m), "uav_present": np.ones(n, dtype=bool)})
+        frames.append(
+            {
+                "gimbal": gimbal,
+                "target_valid": visible & (rng.random(n) > 0.05),
+                "offset_px": offset,
+                "sim_time_us": round(t * 1e6),
+                "uav_pos": uav,
+                "uav_vel": uav_vel,
+                "uav_att": att,
+                "uav_agl": np.full(n, cfg.uav.altitude_agl_m),
+                "uav_present": np.ones(n, dtype=bool),
+            }
+        )
     return frames
 
 
@@ -294,8 +323,16 @@ def batch_kalman_step_s(n: int, steps: int) -> float:
 def bench_batch_kalman(steps: int) -> list[Row]:
     rows = []
     for n, target in ((512, ""), (4096, "<= 2")):
-        rows.append(Row("controller", f"batched Kalman-PID step, N = {n}", batch_kalman_step_s(n, steps) * 1e3, "ms",
-                        target, f"policy_export.kalman_batch, median of {steps} steps; the world model's step is ~2 ms"))
+        rows.append(
+            Row(
+                "controller",
+                f"batched Kalman-PID step, N = {n}",
+                batch_kalman_step_s(n, steps) * 1e3,
+                "ms",
+                target,
+                f"policy_export.kalman_batch, median of {steps} steps; the world model's step is ~2 ms",
+            )
+        )
     return rows
 
 

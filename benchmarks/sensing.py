@@ -80,6 +80,7 @@ def bench_step_breakdown(steps: int) -> list[Row]:
                 out = fn(*args, **kwargs)
                 parts[name].append(time.perf_counter() - t0)
                 return out
+
             return call
 
         sim.uav.step = timed("flight (JSBSim, 12 physics steps)", sim.uav.step)
@@ -103,5 +104,7 @@ def bench_step_breakdown(steps: int) -> list[Row]:
                 step_s.append(time.perf_counter() - t0)
     rows = [Row("full-simulator step", "simulator step (all of it)", median(step_s) * 1e3, "ms", "",
                 f"median of {steps} steps with the kalman controller, in-process")]  # fmt: skip
-    rows += [Row("full-simulator step", name, median(v) * 1e3, "ms", "", "median per step") for name, v in parts.items()]
+    rows += [
+        Row("full-simulator step", name, median(v) * 1e3, "ms", "", "median per step") for name, v in parts.items()
+    ]
     return rows

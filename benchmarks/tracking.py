@@ -25,7 +25,9 @@ def bench_tracking() -> list[Row]:
     if not EVAL_RESULTS.exists():
         return [Row("tracking (just eval)", "tracking targets", None, "", note="no reports/results.json: `just eval`")]
     results = json.loads(EVAL_RESULTS.read_text())
-    source = f"reports/results.json of {results['meta']['created'][:10]}{' (quick)' if results['plan']['quick'] else ''}"
+    source = (
+        f"reports/results.json of {results['meta']['created'][:10]}{' (quick)' if results['plan']['quick'] else ''}"
+    )
     checks = target_checks(results)
     rows = comparison_rows(results, source)
     for backend in (*BACKEND_NAMES, None):

@@ -60,8 +60,11 @@ def run(args: argparse.Namespace) -> int:
     # shorter wait let a loaded machine decide on the previous step's state: a run that depended on timing).
     uav_wait_s = min(UAV_STATE_WAIT_S, 0.1 * cfg.time.control_period_s / args.rtf) if args.rtf else settings.watchdog_s
     try:
-        session = zenoh.open(zenoh_config(cfg.network.zenoh_endpoint, listen=False, mode=cfg.network.zenoh_mode,
-                                          extra=settings.zenoh_extra))
+        session = zenoh.open(
+            zenoh_config(
+                cfg.network.zenoh_endpoint, listen=False, mode=cfg.network.zenoh_mode, extra=settings.zenoh_extra
+            )
+        )
     except zenoh.ZError as exc:
         how = "open Zenoh on" if cfg.network.zenoh_mode == "peer" else "reach the Zenoh router at"
         print(f"firmware: cannot {how} {cfg.network.zenoh_endpoint}: {exc}", file=sys.stderr)
@@ -134,20 +137,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="ONNX policy file (default per controller: models/*.onnx)")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--uav-id", type=cli.uav_id, default=None)
-    p.add_argument("--endpoint", type=cli.endpoint, default=None,
-                   help="Zenoh endpoint of the simulator (of the router with --zenoh-mode client)")
+    p.add_argument(
+        "--endpoint",
+        type=cli.endpoint,
+        default=None,
+        help="Zenoh endpoint of the simulator (of the router with --zenoh-mode client)",
+    )
     cli.add_vehicle_args(p)
-    p.add_argument("--rtf", type=cli.finite(positive=True), default=None,
-                   help="real-time mode at this real-time factor: the watchdog is 3 control periods / rtf")
-    p.add_argument("--watchdog-s", type=cli.finite(positive=True), default=1.0,
-                   help="lockstep: failsafe after this many wall-clock seconds without camera states")
+    p.add_argument(
+        "--rtf",
+        type=cli.finite(positive=True),
+        default=None,
+        help="real-time mode at this real-time factor: the watchdog is 3 control periods / rtf",
+    )
+    p.add_argument(
+        "--watchdog-s",
+        type=cli.finite(positive=True),
+        default=1.0,
+        help="lockstep: failsafe after this many wall-clock seconds without camera states",
+    )
     p.add_argument("--mavlink-out", default=None)
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex digits (or KURL_MAVLINK_KEY)")
     p.add_argument("--counters-out", default=None, metavar="FILE.json", help="at stop, write the counters here")
     p.add_argument("--inject-delay-ms", type=cli.finite(), default=0.0, help="fault injection: delay every command")
-    cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT)",
-                     ca_help="CA certificate (PEM) that signed the simulator's certificate",
-                     cert_help="this controller's certificate (PEM)")
+    cli.add_tls_args(
+        p,
+        "Zenoh over mutual TLS (endpoint tls/HOST:PORT)",
+        ca_help="CA certificate (PEM) that signed the simulator's certificate",
+        cert_help="this controller's certificate (PEM)",
+    )
     return p  # fmt: skip
 
 

@@ -124,7 +124,9 @@ class CameraComponent(VehicleComponent):
         controller_choice = ParameterSpec(
             CONTROLLER_PARAM, CONTROLLER_PARAM_TYPE, 0, 0, len(CONTROLLER_NAMES) - 1, "active controller"
         )
-        super().__init__(url, system_id, CAMERA_COMPONENT_ID, signing_key, ParameterTable([controller_choice]), schedule)
+        super().__init__(
+            url, system_id, CAMERA_COMPONENT_ID, signing_key, ParameterTable([controller_choice]), schedule
+        )
         self.zoom_range = zoom_range
         self.image_size = image_size
         self.gimbal_limits = gimbal_limits or GimbalLimits()
@@ -370,7 +372,9 @@ class CameraComponent(VehicleComponent):
         if self._gimbal_mode == "track":
             return Answer(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)  # the tracker owns the zoom: stop tracking first
         zoom = percent_to_zoom(percent, self.zoom_range)
-        return Answer(mavlink.MAV_RESULT_ACCEPTED, effect=OperatorCommand("set_zoom", {"zoom_percent": percent, "zoom": zoom}))
+        return Answer(
+            mavlink.MAV_RESULT_ACCEPTED, effect=OperatorCommand("set_zoom", {"zoom_percent": percent, "zoom": zoom})
+        )
 
     def _point(
         self, pitch_deg: float, yaw_deg: float, roll_deg: float | None, frame: str, rates: tuple[float, ...],

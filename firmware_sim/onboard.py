@@ -162,8 +162,9 @@ class OnboardController:
         """The command that goes out: the setpoint through the safety clamp, remembered and counted."""
         self.last_setpoint = self.safe_setpoint(setpoint)
         self.counters.cmds_sent += 1
-        return GimbalCmd.from_setpoint(step_id, sim_time_us, episode, mode, self.controller.controller_id,
-                                       self.last_setpoint)
+        return GimbalCmd.from_setpoint(
+            step_id, sim_time_us, episode, mode, self.controller.controller_id, self.last_setpoint
+        )
 
     def _decide(self, camera: CameraState, uav: UavState | None, new_episode: bool) -> tuple[np.ndarray, TrackingState]:
         measured = camera.gimbal

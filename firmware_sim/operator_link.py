@@ -108,4 +108,3 @@ def report_events(onboard: OnboardController, component) -> None:
 
             severity = {"warning": mavlink.MAV_SEVERITY_WARNING, "notice": mavlink.MAV_SEVERITY_NOTICE}
             component.statustext(text, severity.get(level, mavlink.MAV_SEVERITY_INFO))
-

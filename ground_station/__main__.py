@@ -242,13 +242,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("summary", help="metrics table and PNG plots of a .tlog")
     p.add_argument("file")
     p.add_argument("--out", help="output folder (default <tlog>_summary next to the tlog)")
-    p.add_argument("--system", type=cli.system_id, default=VEHICLE_SYSTEM_ID,
-                   help="the vehicle of a fleet's tlog (default 1)")
+    p.add_argument(
+        "--system", type=cli.system_id, default=VEHICLE_SYSTEM_ID, help="the vehicle of a fleet's tlog (default 1)"
+    )
     p.set_defaults(run=cmd_summary)
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
-        "--target", type=udp_url, default=DEFAULT_LISTEN,
+        "--target",
+        type=udp_url,
+        default=DEFAULT_LISTEN,
         help="udpin:HOST:PORT (listen for the vehicle) or udpout:HOST:PORT",
     )
     common.add_argument("--timeout", type=cli.seconds, default=3.0, help="seconds to wait for the acknowledgement")

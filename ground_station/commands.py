@@ -136,7 +136,10 @@ def select_controller(name: str, system: int = VEHICLE_SYSTEM_ID) -> OperatorReq
     return OperatorRequest(
         description=f"PARAM_SET {CONTROLLER_PARAM}={value:g} ({controller_label(value)})",
         build=lambda _confirmation: mavlink.MAVLink_param_set_message(
-            system, CAMERA_COMPONENT_ID, CONTROLLER_PARAM.encode(), encode_param_value(value, CONTROLLER_PARAM_TYPE),
+            system,
+            CAMERA_COMPONENT_ID,
+            CONTROLLER_PARAM.encode(),
+            encode_param_value(value, CONTROLLER_PARAM_TYPE),
             CONTROLLER_PARAM_TYPE,
         ),
         answer=is_echo,

@@ -172,7 +172,7 @@ def _fleet_screen(fleet: FleetState, now_s: float, title: str, link_timeout_s: f
         _header(title, newest, fleet.messages, len(states)),
         table,
         _links(states, now_s, link_timeout_s),
-        *_panels(found, [text for _, text in events[-2 * len(states):]]),
+        *_panels(found, [text for _, text in events[-2 * len(states) :]]),
     )
 
 

@@ -281,7 +281,9 @@ def _shade_states(ax: Axes, series: Series) -> None:
             labelled.add(label)
 
 
-def summarize(tlog: str | Path, out_dir: str | Path | None = None, system_id: int = 1) -> tuple[dict[str, Any], list[Path]]:
+def summarize(
+    tlog: str | Path, out_dir: str | Path | None = None, system_id: int = 1
+) -> tuple[dict[str, Any], list[Path]]:
     """Metrics and plots of vehicle `system_id` in a tlog (a fleet's holds several); writes gs_summary.json and the
     PNGs into out_dir (default: <tlog>_summary/, <tlog>_sys<K>_summary/ for a system other than 1)."""
     tlog = Path(tlog)

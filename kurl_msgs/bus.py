@@ -27,7 +27,9 @@ def zenoh_config(endpoint: str, *, listen: bool, mode: str = "peer", extra: dict
         # simulator's own peer timeout says when that is too long), a client fails to open without its router
         timeout_ms = round(ROUTER_CONNECT_TIMEOUT_S * 1000) if mode == "client" else -1
         cfg.insert_json5("connect/timeout_ms", str(timeout_ms))
-        cfg.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
+        cfg.insert_json5(
+            "connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
+        )
     for key, value in (extra or {}).items():
         cfg.insert_json5(key, json.dumps(value))
     return cfg

@@ -98,15 +98,21 @@ def system_id(text: str) -> int:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer system id, got {text!r}") from None
     if not 1 <= value <= MAX_VEHICLE_SYSTEM_ID:
-        raise argparse.ArgumentTypeError(f"must be in 1..{MAX_VEHICLE_SYSTEM_ID} (255 is the ground station), got {text}")
+        raise argparse.ArgumentTypeError(
+            f"must be in 1..{MAX_VEHICLE_SYSTEM_ID} (255 is the ground station), got {text}"
+        )
     return value
 
 
 def add_vehicle_args(group: argparse._ArgumentGroup | argparse.ArgumentParser) -> None:
     """--zenoh-mode and --system-id: how a vehicle's process joins the bus, and its MAVLink system."""
-    group.add_argument("--zenoh-mode", choices=ZENOH_MODES, default=None,
-                       help="peer: the simulator listens on --endpoint and its controller connects (default); "
-                            "client: both connect to the Zenoh router at --endpoint")
+    group.add_argument(
+        "--zenoh-mode",
+        choices=ZENOH_MODES,
+        default=None,
+        help="peer: the simulator listens on --endpoint and its controller connects (default); "
+        "client: both connect to the Zenoh router at --endpoint",
+    )
     group.add_argument("--system-id", type=system_id, default=None, help="this vehicle's MAVLink system id (default 1)")
 
 

@@ -179,8 +179,14 @@ _AREA_POINT_SIGNS = np.array([[1.0], [1.0], [-1.0], [-1.0]]) * AREA_POINT_OFFSET
 _NEXT_CORNER = [1, 2, 3, 0]  # np.roll(·, -1) of the four area points, as an index (np.roll costs ~5 µs a call)
 
 
-def target_in_image_one(target_pos: np.ndarray, target_heading_rad: float, camera_pos: np.ndarray,
-                        cam_to_world: np.ndarray, zoom: float, cam: CameraConfig) -> tuple[np.ndarray, float, bool]:
+def target_in_image_one(
+    target_pos: np.ndarray,
+    target_heading_rad: float,
+    camera_pos: np.ndarray,
+    cam_to_world: np.ndarray,
+    zoom: float,
+    cam: CameraConfig,
+) -> tuple[np.ndarray, float, bool]:
     """target_in_image of one camera and one target, bit for bit (the simulator's per-step call): `target_pos`,
     `camera_pos` [3], `cam_to_world` [3, 3]; returns (offset_px [2], area_px, visible). The centre and the four area
     points go through one world_to_camera and one project (the same element-wise arithmetic and einsum), and the
@@ -195,8 +201,9 @@ def target_in_image_one(target_pos: np.ndarray, target_heading_rad: float, camer
     np.add(target, _AREA_POINT_SIGNS * axes, out=points[0, 1:])
     offset, front = project(world_to_camera(points, camera_pos[None], cam_to_world[None]), np.array([zoom]), cam)
     centre = offset[0, 0]
-    visible = bool(front[0, 0] and abs(centre[0]) <= cam.image_width_px / 2.0
-                   and abs(centre[1]) <= cam.image_height_px / 2.0)
+    visible = bool(
+        front[0, 0] and abs(centre[0]) <= cam.image_width_px / 2.0 and abs(centre[1]) <= cam.image_height_px / 2.0
+    )
     if not front[0, 1:].all():
         return centre, 0.0, visible
     x, y = offset[:, 1:, 0], offset[:, 1:, 1]
@@ -221,8 +228,9 @@ def pixel_ray(offset_px: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray,
     return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
 
-def direction_pixel(direction_world: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray, cam: CameraConfig
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def direction_pixel(
+    direction_world: np.ndarray, zoom: np.ndarray, cam_to_world: np.ndarray, cam: CameraConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Where world directions [N, 3] appear: (offset_px [N, 2] from the image centre, in_front [N]); the inverse of
     pixel_ray for a camera at the origin."""
     d = np.asarray(direction_world, dtype=np.float64)
@@ -347,8 +355,9 @@ def _zyx_columns(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> tuple[
     return c0, c1, c2
 
 
-def camera_position_f32(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offset_body_m: tuple[float, float, float]
-                         ) -> np.ndarray:
+def camera_position_f32(
+    uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offset_body_m: tuple[float, float, float]
+) -> np.ndarray:
     """camera_position(uav_pos, euler_to_matrix(roll, pitch, yaw), cam) in closed form [N, 3].
 
     `uav_att_rad` [N, 3] is (roll, pitch, yaw). The rotation is evaluated in float32 (numpy's float64 sin/cos is
@@ -364,9 +373,16 @@ def camera_position_f32(uav_pos: np.ndarray, uav_att_rad: np.ndarray, mount_offs
     return out
 
 
-def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, camera_pos: np.ndarray,
-                   pointing_deg: np.ndarray, zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def target_in_image_f32(
+    target_pos: np.ndarray,
+    target_heading_rad: np.ndarray,
+    camera_pos: np.ndarray,
+    pointing_deg: np.ndarray,
+    zoom: np.ndarray,
+    focal_per_zoom: float,
+    half_w: float,
+    half_h: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """target_in_image for the earth-stabilised camera at `pointing_deg` [N, 3] (pitch, yaw, roll).
 
     The camera axes are columns of R = Rz(yaw)·Ry(pitch)·Rx(roll)·P: right = c1, down = c2, optical axis = c0,
@@ -380,9 +396,15 @@ def target_in_image_f32(target_pos: np.ndarray, target_heading_rad: np.ndarray, 
     return target_in_image_rel_f32(rel, target_heading_rad, pointing_deg, zoom, focal_per_zoom, half_w, half_h)
 
 
-def target_in_image_rel_f32(rel: np.ndarray, target_heading_rad: np.ndarray, pointing_deg: np.ndarray,
-                            zoom: np.ndarray, focal_per_zoom: float, half_w: float, half_h: float
-                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def target_in_image_rel_f32(
+    rel: np.ndarray,
+    target_heading_rad: np.ndarray,
+    pointing_deg: np.ndarray,
+    zoom: np.ndarray,
+    focal_per_zoom: float,
+    half_w: float,
+    half_h: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """target_in_image_f32 from the target's position relative to the camera, `rel` [N, 3] float32 (for a caller
     that needs it too)."""
     f32 = np.float32
@@ -425,8 +447,9 @@ def camera_axes_f32(gimbal_deg: np.ndarray) -> Axes:
     return _zyx_columns(deg[:, 2] * r, deg[:, 0] * r, deg[:, 1] * r)
 
 
-def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
-                        axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pixel_direction_f32(
+    offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float, axes: Axes | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The world direction (x, y, z) [N] each, float32, not normalised, of the rays through pixel offsets [N, 2] of
     earth-stabilised cameras at gimbal states [N, 4] (pitch, yaw, roll deg, zoom): c0 + (u/f)·c1 + (v/f)·c2, the
     closed form of pixel_ray. `axes`: camera_axes_f32(gimbal_deg), when the caller has them."""
@@ -437,8 +460,9 @@ def pixel_direction_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per
     return c0[0] + u * c1[0] + v * c2[0], c0[1] + u * c1[1] + v * c2[1], c0[2] + u * c1[2] + v * c2[2]
 
 
-def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
-                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+def pixel_look_angles_f32(
+    offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float, axes: Axes | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """look_angles(pixel_ray(offset_px, zoom, camera_to_world(pitch, yaw, roll))) in closed form: the line of sight
     (pitch_deg, yaw_deg) [N] each, float32, through pixel offsets [N, 2] (as pixel_direction_f32)."""
     dx, dy, dz = pixel_direction_f32(offset_px, gimbal_deg, focal_per_zoom, axes)
@@ -446,8 +470,12 @@ def pixel_look_angles_f32(offset_px: np.ndarray, gimbal_deg: np.ndarray, focal_p
     return np.arctan2(-dz, np.sqrt(dx * dx + dy * dy)) * degrees, np.arctan2(dy, dx) * degrees
 
 
-def world_pixel_f32(direction: tuple[np.ndarray, np.ndarray, np.ndarray], gimbal_deg: np.ndarray,
-                    focal_per_zoom: float, axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+def world_pixel_f32(
+    direction: tuple[np.ndarray, np.ndarray, np.ndarray],
+    gimbal_deg: np.ndarray,
+    focal_per_zoom: float,
+    axes: Axes | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Where world vectors from the camera (x, y, z) [N] each appear to earth-stabilised cameras at gimbal states
     [N, 4]: (offset_px [N, 2] float32 from the image centre, in_front [N]); the closed form of
     project(world_to_camera(...)) (camera coordinates (c1·d, c2·d, c0·d))."""
@@ -463,8 +491,9 @@ def world_pixel_f32(direction: tuple[np.ndarray, np.ndarray, np.ndarray], gimbal
     return offset, depth > min_depth
 
 
-def look_angles_pixel_f32(pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float,
-                          axes: Axes | None = None) -> tuple[np.ndarray, np.ndarray]:
+def look_angles_pixel_f32(
+    pitch_deg: np.ndarray, yaw_deg: np.ndarray, gimbal_deg: np.ndarray, focal_per_zoom: float, axes: Axes | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """direction_pixel(look_direction(pitch_deg, yaw_deg), zoom, camera_to_world(...)) in closed form: where lines of
     sight [N] appear to earth-stabilised cameras at gimbal states [N, 4] (`axes` as in pixel_direction_f32);
     (offset_px [N, 2] float32, in_front [N])."""

@@ -54,8 +54,9 @@ def make_observation(
     return obs
 
 
-def observation_of_one(x_px: float, y_px: float, area_px: float, visible: bool, zoom: float, cam: CameraConfig
-                       ) -> tuple[float, float, float, float, float]:
+def observation_of_one(
+    x_px: float, y_px: float, area_px: float, visible: bool, zoom: float, cam: CameraConfig
+) -> tuple[float, float, float, float, float]:
     """make_observation's row for one camera, as floats (the float32 cast is the caller's); for the onboard
     controller, where numpy's cost per call is many times the arithmetic."""
     w, h = cam.image_width_px, cam.image_height_px
@@ -79,8 +80,9 @@ def action_increment(action_idx: np.ndarray, zoom: np.ndarray, cfg: KurlConfig) 
     return inc
 
 
-def action_increment_of_one(action_idx: tuple[int, int, int, int], zoom: float, cfg: KurlConfig
-                            ) -> tuple[float, float, float, float]:
+def action_increment_of_one(
+    action_idx: tuple[int, int, int, int], zoom: float, cfg: KurlConfig
+) -> tuple[float, float, float, float]:
     """action_increment for one camera, as floats."""
     alpha, beta = cfg.action.alpha, cfg.action.beta
     a0, a1, a2, a3 = (float(i - LEVEL_OFFSET) for i in action_idx)
@@ -104,8 +106,9 @@ def clamp_gimbal(setpoint: np.ndarray, gimbal: GimbalConfig, cam: CameraConfig) 
     return out
 
 
-def clamp_gimbal_of_one(pitch_deg: float, yaw_deg: float, roll_deg: float, zoom: float, gimbal: GimbalConfig,
-                        cam: CameraConfig) -> tuple[float, float, float, float]:
+def clamp_gimbal_of_one(
+    pitch_deg: float, yaw_deg: float, roll_deg: float, zoom: float, gimbal: GimbalConfig, cam: CameraConfig
+) -> tuple[float, float, float, float]:
     """clamp_gimbal for one setpoint, as floats."""
     (pitch_low, pitch_high), (roll_low, roll_high) = gimbal.pitch_limits_deg, gimbal.roll_limits_deg
     if yaw_pans_continuously(gimbal):
@@ -113,8 +116,12 @@ def clamp_gimbal_of_one(pitch_deg: float, yaw_deg: float, roll_deg: float, zoom:
     else:
         yaw_low, yaw_high = gimbal.yaw_limits_deg
         yaw = min(max(yaw_deg, yaw_low), yaw_high)
-    return (min(max(pitch_deg, pitch_low), pitch_high), yaw, min(max(roll_deg, roll_low), roll_high),
-            min(max(zoom, cam.zoom_min), cam.zoom_max))
+    return (
+        min(max(pitch_deg, pitch_low), pitch_high),
+        yaw,
+        min(max(roll_deg, roll_low), roll_high),
+        min(max(zoom, cam.zoom_min), cam.zoom_max),
+    )
 
 
 def apply_action(gimbal_state: np.ndarray, action_idx: np.ndarray, cfg: KurlConfig) -> np.ndarray:
@@ -214,19 +221,36 @@ OBS_COLUMNS = {
     "prior_yaw_over_hfov": "... yaw (wrapped)", "prior_log_zoom_ratio": "ln(its zoom setpoint / the measured zoom)",
     "prior_tracking": "1 while the Kalman-PID points with a track (not holding)",
 }  # fmt: skip
-KALMAN_RESIDUAL = PolicyLayout("kurl_plus-kalman-residual-v1", (*OBS_NAMES, *_TRACKER_COLUMNS, *_PRIOR_COLUMNS),
-                               _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
-FOV_STEPS = PolicyLayout("kurl_plus-ablation-fov-steps-v1", (*OBS_NAMES, *_TRACKER_COLUMNS), _FOV_AXES, _FOV_LEVELS,
-                         "measured", "fov")
+KALMAN_RESIDUAL = PolicyLayout(
+    "kurl_plus-kalman-residual-v1",
+    (*OBS_NAMES, *_TRACKER_COLUMNS, *_PRIOR_COLUMNS),
+    _FOV_AXES,
+    _FOV_LEVELS,
+    "kalman",
+    "fov",
+)
+FOV_STEPS = PolicyLayout(
+    "kurl_plus-ablation-fov-steps-v1", (*OBS_NAMES, *_TRACKER_COLUMNS), _FOV_AXES, _FOV_LEVELS, "measured", "fov"
+)
 # kurl_plus's residual only while the camera tracker holds the target: through a coast and a search the Kalman-PID
 # flies its own search (the world model does not reproduce how searches at high zoom under vibration fail in the
 # simulator, so a policy trained there learns to keep zooming in through them)
-KALMAN_RESIDUAL_TRACKING = PolicyLayout("kurl_plus-kalman-residual-tracking-v1", KALMAN_RESIDUAL.obs_names, _FOV_AXES,
-                                        _FOV_LEVELS, "kalman", "fov", "tracking")
-KALMAN_RESIDUAL_PAPER_OBS = PolicyLayout("kurl_plus-ablation-residual-paper-obs-v1", (*OBS_NAMES, *_PRIOR_COLUMNS),
-                                         _FOV_AXES, _FOV_LEVELS, "kalman", "fov")
-LAYOUTS = {layout.name: layout for layout in (PAPER, KALMAN_RESIDUAL, KALMAN_RESIDUAL_TRACKING, FOV_STEPS,
-                                              KALMAN_RESIDUAL_PAPER_OBS)}
+KALMAN_RESIDUAL_TRACKING = PolicyLayout(
+    "kurl_plus-kalman-residual-tracking-v1",
+    KALMAN_RESIDUAL.obs_names,
+    _FOV_AXES,
+    _FOV_LEVELS,
+    "kalman",
+    "fov",
+    "tracking",
+)
+KALMAN_RESIDUAL_PAPER_OBS = PolicyLayout(
+    "kurl_plus-ablation-residual-paper-obs-v1", (*OBS_NAMES, *_PRIOR_COLUMNS), _FOV_AXES, _FOV_LEVELS, "kalman", "fov"
+)
+LAYOUTS = {
+    layout.name: layout
+    for layout in (PAPER, KALMAN_RESIDUAL, KALMAN_RESIDUAL_TRACKING, FOV_STEPS, KALMAN_RESIDUAL_PAPER_OBS)
+}
 _TRACKER_SET, _PRIOR_SET = frozenset(_TRACKER_COLUMNS), frozenset(_PRIOR_COLUMNS)  # build_observation_of_one asks often
 
 
@@ -281,8 +305,14 @@ def build_observation_of_one(layout: PolicyLayout, inputs: PolicyInputsOfOne, ca
     return tuple(map(columns.__getitem__, names))
 
 
-def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.ndarray, prior: np.ndarray | None,
-                    cfg: KurlConfig, tracking: np.ndarray | None = None) -> np.ndarray:
+def action_setpoint(
+    layout: PolicyLayout,
+    action_idx: np.ndarray,
+    gimbal: np.ndarray,
+    prior: np.ndarray | None,
+    cfg: KurlConfig,
+    tracking: np.ndarray | None = None,
+) -> np.ndarray:
     """The setpoint [N, 4] that action indices [N, heads] ask for (the onboard loop clamps it to the limits): steps
     from the measured gimbal, or residuals on `prior` (the Kalman-PID's setpoint [N, 4]) for a layout with that prior;
     `tracking` [N] bool (the camera tracker's state is TRACKING) where the layout's residual acts only then."""
@@ -302,8 +332,14 @@ def action_setpoint(layout: PolicyLayout, action_idx: np.ndarray, gimbal: np.nda
     return out
 
 
-def action_setpoint_of_one(layout: PolicyLayout, action_idx: tuple[int, ...], gimbal: Setpoint, prior: Setpoint | None,
-                           cfg: KurlConfig, tracking: bool | None = None) -> Setpoint:
+def action_setpoint_of_one(
+    layout: PolicyLayout,
+    action_idx: tuple[int, ...],
+    gimbal: Setpoint,
+    prior: Setpoint | None,
+    cfg: KurlConfig,
+    tracking: bool | None = None,
+) -> Setpoint:
     """action_setpoint for one camera, as floats: the same operations in the same order, numpy's own exp on a 0-d
     value (bit for bit the batched result, tests/test_decision_scalar_path.py)."""
     if layout.steps == "paper":
@@ -343,7 +379,10 @@ ONNX_META_KEYS = (
     "obs_names",  # ",".join(layout.obs_names)
     "action_axes",  # ",".join(layout.action_axes)
     "action_levels",  # JSON of layout.levels
-    "alpha", "beta", "zoom_max", "control_period_s",
+    "alpha",
+    "beta",
+    "zoom_max",
+    "control_period_s",
     "train_config",  # JSON of the training dataclass
     "source_revision",  # git revision of the code that trained it
     "weights_sha256",  # SHA-256 of the exported weights

@@ -390,7 +390,7 @@ def decode_param_value(raw: float, param_type: int) -> float:
 
 
 def yaw_frame(flags: int) -> str:
-    """"earth" or "vehicle": the frame of a gimbal manager command's yaw. YAW_IN_EARTH_FRAME / YAW_IN_VEHICLE_FRAME
+    """ "earth" or "vehicle": the frame of a gimbal manager command's yaw. YAW_IN_EARTH_FRAME / YAW_IN_VEHICLE_FRAME
     say it; without either the older rule applies: YAW_LOCK means earth frame."""
     if flags & mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME:
         return "earth"

@@ -122,7 +122,11 @@ class MessageSchedule:
     def set_interval(self, msg_id: int, interval_us: float) -> bool:
         """-1 stops the stream, 0 restores the default, > 0 sets the interval; False for an id not streamed here or
         a value the command does not define (the stream is left as it was)."""
-        if msg_id not in self._defaults or not math.isfinite(interval_us) or not (interval_us >= 0 or interval_us == -1):
+        if (
+            msg_id not in self._defaults
+            or not math.isfinite(interval_us)
+            or not (interval_us >= 0 or interval_us == -1)
+        ):
             return False
         period = self._defaults[msg_id] if interval_us == 0 else None if interval_us < 0 else round(interval_us)
         self._timers[msg_id] = None if period is None else Periodic(max(period, 1))
@@ -271,7 +275,9 @@ class VehicleComponent:
             if msg_id not in self.requestable:
                 return Answer(mavlink.MAV_RESULT_DENIED) if explicit else None  # a message this component lacks
             send = self.requestable[msg_id](params)
-            return Answer(mavlink.MAV_RESULT_ACCEPTED, send) if send else Answer(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            return (
+                Answer(mavlink.MAV_RESULT_ACCEPTED, send) if send else Answer(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            )
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = whole(params[0])
             if not self.schedule.streamable(msg_id):

@@ -23,4 +23,3 @@ CONTROLLER_NAMES = ("kurl", "kurl_nosrm", "kurl_plus", "onnx", "kalman", "pid")
 # `just hil`'s controller when none is named: the committed learned policy (reports/results.json: the higher mean p in
 # 14 of 18 full-simulator protocols, one collapse), flown when its policy file is there (else the Kalman-PID)
 DEFAULT_CONTROLLER = "kurl_plus"
-

@@ -74,7 +74,12 @@ def check_mavlink_url(url: str) -> None:
         return
     mode, _, rest = url.partition(":")
     host, _, port = rest.rpartition(":")
-    if mode not in ("udpout", "udpin") or not host or not (port.isascii() and port.isdigit()) or not int(mode == "udpout") <= int(port) < 65536:
+    if (
+        mode not in ("udpout", "udpin")
+        or not host
+        or not (port.isascii() and port.isdigit())
+        or not int(mode == "udpout") <= int(port) < 65536
+    ):
         raise SecurityError(f"MAVLink url must be none, udpout:HOST:PORT or udpin:HOST:PORT, got {url!r}")
 
 
@@ -138,7 +143,10 @@ def gimbal_command_acl(uav_id: str, controller_common_names: Sequence[str]) -> d
 
 
 def security_config(
-    endpoint: str, identity: TlsIdentity | None, acl_controller_names: Sequence[str] = (), uav_id: str = "uav1",
+    endpoint: str,
+    identity: TlsIdentity | None,
+    acl_controller_names: Sequence[str] = (),
+    uav_id: str = "uav1",
     zenoh_mode: str = "peer",
 ) -> dict[str, Any]:
     """The `extra` fragment for a process: TLS when `identity` is given, plus the simulator's access control when
@@ -146,8 +154,10 @@ def security_config(
     protocol = endpoint_protocol(endpoint)
     if zenoh_mode == "client" and (identity is not None or acl_controller_names or protocol == "tls"):
         # the certificates and the access control are set up for the direct link, where the simulator listens
-        raise SecurityError("mutual TLS and access control cover the direct simulator-controller link (zenoh_mode "
-                            "peer); through a Zenoh router (zenoh_mode client) the endpoint is tcp/HOST:PORT")
+        raise SecurityError(
+            "mutual TLS and access control cover the direct simulator-controller link (zenoh_mode "
+            "peer); through a Zenoh router (zenoh_mode client) the endpoint is tcp/HOST:PORT"
+        )
     if identity is None:
         if protocol == "tls":
             raise SecurityError(f"endpoint {endpoint} is TLS: give a CA certificate, a certificate and a key")

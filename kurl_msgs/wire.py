@@ -168,9 +168,15 @@ class CameraState(Message):
     MSG_TYPE: ClassVar[MsgType] = MsgType.CAMERA_STATE
     BODY: ClassVar[struct.Struct] = struct.Struct("<8fB3x")
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
-        "pitch_deg": _ANGLE, "yaw_deg": _ANGLE, "roll_deg": _ANGLE, "zoom": _ZOOM,
-        "target_x_px": _PIXELS, "target_y_px": _PIXELS, "target_area_px": (0.0, 1.0e8),
-        "recognition_prob": _PROB, "tracker_state": (0, max(TrackerState)),
+        "pitch_deg": _ANGLE,
+        "yaw_deg": _ANGLE,
+        "roll_deg": _ANGLE,
+        "zoom": _ZOOM,
+        "target_x_px": _PIXELS,
+        "target_y_px": _PIXELS,
+        "target_area_px": (0.0, 1.0e8),
+        "recognition_prob": _PROB,
+        "tracker_state": (0, max(TrackerState)),
     }
 
     @property
@@ -215,10 +221,17 @@ class UavState(Message):
     MSG_TYPE: ClassVar[MsgType] = MsgType.UAV_STATE
     BODY: ClassVar[struct.Struct] = struct.Struct("<3d8f")
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
-        "north_m": (-1e7, 1e7), "east_m": (-1e7, 1e7), "down_m": (-1e5, 1e4),
-        "vn_mps": (-500.0, 500.0), "ve_mps": (-500.0, 500.0), "vd_mps": (-500.0, 500.0),
-        "roll_rad": (-math.pi, math.pi), "pitch_rad": (-math.pi / 2, math.pi / 2),
-        "yaw_rad": (-2 * math.pi, 2 * math.pi), "airspeed_mps": (0.0, 500.0), "alt_agl_m": (-1e3, 1e5),
+        "north_m": (-1e7, 1e7),
+        "east_m": (-1e7, 1e7),
+        "down_m": (-1e5, 1e4),
+        "vn_mps": (-500.0, 500.0),
+        "ve_mps": (-500.0, 500.0),
+        "vd_mps": (-500.0, 500.0),
+        "roll_rad": (-math.pi, math.pi),
+        "pitch_rad": (-math.pi / 2, math.pi / 2),
+        "yaw_rad": (-2 * math.pi, 2 * math.pi),
+        "airspeed_mps": (0.0, 500.0),
+        "alt_agl_m": (-1e3, 1e5),
     }
 
 
@@ -236,17 +249,31 @@ class GimbalCmd(Message):
     MSG_TYPE: ClassVar[MsgType] = MsgType.GIMBAL_CMD
     BODY: ClassVar[struct.Struct] = struct.Struct("<BB2x4f")
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
-        "mode": (0, max(GimbalMode)), "controller": (0, max(ControllerId)),
-        "pitch_deg": _ANGLE, "yaw_deg": _ANGLE, "roll_deg": _ANGLE, "zoom": _ZOOM,
+        "mode": (0, max(GimbalMode)),
+        "controller": (0, max(ControllerId)),
+        "pitch_deg": _ANGLE,
+        "yaw_deg": _ANGLE,
+        "roll_deg": _ANGLE,
+        "zoom": _ZOOM,
     }
 
     @classmethod
-    def from_setpoint(cls, step_id: int, sim_time_us: int, episode: int, mode: int, controller: int,
-                      setpoint: np.ndarray) -> GimbalCmd:
+    def from_setpoint(
+        cls, step_id: int, sim_time_us: int, episode: int, mode: int, controller: int, setpoint: np.ndarray
+    ) -> GimbalCmd:
         """A command carrying the gimbal setpoint [4] (pitch_deg, yaw_deg, roll_deg, zoom)."""
         pitch, yaw, roll, zoom = (float(v) for v in setpoint)
-        return cls(step_id, sim_time_us, episode=episode, mode=mode, controller=controller, pitch_deg=pitch,
-                   yaw_deg=yaw, roll_deg=roll, zoom=zoom)
+        return cls(
+            step_id,
+            sim_time_us,
+            episode=episode,
+            mode=mode,
+            controller=controller,
+            pitch_deg=pitch,
+            yaw_deg=yaw,
+            roll_deg=roll,
+            zoom=zoom,
+        )
 
     @property
     def setpoint(self) -> np.ndarray:
@@ -272,16 +299,20 @@ class ControllerStatus(Message):
     MSG_TYPE: ClassVar[MsgType] = MsgType.CONTROLLER_STATUS
     BODY: ClassVar[struct.Struct] = struct.Struct("<BBBx3f4I")
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
-        "tracking": (0, max(TrackingState)), "controller": (0, max(ControllerId)), "fallback_active": (0, 1),
-        "recognition_prob": _PROB, "cle_px": (0.0, 1.0e6), "decision_time_us": (0.0, 1.0e9),
-        "rx_rejected": (0, 2**32 - 1), "cmds_sent": (0, 2**32 - 1),
-        "watchdog_trips": (0, 2**32 - 1), "fallbacks": (0, 2**32 - 1),
+        "tracking": (0, max(TrackingState)),
+        "controller": (0, max(ControllerId)),
+        "fallback_active": (0, 1),
+        "recognition_prob": _PROB,
+        "cle_px": (0.0, 1.0e6),
+        "decision_time_us": (0.0, 1.0e9),
+        "rx_rejected": (0, 2**32 - 1),
+        "cmds_sent": (0, 2**32 - 1),
+        "watchdog_trips": (0, 2**32 - 1),
+        "fallbacks": (0, 2**32 - 1),
     }
 
 
-MESSAGES: dict[MsgType, type[Message]] = {
-    m.MSG_TYPE: m for m in (CameraState, UavState, GimbalCmd, ControllerStatus)
-}
+MESSAGES: dict[MsgType, type[Message]] = {m.MSG_TYPE: m for m in (CameraState, UavState, GimbalCmd, ControllerStatus)}
 
 
 class StepGate:

@@ -76,9 +76,18 @@ class CameraReports:
         self.residual[idx] = self.rng.standard_normal((len(self.rows[idx]), 3))
         self.scene_latent[idx] = self.rng.standard_normal(len(self.rows[idx]))
 
-    def frame(self, idx: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
-              lost: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, rel: np.ndarray,
-              heading: np.ndarray) -> Report:
+    def frame(
+        self,
+        idx: np.ndarray | slice,
+        gimbal: np.ndarray,
+        offset: np.ndarray,
+        area: np.ndarray,
+        lost: np.ndarray,
+        cam_pos: np.ndarray,
+        pointing: np.ndarray,
+        rel: np.ndarray,
+        heading: np.ndarray,
+    ) -> Report:
         """One frame of environments `idx`: the gimbal's encoder states [k, 4], the vehicle's true image (centroid
         [k, 2], four-point area [k]), the signal loss [k], the camera's position [k, 3] and true pointing [k, 3]
         (vibration included), the vehicle's position relative to the camera [k, 3] float32 and its heading [k]
@@ -88,16 +97,30 @@ class CameraReports:
             rows = self.rows[idx]
             self.tracker.no_frame(rows)
             self.gate_valid[rows] = False
-            return Report(np.zeros(k, dtype=bool), np.zeros((k, 2), dtype=np.float32), np.zeros(k, dtype=np.float32),
-                          np.zeros(k, dtype=bool))
+            return Report(
+                np.zeros(k, dtype=bool),
+                np.zeros((k, 2), dtype=np.float32),
+                np.zeros(k, dtype=np.float32),
+                np.zeros(k, dtype=bool),
+            )
         # every row is read, the ones without video as frames with nothing in them: a few wasted rows cost less than
         # gathering the others (a training batch has some environment in a loss window at almost every step)
-        return self._read(idx, gimbal, offset, area, cam_pos, pointing, rel, heading,
-                          np.flatnonzero(lost) if lost.any() else None)
+        return self._read(
+            idx, gimbal, offset, area, cam_pos, pointing, rel, heading, np.flatnonzero(lost) if lost.any() else None
+        )
 
-    def _read(self, sub: np.ndarray | slice, gimbal: np.ndarray, offset: np.ndarray, area: np.ndarray,
-              cam_pos: np.ndarray, pointing: np.ndarray, rel: np.ndarray, heading: np.ndarray,
-              lost: np.ndarray | None) -> Report:
+    def _read(
+        self,
+        sub: np.ndarray | slice,
+        gimbal: np.ndarray,
+        offset: np.ndarray,
+        area: np.ndarray,
+        cam_pos: np.ndarray,
+        pointing: np.ndarray,
+        rel: np.ndarray,
+        heading: np.ndarray,
+        lost: np.ndarray | None,
+    ) -> Report:
         """The frames of tracks `sub`; the rows `lost` (indices; None: none) got no video: their tracks read nothing
         and miss the frame (as TrackerModel.no_frame). What the detector would find is computed where a gate is read
         (the others find nothing), the report of the vehicle for every row and picked where it was found."""
@@ -125,8 +148,20 @@ class CameraReports:
         vehicle_box_r = det.box(np.sqrt(vehicle_area_r * np.float32(2.5)), binning_r, view)
         centre = det.centroid(offset[r], px_per_m[r], None)
         albedo = ground_albedo(cam_pos[r, 0] + rel[r, 0], cam_pos[r, 1] + rel[r, 1])  # under the vehicle
-        features_r = detection_features(gimbal[r, 3], slant[r], area_r, length_r, gate[r], binning_r, centre,
-                                        vehicle_box_r, albedo, tracker.focal_per_zoom, self.half, cfg.target.length_m)
+        features_r = detection_features(
+            gimbal[r, 3],
+            slant[r],
+            area_r,
+            length_r,
+            gate[r],
+            binning_r,
+            centre,
+            vehicle_box_r,
+            albedo,
+            tracker.focal_per_zoom,
+            self.half,
+            cfg.target.length_m,
+        )
         if isinstance(r, slice):
             features, vehicle_area, vehicle_box = features_r, vehicle_area_r, vehicle_box_r
         else:  # the network over every row (each row's output is its own; the products round as for the whole batch)
@@ -144,8 +179,9 @@ class CameraReports:
         fresh = other
         if holds.any():  # a track on something else keeps it while it is in the gate and found again
             h = np.flatnonzero(holds & valid)
-            seen, inside = self._project(self.other_pos[self.rows[sub][h]], cam_pos[h], pointing[h], gimbal[h, 3],
-                                         gate[h])
+            seen, inside = self._project(
+                self.other_pos[self.rows[sub][h]], cam_pos[h], pointing[h], gimbal[h, 3], gate[h]
+            )
             keep = inside & (self.rng.random(h.size) < det.holds(gimbal[h, 3]))
             kept = h[keep]
             vehicle[kept], other[kept], out_centroid[kept] = False, True, seen[keep]
@@ -171,8 +207,9 @@ class CameraReports:
             out_centroid[lost] = 0.0  # nothing reported without video
         return Report(seen_any, out_centroid, np.where(seen_any, out_area, np.float32(0.0)), vehicle)
 
-    def _outcome_draw(self, sub: np.ndarray | slice, k: int, read: np.ndarray | slice, lost: np.ndarray | None = None
-                      ) -> np.ndarray:
+    def _outcome_draw(
+        self, sub: np.ndarray | slice, k: int, read: np.ndarray | slice, lost: np.ndarray | None = None
+    ) -> np.ndarray:
         """u [k], uniform on (0, 1) for each frame, shared by a scene's frames as the detection model's persistence
         says (module docstring), at the rows `read` (indices or a slice: those whose gate is read, and any others); 1
         (a draw that finds nothing) at the others, which skip Φ (most rows in training: their tracks are searching).
@@ -198,21 +235,26 @@ class CameraReports:
         u[read] = _normal_cdf(np.sqrt(rho) * eta[read] + np.sqrt(1.0 - rho) * shot[read])
         return u
 
-    def _project(self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray,
-                 gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _project(
+        self, points: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray, gate: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Ground points [h, 3] in the image (px from its centre) and whether they lie in the gates [h, 4]."""
         rel = (points - cam_pos).astype(np.float32)
-        offset, front = geo.world_pixel_f32((rel[:, 0], rel[:, 1], rel[:, 2]), _camera(pointing, zoom),
-                                            self.tracker.focal_per_zoom)
+        offset, front = geo.world_pixel_f32(
+            (rel[:, 0], rel[:, 1], rel[:, 2]), _camera(pointing, zoom), self.tracker.focal_per_zoom
+        )
         x, y = offset[:, 0] + self.half[0], offset[:, 1] + self.half[1]
         inside = front & (x >= gate[:, 0]) & (x < gate[:, 2]) & (y >= gate[:, 1]) & (y < gate[:, 3])
         return offset, inside
 
-    def _ground_points(self, pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray
-                       ) -> np.ndarray:
+    def _ground_points(
+        self, pixel: np.ndarray, cam_pos: np.ndarray, pointing: np.ndarray, zoom: np.ndarray
+    ) -> np.ndarray:
         """The ground points [f, 3] seen at pixel offsets [f, 2] (one far down the ray where it misses the ground)."""
-        dx, dy, dz = (d.astype(np.float64) for d in geo.pixel_direction_f32(pixel, _camera(pointing, zoom),
-                                                                           self.tracker.focal_per_zoom))
+        dx, dy, dz = (
+            d.astype(np.float64)
+            for d in geo.pixel_direction_f32(pixel, _camera(pointing, zoom), self.tracker.focal_per_zoom)
+        )
         down = dz > 1e-6  # NED: the ray must point down to meet the ground (z = 0) below the camera
         t = np.where(down, -cam_pos[:, 2] / np.where(down, dz, 1.0), 1e4)
         return cam_pos + t[:, None] * np.stack([dx, dy, dz], axis=1)
@@ -237,7 +279,7 @@ def product_rows(mask: np.ndarray) -> np.ndarray | slice:
     if rows.size > SUBSET_MAX_SHARE * k:
         return slice(None)
     if rows.size < 2:
-        rows = np.sort(np.r_[rows, [i for i in range(3) if i not in rows][:2 - rows.size]]).astype(np.intp)
+        rows = np.sort(np.r_[rows, [i for i in range(3) if i not in rows][: 2 - rows.size]]).astype(np.intp)
     return rows
 
 

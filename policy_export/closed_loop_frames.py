@@ -60,8 +60,9 @@ def _episode_plan(seeds: list[int], episode_steps: int) -> tuple[list[LossConfig
     return losses, zoom_levels
 
 
-def closed_loop_frames(cfg: KurlConfig, combos: list[tuple[str, str]], episodes: int, seed: int,
-                       explore: bool = True, losses: bool = True) -> dict[str, np.ndarray]:
+def closed_loop_frames(
+    cfg: KurlConfig, combos: list[tuple[str, str]], episodes: int, seed: int, explore: bool = True, losses: bool = True
+) -> dict[str, np.ndarray]:
     """The frames of `episodes` simulator episodes (episode seeds seed, seed + 1, ...; the episode of seed s flies
     combos[s % len(combos)], so that a split of the seeds flies the same episodes) as detection data (module
     docstring); without `explore` every episode is the Kalman-PID's, without `losses` none has a signal loss."""
@@ -72,11 +73,19 @@ def closed_loop_frames(cfg: KurlConfig, combos: list[tuple[str, str]], episodes:
     def record(step: int, sims: list[Simulator]) -> None:
         for e, sim in enumerate(sims):
             t = sim.truth
-            if t.tracker.gate is not None and not t.signal_lost:  # a frame read (without, the track keeps what it holds)
+            if (
+                t.tracker.gate is not None and not t.signal_lost
+            ):  # a frame read (without, the track keeps what it holds)
                 rows.append(_row(t, t.tracker.gate) | {"episode_seed": float(seeds[e])})
 
-    fly_onboard(cfg, [combos[s % len(combos)] for s in seeds], seed, record, loss_plan if losses else None,
-                zoom_levels if explore else None)
+    fly_onboard(
+        cfg,
+        [combos[s % len(combos)] for s in seeds],
+        seed,
+        record,
+        loss_plan if losses else None,
+        zoom_levels if explore else None,
+    )
     if not rows:
         return {}
     data = {key: np.array([row[key] for row in rows]) for key in rows[0] if not key.startswith("camera_pos")}

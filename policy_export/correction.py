@@ -75,12 +75,20 @@ def random_gimbal_states(n: int, cfg: KurlConfig, rng: np.random.Generator) -> n
     """States [n, 4] spread over the working range: pitch down to well below the horizon, any yaw, small roll,
     log-uniform zoom."""
     cam = cfg.camera
-    return np.stack([rng.uniform(-70.0, 10.0, n), rng.uniform(-180.0, 180.0, n), rng.normal(0.0, 8.0, n),
-                     np.exp(rng.uniform(math.log(cam.zoom_min), math.log(cam.zoom_max), n))], axis=1)
+    return np.stack(
+        [
+            rng.uniform(-70.0, 10.0, n),
+            rng.uniform(-180.0, 180.0, n),
+            rng.normal(0.0, 8.0, n),
+            np.exp(rng.uniform(math.log(cam.zoom_min), math.log(cam.zoom_max), n)),
+        ],
+        axis=1,
+    )
 
 
-def collect_gimbal_samples(n: int, cfg: KurlConfig, rng: np.random.Generator, envs: int = 64,
-                           stickiness: float = 0.6, reset_prob: float = 0.02) -> dict[str, np.ndarray]:
+def collect_gimbal_samples(
+    n: int, cfg: KurlConfig, rng: np.random.Generator, envs: int = 64, stickiness: float = 0.6, reset_prob: float = 0.02
+) -> dict[str, np.ndarray]:
     """n (state, action, next_state) samples from trajectories of random actions through the simulator's plant.
 
     `envs` plants run side by side; each head repeats its last action with probability `stickiness` (a policy's
@@ -105,8 +113,11 @@ def collect_gimbal_samples(n: int, cfg: KurlConfig, rng: np.random.Generator, en
         restart = rng.random(envs) < reset_prob
         if restart.any():
             plant.reset(np.where(restart[:, None], random_gimbal_states(envs, cfg, rng), plant.state), restart)
-    return {"state": np.concatenate(states)[:n], "action": np.concatenate(actions)[:n].astype(np.int64),
-            "next_state": np.concatenate(nexts)[:n]}
+    return {
+        "state": np.concatenate(states)[:n],
+        "action": np.concatenate(actions)[:n].astype(np.int64),
+        "next_state": np.concatenate(nexts)[:n],
+    }
 
 
 # -- the model ---------------------------------------------------------------------------------------------------
@@ -119,8 +130,15 @@ class CorrectionModel(nn.Module):
     """Residual of the next gimbal state over the interior function: 3 FC layers (ReLU between). The input
     normalisation, the residual scale and the interior function's configuration are stored in the model."""
 
-    def __init__(self, n_inputs: int, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
-                 residual_scale: np.ndarray | None = None, hidden: int = 16, config: KurlConfig | None = None) -> None:
+    def __init__(
+        self,
+        n_inputs: int,
+        input_mean: np.ndarray | None = None,
+        input_std: np.ndarray | None = None,
+        residual_scale: np.ndarray | None = None,
+        hidden: int = 16,
+        config: KurlConfig | None = None,
+    ) -> None:
         super().__init__()
         self.interior = _interior_sections(config or KurlConfig())
 
@@ -128,11 +146,13 @@ class CorrectionModel(nn.Module):
             return torch.tensor(np.full(size, default) if values is None else np.asarray(values), dtype=torch.float32)
 
         self.register_buffer("input_mean", buffer(input_mean, 0.0, n_inputs))
-        self.register_buffer("input_std", buffer(None if input_std is None else np.maximum(input_std, 1e-6), 1.0,
-                                                 n_inputs))
+        self.register_buffer(
+            "input_std", buffer(None if input_std is None else np.maximum(input_std, 1e-6), 1.0, n_inputs)
+        )
         self.register_buffer("residual_scale", buffer(residual_scale, 1.0, 4))
-        self.net = nn.Sequential(nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 4))
+        self.net = nn.Sequential(
+            nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4)
+        )
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         """Raw inputs [N, F] (correction_inputs) → residual [N, 4] (deg, deg, deg, ln z)."""
@@ -164,8 +184,12 @@ def per_axis_mae(predicted: np.ndarray, actual: np.ndarray) -> dict[str, float]:
     return {axis: float(e) for axis, e in zip(AXES, err.mean(axis=0))}
 
 
-def train_correction(samples: dict[str, np.ndarray], train_cfg: CorrectionTrainConfig = CorrectionTrainConfig(),
-                     seed: int = 0, config: KurlConfig | None = None) -> tuple[CorrectionModel, dict[str, Any]]:
+def train_correction(
+    samples: dict[str, np.ndarray],
+    train_cfg: CorrectionTrainConfig = CorrectionTrainConfig(),
+    seed: int = 0,
+    config: KurlConfig | None = None,
+) -> tuple[CorrectionModel, dict[str, Any]]:
     """Fit the residual over the interior function to (state, action, next_state) samples; metrics: held-out MAE
     per axis of the interior function alone and of interior + correction, in the gimbal's units.
 
@@ -185,8 +209,9 @@ def train_correction(samples: dict[str, np.ndarray], train_cfg: CorrectionTrainC
         return (out - y).abs().sum(dim=1).mean()
 
     model, history, r_hold = fit(
-        lambda: CorrectionModel(inputs.shape[1], inputs[train].mean(axis=0), inputs[train].std(axis=0), scale,
-                                train_cfg.hidden, cfg),
+        lambda: CorrectionModel(
+            inputs.shape[1], inputs[train].mean(axis=0), inputs[train].std(axis=0), scale, train_cfg.hidden, cfg
+        ),
         batch_loss,
         x=torch.from_numpy(inputs[train]),
         y=torch.from_numpy(target[train] / scale),
@@ -236,8 +261,11 @@ class CorrectionNumpy:
         return cls([l1, l2, l3], model.kurl_config())
 
     def save(self, path: str | Path) -> None:
-        np.savez(path, interior=np.array(json.dumps(_interior_sections(self.cfg))),
-                 **{f"layer{i}": w for i, w in enumerate(self.layers)})
+        np.savez(
+            path,
+            interior=np.array(json.dumps(_interior_sections(self.cfg))),
+            **{f"layer{i}": w for i, w in enumerate(self.layers)},
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> CorrectionNumpy:

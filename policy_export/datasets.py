@@ -36,8 +36,9 @@ def sample_views(n: int, cfg: KurlConfig, rng: np.random.Generator) -> tuple[lis
     target[:, :2] = rng.uniform(-3000.0, 3000.0, (n, 2))  # anywhere on the ground texture
     uav = target + np.stack([horizontal * np.cos(bearing), horizontal * np.sin(bearing), -altitude], axis=1)
     # a gentle orbit: wings banked a few degrees, nose along the tangent
-    body = geo.euler_to_matrix(rng.normal(0.0, math.radians(4.0), n), rng.normal(0.0, math.radians(2.0), n),
-                               bearing + math.pi / 2.0)
+    body = geo.euler_to_matrix(
+        rng.normal(0.0, math.radians(4.0), n), rng.normal(0.0, math.radians(2.0), n), bearing + math.pi / 2.0
+    )
     camera = geo.camera_position(uav, body, cam)
     zoom = np.exp(rng.uniform(math.log(cam.zoom_min), math.log(cam.zoom_max), n))
     # pointing error as a fraction of the half field of view: mostly near the centre (tracking), some outside
@@ -58,27 +59,55 @@ def sample_views(n: int, cfg: KurlConfig, rng: np.random.Generator) -> tuple[lis
     visibility = np.exp(rng.uniform(math.log(8000.0), math.log(20000.0), n))
     heading = rng.uniform(0.0, 2.0 * math.pi, n)
     size = (cfg.target.length_m, cfg.target.width_m)
-    views = [CameraView(camera_pos=camera[i], cam_to_world=cam_to_world[i], zoom=float(zoom[i]),
-                        angular_rate_deg_s=float(rate[i]), target_pos=target[i], target_heading_rad=float(heading[i]),
-                        visibility_m=float(visibility[i]), defocus_px=float(defocus[i]),
-                        blur_direction_deg=float(rng.uniform(0.0, 180.0)), target_size_m=size) for i in range(n)]
+    views = [
+        CameraView(
+            camera_pos=camera[i],
+            cam_to_world=cam_to_world[i],
+            zoom=float(zoom[i]),
+            angular_rate_deg_s=float(rate[i]),
+            target_pos=target[i],
+            target_heading_rad=float(heading[i]),
+            visibility_m=float(visibility[i]),
+            defocus_px=float(defocus[i]),
+            blur_direction_deg=float(rng.uniform(0.0, 180.0)),
+            target_size_m=size,
+        )
+        for i in range(n)
+    ]
     _, _, visible = geo.target_in_image(target, heading, camera, cam_to_world, zoom, cam)
     # the gimbal's encoders read the commanded pointing: the vibration is what they do not see
-    states = {"uav_pos": uav, "target_pos": target, "camera_pitch_deg": pitch, "camera_yaw_deg": yaw,
-              "camera_roll_deg": roll, "zoom": zoom, "visible": visible, "slant_range_m": slant,
-              "visibility_m": visibility, "angular_rate_deg_s": rate, "defocus_px": defocus,
-              "target_heading_rad": heading}
+    states = {
+        "uav_pos": uav,
+        "target_pos": target,
+        "camera_pitch_deg": pitch,
+        "camera_yaw_deg": yaw,
+        "camera_roll_deg": roll,
+        "zoom": zoom,
+        "visible": visible,
+        "slant_range_m": slant,
+        "visibility_m": visibility,
+        "angular_rate_deg_s": rate,
+        "defocus_px": defocus,
+        "target_heading_rad": heading,
+    }
     return views, states
 
 
-def make_srm_dataset(n: int, cfg: KurlConfig, rng: np.random.Generator, recognizer: Recognizer | None = None
-                     ) -> dict[str, np.ndarray]:
+def make_srm_dataset(
+    n: int, cfg: KurlConfig, rng: np.random.Generator, recognizer: Recognizer | None = None
+) -> dict[str, np.ndarray]:
     """n samples: features [n, 5] (srm_features), labels [n] (recognizer p̄), the sampled states, and `wall_s`."""
     start = time.perf_counter()
     recognizer = recognizer or Recognizer(cfg.camera)
     views, states = sample_views(n, cfg, rng)
-    labels = np.array([recognition_prob(v, cfg.camera, rng, recognizer) if seen else 0.0
-                       for v, seen in zip(views, states["visible"])], dtype=np.float32)
-    features = srm_features(states["uav_pos"], states["target_pos"], states["camera_pitch_deg"], states["zoom"],
-                            states["visible"])
+    labels = np.array(
+        [
+            recognition_prob(v, cfg.camera, rng, recognizer) if seen else 0.0
+            for v, seen in zip(views, states["visible"])
+        ],
+        dtype=np.float32,
+    )
+    features = srm_features(
+        states["uav_pos"], states["target_pos"], states["camera_pitch_deg"], states["zoom"], states["visible"]
+    )
     return {"features": features, "labels": labels, **states, "wall_s": np.array(time.perf_counter() - start)}

@@ -64,8 +64,16 @@ OUTCOMES = 3
 MARGIN_CLIP = 3.0  # vehicle lengths: farther inside or outside the gate makes no difference
 MIN_AREA_PX = 1e-2  # the four-point area's floor (a vehicle seen edge-on has none)
 VEHICLE_ALBEDO = DEFAULT_RENDER.vehicle_albedo  # what the ground's albedo is compared with (ln_contrast)
-FEATURE_NAMES = ("ln_length_binned", "ln_area_binned", "ln_pixels_read", "known", "ln_size_ratio", "margin",
-                 "clearance", "ln_contrast")
+FEATURE_NAMES = (
+    "ln_length_binned",
+    "ln_area_binned",
+    "ln_pixels_read",
+    "known",
+    "ln_size_ratio",
+    "margin",
+    "clearance",
+    "ln_contrast",
+)
 # the alternatives the chosen features are scored against, on the same split (columns of `candidate_columns`)
 FEATURE_SETS = {
     "zoom alone": ("ln_zoom",),  # the tracker's measured detection rate against zoom
@@ -79,10 +87,20 @@ FEATURE_SETS = {
 }
 
 
-def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.ndarray,
-                       predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray, centroid_px: np.ndarray,
-                       box_px: np.ndarray, albedo: np.ndarray, focal_per_zoom: float,
-                       half_size_px: tuple[float, float], length_m: float) -> np.ndarray:
+def detection_features(
+    zoom: np.ndarray,
+    slant_range_m: np.ndarray,
+    area_px: np.ndarray,
+    predicted_length_px: np.ndarray,
+    gate: np.ndarray,
+    binning: np.ndarray,
+    centroid_px: np.ndarray,
+    box_px: np.ndarray,
+    albedo: np.ndarray,
+    focal_per_zoom: float,
+    half_size_px: tuple[float, float],
+    length_m: float,
+) -> np.ndarray:
     """The model's input [N, 8] float32 (module docstring). `area_px` is the vehicle's four-point area;
     `predicted_length_px` is NaN where the track has not measured the vehicle; `gate` [N, 4] is (x0, y0, x1, y1) in
     absolute pixels; `centroid_px` [N, 2] and `box_px` [N, 2] are the centre (from the image centre) and the box's width
@@ -104,8 +122,7 @@ def detection_features(zoom: np.ndarray, slant_range_m: np.ndarray, area_px: np.
     np.log(np.maximum((x1 - x0) * (y1 - y0) / b2, f32(1.0)), out=columns[2])
     known = ~np.isnan(predicted_length_px)
     columns[3][...] = known
-    columns[4][...] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length),
-                               f32(0.0))
+    columns[4][...] = np.where(known, np.log(np.where(known, predicted_length_px, 1.0).astype(f32) / length), f32(0.0))
     x = as32(centroid_px[:, 0]) + f32(half_size_px[0])
     y = as32(centroid_px[:, 1]) + f32(half_size_px[1])
     inside_x, inside_y = np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y)
@@ -123,8 +140,9 @@ def _usable(data: dict[str, np.ndarray]) -> np.ndarray:
     return ~np.isnan(data["gate_x0"]) & ~(np.isfinite(data["predicted_length_px"]) & (data["primed_on_target"] == 0))
 
 
-def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel
-                      ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def candidate_columns(
+    data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Every candidate feature of a detection data set's usable frames (by name, [M] float32 each) and the outcome
     [M] (TARGET, OTHER or NOTHING); the vehicle's blob is the one `report` (fitted on the same data) expects."""
     keep = _usable(data)
@@ -134,8 +152,12 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: Repo
     zoom, slant = data["zoom"][keep], data["slant_range_m"][keep]
     length = vehicle_length_px(cfg, zoom, slant)
     half = 0.5 * np.minimum(gate[:, 2] - gate[:, 0], gate[:, 3] - gate[:, 1])
-    extra = {"ln_zoom": np.log(zoom), "ln_range": np.log(slant), "pitch": data["camera_pitch_deg"][keep] / 30.0,
-             "ln_gate": np.log(np.maximum(half, 1.0) / length)}
+    extra = {
+        "ln_zoom": np.log(zoom),
+        "ln_range": np.log(slant),
+        "pitch": data["camera_pitch_deg"][keep] / 30.0,
+        "ln_gate": np.log(np.maximum(half, 1.0) / length),
+    }
     columns |= {k: v.astype(np.float32) for k, v in extra.items()}
     outcome = np.where(data["label"] == 1, TARGET, np.where(data["reported"] == 1, OTHER, NOTHING))[keep]
     return columns, outcome.astype(np.int64)
@@ -144,15 +166,34 @@ def candidate_columns(data: dict[str, np.ndarray], cfg: KurlConfig, report: Repo
 def _features(data: dict[str, np.ndarray], cfg: KurlConfig, report: ReportModel, keep: np.ndarray) -> np.ndarray:
     """detection_features of the frames `keep` [N] bool of a data set."""
     gate = np.c_[data["gate_x0"], data["gate_y0"], data["gate_x1"], data["gate_y1"]][keep]
-    return frame_features(report, cfg, data["zoom"][keep], data["slant_range_m"][keep], data["area_px"][keep],
-                          data["predicted_length_px"][keep], gate, data["binning"][keep],
-                          np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep], _data_view(data)[keep],
-                          ground_albedo(data["target_pos_n"][keep], data["target_pos_e"][keep]))
+    return frame_features(
+        report,
+        cfg,
+        data["zoom"][keep],
+        data["slant_range_m"][keep],
+        data["area_px"][keep],
+        data["predicted_length_px"][keep],
+        gate,
+        data["binning"][keep],
+        np.c_[data["centroid_x_px"], data["centroid_y_px"]][keep],
+        _data_view(data)[keep],
+        ground_albedo(data["target_pos_n"][keep], data["target_pos_e"][keep]),
+    )
 
 
-def frame_features(report: ReportModel, cfg: KurlConfig, zoom: np.ndarray, slant_range_m: np.ndarray,
-                   area_px: np.ndarray, predicted_length_px: np.ndarray, gate: np.ndarray, binning: np.ndarray,
-                   centroid_px: np.ndarray, view: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+def frame_features(
+    report: ReportModel,
+    cfg: KurlConfig,
+    zoom: np.ndarray,
+    slant_range_m: np.ndarray,
+    area_px: np.ndarray,
+    predicted_length_px: np.ndarray,
+    gate: np.ndarray,
+    binning: np.ndarray,
+    centroid_px: np.ndarray,
+    view: np.ndarray,
+    albedo: np.ndarray,
+) -> np.ndarray:
     """detection_features [N, F] of tracker frames as the fit sees them: the vehicle's geometry (zoom, slant range, the
     four-point area, the geometric centroid [N, 2] from the image centre, view_terms' columns [N, 3], the ground's
     albedo under it [N]), what the track expected (its length, NaN: not measured) and the gate it read [N, 4] at its
@@ -204,8 +245,12 @@ def fit_persistence(data: dict[str, np.ndarray], cfg: KurlConfig, model: Detecti
         log_lik.append(float(torch.log((joint * torch.from_numpy(weights)[None, :]).sum(dim=1) + 1e-300).sum()))
     best = int(np.argmax(log_lik))
     agree = float(np.mean(y1 == y2))
-    return {"rho": float(PERSISTENCE_GRID[best]), "pairs": int(keep.sum()), "agreement": agree,
-            "log_likelihood": dict(zip(map(str, PERSISTENCE_GRID), log_lik))}
+    return {
+        "rho": float(PERSISTENCE_GRID[best]),
+        "pairs": int(keep.sum()),
+        "agreement": agree,
+        "log_likelihood": dict(zip(map(str, PERSISTENCE_GRID), log_lik)),
+    }
 
 
 def _data_view(data: dict[str, np.ndarray]) -> np.ndarray:
@@ -218,15 +263,17 @@ class DetectionNetwork(nn.Module):
     """features [N, F] → logits [N, 3] (vehicle, other, none): 2 hidden ReLU layers; the input normalisation is part of
     the model."""
 
-    def __init__(self, n_inputs: int, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
-                 hidden: int = 16) -> None:
+    def __init__(
+        self, n_inputs: int, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None, hidden: int = 16
+    ) -> None:
         super().__init__()
         mean = np.zeros(n_inputs) if input_mean is None else np.asarray(input_mean, dtype=np.float64)
         std = np.ones(n_inputs) if input_std is None else np.maximum(np.asarray(input_std, dtype=np.float64), 1e-6)
         self.register_buffer("input_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("input_std", torch.tensor(std, dtype=torch.float32))
-        self.net = nn.Sequential(nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, OUTCOMES))
+        self.net = nn.Sequential(
+            nn.Linear(n_inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, OUTCOMES)
+        )
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net((features - self.input_mean) / self.input_std)
@@ -234,7 +281,9 @@ class DetectionNetwork(nn.Module):
 
 @dataclass(frozen=True, kw_only=True)
 class DetectionTrainConfig(FitConfig):
-    epochs: int = 60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1 (an earlier fit)
+    epochs: int = (
+        60  # 30: held-out log-loss 0.201 instead of 0.185, and P(vehicle) too low by up to 0.1 (an earlier fit)
+    )
     batch_size: int = 128
     lr: float = 3e-3
     holdout_fraction: float = 0.2
@@ -249,8 +298,9 @@ def _scores(p_target: np.ndarray, is_target: np.ndarray) -> dict[str, float]:
             "log_loss": float(-np.mean(is_target * np.log(p) + (1 - is_target) * np.log(1 - p)))}  # fmt: skip
 
 
-def _fit_network(x: np.ndarray, y: np.ndarray, hold: np.ndarray, train: np.ndarray, cfg: DetectionTrainConfig,
-                 seed: int) -> tuple[DetectionNetwork, np.ndarray]:
+def _fit_network(
+    x: np.ndarray, y: np.ndarray, hold: np.ndarray, train: np.ndarray, cfg: DetectionTrainConfig, seed: int
+) -> tuple[DetectionNetwork, np.ndarray]:
     """A network on columns x (train rows), its softmax on the held-out rows."""
     loss = nn.CrossEntropyLoss()
     model, _, logits = fit(
@@ -262,9 +312,13 @@ def _fit_network(x: np.ndarray, y: np.ndarray, hold: np.ndarray, train: np.ndarr
     return model, torch.softmax(logits, dim=1).numpy()
 
 
-def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
-                    cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True
-                    ) -> tuple[DetectionNetwork, dict[str, Any]]:
+def train_detection(
+    columns: dict[str, np.ndarray],
+    outcome: np.ndarray,
+    cfg: DetectionTrainConfig = DetectionTrainConfig(),
+    seed: int = 0,
+    compare: bool = True,
+) -> tuple[DetectionNetwork, dict[str, Any]]:
     """Fit the chosen features (and, with `compare`, every alternative of FEATURE_SETS, else zoom alone) on one
     split; the metrics hold each one's held-out Brier score and log-loss of P(vehicle) and a constant's, over every
     held-out frame and over those with the vehicle's centroid in the gate."""
@@ -273,7 +327,10 @@ def train_detection(columns: dict[str, np.ndarray], outcome: np.ndarray,
     is_target = (outcome[hold] == TARGET).astype(np.float64)
     in_gate = columns["margin"][hold] > 0
     prior = np.full(len(hold), np.mean(outcome[train] == TARGET))
-    scores = {"constant": _scores(prior, is_target), "constant, in the gate": _scores(prior[in_gate], is_target[in_gate])}
+    scores = {
+        "constant": _scores(prior, is_target),
+        "constant, in the gate": _scores(prior[in_gate], is_target[in_gate]),
+    }
     chosen = None
     for name, names in FEATURE_SETS.items():
         if not compare and name not in ("zoom alone", "chosen"):
@@ -312,8 +369,13 @@ def length_shortfall(predicted_length_px: np.ndarray, length_px: np.ndarray) -> 
     return np.minimum(np.log(ratio), 0.0).astype(np.float32)
 
 
-def _area_basis(ln_area: np.ndarray, ln_binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-                known: np.ndarray, shortfall: np.ndarray) -> np.ndarray:
+def _area_basis(
+    ln_area: np.ndarray,
+    ln_binning: np.ndarray,
+    view: tuple[np.ndarray, np.ndarray, np.ndarray],
+    known: np.ndarray,
+    shortfall: np.ndarray,
+) -> np.ndarray:
     """The area regression's terms [AREA_TERMS, N]: the four-point area and the binning (quadratic in their
     logarithms), the view (`view_terms`: the vehicle's aspect, its sides and its shadow's share, and the elevation),
     whether the track knew the size (a new track's detector measures the blob otherwise), and how much shorter than
@@ -349,7 +411,9 @@ def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict
                           length_shortfall(f["predicted_length_px"], length))  # fmt: skip
     with np.errstate(invalid="ignore", divide="ignore"):
         residual = np.log(f["reported_area_px"]) - np.log(expected)
-    pair = (f["episode_seed"][1:] == f["episode_seed"][:-1]) & on[1:] & on[:-1] & (f["binning"][1:] == f["binning"][:-1])
+    pair = (
+        (f["episode_seed"][1:] == f["episode_seed"][:-1]) & on[1:] & on[:-1] & (f["binning"][1:] == f["binning"][:-1])
+    )
     change = residual[1:] - residual[:-1]
     sigma, drop = [], []
     for b in BINNINGS:
@@ -367,8 +431,9 @@ def fit_frame_noise(frames: dict[str, np.ndarray], cfg: KurlConfig, report: dict
 BOX_TERMS = 6
 
 
-def _box_basis(length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
-               ) -> np.ndarray:
+def _box_basis(
+    length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> np.ndarray:
     """The box regression's terms [BOX_TERMS, N] (of ln(box side / length), per axis): the view (the vehicle's aspect
     turns its long side across or along the image, the elevation foreshortens it), the blur and the binning's
     whole pixels (a small blob's box is wider than its length)."""
@@ -382,8 +447,7 @@ def _box_basis(length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarra
     return terms
 
 
-def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def view_terms(target_from_camera: np.ndarray, heading_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cos 2a, sin 2a, ln sin e) [N] float32 of the vehicle's aspect a (its heading from the bearing the camera sees it
     at) and the elevation e the camera sees it from (its NED position relative to the camera [N, 3])."""
     rel = np.asarray(target_from_camera, dtype=np.float32)
@@ -433,9 +497,17 @@ def fit_report(data: dict[str, np.ndarray], cfg: KurlConfig) -> dict[str, Any]:
                     data["reported_y_px"][on] - data["centroid_y_px"][on]] / px_per_m[:, None]  # fmt: skip
     other = np.isfinite(data["relocked"])
     hold_coef = _logistic(np.log(data["zoom"][other]), data["relocked"][other])
-    return {"area_coef": area_coef, "area_sigma": area_sigma, "box_coef": box_coef, "centroid_offset_m": error_m.mean(axis=0),
-            "centroid_sigma_m": error_m.std(axis=0), "hold_coef": hold_coef, "n_on_target": int(on.sum()),
-            "n_other": int(other.sum()), "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0}
+    return {
+        "area_coef": area_coef,
+        "area_sigma": area_sigma,
+        "box_coef": box_coef,
+        "centroid_offset_m": error_m.mean(axis=0),
+        "centroid_sigma_m": error_m.std(axis=0),
+        "hold_coef": hold_coef,
+        "n_on_target": int(on.sum()),
+        "n_other": int(other.sum()),
+        "hold_share": float(np.mean(data["relocked"][other])) if other.any() else 0.0,
+    }
 
 
 REPORT_KEYS = ("label", "reported", "zoom", "slant_range_m", "area_px", "centroid_x_px", "centroid_y_px", "gate_x0",
@@ -473,8 +545,10 @@ class ReportModel:
         self.report = {k: np.asarray(v, dtype=np.float64) for k, v in report.items()}
         self.area_coef = self.report["area_coef"]
         if self.area_coef.shape != (AREA_TERMS,):
-            raise ValueError(f"a report model of {self.area_coef.size} area terms; this build's are {AREA_TERMS}: fit it "
-                             "again (`just train`)")
+            raise ValueError(
+                f"a report model of {self.area_coef.size} area terms; this build's are {AREA_TERMS}: fit it "
+                "again (`just train`)"
+            )
         # a frame's own area noise per binning (fit_frame_noise; none without flown frames)
         self.frame_sigma = np.broadcast_to(self.report.get("frame_sigma", 0.0), (len(BINNINGS),)).astype(np.float32)
         self.frame_drop = np.broadcast_to(self.report.get("frame_drop", 0.0), (len(BINNINGS),)).astype(np.float64)
@@ -489,9 +563,16 @@ class ReportModel:
         self._area_sigma32 = self.area_sigma.astype(np.float32)
         self._box_coef32 = self.box_coef.astype(np.float32)
 
-    def area(self, area_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray],
-             known: np.ndarray, residual: np.ndarray, shortfall: np.ndarray,
-             frame: np.ndarray | None = None) -> np.ndarray:
+    def area(
+        self,
+        area_px: np.ndarray,
+        binning: np.ndarray,
+        view: tuple[np.ndarray, np.ndarray, np.ndarray],
+        known: np.ndarray,
+        residual: np.ndarray,
+        shortfall: np.ndarray,
+        frame: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The area [N] the tracker reports of the vehicle, from the four-point area, the binning, the view
         (view_terms), whether the track knew the size and how much shorter it expects the vehicle (length_shortfall); `residual` [N] standard normal: the scene's own, kept for a track (module docstring);
         `frame` [N] the frame's own term of ln A (frame_term; None: the expected report). _area_basis's terms, summed
@@ -520,15 +601,17 @@ class ReportModel:
             term[drop] += (lo + (hi - lo) * uniform[drop, 1]).astype(np.float32)
         return term
 
-    def box(self, length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
-            ) -> np.ndarray:
+    def box(
+        self, length_px: np.ndarray, binning: np.ndarray, view: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> np.ndarray:
         """The width and height [N, 2] of the box of the blob the tracker measures, for a reported length [N]
         (√(2.5·area)) at that binning and view (view_terms): what the tracker's next gate is sized by."""
         terms = _box_basis(length_px, binning, view)
         return (length_px[:, None] * np.exp(self._box_coef32 @ terms).T).astype(np.float32, copy=False)
 
-    def expected_box(self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray,
-                     shortfall: np.ndarray) -> np.ndarray:
+    def expected_box(
+        self, area_px: np.ndarray, binning: np.ndarray, view: np.ndarray, known: np.ndarray, shortfall: np.ndarray
+    ) -> np.ndarray:
         """The box [N, 2] of the vehicle's blob as the tracker would measure it (the scene's residual at 0), from the
         four-point area; `view` [N, 3] (view_terms' columns), `shortfall` as for `area`."""
         terms = (view[:, 0], view[:, 1], view[:, 2])
@@ -563,8 +646,10 @@ class DetectionNumpy(ReportModel):
         super().__init__(report)
         self.layers = [np.ascontiguousarray(w, dtype=np.float32) for w in layers]  # [outputs, inputs + 1] each
         if self.n_inputs != len(FEATURE_NAMES):
-            raise ValueError(f"a detection model of {self.n_inputs} inputs; this build's features are "
-                             f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}): fit it again (`just train`)")
+            raise ValueError(
+                f"a detection model of {self.n_inputs} inputs; this build's features are "
+                f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}): fit it again (`just train`)"
+            )
         self._buffers: dict[int, tuple[np.ndarray, list[np.ndarray], np.ndarray]] = {}
 
     @classmethod
@@ -627,9 +712,14 @@ class DetectionNumpy(ReportModel):
         return e_vehicle * inv, e_other * inv
 
 
-def train_detection_model(data: dict[str, np.ndarray], cfg: KurlConfig,
-                          train_cfg: DetectionTrainConfig = DetectionTrainConfig(), seed: int = 0, compare: bool = True,
-                          closed_loop: dict[str, np.ndarray] | None = None) -> tuple[DetectionNumpy, dict[str, Any]]:
+def train_detection_model(
+    data: dict[str, np.ndarray],
+    cfg: KurlConfig,
+    train_cfg: DetectionTrainConfig = DetectionTrainConfig(),
+    seed: int = 0,
+    compare: bool = True,
+    closed_loop: dict[str, np.ndarray] | None = None,
+) -> tuple[DetectionNumpy, dict[str, Any]]:
     """The whole fit from a detection data set: the outcome network and the report model; (model, metrics).
     `closed_loop` (policy_export.closed_loop_frames) adds the frames of flown tracks to both (the persistence is the
     rendered data set's alone: it needs its pairs of frames of one scene). A flown track's reports are what the world

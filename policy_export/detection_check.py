@@ -33,9 +33,15 @@ class RateComparison:
     tracker_frames: int
 
 
-def compare_detection_rates(cfg: KurlConfig, detection: Any, zooms: tuple[float, ...] = CHECK_ZOOMS,
-                            episodes: int = 24, world_model_episodes: int = 1000, frames: tuple[int, int] = (2, 5),
-                            seed: int = 0) -> list[RateComparison]:
+def compare_detection_rates(
+    cfg: KurlConfig,
+    detection: Any,
+    zooms: tuple[float, ...] = CHECK_ZOOMS,
+    episodes: int = 24,
+    world_model_episodes: int = 1000,
+    frames: tuple[int, int] = (2, 5),
+    seed: int = 0,
+) -> list[RateComparison]:
     """Rates over frames frames[0] .. frames[1] - 1 after the designation (frame 0 is the first one), per zoom; the
     real tracker runs on the first `episodes` of the world model's `world_model_episodes`."""
     from policy_export.world_model import Scenario, WorldModel
@@ -52,8 +58,8 @@ def compare_detection_rates(cfg: KurlConfig, detection: Any, zooms: tuple[float,
             _, _, _, _, info = wm.step(hold)
             views.append(_views(wm, episodes))
             tracked.append(info["tracked"])
-        wm_tracked = np.array(tracked[frames[0]:frames[1]])
-        real = _real_tracker(cfg, views, seed)[frames[0]:frames[1]]
+        wm_tracked = np.array(tracked[frames[0] : frames[1]])
+        real = _real_tracker(cfg, views, seed)[frames[0] : frames[1]]
         out.append(RateComparison(zoom, float(wm_tracked.mean()), float(real.mean()), wm_tracked.size, real.size))
     return out
 
@@ -125,9 +131,13 @@ class ClosedLoopCalibration:
     bins: list[tuple[float, float, int, float, float]]  # (from, to) of P, frames, mean P, observed share
 
 
-def closed_loop_calibration(cfg: KurlConfig, detection: Any, episodes: int, seed: int,
-                            scenarios: tuple[tuple[str, str], ...] = CALIBRATION_SCENARIOS
-                            ) -> list[ClosedLoopCalibration]:
+def closed_loop_calibration(
+    cfg: KurlConfig,
+    detection: Any,
+    episodes: int,
+    seed: int,
+    scenarios: tuple[tuple[str, str], ...] = CALIBRATION_SCENARIOS,
+) -> list[ClosedLoopCalibration]:
     """Per scenario: `episodes` simulator episodes of the Kalman-PID without signal losses
     (policy_export.closed_loop_frames), and on every frame the tracker read a gate in, the detection model's
     P(vehicle) from the features the fit defines (none where the vehicle lies beyond the gate's reach, as the world

@@ -71,9 +71,14 @@ def _misses(rng: np.random.Generator) -> int:
 
 def _offset(view: CameraView, cfg: KurlConfig) -> tuple[np.ndarray, float]:
     """The vehicle's centroid from the image centre and its four-point area (kurl_msgs.geometry, as the world model)."""
-    offset, area, _ = geo.target_in_image(view.target_pos[None], np.array([view.target_heading_rad]),
-                                          view.camera_pos[None], view.cam_to_world[None], np.array([view.zoom]),
-                                          cfg.camera)
+    offset, area, _ = geo.target_in_image(
+        view.target_pos[None],
+        np.array([view.target_heading_rad]),
+        view.camera_pos[None],
+        view.cam_to_world[None],
+        np.array([view.zoom]),
+        cfg.camera,
+    )
     return offset[0], float(area[0])
 
 
@@ -149,8 +154,9 @@ class _Labeller:
         tracker.designate(gimbal, tuple(centroid + aim))
         return tracker
 
-    def _primed(self, view: CameraView, encoders: np.ndarray, steady: bool = False
-                ) -> tuple[CameraTracker, CameraView, float, float]:
+    def _primed(
+        self, view: CameraView, encoders: np.ndarray, steady: bool = False
+    ) -> tuple[CameraTracker, CameraView, float, float]:
         """A track that has seen the vehicle, at this zoom or another: (tracker, the view with the vehicle where the
         track last saw it, the track's prediction error σ in pixels at this frame's zoom, the vehicle's length it
         expects in this frame's pixels, NaN if it never measured it).
@@ -163,8 +169,9 @@ class _Labeller:
         zoom = view.zoom
         zoom_then = zoom
         if not steady and rng.random() < ZOOMED_SHARE:
-            zoom_then = float(np.clip(zoom * math.exp(rng.uniform(*np.log(ZOOM_CHANGE))), cfg.camera.zoom_min,
-                                      cfg.camera.zoom_max))
+            zoom_then = float(
+                np.clip(zoom * math.exp(rng.uniform(*np.log(ZOOM_CHANGE))), cfg.camera.zoom_min, cfg.camera.zoom_max)
+            )
         gimbal_then = np.array([*encoders, zoom_then])
         view_then = dataclasses.replace(view, zoom=zoom_then)
         seen, _ = _offset(view_then, cfg)
@@ -177,15 +184,20 @@ class _Labeller:
         tracker.designate(gimbal_then, tuple(seen + aim))
         first = self._frame(tracker, view_then, gimbal_then).detection
         heading = rng.uniform(0.0, 2.0 * math.pi)
-        move = math.exp(rng.uniform(*np.log(STEADY_MOVE if steady else PRIMING_MOVE))) * length * np.array([math.cos(heading), math.sin(heading)])
+        move = (
+            math.exp(rng.uniform(*np.log(STEADY_MOVE if steady else PRIMING_MOVE)))
+            * length
+            * np.array([math.cos(heading), math.sin(heading)])
+        )
         moved = _ground_at(view_then, seen + move, cfg)
         if moved is not None:
             view, view_then = (dataclasses.replace(v, target_pos=moved) for v in (view, view_then))
         second = self._frame(tracker, view_then, gimbal_then).detection
         tracker.cfg = tc
         last = second or first
-        self.primed_on_target = last is not None and reports_target(last, vehicle_image(view_then, cfg.camera),
-                                                                    cfg.camera)
+        self.primed_on_target = last is not None and reports_target(
+            last, vehicle_image(view_then, cfg.camera), cfg.camera
+        )
         primed_length = math.sqrt(2.5 * last.area_px) * zoom / zoom_then if last else math.nan
         sigma_px = max(float(np.abs(move).max()), tc.min_sigma_px) * zoom / zoom_then
         return tracker, view, sigma_px, primed_length
@@ -204,8 +216,9 @@ class _Labeller:
         target = _ground_at(view, centroid + move, self.cfg)
         return view if target is None else dataclasses.replace(view, target_pos=target)
 
-    def _record(self, view: CameraView, report: TrackReport, primed_length: float, misses: int,
-                state_before: TrackerState) -> dict[str, float]:
+    def _record(
+        self, view: CameraView, report: TrackReport, primed_length: float, misses: int, state_before: TrackerState
+    ) -> dict[str, float]:
         cfg = self.cfg
         centroid, area = _offset(view, cfg)
         detection, gate = report.detection, report.gate
@@ -246,8 +259,10 @@ def make_detection_dataset(n: int, cfg: KurlConfig, rng: np.random.Generator) ->
     bearing = rng.uniform(0.0, 2.0 * math.pi, n)
     shift = np.c_[radius * np.cos(bearing), radius * np.sin(bearing), np.zeros(n)] - states["target_pos"]
     clear = {"visibility_m": SIMULATOR_VIEW.visibility_m, "defocus_px": SIMULATOR_VIEW.defocus_px}
-    views = [dataclasses.replace(view, camera_pos=view.camera_pos + d, target_pos=view.target_pos + d, **clear)
-             for view, d in zip(views, shift)]
+    views = [
+        dataclasses.replace(view, camera_pos=view.camera_pos + d, target_pos=view.target_pos + d, **clear)
+        for view, d in zip(views, shift)
+    ]
     states["uav_pos"] = states["uav_pos"] + shift
     labeller = _Labeller(cfg, rng)
     rows = [labeller.sample(view, np.array([states["camera_pitch_deg"][i], states["camera_yaw_deg"][i],
@@ -259,7 +274,8 @@ def make_detection_dataset(n: int, cfg: KurlConfig, rng: np.random.Generator) ->
     data["camera_pitch_deg"] = states["camera_pitch_deg"]
     data["target_heading_rad"] = states["target_heading_rad"]
     data["angular_rate_deg_s"] = states["angular_rate_deg_s"]
-    data["slant_range_m"] = np.linalg.norm(np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(n)]
-                                           - data["camera_pos"], axis=1)
+    data["slant_range_m"] = np.linalg.norm(
+        np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(n)] - data["camera_pos"], axis=1
+    )
     data["wall_s"] = np.array(time.perf_counter() - start)
     return data

@@ -60,8 +60,9 @@ class OnnxActor(nn.Module):
         self.actor = model.actor
         self.heads, self.levels = model.heads, model.levels
 
-    def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, h_in: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, obs: torch.Tensor, prev_action: torch.Tensor, h_in: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         out, h_out = self.actor(policy_input(obs, prev_action)[None], h_in)
         return out[0].reshape(-1, self.heads, self.levels), h_out
 
@@ -95,8 +96,9 @@ def weights_sha256(model: onnx.ModelProto) -> str:
     return digest.hexdigest()
 
 
-def policy_metadata(cfg: KurlConfig, policy_layout: layout.PolicyLayout, train_config: dict[str, Any], revision: str,
-                    sha256: str) -> dict[str, str]:
+def policy_metadata(
+    cfg: KurlConfig, policy_layout: layout.PolicyLayout, train_config: dict[str, Any], revision: str, sha256: str
+) -> dict[str, str]:
     """Every key of kurl_msgs.layout.ONNX_META_KEYS as strings."""
     meta = {
         **layout.contract_metadata(cfg, policy_layout),
@@ -125,10 +127,20 @@ def to_onnx(model: ActorCritic, cfg: KurlConfig, train_config: dict[str, Any]) -
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
         torch.onnx.export(
-            actor, example, buffer, dynamo=False, opset_version=OPSET, input_names=list(INPUTS),
+            actor,
+            example,
+            buffer,
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=list(INPUTS),
             output_names=list(OUTPUTS),
-            dynamic_axes={obs: {0: "batch"}, prev: {0: "batch"}, h_in: {1: "batch"}, logits: {0: "batch"},
-                          h_out: {1: "batch"}},
+            dynamic_axes={
+                obs: {0: "batch"},
+                prev: {0: "batch"},
+                h_in: {1: "batch"},
+                logits: {0: "batch"},
+                h_out: {1: "batch"},
+            },
         )
     proto = onnx.load_from_string(buffer.getvalue())
     onnx.checker.check_model(proto)
@@ -146,15 +158,24 @@ def onnx_hidden_shape(sess: ort.InferenceSession) -> tuple[int, int]:
     return int(shape[0]), int(shape[2])
 
 
-def evaluate_policy_file(path: Path, cfg: KurlConfig, srm: Any, correction: Any, detection: Any, episodes: int,
-                         seed: int, policy_layout: layout.PolicyLayout) -> EvalResult:
+def evaluate_policy_file(
+    path: Path,
+    cfg: KurlConfig,
+    srm: Any,
+    correction: Any,
+    detection: Any,
+    episodes: int,
+    seed: int,
+    policy_layout: layout.PolicyLayout,
+) -> EvalResult:
     """policy_export.validation.evaluate of an exported policy file, run with ONNX Runtime as the onboard controller
     runs it."""
     from policy_export.validation import evaluate
 
     sess = open_session(Path(path))
-    return evaluate(onnx_step(sess), onnx_hidden_shape(sess), cfg, srm, correction, detection, episodes, seed,
-                    policy_layout)
+    return evaluate(
+        onnx_step(sess), onnx_hidden_shape(sess), cfg, srm, correction, detection, episodes, seed, policy_layout
+    )
 
 
 def torch_step(model: ActorCritic) -> PolicyStep:
@@ -169,15 +190,24 @@ def torch_step(model: ActorCritic) -> PolicyStep:
     return step
 
 
-def single_step_parity(model: ActorCritic, sess: ort.InferenceSession, batch: int = 64, seed: int = 0
-                       ) -> tuple[float, float]:
+def single_step_parity(
+    model: ActorCritic, sess: ort.InferenceSession, batch: int = 64, seed: int = 0
+) -> tuple[float, float]:
     """Random inputs through torch and ONNX Runtime; raises if they differ beyond rtol 1e-3 / atol 1e-5.
 
     Returns the largest absolute differences (logits, hidden).
     """
     rng = np.random.default_rng(seed)
-    obs = np.stack([rng.uniform(-0.5, 0.5, batch), rng.uniform(-0.5, 0.5, batch), rng.uniform(0.025, 1.0, batch),
-                    rng.uniform(0.0, 1e-3, batch), rng.integers(0, 2, batch)], axis=-1).astype(np.float32)
+    obs = np.stack(
+        [
+            rng.uniform(-0.5, 0.5, batch),
+            rng.uniform(-0.5, 0.5, batch),
+            rng.uniform(0.025, 1.0, batch),
+            rng.uniform(0.0, 1e-3, batch),
+            rng.integers(0, 2, batch),
+        ],
+        axis=-1,
+    ).astype(np.float32)
     obs[obs[:, 4] == 0, :2] = 0.0
     extra = model.layout.obs_dim - obs.shape[1]  # a richer layout's other inputs: flags and small residuals
     obs = np.concatenate([obs, rng.uniform(-0.2, 1.0, (batch, extra)).astype(np.float32)], axis=1)
@@ -226,9 +256,17 @@ class _TwinPolicy:
         self.ties += int(np.sum(np.any(tie, axis=-1)))
 
 
-def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: KurlConfig, episodes: int = 4,
-                       steps: int | None = None, seed: int = 0, srm: Any = None, correction: Any = None,
-                       detection: Any = None) -> ClosedLoopParity:
+def closed_loop_parity(
+    model: ActorCritic,
+    sess: ort.InferenceSession,
+    cfg: KurlConfig,
+    episodes: int = 4,
+    steps: int | None = None,
+    seed: int = 0,
+    srm: Any = None,
+    correction: Any = None,
+    detection: Any = None,
+) -> ClosedLoopParity:
     """Torch's greedy policy flies the paper's signal-loss protocol in the world model; at every step ONNX Runtime
     answers the same inputs and the choices are compared. One trajectory and one recurrent state for both: a tie
     broken the other way does not make every later step differ, nor does float32 drift of a recurrent state over
@@ -238,17 +276,25 @@ def closed_loop_parity(model: ActorCritic, sess: ort.InferenceSession, cfg: Kurl
     steps = steps or cfg.time.episode_steps
     loss = PAPER_SIGNAL_LOSS
     scenario = evaluation_scenario("random", "both", loss_start=loss.start_step, loss_steps=loss.steps)
-    env = WorldModel(episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed,
-                     layout=model.layout)
+    env = WorldModel(
+        episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, seed=seed, layout=model.layout
+    )
     twin = _TwinPolicy(model, sess, episodes)
     # `steps` actions; an episode that terminates early starts afresh, as on board
     fly(env, twin.policy, steps + 1, episodes_ended=twin.policy.end_episodes)
     return ClosedLoopParity(twin.mismatches, twin.ties)
 
 
-def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, train_config: dict[str, Any],
-                  check: bool = True, srm: Any = None, correction: Any = None, detection: Any = None
-                  ) -> ParityReport | None:
+def export_policy(
+    model: ActorCritic,
+    out_path: str | Path,
+    cfg: KurlConfig,
+    train_config: dict[str, Any],
+    check: bool = True,
+    srm: Any = None,
+    correction: Any = None,
+    detection: Any = None,
+) -> ParityReport | None:
     """Write the ONNX policy to `out_path`; with `check`, run the parity checks first and refuse on failure."""
     proto = to_onnx(model, cfg, train_config)
     data = proto.SerializeToString()
@@ -257,12 +303,15 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
         sess = open_session(data)
         d_logits, d_hidden = single_step_parity(model, sess)
         episodes = 4
-        loop = closed_loop_parity(model, sess, cfg, episodes=episodes, srm=srm, correction=correction,
-                                  detection=detection)
+        loop = closed_loop_parity(
+            model, sess, cfg, episodes=episodes, srm=srm, correction=correction, detection=detection
+        )
         report = ParityReport(d_logits, d_hidden, cfg.time.episode_steps, episodes, loop.mismatches, loop.ties)
         if not report.ok:
-            raise RuntimeError(f"ONNX closed-loop parity failed: {loop.mismatches} of {episodes} x "
-                               f"{cfg.time.episode_steps} steps chose other actions than torch")
+            raise RuntimeError(
+                f"ONNX closed-loop parity failed: {loop.mismatches} of {episodes} x "
+                f"{cfg.time.episode_steps} steps chose other actions than torch"
+            )
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_suffix(".onnx.tmp")
@@ -273,8 +322,11 @@ def export_policy(model: ActorCritic, out_path: str | Path, cfg: KurlConfig, tra
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", default=str(CHECKPOINTS_DIR / "kurl" / "best.pt"),
-                        help="PPO checkpoint.pt, or the best.pt that just train selected (the default)")
+    parser.add_argument(
+        "--checkpoint",
+        default=str(CHECKPOINTS_DIR / "kurl" / "best.pt"),
+        help="PPO checkpoint.pt, or the best.pt that just train selected (the default)",
+    )
     parser.add_argument("--out", default=str(DEFAULT_POLICIES["kurl"]))
     parser.add_argument("--config", default=None, help="KURL configuration file (default config/kurl.toml)")
     parser.add_argument("--no-check", action="store_true", help="skip the parity checks")
@@ -289,10 +341,12 @@ def main(argv: list[str] | None = None) -> int:
     report = export_policy(model, args.out, cfg, train_config, check=not args.no_check)
     print(f"wrote {args.out} ({Path(args.out).stat().st_size} bytes)")
     if report:
-        print(f"parity: single step max |Δlogits| {report.single_step_max_abs_logits:.2e}, max |Δh| "
-              f"{report.single_step_max_abs_hidden:.2e}; closed loop {report.closed_loop_episodes} x "
-              f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} action mismatches "
-              f"({report.closed_loop_ties} steps with a tie)")
+        print(
+            f"parity: single step max |Δlogits| {report.single_step_max_abs_logits:.2e}, max |Δh| "
+            f"{report.single_step_max_abs_hidden:.2e}; closed loop {report.closed_loop_episodes} x "
+            f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} action mismatches "
+            f"({report.closed_loop_ties} steps with a tie)"
+        )
     return 0
 
 

@@ -111,15 +111,29 @@ class BatchFilter:
         position, cov = predicted_position(self.x, self.p, dt, self.q)
         return wrapped(position, self.wrap_axis, wrap_deg), cov
 
-    def update(self, z: tuple[np.ndarray, np.ndarray], R: tuple, mask: np.ndarray,
-               velocity_sigma: float, gate_chi2: float, max_rejections: int) -> np.ndarray:
+    def update(
+        self,
+        z: tuple[np.ndarray, np.ndarray],
+        R: tuple,
+        mask: np.ndarray,
+        velocity_sigma: float,
+        gate_chi2: float,
+        max_rejections: int,
+    ) -> np.ndarray:
         """Fuse position measurements where `mask`; start a track where there is none, or where `max_rejections`
         reports in a row were gated out. Returns accepted [N] (True outside the mask)."""
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # outside the mask: anything, unused
             return self._update(z, R, mask, velocity_sigma, gate_chi2, max_rejections)
 
-    def _update(self, z: tuple[np.ndarray, np.ndarray], R: tuple, mask: np.ndarray,
-                velocity_sigma: float, gate_chi2: float, max_rejections: int) -> np.ndarray:
+    def _update(
+        self,
+        z: tuple[np.ndarray, np.ndarray],
+        R: tuple,
+        mask: np.ndarray,
+        velocity_sigma: float,
+        gate_chi2: float,
+        max_rejections: int,
+    ) -> np.ndarray:
         tracked = mask & self.initialised
         innovation = wrapped((z[0] - self.x[0], z[1] - self.x[1]), self.wrap_axis, wrap_deg)
         det, inverse = innovation_inverse(self.p, R)
@@ -198,9 +212,18 @@ class BatchKalman:
         self._integral[:, mask] = 0.0
         self._zoom_cmd[mask] = g[:, 3]
 
-    def step(self, gimbal: np.ndarray, target_valid: np.ndarray, offset_px: np.ndarray, sim_time_us: int | np.ndarray,
-             uav_pos: np.ndarray, uav_vel: np.ndarray, uav_att: np.ndarray, uav_agl: np.ndarray,
-             uav_present: np.ndarray) -> KalmanStep:
+    def step(
+        self,
+        gimbal: np.ndarray,
+        target_valid: np.ndarray,
+        offset_px: np.ndarray,
+        sim_time_us: int | np.ndarray,
+        uav_pos: np.ndarray,
+        uav_vel: np.ndarray,
+        uav_att: np.ndarray,
+        uav_agl: np.ndarray,
+        uav_present: np.ndarray,
+    ) -> KalmanStep:
         """Observe every environment's frame and command it (KalmanController.step); see the module's docstring."""
         frame = self._frame(gimbal, target_valid, offset_px, uav_pos, uav_att, uav_agl, uav_present)
         self._observe(frame, np.broadcast_to(np.asarray(sim_time_us, dtype=np.int64), (self.n,)))
@@ -208,8 +231,16 @@ class BatchKalman:
 
     # -- observe --------------------------------------------------------------------------------------------------
 
-    def _frame(self, gimbal: np.ndarray, target_valid: np.ndarray, offset_px: np.ndarray, uav_pos: np.ndarray,
-               uav_att: np.ndarray, uav_agl: np.ndarray, uav_present: np.ndarray) -> _Frame:
+    def _frame(
+        self,
+        gimbal: np.ndarray,
+        target_valid: np.ndarray,
+        offset_px: np.ndarray,
+        uav_pos: np.ndarray,
+        uav_att: np.ndarray,
+        uav_agl: np.ndarray,
+        uav_present: np.ndarray,
+    ) -> _Frame:
         g = np.ascontiguousarray(np.asarray(gimbal, dtype=np.float64).T)
         offset = np.ascontiguousarray(np.asarray(offset_px, dtype=np.float64).T)
         axes = cg.camera_axes(g[0], g[1], g[2], np)
@@ -220,8 +251,18 @@ class BatchKalman:
         pos = np.ascontiguousarray(np.asarray(uav_pos, dtype=np.float64).T)
         att = np.ascontiguousarray(np.asarray(uav_att, dtype=np.float64).T)
         camera_pos = cg.camera_position(pos, att, self.cfg.camera.mount_offset_body_m, np)
-        return _Frame(g, np.asarray(target_valid, dtype=bool), offset, axes, focal, ray, cg.look_angles(*ray, np),
-                      camera_pos, pos[2] + np.asarray(uav_agl, dtype=np.float64), np.asarray(uav_present, dtype=bool))
+        return _Frame(
+            g,
+            np.asarray(target_valid, dtype=bool),
+            offset,
+            axes,
+            focal,
+            ray,
+            cg.look_angles(*ray, np),
+            camera_pos,
+            pos[2] + np.asarray(uav_agl, dtype=np.float64),
+            np.asarray(uav_present, dtype=bool),
+        )
 
     def _observe(self, f: _Frame, now_us: np.ndarray) -> None:
         t = self.tuning
@@ -272,7 +313,9 @@ class BatchKalman:
         s2, a2 = sigma_px**2, t.agl_sigma_m**2
         R = (s2 * (j00 * j00 + j01 * j01) + a2 * (h0 * h0), s2 * (j00 * j10 + j01 * j11) + a2 * (h0 * h1),
              s2 * (j10 * j10 + j11 * j11) + a2 * (h1 * h1))  # fmt: skip
-        widen = mask & self._ground_missed & self.ground.initialised  # a blind stretch: KalmanTuning.ground_gap_allowance
+        widen = (
+            mask & self._ground_missed & self.ground.initialised
+        )  # a blind stretch: KalmanTuning.ground_gap_allowance
         if t.ground_gap_allowance and widen.any():
             allowed = manoeuvre_allowance(self.ground.p, self._ground_blind_s, t.manoeuvre_accel_mps2)
             np.copyto(self.ground.p, np.array(allowed), where=widen)
@@ -340,8 +383,17 @@ class BatchKalman:
             acc = self._integral[axis]
             self._integral[axis] = np.where(mask, np.clip(acc + np.where(np.abs(e) < zone, e, 0.0), -bound, bound), acc)
 
-    def _zoom_goal(self, f: _Frame, aim_pitch: np.ndarray, aim_yaw: np.ndarray, position: tuple, cov: tuple,
-                   camera_lead: cg.Vec3, ground: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, tuple]:
+    def _zoom_goal(
+        self,
+        f: _Frame,
+        aim_pitch: np.ndarray,
+        aim_yaw: np.ndarray,
+        position: tuple,
+        cov: tuple,
+        camera_lead: cg.Vec3,
+        ground: np.ndarray,
+        image: np.ndarray,
+    ) -> tuple[np.ndarray, tuple]:
         """The zoom that keeps the target's offset + k·σ inside `zoom_fill` of the half-image, and that σ."""
         t, k = self.tuning, self.k
         axes = cg.level_camera_axes(aim_pitch, aim_yaw, np)

@@ -58,8 +58,9 @@ class LossEvents:
     lost_frames_percent: float  # frames whose report is not the vehicle
 
 
-def loss_events(backend: str, motion: str, disturbance: str, tracker_states: np.ndarray, tracked: np.ndarray
-                ) -> LossEvents:
+def loss_events(
+    backend: str, motion: str, disturbance: str, tracker_states: np.ndarray, tracked: np.ndarray
+) -> LossEvents:
     """The figures of one run: tracker states and tracked flags [frames, episodes]."""
     lengths = np.array(loss_lengths(tracker_states), dtype=float)
     frames = int(np.asarray(tracker_states).size)
@@ -84,8 +85,9 @@ def simulator_loss_events(cfg: KurlConfig, motion: str, disturbance: str, episod
     return loss_events("simulator", motion, disturbance, np.array(states), np.array(tracked))
 
 
-def world_model_loss_events(cfg: KurlConfig, motion: str, disturbance: str, episodes: int, srm: Any,
-                            detection: Any) -> LossEvents:
+def world_model_loss_events(
+    cfg: KurlConfig, motion: str, disturbance: str, episodes: int, srm: Any, detection: Any
+) -> LossEvents:
     """The Kalman-PID in `episodes` world-model episodes, as `just train` builds the world model."""
     from policy_export.world_model import WorldModel, evaluation_scenario
 
@@ -101,8 +103,14 @@ def world_model_loss_events(cfg: KurlConfig, motion: str, disturbance: str, epis
     return loss_events("world model", motion, disturbance, np.array(states), np.array(tracked))
 
 
-def compare_loss_events(cfg: KurlConfig, srm: Any, detection: Any, scenarios: tuple[tuple[str, str], ...],
-                        simulator_episodes: int, world_model_episodes: int) -> list[LossEvents]:
+def compare_loss_events(
+    cfg: KurlConfig,
+    srm: Any,
+    detection: Any,
+    scenarios: tuple[tuple[str, str], ...],
+    simulator_episodes: int,
+    world_model_episodes: int,
+) -> list[LossEvents]:
     """Both backends on every (motion, disturbance) of `scenarios`: the simulator's row, then the world model's."""
     out = []
     for motion, disturbance in scenarios:

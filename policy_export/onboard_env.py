@@ -48,9 +48,19 @@ class OnboardVecEnv:
     """The world model's batched, same-step auto-resetting interface (policy_export.ppo.BatchedEnv) over N full
     simulators flown through a layout's onboard view."""
 
-    def __init__(self, num_envs: int, cfg: KurlConfig, layout: PolicyLayout, *, use_srm_reward: bool = True,
-                 seed: int = 0, loss_prob: float = 0.6, combos: list[tuple[str, str]] | None = None,
-                 losses: list[LossConfig] | None = None, work_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        cfg: KurlConfig,
+        layout: PolicyLayout,
+        *,
+        use_srm_reward: bool = True,
+        seed: int = 0,
+        loss_prob: float = 0.6,
+        combos: list[tuple[str, str]] | None = None,
+        losses: list[LossConfig] | None = None,
+        work_dir: Path | None = None,
+    ) -> None:
         self.num_envs, self.cfg, self.layout = num_envs, cfg, layout
         self.single_action_space = gym.spaces.MultiDiscrete([layout.n_levels] * layout.heads)
         combos = combos or [(m, d) for m in MOTIONS for d in DISTURBANCES]
@@ -74,8 +84,10 @@ class OnboardVecEnv:
         if self.losses is not None:
             loss = self.losses[i]
         elif self._rng.random() < self.loss_prob:
-            loss = LossConfig(int(self._rng.integers(LOSS_START[0], LOSS_START[1] + 1)),
-                              int(self._rng.integers(LOSS_STEPS[0], LOSS_STEPS[1] + 1)))
+            loss = LossConfig(
+                int(self._rng.integers(LOSS_START[0], LOSS_START[1] + 1)),
+                int(self._rng.integers(LOSS_STEPS[0], LOSS_STEPS[1] + 1)),
+            )
         sim = self.sims[i]
         sim.reset(seed=self._seed + self._episodes, episode=self._episodes, loss=loss)
         self._episodes += 1
@@ -129,12 +141,17 @@ class OnboardVecEnv:
         if finals:
             done = truncated
             final = self._stack([finals.get(i, results[i]) for i in range(n)])
-            info.update(final_obs=final[0], _final_obs=done, final_true_obs=final[1]["true_obs"],
-                        **{f"final_{key}": final[1][key] for key in INFO_KEYS})
+            info.update(
+                final_obs=final[0],
+                _final_obs=done,
+                final_true_obs=final[1]["true_obs"],
+                **{f"final_{key}": final[1][key] for key in INFO_KEYS},
+            )
         return obs, reward, np.zeros(n, dtype=bool), truncated, info
 
-    def _stack(self, results: list[tuple[tuple[float, ...], tuple[float, ...], dict[str, float]]]
-               ) -> tuple[np.ndarray, dict[str, Any]]:
+    def _stack(
+        self, results: list[tuple[tuple[float, ...], tuple[float, ...], dict[str, float]]]
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         obs = np.array([r[0] for r in results], dtype=np.float32)
         info: dict[str, Any] = {key: np.array([r[2][key] for r in results]) for key in INFO_KEYS}
         info["true_obs"] = np.array([r[1] for r in results], dtype=np.float32)
@@ -147,8 +164,14 @@ class OnboardVecEnv:
 ZOOM_HEAD = KALMAN_RESIDUAL.action_axes.index("zoom")
 
 
-def fly_onboard(cfg: KurlConfig, combos: list[tuple[str, str]], seed: int, record: Callable[[int, list[Simulator]], None],
-                losses: list[LossConfig] | None = None, zoom_levels: np.ndarray | None = None) -> None:
+def fly_onboard(
+    cfg: KurlConfig,
+    combos: list[tuple[str, str]],
+    seed: int,
+    record: Callable[[int, list[Simulator]], None],
+    losses: list[LossConfig] | None = None,
+    zoom_levels: np.ndarray | None = None,
+) -> None:
     """The Kalman-PID (kurl_plus's layout with every head holding: the onboard controller bit for bit) flown for one
     episode in each of len(combos) simulators through policy_export.rollout.fly: episode e flies combos[e] with the
     signal loss losses[e] (default: none), episode seed seed + e; `zoom_levels` [episodes, steps] gives the zoom head's

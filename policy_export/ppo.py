@@ -73,7 +73,11 @@ PREV_ACTION_SCALE = 0.5
 
 
 def input_scale(layout: PolicyLayout, critic: bool = False) -> tuple[float, ...]:
-    return (*(OBS_SCALES[name] for name in layout.obs_names), *([PREV_ACTION_SCALE] * layout.heads), *((1.0,) if critic else ()))
+    return (
+        *(OBS_SCALES[name] for name in layout.obs_names),
+        *([PREV_ACTION_SCALE] * layout.heads),
+        *((1.0,) if critic else ()),
+    )
 
 
 @dataclass(frozen=True)
@@ -172,12 +176,20 @@ class ActorCritic(nn.Module):
     """The actor (one softmax head per action axis, all from one fused Linear(H, heads·levels)) and the critic, each
     recurrent; the layout fixes their inputs and outputs."""
 
-    def __init__(self, layout: PolicyLayout = PAPER, hidden: int = 64, layers: int = 1, roll_hold_logit: float = 0.0,
-                 hold_logit: float | tuple[float, ...] = 0.0) -> None:
+    def __init__(
+        self,
+        layout: PolicyLayout = PAPER,
+        hidden: int = 64,
+        layers: int = 1,
+        roll_hold_logit: float = 0.0,
+        hold_logit: float | tuple[float, ...] = 0.0,
+    ) -> None:
         super().__init__()
         self.layout, self.hidden, self.layers = layout, hidden, layers
         self.heads, self.levels = layout.heads, layout.n_levels
-        self.actor = RecurrentNet(self.heads * self.levels, hidden, layers, out_std=0.01, input_scale=input_scale(layout))
+        self.actor = RecurrentNet(
+            self.heads * self.levels, hidden, layers, out_std=0.01, input_scale=input_scale(layout)
+        )
         self.critic = RecurrentNet(1, hidden, layers, out_std=1.0, input_scale=input_scale(layout, critic=True))
         hold = layout.hold_index
         with torch.no_grad():
@@ -250,8 +262,9 @@ class Rollout:
     returns: torch.Tensor | None = None
 
 
-def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_value: torch.Tensor,
-        gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+def gae(
+    rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_value: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Generalised advantage estimation over [T, N]; `dones` cuts the bootstrap. Returns (advantages, returns)."""
     steps = rewards.shape[0]
     adv = torch.zeros_like(rewards)
@@ -333,9 +346,15 @@ class ChunkedRollout:
         idx = self._index[sel].T  # [L, B]
         start = self._start[sel]
         return Minibatch(
-            x=self._x[idx], x_critic=self._x_critic[idx], h_actor=self._h_actor[start].transpose(0, 1).contiguous(),
-            h_critic=self._h_critic[start].transpose(0, 1).contiguous(), actions=self._actions[idx],
-            logp=self._logp[idx], advantages=self._adv[idx], returns=self._returns[idx], values=self._values[idx],
+            x=self._x[idx],
+            x_critic=self._x_critic[idx],
+            h_actor=self._h_actor[start].transpose(0, 1).contiguous(),
+            h_critic=self._h_critic[start].transpose(0, 1).contiguous(),
+            actions=self._actions[idx],
+            logp=self._logp[idx],
+            advantages=self._adv[idx],
+            returns=self._returns[idx],
+            values=self._values[idx],
             mask=self._mask[sel].T,
         )
 
@@ -359,8 +378,13 @@ def ppo_losses(model: ActorCritic, mb: Minibatch, cfg: PPOConfig) -> dict[str, t
     with torch.no_grad():
         approx_kl = mean((ratio - 1.0) - log_ratio)
         clip_fraction = mean(((ratio - 1.0).abs() > cfg.clip).float())
-    return {"policy_loss": -mean(surrogate), "value_loss": 0.5 * mean(v_loss), "entropy": mean(entropy),
-            "approx_kl": approx_kl, "clip_fraction": clip_fraction}
+    return {
+        "policy_loss": -mean(surrogate),
+        "value_loss": 0.5 * mean(v_loss),
+        "entropy": mean(entropy),
+        "approx_kl": approx_kl,
+        "clip_fraction": clip_fraction,
+    }
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -395,8 +419,13 @@ ENV_INFO_KEYS = ("p", "visible", "zoom", "cle_px")
 class PPO:
     """Recurrent PPO on a batched environment. `train()` runs to `cfg.total_steps`, with checkpoints and logs."""
 
-    def __init__(self, env: BatchedEnv, cfg: PPOConfig, out_dir: str | Path | None = None,
-                 train_config: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        env: BatchedEnv,
+        cfg: PPOConfig,
+        out_dir: str | Path | None = None,
+        train_config: dict[str, Any] | None = None,
+    ) -> None:
         if env.num_envs != cfg.num_envs:
             raise ValueError(f"env has {env.num_envs} environments, PPOConfig.num_envs is {cfg.num_envs}")
         if cfg.rollout_steps % cfg.segment_len:
@@ -439,7 +468,9 @@ class PPO:
         self._ep_return[:] = 0.0
         self._ep_length[:] = 0
         self._started = True
-        assert self._obs.shape == (n, self.layout.obs_dim), f"observations {tuple(self._obs.shape)} for {self.layout.name}"
+        assert self._obs.shape == (n, self.layout.obs_dim), (
+            f"observations {tuple(self._obs.shape)} for {self.layout.name}"
+        )
 
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, dict[str, float]]:
@@ -450,11 +481,18 @@ class PPO:
         T, n, layers, hidden = cfg.rollout_steps, cfg.num_envs, cfg.layers, cfg.hidden
         dim, heads = self.layout.obs_dim, self.layout.heads
         ro = Rollout(
-            obs=torch.zeros(T, n, dim), critic_obs=torch.zeros(T, n, dim + 1), prev_action=torch.zeros(T, n, heads),
-            actions=torch.zeros(T, n, heads, dtype=torch.int64), logp=torch.zeros(T, n),
-            values=torch.zeros(T, n), rewards=torch.zeros(T, n), dones=torch.zeros(T, n, dtype=torch.bool),
-            episode_start=torch.zeros(T, n, dtype=torch.bool), h_actor=torch.zeros(T, layers, n, hidden),
-            h_critic=torch.zeros(T, layers, n, hidden), last_value=torch.zeros(n),
+            obs=torch.zeros(T, n, dim),
+            critic_obs=torch.zeros(T, n, dim + 1),
+            prev_action=torch.zeros(T, n, heads),
+            actions=torch.zeros(T, n, heads, dtype=torch.int64),
+            logp=torch.zeros(T, n),
+            values=torch.zeros(T, n),
+            rewards=torch.zeros(T, n),
+            dones=torch.zeros(T, n, dtype=torch.bool),
+            episode_start=torch.zeros(T, n, dtype=torch.bool),
+            h_actor=torch.zeros(T, layers, n, hidden),
+            h_critic=torch.zeros(T, layers, n, hidden),
+            last_value=torch.zeros(n),
         )
         finished_returns: list[float] = []
         finished_lengths: list[int] = []
@@ -537,7 +575,7 @@ class PPO:
         for _ in range(cfg.epochs):
             order = self.batch_rng.permutation(data.chunks)
             for lo in range(0, data.chunks, cfg.minibatch_segments):
-                losses = ppo_losses(model, data.minibatch(order[lo: lo + cfg.minibatch_segments]), cfg)
+                losses = ppo_losses(model, data.minibatch(order[lo : lo + cfg.minibatch_segments]), cfg)
                 self.opt_actor.zero_grad(set_to_none=True)
                 self.opt_critic.zero_grad(set_to_none=True)
                 # actor and critic share no parameters: one backward pass fills both optimisers' gradients
@@ -555,11 +593,14 @@ class PPO:
     def evaluate_losses(self, ro: Rollout) -> dict[str, float]:
         """The PPO losses of the current networks on a whole rollout (no update)."""
         data = ChunkedRollout(ro, self.cfg.segment_len)
-        return {k: float(v) for k, v in ppo_losses(self.model, data.minibatch(np.arange(data.chunks)), self.cfg).items()}
+        return {
+            k: float(v) for k, v in ppo_losses(self.model, data.minibatch(np.arange(data.chunks)), self.cfg).items()
+        }
 
     # -- the loop ------------------------------------------------------------------------------------------------
-    def train(self, progress: bool = True, on_iteration: Callable[[IterationStats], None] | None = None
-              ) -> list[IterationStats]:
+    def train(
+        self, progress: bool = True, on_iteration: Callable[[IterationStats], None] | None = None
+    ) -> list[IterationStats]:
         """Iterate collect → update until `total_steps`; log to CSV (and TensorBoard if installed), checkpoint."""
         cfg = self.cfg
         per_iter = cfg.num_envs * cfg.rollout_steps
@@ -576,22 +617,34 @@ class PPO:
                 self.iteration += 1
                 dt = time.perf_counter() - t0
                 stats = IterationStats(
-                    iteration=self.iteration, steps=self.global_step, wall_s=time.perf_counter() - t_start,
-                    steps_per_s=per_iter / dt, reward_mean=roll_stats["reward_mean"],
-                    episode_return=roll_stats["episode_return"], episode_length=roll_stats["episode_length"],
-                    episodes=roll_stats["episodes"], env={k[4:]: v for k, v in roll_stats.items() if k.startswith("env/")},
+                    iteration=self.iteration,
+                    steps=self.global_step,
+                    wall_s=time.perf_counter() - t_start,
+                    steps_per_s=per_iter / dt,
+                    reward_mean=roll_stats["reward_mean"],
+                    episode_return=roll_stats["episode_return"],
+                    episode_length=roll_stats["episode_length"],
+                    episodes=roll_stats["episodes"],
+                    env={k[4:]: v for k, v in roll_stats.items() if k.startswith("env/")},
                     **losses,
                 )
                 self.history.append(stats)
                 if logger:
                     logger.log(stats)
                 if bar is not None and task is not None:
-                    bar.update(task, advance=1, info=(
-                        f"r {stats.reward_mean:+.4f}  ep {stats.episode_return:+.2f}  p {stats.env.get('p', math.nan):.2f}"
-                        f"  z {stats.env.get('zoom', math.nan):.0f}  {stats.steps_per_s / 1e3:.0f}k steps/s"))
+                    bar.update(
+                        task,
+                        advance=1,
+                        info=(
+                            f"r {stats.reward_mean:+.4f}  ep {stats.episode_return:+.2f}  p {stats.env.get('p', math.nan):.2f}"
+                            f"  z {stats.env.get('zoom', math.nan):.0f}  {stats.steps_per_s / 1e3:.0f}k steps/s"
+                        ),
+                    )
                 if on_iteration:
                     on_iteration(stats)
-                if self.out_dir is not None and (self.iteration % cfg.checkpoint_every == 0 or self.iteration == iterations):
+                if self.out_dir is not None and (
+                    self.iteration % cfg.checkpoint_every == 0 or self.iteration == iterations
+                ):
                     self.save(self.out_dir / "checkpoint.pt")
         finally:
             if bar is not None:
@@ -627,7 +680,9 @@ class PPO:
         saved = PPOConfig(**state["ppo_config"])
         for name in ("hidden", "layers", "num_envs"):
             if getattr(saved, name) != getattr(self.cfg, name):
-                raise ValueError(f"checkpoint {path} has {name}={getattr(saved, name)}, this run {getattr(self.cfg, name)}")
+                raise ValueError(
+                    f"checkpoint {path} has {name}={getattr(saved, name)}, this run {getattr(self.cfg, name)}"
+                )
         self.model.load_state_dict(state["model"])
         self.opt_actor.load_state_dict(state["opt_actor"])
         self.opt_critic.load_state_dict(state["opt_critic"])
@@ -650,7 +705,9 @@ def read_checkpoint(path: str | Path, keys: tuple[str, ...] = ("ppo_config", "mo
         state = torch.load(path, weights_only=True)
     except FileNotFoundError as exc:
         raise CheckpointError(f"checkpoint not found: {path}") from exc
-    except pickle.UnpicklingError as exc:  # torch's advice in this message (weights_only=False) is not for a foreign file
+    except (
+        pickle.UnpicklingError
+    ) as exc:  # torch's advice in this message (weights_only=False) is not for a foreign file
         raise CheckpointError(f"cannot read checkpoint {path}: not a PyTorch file of tensors and plain values") from exc
     except Exception as exc:  # torch raises its own and zipfile's errors for damaged files
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -720,7 +777,12 @@ def _progress_bar(enabled: bool):
         return None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                   TextColumn("{task.fields[info]}"))
+    bar = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
     bar.start()
     return bar

@@ -55,8 +55,9 @@ def onnx_step(session: Any) -> PolicyStep:
 class GreedyPolicy:
     """A recurrent policy flown greedily over `num_envs` environments, from zero hidden state and previous action."""
 
-    def __init__(self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int,
-                 layout: PolicyLayout = PAPER) -> None:
+    def __init__(
+        self, step: PolicyStep, hidden_shape: tuple[int, int], num_envs: int, layout: PolicyLayout = PAPER
+    ) -> None:
         layers, hidden = hidden_shape
         self.step, self.layout = step, layout
         self.hold = layout.hold_index

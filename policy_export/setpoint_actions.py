@@ -46,9 +46,19 @@ class SetpointActions:
         clamped = clamp_gimbal(setpoint, self.cfg.gimbal, self.cfg.camera)
         return self.plant.step(clamped, self.cfg.time.control_period_s, self.cfg.time.substeps).copy()
 
-    def observe(self, gimbal: np.ndarray, reported: np.ndarray, centroid: np.ndarray, area: np.ndarray,
-                tracker_state: np.ndarray, step: np.ndarray, uav_pos: np.ndarray, uav_vel: np.ndarray,
-                uav_att: np.ndarray, agl: np.ndarray) -> np.ndarray:
+    def observe(
+        self,
+        gimbal: np.ndarray,
+        reported: np.ndarray,
+        centroid: np.ndarray,
+        area: np.ndarray,
+        tracker_state: np.ndarray,
+        step: np.ndarray,
+        uav_pos: np.ndarray,
+        uav_vel: np.ndarray,
+        uav_att: np.ndarray,
+        agl: np.ndarray,
+    ) -> np.ndarray:
         """This frame of every environment, seen once (the Kalman-PID keeps its filters; its command becomes the
         prior): the policy's observation [N, obs]."""
         if self.kalman is not None:
@@ -61,8 +71,14 @@ class SetpointActions:
             self.tracker_tracking = tracker_state == TrackerState.TRACKING
         return self.observation(gimbal, reported, centroid, area, tracker_state)
 
-    def observation(self, gimbal: np.ndarray, reported: np.ndarray, centroid: np.ndarray, area: np.ndarray,
-                    tracker_state: np.ndarray) -> np.ndarray:
+    def observation(
+        self,
+        gimbal: np.ndarray,
+        reported: np.ndarray,
+        centroid: np.ndarray,
+        area: np.ndarray,
+        tracker_state: np.ndarray,
+    ) -> np.ndarray:
         """The layout's observation [N, obs] of a report, with the current prior (the true image's, for the critic)."""
         inputs = PolicyInputs(offset_px=centroid, area_px=area, reported=reported, gimbal=gimbal,
                               tracker_state=tracker_state, frames_since_detection=self.frames_since_detection,

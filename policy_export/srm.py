@@ -38,8 +38,9 @@ STATE_INPUTS = 4  # the continuous features; the flag goes to the object encoder
 STATE_CODE, OBJECT_CODE = 32, 16  # the paper's encoder widths
 
 
-def srm_features(uav_pos: np.ndarray, target_pos: np.ndarray, camera_pitch_deg: np.ndarray, zoom: np.ndarray,
-                 visible: np.ndarray) -> np.ndarray:
+def srm_features(
+    uav_pos: np.ndarray, target_pos: np.ndarray, camera_pitch_deg: np.ndarray, zoom: np.ndarray, visible: np.ndarray
+) -> np.ndarray:
     """The SRM's input [N, 5] float32 from batched states (NED positions [N, 3], pitch and zoom [N], flag [N])."""
     rel = np.asarray(target_pos, dtype=np.float64) - np.asarray(uav_pos, dtype=np.float64)
     out = np.empty((rel.shape[0], 5), dtype=np.float32)
@@ -59,19 +60,30 @@ def _state_inputs(features: torch.Tensor) -> torch.Tensor:
 class StateRecognitionModel(nn.Module):
     """p = SRM([Δd, ζ, θ, z, f]) in [0, 1]; raw features in, the normalisation is part of the model."""
 
-    def __init__(self, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None,
-                 hidden: int = 12) -> None:
+    def __init__(
+        self, input_mean: np.ndarray | None = None, input_std: np.ndarray | None = None, hidden: int = 12
+    ) -> None:
         super().__init__()
         mean = np.zeros(STATE_INPUTS) if input_mean is None else np.asarray(input_mean, dtype=np.float64)
         std = np.ones(STATE_INPUTS) if input_std is None else np.asarray(input_std, dtype=np.float64)
         self.register_buffer("input_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("input_std", torch.tensor(np.maximum(std, 1e-6), dtype=torch.float32))
         self.hidden = hidden
-        self.state_encoder = nn.Sequential(nn.Linear(STATE_INPUTS, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
-                                           nn.ReLU(), nn.Linear(hidden, STATE_CODE))
+        self.state_encoder = nn.Sequential(
+            nn.Linear(STATE_INPUTS, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, STATE_CODE),
+        )
         self.object_encoder = nn.Linear(1, OBJECT_CODE)
-        self.predictor = nn.Sequential(nn.Linear(STATE_CODE + OBJECT_CODE, hidden), nn.ReLU(),
-                                       nn.Linear(hidden, hidden // 2), nn.ReLU(), nn.Linear(hidden // 2, 1))
+        self.predictor = nn.Sequential(
+            nn.Linear(STATE_CODE + OBJECT_CODE, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden // 2),
+            nn.ReLU(),
+            nn.Linear(hidden // 2, 1),
+        )
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         state = (_state_inputs(features) - self.input_mean) / self.input_std
@@ -91,8 +103,9 @@ class SrmTrainConfig(FitConfig):
     hidden: int = 12  # the predictor's second layer has half: 12 keeps the numpy forward < 150 us at N = 4096
 
 
-def train_srm(features: np.ndarray, labels: np.ndarray, cfg: SrmTrainConfig = SrmTrainConfig(), seed: int = 0
-              ) -> tuple[StateRecognitionModel, dict[str, Any]]:
+def train_srm(
+    features: np.ndarray, labels: np.ndarray, cfg: SrmTrainConfig = SrmTrainConfig(), seed: int = 0
+) -> tuple[StateRecognitionModel, dict[str, Any]]:
     """Fit the SRM to recognizer labels p̄; returns (model in eval mode, metrics with the held-out MAE)."""
     features = np.asarray(features, dtype=np.float32)
     labels = np.asarray(labels, dtype=np.float32)
@@ -188,9 +201,11 @@ class SrmNumpy:
         if n not in self._buffers:
             if len(self._buffers) > 8:
                 self._buffers.clear()
-            self._buffers[n] = (np.empty((STATE_INPUTS + 2, n), np.float32),
-                                [np.empty((w.shape[0], n), np.float32) for w in self._feature_major],
-                                np.zeros((max(w.shape[0] for w in self._feature_major[:-1]), n), np.float32))
+            self._buffers[n] = (
+                np.empty((STATE_INPUTS + 2, n), np.float32),
+                [np.empty((w.shape[0], n), np.float32) for w in self._feature_major],
+                np.zeros((max(w.shape[0] for w in self._feature_major[:-1]), n), np.float32),
+            )
         return self._buffers[n]
 
     def __call__(self, features: np.ndarray) -> np.ndarray:

@@ -239,7 +239,9 @@ class _LocalRunner:
         ctx = get_context("spawn")
         self.channel = ctx.Queue()
         self.pool = ProcessPoolExecutor(
-            max_workers=min(slots, len(tasks)), mp_context=ctx, initializer=_attach_local,
+            max_workers=min(slots, len(tasks)),
+            mp_context=ctx,
+            initializer=_attach_local,
             initargs=(self.channel, os.getpid()),
         )
 

@@ -81,8 +81,9 @@ class TrackerModel:
         self._prediction = None
 
     # -- one frame ---------------------------------------------------------------------------------------------
-    def predict(self, idx: np.ndarray | slice, gimbal: np.ndarray, axes: geo.Axes | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def predict(
+        self, idx: np.ndarray | slice, gimbal: np.ndarray, axes: geo.Axes | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The next frame's prediction for tracks `idx` seen by cameras `gimbal` [k, 4] (counts the frame; `axes`:
         geo.camera_axes_f32(gimbal) when the caller has them): (centroid_px [k, 2], in_front [k], sigma_px [k],
         length_px [k] (NaN: unknown), area_px [k])."""
@@ -102,11 +103,22 @@ class TrackerModel:
         zoom = gimbal[:, 3].astype(np.float32)
         sigma_px = np.sqrt(sigma * sigma + growth * growth) * np.float32(np.pi / 180.0 * self.focal_per_zoom) * zoom
         scale = zoom / self.zoom[idx]
-        return centroid, front, np.maximum(sigma_px, c.min_sigma_px), self.length[idx] * scale, self.area[idx] * (
-            scale * scale)
+        return (
+            centroid,
+            front,
+            np.maximum(sigma_px, c.min_sigma_px),
+            self.length[idx] * scale,
+            self.area[idx] * (scale * scale),
+        )
 
-    def gate(self, idx: np.ndarray | slice, centroid_px: np.ndarray, front: np.ndarray, sigma_px: np.ndarray,
-             length_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def gate(
+        self,
+        idx: np.ndarray | slice,
+        centroid_px: np.ndarray,
+        front: np.ndarray,
+        sigma_px: np.ndarray,
+        length_px: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The region each track reads and its binning: (gate [k, 4] x0, y0, x1, y1 in absolute pixels, binning [k],
         valid [k]: the prediction is in front of the camera and the gate holds pixels of the image)."""
         c, cam = self.cfg, self.cam
@@ -121,8 +133,7 @@ class TrackerModel:
         # (BINNINGS are 1, 2, 4, 8: the binning is BINNINGS[the number of steps passed])
         steps = self._size_steps
         coarsest = self._binnings.take(_count(size >= steps[0], size >= steps[1], size >= steps[2]))
-        budget = np.where(self.state[idx] == _SEARCHING, np.float32(c.search_pixel_budget),
-                          np.float32(c.pixel_budget))
+        budget = np.where(self.state[idx] == _SEARCHING, np.float32(c.search_pixel_budget), np.float32(c.pixel_budget))
         # ... and no finer than the budget allows: the finest binning whose pixels fit, else that coarsest one
         pixels = (x1 - x0) * (y1 - y0)
         fits = self._binnings.take(_count(pixels > budget, pixels > budget * 4, pixels > budget * 16))
@@ -143,8 +154,16 @@ class TrackerModel:
             out *= binning
         return gate, binning, valid
 
-    def update(self, idx: np.ndarray | slice, detected: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray,
-               gimbal: np.ndarray, axes: geo.Axes | None = None, box_px: np.ndarray | None = None) -> None:
+    def update(
+        self,
+        idx: np.ndarray | slice,
+        detected: np.ndarray,
+        centroid_px: np.ndarray,
+        area_px: np.ndarray,
+        gimbal: np.ndarray,
+        axes: geo.Axes | None = None,
+        box_px: np.ndarray | None = None,
+    ) -> None:
         """The frame's outcome for tracks `idx` (after `predict`): where `detected` [k], their target at
         `centroid_px` [k, 2] with `area_px` [k] (and its box's width and height `box_px` [k, 2], when known) updates
         the track; elsewhere the frame is a miss."""
@@ -159,9 +178,16 @@ class TrackerModel:
                 predicted = tuple(values[hit] for values in prediction[1:])
             else:
                 predicted = (self.frames[idx][hit].astype(np.float32), None, None)
-            self._measure(self._rows[idx][hit], predicted, misses[hit], centroid_px[hit], area_px[hit], gimbal[hit],
-                          None if axes is None else tuple(tuple(a[hit] for a in column) for column in axes),
-                          None if box_px is None else box_px[hit])
+            self._measure(
+                self._rows[idx][hit],
+                predicted,
+                misses[hit],
+                centroid_px[hit],
+                area_px[hit],
+                gimbal[hit],
+                None if axes is None else tuple(tuple(a[hit] for a in column) for column in axes),
+                None if box_px is None else box_px[hit],
+            )
         missed = ~detected
         misses = (misses + 1) * missed  # integers: the products are where(detected, 0, misses + 1) exactly
         self.misses[idx] = misses
@@ -172,9 +198,17 @@ class TrackerModel:
         # TRACKING where detected (its misses are 0), else COASTING while misses <= coast_frames, else SEARCHING
         self.state[idx] = _STATES.take((misses <= c.coast_frames).view(np.int8) + detected.view(np.int8))
 
-    def _measure(self, tracks: np.ndarray, predicted: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
-                 misses: np.ndarray, centroid_px: np.ndarray, area_px: np.ndarray, gimbal: np.ndarray,
-                 axes: geo.Axes | None, box_px: np.ndarray | None) -> None:
+    def _measure(
+        self,
+        tracks: np.ndarray,
+        predicted: tuple[np.ndarray, np.ndarray | None, np.ndarray | None],
+        misses: np.ndarray,
+        centroid_px: np.ndarray,
+        area_px: np.ndarray,
+        gimbal: np.ndarray,
+        axes: geo.Axes | None,
+        box_px: np.ndarray | None,
+    ) -> None:
         """The α-β update of the detected tracks `tracks` (indices) with their reports; `predicted`: the frames since
         their last update (float32) and, when `predict` has them, their predicted pitch and yaw (else None)."""
         c = self.cfg
@@ -185,8 +219,9 @@ class TrackerModel:
         any_searched = searched.any()
         alpha, beta, memory = np.float32(c.alpha), np.float32(c.beta), np.float32(c.innovation_memory)
         for angle, rate, sigma, measured, prediction, wrap in (
-                (self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, predicted[1], False),
-                (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True)):
+            (self.pitch, self.pitch_rate, self.sigma_pitch, pitch_m, predicted[1], False),
+            (self.yaw, self.yaw_rate, self.sigma_yaw, yaw_m, predicted[2], True),
+        ):
             old_rate, old_sigma = rate[tracks], sigma[tracks]
             if prediction is None:
                 prediction = angle[tracks] + old_rate * frames
@@ -217,8 +252,9 @@ class TrackerModel:
         self._prediction = None
         self.frames[idx] += 1
         self.misses[idx] += 1
-        self.state[idx] = np.where(self.misses[idx] <= self.cfg.coast_frames, int(TrackerState.COASTING),
-                                   int(TrackerState.SEARCHING))
+        self.state[idx] = np.where(
+            self.misses[idx] <= self.cfg.coast_frames, int(TrackerState.COASTING), int(TrackerState.SEARCHING)
+        )
 
 
 _SEARCHING = int(TrackerState.SEARCHING)  # a plain int: numpy compares with an IntEnum member ~3x slower
@@ -232,13 +268,18 @@ def _wrap(angle_deg: np.ndarray) -> np.ndarray:
     return angle_deg - f32(360.0) * np.floor((angle_deg + f32(180.0)) * f32(1.0 / 360.0))
 
 
-def _clipped(cx: np.ndarray, cy: np.ndarray, half_x: np.ndarray, half_y: np.ndarray, w: np.float32, h: np.float32
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _clipped(
+    cx: np.ndarray, cy: np.ndarray, half_x: np.ndarray, half_y: np.ndarray, w: np.float32, h: np.float32
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The region floor(c - half) .. ceil(c + half) clipped to the image: (x0, y0, x1, y1), [k] each."""
     zero = np.float32(0.0)
     x0, y0, x1, y1 = cx - half_x, cy - half_y, cx + half_x, cy + half_y
-    for edge, rounding, clip, limit in ((x0, np.floor, np.maximum, zero), (y0, np.floor, np.maximum, zero),
-                                        (x1, np.ceil, np.minimum, w), (y1, np.ceil, np.minimum, h)):
+    for edge, rounding, clip, limit in (
+        (x0, np.floor, np.maximum, zero),
+        (y0, np.floor, np.maximum, zero),
+        (x1, np.ceil, np.minimum, w),
+        (y1, np.ceil, np.minimum, h),
+    ):
         clip(rounding(edge, out=edge), limit, out=edge)
     return x0, y0, x1, y1
 

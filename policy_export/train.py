@@ -164,17 +164,38 @@ class Preset:
 
 PRESETS = {
     "default": Preset(
-        srm_samples=24_000, correction_samples=8_000, detection_samples=DETECTION_SAMPLES,
-        ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3), eval_episodes=200,
+        srm_samples=24_000,
+        correction_samples=8_000,
+        detection_samples=DETECTION_SAMPLES,
+        ppo=PPOConfig(total_steps=6_000_000, num_envs=512, lr_actor=1e-3, lr_critic=1e-3),
+        eval_episodes=200,
     ),
     "tiny": Preset(
-        srm_samples=400, correction_samples=200, detection_samples=300, detection_epochs=2, detection_flights=2,
+        srm_samples=400,
+        correction_samples=200,
+        detection_samples=300,
+        detection_epochs=2,
+        detection_flights=2,
         detection_check_episodes=2,
-        ppo=PPOConfig(total_steps=2 * 16 * 32, num_envs=16, rollout_steps=32, segment_len=16, minibatch_segments=16,
-                      epochs=1, hidden=16, checkpoint_every=1),
-        eval_episodes=4, srm_epochs=2, correction_epochs=2, dataset_workers=1,
+        ppo=PPOConfig(
+            total_steps=2 * 16 * 32,
+            num_envs=16,
+            rollout_steps=32,
+            segment_len=16,
+            minibatch_segments=16,
+            epochs=1,
+            hidden=16,
+            checkpoint_every=1,
+        ),
+        eval_episodes=4,
+        srm_epochs=2,
+        correction_epochs=2,
+        dataset_workers=1,
         episode_steps=160,  # still past the end of the paper's signal loss (LOSS_END)
-        select_every=1, select_episodes=4, seed_select_episodes=4, workers=1,
+        select_every=1,
+        select_episodes=4,
+        seed_select_episodes=4,
+        workers=1,
     ),
 }
 
@@ -270,9 +291,19 @@ class Chain:
     """The stages of `just train`, each writing its artefact under `out`; `resume` reuses finished ones. `seeds`
     training seeds for the per-seed policies; `ablations`: the kurl_plus ablations too."""
 
-    def __init__(self, preset: Preset, out: Path, seed: int = 0, resume: bool = False, progress: bool = True,
-                 cfg: KurlConfig | None = None, seeds: int = 1, ablations: bool = False,
-                 pool: SweepPool | None = None, compare_features: bool = False) -> None:
+    def __init__(
+        self,
+        preset: Preset,
+        out: Path,
+        seed: int = 0,
+        resume: bool = False,
+        progress: bool = True,
+        cfg: KurlConfig | None = None,
+        seeds: int = 1,
+        ablations: bool = False,
+        pool: SweepPool | None = None,
+        compare_features: bool = False,
+    ) -> None:
         self.preset, self.out, self.resume, self.progress = preset, out, resume, progress
         self.pool = pool  # where the PPO runs go (default: a local pool of preset.workers; one: in this process)
         self.data_seed = seed  # the data stages' (and a single-seed run's training seed)
@@ -301,15 +332,21 @@ class Chain:
         if reused is not None:
             return reused
         data = build_dataset("srm", self.preset.srm_samples, self.data_seed, self.preset.dataset_workers)
-        self._stage("srm dataset", start, f"{len(data['labels'])} recognizer-labelled frames, mean p̄ "
-                    f"{float(np.mean(data['labels'])):.3f}")
+        self._stage(
+            "srm dataset",
+            start,
+            f"{len(data['labels'])} recognizer-labelled frames, mean p̄ {float(np.mean(data['labels'])):.3f}",
+        )
         start = time.perf_counter()
-        model, metrics = train_srm(data["features"], data["labels"], SrmTrainConfig(epochs=self.preset.srm_epochs),
-                                   seed=self.data_seed)
+        model, metrics = train_srm(
+            data["features"], data["labels"], SrmTrainConfig(epochs=self.preset.srm_epochs), seed=self.data_seed
+        )
         srm = SrmNumpy.from_torch(model)
         srm.save(path)
         self.metrics["srm"] = {k: v for k, v in metrics.items() if k != "train_mae_history"}
-        self._stage("srm", start, f"held-out MAE {metrics['holdout_mae']:.4f} (a constant: {metrics['constant_mae']:.4f})")
+        self._stage(
+            "srm", start, f"held-out MAE {metrics['holdout_mae']:.4f} (a constant: {metrics['constant_mae']:.4f})"
+        )
         return srm
 
     def correction(self) -> Any:
@@ -325,15 +362,23 @@ class Chain:
         reused = self._reused("correction", path, CorrectionNumpy.load, start)
         if reused is not None:
             return reused
-        samples = collect_gimbal_samples(self.preset.correction_samples, self.cfg, np.random.default_rng(self.data_seed + 1))
-        model, metrics = train_correction(samples, CorrectionTrainConfig(epochs=self.preset.correction_epochs),
-                                          seed=self.data_seed, config=self.cfg)
+        samples = collect_gimbal_samples(
+            self.preset.correction_samples, self.cfg, np.random.default_rng(self.data_seed + 1)
+        )
+        model, metrics = train_correction(
+            samples, CorrectionTrainConfig(epochs=self.preset.correction_epochs), seed=self.data_seed, config=self.cfg
+        )
         correction = CorrectionNumpy.from_torch(model)
         correction.save(path)
         self.metrics["correction"] = {k: v for k, v in metrics.items() if k != "train_loss_history"}
         interior, corrected = metrics["holdout_mae_interior"], metrics["holdout_mae_corrected"]
-        self._stage("correction", start, "held-out MAE yaw {:.3f}° → {:.3f}°, zoom {:.2f}x → {:.2f}x".format(
-            interior["yaw_deg"], corrected["yaw_deg"], interior["zoom"], corrected["zoom"]))
+        self._stage(
+            "correction",
+            start,
+            "held-out MAE yaw {:.3f}° → {:.3f}°, zoom {:.2f}x → {:.2f}x".format(
+                interior["yaw_deg"], corrected["yaw_deg"], interior["zoom"], corrected["zoom"]
+            ),
+        )
         return correction
 
     def detection(self) -> Any:
@@ -351,24 +396,38 @@ class Chain:
             return reused
         p = self.preset
         data = build_dataset("detection", p.detection_samples, self.data_seed, p.dataset_workers, DETECTION_SEED_OFFSET)
-        self._stage("detection dataset", start, f"{len(data['label'])} frames labelled by the camera's tracker, its "
-                    f"report the vehicle in {100 * float(np.mean(data['label'])):.0f} %")
+        self._stage(
+            "detection dataset",
+            start,
+            f"{len(data['label'])} frames labelled by the camera's tracker, its "
+            f"report the vehicle in {100 * float(np.mean(data['label'])):.0f} %",
+        )
         start = time.perf_counter()
         flight_seed = FLIGHT_SEED + SEED_STRIDE * self.data_seed
         assert disjoint_from_evaluation([flight_seed]) and p.detection_flights <= SEED_STRIDE
         flown = build_closed_loop_frames(self.cfg, p.detection_flights, flight_seed, p.dataset_workers)
         n_flown = len(flown.get("label", ()))
-        self._stage("detection flights", start, f"{n_flown} frames of {p.detection_flights} simulator episodes "
-                    f"(Kalman-PID and zoom residuals), the report the vehicle in "
-                    f"{100 * float(np.mean(flown['label'])) if n_flown else math.nan:.1f} %")
+        self._stage(
+            "detection flights",
+            start,
+            f"{n_flown} frames of {p.detection_flights} simulator episodes "
+            f"(Kalman-PID and zoom residuals), the report the vehicle in "
+            f"{100 * float(np.mean(flown['label'])) if n_flown else math.nan:.1f} %",
+        )
         start = time.perf_counter()
-        model, metrics = train_detection_model(data, self.cfg, DetectionTrainConfig(epochs=p.detection_epochs),
-                                               seed=self.data_seed, compare=self.compare_features,
-                                               closed_loop=flown)
+        model, metrics = train_detection_model(
+            data,
+            self.cfg,
+            DetectionTrainConfig(epochs=p.detection_epochs),
+            seed=self.data_seed,
+            compare=self.compare_features,
+            closed_loop=flown,
+        )
         metrics["closed_loop_frames"] = n_flown
         model.save(path)
-        rates = compare_detection_rates(self.cfg, model, episodes=p.detection_check_episodes,
-                                        world_model_episodes=40 * p.detection_check_episodes)
+        rates = compare_detection_rates(
+            self.cfg, model, episodes=p.detection_check_episodes, world_model_episodes=40 * p.detection_check_episodes
+        )
         metrics["rate_against_zoom"] = [dataclasses.asdict(r) for r in rates]
         calibration = closed_loop_calibration(self.cfg, model, max(1, p.detection_check_episodes // 4),
                                               CHECK_SEED + CLOSED_LOOP_SEED_OFFSET)  # fmt: skip
@@ -377,10 +436,18 @@ class Chain:
         scores = metrics["holdout"]
         rate_note = ", ".join(f"{r.zoom:.0f}x {r.world_model:.2f}/{r.tracker:.2f}" for r in rates)
         loop_note = ", ".join(f"{c.motion}/{c.disturbance} {c.predicted:.3f}/{c.observed:.3f}" for c in calibration)
-        self._stage("detection", start, "held-out log-loss {:.3f} (zoom alone {:.3f}, a constant {:.3f}); reported "
-                    "rate, world model/tracker: {}; in closed loop (the Kalman-PID in the simulator): {}".format(
-                        scores["chosen"]["log_loss"], scores["zoom alone"]["log_loss"], scores["constant"]["log_loss"],
-                        rate_note, loop_note))
+        self._stage(
+            "detection",
+            start,
+            "held-out log-loss {:.3f} (zoom alone {:.3f}, a constant {:.3f}); reported "
+            "rate, world model/tracker: {}; in closed loop (the Kalman-PID in the simulator): {}".format(
+                scores["chosen"]["log_loss"],
+                scores["zoom alone"]["log_loss"],
+                scores["constant"]["log_loss"],
+                rate_note,
+                loop_note,
+            ),
+        )
         return model
 
     def _reused(self, stage: str, path: Path, load: Callable[[Path], Any], start: float) -> Any:
@@ -403,13 +470,15 @@ class Chain:
         jobs = []
         many = len(self.seeds) > 1
         for run in (*POLICIES, *(ABLATIONS if self.ablations else ())):
-            for seed in (self.seeds if run.per_seed else self.seeds[:1]):
+            for seed in self.seeds if run.per_seed else self.seeds[:1]:
                 if many and run.per_seed:
                     base = self.out / "seeds" / f"seed{seed}"
                     jobs.append(PolicyJob(run, seed, base / run.onnx, base / "checkpoints" / run.name,
                                           f"{run.name} seed {seed}"))  # fmt: skip
                 else:
-                    jobs.append(PolicyJob(run, seed, self.out / run.onnx, self.out / "checkpoints" / run.name, run.name))
+                    jobs.append(
+                        PolicyJob(run, seed, self.out / run.onnx, self.out / "checkpoints" / run.name, run.name)
+                    )
         return sorted(jobs, key=lambda j: -j.run.steps_share)
 
     def policy(self, job: PolicyJob, srm: Any, correction: Any, detection: Any) -> dict[str, Any]:
@@ -423,12 +492,29 @@ class Chain:
         scenario = training_scenario()
         env_seed, validation_seed = TRAIN_SEED + SEED_STRIDE * seed, VALIDATION_SEED + SEED_STRIDE * seed
         assert disjoint_from_evaluation([env_seed, validation_seed, validation_seed + 1])
-        train_config = {"ppo": dataclasses.asdict(ppo_cfg), "scenario": dataclasses.asdict(scenario),
-                        "use_srm": run.use_srm, "reward": dataclasses.asdict(self.cfg.reward),
-                        "correction_model": correction is not None, "detection_model": detection is not None,
-                        "seed": seed, "env_seed": env_seed, "validation_seed": validation_seed, "run": run.name}
-        env = WorldModel(ppo_cfg.num_envs, self.cfg, scenario, srm=srm, correction=correction, detection=detection,
-                         use_srm=run.use_srm, seed=env_seed, layout=LAYOUTS[ppo_cfg.layout])
+        train_config = {
+            "ppo": dataclasses.asdict(ppo_cfg),
+            "scenario": dataclasses.asdict(scenario),
+            "use_srm": run.use_srm,
+            "reward": dataclasses.asdict(self.cfg.reward),
+            "correction_model": correction is not None,
+            "detection_model": detection is not None,
+            "seed": seed,
+            "env_seed": env_seed,
+            "validation_seed": validation_seed,
+            "run": run.name,
+        }
+        env = WorldModel(
+            ppo_cfg.num_envs,
+            self.cfg,
+            scenario,
+            srm=srm,
+            correction=correction,
+            detection=detection,
+            use_srm=run.use_srm,
+            seed=env_seed,
+            layout=LAYOUTS[ppo_cfg.layout],
+        )
         ppo = PPO(env, ppo_cfg, out_dir=job.run_dir, train_config=train_config)
         checkpoint, best_path = job.run_dir / "checkpoint.pt", job.run_dir / "best.pt"
         if self.resume and checkpoint.exists():
@@ -437,28 +523,55 @@ class Chain:
             for stale in (job.run_dir / "train_log.csv", best_path):  # a fresh run starts a fresh curve and selection
                 stale.unlink(missing_ok=True)
         iterations = math.ceil(ppo_cfg.total_steps / (ppo_cfg.num_envs * ppo_cfg.rollout_steps))
-        best = BestPolicy(ppo, self.cfg, srm, correction, detection, best_path, self.preset.select_every,
-                          max(1, int(self.preset.select_from * iterations)), self.preset.select_episodes,
-                          seed=validation_seed)
+        best = BestPolicy(
+            ppo,
+            self.cfg,
+            srm,
+            correction,
+            detection,
+            best_path,
+            self.preset.select_every,
+            max(1, int(self.preset.select_from * iterations)),
+            self.preset.select_episodes,
+            seed=validation_seed,
+        )
         history = ppo.train(progress=self.progress, on_iteration=best)
         last = history[-1] if history else None
         best.load_best()
         train_config.update(selected_iteration=best.iteration, selection_score=best.score)
         label = job.label
-        self._stage(f"ppo {label}", start, f"{ppo.global_step:,} steps" + (
-            f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
-            f"p {last.env.get('p', math.nan):.2f}" if last else "") +
-            f"; best of the second half: iteration {best.iteration} (score {best.score:.2f})")
+        self._stage(
+            f"ppo {label}",
+            start,
+            f"{ppo.global_step:,} steps"
+            + (
+                f", {last.steps / max(last.wall_s, 1e-9):,.0f} steps/s, last reward {last.reward_mean:+.4f}, "
+                f"p {last.env.get('p', math.nan):.2f}"
+                if last
+                else ""
+            )
+            + f"; best of the second half: iteration {best.iteration} (score {best.score:.2f})",
+        )
         start = time.perf_counter()
-        report = export_policy(ppo.model, job.onnx_path, self.cfg, train_config, srm=srm, correction=correction,
-                               detection=detection)
+        report = export_policy(
+            ppo.model, job.onnx_path, self.cfg, train_config, srm=srm, correction=correction, detection=detection
+        )
         assert report is not None
-        self._stage(f"export {label}", start, f"{job.onnx_path.name}: closed-loop parity {report.closed_loop_episodes} x "
-                    f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches "
-                    f"({report.closed_loop_ties} with a tie), "
-                    f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}")
-        return {"run": run.name, "seed": seed, "onnx": str(job.onnx_path), "selection_score": best.score,
-                "selected_iteration": best.iteration}
+        self._stage(
+            f"export {label}",
+            start,
+            f"{job.onnx_path.name}: closed-loop parity {report.closed_loop_episodes} x "
+            f"{report.closed_loop_steps} steps, {report.closed_loop_action_mismatches} mismatches "
+            f"({report.closed_loop_ties} with a tie), "
+            f"single-step max |Δlogits| {report.single_step_max_abs_logits:.1e}",
+        )
+        return {
+            "run": run.name,
+            "seed": seed,
+            "onnx": str(job.onnx_path),
+            "selection_score": best.score,
+            "selected_iteration": best.iteration,
+        }
 
     def run(self) -> dict[str, EvalResult]:
         t0 = time.perf_counter()
@@ -486,8 +599,12 @@ class Chain:
                                                                     layout)  # fmt: skip
         self._stage("evaluation", start, f"{self.preset.eval_episodes} episodes per scenario, ONNX Runtime")
         total = time.perf_counter() - t0
-        report = {"wall_s": total, "stages": [dataclasses.asdict(s) for s in self.stages], "metrics": self.metrics,
-                  "evaluation": {k: v.as_dict() for k, v in results.items()}}
+        report = {
+            "wall_s": total,
+            "stages": [dataclasses.asdict(s) for s in self.stages],
+            "metrics": self.metrics,
+            "evaluation": {k: v.as_dict() for k, v in results.items()},
+        }
         report_path = self.out / "checkpoints" / "train_report.json"  # beside the other uncommitted artefacts
         report_path.parent.mkdir(parents=True, exist_ok=True)
         report_path.write_text(json.dumps(report, indent=1, default=str))
@@ -564,8 +681,15 @@ class PolicyOutcome:
     run_files: dict[str, bytes]  # checkpoint.pt, best.pt, train_log.csv (folder_files)
 
 
-def train_policy_task(preset: Preset, cfg: KurlConfig, data_seed: int, resume: bool, job: PolicyJob,
-                      models: dict[str, bytes], run_files: dict[str, bytes]) -> PolicyOutcome:
+def train_policy_task(
+    preset: Preset,
+    cfg: KurlConfig,
+    data_seed: int,
+    resume: bool,
+    job: PolicyJob,
+    models: dict[str, bytes],
+    run_files: dict[str, bytes],
+) -> PolicyOutcome:
     """One PPO run as a sweep task: a pure function of its arguments (the data stages' model files and, resuming, the
     run folder's files as bytes), trained in a folder of its own; it writes nothing the caller reads."""
     from policy_export.correction import CorrectionNumpy
@@ -579,10 +703,18 @@ def train_policy_task(preset: Preset, cfg: KurlConfig, data_seed: int, resume: b
         local = dataclasses.replace(job, onnx_path=folder / job.onnx_path.name, run_dir=folder / "run")
         write_folder_files(local.run_dir, run_files)
         chain = Chain(preset, folder, data_seed, resume, progress=False, cfg=cfg)
-        summary = chain.policy(local, SrmNumpy.load(folder / "srm.npz"), CorrectionNumpy.load(folder / "correction.npz"),
-                               DetectionNumpy.load(folder / "detection.npz"))
-        return PolicyOutcome({**summary, "onnx": str(job.onnx_path)}, chain.stages, local.onnx_path.read_bytes(),
-                             folder_files(local.run_dir))
+        summary = chain.policy(
+            local,
+            SrmNumpy.load(folder / "srm.npz"),
+            CorrectionNumpy.load(folder / "correction.npz"),
+            DetectionNumpy.load(folder / "detection.npz"),
+        )
+        return PolicyOutcome(
+            {**summary, "onnx": str(job.onnx_path)},
+            chain.stages,
+            local.onnx_path.read_bytes(),
+            folder_files(local.run_dir),
+        )
 
 
 def folder_files(folder: Path) -> dict[str, bytes]:
@@ -610,8 +742,10 @@ def print_table(results: dict[str, EvalResult], wall_s: float) -> None:
     steps = min(len(r.p_by_step) for r in results.values())
     marks = tuple(k for k in (0, 20, 40, 60, 100, 200, 399) if k < steps - 1) + (steps - 1,)
     rows = [
-        (f"Ro % (loss at {PAPER_SIGNAL_LOSS.start_step} for {PAPER_SIGNAL_LOSS.steps} steps)",
-         lambda r: f"{r.ro_percent:.2f}"),
+        (
+            f"Ro % (loss at {PAPER_SIGNAL_LOSS.start_step} for {PAPER_SIGNAL_LOSS.steps} steps)",
+            lambda r: f"{r.ro_percent:.2f}",
+        ),
         (f"inFoV / outFoV at step {LOSS_END}", lambda r: f"{r.infov} / {r.outfov}"),
         ("zoom when the loss began", lambda r: f"{r.zoom_at_loss:.0f}x"),
         ("lost frames % (normal)", lambda r: f"{r.lost_frames_percent:.2f}"),
@@ -635,12 +769,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=1, help="training seeds of kurl and kurl_plus (default 1)")
     parser.add_argument("--ablations", action="store_true", help="also train the ablations of kurl_plus")
     parser.add_argument("--resume", action="store_true", help="reuse finished stages, continue PPO checkpoints")
-    parser.add_argument("--compare-detection-features", action="store_true",
-                        help="also fit the detection model on each alternative of policy_export.detection.FEATURE_SETS "
-                             "and report their held-out scores (3 minutes more)")
+    parser.add_argument(
+        "--compare-detection-features",
+        action="store_true",
+        help="also fit the detection model on each alternative of policy_export.detection.FEATURE_SETS "
+        "and report their held-out scores (3 minutes more)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars or table")
-    add_pool_arguments(parser, "PPO runs at once on the local process pool or a local Ray instance, one CPU each "
-                               "(default: the preset's, 2; 1 runs them one after another in this process)")
+    add_pool_arguments(
+        parser,
+        "PPO runs at once on the local process pool or a local Ray instance, one CPU each "
+        "(default: the preset's, 2; 1 runs them one after another in this process)",
+    )
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error("--seeds must be at least 1")
@@ -650,8 +790,17 @@ def main(argv: list[str] | None = None) -> int:
     preset = PRESETS[args.preset]
     pool = pool_from_arguments(args, default_cpus=preset.workers)
     try:
-        Chain(preset, Path(args.out), args.seed, args.resume, progress=not args.quiet, seeds=args.seeds,
-              ablations=args.ablations, pool=pool, compare_features=args.compare_detection_features).run()
+        Chain(
+            preset,
+            Path(args.out),
+            args.seed,
+            args.resume,
+            progress=not args.quiet,
+            seeds=args.seeds,
+            ablations=args.ablations,
+            pool=pool,
+            compare_features=args.compare_detection_features,
+        ).run()
     except SweepError as exc:
         print(f"train: {exc}\ntrain: the finished runs are kept; --resume continues", file=sys.stderr)
         return 1

@@ -64,8 +64,9 @@ class EvalResult:
         return dataclasses.asdict(self)
 
 
-def greedy_truth(policy_step: PolicyStep, hidden_shape: tuple[int, int], env: WorldModel, steps: int
-                 ) -> dict[str, np.ndarray]:
+def greedy_truth(
+    policy_step: PolicyStep, hidden_shape: tuple[int, int], env: WorldModel, steps: int
+) -> dict[str, np.ndarray]:
     """Fly a greedy policy for `steps` observations from a reset; per-step truth [steps, N] (p, tracked, visible,
     cle_px, zoom). The environment must fly without early termination and `steps` must not exceed the time limit."""
     truth = InfoRecorder(("p", "tracked", "visible", "cle_px", "zoom"), steps, env.num_envs)
@@ -75,9 +76,17 @@ def greedy_truth(policy_step: PolicyStep, hidden_shape: tuple[int, int], env: Wo
     return truth.arrays
 
 
-def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlConfig, srm: Any, correction: Any,
-             detection: Any = None, episodes: int = 200, seed: int = VALIDATION_SEED, layout: PolicyLayout = PAPER
-             ) -> EvalResult:
+def evaluate(
+    policy_step: PolicyStep,
+    hidden_shape: tuple[int, int],
+    cfg: KurlConfig,
+    srm: Any,
+    correction: Any,
+    detection: Any = None,
+    episodes: int = 200,
+    seed: int = VALIDATION_SEED,
+    layout: PolicyLayout = PAPER,
+) -> EvalResult:
     """The paper's experiments, in the world model: the signal-loss protocol (random motion, PAPER_SIGNAL_LOSS) for
     Ro, inFoV/outFoV and the zoom at the loss (seed `seed`); the normal scenario (random motion) for p and CLE
     (`seed` + 1)."""
@@ -87,8 +96,17 @@ def evaluate(policy_step: PolicyStep, hidden_shape: tuple[int, int], cfg: KurlCo
                           correction=correction, detection=detection, early_termination=False, seed=seed,
                           layout=layout)  # fmt: skip
     loss = greedy_truth(policy_step, hidden_shape, loss_env, steps)
-    normal_env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                            detection=detection, early_termination=False, seed=seed + 1, layout=layout)
+    normal_env = WorldModel(
+        episodes,
+        cfg,
+        evaluation_scenario("random", "none"),
+        srm=srm,
+        correction=correction,
+        detection=detection,
+        early_termination=False,
+        seed=seed + 1,
+        layout=layout,
+    )
     normal = greedy_truth(policy_step, hidden_shape, normal_env, steps)
     p_by_step = normal["p"].mean(axis=1)
     end = metrics.recovery_step(loss_start, loss_steps, steps)
@@ -140,8 +158,19 @@ class BestPolicy:
     episodes of the validation seeds (VALIDATION_SEED), and the best one is saved to `path`.
     """
 
-    def __init__(self, ppo: PPO, cfg: KurlConfig, srm: Any, correction: Any, detection: Any, path: Path, every: int,
-                 start_iteration: int, episodes: int, seed: int = VALIDATION_SEED) -> None:
+    def __init__(
+        self,
+        ppo: PPO,
+        cfg: KurlConfig,
+        srm: Any,
+        correction: Any,
+        detection: Any,
+        path: Path,
+        every: int,
+        start_iteration: int,
+        episodes: int,
+        seed: int = VALIDATION_SEED,
+    ) -> None:
         self.ppo, self.cfg, self.srm, self.correction, self.path = ppo, cfg, srm, correction, path
         self.detection = detection
         self.every, self.start_iteration, self.episodes, self.seed = every, start_iteration, episodes, seed
@@ -158,17 +187,35 @@ class BestPolicy:
 
         model = self.ppo.model
         with single_torch_thread():
-            result = evaluate(torch_step(model), (model.layers, model.hidden), self.cfg, self.srm, self.correction,
-                              self.detection, self.episodes, self.seed, model.layout)
+            result = evaluate(
+                torch_step(model),
+                (model.layers, model.hidden),
+                self.cfg,
+                self.srm,
+                self.correction,
+                self.detection,
+                self.episodes,
+                self.seed,
+                model.layout,
+            )
         score = selection_score(result)
         if score < self.score:
             self.score, self.iteration = score, stats.iteration
             # loadable by policy_export.ppo.load_model, so `just export` can export the selected actor
             train_config = {**self.ppo.train_config, "selected_iteration": stats.iteration, "selection_score": score}
-            torch.save({"model": model.state_dict(), "ppo_config": dataclasses.asdict(self.ppo.cfg),
-                        "train_config": train_config, "score": score, "iteration": stats.iteration,
-                        "ro_percent": result.ro_percent, "lost_frames_percent": result.lost_frames_percent,
-                        "p_step_reaching_0_9": result.p_step_reaching_0_9}, self.path)
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "ppo_config": dataclasses.asdict(self.ppo.cfg),
+                    "train_config": train_config,
+                    "score": score,
+                    "iteration": stats.iteration,
+                    "ro_percent": result.ro_percent,
+                    "lost_frames_percent": result.lost_frames_percent,
+                    "p_step_reaching_0_9": result.p_step_reaching_0_9,
+                },
+                self.path,
+            )
 
     def load_best(self) -> None:
         """Put the best actor (and its critic) into the PPO's model."""

@@ -121,7 +121,9 @@ class Scenario:
     random_loss_steps: tuple[int, int] = (5, 30)
     uav_speed_mps: tuple[float, float] | None = None  # uniform per episode; None: the configured airspeed
     radius_scale: tuple[float, float] = (1.0, 1.0)  # orbit radius × uniform per episode
-    clockwise_fraction: float = 0.0  # share of environments orbiting clockwise (KinematicUav's default is anticlockwise)
+    clockwise_fraction: float = (
+        0.0  # share of environments orbiting clockwise (KinematicUav's default is anticlockwise)
+    )
     aim_error_deg: float = 0.0  # 1-sigma pointing error of the start state (pitch and yaw)
     start_zoom_prob: float = 0.0  # share of episodes that start at a log-uniform zoom in start_zoom_range (training)
     start_zoom_range: tuple[float, float] = (50.0, 400.0)
@@ -151,14 +153,21 @@ def _runs(keys: list[Any], bounds: np.ndarray) -> list[tuple[slice, Any]]:
 def training_scenario() -> Scenario:
     """Every motion × disturbance, random loss windows and what the full simulator will differ in."""
     return Scenario(
-        motions=MOTIONS, disturbances=DISTURBANCES, loss_start=-1, random_loss_windows=2, random_loss_prob=0.6,
-        uav_speed_mps=(40.0, 55.0), radius_scale=(0.9, 1.1), clockwise_fraction=0.5,
+        motions=MOTIONS,
+        disturbances=DISTURBANCES,
+        loss_start=-1,
+        random_loss_windows=2,
+        random_loss_prob=0.6,
+        uav_speed_mps=(40.0, 55.0),
+        radius_scale=(0.9, 1.1),
+        clockwise_fraction=0.5,
         aim_error_deg=0.3,
     )
 
 
-def evaluation_scenario(motion: str = "random", disturbance: str = "none", loss_start: int = -1,
-                        loss_steps: int = PAPER_SIGNAL_LOSS.steps) -> Scenario:
+def evaluation_scenario(
+    motion: str = "random", disturbance: str = "none", loss_start: int = -1, loss_steps: int = PAPER_SIGNAL_LOSS.steps
+) -> Scenario:
     """One scenario of the paper's experiments, as the simulator flies it (no randomisation)."""
     return Scenario(motions=(motion,), disturbances=(disturbance,), loss_start=loss_start, loss_steps=loss_steps)
 
@@ -236,11 +245,14 @@ class WorldModel(VectorEnv):
             self.motion[lo:hi], self.disturbance[lo:hi] = motion, disturbance
         self._groups: list[tuple[slice, GroundVehicles]] = []
         for sl, (motion, disturbed) in _runs([(m, d in ("vehicle", "both")) for m, d in combos], bounds):
-            target_cfg = cfg.with_overrides(target={"motion": motion, "disturbance": "vehicle" if disturbed else "none"})
+            target_cfg = cfg.with_overrides(
+                target={"motion": motion, "disturbance": "vehicle" if disturbed else "none"}
+            )
             self._groups.append((sl, GroundVehicles(sl.stop - sl.start, target_cfg.target, self.rng)))
         self._vibrations: list[tuple[slice, CameraVibration]] = [
             (sl, CameraVibration(sl.stop - sl.start, cfg.gimbal, self.rng, True))
-            for sl, shaking in _runs([d in ("uav", "both") for _, d in combos], bounds) if shaking
+            for sl, shaking in _runs([d in ("uav", "both") for _, d in combos], bounds)
+            if shaking
         ]
         # One anticlockwise fleet flies every UAV. A clockwise orbit is the mirror image (east → -east) of an
         # anticlockwise one, and the guidance and the turn dynamics are mirror-symmetric, so clockwise UAVs fly
@@ -277,8 +289,9 @@ class WorldModel(VectorEnv):
         self._r_sum = np.zeros(n)
         self._slot = 0
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start every environment (re-seeded when `seed` is given); returns (obs [N, 5], info)."""
         if seed is not None:
             self._build(seed)
@@ -344,7 +357,9 @@ class WorldModel(VectorEnv):
             vibration.reset(mask[sl])
         self.vib[idx] = 0.0
         self.t[idx] = 0
-        self._r_sum[idx] = 0.0  # (the reward buffer keeps the last episode's: step() reads it only once it is this one's)
+        self._r_sum[idx] = (
+            0.0  # (the reward buffer keeps the last episode's: step() reads it only once it is this one's)
+        )
         return cam_pos
 
     def _gather_targets(self) -> None:
@@ -392,20 +407,28 @@ class WorldModel(VectorEnv):
         rel = target_pos - cam_pos
         rel32 = rel.T.astype(np.float32).T  # [k, 3] with contiguous columns
         if self.geometry == "fast":
-            offset, area, visible = geo.target_in_image_rel_f32(rel32, self.target_heading[idx], pointing,
-                                                                gimbal[:, 3], self._focal_per_zoom, self._half_w,
-                                                                self._half_h)
+            offset, area, visible = geo.target_in_image_rel_f32(
+                rel32,
+                self.target_heading[idx],
+                pointing,
+                gimbal[:, 3],
+                self._focal_per_zoom,
+                self._half_w,
+                self._half_h,
+            )
         else:
             cam_to_world = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
-            offset, area, visible = geo.target_in_image(target_pos, self.target_heading[idx], cam_pos, cam_to_world,
-                                                        gimbal[:, 3], cam)
+            offset, area, visible = geo.target_in_image(
+                target_pos, self.target_heading[idx], cam_pos, cam_to_world, gimbal[:, 3], cam
+            )
         lost = self._lost(idx)
         if self.detection is None:  # a tracker that sees the target whenever it is in the image
             seen = visible & ~lost
             report = Report(seen, offset, area, seen)
         else:
-            report = self.reports.frame(idx, gimbal, offset, area, lost, cam_pos, pointing, rel32,
-                                        self.target_heading[idx])
+            report = self.reports.frame(
+                idx, gimbal, offset, area, lost, cam_pos, pointing, rel32, self.target_heading[idx]
+            )
         frame = _Frame(None if isinstance(idx, slice) else idx, offset, area, visible, lost, report)
         frame.p = self._recognition(target_pos, gimbal, visible, report.tracked, idx)
         if self.detection is not None:  # the centre of the target's image: the blob's mean offset from the centroid
@@ -418,8 +441,14 @@ class WorldModel(VectorEnv):
             frame.cle = np.hypot(offset[:, 0], offset[:, 1])
         return frame
 
-    def _recognition(self, target_pos: np.ndarray, gimbal: np.ndarray, visible: np.ndarray, tracked: np.ndarray,
-                     idx: np.ndarray | slice) -> np.ndarray:
+    def _recognition(
+        self,
+        target_pos: np.ndarray,
+        gimbal: np.ndarray,
+        visible: np.ndarray,
+        tracked: np.ndarray,
+        idx: np.ndarray | slice,
+    ) -> np.ndarray:
         """The SRM's p where the tracker has the target (p̄ is computed on its blob), else 0."""
         k = visible.shape[0]
         if self.srm is None:
@@ -429,8 +458,9 @@ class WorldModel(VectorEnv):
             features = srm_features(self.uav_pos[idx], target_pos, gimbal[:, 0], gimbal[:, 3], visible)
             return np.where(tracked, self.srm(features), 0.0)
         env_rows = self._env_rows[idx][rows]
-        features = srm_features(self.uav_pos[env_rows], target_pos[rows], gimbal[rows, 0], gimbal[rows, 3],
-                                visible[rows])
+        features = srm_features(
+            self.uav_pos[env_rows], target_pos[rows], gimbal[rows, 0], gimbal[rows, 3], visible[rows]
+        )
         p = self.srm(features)
         out = np.zeros(k, dtype=np.result_type(p, 0.0))
         out[rows] = np.where(tracked[rows], p, 0.0)
@@ -454,8 +484,7 @@ class WorldModel(VectorEnv):
         r = frame.report
         return self._make_observation(r.centroid, r.area, r.reported, zoom)
 
-    def _make_observation(self, offset: np.ndarray, area: np.ndarray, seen: np.ndarray, zoom: np.ndarray
-                          ) -> np.ndarray:
+    def _make_observation(self, offset: np.ndarray, area: np.ndarray, seen: np.ndarray, zoom: np.ndarray) -> np.ndarray:
         """kurl_msgs.layout.make_observation [k, 5] float32 (without its per-call conversions)."""
         cam = self.cfg.camera
         obs = np.empty((seen.shape[0], OBS_DIM), dtype=np.float32)
@@ -515,8 +544,12 @@ class WorldModel(VectorEnv):
         obs = self._observation(frame, self.gimbal[:, 3])
         info["true_obs"] = true_obs
         if done.any():
-            info.update(final_obs=obs.copy(), _final_obs=done, final_true_obs=true_obs.copy(),
-                        **{f"final_{key}": info[key].copy() for key in _FRAME_INFO})
+            info.update(
+                final_obs=obs.copy(),
+                _final_obs=done,
+                final_true_obs=true_obs.copy(),
+                **{f"final_{key}": info[key].copy() for key in _FRAME_INFO},
+            )
             cam_pos = self._reset_envs(done)
             idx = np.flatnonzero(done)
             first = self._look(idx, cam_pos)
@@ -527,9 +560,15 @@ class WorldModel(VectorEnv):
                 info[key][idx] = values
         return obs, reward, terminated, truncated, info
 
-    def _step_with_setpoints(self, frame: _Frame, info: dict[str, Any], reward: np.ndarray, terminated: np.ndarray,
-                         truncated: np.ndarray, done: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    def _step_with_setpoints(
+        self,
+        frame: _Frame,
+        info: dict[str, Any],
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        done: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """The end of a step for a layout of setpoints: the finished episodes reset first, then every environment's
         frame is observed once (a new episode's first where one ended; the Kalman-PID, where it is the prior, keeps its
         filters and its command is the returned observation's prior). A finished episode's last observation

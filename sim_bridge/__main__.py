@@ -49,8 +49,9 @@ def settings_from_args(args: argparse.Namespace) -> tuple[KurlConfig, dict[str, 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     cli.check_network(cfg)  # the id and endpoint in the file must be as valid as on the command line
-    extra = security_config(net.zenoh_endpoint, cli.tls_identity(args), args.acl_controller_cn or (), net.uav_id,
-                            net.zenoh_mode)
+    extra = security_config(
+        net.zenoh_endpoint, cli.tls_identity(args), args.acl_controller_cn or (), net.uav_id, net.zenoh_mode
+    )
     return cfg, extra
 
 
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         recorder.write_summary(_summary(args, cfg, runner, zenoh_extra, timing))
         recorder.close()
         if step_times is not None:
-            np.save(args.step_times, step_times[:runner.steps_done])
+            np.save(args.step_times, step_times[: runner.steps_done])
         if autopilot is not None:
             autopilot.close()
         uav.close()
@@ -193,30 +194,68 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_args(p)
     p.add_argument("--out", default=None, help="write episodes.csv and summary.json here")
     p.add_argument("--label", default="unknown", help="controller name recorded in summary.json")
-    p.add_argument("--bound", action="store_true",
-                   help="no controller: the simulator points at the true target and zooms in fully (the truth-fed "
-                        "limit of the tracking figures, for comparison; never a method)")
-    p.add_argument("--bound-without-vibration", action="store_true",
-                   help="with --bound: point at the true target as the gimbal's encoders see it, without the camera "
-                        "vibration they miss (what a controller that knew the target exactly could do)")
-    p.add_argument("--video", default=None, metavar="FILE.mp4",
-                   help="write the camera's video with the tracker's overlay (H.264; needs the video extra)")
-    p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=2,
-                   help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
-    p.add_argument("--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0")
-    p.add_argument("--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep")
-    p.add_argument("--flight-in-process", action="store_true",
-                   help="fly the aircraft in this process (one core) instead of a child process a period ahead")
-    p.add_argument("--jsbsim-output", default=None, metavar="DIR",
-                   help="write JSBSim's own output files (the aircraft model's CSV, one per episode) to DIR")
-    p.add_argument("--step-times", default=None, metavar="FILE.npy",
-                   help="save per-step wall times [steps, 2] (step, wait for the command; s) for soak analysis")
-    g = cli.add_tls_args(p, "Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control",
-                         ca_help="CA certificate (PEM) that signs every peer's certificate",
-                         cert_help="the simulator's certificate (PEM; its names must cover HOST)")
-    g.add_argument("--acl-controller-cn", action="append", default=[], metavar="CN",
-                   help="access control: only a peer whose certificate has this common name may publish gimbal "
-                        "commands or declare the controller's liveliness (repeatable)")
+    p.add_argument(
+        "--bound",
+        action="store_true",
+        help="no controller: the simulator points at the true target and zooms in fully (the truth-fed "
+        "limit of the tracking figures, for comparison; never a method)",
+    )
+    p.add_argument(
+        "--bound-without-vibration",
+        action="store_true",
+        help="with --bound: point at the true target as the gimbal's encoders see it, without the camera "
+        "vibration they miss (what a controller that knew the target exactly could do)",
+    )
+    p.add_argument(
+        "--video",
+        default=None,
+        metavar="FILE.mp4",
+        help="write the camera's video with the tracker's overlay (H.264; needs the video extra)",
+    )
+    p.add_argument(
+        "--video-binning",
+        type=int,
+        choices=(1, 2, 4),
+        default=2,
+        help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192",
+    )
+    p.add_argument(
+        "--peer-timeout", type=cli.seconds, default=None, help="seconds to wait for the controller before step 0"
+    )
+    p.add_argument(
+        "--lockstep-timeout", type=cli.seconds, default=None, help="seconds to wait for each command in lockstep"
+    )
+    p.add_argument(
+        "--flight-in-process",
+        action="store_true",
+        help="fly the aircraft in this process (one core) instead of a child process a period ahead",
+    )
+    p.add_argument(
+        "--jsbsim-output",
+        default=None,
+        metavar="DIR",
+        help="write JSBSim's own output files (the aircraft model's CSV, one per episode) to DIR",
+    )
+    p.add_argument(
+        "--step-times",
+        default=None,
+        metavar="FILE.npy",
+        help="save per-step wall times [steps, 2] (step, wait for the command; s) for soak analysis",
+    )
+    g = cli.add_tls_args(
+        p,
+        "Zenoh over mutual TLS (endpoint tls/HOST:PORT) and access control",
+        ca_help="CA certificate (PEM) that signs every peer's certificate",
+        cert_help="the simulator's certificate (PEM; its names must cover HOST)",
+    )
+    g.add_argument(
+        "--acl-controller-cn",
+        action="append",
+        default=[],
+        metavar="CN",
+        help="access control: only a peer whose certificate has this common name may publish gimbal "
+        "commands or declare the controller's liveliness (repeatable)",
+    )
     return p  # fmt: skip
 
 

@@ -35,8 +35,9 @@ def entry_key(inputs: str, builders: Sequence[Callable]) -> str:
     return digest.hexdigest()
 
 
-def cached_arrays(name: str, key: str, build: Callable[[], dict[str, np.ndarray]],
-                  folder: Path | None = None) -> dict[str, np.ndarray]:
+def cached_arrays(
+    name: str, key: str, build: Callable[[], dict[str, np.ndarray]], folder: Path | None = None
+) -> dict[str, np.ndarray]:
     """The arrays of entry `name`/`key`: read from the cache when it holds them intact, else built and stored."""
     path = (folder or CACHE_DIR) / f"{name}-{key[:24]}.npz"
     arrays = _read(path, key)
@@ -71,7 +72,9 @@ def _write(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
         return
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, _key=np.array(key), **arrays, **{f"_sha256_{k}": np.array(_digest(v)) for k, v in arrays.items()})
+            np.savez(
+                f, _key=np.array(key), **arrays, **{f"_sha256_{k}": np.array(_digest(v)) for k, v in arrays.items()}
+            )
         os.chmod(tmp, 0o644)  # mkstemp makes it private; an entry is for every process of this checkout
         os.replace(tmp, path)
     except OSError:  # a full disk: the next process builds them again

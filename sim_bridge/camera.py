@@ -28,8 +28,9 @@ from sim_bridge.render import (
 )
 
 
-def proposal_region(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER,
-                    cfg: RecognizerConfig = DEFAULT_RECOGNIZER) -> PixelRegion | None:
+def proposal_region(
+    view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER, cfg: RecognizerConfig = DEFAULT_RECOGNIZER
+) -> PixelRegion | None:
     """The recognizer's window: the vehicle's (and shadow's) box, grown by the blur and the background ring,
     clipped to the image; None when the target's centroid is not in the image."""
     vehicle = vehicle_image(view, cam, rc)
@@ -38,19 +39,26 @@ def proposal_region(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFA
     return _proposal(cam, cfg, vehicle, psf(view, cam, rc))
 
 
-def _proposal(cam: CameraConfig, cfg: RecognizerConfig, vehicle: VehicleImage,
-              spread: PointSpreadFunction) -> PixelRegion | None:
+def _proposal(
+    cam: CameraConfig, cfg: RecognizerConfig, vehicle: VehicleImage, spread: PointSpreadFunction
+) -> PixelRegion | None:
     if not vehicle.centre_in_image(cam):
         return None
     x0, y0, x1, y1 = vehicle.bbox
     margin = cfg.ring_px + spread.radius + 2
-    region = PixelRegion(math.floor(x0) - margin, math.floor(y0) - margin, math.ceil(x1) + margin,
-                         math.ceil(y1) + margin).clipped(cam)
+    region = PixelRegion(
+        math.floor(x0) - margin, math.floor(y0) - margin, math.ceil(x1) + margin, math.ceil(y1) + margin
+    ).clipped(cam)
     return region if region.width > 0 and region.height > 0 else None
 
 
-def recognition_prob(view: CameraView, cam: CameraConfig, rng: np.random.Generator,
-                     recognizer: Recognizer | None = None, rc: RenderConfig = DEFAULT_RENDER) -> float:
+def recognition_prob(
+    view: CameraView,
+    cam: CameraConfig,
+    rng: np.random.Generator,
+    recognizer: Recognizer | None = None,
+    rc: RenderConfig = DEFAULT_RENDER,
+) -> float:
     """p̄ for the simulator's state: render the proposal window, let the recognizer read it (0: not in the image)."""
     vehicle = vehicle_image(view, cam, rc)
     if vehicle is None:
@@ -105,7 +113,9 @@ class Camera:
         """The same pixels as `capture`, not counted as the tracker's reads (a recording of the exposure). The region
         must lie on the sensor (ValueError): the exposure's vehicles leave out those that cannot reach it."""
         view, cam, rc, vehicles, spread = self._binned(binning)
-        if not (0 <= region.x0 <= region.x1 <= cam.image_width_px and 0 <= region.y0 <= region.y1 <= cam.image_height_px):
+        if not (
+            0 <= region.x0 <= region.x1 <= cam.image_width_px and 0 <= region.y0 <= region.y1 <= cam.image_height_px
+        ):
             raise ValueError(f"{region} is not a region of the {cam.image_width_px} x {cam.image_height_px} sensor")
         return render_region(view, cam, None, region, rc, vehicles, spread, self._noise_offset)
 

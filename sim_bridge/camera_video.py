@@ -156,11 +156,19 @@ def draw_overlay(image: np.ndarray, camera: Camera, truth: Truth, episode: int, 
             and target.bbox[1] < full_h:  # fmt: skip
         x0, y0, x1, y1 = target.bbox
         pad = 3 * binning
-        box(PixelRegion(math.floor(x0) - pad, math.floor(y0) - pad, math.ceil(x1) + pad, math.ceil(y1) + pad),
-            TRUTH_COLOUR, thin)
+        box(
+            PixelRegion(math.floor(x0) - pad, math.floor(y0) - pad, math.ceil(x1) + pad, math.ceil(y1) + pad),
+            TRUTH_COLOUR,
+            thin,
+        )
         # the label beside the box, where it hides none of the vehicle
-        _text(image, "truth", ((math.ceil(x1) + pad) // binning + 3, (math.floor(y0) - pad) // binning + round(8 * s)),
-              0.35 * s, TRUTH_COLOUR)
+        _text(
+            image,
+            "truth",
+            ((math.ceil(x1) + pad) // binning + 3, (math.floor(y0) - pad) // binning + round(8 * s)),
+            0.35 * s,
+            TRUTH_COLOUR,
+        )
     if report.gate is not None and not truth.signal_lost:
         box(report.gate, colour, thin)
     if report.detection is not None:
@@ -184,7 +192,7 @@ def _text(image: np.ndarray, text: str, origin: tuple[int, int], size: float, bg
     x, y = max(origin[0], 2), origin[1]
     y0, y1, x1 = max(y - th - 3, 0), min(y + base + 1, image.shape[0]), min(x + tw + 3, image.shape[1])
     if y1 > y0 and x1 > x:
-        image[y0:y1, max(x - 2, 0):x1] //= 3
+        image[y0:y1, max(x - 2, 0) : x1] //= 3
     cv2.putText(image, text, (x, y), FONT, size, bgr, 1, cv2.LINE_AA)
 
 
@@ -223,10 +231,13 @@ def _inset(image: np.ndarray, pixels: np.ndarray | None, report: Any, colour: tu
         k = side / max(ph, pw)
         shown = cv2.resize(pixels, (max(1, round(pw * k)), max(1, round(ph * k))), interpolation=cv2.INTER_NEAREST)
         image[y0:y1, x0:x1] = 0
-        image[y0:y0 + shown.shape[0], x0:x0 + shown.shape[1]] = shown[:, :, None]
+        image[y0 : y0 + shown.shape[0], x0 : x0 + shown.shape[1]] = shown[:, :, None]
     cv2.rectangle(image, (x0 - 1, y0 - 1), (x1, y1), colour, max(1, round(s)))
-    caption = "tracker reads" if pixels is None or report.gate is None else (
-        f"tracker reads {report.gate.width}x{report.gate.height} @{report.binning}x{report.binning}")
+    caption = (
+        "tracker reads"
+        if pixels is None or report.gate is None
+        else (f"tracker reads {report.gate.width}x{report.gate.height} @{report.binning}x{report.binning}")
+    )
     _text(image, caption, (x0 + 2, y1 + round(14 * s)), 0.35 * s, TEXT_COLOUR)
 
 

@@ -22,18 +22,31 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vehicle-speed", type=cli.finite(), default=None, help="m/s")
     g.add_argument("--wind", type=cli.finite(), default=0.0, help="wind speed, kt")
     g.add_argument("--wind-from", type=cli.real, default=270.0, help="wind direction it blows from, deg")
-    g.add_argument("--distractors", type=int, default=None,
-                   help="other vehicles like the target on the ground (default 0, the paper's scene)")
+    g.add_argument(
+        "--distractors",
+        type=int,
+        default=None,
+        help="other vehicles like the target on the ground (default 0, the paper's scene)",
+    )
     g.add_argument("--loss-start", type=int, default=None, help="signal-loss start step (the paper: 100)")
     g.add_argument("--loss-steps", type=int, default=None, help="signal-loss length (the paper: 20)")
     g.add_argument("--uav-id", type=cli.uav_id, default=None)
     g.add_argument("--endpoint", type=cli.endpoint, default=None, help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     cli.add_vehicle_args(g)
-    g.add_argument("--rtf", type=cli.finite(positive=True), default=None,
-                   help="pace to the wall clock at this real-time factor (default: as fast as possible)")
-    g.add_argument("--realtime", action="store_true",
-                   help="real-time mode: never wait for a command, count late/missing ones (implies --rtf 1 if not given)")
-    g.add_argument("--mavlink-out", default=None, help="MAVLink telemetry URL (default udpout:127.0.0.1:14550; 'none' disables)")
+    g.add_argument(
+        "--rtf",
+        type=cli.finite(positive=True),
+        default=None,
+        help="pace to the wall clock at this real-time factor (default: as fast as possible)",
+    )
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real-time mode: never wait for a command, count late/missing ones (implies --rtf 1 if not given)",
+    )
+    g.add_argument(
+        "--mavlink-out", default=None, help="MAVLink telemetry URL (default udpout:127.0.0.1:14550; 'none' disables)"
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> KurlConfig:
@@ -57,5 +70,6 @@ def config_from_args(args: argparse.Namespace) -> KurlConfig:
         scene["distractors"] = args.distractors
     if args.steps is not None:
         time["episode_steps"] = args.steps
-    return cfg.with_overrides(target=target, uav=uav, loss=loss, time=time, scene=scene,
-                              network=cli.network_overrides(args))
+    return cfg.with_overrides(
+        target=target, uav=uav, loss=loss, time=time, scene=scene, network=cli.network_overrides(args)
+    )

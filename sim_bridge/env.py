@@ -21,8 +21,9 @@ def observation(sim: Simulator) -> np.ndarray:
     """The policy's observation [5] from what the camera reports (zeros for the target during a loss)."""
     state = sim.camera_state()
     offset = np.array([[state.target_x_px, state.target_y_px]])
-    return make_observation(offset, np.array([state.target_area_px]), np.array([state.target_valid]),
-                            np.array([state.zoom]), sim.cfg.camera)[0]
+    return make_observation(
+        offset, np.array([state.target_area_px]), np.array([state.target_valid]), np.array([state.zoom]), sim.cfg.camera
+    )[0]
 
 
 class TrackingEnv(gym.Env):
@@ -30,8 +31,13 @@ class TrackingEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, cfg: KurlConfig | None = None, use_srm_reward: bool = True, output_dir: str | Path | None = None,
-                 wind_kt: float = 0.0) -> None:
+    def __init__(
+        self,
+        cfg: KurlConfig | None = None,
+        use_srm_reward: bool = True,
+        output_dir: str | Path | None = None,
+        wind_kt: float = 0.0,
+    ) -> None:
         self.cfg = cfg or load_config()
         self.sim = Simulator(self.cfg, output_dir=output_dir, wind_kt=wind_kt)
         self.m = self.cfg.reward.m if use_srm_reward else 0.0
@@ -43,7 +49,9 @@ class TrackingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self._episode += 1
-        truth = self.sim.reset(seed=int(self.np_random.integers(2**31)) if seed is None else seed, episode=self._episode)
+        truth = self.sim.reset(
+            seed=int(self.np_random.integers(2**31)) if seed is None else seed, episode=self._episode
+        )
         self._rewards = []
         return observation(self.sim), self._info(truth)
 
@@ -64,5 +72,11 @@ class TrackingEnv(gym.Env):
 
     @staticmethod
     def _info(truth: Truth) -> dict:
-        return {"p": truth.recognition_prob, "visible": truth.in_image, "tracked": truth.tracked, "cle_px": truth.cle_px,
-                "zoom": float(truth.gimbal_state[3]), "step": truth.step}
+        return {
+            "p": truth.recognition_prob,
+            "visible": truth.in_image,
+            "tracked": truth.tracked,
+            "cle_px": truth.cle_px,
+            "zoom": float(truth.gimbal_state[3]),
+            "step": truth.step,
+        }

@@ -127,7 +127,9 @@ def episode_line(m: EpisodeMetrics, missed: int | None) -> str:
         f"zoom {m.zoom_mean:5.0f}x",
     ]
     if m.ro_percent is not None:
-        parts.append(f"Ro {m.ro_percent:5.1f} % ({'inFoV' if m.infov else 'outFoV'}, zoom {m.zoom_at_loss:.0f}x at loss)")
+        parts.append(
+            f"Ro {m.ro_percent:5.1f} % ({'inFoV' if m.infov else 'outFoV'}, zoom {m.zoom_at_loss:.0f}x at loss)"
+        )
     if missed is not None:
         parts.append(f"missed {missed}")
     return "  ".join(parts)

@@ -17,8 +17,14 @@ from sim_bridge.recognizer import Recognizer
 from sim_bridge.render import DEFAULT_RENDER, CameraView, RenderConfig, render_frame, standoff_view
 
 
-def save_frames(views: Iterable[CameraView], out_dir: str | Path, cam: CameraConfig, rng: np.random.Generator,
-                box: bool = True, rc: RenderConfig = DEFAULT_RENDER) -> list[Path]:
+def save_frames(
+    views: Iterable[CameraView],
+    out_dir: str | Path,
+    cam: CameraConfig,
+    rng: np.random.Generator,
+    box: bool = True,
+    rc: RenderConfig = DEFAULT_RENDER,
+) -> list[Path]:
     """Full frames as PNGs, with the target's box and the recognizer's p̄ drawn on a BGR copy."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -29,7 +35,7 @@ def save_frames(views: Iterable[CameraView], out_dir: str | Path, cam: CameraCon
         bgr = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
         region = proposal_region(view, cam, rc)
         if box and region is not None:
-            crop = frame[region.y0:region.y1, region.x0:region.x1]
+            crop = frame[region.y0 : region.y1, region.x0 : region.x1]
             p = recognizer.probability(crop)
             cv2.rectangle(bgr, (region.x0, region.y0), (region.x1 - 1, region.y1 - 1), (0, 200, 255), 1)
             label = f"{view.zoom:.0f}x  p={p:.3f}  vis {view.visibility_m / 1000:.0f} km  rate {view.angular_rate_deg_s:.1f} deg/s"

@@ -74,32 +74,66 @@ def default_controller() -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="just hil", description=__doc__.split("\n\n")[0])
     add_scenario_args(p)
-    p.add_argument("--controller", default=None, choices=CONTROLLER_NAMES,
-                   help=f"onboard controller (default: {DEFAULT_CONTROLLER}, the committed learned policy, when its file "
-                        "exists, else kalman)")
+    p.add_argument(
+        "--controller",
+        default=None,
+        choices=CONTROLLER_NAMES,
+        help=f"onboard controller (default: {DEFAULT_CONTROLLER}, the committed learned policy, when its file "
+        "exists, else kalman)",
+    )
     p.add_argument("--model", default=None, help="ONNX policy for --controller onnx")
     p.add_argument("--out", default=None, help="run folder (default runs/hil-<time>)")
     p.add_argument("--no-tlog", action="store_true", help="do not record a MAVLink tlog")
-    p.add_argument("--gcs", default="udpout:127.0.0.1:14550",
-                   help="where the recorder forwards MAVLink for a live ground station ('none' to disable)")
+    p.add_argument(
+        "--gcs",
+        default="udpout:127.0.0.1:14550",
+        help="where the recorder forwards MAVLink for a live ground station ('none' to disable)",
+    )
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
-    p.add_argument("--vehicles", type=cli.positive(int), default=None, metavar="N",
-                   help="a fleet: N simulator and controller pairs through one Zenoh router, vehicle k as uav<k>, "
-                        "MAVLink system --system-id + k - 1, seeds --seed + (k - 1) * 1000, in <out>/uav<k>/")
-    p.add_argument("--flight-in-process", action="store_true",
-                   help="each simulator flies its aircraft in its own process instead of a child a period ahead (as a "
-                        "fleet does: its simulators already keep every core busy)")
+    p.add_argument(
+        "--vehicles",
+        type=cli.positive(int),
+        default=None,
+        metavar="N",
+        help="a fleet: N simulator and controller pairs through one Zenoh router, vehicle k as uav<k>, "
+        "MAVLink system --system-id + k - 1, seeds --seed + (k - 1) * 1000, in <out>/uav<k>/",
+    )
+    p.add_argument(
+        "--flight-in-process",
+        action="store_true",
+        help="each simulator flies its aircraft in its own process instead of a child a period ahead (as a "
+        "fleet does: its simulators already keep every core busy)",
+    )
     p.add_argument("--video", action="store_true", help="write the camera's video, camera.mp4, in the run folder")
-    p.add_argument("--video-binning", type=int, choices=(1, 2, 4), default=None,
-                   help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192")
+    p.add_argument(
+        "--video-binning",
+        type=int,
+        choices=(1, 2, 4),
+        default=None,
+        help="the video's readout: 1 = 1024 x 768, 2 = 512 x 384 (default), 4 = 256 x 192",
+    )
     return p  # fmt: skip
 
 
 def _passthrough(args: argparse.Namespace) -> list[str]:
     """The scenario flags, as given, for every simulator (those that tell vehicles apart are added per vehicle)."""
     flags = []
-    for name in ("config", "episodes", "steps", "motion", "disturbance", "aircraft", "altitude",
-                 "vehicle_speed", "wind", "wind_from", "distractors", "loss_start", "loss_steps", "rtf"):
+    for name in (
+        "config",
+        "episodes",
+        "steps",
+        "motion",
+        "disturbance",
+        "aircraft",
+        "altitude",
+        "vehicle_speed",
+        "wind",
+        "wind_from",
+        "distractors",
+        "loss_start",
+        "loss_steps",
+        "rtf",
+    ):
         value = getattr(args, name)
         if value is not None:
             flags += [f"--{name.replace('_', '-')}", str(value)]
@@ -211,8 +245,10 @@ def main(argv: list[str] | None = None) -> int:
         print_summary(s)
     facts = fleet_summary(vehicles, summaries, endpoint)
     (out / "fleet.json").write_text(json.dumps(facts, indent=2) + "\n")
-    print(f"fleet: {facts['vehicles']} vehicles, {facts['steps']} steps in {facts['wall_seconds']:.1f} s: "
-          f"{facts['aggregate_steps_per_s']} steps/s together; {out / 'fleet.json'}")
+    print(
+        f"fleet: {facts['vehicles']} vehicles, {facts['steps']} steps in {facts['wall_seconds']:.1f} s: "
+        f"{facts['aggregate_steps_per_s']} steps/s together; {out / 'fleet.json'}"
+    )
     return 0
 
 
@@ -267,12 +303,18 @@ def print_summary(s: dict) -> None:
         ("never re-acquired (%)", f("never_reacquired_percent", ".1f")),
         ("mean p", f("recognition_p_mean", ".3f")),
         ("mean zoom", f("zoom_mean", ".0f")),
-        ("fallback steps / watchdog trips / faults",
-         f"{f('fallback_steps', 'd')} / {f('watchdog_trips', 'd')} / {f('controller_faults', 'd')}"),
-        ("sim / episodes' wall / whole run (s)",
-         f"{f('sim_seconds', '.1f')} / {f('loop_wall_seconds', '.2f')} / {f('wall_seconds', '.2f')}"),
-        ("real-time factor, episodes / whole run", f"{ratio('sim_seconds', 'loop_wall_seconds', '.1f')}x / "
-                                                   f"{ratio('sim_seconds', 'wall_seconds', '.0f')}x"),
+        (
+            "fallback steps / watchdog trips / faults",
+            f"{f('fallback_steps', 'd')} / {f('watchdog_trips', 'd')} / {f('controller_faults', 'd')}",
+        ),
+        (
+            "sim / episodes' wall / whole run (s)",
+            f"{f('sim_seconds', '.1f')} / {f('loop_wall_seconds', '.2f')} / {f('wall_seconds', '.2f')}",
+        ),
+        (
+            "real-time factor, episodes / whole run",
+            f"{ratio('sim_seconds', 'loop_wall_seconds', '.1f')}x / {ratio('sim_seconds', 'wall_seconds', '.0f')}x",
+        ),
         ("waiting for commands (% of episodes)", ratio("command_wait_seconds", "loop_wall_seconds", ".1%")),
     ]
     width = max(len(k) for k, _ in rows)

@@ -210,9 +210,7 @@ class AutopilotLink(VehicleComponent):
 
     def _send_autopilot_version(self) -> None:
         # no hardware, so no board version, vendor, product or unique id (0: not provided)
-        self._mav.autopilot_version_send(
-            CAPABILITIES, software_version(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0
-        )
+        self._mav.autopilot_version_send(CAPABILITIES, software_version(), 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
 
     def _send_protocol_version(self) -> None:
         # the hashes of the definitions and library in use are not known to this build: zero, "not provided"

@@ -134,7 +134,9 @@ def summarise(episodes: list[EpisodeMetrics], all_cle_px: np.ndarray) -> dict:
         "ro_outfov_percent": _mean([e.ro_percent for e in loss_runs if not e.infov]),
         "infov": sum(1 for e in loss_runs if e.infov) if loss_runs else None,
         "outfov": sum(1 for e in loss_runs if not e.infov) if loss_runs else None,
-        "never_reacquired_percent": 100.0 * float(np.mean([not e.reacquired for e in loss_runs])) if loss_runs else None,
+        "never_reacquired_percent": 100.0 * float(np.mean([not e.reacquired for e in loss_runs]))
+        if loss_runs
+        else None,
         "zoom_at_loss_mean": _mean([e.zoom_at_loss for e in loss_runs]),
         "recognition_p_mean": _mean([e.recognition_p_mean for e in episodes]),
         "zoom_mean": _mean([e.zoom_mean for e in episodes]),

@@ -30,8 +30,9 @@ class SimNode:
         uav = cfg.network.uav_id
         net = cfg.network
         # a direct link: the simulator listens for its controller; through a router, both are its clients
-        self.session = zenoh.open(zenoh_config(net.zenoh_endpoint, listen=net.zenoh_mode == "peer", mode=net.zenoh_mode,
-                                               extra=zenoh_extra))
+        self.session = zenoh.open(
+            zenoh_config(net.zenoh_endpoint, listen=net.zenoh_mode == "peer", mode=net.zenoh_mode, extra=zenoh_extra)
+        )
         self.camera_pub = self.session.declare_publisher(keys.camera_state(uav))
         self.uav_pub = self.session.declare_publisher(keys.uav_state(uav))
         self.inbox = Inbox()

@@ -57,5 +57,5 @@ class PayloadBattery:
 
     @property
     def charge_state(self) -> str:
-        """"ok", "low" or "critical", as MAV_BATTERY_CHARGE_STATE names them."""
+        """ "ok", "low" or "critical", as MAV_BATTERY_CHARGE_STATE names them."""
         return "critical" if self.remaining <= CRITICAL_FRACTION else "low" if self.remaining <= LOW_FRACTION else "ok"

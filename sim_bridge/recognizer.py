@@ -131,8 +131,9 @@ def _gradient_noise_gain(prefilter_sigma_px: float) -> float:
     r = math.ceil(4 * prefilter_sigma_px) + 2
     delta = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
     delta[r, r] = 1.0
-    smooth = cv2.GaussianBlur(delta, _prefilter_size(prefilter_sigma_px), prefilter_sigma_px,
-                              borderType=cv2.BORDER_CONSTANT)
+    smooth = cv2.GaussianBlur(
+        delta, _prefilter_size(prefilter_sigma_px), prefilter_sigma_px, borderType=cv2.BORDER_CONSTANT
+    )
     kernel = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_CONSTANT)
     return float(np.sqrt((kernel.astype(np.float64) ** 2).sum()))
 
@@ -179,8 +180,9 @@ class Recognizer:
         r = cfg.ring_px
         if min(gray.shape) < 2 * r + 3:
             return NOT_DETECTED
-        smooth = cv2.GaussianBlur(gray, _prefilter_size(cfg.prefilter_sigma_px), cfg.prefilter_sigma_px,
-                                  borderType=cv2.BORDER_REPLICATE)
+        smooth = cv2.GaussianBlur(
+            gray, _prefilter_size(cfg.prefilter_sigma_px), cfg.prefilter_sigma_px, borderType=cv2.BORDER_REPLICATE
+        )
         # 1. background level and clutter (variation at the target's scale) from the ring
         background, clutter = _robust_stats(_ring(smooth, r))
         clutter = max(clutter, cfg.noise_floor_dn)
@@ -201,32 +203,41 @@ class Recognizer:
         h, w = inner.shape
         mask = np.zeros((h + 2, w + 2), np.uint8)
         lo_diff, up_diff = (peak_contrast - threshold, 1e9) if polarity > 0 else (1e9, peak_contrast - threshold)
-        n, _, _, (bx, by, bw, bh) = cv2.floodFill(inner, mask, (px, py), 0, lo_diff, up_diff,
-                                                  8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | 255 << 8)
+        n, _, _, (bx, by, bw, bh) = cv2.floodFill(
+            inner,
+            mask,
+            (px, py),
+            0,
+            lo_diff,
+            up_diff,
+            8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | 255 << 8,
+        )
         # work on the blob's box, one pixel more each side (the edges lie on the blob's boundary)
         x0, y0, x1, y1 = max(bx - 1, 0), max(by - 1, 0), min(bx + bw + 1, w), min(by + bh + 1, h)
-        blob = mask[y0 + 1:y1 + 1, x0 + 1:x1 + 1]
+        blob = mask[y0 + 1 : y1 + 1, x0 + 1 : x1 + 1]
         signal = polarity * cv2.mean(inner[y0:y1, x0:x1], blob)[0] * n
         snr = signal / (clutter * math.sqrt(n))  # matched filter over the blob
         p_detect = 0.5 * math.erfc((cfg.detect_snr - snr) / math.sqrt(2.0))
         # 3. edge sharpness along the two orthogonal directions best aligned with the target's edges
-        patch = smooth[r + y0 - 1:r + y1 + 1, r + x0 - 1:r + x1 + 1]  # the ring guarantees the extra pixel
+        patch = smooth[r + y0 - 1 : r + y1 + 1, r + x0 - 1 : r + x1 + 1]  # the ring guarantees the extra pixel
         gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[1:-1, 1:-1]
         gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[1:-1, 1:-1]
         edge = cv2.dilate(blob, self._dilate)
         # the steepest of k noisy gradients overshoots by about σ_g·√(2·ln k): take that off, or noise looks sharp.
         # k ≈ √n of the n edge pixels: the steepest stretch of edge (one side, not the whole perimeter) competes
         overshoot = self._gradient_noise_gain * noise * math.sqrt(math.log(max(cv2.countNonZero(edge), 2)))
-        m0, m90, m45, m135 = (max(_abs_max(g, edge) - overshoot, 0.0)
-                              for g in (gx, gy, (gx + gy) * _SQRT_HALF, (gx - gy) * _SQRT_HALF))
+        m0, m90, m45, m135 = (
+            max(_abs_max(g, edge) - overshoot, 0.0) for g in (gx, gy, (gx + gy) * _SQRT_HALF, (gx - gy) * _SQRT_HALF)
+        )
         pair = (m0, m90) if m0 * m90 >= m45 * m135 else (m45, m135)
         blur = tuple(_edge_sigma(m / peak_contrast, cfg.prefilter_sigma_px) for m in pair)
         modulation = peak_contrast / (cfg.resolve_ratio * noise)
         if modulation <= 1.0:
             cutoff = 0.0
         else:
-            cutoffs = [min(NYQUIST_CYCLES_PER_PX, math.sqrt(2.0 * math.log(modulation)) / (2.0 * math.pi * s))
-                       for s in blur]
+            cutoffs = [
+                min(NYQUIST_CYCLES_PER_PX, math.sqrt(2.0 * math.log(modulation)) / (2.0 * math.pi * s)) for s in blur
+            ]
             cutoff = math.sqrt(cutoffs[0] * cutoffs[1])
         # 4. resolved cycles across the target → Johnson
         size = math.sqrt(n)
@@ -234,8 +245,9 @@ class Recognizer:
         x = cycles / cfg.n50_cycles
         xe = x ** (2.7 + 0.7 * x)
         p_recognise = xe / (1.0 + xe)  # johnson_ttpf, in scalar arithmetic
-        return Measurement(True, snr, peak_contrast, clutter, noise, size, (blur[0], blur[1]), cutoff, cycles,
-                           p_detect, p_recognise)
+        return Measurement(
+            True, snr, peak_contrast, clutter, noise, size, (blur[0], blur[1]), cutoff, cycles, p_detect, p_recognise
+        )
 
 
 __all__ = ["Measurement", "Recognizer", "RecognizerConfig", "johnson_ttpf"]

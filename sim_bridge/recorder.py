@@ -15,11 +15,42 @@ from sim_bridge.metrics import EpisodeMetrics, episode_metrics, summarise
 from sim_bridge.simulator import Truth
 
 COLUMNS = (
-    "episode", "step", "sim_time_s", "uav_north_m", "uav_east_m", "uav_alt_agl_m", "uav_airspeed_mps", "uav_roll_deg",
-    "target_north_m", "target_east_m", "target_heading_deg", "gimbal_pitch_deg", "gimbal_yaw_deg", "gimbal_roll_deg",
-    "zoom", "cmd_pitch_deg", "cmd_yaw_deg", "cmd_roll_deg", "cmd_zoom", "cmd_mode", "cmd_missed", "offset_x_px",
-    "offset_y_px", "area_px", "in_image", "signal_lost", "cle_px", "pointing_error_deg", "recognition_p", "slant_range_m",
-    "target_reported", "tracked", "tracker_state", "reported_x_px", "reported_y_px", "reported_area_px",
+    "episode",
+    "step",
+    "sim_time_s",
+    "uav_north_m",
+    "uav_east_m",
+    "uav_alt_agl_m",
+    "uav_airspeed_mps",
+    "uav_roll_deg",
+    "target_north_m",
+    "target_east_m",
+    "target_heading_deg",
+    "gimbal_pitch_deg",
+    "gimbal_yaw_deg",
+    "gimbal_roll_deg",
+    "zoom",
+    "cmd_pitch_deg",
+    "cmd_yaw_deg",
+    "cmd_roll_deg",
+    "cmd_zoom",
+    "cmd_mode",
+    "cmd_missed",
+    "offset_x_px",
+    "offset_y_px",
+    "area_px",
+    "in_image",
+    "signal_lost",
+    "cle_px",
+    "pointing_error_deg",
+    "recognition_p",
+    "slant_range_m",
+    "target_reported",
+    "tracked",
+    "tracker_state",
+    "reported_x_px",
+    "reported_y_px",
+    "reported_area_px",
 )
 
 
@@ -47,24 +78,56 @@ class RunRecorder:
             return
         u = truth.uav
         c = cmd if cmd is not None else np.full(4, math.nan)
-        self._rows.append((
-            episode, truth.step, round(truth.sim_time_us / 1e6, 3), _r(u.pos_ned[0]), _r(u.pos_ned[1]), _r(u.alt_agl_m),
-            _r(u.airspeed_mps), _r(math.degrees(u.roll_rad)), _r(truth.target_pos[0]), _r(truth.target_pos[1]),
-            _r(math.degrees(truth.target_heading_rad)), *(_r(v, 4) for v in truth.gimbal_state), *(_r(v, 4) for v in c),
-            mode, int(missed), _r(truth.offset_px[0]), _r(truth.offset_px[1]), _r(truth.area_px), int(truth.in_image),
-            int(truth.signal_lost), _r(truth.cle_px), _r(truth.pointing_error_deg, 4), _r(truth.recognition_prob, 4),
-            _r(truth.slant_range_m), int(truth.target_reported), int(truth.tracked), int(truth.tracker.state),
-            *((_r(d.centroid_px[0]), _r(d.centroid_px[1]), _r(d.area_px)) if (d := truth.tracker.detection) else ("",) * 3),
-        ))
+        self._rows.append(
+            (
+                episode,
+                truth.step,
+                round(truth.sim_time_us / 1e6, 3),
+                _r(u.pos_ned[0]),
+                _r(u.pos_ned[1]),
+                _r(u.alt_agl_m),
+                _r(u.airspeed_mps),
+                _r(math.degrees(u.roll_rad)),
+                _r(truth.target_pos[0]),
+                _r(truth.target_pos[1]),
+                _r(math.degrees(truth.target_heading_rad)),
+                *(_r(v, 4) for v in truth.gimbal_state),
+                *(_r(v, 4) for v in c),
+                mode,
+                int(missed),
+                _r(truth.offset_px[0]),
+                _r(truth.offset_px[1]),
+                _r(truth.area_px),
+                int(truth.in_image),
+                int(truth.signal_lost),
+                _r(truth.cle_px),
+                _r(truth.pointing_error_deg, 4),
+                _r(truth.recognition_prob, 4),
+                _r(truth.slant_range_m),
+                int(truth.target_reported),
+                int(truth.tracked),
+                int(truth.tracker.state),
+                *(
+                    (_r(d.centroid_px[0]), _r(d.centroid_px[1]), _r(d.area_px))
+                    if (d := truth.tracker.detection)
+                    else ("",) * 3
+                ),
+            )
+        )
 
     def end_episode(self, episode: int) -> EpisodeMetrics:
         t = self._ep_truth
         visible = np.array([x.tracked for x in t])
         cle = np.array([x.cle_px for x in t])
         metrics = episode_metrics(
-            episode, visible, np.array([x.in_image for x in t]), cle, np.array([x.pointing_error_deg for x in t]),
+            episode,
+            visible,
+            np.array([x.in_image for x in t]),
+            cle,
+            np.array([x.pointing_error_deg for x in t]),
             np.array([x.gimbal_state[3] for x in t]),
-            np.array([x.recognition_prob for x in t]), self.cfg.loss.start_step if self.cfg.loss.enabled else -1,
+            np.array([x.recognition_prob for x in t]),
+            self.cfg.loss.start_step if self.cfg.loss.enabled else -1,
             self.cfg.loss.steps,
         )
         self.episodes.append(metrics)

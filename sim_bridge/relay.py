@@ -119,12 +119,8 @@ class Relay:
         self._subs = [
             self.sim_side.declare_subscriber(f"{root}/sim/**", self._on_sample(self.fw_side, self.stats.sim_to_fw)),
             self.fw_side.declare_subscriber(f"{root}/fw/**", self._on_sample(self.sim_side, self.stats.fw_to_sim)),
-            self.sim_side.liveliness().declare_subscriber(
-                f"{root}/sim/**", self._on_token(self.fw_side), history=True
-            ),
-            self.fw_side.liveliness().declare_subscriber(
-                f"{root}/fw/**", self._on_token(self.sim_side), history=True
-            ),
+            self.sim_side.liveliness().declare_subscriber(f"{root}/sim/**", self._on_token(self.fw_side), history=True),
+            self.fw_side.liveliness().declare_subscriber(f"{root}/fw/**", self._on_token(self.sim_side), history=True),
         ]
         self._worker = threading.Thread(target=self._run, name="relay", daemon=True)
         self._worker.start()

@@ -119,8 +119,9 @@ class PixelRegion:
         return PixelRegion(self.x0 - pad, self.y0 - pad, self.x1 + pad, self.y1 + pad)
 
     def clipped(self, cam: CameraConfig) -> PixelRegion:
-        return PixelRegion(max(self.x0, 0), max(self.y0, 0), min(self.x1, cam.image_width_px),
-                           min(self.y1, cam.image_height_px))
+        return PixelRegion(
+            max(self.x0, 0), max(self.y0, 0), min(self.x1, cam.image_width_px), min(self.y1, cam.image_height_px)
+        )
 
     @classmethod
     def full(cls, cam: CameraConfig) -> PixelRegion:
@@ -144,7 +145,7 @@ def _periodic_noise(rng: np.random.Generator, tile_px: int, texel_m: float, feat
     pad = 3
     values = np.pad(rng.standard_normal((grid, grid)).astype(np.float32), pad, mode="wrap")
     up = cv2.resize(values, ((grid + 2 * pad) * factor,) * 2, interpolation=cv2.INTER_CUBIC)
-    field = up[pad * factor:pad * factor + tile_px, pad * factor:pad * factor + tile_px]
+    field = up[pad * factor : pad * factor + tile_px, pad * factor : pad * factor + tile_px]
     return (field - field.mean()) / field.std()
 
 
@@ -161,8 +162,9 @@ class GroundTexture:
     padded: tuple[np.ndarray, ...]  # each level with TEXTURE_MARGIN texels of its own wrap-around on every side
 
     @classmethod
-    def from_level(cls, level0: np.ndarray, texel_m: float, scale: float, angle_rad: float,
-                   offset_texels: tuple[float, float]) -> GroundTexture:
+    def from_level(
+        cls, level0: np.ndarray, texel_m: float, scale: float, angle_rad: float, offset_texels: tuple[float, float]
+    ) -> GroundTexture:
         """The texture of a quantised tile (`quantised`), its mipmap built here."""
         levels = [level0]
         while levels[-1].shape[0] > 4:  # (4 texels: the coarsest level, a near-uniform average)
@@ -171,9 +173,15 @@ class GroundTexture:
         to_texel = []
         for i in range(len(levels)):
             k = 0.5**i  # level-0 texel coordinate u ↦ (u + 0.5)·2^−l − 0.5 at level l
-            to_texel.append(np.array([[c * k, s * k, (offset_texels[0] + 0.5) * k - 0.5],
-                                      [-s * k, c * k, (offset_texels[1] + 0.5) * k - 0.5],
-                                      [0.0, 0.0, 1.0]]))
+            to_texel.append(
+                np.array(
+                    [
+                        [c * k, s * k, (offset_texels[0] + 0.5) * k - 0.5],
+                        [-s * k, c * k, (offset_texels[1] + 0.5) * k - 0.5],
+                        [0.0, 0.0, 1.0],
+                    ]
+                )
+            )
         padded = tuple(np.pad(level, TEXTURE_MARGIN, mode="wrap") for level in levels)
         for level in padded:
             level.setflags(write=False)
@@ -255,9 +263,18 @@ _TOP, _SIDES = 4, (2, 3)
 
 @lru_cache(maxsize=16)
 def _vehicle_model(length: float, width: float, height: float) -> _VehicleModel:
-    corners = np.array([[x, y, z] for z in (0.0, height)
-                        for x, y in ((length / 2, -width / 2), (length / 2, width / 2), (-length / 2, width / 2),
-                                     (-length / 2, -width / 2))])
+    corners = np.array(
+        [
+            [x, y, z]
+            for z in (0.0, height)
+            for x, y in (
+                (length / 2, -width / 2),
+                (length / 2, width / 2),
+                (-length / 2, width / 2),
+                (-length / 2, -width / 2),
+            )
+        ]
+    )
     points = [corners]
     polygons = []
     for face, idx in enumerate(_FACE_CORNERS):
@@ -275,6 +292,7 @@ def _windows(face: int, quad: np.ndarray) -> list[np.ndarray]:
     """Glass on a face: windscreen and rear window on the roof, a window band on each side (the heading shows).
 
     `quad` is the face's corners in the order of _FACE_CORNERS."""
+
     def lerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
         return a + (b - a) * t
 
@@ -285,6 +303,7 @@ def _windows(face: int, quad: np.ndarray) -> list[np.ndarray]:
             a, b = lerp(fl, rl, t0), lerp(fr, rr, t0)
             c, d = lerp(fr, rr, t1), lerp(fl, rl, t1)
             return np.array([lerp(a, b, 0.08), lerp(a, b, 0.92), lerp(d, c, 0.92), lerp(d, c, 0.08)])
+
         return [band(0.18, 0.36), band(0.80, 0.90)]
     if face in _SIDES:  # bottom edge quad[0] → quad[1], top edge quad[3] → quad[2]
         b0, b1, t1, t0 = quad
@@ -323,8 +342,10 @@ class VehicleImage:
 
     def centre_in_image(self, cam: CameraConfig) -> bool:
         """kurl_msgs.geometry.in_image's rule for the centroid: |offset from the image centre| ≤ half the size."""
-        return bool(abs(self.centre[0] - cam.image_width_px / 2.0) <= cam.image_width_px / 2.0
-                    and abs(self.centre[1] - cam.image_height_px / 2.0) <= cam.image_height_px / 2.0)
+        return bool(
+            abs(self.centre[0] - cam.image_width_px / 2.0) <= cam.image_width_px / 2.0
+            and abs(self.centre[1] - cam.image_height_px / 2.0) <= cam.image_height_px / 2.0
+        )
 
 
 @lru_cache(maxsize=8)
@@ -339,16 +360,24 @@ def vehicle_image(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAUL
     return vehicle_image_at(view, cam, view.target_pos, view.target_heading_rad, rc)
 
 
-def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER,
-                   distractors_only: bool = False, within: PixelRegion | None = None) -> list[VehicleImage]:
+def vehicle_images(
+    view: CameraView,
+    cam: CameraConfig,
+    rc: RenderConfig = DEFAULT_RENDER,
+    distractors_only: bool = False,
+    within: PixelRegion | None = None,
+) -> list[VehicleImage]:
     """Every vehicle of the view in front of the camera: the target first (when it is), then the distractors.
 
     `within`: the pixels that will be drawn; a distractor that surely draws none of them is left out unprojected (the
     drawing would skip it: at high zoom most are far outside the view, and projecting one costs more than the bound)."""
     images = [] if distractors_only else [vehicle_image(view, cam, rc)]
     reach = _vehicle_reach_m(*view.target_size_m, rc)
-    images += [vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc) for n, e, h in view.distractors
-               if within is None or not _surely_outside((n, e, 0.0), reach, view, cam, within)]
+    images += [
+        vehicle_image_at(view, cam, np.array([n, e, 0.0]), h, rc)
+        for n, e, h in view.distractors
+        if within is None or not _surely_outside((n, e, 0.0), reach, view, cam, within)
+    ]
     return [v for v in images if v is not None]
 
 
@@ -356,18 +385,22 @@ def vehicle_images(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAU
 def _vehicle_reach_m(length: float, width: float, rc: RenderConfig) -> float:
     """How far from its ground position any point drawn for a vehicle can be: a box corner, or its shadow's."""
     _, shadow_offset = _sun(rc)
-    return math.sqrt((length / 2) ** 2 + (width / 2) ** 2 + rc.vehicle_height_m**2) + float(np.linalg.norm(shadow_offset))
+    return math.sqrt((length / 2) ** 2 + (width / 2) ** 2 + rc.vehicle_height_m**2) + float(
+        np.linalg.norm(shadow_offset)
+    )
 
 
-def _surely_outside(position: tuple[float, float, float], reach_m: float, view: CameraView, cam: CameraConfig,
-                    region: PixelRegion) -> bool:
+def _surely_outside(
+    position: tuple[float, float, float], reach_m: float, view: CameraView, cam: CameraConfig, region: PixelRegion
+) -> bool:
     """Whether every point within `reach_m` of `position` projects more than a few pixels outside `region` (False when
     the ball comes near the camera's plane: the projection decides). Each camera coordinate of a point in the ball is
     within reach_m of the centre's, which bounds the point's image coordinates; a vehicle's drawn box spans its points
     and one pixel more."""
     cx, cy, cz = view.camera_pos.tolist()
-    x, y, z = geo.camera_coordinates_of_one((position[0] - cx, position[1] - cy, position[2] - cz),
-                                            view.cam_to_world.tolist())
+    x, y, z = geo.camera_coordinates_of_one(
+        (position[0] - cx, position[1] - cy, position[2] - cz), view.cam_to_world.tolist()
+    )
     near, far = z - reach_m, z + reach_m
     if near <= 1.0:
         return False
@@ -382,8 +415,9 @@ def _surely_outside(position: tuple[float, float, float], reach_m: float, view: 
             or v0 > region.y1 + margin)  # fmt: skip
 
 
-def vehicle_image_at(view: CameraView, cam: CameraConfig, position: np.ndarray, heading_rad: float,
-                     rc: RenderConfig = DEFAULT_RENDER) -> VehicleImage | None:
+def vehicle_image_at(
+    view: CameraView, cam: CameraConfig, position: np.ndarray, heading_rad: float, rc: RenderConfig = DEFAULT_RENDER
+) -> VehicleImage | None:
     """Project a vehicle of the target's size at `position` (NED, on the ground) and `heading_rad`."""
     model = _vehicle_model(*view.target_size_m, rc.vehicle_height_m)
     axes = _vehicle_axes(heading_rad)
@@ -399,11 +433,14 @@ def vehicle_image_at(view: CameraView, cam: CameraConfig, position: np.ndarray, 
     facing = ((view.camera_pos - base - model.face_centres @ axes) * normals).sum(axis=1) > 0
     light = (rc.ambient + (1.0 - rc.ambient) * np.maximum(normals @ sun, 0.0)).tolist()
     facing = facing.tolist()
-    polys = tuple((px[first:first + 4], (rc.glass_albedo if glass else rc.vehicle_albedo) * light[face])
-                  for face, first, glass in model.polygons if facing[face])
+    polys = tuple(
+        (px[first : first + 4], (rc.glass_albedo if glass else rc.vehicle_albedo) * light[face])
+        for face, first, glass in model.polygons
+        if facing[face]
+    )
     outline = cv2.convexHull(px[:8].astype(np.float32))[:, 0, :].astype(np.float64)
-    shadow = cv2.convexHull(np.concatenate([px[:4], px[n:n + 4]]).astype(np.float32))[:, 0, :].astype(np.float64)
-    lo, hi = px[:n + 4].min(axis=0), px[:n + 4].max(axis=0)  # every point drawn, the shadow's included
+    shadow = cv2.convexHull(np.concatenate([px[:4], px[n : n + 4]]).astype(np.float32))[:, 0, :].astype(np.float64)
+    lo, hi = px[: n + 4].min(axis=0), px[: n + 4].max(axis=0)  # every point drawn, the shadow's included
     return VehicleImage(polys, outline, shadow, px[n + 4], (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
 
 
@@ -411,9 +448,13 @@ def _ground_homography(view: CameraView, cam: CameraConfig, region: PixelRegion)
     """H [3, 3]: region pixel (col, row, 1) → ground (north, east, 1) up to scale (rays above the horizon: w ≤ 0)."""
     f = float(geo.focal_px(view.zoom, cam))
     # pixel centre (i + 0.5) relative to the image centre, divided by f: the camera ray (x, y, 1)
-    k_inv = np.array([[1.0 / f, 0.0, (region.x0 + 0.5 - cam.image_width_px / 2.0) / f],
-                      [0.0, 1.0 / f, (region.y0 + 0.5 - cam.image_height_px / 2.0) / f],
-                      [0.0, 0.0, 1.0]])
+    k_inv = np.array(
+        [
+            [1.0 / f, 0.0, (region.x0 + 0.5 - cam.image_width_px / 2.0) / f],
+            [0.0, 1.0 / f, (region.y0 + 0.5 - cam.image_height_px / 2.0) / f],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     ray = view.cam_to_world @ k_inv  # world ray direction (unnormalised) as a linear function of (col, row, 1)
     height = -float(view.camera_pos[2])  # above the ground plane z = 0
     # ground point = cam + (height / ray_z) · ray  →  homogeneous (cam_n·ray_z + height·ray_n, ..., ray_z)
@@ -451,8 +492,13 @@ class PointSpreadFunction:
 def psf(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> PointSpreadFunction:
     """The PSF of this frame: the streak is angular_rate · exposure · focal_px long, along blur_direction_deg."""
     streak_px = abs(math.radians(view.angular_rate_deg_s)) * rc.exposure_s * float(geo.focal_px(view.zoom, cam))
-    return _psf(round(streak_px * 4) / 4, float(round(view.blur_direction_deg % 180.0)), round(view.defocus_px * 4) / 4,
-                rc.optics_sigma_px, rc.supersample)
+    return _psf(
+        round(streak_px * 4) / 4,
+        float(round(view.blur_direction_deg % 180.0)),
+        round(view.defocus_px * 4) / 4,
+        rc.optics_sigma_px,
+        rc.supersample,
+    )
 
 
 def _supersampled_shape(radius: int, ss: int, draw) -> np.ndarray:
@@ -475,16 +521,18 @@ def _psf(streak_px: float, direction_deg: float, defocus_px: float, sigma_px: fl
         def line(big: np.ndarray, c: float) -> None:
             a, b = (np.array([c, c]) - d * ss * 16).round(), (np.array([c, c]) + d * ss * 16).round()
             cv2.line(big, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 1.0, ss, cv2.LINE_8, 4)
+
         full = _supersampled_shape(r, ss, line)
         rows, cols = np.nonzero(full > 1e-6)
         ry, rx = int(np.abs(rows - r).max()), int(np.abs(cols - r).max())  # crop to the streak, centred
-        streak = np.ascontiguousarray(full[r - ry:r + ry + 1, r - rx:r + rx + 1])
+        streak = np.ascontiguousarray(full[r - ry : r + ry + 1, r - rx : r + rx + 1])
         radius += max(rx, ry)
     if defocus_px >= 0.25:
         r = math.ceil(defocus_px)
 
         def circle(big: np.ndarray, c: float) -> None:
             cv2.circle(big, (round(c), round(c)), round(defocus_px * ss * 16), 1.0, -1, cv2.LINE_8, 4)
+
         disk = _supersampled_shape(r, ss, circle)
         radius += r
     for k in (streak, disk):
@@ -520,8 +568,9 @@ def _warp_level(texture: GroundTexture, level: int, h_ground: np.ndarray, shape:
         if inside:  # the region's texels lie within the wrap-padded copy: no border handling, twice as fast
             h[0] += (TEXTURE_MARGIN - su) * h[2]
             h[1] += (TEXTURE_MARGIN - sv) * h[2]
-            out = cv2.warpPerspective(texture.padded[level], h, (cols, rows), flags=flags,
-                                      borderMode=cv2.BORDER_REPLICATE)
+            out = cv2.warpPerspective(
+                texture.padded[level], h, (cols, rows), flags=flags, borderMode=cv2.BORDER_REPLICATE
+            )
             return out.astype(np.float32)
         h[0] -= su * h[2]
         h[1] -= sv * h[2]
@@ -529,8 +578,12 @@ def _warp_level(texture: GroundTexture, level: int, h_ground: np.ndarray, shape:
     return out.astype(np.float32)
 
 
-def sample_texture(texture: GroundTexture, h_ground: np.ndarray, log2_footprint: np.ndarray,
-                   log2_footprint_range: tuple[float, float] | None = None) -> np.ndarray:
+def sample_texture(
+    texture: GroundTexture,
+    h_ground: np.ndarray,
+    log2_footprint: np.ndarray,
+    log2_footprint_range: tuple[float, float] | None = None,
+) -> np.ndarray:
     """Trilinear mipmap sampling: each pixel blends the two levels around log2(footprint / texel).
 
     Returns raw texel values (multiply by texture.scale); `log2_footprint_range` is (min, max) when known."""
@@ -571,8 +624,12 @@ def _ground_radiance(h_ground: np.ndarray, log2_footprint: np.ndarray, rc: Rende
 BACKGROUND_FOOTPRINT_M = 4.0  # about a vehicle's length: the ground its blob is told apart from
 
 
-def ground_albedo(north_m: np.ndarray, east_m: np.ndarray, rc: RenderConfig = DEFAULT_RENDER,
-                  footprint_m: float = BACKGROUND_FOOTPRINT_M) -> np.ndarray:
+def ground_albedo(
+    north_m: np.ndarray,
+    east_m: np.ndarray,
+    rc: RenderConfig = DEFAULT_RENDER,
+    footprint_m: float = BACKGROUND_FOOTPRINT_M,
+) -> np.ndarray:
     """The ground's albedo [N] float32 at world points (north_m, east_m [N] each): the macro layer (the sand, its
     darker and lighter patches, the tracks) averaged over `footprint_m` (the mip level of that texel size, bilinear,
     wrapped), what the frames render there. The micro layer (grain, ripples, shrubs) averages to about one over a
@@ -625,7 +682,7 @@ def _composite_vehicle(radiance: np.ndarray, region: PixelRegion, vehicle: Vehic
     k1, k2 = len(vehicle.shadow), len(vehicle.shadow) + len(vehicle.outline)
     polys = [vehicle.shadow, vehicle.outline, *[p for p, _ in vehicle.polygons]]
     grid = np.rint((np.concatenate(polys) - (bx0 + 0.5 / ss, by0 + 0.5 / ss)) * (ss * 2**shift)).astype(np.int32)
-    grid_polys = [grid[:k1], grid[k1:k2], *[grid[k2 + 4 * i:k2 + 4 * i + 4] for i in range(len(vehicle.polygons))]]
+    grid_polys = [grid[:k1], grid[k1:k2], *[grid[k2 + 4 * i : k2 + 4 * i + 4] for i in range(len(vehicle.polygons))]]
     # coverage of the shadow where the vehicle is not, of the vehicle, and the vehicle's radiance; box-averaged, a
     # partial pixel is then exactly ground·(1 − vehicle − k·shadow) + radiance (k: the sunlight the shadow removes)
     shadow = np.zeros((h * ss, w * ss), np.uint8)
@@ -639,14 +696,19 @@ def _composite_vehicle(radiance: np.ndarray, region: PixelRegion, vehicle: Vehic
     if ss > 1:
         shadow, cover, value = (cv2.resize(b, (w, h), interpolation=cv2.INTER_AREA) for b in (shadow, cover, value))
     src = (slice(iy0 - by0, iy1 - by0), slice(ix0 - bx0, ix1 - bx0))
-    dst = radiance[iy0 - region.y0:iy1 - region.y0, ix0 - region.x0:ix1 - region.x0]
+    dst = radiance[iy0 - region.y0 : iy1 - region.y0, ix0 - region.x0 : ix1 - region.x0]
     sunlight = np.float32((1.0 - rc.ambient / _ground_irradiance(rc)) / 255.0)  # the shadow keeps the sky light
     dst *= 1.0 - cover[src] * np.float32(1.0 / 255.0) - shadow[src] * sunlight
     dst += value[src]
 
 
-def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc: RenderConfig = DEFAULT_RENDER,
-                    vehicles: list[VehicleImage] | None = None) -> np.ndarray:
+def render_radiance(
+    view: CameraView,
+    cam: CameraConfig,
+    region: PixelRegion,
+    rc: RenderConfig = DEFAULT_RENDER,
+    vehicles: list[VehicleImage] | None = None,
+) -> np.ndarray:
     """Noise-free, blur-free scene radiance after the atmosphere, [H, W] float32, for a region of the image.
 
     `vehicles`: vehicle_images(view, cam, rc), when the caller has them already."""
@@ -682,9 +744,16 @@ def render_radiance(view: CameraView, cam: CameraConfig, region: PixelRegion, rc
     return radiance
 
 
-def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator | None, region: PixelRegion,
-                  rc: RenderConfig = DEFAULT_RENDER, vehicles: list[VehicleImage] | None = None,
-                  spread: PointSpreadFunction | None = None, noise_offset: tuple[int, int] | None = None) -> np.ndarray:
+def render_region(
+    view: CameraView,
+    cam: CameraConfig,
+    rng: np.random.Generator | None,
+    region: PixelRegion,
+    rc: RenderConfig = DEFAULT_RENDER,
+    vehicles: list[VehicleImage] | None = None,
+    spread: PointSpreadFunction | None = None,
+    noise_offset: tuple[int, int] | None = None,
+) -> np.ndarray:
     """The camera's pixels (uint8 gray) over a region of the frame.
 
     The sensor noise is a fixed tile read at a per-frame offset: `noise_offset` (row, column) when the caller keeps
@@ -693,12 +762,12 @@ def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator 
     spread = psf(view, cam, rc) if spread is None else spread
     pad = spread.radius
     radiance = spread.apply(render_radiance(view, cam, region.padded(pad), rc, vehicles))
-    dn = radiance[pad:pad + region.height, pad:pad + region.width] * np.float32(255.0)
+    dn = radiance[pad : pad + region.height, pad : pad + region.width] * np.float32(255.0)
     oy, ox = rng.integers(0, NOISE_TILE_PX, size=2) if noise_offset is None else noise_offset
     tile = _sensor_noise_tile(rc.texture_seed + 1)
     y0, x0 = (region.y0 + oy) % NOISE_TILE_PX, (region.x0 + ox) % NOISE_TILE_PX
     if y0 + region.height <= NOISE_TILE_PX and x0 + region.width <= NOISE_TILE_PX:
-        noise = tile[y0:y0 + region.height, x0:x0 + region.width]
+        noise = tile[y0 : y0 + region.height, x0 : x0 + region.width]
     else:  # the window straddles the tile's edge: wrap
         rows = (np.arange(region.height) + y0) % NOISE_TILE_PX
         cols = (np.arange(region.width) + x0) % NOISE_TILE_PX
@@ -712,8 +781,9 @@ def render_region(view: CameraView, cam: CameraConfig, rng: np.random.Generator 
 BINNINGS = (1, 2, 4, 8)  # divide the 1024 × 768 sensor evenly
 
 
-def binned(view: CameraView, cam: CameraConfig, rc: RenderConfig, binning: int
-           ) -> tuple[CameraView, CameraConfig, RenderConfig]:
+def binned(
+    view: CameraView, cam: CameraConfig, rc: RenderConfig, binning: int
+) -> tuple[CameraView, CameraConfig, RenderConfig]:
     """The same exposure read out with binning × binning pixels summed and averaged: a camera of W/b × H/b pixels with
     the same field of view (the focal length in pixels ÷ b), blur lengths in binned pixels, and the sensor noise of
     the average of b² pixels (read noise ÷ b, shot-noise variance ÷ b²)."""
@@ -721,10 +791,15 @@ def binned(view: CameraView, cam: CameraConfig, rc: RenderConfig, binning: int
         return view, cam, rc
     if binning not in BINNINGS:
         raise ValueError(f"binning {binning} must be one of {BINNINGS}")
-    cam_b = dataclasses.replace(cam, image_width_px=cam.image_width_px // binning,
-                                image_height_px=cam.image_height_px // binning)
-    rc_b = dataclasses.replace(rc, optics_sigma_px=rc.optics_sigma_px / binning, read_noise_dn=rc.read_noise_dn / binning,
-                               shot_noise_dn_per_dn=rc.shot_noise_dn_per_dn / binning**2)
+    cam_b = dataclasses.replace(
+        cam, image_width_px=cam.image_width_px // binning, image_height_px=cam.image_height_px // binning
+    )
+    rc_b = dataclasses.replace(
+        rc,
+        optics_sigma_px=rc.optics_sigma_px / binning,
+        read_noise_dn=rc.read_noise_dn / binning,
+        shot_noise_dn_per_dn=rc.shot_noise_dn_per_dn / binning**2,
+    )
     view_b = dataclasses.replace(view, defocus_px=view.defocus_px / binning)
     return view_b, cam_b, rc_b
 
@@ -736,8 +811,13 @@ def window_region(view: CameraView, cam: CameraConfig, size: int) -> PixelRegion
     return PixelRegion(int(x0), int(y0), int(x0) + size, int(y0) + size).clipped(cam)
 
 
-def render_frame(view: CameraView, cam: CameraConfig, rng: np.random.Generator, window: int | None = None,
-                 rc: RenderConfig = DEFAULT_RENDER) -> np.ndarray:
+def render_frame(
+    view: CameraView,
+    cam: CameraConfig,
+    rng: np.random.Generator,
+    window: int | None = None,
+    rc: RenderConfig = DEFAULT_RENDER,
+) -> np.ndarray:
     """The camera frame (uint8 gray, [768, 1024] by default), or a `window`-pixel square around the target."""
     region = PixelRegion.full(cam) if window is None else window_region(view, cam, window)
     if region.width <= 0 or region.height <= 0:
@@ -746,10 +826,17 @@ def render_frame(view: CameraView, cam: CameraConfig, rng: np.random.Generator, 
 
 
 # -- views for tests, data sets and people -----------------------------------------------------------------------
-def standoff_view(cfg: KurlConfig, zoom: float | None = None, *, bearing_deg: float = 0.0,
-                  slant_range_m: float | None = None, altitude_m: float | None = None,
-                  aim_offset_deg: tuple[float, float] = (0.0, 0.0), target_heading_deg: float = 60.0,
-                  **view_fields: float) -> CameraView:
+def standoff_view(
+    cfg: KurlConfig,
+    zoom: float | None = None,
+    *,
+    bearing_deg: float = 0.0,
+    slant_range_m: float | None = None,
+    altitude_m: float | None = None,
+    aim_offset_deg: tuple[float, float] = (0.0, 0.0),
+    target_heading_deg: float = 60.0,
+    **view_fields: float,
+) -> CameraView:
     """The paper's start geometry: the UAV at the standoff slant range and altitude, seen from `bearing_deg`
     (from the target to the UAV), the camera aimed at the target plus (pitch, yaw) `aim_offset_deg`."""
     slant = cfg.uav.slant_range_m if slant_range_m is None else slant_range_m
@@ -761,9 +848,15 @@ def standoff_view(cfg: KurlConfig, zoom: float | None = None, *, bearing_deg: fl
     pitch, yaw = geo.look_angles((target - camera)[None])
     rot = geo.camera_to_world(pitch + aim_offset_deg[0], yaw + aim_offset_deg[1], np.zeros(1))[0]
     defaults = {"angular_rate_deg_s": 0.0}
-    return CameraView(camera_pos=camera, cam_to_world=rot, zoom=float(cfg.camera.zoom_start if zoom is None else zoom),
-                      target_pos=target, target_heading_rad=math.radians(target_heading_deg),
-                      target_size_m=(cfg.target.length_m, cfg.target.width_m), **{**defaults, **view_fields})
+    return CameraView(
+        camera_pos=camera,
+        cam_to_world=rot,
+        zoom=float(cfg.camera.zoom_start if zoom is None else zoom),
+        target_pos=target,
+        target_heading_rad=math.radians(target_heading_deg),
+        target_size_m=(cfg.target.length_m, cfg.target.width_m),
+        **{**defaults, **view_fields},
+    )
 
 
 __all__ = [
@@ -785,4 +878,3 @@ __all__ = [
     "vehicle_images",
     "window_region",
 ]
-

@@ -32,7 +32,9 @@ def serve(endpoint: str, stop: threading.Event) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.router", description=__doc__.split("\n\n")[0])
-    p.add_argument("--listen", type=cli.endpoint, default="tcp/127.0.0.1:7447", help="endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument(
+        "--listen", type=cli.endpoint, default="tcp/127.0.0.1:7447", help="endpoint, e.g. tcp/127.0.0.1:7447"
+    )
     args = p.parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

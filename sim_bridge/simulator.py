@@ -99,8 +99,14 @@ class Truth:
 class Simulator:
     """One simulated UAV, its gimbal camera and its ground target (and the vehicles around it)."""
 
-    def __init__(self, cfg: KurlConfig, output_dir: str | Path | None = None, wind_kt: float = 0.0,
-                 wind_from_deg: float = 270.0, uav: JsbsimUav | FlightProcess | None = None) -> None:
+    def __init__(
+        self,
+        cfg: KurlConfig,
+        output_dir: str | Path | None = None,
+        wind_kt: float = 0.0,
+        wind_from_deg: float = 270.0,
+        uav: JsbsimUav | FlightProcess | None = None,
+    ) -> None:
         """`uav`: the aircraft (default: a JsbsimUav in this process, writing JSBSim's files to `output_dir`); the
         simulator's process flies a sim_bridge.flight_process.FlightProcess, a period ahead on another core."""
         self.cfg = cfg
@@ -245,8 +251,9 @@ class Simulator:
         target_pos = self.vehicle.pos[0].copy()
         heading = float(self.vehicle.heading_rad[0])
         # the one-target form: the same arithmetic as geo.target_in_image, a third of its numpy calls
-        offset, area_px, in_image = geo.target_in_image_one(target_pos, heading, cam_pos, cam_to_world[0],
-                                                            float(state[3]), cam)
+        offset, area_px, in_image = geo.target_in_image_one(
+            target_pos, heading, cam_pos, cam_to_world[0], float(state[3]), cam
+        )
         los = target_pos - cam_pos
         axis = cam_to_world[0] @ _OPTICAL_AXIS
         slant_range = np.linalg.norm(los)  # once: the pointing error and the slant range share it
@@ -256,7 +263,9 @@ class Simulator:
             image_rate_deg_s = 0.0
         else:
             shift_px = float(np.hypot(*(offset - self._last_offset)))
-            image_rate_deg_s = math.degrees(math.atan(shift_px / geo.focal_px(state[3], cam))) / self.cfg.time.control_period_s
+            image_rate_deg_s = (
+                math.degrees(math.atan(shift_px / geo.focal_px(state[3], cam))) / self.cfg.time.control_period_s
+            )
         self._last_offset = offset
         view = CameraView(
             camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
@@ -305,8 +314,14 @@ class Simulator:
             flags |= CameraFlags.EPISODE_END
         pitch, yaw, roll, zoom = t.gimbal_state.tolist()  # the same floats as float(g[i]), in one call
         return CameraState(
-            t.step, t.sim_time_us, episode=self.episode, flags=int(flags),
-            pitch_deg=pitch, yaw_deg=yaw, roll_deg=roll, zoom=zoom,
+            t.step,
+            t.sim_time_us,
+            episode=self.episode,
+            flags=int(flags),
+            pitch_deg=pitch,
+            yaw_deg=yaw,
+            roll_deg=roll,
+            zoom=zoom,
             target_x_px=float(detection.centroid_px[0]) if detection else 0.0,
             target_y_px=float(detection.centroid_px[1]) if detection else 0.0,
             target_area_px=float(detection.area_px) if detection else 0.0,
@@ -319,10 +334,20 @@ class Simulator:
         u = t.uav
         (north, east, down), (vn, ve, vd) = u.pos_ned.tolist(), u.vel_ned.tolist()
         return UavState(
-            t.step, t.sim_time_us, episode=self.episode,
-            north_m=north, east_m=east, down_m=down, vn_mps=vn, ve_mps=ve, vd_mps=vd,
-            roll_rad=float(u.roll_rad), pitch_rad=float(u.pitch_rad), yaw_rad=float(geo.wrap_deg(math.degrees(u.yaw_rad)) * math.pi / 180),
-            airspeed_mps=float(u.airspeed_mps), alt_agl_m=float(u.alt_agl_m),
+            t.step,
+            t.sim_time_us,
+            episode=self.episode,
+            north_m=north,
+            east_m=east,
+            down_m=down,
+            vn_mps=vn,
+            ve_mps=ve,
+            vd_mps=vd,
+            roll_rad=float(u.roll_rad),
+            pitch_rad=float(u.pitch_rad),
+            yaw_rad=float(geo.wrap_deg(math.degrees(u.yaw_rad)) * math.pi / 180),
+            airspeed_mps=float(u.airspeed_mps),
+            alt_agl_m=float(u.alt_agl_m),
         )
 
     def _require_truth(self) -> Truth:

@@ -102,8 +102,9 @@ class TrackerConfig:
         if self.search_centre not in SEARCH_CENTRES:
             raise ValueError(f"search_centre must be one of {SEARCH_CENTRES}, not {self.search_centre!r}")
         if self.merge_area_ratio is not None and not self.merge_area_ratio > 1.0:
-            raise ValueError(f"merge_area_ratio must be > 1 (a blob larger than the predicted area), not "
-                             f"{self.merge_area_ratio}")
+            raise ValueError(
+                f"merge_area_ratio must be > 1 (a blob larger than the predicted area), not {self.merge_area_ratio}"
+            )
 
     def searches_at_centre(self, misses: int | np.ndarray) -> bool | np.ndarray:
         """Whether a search frame after `misses` misses centres its gate on the image centre (element-wise for the
@@ -176,7 +177,9 @@ def detection_threshold(false_alarms_per_frame: float, pixels: int) -> float:
 class CameraTracker:
     """Detection in a gate around its own prediction, coasting and search, from pixels and gimbal telemetry only."""
 
-    def __init__(self, cam: CameraConfig, cfg: TrackerConfig | None = None, recognizer: Recognizer | None = None) -> None:
+    def __init__(
+        self, cam: CameraConfig, cfg: TrackerConfig | None = None, recognizer: Recognizer | None = None
+    ) -> None:
         self.cam = cam
         self.cfg = cfg or TrackerConfig()
         self.recognizer = recognizer or Recognizer(cam)
@@ -259,8 +262,9 @@ class CameraTracker:
 
     # the geometry of one line of sight in Python floats (kurl_msgs.geometry's *_of_one, bit for bit the batched forms)
     def _angles(self, offset_px: tuple[float, float], gimbal: np.ndarray) -> tuple[float, float]:
-        ray = geo.pixel_ray_of_one(float(offset_px[0]), float(offset_px[1]), self._focal(gimbal[3]),
-                                   self._rotation(gimbal))
+        ray = geo.pixel_ray_of_one(
+            float(offset_px[0]), float(offset_px[1]), self._focal(gimbal[3]), self._rotation(gimbal)
+        )
         return geo.look_angles_of_one(*ray)
 
     def _pixel(self, angles: tuple[float, float], gimbal: np.ndarray) -> np.ndarray | None:
@@ -296,8 +300,9 @@ class CameraTracker:
         extent = prediction.extent_px or (0.0, 0.0)
         half_x, half_y = (max(c.gate_sigma * sigma_px + 0.5 * e + c.ring_px, c.min_gate_half_px) for e in extent)
         cx, cy = predicted[0] + w / 2.0, predicted[1] + h / 2.0
-        full = PixelRegion(math.floor(cx - half_x), math.floor(cy - half_y), math.ceil(cx + half_x),
-                           math.ceil(cy + half_y))
+        full = PixelRegion(
+            math.floor(cx - half_x), math.floor(cy - half_y), math.ceil(cx + half_x), math.ceil(cy + half_y)
+        )
         gate = full.clipped(self.cam)
         if gate.width <= 0 or gate.height <= 0:
             return None, 1
@@ -307,17 +312,23 @@ class CameraTracker:
         binning = next((b for b in BINNINGS if b <= coarsest and gate.width * gate.height / b**2 <= budget), coarsest)
         if gate.width * gate.height / binning**2 > budget:  # shrink to the budget at the coarsest binning
             half = 0.5 * math.sqrt(budget) * binning
-            gate = PixelRegion(math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half),
-                               math.ceil(cy + half)).clipped(self.cam)
+            gate = PixelRegion(
+                math.floor(cx - half), math.floor(cy - half), math.ceil(cx + half), math.ceil(cy + half)
+            ).clipped(self.cam)
             if gate.width <= 0 or gate.height <= 0:
                 return None, 1
         # the binned image's pixels: whole binned pixels that cover the gate
-        return PixelRegion(gate.x0 // binning * binning, gate.y0 // binning * binning,
-                           -(-gate.x1 // binning) * binning, -(-gate.y1 // binning) * binning), binning
+        return PixelRegion(
+            gate.x0 // binning * binning,
+            gate.y0 // binning * binning,
+            -(-gate.x1 // binning) * binning,
+            -(-gate.y1 // binning) * binning,
+        ), binning
 
     # -- detection ---------------------------------------------------------------------------------------------
-    def _detect(self, grab: FrameGrabber, gate: PixelRegion, binning: int, prediction: _Prediction, polarity: float
-                ) -> tuple[Detection, float, bool, tuple[tuple[float, float], ...]] | None:
+    def _detect(
+        self, grab: FrameGrabber, gate: PixelRegion, binning: int, prediction: _Prediction, polarity: float
+    ) -> tuple[Detection, float, bool, tuple[tuple[float, float], ...]] | None:
         b = binning
         size_px = prediction.length_px
         region_b = PixelRegion(gate.x0 // b, gate.y0 // b, gate.x1 // b, gate.y1 // b)
@@ -326,8 +337,9 @@ class CameraTracker:
         if size_px is not None:
             candidates = find_blobs(pixels, size_px / b, threshold, polarity)
         else:  # a new track, size unknown: a large target stands out against the border, a small one at its scale
-            candidates = (find_blobs(pixels, None, threshold, polarity, ring_background=True)
-                          or find_blobs(pixels, None, threshold, polarity, ring_background=False))
+            candidates = find_blobs(pixels, None, threshold, polarity, ring_background=True) or find_blobs(
+                pixels, None, threshold, polarity, ring_background=False
+            )
         w, h = self.cam.image_width_px, self.cam.image_height_px
         predicted = prediction.centroid_px
         pred_b = ((predicted[0] + w / 2.0) / b - region_b.x0, (predicted[1] + h / 2.0) / b - region_b.y0)
@@ -336,8 +348,9 @@ class CameraTracker:
         if pick is None:
             return None
         x, y, bw, bh = pick.box
-        box = PixelRegion((region_b.x0 + x) * b, (region_b.y0 + y) * b, (region_b.x0 + x + bw) * b,
-                          (region_b.y0 + y + bh) * b)
+        box = PixelRegion(
+            (region_b.x0 + x) * b, (region_b.y0 + y) * b, (region_b.x0 + x + bw) * b, (region_b.y0 + y + bh) * b
+        )
         merged, neighbours = False, ()
         if self.cfg.merge_area_ratio is not None:
             merged = self._merged(pick, pred_b, area_b, prediction, b)
@@ -357,16 +370,18 @@ class CameraTracker:
         # (after the report went out), from the gate's own pixels when those are full resolution
         window = box.padded(self.cfg.fine_margin_px).clipped(self.cam)
         if b == 1:
-            window = PixelRegion(max(window.x0, gate.x0), max(window.y0, gate.y0), min(window.x1, gate.x1),
-                                 min(window.y1, gate.y1))
-            crop = pixels[window.y0 - gate.y0:window.y1 - gate.y0, window.x0 - gate.x0:window.x1 - gate.x0]
+            window = PixelRegion(
+                max(window.x0, gate.x0), max(window.y0, gate.y0), min(window.x1, gate.x1), min(window.y1, gate.y1)
+            )
+            crop = pixels[window.y0 - gate.y0 : window.y1 - gate.y0, window.x0 - gate.x0 : window.x1 - gate.x0]
             self._proposal = (None, crop)
         else:
             self._proposal = (grab, window)
         return detection, pick.polarity, merged, neighbours
 
-    def _merged(self, pick: _Candidate, predicted_b: tuple[float, float], area_b: float | None,
-                prediction: _Prediction, b: int) -> bool:
+    def _merged(
+        self, pick: _Candidate, predicted_b: tuple[float, float], area_b: float | None, prediction: _Prediction, b: int
+    ) -> bool:
         """Whether the associated blob is the target merged with a neighbour of the last update (merge_area_ratio): larger
         than the ratio allows, and its box (grown by half the target's length) holds both the prediction and where a
         neighbour should be."""
@@ -386,8 +401,9 @@ class CameraTracker:
         scale = prediction.zoom_scale / b  # the last update's full-resolution px, in this frame's binned ones
         return any(covers(predicted_b[0] + dx * scale, predicted_b[1] + dy * scale) for dx, dy in track.neighbours)
 
-    def _associate(self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float,
-                   area_b: float | None) -> _Candidate | None:
+    def _associate(
+        self, candidates: list[_Candidate], predicted_b: tuple[float, float], sigma_b: float, area_b: float | None
+    ) -> _Candidate | None:
         """The candidate nearest the prediction, of a plausible size."""
         limit = self.cfg.size_ratio_limit
         best, best_d = None, math.inf
@@ -409,7 +425,10 @@ class CameraTracker:
             track.sigma_deg = (max(track.sigma_deg[0], abs(ip)), max(track.sigma_deg[1], abs(iy)))
         else:
             track.angles_deg = (pp + c.alpha * ip, py + c.alpha * iy)
-            track.rate_deg = (track.rate_deg[0] + c.beta * ip / track.frames, track.rate_deg[1] + c.beta * iy / track.frames)
+            track.rate_deg = (
+                track.rate_deg[0] + c.beta * ip / track.frames,
+                track.rate_deg[1] + c.beta * iy / track.frames,
+            )
             keep, m = 1 - c.innovation_memory, c.innovation_memory
             sp, sy = track.sigma_deg
             track.sigma_deg = (math.sqrt(keep * (sp * sp) + m * (ip * ip)), math.sqrt(keep * (sy * sy) + m * (iy * iy)))
@@ -466,8 +485,13 @@ def _ring(image: np.ndarray, r: int) -> np.ndarray:
     return np.concatenate([image[:r].ravel(), image[-r:].ravel(), image[r:-r, :r].ravel(), image[r:-r, -r:].ravel()])
 
 
-def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, polarity: float = 0.0,
-               ring_background: bool | None = None) -> list[_Candidate]:
+def find_blobs(
+    pixels: np.ndarray,
+    size_px: float | None,
+    threshold: float,
+    polarity: float = 0.0,
+    ring_background: bool | None = None,
+) -> list[_Candidate]:
     """The CFAR matched-filter detector on one image (module docstring, step 3).
 
     `size_px`: the target's expected length in these pixels (None: unknown, a few pixels); `polarity`: the target's
@@ -521,8 +545,8 @@ def find_blobs(pixels: np.ndarray, size_px: float | None, threshold: float, pola
             # the seeds not in this blob (those of the blobs found before were taken out with them)
             left = np.ascontiguousarray(mask[1:-1, 1:-1]).ravel()[seeds] == 0
             seeds, strength = seeds[left], strength[left]
-            inside = mask[by + 1:by + bh + 1, bx + 1:bx + bw + 1] > 0
-            roi = np.where(inside, values[by:by + bh, bx:bx + bw], 0.0)
+            inside = mask[by + 1 : by + bh + 1, bx + 1 : bx + bw + 1] > 0
+            roi = np.where(inside, values[by : by + bh, bx : bx + bw], 0.0)
             # at half its peak contrast, on the lightly smoothed pixels: the blob's area and weighted centroid
             core = roi >= 0.5 * float(roi.max())
             weights = np.where(core, roi, 0.0)

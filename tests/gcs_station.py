@@ -139,7 +139,9 @@ class LiveRun:
         deadline = time.monotonic() + HIL_START_S
         while heard != {1, 100}:
             if self.process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"hil not up (status {self.process.poll()}):\n{self.log.read_text(errors='replace')}")
+                raise RuntimeError(
+                    f"hil not up (status {self.process.poll()}):\n{self.log.read_text(errors='replace')}"
+                )
             msg = self.station.wait_for(lambda m: m.get_type() == "HEARTBEAT", 0.5)
             if msg is not None and msg.get_srcSystem() == 1:
                 heard.add(msg.get_srcComponent())

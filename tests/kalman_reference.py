@@ -401,8 +401,12 @@ class KalmanController(WithoutFallback):
                 return np.column_stack([ne, np.full(len(ne), ground_z)])
 
             return Aim(
-                now_deg=np.array([pitch[0], yaw[0]]), lead_deg=np.array([pitch[1], yaw[1]]),
-                position=x_lead[:2], position_cov=cov_lead[:2, :2], to_world=to_ground, camera_pos=cam_lead,
+                now_deg=np.array([pitch[0], yaw[0]]),
+                lead_deg=np.array([pitch[1], yaw[1]]),
+                position=x_lead[:2],
+                position_cov=cov_lead[:2, :2],
+                to_world=to_ground,
+                camera_pos=cam_lead,
                 diff_step=0.5,  # m
                 manoeuvre_accel=self.tuning.manoeuvre_accel_mps2,
             )
@@ -411,8 +415,12 @@ class KalmanController(WithoutFallback):
             x_lead, cov_lead = self.los.predicted(lead)
             # Unit directions from the camera, put at the origin: only directions matter for the image.
             return Aim(
-                now_deg=self.los.x[:2].copy(), lead_deg=x_lead[:2], position=x_lead[:2], position_cov=cov_lead[:2, :2],
-                to_world=lambda angles: look_direction(angles[:, 0], angles[:, 1]), camera_pos=np.zeros(3),
+                now_deg=self.los.x[:2].copy(),
+                lead_deg=x_lead[:2],
+                position=x_lead[:2],
+                position_cov=cov_lead[:2, :2],
+                to_world=lambda angles: look_direction(angles[:, 0], angles[:, 1]),
+                camera_pos=np.zeros(3),
                 diff_step=0.01,  # deg
                 manoeuvre_accel=math.degrees(self.tuning.manoeuvre_accel_mps2 / self.cfg.uav.slant_range_m),
             )

@@ -119,17 +119,18 @@ def build_gru_policy(
         numpy_helper.from_array(b_out, "head_b"),
         numpy_helper.from_array(np.array([0], dtype=np.int64), "axis0"),
         numpy_helper.from_array(np.array([2], dtype=np.int64), "axis2"),
-        numpy_helper.from_array(
-            np.array(runtime_logits_shape or (-1, heads, levels), dtype=np.int64), "logits_shape"
-        ),
+        numpy_helper.from_array(np.array(runtime_logits_shape or (-1, heads, levels), dtype=np.int64), "logits_shape"),
     ]
     features = [ONNX_INPUT_OBS, ONNX_INPUT_PREV_ACTION] if with_prev_action else [ONNX_INPUT_OBS]
     nodes = [
         helper.make_node("Concat", features, ["x"], axis=1),
         helper.make_node("Unsqueeze", ["x", "axis0"], ["x_seq"]),
         helper.make_node(
-            "GRU", ["x_seq", "gru_W", "gru_R", "gru_B", "", ONNX_INPUT_HIDDEN], ["gru_Y", ONNX_OUTPUT_HIDDEN],
-            hidden_size=hidden, linear_before_reset=1,
+            "GRU",
+            ["x_seq", "gru_W", "gru_R", "gru_B", "", ONNX_INPUT_HIDDEN],
+            ["gru_Y", ONNX_OUTPUT_HIDDEN],
+            hidden_size=hidden,
+            linear_before_reset=1,
         ),
         helper.make_node("Squeeze", [ONNX_OUTPUT_HIDDEN, "axis0"], ["features"]),
         helper.make_node("Gemm", ["features", "head_W", "head_b"], ["flat_logits"], transB=1),

@@ -17,11 +17,11 @@ def synthetic_grab(blobs: list[tuple[int, int, int, int]], rng: np.random.Genera
     half-height)."""
     frame = 140.0 + rng.normal(0.0, 2.0, (CAM.image_height_px, CAM.image_width_px))
     for x, y, hw, hh in blobs:
-        frame[y - hh:y + hh, x - hw:x + hw] -= 60.0
+        frame[y - hh : y + hh, x - hw : x + hw] -= 60.0
     frame = np.clip(frame, 0, 255).astype(np.uint8)
 
     def grab(region: PixelRegion, binning: int) -> np.ndarray:
-        crop = frame[region.y0 * binning:region.y1 * binning, region.x0 * binning:region.x1 * binning]
+        crop = frame[region.y0 * binning : region.y1 * binning, region.x0 * binning : region.x1 * binning]
         return crop.reshape(region.height, binning, region.width, binning).mean(axis=(1, 3)).astype(np.uint8)
 
     return grab

@@ -23,7 +23,7 @@ def _badge_colour(frame: np.ndarray) -> np.ndarray:
     from sim_bridge.camera_video import badge_region
 
     x0, y0, x1, y1 = badge_region(frame.shape[1])
-    return np.median(frame[y0 + 2:y1 - 1, x0 + 2:x1 - 1].reshape(-1, 3), axis=0)
+    return np.median(frame[y0 + 2 : y1 - 1, x0 + 2 : x1 - 1].reshape(-1, 3), axis=0)
 
 
 @pytest.mark.timeout(240)

@@ -119,18 +119,32 @@ class OrbitWorld:
             step_id=self.step_id,
             sim_time_us=round(self.time_s * 1e6),
             flags=int(CameraFlags.TARGET_VALID) if valid else 0,
-            pitch_deg=float(g[0]), yaw_deg=float(g[1]), roll_deg=float(g[2]), zoom=float(g[3]),
-            target_x_px=float(report[0]), target_y_px=float(report[1]), target_area_px=area if valid else 0.0,
+            pitch_deg=float(g[0]),
+            yaw_deg=float(g[1]),
+            roll_deg=float(g[2]),
+            zoom=float(g[3]),
+            target_x_px=float(report[0]),
+            target_y_px=float(report[1]),
+            target_area_px=area if valid else 0.0,
         )
 
     def uav_state(self) -> UavState:
         p, v = self.uav_pos(), self.uav_velocity()
         roll, pitch, yaw = self.attitude()
         return UavState(
-            step_id=self.step_id, sim_time_us=round(self.time_s * 1e6),
-            north_m=float(p[0]), east_m=float(p[1]), down_m=float(p[2]),
-            vn_mps=float(v[0]), ve_mps=float(v[1]), vd_mps=float(v[2]),
-            roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw, airspeed_mps=self.uav_speed, alt_agl_m=self.altitude,
+            step_id=self.step_id,
+            sim_time_us=round(self.time_s * 1e6),
+            north_m=float(p[0]),
+            east_m=float(p[1]),
+            down_m=float(p[2]),
+            vn_mps=float(v[0]),
+            ve_mps=float(v[1]),
+            vd_mps=float(v[2]),
+            roll_rad=roll,
+            pitch_rad=pitch,
+            yaw_rad=yaw,
+            airspeed_mps=self.uav_speed,
+            alt_agl_m=self.altitude,
         )
 
     def advance(self, setpoint: np.ndarray) -> None:
@@ -176,7 +190,6 @@ def inside_400x(offset_400: np.ndarray, cfg: KurlConfig, margin: float = 1.0) ->
     return np.all(np.abs(offset_400) <= margin * half, axis=-1)
 
 
-
 def signal_loss(k: int) -> bool:
     return 100 <= k < 120
 
@@ -213,9 +226,7 @@ def test_make_controller_names_and_errors(cfg: KurlConfig, tmp_path: Path) -> No
 
 def test_pid_converges_on_stationary_offset_without_overshoot(cfg: KurlConfig) -> None:
     # Everything still, the gimbal 2° high and 3° left of the target: a step of ~180 px at 50x.
-    world = OrbitWorld(
-        cfg, target_speed_mps=0.0, uav_speed_mps=0.0, pixel_noise_px=0.0, gimbal_offset_deg=(2.0, -3.0)
-    )
+    world = OrbitWorld(cfg, target_speed_mps=0.0, uav_speed_mps=0.0, pixel_noise_px=0.0, gimbal_offset_deg=(2.0, -3.0))
     rec = run_loop(world, PidController(cfg), steps=30)
     offset = rec["offset"]
     start = offset[0]
@@ -364,7 +375,7 @@ def test_kalman_ground_track_survives_a_gap_in_the_uav_states(cfg: KurlConfig, g
             offsets.append(world.target_image()[0] if world.target_image()[2] else np.full(2, np.inf))
             world.advance(decision.setpoint)
         assert controller.mode == "ground"
-        return np.hypot(*np.array(offsets[80 + gap_steps:]).T)
+        return np.hypot(*np.array(offsets[80 + gap_steps :]).T)
 
     assert fly(allowance=True).max() < 40.0  # px at ~400x: the camera stays on the target
     assert fly(allowance=False).max() > 200.0  # the bare prediction: what the allowance fixes
@@ -392,10 +403,13 @@ def random_camera_states(cfg: KurlConfig, n: int, seed: int) -> list[CameraState
     for k in range(n):
         states.append(
             CameraState(
-                step_id=k, sim_time_us=k * 100_000,
+                step_id=k,
+                sim_time_us=k * 100_000,
                 flags=int(CameraFlags.TARGET_VALID) if rng.random() < 0.7 else 0,
-                pitch_deg=float(rng.uniform(*g.pitch_limits_deg)), yaw_deg=float(rng.uniform(-180, 180)),
-                roll_deg=float(rng.uniform(*g.roll_limits_deg)), zoom=float(rng.uniform(c.zoom_min, c.zoom_max)),
+                pitch_deg=float(rng.uniform(*g.pitch_limits_deg)),
+                yaw_deg=float(rng.uniform(-180, 180)),
+                roll_deg=float(rng.uniform(*g.roll_limits_deg)),
+                zoom=float(rng.uniform(c.zoom_min, c.zoom_max)),
                 target_x_px=float(rng.uniform(-1, 1) * c.image_width_px / 2),
                 target_y_px=float(rng.uniform(-1, 1) * c.image_height_px / 2),
                 target_area_px=float(rng.uniform(0, 500)),
@@ -443,8 +457,15 @@ def test_onnx_setpoints_past_the_limits_are_clamped_by_the_loop(cfg: KurlConfig,
     policy = build_gru_policy(tmp_path / "pinned.onnx", cfg, weight_scale=0.1, logit_bias=bias)
     controller = OnnxPolicyController(cfg, policy.path)
     state = CameraState(
-        step_id=0, sim_time_us=0, flags=int(CameraFlags.TARGET_VALID | CameraFlags.EPISODE_START),
-        pitch_deg=-109.9, yaw_deg=179.9, roll_deg=39.9, zoom=398.0, target_x_px=3.0, target_y_px=-2.0,
+        step_id=0,
+        sim_time_us=0,
+        flags=int(CameraFlags.TARGET_VALID | CameraFlags.EPISODE_START),
+        pitch_deg=-109.9,
+        yaw_deg=179.9,
+        roll_deg=39.9,
+        zoom=398.0,
+        target_x_px=3.0,
+        target_y_px=-2.0,
     )
     cmd = OnboardController(cfg, controller).on_camera_state(state.encode(), now=0.0)
     assert controller.last_action.tolist() == [0, 4, 4, 4]
@@ -464,9 +485,15 @@ def frames(cfg: KurlConfig, n: int = 12) -> list[CameraState]:
     rng = np.random.default_rng(5)
     return [
         CameraState(
-            step_id=k, sim_time_us=k * 100_000, flags=0 if k in (5, 6) else int(CameraFlags.TARGET_VALID),
-            pitch_deg=-11.0 + 0.1 * k, yaw_deg=30.0 + 0.2 * k, zoom=50.0 + 10 * k,
-            target_x_px=float(rng.normal(0, 40)), target_y_px=float(rng.normal(0, 30)), target_area_px=20.0 + k,
+            step_id=k,
+            sim_time_us=k * 100_000,
+            flags=0 if k in (5, 6) else int(CameraFlags.TARGET_VALID),
+            pitch_deg=-11.0 + 0.1 * k,
+            yaw_deg=30.0 + 0.2 * k,
+            zoom=50.0 + 10 * k,
+            target_x_px=float(rng.normal(0, 40)),
+            target_y_px=float(rng.normal(0, 30)),
+            target_area_px=20.0 + k,
         )
         for k in range(n)
     ]
@@ -479,8 +506,11 @@ def reference_logits(policy: GruPolicy, cfg: KurlConfig, states: list[CameraStat
     out = []
     for s in states:
         obs = make_observation(
-            np.array([[s.target_x_px, s.target_y_px]]), np.array([s.target_area_px]), np.array([s.target_valid]),
-            np.array([s.zoom]), cfg.camera,
+            np.array([[s.target_x_px, s.target_y_px]]),
+            np.array([s.target_area_px]),
+            np.array([s.target_valid]),
+            np.array([s.zoom]),
+            cfg.camera,
         )
         logits, h_new = reference_step(policy, obs, prev, h)
         out.append(logits[0])
@@ -620,8 +650,9 @@ def _fused(kalman: KalmanController) -> bytes:
     return pickle.dumps({k: v for k, v in vars(kalman).items() if k not in ("cfg", "tuning", "_k")})
 
 
-def test_the_fallback_fuses_each_frame_once_the_command_is_out_and_flies_the_same(cfg: KurlConfig,
-                                                                                  tmp_path: Path) -> None:
+def test_the_fallback_fuses_each_frame_once_the_command_is_out_and_flies_the_same(
+    cfg: KurlConfig, tmp_path: Path
+) -> None:
     # A paper-layout policy leaves its fallback's fusion of a frame until its command is out (after_command). The
     # fallback still fuses every frame: after each one it holds what a Kalman filter watching the same frames holds,
     # and the commands (the policy's, then the fallback's through a loss) are those of a controller whose

@@ -106,8 +106,12 @@ def test_numpy_forward_equals_torch(trained, samples) -> None:
 def test_output_stays_within_the_gimbal_limits(trained) -> None:
     correction = CorrectionNumpy.from_torch(trained[0])
     g, cam = CFG.gimbal, CFG.camera
-    state = np.array([[g.pitch_limits_deg[0], 179.9, g.roll_limits_deg[1], cam.zoom_max],
-                      [g.pitch_limits_deg[1], -179.9, g.roll_limits_deg[0], cam.zoom_min]])
+    state = np.array(
+        [
+            [g.pitch_limits_deg[0], 179.9, g.roll_limits_deg[1], cam.zoom_max],
+            [g.pitch_limits_deg[1], -179.9, g.roll_limits_deg[0], cam.zoom_min],
+        ]
+    )
     action = np.array([[0, 4, 4, 4], [4, 0, 0, 0]])  # every axis pushed past its limit
     nxt = correction(state, action)
     assert np.all(nxt[:, 0] >= g.pitch_limits_deg[0]) and np.all(nxt[:, 0] <= g.pitch_limits_deg[1])

@@ -215,8 +215,9 @@ def reference_decisions(path: Path, layout: PolicyLayout, states: list, cfg: Kur
                                 {ONNX_INPUT_OBS: obs, ONNX_INPUT_PREV_ACTION: prev, ONNX_INPUT_HIDDEN: h})  # fmt: skip
         action = logits[0].argmax(axis=1)
         prev = (action - layout.hold_index)[None].astype(np.float32)
-        setpoint = action_setpoint(layout, action[None], c.gimbal[None], prior, cfg,
-                                   np.array([c.tracker_state == TrackerState.TRACKING]))[0]
+        setpoint = action_setpoint(
+            layout, action[None], c.gimbal[None], prior, cfg, np.array([c.tracker_state == TrackerState.TRACKING])
+        )[0]
         out.append({"obs": obs, "logits": logits[0], "h": h, "action": action, "setpoint": setpoint})
     return out
 

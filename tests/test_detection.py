@@ -75,7 +75,9 @@ def test_labels_are_the_real_trackers_reports():
     assert far_outside.any() and not data["label"][far_outside].any()  # a vehicle outside the gate is not found
     # in its gate the vehicle is found far more often at 100x than at 10-12x, as the tracker's own tests measure
     cy = data["centroid_y_px"] + CAM.image_height_px / 2
-    inside = ~no_gate & (cx >= data["gate_x0"]) & (cx < data["gate_x1"]) & (cy >= data["gate_y0"]) & (cy < data["gate_y1"])
+    inside = (
+        ~no_gate & (cx >= data["gate_x0"]) & (cx < data["gate_x1"]) & (cy >= data["gate_y0"]) & (cy < data["gate_y1"])
+    )
     low, high = inside & (data["zoom"] < 12), inside & (data["zoom"] > 100)
     assert data["label"][low].mean() < 0.3 < 0.8 < data["label"][high].mean()
     # tracks of every kind: new (size unknown), measured, coasting and searching
@@ -94,8 +96,9 @@ def test_the_fit_beats_a_constant_and_zoom_alone_on_held_out_frames():
 
 def test_numpy_forward_is_the_networks_softmax_and_survives_a_save(tmp_path):
     rng = np.random.default_rng(0)
-    network = DetectionNetwork(len(FEATURE_NAMES), rng.normal(0, 1, len(FEATURE_NAMES)),
-                               rng.uniform(0.5, 2, len(FEATURE_NAMES))).eval()
+    network = DetectionNetwork(
+        len(FEATURE_NAMES), rng.normal(0, 1, len(FEATURE_NAMES)), rng.uniform(0.5, 2, len(FEATURE_NAMES))
+    ).eval()
     with torch.no_grad():
         for p in network.parameters():
             p.normal_(0.0, 0.5)
@@ -122,8 +125,9 @@ def test_the_report_model_reads_like_the_tracker():
     target = np.c_[data["target_pos_n"], data["target_pos_e"], np.zeros(len(on))][on]
     view = view_terms(target - data["camera_pos"][on], data["target_heading_rad"][on])
     known = np.isfinite(data["predicted_length_px"][on])
-    shortfall = length_shortfall(data["predicted_length_px"][on],
-                                 vehicle_length_px(CFG, data["zoom"][on], data["slant_range_m"][on]))
+    shortfall = length_shortfall(
+        data["predicted_length_px"][on], vehicle_length_px(CFG, data["zoom"][on], data["slant_range_m"][on])
+    )
     predicted = model.area(data["area_px"][on], data["binning"][on], view, known, np.zeros(on.sum()), shortfall)
     ln_error = np.log(data["reported_area_px"][on]) - np.log(predicted)
     assert abs(ln_error.mean()) < 0.1 and ln_error.std() < 0.6
@@ -136,8 +140,12 @@ def test_the_report_model_reads_like_the_tracker():
 
 def _rates(model) -> tuple[dict[float, float], dict[float, float]]:
     """The world model's and the real tracker's detection rates per zoom on the same episodes."""
-    rates = {r.zoom: r for r in compare_detection_rates(CFG, model, zooms=(10.0, 15.0, 20.0, 30.0, 50.0, 150.0),
-                                                        episodes=24, world_model_episodes=600)}
+    rates = {
+        r.zoom: r
+        for r in compare_detection_rates(
+            CFG, model, zooms=(10.0, 15.0, 20.0, 30.0, 50.0, 150.0), episodes=24, world_model_episodes=600
+        )
+    }
     return {z: r.world_model for z, r in rates.items()}, {z: r.tracker for z, r in rates.items()}
 
 
@@ -170,11 +178,18 @@ def test_the_candidate_features_do_not_include_the_trackers_own_truth():
     # world model has: no rendered pixel, no true box of the renderer. Of the simulator it reads the ground's albedo
     # (the texture the scene is rendered with) and the vehicle's, and the sensor's binnings, nothing else.
     source = (REPO / "policy_export" / "detection.py").read_text()
-    imported = {(node.module, alias.name) for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom)
-                for alias in node.names}
+    imported = {
+        (node.module, alias.name)
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, ast.ImportFrom)
+        for alias in node.names
+    }
     from_simulator = {(m, name) for m, name in imported if m and m.startswith("sim_bridge")}
-    assert from_simulator == {("sim_bridge.render", "ground_albedo"), ("sim_bridge.render", "DEFAULT_RENDER"),
-                              ("sim_bridge.render", "BINNINGS")}
+    assert from_simulator == {
+        ("sim_bridge.render", "ground_albedo"),
+        ("sim_bridge.render", "DEFAULT_RENDER"),
+        ("sim_bridge.render", "BINNINGS"),
+    }
     data = detection_data()
     columns, outcome = candidate_columns(data, CFG, ReportModel(fit_report(data, CFG)))
     assert set(FEATURE_NAMES) <= set(columns) and len(outcome) == len(columns["margin"])
@@ -187,8 +202,9 @@ def test_the_reported_vehicle_is_the_targets_image(zoom):
     data = detection_data()
     on = (data["label"] == 1) & (np.abs(np.log(data["zoom"] / zoom)) < 0.3)
     px_per_m = geo.focal_px(data["zoom"][on], CAM) / data["slant_range_m"][on]
-    centroid = model.centroid(np.c_[data["centroid_x_px"][on], data["centroid_y_px"][on]], px_per_m,
-                              np.zeros((on.sum(), 2)))
+    centroid = model.centroid(
+        np.c_[data["centroid_x_px"][on], data["centroid_y_px"][on]], px_per_m, np.zeros((on.sum(), 2))
+    )
     error = np.hypot(centroid[:, 0] - data["reported_x_px"][on], centroid[:, 1] - data["reported_y_px"][on])
     assert np.median(error) < max(1.5, 0.3 * np.median(px_per_m) * CFG.target.length_m)
 
@@ -208,8 +224,9 @@ def test_a_frames_own_area_noise_is_drawn_per_binning_with_its_drops():
     uniform = np.array([[0.9, 0.0], [0.9, 0.0], [0.9, 0.0], [0.1, 1.0], [0.99, 0.5]])
     term = model.frame_term(binning, normal, uniform)
     # σ·1 at each binning; binning 4's second frame and binning 8's (drop share 1) drop, to ¼ and to ¼·√2 of the area
-    np.testing.assert_allclose(term, [0.0, 0.1, 0.2, 0.2 + math.log(0.5), 0.3 + math.log(0.25 * math.sqrt(2.0))],
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        term, [0.0, 0.1, 0.2, 0.2 + math.log(0.5), 0.3 + math.log(0.25 * math.sqrt(2.0))], rtol=1e-5, atol=1e-6
+    )
 
 
 def test_the_frame_noise_is_fitted_on_consecutive_frames_of_one_track():

@@ -47,8 +47,9 @@ def policies(tmp_path_factory, cfg) -> dict[str, Path]:
     return {
         "kurl": build_gru_policy(root / "kurl.onnx", cfg, seed=1).path,
         "kurl_nosrm": build_gru_policy(root / "hold.onnx", cfg, weight_scale=0.05, logit_bias=hold).path,
-        "kurl_plus": build_gru_policy(root / "plus.onnx", cfg, weight_scale=0.05, logit_bias=no_residual,
-                                      layout=KALMAN_RESIDUAL).path,
+        "kurl_plus": build_gru_policy(
+            root / "plus.onnx", cfg, weight_scale=0.05, logit_bias=no_residual, layout=KALMAN_RESIDUAL
+        ).path,
     }
 
 
@@ -215,8 +216,9 @@ def test_cache_reuses_only_an_identical_specification(tmp_path, cfg):
     jobs.store(job, tmp_path, records)
     assert jobs.cached(job, tmp_path) is not None
     (other,), _ = jobs.make_jobs(
-        protocols.make_plan(episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"],
-                            limit=False),
+        protocols.make_plan(
+            episodes=3, methods=["pid"], backends=["world_model"], protocol_prefixes=["loss/paper"], limit=False
+        ),
         cfg,
         models,
     )
@@ -446,7 +448,9 @@ def test_eval_time_section_sums_each_kind_of_run():
     results = {
         "meta": {"wall_s_this_run": 120.0, "workers": "local process pool, 2 CPUs"},
         "plan": {"methods": ["kalman", "kurl_plus"]},
-        "runs": {"full_sim": {"a": {"kalman": run(10, 30.0), "kurl_plus": run(10, 20.0)}, "b": {"kalman": run(5, 10.0)}}},
+        "runs": {
+            "full_sim": {"a": {"kalman": run(10, 30.0), "kurl_plus": run(10, 20.0)}, "b": {"kalman": run(5, 10.0)}}
+        },
         "limit": {"full_sim": {"a": run(10, 15.0)}},
         "variants": {"full_sim": {"a": {"kurl_plus@seed1": run(10, 25.0), "ablation:kurl_plus-no_srm": run(10, 5.0)}}},
     }

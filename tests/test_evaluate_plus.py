@@ -136,7 +136,9 @@ def test_twins_run_once_and_a_cached_flight_serves_its_twin(tmp_path, cfg, train
     records = wmb.run_world_model("kurl_plus", plus.protocol, 2, cfg, models, steps=400)
     jobs.store(plus, tmp_path, records)
     logged = []
-    done = jobs.run_jobs([j for j in planned if j.method != "kurl_plus@seed0"], tmp_path, None, models, log=logged.append)
+    done = jobs.run_jobs(
+        [j for j in planned if j.method != "kurl_plus@seed0"], tmp_path, None, models, log=logged.append
+    )
     assert logged == ["eval: 2 runs, 2 cached, 0 to run (0 episodes)"]  # seed 1 took kurl_plus's records
     twin = next(j for j in done if j.method == "kurl_plus@seed1")
     assert np.array_equal(done[twin].tracked, records.tracked) and jobs.cached(twin, tmp_path) is not None
@@ -167,8 +169,12 @@ def _figures(p: float, lost: float = 1.0, pointing: float = 0.03, cle: float = 5
              shift: float = 0.0) -> dict[str, list[float]]:  # fmt: skip
     """Twelve episodes' figures around the given means; `shift` moves the pointing error."""
     wobble = np.linspace(-1, 1, 12)
-    out = {"recognition_p_mean": list(p + 0.001 * wobble), "lost_frames_percent": list(lost + 0.1 * wobble),
-           "pointing_error_deg_median": list(pointing + shift + 0.001 * wobble), "cle_px_median": list(cle + wobble)}
+    out = {
+        "recognition_p_mean": list(p + 0.001 * wobble),
+        "lost_frames_percent": list(lost + 0.1 * wobble),
+        "pointing_error_deg_median": list(pointing + shift + 0.001 * wobble),
+        "cle_px_median": list(cle + wobble),
+    }
     if ro is not None:
         out["ro_percent"] = list(ro + 0.1 * wobble)
     return out  # fmt: skip
@@ -303,7 +309,9 @@ def test_seed_spread_and_its_sections(cfg):
                    {"name": n, "family": PROTOCOLS[n].family, "distractors": 0}
                    for n in ("loss/paper", "stability/random/none")]}  # fmt: skip
     text = "\n".join(seeds_section(results))
-    assert "| Ro (%), loss/paper | 3.00 [" in text and "seed 1 (selected)" in text and "models/ holds its policy" in text
+    assert (
+        "| Ro (%), loss/paper | 3.00 [" in text and "seed 1 (selected)" in text and "models/ holds its policy" in text
+    )
     assert "| first step with mean p ≥ 0.9, stability/random/none | 35 [" in text
     ablations = "\n".join(ablations_section(results))
     assert "kurl_plus-no_prior: no Kalman-PID prior" in ablations

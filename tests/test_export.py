@@ -121,8 +121,9 @@ def test_export_cli_from_a_checkpoint(tmp_path, capsys):
     model = trained_looking_model(hidden=16)
     cfg = PPOConfig(hidden=16)
     ckpt = tmp_path / "checkpoint.pt"
-    torch.save({"ppo_config": json.loads(cfg.to_json()), "train_config": {"use_srm": True}, "model": model.state_dict()},
-               ckpt)
+    torch.save(
+        {"ppo_config": json.loads(cfg.to_json()), "train_config": {"use_srm": True}, "model": model.state_dict()}, ckpt
+    )
     out = tmp_path / "out.onnx"
     assert main(["--checkpoint", str(ckpt), "--out", str(out)]) == 0
     assert "0 action mismatches" in capsys.readouterr().out
@@ -137,9 +138,19 @@ def test_tiny_training_chain_end_to_end(tmp_path, capsys):
     from policy_export.train import PRESETS, Chain
 
     results = Chain(PRESETS["tiny"], tmp_path, seed=0, resume=False, progress=False).run()
-    for name in ("srm.npz", "correction.npz", "detection.npz", "kurl_policy.onnx", "kurl_nosrm.onnx", "kurl_plus.onnx",
-                 "checkpoints/train_report.json", "checkpoints/kurl/checkpoint.pt", "checkpoints/kurl/train_log.csv",
-                 "checkpoints/nosrm/checkpoint.pt", "checkpoints/kurl_plus/best.pt"):
+    for name in (
+        "srm.npz",
+        "correction.npz",
+        "detection.npz",
+        "kurl_policy.onnx",
+        "kurl_nosrm.onnx",
+        "kurl_plus.onnx",
+        "checkpoints/train_report.json",
+        "checkpoints/kurl/checkpoint.pt",
+        "checkpoints/kurl/train_log.csv",
+        "checkpoints/nosrm/checkpoint.pt",
+        "checkpoints/kurl_plus/best.pt",
+    ):
         assert (tmp_path / name).is_file(), name
     assert set(results) == {"kurl", "kurl_nosrm", "kurl_plus"}
     for result in results.values():
@@ -150,7 +161,10 @@ def test_tiny_training_chain_end_to_end(tmp_path, capsys):
     detection = report["metrics"]["detection"]
     assert {"constant", "zoom alone", "chosen"} <= set(detection["holdout"])
     assert [r["zoom"] for r in detection["rate_against_zoom"]][:2] == [10.0, 15.0]
-    assert [(c["motion"], c["disturbance"]) for c in detection["closed_loop"]] == [("random", "none"), ("random", "uav")]
+    assert [(c["motion"], c["disturbance"]) for c in detection["closed_loop"]] == [
+        ("random", "none"),
+        ("random", "uav"),
+    ]
     assert all(c["frames"] > 0 and 0.0 <= c["predicted"] <= 1.0 for c in detection["closed_loop"])
     assert report["metrics"]["srm"]["n_train"] + report["metrics"]["srm"]["n_holdout"] == 400
     kurl = {p.key: p.value for p in onnx.load(str(tmp_path / "kurl_policy.onnx")).metadata_props}
@@ -167,7 +181,9 @@ def test_tiny_training_chain_end_to_end(tmp_path, capsys):
     OnnxPolicyController(cfg160, tmp_path / "kurl_policy.onnx")
     assert OnnxPolicyController(cfg160, tmp_path / "kurl_plus.onnx").layout.prior == "kalman"
     # `just export` re-exports the selected actor from best.pt
-    assert main(["--checkpoint", str(tmp_path / "checkpoints/kurl/best.pt"), "--out", str(tmp_path / "again.onnx")]) == 0
+    assert (
+        main(["--checkpoint", str(tmp_path / "checkpoints/kurl/best.pt"), "--out", str(tmp_path / "again.onnx")]) == 0
+    )
     again = {p.key: p.value for p in onnx.load(str(tmp_path / "again.onnx")).metadata_props}
     assert again["weights_sha256"] == kurl["weights_sha256"]
 

@@ -116,7 +116,7 @@ def test_controller_killed_and_restarted_mid_run(tmp_path):
     assert len(rows) == steps and summary["controller_lost"] == 1
     # the outage: every step from the kill until the new controller answers. Real time on a shared machine may also
     # miss a step before the kill (a stalled process misses its 25 ms deadline): counted like the outage, not failed
-    outage = np.flatnonzero(missed[killed_at - 2:])
+    outage = np.flatnonzero(missed[killed_at - 2 :])
     assert 12 <= len(outage) < steps / 2
     assert summary["commands_missed"] == int(missed.sum())
     # the new controller found the target again (it searches zoomed out) and tracks it to the end
@@ -228,7 +228,11 @@ def test_lossy_link_table(capsys):
     steps = by[(0.0, 0.0)]["steps"]
     assert by[(0.0, 0.0)]["commands_missed"] <= 0.02 * steps
     for delay in (0.0, 20.0):  # the round trip fits the 100 ms period: only losses cost steps
-        assert by[(20.0, delay)]["commands_missed"] > by[(5.0, delay)]["commands_missed"] > by[(0.0, delay)]["commands_missed"]
+        assert (
+            by[(20.0, delay)]["commands_missed"]
+            > by[(5.0, delay)]["commands_missed"]
+            > by[(0.0, delay)]["commands_missed"]
+        )
     # 2 x 50 ms cannot fit a 100 ms period: every command is a step late, and applied as such unless lost
     assert all(by[(drop, 50.0)]["commands_missed"] >= 0.95 * steps for drop in (0.0, 5.0, 20.0))
     assert by[(20.0, 50.0)]["commands_late"] < by[(0.0, 50.0)]["commands_late"]

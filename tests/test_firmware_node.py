@@ -316,5 +316,7 @@ def test_only_signed_commands_move_the_real_firmware(tmp_path):
             loop.join(5)
             bus.close()
     assert refused_modes == {GimbalMode.TRACK}  # unsigned and wrongly signed: nothing changed
-    assert [(a.command, a.result) for a in acks] == [(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED)]
+    assert [(a.command, a.result) for a in acks] == [
+        (mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED)
+    ]
     assert modes[-1] == GimbalMode.HOLD

@@ -63,7 +63,9 @@ def test_each_vehicle_flies_its_own_single_vehicle_run_and_is_its_own_mavlink_sy
 
     summaries = [json.loads((tmp_path / "fleet" / f"uav{k}" / "summary.json").read_text()) for k in (1, 2)]
     assert [(s["uav_id"], s["mavlink_system_id"], s["seed"]) for s in summaries] == [
-        ("uav1", 1, SEED), ("uav2", 2, SEED + FLEET_SEED_STRIDE)]
+        ("uav1", 1, SEED),
+        ("uav2", 2, SEED + FLEET_SEED_STRIDE),
+    ]
     assert all(s["transport"] == "tcp" and s["commands_missed"] == 0 for s in summaries)
     facts = json.loads((tmp_path / "fleet" / "fleet.json").read_text())
     assert facts["vehicles"] == 2 and facts["steps"] == 4 * STEPS and facts["aggregate_steps_per_s"] > 0
@@ -135,7 +137,10 @@ def test_fleet_flags_are_checked():
     with pytest.raises(ValueError, match="seeds 1000 apart"):
         fleet(2, 0, 1, FLEET_SEED_STRIDE + 1, Path("x"))
     assert [(v.uav_id, v.system_id, v.seed) for v in fleet(3, 5, 10, 2, Path("r"))] == [
-        ("uav1", 10, 5), ("uav2", 11, 1005), ("uav3", 12, 2005)]
+        ("uav1", 10, 5),
+        ("uav2", 11, 1005),
+        ("uav3", 12, 2005),
+    ]
     for flags, reason in ((["--uav-id", "a"], "--uav-id names one vehicle"),
                           (["--zenoh-mode", "peer"], "clients of its Zenoh router"),
                           (["--system-id", "254"], "past 254")):  # fmt: skip

@@ -161,7 +161,9 @@ _ONBOARD = OnboardController(CFG, make_controller("kalman", CFG), time_scale=1.0
 
 
 def camera_payloads() -> st.SearchStrategy[bytes]:
-    start = st.builds(lambda p: p[:2] + struct.pack("<H", CameraFlags.EPISODE_START) + p[4:], valid_message(CameraState))
+    start = st.builds(
+        lambda p: p[:2] + struct.pack("<H", CameraFlags.EPISODE_START) + p[4:], valid_message(CameraState)
+    )
     return st.one_of(st.binary(max_size=80), mutated(valid_message(CameraState)), valid_message(CameraState), start)
 
 
@@ -342,7 +344,9 @@ def _toml(v) -> str:
     if isinstance(v, float):
         return "nan" if math.isnan(v) else {math.inf: "inf", -math.inf: "-inf"}.get(v, repr(v))
     if isinstance(v, str):
-        return '"' + "".join(c if c.isalnum() or c in " ._-" else f"\\u{ord(c):04x}" for c in v if ord(c) < 0xD800) + '"'
+        return (
+            '"' + "".join(c if c.isalnum() or c in " ._-" else f"\\u{ord(c):04x}" for c in v if ord(c) < 0xD800) + '"'
+        )
     if isinstance(v, list):
         return "[" + ", ".join(map(_toml, v)) + "]"
     return "{" + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + "}"

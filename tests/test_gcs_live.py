@@ -75,7 +75,9 @@ def test_connection_sequence_of_qgroundcontrol_and_mission_planner(live):
     caps = version.capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 and caps & mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-    assert not caps & (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+    assert not caps & (
+        mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    )
     assert not caps & (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_FTP)
     assert version.flight_sw_version >> 8 == 0x000100  # 0.1.0 of this build
     legacy = _ok(station.command(AUTOPILOT, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1,
@@ -131,7 +133,11 @@ def test_connection_sequence_of_qgroundcontrol_and_mission_planner(live):
     for use_int in (False, True):
         home = _ok(station.command(AUTOPILOT, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
                                    then="HOME_POSITION", use_int=use_int), "REQUEST_MESSAGE HOME_POSITION")  # fmt: skip
-        assert home is not None and (home.latitude, home.longitude, home.altitude) == (360_000_000, -1_150_000_000, 700_000)
+        assert home is not None and (home.latitude, home.longitude, home.altitude) == (
+            360_000_000,
+            -1_150_000_000,
+            700_000,
+        )
     # 7. message rates: GLOBAL_POSITION_INT every 500 ms of simulation time, reported, stopped, back to 10 Hz
     position = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     _ok(station.command(AUTOPILOT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, position, 500_000), "SET_MESSAGE_INTERVAL")

@@ -18,8 +18,12 @@ def _f(zoom: float) -> float:
 
 def test_hfov_calibration_matches_design():
     assert geo.hfov_deg(np.array([50.0]), CAM)[0] == pytest.approx(20.0)
-    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.0 * math.degrees(math.atan(math.tan(math.radians(10)) / 8)))
-    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(2.5, abs=0.03)  # 2.5° at 400x, as config/kurl.toml says
+    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(
+        2.0 * math.degrees(math.atan(math.tan(math.radians(10)) / 8))
+    )
+    assert geo.hfov_deg(np.array([400.0]), CAM)[0] == pytest.approx(
+        2.5, abs=0.03
+    )  # 2.5° at 400x, as config/kurl.toml says
     assert geo.focal_px(np.array([50.0]), CAM)[0] == pytest.approx(2903.70, abs=0.01)
 
 
@@ -123,13 +127,17 @@ def test_batch_equals_single():
     r = geo.camera_to_world(*ang)
     batch = geo.target_in_image(targets, heading, cam_pos, r, zoom, CAM)
     for i in (0, 17, 63):
-        single = geo.target_in_image(targets[i : i + 1], heading[i : i + 1], cam_pos[i : i + 1], r[i : i + 1], zoom[i : i + 1], CAM)
+        single = geo.target_in_image(
+            targets[i : i + 1], heading[i : i + 1], cam_pos[i : i + 1], r[i : i + 1], zoom[i : i + 1], CAM
+        )
         for b, s in zip(batch, single):
             np.testing.assert_allclose(b[i], s[0])
 
 
 def test_wrap_deg():
-    np.testing.assert_allclose(geo.wrap_deg(np.array([180.0, -180.0, 190.0, -190.0, 359.0])), [-180, -180, -170, 170, -1])
+    np.testing.assert_allclose(
+        geo.wrap_deg(np.array([180.0, -180.0, 190.0, -190.0, 359.0])), [-180, -180, -170, 170, -1]
+    )
 
 
 # ---- the float32 closed forms of the world model's hot path ----------------------------------------------------------
@@ -143,18 +151,21 @@ def test_f32_target_in_image_matches_the_reference():
     zoom = rng.uniform(CAM.zoom_min, CAM.zoom_max, n)
     # point near the target, within about a field of view, with roll
     half_fov = geo.hfov_deg(zoom, CAM) / 2
-    pointing = np.column_stack([pitch + rng.uniform(-1, 1, n) * half_fov, yaw + rng.uniform(-1, 1, n) * half_fov,
-                                rng.uniform(-20, 20, n)])
+    pointing = np.column_stack(
+        [pitch + rng.uniform(-1, 1, n) * half_fov, yaw + rng.uniform(-1, 1, n) * half_fov, rng.uniform(-20, 20, n)]
+    )
     focal_per_zoom = float(geo.focal_px(1.0, CAM))
-    offset, area, visible = geo.target_in_image_f32(target, heading, cam_pos, pointing, zoom, focal_per_zoom,
-                                                    CAM.image_width_px / 2, CAM.image_height_px / 2)
+    offset, area, visible = geo.target_in_image_f32(
+        target, heading, cam_pos, pointing, zoom, focal_per_zoom, CAM.image_width_px / 2, CAM.image_height_px / 2
+    )
     rot = geo.camera_to_world(pointing[:, 0], pointing[:, 1], pointing[:, 2])
     ref_offset, ref_area, ref_visible = geo.target_in_image(target, heading, cam_pos, rot, zoom, CAM)
     # float32 after the relative position: well below a pixel, and the area to 1e-3 relative
     np.testing.assert_allclose(offset, ref_offset, atol=0.05, rtol=1e-4)
     np.testing.assert_allclose(area, ref_area, rtol=2e-3, atol=1e-3)
     edge = (np.abs(np.abs(ref_offset[:, 0]) - CAM.image_width_px / 2) < 0.1) | (
-        np.abs(np.abs(ref_offset[:, 1]) - CAM.image_height_px / 2) < 0.1)
+        np.abs(np.abs(ref_offset[:, 1]) - CAM.image_height_px / 2) < 0.1
+    )
     assert np.array_equal(visible[~edge], ref_visible[~edge])
     assert 0.2 < visible.mean() < 0.9  # the sample covers both cases
 
@@ -162,8 +173,16 @@ def test_f32_target_in_image_matches_the_reference():
 def test_f32_target_behind_the_camera_is_not_visible():
     cam_pos = np.array([[0.0, 0.0, -300.0]])
     target = np.array([[-1000.0, 0.0, 0.0]])  # south of the camera, which looks north
-    _offset, _area, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[-10.0, 0.0, 0.0]]),
-                                                      np.array([50.0]), float(geo.focal_px(1.0, CAM)), 512, 384)
+    _offset, _area, visible = geo.target_in_image_f32(
+        target,
+        np.zeros(1),
+        cam_pos,
+        np.array([[-10.0, 0.0, 0.0]]),
+        np.array([50.0]),
+        float(geo.focal_px(1.0, CAM)),
+        512,
+        384,
+    )
     assert not visible[0]
 
 
@@ -181,8 +200,16 @@ def test_f32_target_off_axis_gives_the_hand_computed_offset():
     cam_pos = np.array([[1500.0, 0.0, 0.0]])
     target = np.array([[0.0, 10.0, 0.0]])
     for zoom in (50.0, 400.0):
-        offset, _, visible = geo.target_in_image_f32(target, np.zeros(1), cam_pos, np.array([[0.0, 180.0, 0.0]]),
-                                                     np.array([zoom]), float(geo.focal_px(1.0, CAM)), 512, 384)
+        offset, _, visible = geo.target_in_image_f32(
+            target,
+            np.zeros(1),
+            cam_pos,
+            np.array([[0.0, 180.0, 0.0]]),
+            np.array([zoom]),
+            float(geo.focal_px(1.0, CAM)),
+            512,
+            384,
+        )
         f = 512 * zoom / (math.tan(math.radians(10)) * 50)
         # float32 angles: 1e-7 rad is 3e-4 px at 50x, 2e-3 px at 400x
         assert offset[0, 0] == pytest.approx(-f * 10 / 1500, abs=0.01)
@@ -210,8 +237,9 @@ def test_f32_line_of_sight_of_a_pixel_by_hand():
 def test_f32_pixel_of_a_line_of_sight_by_hand_and_behind():
     f = _f(100.0)
     gimbal = np.array([[0.0, 0.0, 0.0, 100.0]] * 3)
-    offset, front = geo.look_angles_pixel_f32(np.array([0.0, -45.0, 0.0]), np.array([45.0, 0.0, 180.0]), gimbal,
-                                              _f(1.0))
+    offset, front = geo.look_angles_pixel_f32(
+        np.array([0.0, -45.0, 0.0]), np.array([45.0, 0.0, 180.0]), gimbal, _f(1.0)
+    )
     np.testing.assert_allclose(offset[:2], [[f, 0.0], [0.0, f]], rtol=1e-5)
     assert list(front) == [True, True, False]  # due south is behind a camera looking north
 
@@ -219,8 +247,12 @@ def test_f32_pixel_of_a_line_of_sight_by_hand_and_behind():
 def test_f32_line_of_sight_round_trip_matches_the_reference():
     rng = np.random.default_rng(0)
     n = 500
-    gimbal = np.c_[rng.uniform(-60, 10, n), rng.uniform(-180, 180, n), rng.uniform(-20, 20, n),
-                   np.exp(rng.uniform(np.log(10), np.log(400), n))]
+    gimbal = np.c_[
+        rng.uniform(-60, 10, n),
+        rng.uniform(-180, 180, n),
+        rng.uniform(-20, 20, n),
+        np.exp(rng.uniform(np.log(10), np.log(400), n)),
+    ]
     offset = rng.uniform(-500, 500, (n, 2))
     pitch, yaw = geo.pixel_look_angles_f32(offset, gimbal, _f(1.0))
     rotation = geo.camera_to_world(gimbal[:, 0], gimbal[:, 1], gimbal[:, 2])
@@ -241,11 +273,13 @@ def test_one_target_form_is_target_in_image_bit_for_bit():
         pitch, yaw = geo.look_angles((target - cam_pos)[None])
         # around the target, and often far off it (behind the camera, corners behind it)
         spread = 5.0 if k % 3 else 120.0
-        rot = geo.camera_to_world(pitch + rng.uniform(-spread, spread), yaw + rng.uniform(-spread, spread),
-                                  np.array([rng.uniform(-20, 20)]))
+        rot = geo.camera_to_world(
+            pitch + rng.uniform(-spread, spread), yaw + rng.uniform(-spread, spread), np.array([rng.uniform(-20, 20)])
+        )
         zoom = float(rng.uniform(CAM.zoom_min, CAM.zoom_max))
-        ref_offset, ref_area, ref_visible = geo.target_in_image(target[None], np.array([heading]), cam_pos[None], rot,
-                                                                np.array([zoom]), CAM)
+        ref_offset, ref_area, ref_visible = geo.target_in_image(
+            target[None], np.array([heading]), cam_pos[None], rot, np.array([zoom]), CAM
+        )
         offset, area, visible = geo.target_in_image_one(target, heading, cam_pos, rot[0], zoom, CAM)
         assert offset.tobytes() == ref_offset[0].tobytes()
         assert np.float64(area).tobytes() == np.float64(ref_area[0]).tobytes()
@@ -257,8 +291,14 @@ def test_one_line_of_sight_forms_are_the_batched_ones_bit_for_bit():
     einsum sums in an order that follows its operands' layout): a last-bit difference would change every run."""
     rng = np.random.default_rng(11)
     for k in range(3000):
-        gimbal = np.array([rng.uniform(-90.0, 10.0), rng.uniform(-400.0, 400.0), rng.uniform(-5.0, 5.0) * (k % 2),
-                           rng.uniform(CAM.zoom_min, CAM.zoom_max)])
+        gimbal = np.array(
+            [
+                rng.uniform(-90.0, 10.0),
+                rng.uniform(-400.0, 400.0),
+                rng.uniform(-5.0, 5.0) * (k % 2),
+                rng.uniform(CAM.zoom_min, CAM.zoom_max),
+            ]
+        )
         focal = geo.focal_px_of_one(float(gimbal[3]), CAM)
         assert np.float64(focal).tobytes() == geo.focal_px(gimbal[None, 3], CAM)[0].tobytes()
         rot = geo.camera_to_world(gimbal[None, 0], gimbal[None, 1], gimbal[None, 2])

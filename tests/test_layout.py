@@ -57,8 +57,9 @@ def test_the_residual_layout_observes_the_kalman_setpoint_and_holds_it_at_its_mi
     # the second: searching, 80 frames since the target was last seen (clipped to 1), the prior's yaw across ±180
     np.testing.assert_allclose(obs[1, 5:], [0, 0, 1, 1.0, 0.0, 2.0 / hfov_50, math.log(0.8), 0.0], rtol=1e-5)
     hold = np.tile(KALMAN_RESIDUAL.hold_index, (2, 1))
-    np.testing.assert_array_equal(action_setpoint(KALMAN_RESIDUAL, hold, x.gimbal, x.prior_setpoint, CFG),
-                                  x.prior_setpoint)
+    np.testing.assert_array_equal(
+        action_setpoint(KALMAN_RESIDUAL, hold, x.gimbal, x.prior_setpoint, CFG), x.prior_setpoint
+    )
     # the outermost levels: 0.04 of the view in pitch and yaw, and ln z ± 0.3
     far = np.array([[4, 0, 4]])
     setpoint = action_setpoint(KALMAN_RESIDUAL, far, x.gimbal[:1], x.prior_setpoint[:1], CFG)

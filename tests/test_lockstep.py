@@ -20,13 +20,47 @@ STEPS = 60
 def _run_pair(tmp: Path, name: str, sim_extra: list[str] = (), fw_extra: list[str] = (), controller: str = "kalman"):
     out = tmp / name
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", controller, "--endpoint", endpoint,
-                           "--mavlink-out", "none", *fw_extra])
+    fw = subprocess.Popen(
+        [
+            PY,
+            "-m",
+            "firmware_sim",
+            "--controller",
+            controller,
+            "--endpoint",
+            endpoint,
+            "--mavlink-out",
+            "none",
+            *fw_extra,
+        ]
+    )
     try:
         sim = subprocess.run(
-            [PY, "-m", "sim_bridge", "--episodes", "2", "--steps", str(STEPS), "--motion", "random", "--seed", "7",
-             "--disturbance", "both", "--endpoint", endpoint, "--out", str(out), "--mavlink-out", "none", *sim_extra],
-            capture_output=True, text=True, timeout=120,
+            [
+                PY,
+                "-m",
+                "sim_bridge",
+                "--episodes",
+                "2",
+                "--steps",
+                str(STEPS),
+                "--motion",
+                "random",
+                "--seed",
+                "7",
+                "--disturbance",
+                "both",
+                "--endpoint",
+                endpoint,
+                "--out",
+                str(out),
+                "--mavlink-out",
+                "none",
+                *sim_extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
     finally:
         fw.terminate()
@@ -56,8 +90,22 @@ def test_same_seed_same_trajectory_full_speed_paced_and_slow_controller(tmp_path
 def test_missing_controller_is_a_clear_error(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim = subprocess.run(
-        [PY, "-m", "sim_bridge", "--steps", "10", "--endpoint", endpoint, "--peer-timeout", "1.5", "--mavlink-out", "none"],
-        capture_output=True, text=True, timeout=60,
+        [
+            PY,
+            "-m",
+            "sim_bridge",
+            "--steps",
+            "10",
+            "--endpoint",
+            endpoint,
+            "--peer-timeout",
+            "1.5",
+            "--mavlink-out",
+            "none",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert sim.returncode == 3
     assert "no controller on kurl/uav1/fw/alive" in sim.stderr
@@ -69,11 +117,40 @@ def test_controller_dying_mid_run_is_a_clear_error(tmp_path):
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with GroundLink("udpin:127.0.0.1:0") as ground:  # the controller's camera component speaks once commands flow
-        fw = subprocess.Popen([PY, "-m", "firmware_sim", "--controller", "kalman", "--endpoint", endpoint,
-                               "--mavlink-out", f"udpout:127.0.0.1:{ground.local_address[1]}", "--inject-delay-ms", "20"])
+        fw = subprocess.Popen(
+            [
+                PY,
+                "-m",
+                "firmware_sim",
+                "--controller",
+                "kalman",
+                "--endpoint",
+                endpoint,
+                "--mavlink-out",
+                f"udpout:127.0.0.1:{ground.local_address[1]}",
+                "--inject-delay-ms",
+                "20",
+            ]
+        )
         sim = subprocess.Popen(
-            [PY, "-m", "sim_bridge", "--steps", "400", "--endpoint", endpoint, "--lockstep-timeout", "2",
-             "--peer-timeout", "90", "--mavlink-out", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [
+                PY,
+                "-m",
+                "sim_bridge",
+                "--steps",
+                "400",
+                "--endpoint",
+                endpoint,
+                "--lockstep-timeout",
+                "2",
+                "--peer-timeout",
+                "90",
+                "--mavlink-out",
+                "none",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         import time
 

@@ -244,13 +244,16 @@ def test_quaternion_to_euler_agrees_with_pymavlink_and_survives_what_a_peer_send
         expected = [math.degrees(v) for v in QuaternionBase(q).euler]
         assert quaternion_to_euler_deg(q) == pytest.approx(expected, abs=1e-6)
     # at ±90° only yaw ∓ roll is defined; pymavlink's yaw straight down is rounding noise (its terms cancel)
-    assert quaternion_to_euler_deg(euler_deg_to_quaternion(10.0, 90.0, 40.0)) == pytest.approx((0.0, 90.0, 30.0), abs=1e-4)
+    assert quaternion_to_euler_deg(euler_deg_to_quaternion(10.0, 90.0, 40.0)) == pytest.approx(
+        (0.0, 90.0, 30.0), abs=1e-4
+    )
     for roll, yaw in ((0.0, 170.0), (10.0, 40.0), (-30.0, -100.0)):
         got = quaternion_to_euler_deg(euler_deg_to_quaternion(roll, -90.0, yaw))
         assert got == pytest.approx((0.0, -90.0, yaw + roll), abs=1e-4)
     # a quaternion a peer rounded or scaled is the same rotation; one that is not a rotation is NaNs, not an exception
     assert quaternion_to_euler_deg([2.0 * v for v in euler_deg_to_quaternion(2.0, -35.0, 120.0)]) == pytest.approx(
-        (2.0, -35.0, 120.0))
+        (2.0, -35.0, 120.0)
+    )
     for garbage in ([math.nan] * 4, [0.0] * 4, [math.inf, 0.0, 0.0, 0.0]):
         assert all(math.isnan(v) for v in quaternion_to_euler_deg(garbage))
     # the ground station's telemetry: an unset attitude is unknown, and the next good one is read

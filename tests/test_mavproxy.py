@@ -95,7 +95,9 @@ def test_mavproxy_param_show_lists_the_autopilots_parameters_and_param_set_retun
     aircraft.close()
     assert fetched and shown, output
     # `param show *` prints "NAME value" lines (the first after MAVProxy's prompt); the first of each is the listing
-    shown_lines = re.findall(r"(ORBIT_RADIUS_M|ORBIT_ALT_AGL_M|AIRSPEED_MPS|BANK_LIMIT_DEG) +([-0-9.e]+)$", output, re.M)
+    shown_lines = re.findall(
+        r"(ORBIT_RADIUS_M|ORBIT_ALT_AGL_M|AIRSPEED_MPS|BANK_LIMIT_DEG) +([-0-9.e]+)$", output, re.M
+    )
     table = dict(reversed(shown_lines))
     uav = KurlConfig().uav
     assert {k: float(v) for k, v in table.items()} == pytest.approx({

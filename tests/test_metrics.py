@@ -28,13 +28,23 @@ def test_ro_and_lost_frames_pool_over_episodes_like_their_per_episode_mean():
     assert metrics.lost_frames_percent(tracked) == pytest.approx(100 * 5 / 20)
     assert metrics.lost_frames_percent(np.zeros(0, dtype=bool)) == 0.0
     np.testing.assert_array_equal(metrics.in_view_at_recovery(in_image, end), [True, True])
-    one = metrics.episode_metrics(0, tracked[0], in_image[0], np.arange(10.0), np.zeros(10), np.full(10, 50.0), None,
-                                  2, 3)
+    one = metrics.episode_metrics(
+        0, tracked[0], in_image[0], np.arange(10.0), np.zeros(10), np.full(10, 50.0), None, 2, 3
+    )
     assert one.ro_percent == pytest.approx(80.0) and one.infov is True and one.lost_frames_percent == 40.0
     assert one.reacquired is True  # tracked at step 5, after the signal returned
     assert one.cle_px_median == pytest.approx(2.5)  # the CLE of the six tracked frames
-    never = metrics.episode_metrics(1, np.r_[np.ones(2), np.zeros(8)].astype(bool), in_image[0], np.arange(10.0),
-                                    np.zeros(10), np.full(10, 50.0), None, 2, 3)
+    never = metrics.episode_metrics(
+        1,
+        np.r_[np.ones(2), np.zeros(8)].astype(bool),
+        in_image[0],
+        np.arange(10.0),
+        np.zeros(10),
+        np.full(10, 50.0),
+        None,
+        2,
+        3,
+    )
     assert never.reacquired is False and never.ro_percent == 100.0
     summary = metrics.summarise([one, never], np.arange(10.0))
     assert summary["never_reacquired_percent"] == 50.0 and summary["infov"] == 2

@@ -35,8 +35,9 @@ def rng() -> np.random.Generator:
 
 
 def close(a, b, scale: float = 1.0) -> None:
-    np.testing.assert_allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), rtol=ROUNDING,
-                               atol=ROUNDING * scale)
+    np.testing.assert_allclose(
+        np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), rtol=ROUNDING, atol=ROUNDING * scale
+    )
 
 
 def test_wrap_180_is_wrap_deg_exactly(rng: np.random.Generator) -> None:
@@ -156,5 +157,6 @@ def test_level_camera_axes_are_camera_axes_at_roll_0(rng: np.random.Generator) -
 
     assert np.array_equal(components(sg.level_camera_axes(p, y, np)), components(sg.camera_axes(p, y, 0.0, np)))
     for k in range(0, N, 7):
-        assert np.array_equal(np.array(sg.level_camera_axes(p[k], y[k])) + 0.0,
-                              np.array(sg.camera_axes(p[k], y[k], 0.0)) + 0.0)
+        assert np.array_equal(
+            np.array(sg.level_camera_axes(p[k], y[k])) + 0.0, np.array(sg.camera_axes(p[k], y[k], 0.0)) + 0.0
+        )

@@ -25,13 +25,27 @@ from policy_export.ppo import (
 from policy_export.world_model import WorldModel, training_scenario
 
 CFG = load_config()
-TINY = PPOConfig(seed=0, total_steps=2 * 8 * 32, num_envs=8, rollout_steps=32, segment_len=8, minibatch_segments=8,
-                 epochs=2, hidden=16, checkpoint_every=1)
+TINY = PPOConfig(
+    seed=0,
+    total_steps=2 * 8 * 32,
+    num_envs=8,
+    rollout_steps=32,
+    segment_len=8,
+    minibatch_segments=8,
+    epochs=2,
+    hidden=16,
+    checkpoint_every=1,
+)
 
 
 def make_ppo(cfg: PPOConfig = TINY, out_dir=None, early_termination: bool = True) -> PPO:
-    env = WorldModel(cfg.num_envs, CFG.with_overrides(time={"episode_steps": 40}), training_scenario(), seed=0,
-                     early_termination=early_termination)
+    env = WorldModel(
+        cfg.num_envs,
+        CFG.with_overrides(time={"episode_steps": 40}),
+        training_scenario(),
+        seed=0,
+        early_termination=early_termination,
+    )
     return PPO(env, cfg, out_dir=out_dir)
 
 
@@ -42,7 +56,8 @@ def test_chunk_index_cuts_at_segment_length_and_episode_starts():
     index, chunk_start = chunk_index(starts, 4)
     # env-major flat index n·T + t: env 0 → [0..3], [4..6]; env 1 → [7, 8], [9], [10..13] (4 steps after t = 3)
     np.testing.assert_array_equal(
-        index, [[0, 1, 2, 3], [4, 5, 6, -1], [7, 8, -1, -1], [9, -1, -1, -1], [10, 11, 12, 13]])
+        index, [[0, 1, 2, 3], [4, 5, 6, -1], [7, 8, -1, -1], [9, -1, -1, -1], [10, 11, 12, 13]]
+    )
     np.testing.assert_array_equal(chunk_start, [0, 4, 7, 9, 10])
 
 
@@ -116,9 +131,13 @@ def test_collect_stores_the_hidden_state_the_update_replays():
 
 def test_the_critic_sees_through_signal_losses():
     cfg = dataclasses.replace(TINY, rollout_steps=40)
-    env = WorldModel(cfg.num_envs, CFG.with_overrides(time={"episode_steps": 40}),
-                     dataclasses.replace(training_scenario(), random_loss_prob=1.0, random_loss_start=(3, 10)), seed=0,
-                     early_termination=False)
+    env = WorldModel(
+        cfg.num_envs,
+        CFG.with_overrides(time={"episode_steps": 40}),
+        dataclasses.replace(training_scenario(), random_loss_prob=1.0, random_loss_start=(3, 10)),
+        seed=0,
+        early_termination=False,
+    )
     ppo = PPO(env, cfg)
     ro, _ = ppo.collect()
     lost = ro.critic_obs[..., 5] > 0.5
@@ -178,8 +197,13 @@ def test_an_unusable_checkpoint_is_refused_with_the_reason(tmp_path):
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     state["ppo_config"]["layout"] = "kurl-from-the-future-v9"
     torch.save(state, tmp_path / "future.pt")
-    cases = {"missing.pt": "checkpoint not found", "text.pt": "not a PyTorch file", "cut.pt": "cannot read checkpoint",
-             "foreign.pt": "not a KURL checkpoint: no ppo_config, model", "future.pt": "does not fit this build"}
+    cases = {
+        "missing.pt": "checkpoint not found",
+        "text.pt": "not a PyTorch file",
+        "cut.pt": "cannot read checkpoint",
+        "foreign.pt": "not a KURL checkpoint: no ppo_config, model",
+        "future.pt": "does not fit this build",
+    }
     for name, reason in cases.items():
         with pytest.raises(CheckpointError, match=reason):
             load_model(tmp_path / name)

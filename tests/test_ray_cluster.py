@@ -32,7 +32,9 @@ from tests import sweep_helpers as helpers
 from tests.test_evaluate import cfg, policies  # noqa: F401 - fixtures
 
 # not imported here: Ray reads its token settings once, at import, and this process gets them from the fixture
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is in the dev install (just setup-dev)")
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="Ray is in the dev install (just setup-dev)"
+)
 
 RAY = str(Path(sys.executable).with_name("ray"))
 # Ray replaces 127.0.0.1 with the machine's network address for a cluster's nodes; another loopback address it keeps,
@@ -81,8 +83,13 @@ class TwoNodeCluster:
                 if node.poll() is not None:
                     raise RuntimeError(f"a Ray node exited with {node.returncode}: {self.logs()}")
             try:  # a driver can hang connecting to a head that is not up yet
-                out = subprocess.run([sys.executable, "-c", probe], env=self.env, capture_output=True, text=True,
-                                     timeout=max(1.0, deadline - time.monotonic()))
+                out = subprocess.run(
+                    [sys.executable, "-c", probe],
+                    env=self.env,
+                    capture_output=True,
+                    text=True,
+                    timeout=max(1.0, deadline - time.monotonic()),
+                )
             except subprocess.TimeoutExpired:
                 continue
             if out.returncode == 0 and out.stdout.strip() == str(count):
@@ -215,7 +222,8 @@ def test_training_seeds_on_the_cluster_give_the_weights_trained_here(cluster, tm
     assert len(onnx_files) == 7  # kurl, kurl_plus (selected, and per seed), kurl_nosrm
     for path in onnx_files:
         here, there = (
-            {p.key: p.value for p in onnx.load(str(tmp_path / side / path)).metadata_props} for side in ("here", "cluster")
+            {p.key: p.value for p in onnx.load(str(tmp_path / side / path)).metadata_props}
+            for side in ("here", "cluster")
         )
         assert here["weights_sha256"] == there["weights_sha256"], path
     checkpoints = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.pt"))

@@ -41,8 +41,12 @@ def mean_p(zoom: float, seed: int = 0, **view_fields: float) -> float:
     """p̄ averaged over vehicle headings and viewing bearings (the aspect changes what is seen)."""
     recognizer = Recognizer(CAM)
     rng = np.random.default_rng(seed)
-    ps = [recognition_prob(standoff_view(CFG, zoom, bearing_deg=37.0 * i, target_heading_deg=h, **view_fields),
-                           CAM, rng, recognizer) for i, h in enumerate(HEADINGS)]
+    ps = [
+        recognition_prob(
+            standoff_view(CFG, zoom, bearing_deg=37.0 * i, target_heading_deg=h, **view_fields), CAM, rng, recognizer
+        )
+        for i, h in enumerate(HEADINGS)
+    ]
     return float(np.mean(ps))
 
 
@@ -66,25 +70,29 @@ def test_vehicle_is_drawn_where_the_geometry_projects_it() -> None:
     assert abs(cols.min() - px[:, 0].min()) <= 1.5 and abs(cols.max() + 1 - px[:, 0].max()) <= 1.5
     assert abs(rows.min() - px[:, 1].min()) <= 1.5 and abs(rows.max() + 1 - px[:, 1].max()) <= 1.5
     # and the centroid of kurl_msgs.geometry.target_in_image lies on the drawn vehicle's base
-    centre, _, visible = geo.target_in_image(view.target_pos[None], np.array([h]), view.camera_pos[None],
-                                             view.cam_to_world[None], np.array([view.zoom]), CAM)
+    centre, _, visible = geo.target_in_image(
+        view.target_pos[None], np.array([h]), view.camera_pos[None], view.cam_to_world[None], np.array([view.zoom]), CAM
+    )
     cx, cy = centre[0] + (CAM.image_width_px / 2, CAM.image_height_px / 2)
     assert visible[0] and cols.min() <= cx <= cols.max() + 1 and rows.min() <= cy <= rows.max() + 1
 
 
-@pytest.mark.parametrize(("zoom", "fields"), [
-    (50.0, {}),
-    (400.0, {}),
-    (150.0, {"angular_rate_deg_s": 4.0, "blur_direction_deg": 30.0}),
-    (150.0, {"defocus_px": 1.5, "visibility_m": 4000.0}),
-    (10.0, {"aim_offset_deg": (6.0, 0.0)}),  # the horizon in view
-])
+@pytest.mark.parametrize(
+    ("zoom", "fields"),
+    [
+        (50.0, {}),
+        (400.0, {}),
+        (150.0, {"angular_rate_deg_s": 4.0, "blur_direction_deg": 30.0}),
+        (150.0, {"defocus_px": 1.5, "visibility_m": 4000.0}),
+        (10.0, {"aim_offset_deg": (6.0, 0.0)}),  # the horizon in view
+    ],
+)
 def test_window_pixels_equal_the_full_frame(zoom: float, fields: dict) -> None:
     view = standoff_view(CFG, zoom, target_heading_deg=20.0, **fields)
     full = render_frame(view, CAM, np.random.default_rng(3))
     region = proposal_region(view, CAM)
     window = render_region(view, CAM, np.random.default_rng(3), region)
-    crop = full[region.y0:region.y1, region.x0:region.x1]
+    crop = full[region.y0 : region.y1, region.x0 : region.x1]
     assert window.shape == crop.shape and window.dtype == np.uint8
     assert np.abs(window.astype(int) - crop).max() <= 1
 
@@ -98,10 +106,18 @@ def test_distractors_that_cannot_reach_the_frame_are_left_out_and_change_no_pixe
     for case in range(3):
         bearing = rng.uniform(0.0, 2.0 * math.pi, 4)
         distance = np.array([2.0, 12.0, 60.0, 300.0]) * rng.uniform(0.8, 1.2, 4)
-        distractors = tuple((float(d * math.cos(b)), float(d * math.sin(b)), float(rng.uniform(-3.0, 3.0)))
-                            for d, b in zip(distance, bearing))
-        view = standoff_view(CFG, zoom, bearing_deg=float(rng.uniform(0, 360)), target_heading_deg=40.0 * case,
-                             aim_offset_deg=tuple(rng.normal(0.0, 0.3, 2)), distractors=distractors)
+        distractors = tuple(
+            (float(d * math.cos(b)), float(d * math.sin(b)), float(rng.uniform(-3.0, 3.0)))
+            for d, b in zip(distance, bearing)
+        )
+        view = standoff_view(
+            CFG,
+            zoom,
+            bearing_deg=float(rng.uniform(0, 360)),
+            target_heading_deg=40.0 * case,
+            aim_offset_deg=tuple(rng.normal(0.0, 0.3, 2)),
+            distractors=distractors,
+        )
         camera = Camera(CAM)
         camera.expose(view, (17 * case, 29 * case))
         for binning in (1, 4):
@@ -119,8 +135,11 @@ def test_the_camera_reads_no_pixels_outside_its_sensor() -> None:
     camera = Camera(CAM)
     camera.expose(standoff_view(CFG, 100.0), (0, 0))
     assert camera.read(PixelRegion(0, 0, 8, 8)).shape == (8, 8)
-    for region, binning in ((PixelRegion(-1, 0, 8, 8), 1), (PixelRegion(0, 0, CAM.image_width_px + 1, 8), 1),
-                            (PixelRegion(0, 0, 8, CAM.image_height_px // 4 + 1), 4)):
+    for region, binning in (
+        (PixelRegion(-1, 0, 8, 8), 1),
+        (PixelRegion(0, 0, CAM.image_width_px + 1, 8), 1),
+        (PixelRegion(0, 0, 8, CAM.image_height_px // 4 + 1), 4),
+    ):
         with pytest.raises(ValueError, match="not a region of the"):
             camera.read(region, binning)
 
@@ -155,13 +174,22 @@ def test_ground_albedo_is_the_macro_layer_sampled_bilinearly_at_the_vehicles_sca
         north, east, _ = inverse @ np.array([u, v, 1.0])
         return north, east
 
-    points = [world(10.0, 20.0), world(10.5, 20.0), world(10.0, 20.5), world(10.0 + tile.shape[1], 20.0 - tile.shape[0]),
-              world(tile.shape[1] - 0.5, 3.0)]
+    points = [
+        world(10.0, 20.0),
+        world(10.5, 20.0),
+        world(10.0, 20.5),
+        world(10.0 + tile.shape[1], 20.0 - tile.shape[0]),
+        world(tile.shape[1] - 0.5, 3.0),
+    ]
     albedo = ground_albedo(np.array([p[0] for p in points]), np.array([p[1] for p in points]))
     value = tile.astype(np.float64) * macro.scale
-    expected = [value[20, 10], (value[20, 10] + value[20, 11]) / 2, (value[20, 10] + value[21, 10]) / 2,
-                value[20, 10],  # a whole tile away: the same ground
-                (value[3, -1] + value[3, 0]) / 2]  # between the tile's last column and its first (it wraps)
+    expected = [
+        value[20, 10],
+        (value[20, 10] + value[20, 11]) / 2,
+        (value[20, 10] + value[21, 10]) / 2,
+        value[20, 10],  # a whole tile away: the same ground
+        (value[3, -1] + value[3, 0]) / 2,
+    ]  # between the tile's last column and its first (it wraps)
     np.testing.assert_allclose(albedo, expected, rtol=1e-5)
     assert albedo.dtype == np.float32
 
@@ -191,7 +219,9 @@ def test_saved_frames_are_the_rendered_frames_with_the_recognizer_window_drawn(t
         assert image.shape == (CAM.image_height_px, CAM.image_width_px, 3)
         # the window's outline in the box colour, around the vehicle's projection
         x0, y0, x1, y1 = region.x0, region.y0, region.x1 - 1, region.y1 - 1
-        outline = np.concatenate([image[y0, x0:x1 + 1], image[y1, x0:x1 + 1], image[y0:y1 + 1, x0], image[y0:y1 + 1, x1]])
+        outline = np.concatenate(
+            [image[y0, x0 : x1 + 1], image[y1, x0 : x1 + 1], image[y0 : y1 + 1, x0], image[y0 : y1 + 1, x1]]
+        )
         assert (outline == (0, 200, 255)).all()
         # below the label and away from the box, the pixels are the camera's, grey
         rows = slice(max(y1 + 2, 40), CAM.image_height_px)

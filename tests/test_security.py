@@ -100,7 +100,9 @@ class Peer:
     def flood(self, steps: int, period_s: float = 0.005) -> None:
         """Commands answering steps 0..steps-1 of episode 0, over and over: whichever step the simulator waits for,
         one of these is there first unless something stops it."""
-        commands = [GimbalCmd(k, 0, episode=0, mode=GimbalMode.TRACK, **INTRUDER_SETPOINT).encode() for k in range(steps)]
+        commands = [
+            GimbalCmd(k, 0, episode=0, mode=GimbalMode.TRACK, **INTRUDER_SETPOINT).encode() for k in range(steps)
+        ]
 
         def run() -> None:
             while not self._stop.is_set():

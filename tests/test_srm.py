@@ -116,8 +116,11 @@ def test_srm_learns_the_recognizer_and_beats_a_constant(trained) -> None:
     uav = np.tile([1470.0, 0.0, -300.0], (4, 1))
     p = SrmNumpy.from_torch(model)(srm_features(uav, np.zeros((4, 3)), np.full(4, -11.5), zooms, np.ones(4)))
     assert p[0] < p[1] < p[2] < p[3] and p[3] - p[0] > 0.5
-    far = SrmNumpy.from_torch(model)(srm_features(np.array([[2150.0, 0.0, -300.0]]), np.zeros((1, 3)),
-                                                  np.array([-8.0]), np.array([120.0]), np.ones(1)))
+    far = SrmNumpy.from_torch(model)(
+        srm_features(
+            np.array([[2150.0, 0.0, -300.0]]), np.zeros((1, 3)), np.array([-8.0]), np.array([120.0]), np.ones(1)
+        )
+    )
     assert far[0] < p[2]
     hidden = SrmNumpy.from_torch(model)(srm_features(uav, np.zeros((4, 3)), np.full(4, -11.5), zooms, np.zeros(4)))
     assert np.all(hidden < 0.05)

@@ -67,9 +67,11 @@ def test_detection_rate_falls_steeply_below_20x_and_is_near_certain_from_50x() -
     assert min(rates[50.0], rates[150.0], rates[400.0]) >= 0.95, rates
 
 
-@pytest.mark.parametrize("condition", [{"angular_rate_deg_s": 400.0, "blur_direction_deg": 30.0},
-                                       {"visibility_m": 150.0}, {"defocus_px": 9.0}],
-                         ids=["motion_blur", "haze", "defocus"])
+@pytest.mark.parametrize(
+    "condition",
+    [{"angular_rate_deg_s": 400.0, "blur_direction_deg": 30.0}, {"visibility_m": 150.0}, {"defocus_px": 9.0}],
+    ids=["motion_blur", "haze", "defocus"],
+)
 def test_a_target_the_render_makes_undetectable_is_not_reported(condition) -> None:
     assert detection_rate(50.0) >= 0.95
     assert detection_rate(50.0, **condition) <= 0.2
@@ -130,8 +132,13 @@ def test_a_vehicle_passing_through_the_gate_takes_the_track_and_that_frame_is_lo
     rng = np.random.default_rng(4)
 
     def frame(target_east: float, other: tuple[float, float] | None):
-        view = type(base)(**{**base.__dict__, "target_pos": np.array([0.0, target_east, 0.0]),
-                             "distractors": () if other is None else ((other[0], other[1], 0.0),)})
+        view = type(base)(
+            **{
+                **base.__dict__,
+                "target_pos": np.array([0.0, target_east, 0.0]),
+                "distractors": () if other is None else ((other[0], other[1], 0.0),),
+            }
+        )
         camera.expose(view, tuple(int(v) for v in rng.integers(0, 1024, 2)))
         return view, tracker.process(camera.capture, gimbal)
 
@@ -222,8 +229,10 @@ def test_a_search_looks_around_its_prediction_or_at_the_image_centre(search_cent
         gate_centre_x = 0.5 * (report.gate.x0 + report.gate.x1)
         assert abs(gate_centre_x - 512.0) < 4.0 or gate_centre_x > 512.0 + 6 * 20, misses
         at_centre.append(abs(gate_centre_x - 512.0) < 4.0)
-    assert at_centre == {"prediction": [False, False], "boresight": [True, True], "alternate": [True, False]}[
-        search_centre]
+    assert (
+        at_centre
+        == {"prediction": [False, False], "boresight": [True, True], "alternate": [True, False]}[search_centre]
+    )
 
 
 def test_an_unknown_search_centre_is_refused() -> None:
@@ -331,15 +340,20 @@ def test_the_bound_without_the_vibration_points_as_the_encoders_see(tmp_path) ->
     assert truth.gimbal_state[3] == pytest.approx(CAM.zoom_max, rel=1e-3)
 
 
-
 def test_the_detectors_median_is_numpys_bit_for_bit():
     from sim_bridge.tracker import _median_f32
 
     rng = np.random.default_rng(3)
-    samples = [np.array([2.0, -1.0, 7.0], np.float32), np.array([-0.0, -0.0], np.float32),
-               np.array([-0.0], np.float32), np.array([1.0, 3.0, 2.0, 5.0], np.float32)]
-    samples += [np.round(rng.normal(0.0, s, int(n))).astype(np.float32)
-                for n, s in zip(rng.integers(1, 2000, 200), rng.uniform(0.01, 50.0, 200))]  # ties and signed zeros
+    samples = [
+        np.array([2.0, -1.0, 7.0], np.float32),
+        np.array([-0.0, -0.0], np.float32),
+        np.array([-0.0], np.float32),
+        np.array([1.0, 3.0, 2.0, 5.0], np.float32),
+    ]
+    samples += [
+        np.round(rng.normal(0.0, s, int(n))).astype(np.float32)
+        for n, s in zip(rng.integers(1, 2000, 200), rng.uniform(0.01, 50.0, 200))
+    ]  # ties and signed zeros
     for values in samples:
         assert _median_f32(values).tobytes() == np.median(values).tobytes(), values
     assert _median_f32(np.array([1.0, 3.0, 2.0, 5.0], np.float32)) == np.float32(2.5)  # the two middle values' mean

@@ -40,15 +40,23 @@ def run_both(path, gimbals, blob, seed=0, cfg: TrackerConfig | None = None):
         centroid, front, sigma, length, _ = model.predict(slice(None), g)
         gate, binning, valid = model.gate(slice(None), centroid, front, sigma, length)
         found = report.detection
-        model.update(slice(None), np.array([found is not None]),
-                     np.array([found.centroid_px if found else (0.0, 0.0)]), np.array([found.area_px if found else 0.0]),
-                     g, box_px=np.array([(found.box.width, found.box.height) if found else (0.0, 0.0)]))
+        model.update(
+            slice(None),
+            np.array([found is not None]),
+            np.array([found.centroid_px if found else (0.0, 0.0)]),
+            np.array([found.area_px if found else 0.0]),
+            g,
+            box_px=np.array([(found.box.width, found.box.height) if found else (0.0, 0.0)]),
+        )
         out.append((report, gate[0], binning[0], valid[0], model.state[0]))
     return out
 
 
-@pytest.mark.parametrize("cfg", [*(TrackerConfig(search_centre=rule) for rule in SEARCH_CENTRES),
-                                 TrackerConfig(merge_area_ratio=1.6)], ids=[*SEARCH_CENTRES, "merges"])
+@pytest.mark.parametrize(
+    "cfg",
+    [*(TrackerConfig(search_centre=rule) for rule in SEARCH_CENTRES), TrackerConfig(merge_area_ratio=1.6)],
+    ids=[*SEARCH_CENTRES, "merges"],
+)
 def test_gates_binnings_and_states_follow_the_real_tracker_through_a_loss_and_a_search(cfg):
     # a 48 x 24 px vehicle moving right and up, the camera panning and zooming; 12 frames without video; then the
     # vehicle again, found by the search; around the prediction and at the image centre

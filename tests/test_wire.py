@@ -24,10 +24,31 @@ from kurl_msgs.wire import (
 )
 
 SAMPLES = [
-    CameraState(7, 700_000, episode=2, flags=CameraFlags.TARGET_VALID, pitch_deg=-11.5, yaw_deg=120.25, zoom=50.0,
-                target_x_px=3.5, target_y_px=-2.0, target_area_px=6.0, recognition_prob=0.125),
-    UavState(7, 700_000, north_m=1469.5, east_m=-3.25, down_m=-300.0, vn_mps=1.0, ve_mps=45.0, yaw_rad=1.5,
-             airspeed_mps=45.0, alt_agl_m=300.0),
+    CameraState(
+        7,
+        700_000,
+        episode=2,
+        flags=CameraFlags.TARGET_VALID,
+        pitch_deg=-11.5,
+        yaw_deg=120.25,
+        zoom=50.0,
+        target_x_px=3.5,
+        target_y_px=-2.0,
+        target_area_px=6.0,
+        recognition_prob=0.125,
+    ),
+    UavState(
+        7,
+        700_000,
+        north_m=1469.5,
+        east_m=-3.25,
+        down_m=-300.0,
+        vn_mps=1.0,
+        ve_mps=45.0,
+        yaw_rad=1.5,
+        airspeed_mps=45.0,
+        alt_agl_m=300.0,
+    ),
     GimbalCmd(7, 700_000, mode=GimbalMode.TRACK, pitch_deg=-11.0, yaw_deg=121.0, roll_deg=0.0, zoom=60.0),
     ControllerStatus(7, 700_000, tracking=1, recognition_prob=0.5, cle_px=3.0, decision_time_us=40.0, cmds_sent=8),
 ]
@@ -50,8 +71,11 @@ def test_wrong_length_version_and_type_are_rejected(msg):
         type(msg).decode(data + b"\0")
     with pytest.raises(WireError, match="version"):
         type(msg).decode(bytes([99]) + data[1:])
-    other = next(m for m in MESSAGES.values() if m is not type(msg) and m.size() == len(data)) if any(
-        m is not type(msg) and m.size() == len(data) for m in MESSAGES.values()) else None
+    other = (
+        next(m for m in MESSAGES.values() if m is not type(msg) and m.size() == len(data))
+        if any(m is not type(msg) and m.size() == len(data) for m in MESSAGES.values())
+        else None
+    )
     if other is not None:
         with pytest.raises(WireError, match="type"):
             other.decode(data)

@@ -97,7 +97,7 @@ def test_reward_is_the_papers_on_the_true_image():
 def test_no_srm_ablation_has_no_knowledge_reward():
     env = WorldModel(4, CFG, quiet_scenario(), srm=constant_p(0.9), use_srm=False)
     obs, _ = env.reset(seed=1)
-    obs, reward, *_ , info = env.step(hold(4))
+    obs, reward, *_, info = env.step(hold(4))
     np.testing.assert_allclose(reward, -0.1 * np.hypot(obs[:, 0], obs[:, 1]), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(info["p"], 0.9)  # p is still reported for evaluation
 
@@ -226,8 +226,13 @@ def test_every_scenario_gets_its_share():
 def test_clockwise_orbits_are_mirror_images():
     sc = Scenario(motions=("rectilinear",), clockwise_fraction=1.0, uav_speed_mps=(50.0, 50.0))
     cw = WorldModel(4, CFG, sc, srm=constant_p(0.2), seed=0)
-    ccw = WorldModel(4, CFG, Scenario(motions=("rectilinear",), clockwise_fraction=0.0, uav_speed_mps=(50.0, 50.0)),
-                     srm=constant_p(0.2), seed=0)
+    ccw = WorldModel(
+        4,
+        CFG,
+        Scenario(motions=("rectilinear",), clockwise_fraction=0.0, uav_speed_mps=(50.0, 50.0)),
+        srm=constant_p(0.2),
+        seed=0,
+    )
     for env, sign in ((cw, -1.0), (ccw, 1.0)):
         env.reset()
         rel0 = env.uav_pos[:, :2] - env.target_pos[:, :2]
@@ -284,7 +289,9 @@ def follow(env: WorldModel, info: dict) -> np.ndarray:
 
 def target_length_px(env: WorldModel) -> np.ndarray:
     cam_pos = env._camera_pos(slice(None))
-    return CFG.target.length_m * env._focal_per_zoom * env.gimbal[:, 3] / np.linalg.norm(env.target_pos - cam_pos, axis=1)
+    return (
+        CFG.target.length_m * env._focal_per_zoom * env.gimbal[:, 3] / np.linalg.norm(env.target_pos - cam_pos, axis=1)
+    )
 
 
 def gate_margin_px(env: WorldModel, info: dict) -> np.ndarray:
@@ -326,8 +333,14 @@ def test_detections_are_drawn_from_the_model_and_something_else_is_reported_but_
 def _off_belief_through_a_loss(search_centre: str) -> WorldModel:
     # The camera keeps the target centred through a 20-step loss; at step 10 the tracker's belief is moved 2.8° off
     # (142 px at 50x; its line-of-sight rate stays right).
-    env = WorldModel(6, CFG, quiet_scenario(loss_start=10, loss_steps=20), detection=known_outcomes(1.0),
-                     early_termination=False, seed=4)
+    env = WorldModel(
+        6,
+        CFG,
+        quiet_scenario(loss_start=10, loss_steps=20),
+        detection=known_outcomes(1.0),
+        early_termination=False,
+        seed=4,
+    )
     # only the search's rule changes: nothing the tracker model derived from its settings when it was built reads it
     env.tracker.cfg = dataclasses.replace(env.tracker.cfg, search_centre=search_centre)
     return env
@@ -345,7 +358,8 @@ def test_a_search_at_the_image_centre_finds_the_target_the_camera_kept_centred_w
 
 @pytest.mark.parametrize("search_centre", ["alternate", "prediction"])
 def test_a_search_that_alternates_finds_the_target_the_camera_kept_centred_within_two_frames_of_the_video(
-        search_centre):
+    search_centre,
+):
     # the belief 5° off (250 px at 50x): far outside the prediction's gate when the video returns
     env = _off_belief_through_a_loss(search_centre)
     _, info = env.reset()
@@ -383,8 +397,17 @@ def test_after_a_loss_that_ends_outside_the_gate_the_target_is_reported_only_onc
 
 
 def test_the_gate_is_the_trackers_own_moving_the_target_during_a_loss_does_not_move_it():
-    envs = [WorldModel(4, CFG, quiet_scenario(loss_start=5, loss_steps=10), detection=known_outcomes(1.0),
-                       early_termination=False, seed=5) for _ in range(2)]
+    envs = [
+        WorldModel(
+            4,
+            CFG,
+            quiet_scenario(loss_start=5, loss_steps=10),
+            detection=known_outcomes(1.0),
+            early_termination=False,
+            seed=5,
+        )
+        for _ in range(2)
+    ]
     infos = [env.reset()[1] for env in envs]
     for step in range(1, 16):
         if step == 8:  # the truth changes in one of them while the tracker has no video
@@ -429,8 +452,17 @@ def test_a_residual_policy_at_zero_flies_the_kalman_pid_of_the_onboard_loop(loss
 
     def run(layout, act_of):
         correction = PlantGimbal(n, CFG) if layout is None else None
-        env = WorldModel(n, CFG, scenario, srm=constant_p(0.5), correction=correction, detection=detection,
-                         early_termination=False, seed=11, **({} if layout is None else {"layout": layout}))
+        env = WorldModel(
+            n,
+            CFG,
+            scenario,
+            srm=constant_p(0.5),
+            correction=correction,
+            detection=detection,
+            early_termination=False,
+            seed=11,
+            **({} if layout is None else {"layout": layout}),
+        )
         truth = InfoRecorder(("tracked", "cle_px", "zoom", "tracker_state"), steps, n)
         fly(env, act_of(env, correction), steps, truth)
         return truth.arrays
@@ -474,8 +506,9 @@ def test_the_small_products_round_each_row_as_in_any_batch_of_two_or_more_to_a_u
         # bit for bit on some CPUs' OpenBLAS kernels (it is a runtime choice); on an AMD EPYC host one row in 449 came
         # out a unit in the last place apart (OpenBLAS 0.3.31 chose its Haswell kernel there)
         np.testing.assert_array_max_ulp(srm(features[rows]), p[rows], maxulp=2)
-        np.testing.assert_array_max_ulp(report.box(length[rows], binning[rows], tuple(v[rows] for v in view)),
-                                        box[rows], maxulp=2)
+        np.testing.assert_array_max_ulp(
+            report.box(length[rows], binning[rows], tuple(v[rows] for v in view)), box[rows], maxulp=2
+        )
 
 
 def test_the_detection_model_sees_the_ground_under_the_vehicle_as_the_simulator_renders_it():

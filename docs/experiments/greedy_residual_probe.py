@@ -82,10 +82,22 @@ def main() -> None:
         step = recording(onnx_step(sess), logged)
         for motion, disturbance in SCENARIOS:
             logged.clear()
-            env = WorldModel(args.envs, cfg, Scenario(motions=(motion,), disturbances=(disturbance,)), srm=srm,
-                             correction=correction, detection=detection, seed=args.seed, layout=KALMAN_RESIDUAL)
-            fly(env, GreedyPolicy(step, onnx_hidden_shape(sess), args.envs, KALMAN_RESIDUAL), cfg.time.episode_steps,
-                episodes_ended=lambda done: None)
+            env = WorldModel(
+                args.envs,
+                cfg,
+                Scenario(motions=(motion,), disturbances=(disturbance,)),
+                srm=srm,
+                correction=correction,
+                detection=detection,
+                seed=args.seed,
+                layout=KALMAN_RESIDUAL,
+            )
+            fly(
+                env,
+                GreedyPolicy(step, onnx_hidden_shape(sess), args.envs, KALMAN_RESIDUAL),
+                cfg.time.episode_steps,
+                episodes_ended=lambda done: None,
+            )
             print(path, f"{motion}/{disturbance}", zoom_figures(np.stack(logged)))
 
 

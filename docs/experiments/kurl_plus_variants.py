@@ -105,15 +105,21 @@ def main() -> None:
         seeds = [FLIGHT_SEED + i for i in range(args.episodes)]
         kalman = [fly(cfg, KalmanController(cfg), s) for s in seeds]
         kalman_p = np.array([r[0] for r in kalman])
-        print(f"{motion}/{disturbance} Kalman-PID: mean p {kalman_p.mean():.4f}, lost "
-              f"{np.mean([r[1] for r in kalman]):.2f} %", flush=True)
+        print(
+            f"{motion}/{disturbance} Kalman-PID: mean p {kalman_p.mean():.4f}, lost "
+            f"{np.mean([r[1] for r in kalman]):.2f} %",
+            flush=True,
+        )
         for name, path in policies.items():
             runs = [fly(cfg, OnnxPolicyController(cfg, path), s) for s in seeds]
             mean_p = np.array([r[0] for r in runs])
             test = wilcoxon(mean_p, kalman_p).pvalue if np.any(mean_p != kalman_p) else 1.0
-            print(f"  {name}: mean p {mean_p.mean():.4f} (better in {(mean_p > kalman_p).sum()}/{len(seeds)}, "
-                  f"Wilcoxon p {test:.3g}), lost {np.mean([r[1] for r in runs]):.2f} %, first p >= 0.9 "
-                  f"{np.mean([r[2] if r[2] is not None else cfg.time.episode_steps for r in runs]):.1f}", flush=True)
+            print(
+                f"  {name}: mean p {mean_p.mean():.4f} (better in {(mean_p > kalman_p).sum()}/{len(seeds)}, "
+                f"Wilcoxon p {test:.3g}), lost {np.mean([r[1] for r in runs]):.2f} %, first p >= 0.9 "
+                f"{np.mean([r[2] if r[2] is not None else cfg.time.episode_steps for r in runs]):.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -39,10 +39,13 @@ def main() -> None:
     cfg = load_config()
     srm, _, detection = trained_models(cfg)
     for r in compare_loss_events(cfg, srm, detection, SCENARIOS, args.episodes, args.wm_envs):
-        print(f"{r.motion}/{r.disturbance} {r.backend:11s} ({r.episodes} episodes): {r.events_per_1000_frames:.2f} "
-              f"loss events per 1000 frames, regained after {r.mean_length:.1f} frames on average, "
-              f"{r.long_per_1000_frames:.3f} longer than {LONG_LOSS_FRAMES} per 1000 frames, lost frames "
-              f"{r.lost_frames_percent:.2f} %", flush=True)
+        print(
+            f"{r.motion}/{r.disturbance} {r.backend:11s} ({r.episodes} episodes): {r.events_per_1000_frames:.2f} "
+            f"loss events per 1000 frames, regained after {r.mean_length:.1f} frames on average, "
+            f"{r.long_per_1000_frames:.3f} longer than {LONG_LOSS_FRAMES} per 1000 frames, lost frames "
+            f"{r.lost_frames_percent:.2f} %",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

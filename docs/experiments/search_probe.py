@@ -121,7 +121,7 @@ def search_figures(state: np.ndarray, tracked: np.ndarray, zoom: np.ndarray) -> 
                 while end < steps and state[end, e] != int(TrackerState.TRACKING):
                     end += 1
                 found += bool(end < steps and tracked[end, e])
-                zooms.append(float(zoom[k:max(end, k + 1), e].mean()))
+                zooms.append(float(zoom[k : max(end, k + 1), e].mean()))
                 k = end
             k += 1
     return {"searching_frames_percent": 100.0 * float(searching.mean()), "searches_per_episode": started / episodes,
@@ -167,9 +167,13 @@ def figures(env: VectorEnv, act: Act, steps: int, frame: Callable[[dict[str, Any
 
     fly(env, act, steps, keep)
     tracked, state = frames["tracked"] > 0.5, frames["tracker_state"].astype(int)
-    return {"p": float(frames["p"].mean()), "lost_percent": metrics.lost_frames_percent(tracked),
-            **search_figures(state, tracked, frames["zoom"]), **miss_persistence(state, frames["reported"] > 0.5),
-            **held_other(frames["reported"] > 0.5, tracked)}
+    return {
+        "p": float(frames["p"].mean()),
+        "lost_percent": metrics.lost_frames_percent(tracked),
+        **search_figures(state, tracked, frames["zoom"]),
+        **miss_persistence(state, frames["reported"] > 0.5),
+        **held_other(frames["reported"] > 0.5, tracked),
+    }
 
 
 def policy_act(policy: Path | None, envs: int) -> Act:
@@ -188,8 +192,14 @@ def simulator_run(cfg: KurlConfig, policy: Path | None, episodes: int) -> dict[s
     """`episodes` simulator episodes, seeds FLIGHT_SEED + i, as the onboard controller flies them."""
     from policy_export.onboard_env import OnboardVecEnv
 
-    env = OnboardVecEnv(episodes, cfg, KALMAN_RESIDUAL, seed=FLIGHT_SEED,
-                        combos=[(cfg.target.motion, cfg.target.disturbance)], losses=[LossConfig()] * episodes)
+    env = OnboardVecEnv(
+        episodes,
+        cfg,
+        KALMAN_RESIDUAL,
+        seed=FLIGHT_SEED,
+        combos=[(cfg.target.motion, cfg.target.disturbance)],
+        losses=[LossConfig()] * episodes,
+    )
 
     def frame(info: dict[str, Any]) -> dict[str, np.ndarray]:
         truths = [sim.truth for sim in env.sims]
@@ -231,10 +241,14 @@ def main() -> None:
     name = "Kalman-PID" if args.policy is None else args.policy.name
     for motion, disturbance in SCENARIOS:
         cfg = load_config().with_overrides(target={"motion": motion, "disturbance": disturbance})
-        for backend, result in (("simulator", simulator_run(cfg, args.policy, args.episodes)),
-                                ("world model", world_model_run(cfg, args.models, args.policy, args.wm_envs))):
-            print(f"{name} {motion}/{disturbance} {backend}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.items()),
-                  flush=True)
+        for backend, result in (
+            ("simulator", simulator_run(cfg, args.policy, args.episodes)),
+            ("world model", world_model_run(cfg, args.models, args.policy, args.wm_envs)),
+        ):
+            print(
+                f"{name} {motion}/{disturbance} {backend}: " + ", ".join(f"{k} {v:.4g}" for k, v in result.items()),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

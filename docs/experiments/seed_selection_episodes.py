@@ -43,9 +43,12 @@ def main(run: Path, episodes: int) -> None:
         start = time.perf_counter()
         r = evaluate_policy_file(folder / "kurl_plus.onnx", cfg, srm, correction, detection, episodes,
                                  SEED_SELECTION_SEED, layout)  # fmt: skip
-        print(f"{folder.name}: score {selection_score(r):.3f}  Ro {r.ro_percent:.3f}  lost {r.lost_frames_percent:.3f}  "
-              f"1 - p {100 * (1 - r.p_mean):.3f}  first step p >= 0.9 {r.p_step_reaching_0_9}  "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)
+        print(
+            f"{folder.name}: score {selection_score(r):.3f}  Ro {r.ro_percent:.3f}  lost {r.lost_frames_percent:.3f}  "
+            f"1 - p {100 * (1 - r.p_mean):.3f}  first step p >= 0.9 {r.p_step_reaching_0_9}  "
+            f"({time.perf_counter() - start:.0f} s)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

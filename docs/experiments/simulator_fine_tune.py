@@ -81,8 +81,9 @@ def simulator_score(mean_p: float, lost_frames_percent: float) -> float:
     return 100.0 * (1.0 - mean_p) + lost_frames_percent
 
 
-def validate_in_simulator(step: PolicyStep, hidden_shape: tuple[int, int], layout: PolicyLayout, cfg: KurlConfig,
-                          episodes: int, seed: int) -> SimulatorValidation:
+def validate_in_simulator(
+    step: PolicyStep, hidden_shape: tuple[int, int], layout: PolicyLayout, cfg: KurlConfig, episodes: int, seed: int
+) -> SimulatorValidation:
     """`episodes` greedy episodes in the simulator (VALIDATION_COMBOS round-robin, every second round with the paper's
     signal loss), all at once, episode seeds from `seed`."""
     rounds = len(VALIDATION_COMBOS)
@@ -115,8 +116,9 @@ class FineTuneOutcome:
                                "fine-tuned": dataclasses.asdict(self.tuned) | {"score": self.tuned.score}}}  # fmt: skip
 
 
-def fine_tune(model: ActorCritic, ppo_cfg: PPOConfig, cfg: KurlConfig, ft: FineTuneConfig, out_dir: Path,
-              progress: bool = False) -> FineTuneOutcome:
+def fine_tune(
+    model: ActorCritic, ppo_cfg: PPOConfig, cfg: KurlConfig, ft: FineTuneConfig, out_dir: Path, progress: bool = False
+) -> FineTuneOutcome:
     """Fine-tune a copy of `model` (trained with `ppo_cfg`) in the simulator, checkpoints and curve under `out_dir`;
     then both fly the validation episodes."""
     from policy_export.export import torch_step
@@ -194,8 +196,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         outcome = fine_tune(model, base, cfg, ft, Path(args.out or tmp), progress=True)
     print(outcome.summary())
-    print("zoom head while tracking under vibration, levels", model.layout.levels[2], ":",
-          zoom_head_while_tracking(outcome.model, cfg).round(3))
+    print(
+        "zoom head while tracking under vibration, levels",
+        model.layout.levels[2],
+        ":",
+        zoom_head_while_tracking(outcome.model, cfg).round(3),
+    )
 
 
 if __name__ == "__main__":

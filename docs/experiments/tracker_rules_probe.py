@@ -278,11 +278,17 @@ def main() -> None:
     with Pool(2, maxtasksperchild=1) as pool:
         for protocol, pointing, rule, lost, mean_p in pool.imap(fly, jobs):
             lost_a = np.array(lost)
-            print(f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
-                  f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)", flush=True)
+            print(
+                f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
+                f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)",
+                flush=True,
+            )
             if args.episode_list:  # which episodes collapse, and each episode's lost frames beyond 5 %
-                print(f"    collapsed: {(first + np.flatnonzero(lost_a > 20)).tolist()}; lost % > 5: "
-                      f"{ {first + i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }", flush=True)
+                print(
+                    f"    collapsed: {(first + np.flatnonzero(lost_a > 20)).tolist()}; lost % > 5: "
+                    f"{ {first + i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,9 @@ def full_sim_episode(cfg: KurlConfig, seed: int, level: int | None) -> tuple[flo
     return float(np.mean(p)), metrics.lost_frames_percent(np.array(tracked)), metrics.first_step_reaching(np.array(p))
 
 
-def world_model_run(cfg: KurlConfig, models: tuple, motion: str, disturbance: str, level: int | None,
-                    envs: int) -> tuple[float, float]:
+def world_model_run(
+    cfg: KurlConfig, models: tuple, motion: str, disturbance: str, level: int | None, envs: int
+) -> tuple[float, float]:
     """(mean p, lost frames %) of the rule flown as a kurl_plus policy in the world model as `just train` builds it."""
     from policy_export.validation import greedy_truth
     from policy_export.world_model import WorldModel, evaluation_scenario
@@ -94,12 +95,20 @@ def main() -> None:
         kalman_p = np.array([r[0] for r in runs["kalman"]])
         for name, level in RULES.items():
             mean_p = np.array([r[0] for r in runs[name]])
-            test = "" if name == "kalman" else (
-                f", better in {(mean_p > kalman_p).sum()}/{len(mean_p)}, Wilcoxon p {wilcoxon(mean_p, kalman_p).pvalue:.3f}")
+            test = (
+                ""
+                if name == "kalman"
+                else (
+                    f", better in {(mean_p > kalman_p).sum()}/{len(mean_p)}, Wilcoxon p {wilcoxon(mean_p, kalman_p).pvalue:.3f}"
+                )
+            )
             wm_p, wm_lost = world_model_run(cfg, models, motion, disturbance, level, args.wm_envs)
-            print(f"{motion}/{disturbance} {name:7s} full simulator: mean p {mean_p.mean():.4f}{test}, lost "
-                  f"{np.mean([r[1] for r in runs[name]]):.2f} %, first p >= 0.9 {[r[2] for r in runs[name]]}; "
-                  f"world model: mean p {wm_p:.4f}, lost {wm_lost:.2f} %", flush=True)
+            print(
+                f"{motion}/{disturbance} {name:7s} full simulator: mean p {mean_p.mean():.4f}{test}, lost "
+                f"{np.mean([r[1] for r in runs[name]]):.2f} %, first p >= 0.9 {[r[2] for r in runs[name]]}; "
+                f"world model: mean p {wm_p:.4f}, lost {wm_lost:.2f} %",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -47,8 +47,9 @@ def level_camera_axes(pitch_deg: Num, yaw_deg: Num, xp: ModuleType = math) -> Ax
     return (-sy, cy, 0.0), (cy * sp, sy * sp, cp), (cy * cp, sy * cp, -sp)
 
 
-def camera_position(position: Vec3, attitude_rad: Vec3, mount_offset_body_m: tuple[float, float, float],
-                    xp: ModuleType = math) -> Vec3:
+def camera_position(
+    position: Vec3, attitude_rad: Vec3, mount_offset_body_m: tuple[float, float, float], xp: ModuleType = math
+) -> Vec3:
     """The camera's world position: the UAV's plus the body-frame mount offset turned into the world frame.
 
     `attitude_rad` is (roll, pitch, yaw).

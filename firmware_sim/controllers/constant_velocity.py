@@ -86,7 +86,12 @@ def corrected_state(state: State, gain: Gain, i0: Num, i1: Num) -> State:
     """x + K·ν (positions not wrapped)."""
     (k00, k01), (k10, k11), (k20, k21), (k30, k31) = gain
     x0, x1, x2, x3 = state
-    return x0 + (k00 * i0 + k01 * i1), x1 + (k10 * i0 + k11 * i1), x2 + (k20 * i0 + k21 * i1), x3 + (k30 * i0 + k31 * i1)
+    return (
+        x0 + (k00 * i0 + k01 * i1),
+        x1 + (k10 * i0 + k11 * i1),
+        x2 + (k20 * i0 + k21 * i1),
+        x3 + (k30 * i0 + k31 * i1),
+    )
 
 
 def joseph_update(cov: Cov4, gain: Gain, R: Cov2) -> Cov4:
@@ -134,8 +139,7 @@ def initial_moments(position: tuple[Num, Num], position_cov: Cov2, velocity_sigm
     return (position[0], position[1], 0.0, 0.0), (c00, c01, 0.0, 0.0, c11, 0.0, 0.0, v, 0.0, v)
 
 
-def wrapped(position: tuple[Num, Num], wrap_axis: int | None,
-            wrap: Callable[[Num], Num] = wrap_180) -> tuple[Num, Num]:
+def wrapped(position: tuple[Num, Num], wrap_axis: int | None, wrap: Callable[[Num], Num] = wrap_180) -> tuple[Num, Num]:
     """The position with its angle coordinate (if any) wrapped to [-180, 180) by `wrap` (wrap_deg for arrays)."""
     p0, p1 = position
     if wrap_axis == 0:

@@ -157,8 +157,9 @@ class UavPose(NamedTuple):
 
 def uav_pose(uav_state: UavState, cfg: KurlConfig) -> UavPose:
     u = uav_state
-    cam_pos = sg.camera_position((u.north_m, u.east_m, u.down_m), (u.roll_rad, u.pitch_rad, u.yaw_rad),
-                                 cfg.camera.mount_offset_body_m)
+    cam_pos = sg.camera_position(
+        (u.north_m, u.east_m, u.down_m), (u.roll_rad, u.pitch_rad, u.yaw_rad), cfg.camera.mount_offset_body_m
+    )
     return UavPose(cam_pos, (u.vn_mps, u.ve_mps, u.vd_mps), u.down_m + u.alt_agl_m)
 
 
@@ -176,8 +177,9 @@ def central_differences(tangent: Callable[[float, float], tuple[Num, Num]], step
     return tx, ty, (ax - bx) / h, (cx - dx) / h, (ay - by) / h, (cy - dy) / h
 
 
-def ground_jacobian(position: tuple[Num, Num], camera_pos: sg.Vec3, ground_z: Num, axes: sg.Axes,
-                    xp: ModuleType = math) -> Jacobian:
+def ground_jacobian(
+    position: tuple[Num, Num], camera_pos: sg.Vec3, ground_z: Num, axes: sg.Axes, xp: ModuleType = math
+) -> Jacobian:
     """central_differences of a ground filter's position (north/east m on the plane z = ground_z).
 
     A ground point's camera coordinates are affine in it: a probe's are the centre's plus its step times the
@@ -437,7 +439,10 @@ class KalmanController(WithoutFallback):
         var_y = (j10 * c00 + j11 * c01) * j10 + (j10 * c01 + j11 * c11) * j11
         k_ = self._k
         jitter = k_.pointing_sigma_rad
-        sigma_x, sigma_y = math.hypot(math.sqrt(max(var_x, 0.0)), jitter), math.hypot(math.sqrt(max(var_y, 0.0)), jitter)
+        sigma_x, sigma_y = (
+            math.hypot(math.sqrt(max(var_x, 0.0)), jitter),
+            math.hypot(math.sqrt(max(var_y, 0.0)), jitter),
+        )
         drift = 0.5 * aim.manoeuvre_accel * (self.coast_s + self.lead_s) ** 2
         reach_x, reach_y = drift * math.hypot(j00, j01), drift * math.hypot(j10, j11)
         offset_x, offset_y = abs(tx), abs(ty)

@@ -105,8 +105,9 @@ def graph_ports(session: ort.InferenceSession) -> tuple[list[GraphPort], list[Gr
     return ports(session.get_inputs()), ports(session.get_outputs())
 
 
-def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort], layout: PolicyLayout = PAPER
-                  ) -> tuple[list[str], tuple[int, int] | None]:
+def io_mismatches(
+    inputs: list[GraphPort], outputs: list[GraphPort], layout: PolicyLayout = PAPER
+) -> tuple[list[str], tuple[int, int] | None]:
     """Check the graph's inputs and outputs (see graph_ports) against the contract of `layout`.
 
     Returns (problems, (layers, hidden) of the recurrent state, or None if it could not be determined).
@@ -148,8 +149,10 @@ def io_mismatches(inputs: list[GraphPort], outputs: list[GraphPort], layout: Pol
     if ONNX_INPUT_HIDDEN in by_name_in:
         shape = list(by_name_in[ONNX_INPUT_HIDDEN].shape)
         if len(shape) != 3 or _static(shape[0]) is None or _static(shape[2]) is None:
-            problems.append(f"{ONNX_INPUT_HIDDEN}: shape {shape}, the contract wants [layers, batch, hidden] "
-                            "with layers and hidden fixed")
+            problems.append(
+                f"{ONNX_INPUT_HIDDEN}: shape {shape}, the contract wants [layers, batch, hidden] "
+                "with layers and hidden fixed"
+            )
         else:
             _check_batch(ONNX_INPUT_HIDDEN, shape[1], problems)
             hidden_shape = (shape[0], shape[2])
@@ -177,8 +180,10 @@ def open_session(model: Path | bytes) -> ort.InferenceSession:
 def describe_session(session: ort.InferenceSession) -> str:
     """The session's provider and threading, in words (what latency figures were measured with)."""
     o = session.get_session_options()
-    return (f"{', '.join(session.get_providers())}, {o.intra_op_num_threads} intra-op / {o.inter_op_num_threads} "
-            f"inter-op thread, {o.execution_mode.name}, {o.graph_optimization_level.name}")
+    return (
+        f"{', '.join(session.get_providers())}, {o.intra_op_num_threads} intra-op / {o.inter_op_num_threads} "
+        f"inter-op thread, {o.execution_mode.name}, {o.graph_optimization_level.name}"
+    )
 
 
 def increments_as_actions(gimbal: np.ndarray, setpoint: np.ndarray, cfg: KurlConfig) -> np.ndarray:

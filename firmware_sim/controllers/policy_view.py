@@ -68,8 +68,13 @@ class PolicyView:
         prior = self.estimator.command(c, uav_state) if self.layout.prior == "kalman" else None
         gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
         prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
-        return PolicyFrame(self.observation_row(c, gimbal, prior_setpoint), gimbal, prior, prior_setpoint,
-                           c.tracker_state == TrackerState.TRACKING)
+        return PolicyFrame(
+            self.observation_row(c, gimbal, prior_setpoint),
+            gimbal,
+            prior,
+            prior_setpoint,
+            c.tracker_state == TrackerState.TRACKING,
+        )
 
     def catch_up(self) -> None:
         """The estimator fuses the frame `see` left to it, if any."""
@@ -77,8 +82,13 @@ class PolicyView:
             (c, uav_state), self._unfused = self._unfused, None
             self.estimator.observe(c, uav_state)
 
-    def observation_row(self, c: CameraState, gimbal: Setpoint, prior_setpoint: Setpoint | None,
-                        report: tuple[float, float, float, bool] | None = None) -> tuple[float, ...]:
+    def observation_row(
+        self,
+        c: CameraState,
+        gimbal: Setpoint,
+        prior_setpoint: Setpoint | None,
+        report: tuple[float, float, float, bool] | None = None,
+    ) -> tuple[float, ...]:
         """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
         times the arithmetic. `report` (x_px, y_px, area_px, seen) replaces the tracker's (training's privileged
         critic observes the true image so)."""

@@ -28,7 +28,9 @@ from policy_export.sweep import SweepError, add_pool_arguments, pool_argument_er
 def _model_override(text: str) -> tuple[str, Path]:
     name, sep, path = text.partition("=")
     if not sep or name not in POLICY_METHODS:
-        raise argparse.ArgumentTypeError(f"expected NAME=PATH with NAME one of {', '.join(POLICY_METHODS)}, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected NAME=PATH with NAME one of {', '.join(POLICY_METHODS)}, got {text!r}"
+        )
     if not Path(path).is_file():
         raise argparse.ArgumentTypeError(f"no such file: {path}")
     return name, Path(path).resolve()
@@ -51,11 +53,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, help="episodes per run, overriding every count of the plan")
     p.add_argument("--methods", type=_csv(METHODS), default=METHODS)
     p.add_argument("--backends", type=_csv(BACKENDS), default=BACKENDS)
-    p.add_argument("--protocols", type=_csv(), default=None,
-                   help="protocols by name or leading name components, e.g. loss/,stability/random,loss/paper+3vehicles")
-    p.add_argument("--models-dir", type=Path, default=MODELS_DIR,
-                   help="where the trained files are: the policies, seeds/seed<k>/, ablations/, srm.npz, correction.npz, "
-                        "detection.npz (default models/)")
+    p.add_argument(
+        "--protocols",
+        type=_csv(),
+        default=None,
+        help="protocols by name or leading name components, e.g. loss/,stability/random,loss/paper+3vehicles",
+    )
+    p.add_argument(
+        "--models-dir",
+        type=Path,
+        default=MODELS_DIR,
+        help="where the trained files are: the policies, seeds/seed<k>/, ablations/, srm.npz, correction.npz, "
+        "detection.npz (default models/)",
+    )
     p.add_argument("--no-limit", action="store_true", help="leave out the truth-fed bound's runs")
     p.add_argument("--no-seeds", action="store_true", help="leave out the training seeds' policies (seeds/seed<k>/)")
     p.add_argument("--no-ablations", action="store_true", help="leave out kurl_plus's ablations (ablations/*.onnx)")
@@ -74,10 +84,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the world model's correction model (default models/correction.npz)",
     )
-    p.add_argument("--detection", type=Path, default=None,
-                   help="the world model's detection model of the camera's tracker (default models/detection.npz)")
-    add_pool_arguments(p, "CPUs the local process pool (or a local Ray instance) fills (default: this machine's cores); "
-                       "a world-model run takes one")
+    p.add_argument(
+        "--detection",
+        type=Path,
+        default=None,
+        help="the world model's detection model of the camera's tracker (default models/detection.npz)",
+    )
+    add_pool_arguments(
+        p,
+        "CPUs the local process pool (or a local Ray instance) fills (default: this machine's cores); "
+        "a world-model run takes one",
+    )
     p.add_argument(
         "--hil-per-cpu",
         type=float,
@@ -124,8 +141,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.models_dir.is_dir():
         print(f"eval: --models-dir {args.models_dir} is not a folder", file=sys.stderr)
         return 2
-    plan = make_plan(args.quick, args.episodes, args.methods, args.backends, args.protocols, args.train_budget,
-                     limit=not args.no_limit, seeds=not args.no_seeds, ablations=not args.no_ablations)
+    plan = make_plan(
+        args.quick,
+        args.episodes,
+        args.methods,
+        args.backends,
+        args.protocols,
+        args.train_budget,
+        limit=not args.no_limit,
+        seeds=not args.no_seeds,
+        ablations=not args.no_ablations,
+    )
     models = ModelFiles.discover(dict(args.model), args.srm, args.correction, args.detection, args.models_dir)
     try:
         problems = models.problems(load_config(args.config))

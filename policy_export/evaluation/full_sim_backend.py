@@ -50,9 +50,21 @@ def hil_command(
         cmd = [sys.executable, "-m", "sim_bridge.hil", "--controller", controller, "--no-tlog", "--gcs", "none"]
     # --flight-in-process: the tasks run side by side, one per core, so a flight process has no core of its own (two
     # runs at once on two cores: 28x each in process, 22-24x with a flight process)
-    cmd += ["--episodes", str(episodes), "--seed", str(protocol.seed if seed is None else seed), "--motion",
-            protocol.motion, "--disturbance", protocol.disturbance, "--out", str(out_dir), "--mavlink-out", "none",
-            "--flight-in-process"]
+    cmd += [
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(protocol.seed if seed is None else seed),
+        "--motion",
+        protocol.motion,
+        "--disturbance",
+        protocol.disturbance,
+        "--out",
+        str(out_dir),
+        "--mavlink-out",
+        "none",
+        "--flight-in-process",
+    ]
     if protocol.distractors:
         cmd += ["--distractors", str(protocol.distractors)]
     if config is not None:

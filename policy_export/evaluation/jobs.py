@@ -102,8 +102,10 @@ def make_jobs(plan: Plan, cfg: KurlConfig, models: ModelFiles) -> tuple[list[Job
         if method in POLICY_METHODS and method not in models.policies:
             notes.append(f"{method}: no policy file ({DEFAULT_POLICIES[method].relative_to(REPO_ROOT)}); not evaluated")
     if "world_model" in plan.backends and any(p.distractors for p in plan.protocols):
-        notes.append("the protocols with other vehicles run in the full simulator only: the world model has no "
-                     "distractors to render or to lock onto")
+        notes.append(
+            "the protocols with other vehicles run in the full simulator only: the world model has no "
+            "distractors to render or to lock onto"
+        )
     methods = [m for m in plan.methods if m not in POLICY_METHODS or m in models.policies]
     methods += [LIMIT] * plan.limit + planned_variants(plan, models)
     for backend in plan.backends:
@@ -175,7 +177,9 @@ def _cost_per_episode(job: Job) -> float:
     return WORLD_MODEL_EPISODE_S.get(job.method, POLICY_EPISODE_S)
 
 
-def job_tasks(job: Job, inputs: RunInputs, hil_per_cpu: float = 1.5, episodes_per_task: int | None = None) -> list[Task]:
+def job_tasks(
+    job: Job, inputs: RunInputs, hil_per_cpu: float = 1.5, episodes_per_task: int | None = None
+) -> list[Task]:
     """The sweep tasks of one job: a world-model job is one batch; a full-simulator job is one hil run, or runs of at
     most `episodes_per_task` consecutive episodes (more tasks to spread over a cluster, each with its start-up)."""
     per = _cost_per_episode(job)

@@ -50,16 +50,22 @@ class ModelFiles:
 
     @classmethod
     def discover(
-        cls, overrides: dict[str, Path] | None = None, srm: Path | None = None, correction: Path | None = None,
-        detection: Path | None = None, folder: Path = MODELS_DIR,
+        cls,
+        overrides: dict[str, Path] | None = None,
+        srm: Path | None = None,
+        correction: Path | None = None,
+        detection: Path | None = None,
+        folder: Path = MODELS_DIR,
     ) -> ModelFiles:
         """`folder`'s files (what `just train` writes there: models/ by default), with any given paths instead."""
         policies = {name: folder / path.name for name, path in DEFAULT_POLICIES.items()}
         policies = {name: path for name, path in policies.items() if path.exists()}
         policies.update(overrides or {})
         policies.update(variant_policies(folder))
-        found = [path or folder / name for path, name in
-                 ((srm, "srm.npz"), (correction, "correction.npz"), (detection, "detection.npz"))]
+        found = [
+            path or folder / name
+            for path, name in ((srm, "srm.npz"), (correction, "correction.npz"), (detection, "detection.npz"))
+        ]
         selection = folder / "seeds" / "selection.json"
         return cls(policies, *(path if path.exists() else None for path in found),
                    selection if selection.exists() else None)  # fmt: skip
@@ -106,8 +112,13 @@ class ModelFiles:
             shutil.copystat(path, target)
             return target
 
-        return ModelFiles({name: copy(p) for name, p in self.policies.items()}, copy(self.srm), copy(self.correction),
-                          copy(self.detection), self.selection)
+        return ModelFiles(
+            {name: copy(p) for name, p in self.policies.items()},
+            copy(self.srm),
+            copy(self.correction),
+            copy(self.detection),
+            self.selection,
+        )
 
 
 def variant_policies(folder: Path) -> dict[str, Path]:
@@ -157,5 +168,6 @@ class RunInputs:
                 paths[name] = folder / name
                 paths[name].write_bytes(data)
         policies = {method: paths["policy.onnx"]} if "policy.onnx" in paths else {}
-        return paths["kurl.toml"], ModelFiles(policies, paths.get("srm.npz"), paths.get("correction.npz"),
-                                              paths.get("detection.npz"))
+        return paths["kurl.toml"], ModelFiles(
+            policies, paths.get("srm.npz"), paths.get("correction.npz"), paths.get("detection.npz")
+        )

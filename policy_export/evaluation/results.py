@@ -123,8 +123,12 @@ def build_results(
         "limit": limit,
         "variants": variants,
         **statistics_of_runs(runs, limit, protocols),
-        "seeds": seed_spread(variants, plan, selection, {name: m.get("policy_sha256_16", m["sha256_16"])
-                                                         for name, m in meta.get("models", {}).items()}),
+        "seeds": seed_spread(
+            variants,
+            plan,
+            selection,
+            {name: m.get("policy_sha256_16", m["sha256_16"]) for name, m in meta.get("models", {}).items()},
+        ),
         "training_speed": training,
         "paper": {"table1": PAPER_TABLE1, **PAPER_FIGURES},
         "targets": TARGETS,

@@ -44,8 +44,10 @@ def run_evaluation(
     if models.correction is None:
         notes.append("no models/correction.npz: the policies' world model uses the interior function alone")
     if models.detection is None:
-        notes.append("no models/detection.npz: the world model's tracker reports the target whenever it is in the "
-                     "image (run `just train`)")
+        notes.append(
+            "no models/detection.npz: the world model's tracker reports the target whenever it is in the "
+            "image (run `just train`)"
+        )
     for note in notes:
         print(f"eval: {note}")
     t0 = time.perf_counter()
@@ -92,5 +94,3 @@ def _model_meta(originals: ModelFiles, snapshot: ModelFiles) -> dict[str, Any]:
         }
         for name, path in originals.policies.items()
     }
-
-

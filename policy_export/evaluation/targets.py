@@ -128,7 +128,11 @@ def plus_checks(comparison: dict[str, Any]) -> list[dict[str, Any]]:
                                  "worse on no figure at Wilcoxon p < 0.05", not worse,
                                  "; ".join(_test_text(m, w) for m, w in worse.items()) or "worse on none"))  # fmt: skip
             limit, kalman, plus = p["limit"], p["kalman"], p["kurl_plus"]
-            if limit is not None and kalman is not None and kalman < limit * (1 - TARGETS["kalman_short_of_limit_relative"]):
+            if (
+                limit is not None
+                and kalman is not None
+                and kalman < limit * (1 - TARGETS["kalman_short_of_limit_relative"])
+            ):
                 pair = {m: tests[m] for m in ("recognition_p_mean", "lost_frames_percent")}
                 met = any(_significant(w, better=True) for w in pair.values())
                 checks.append(_check(PLUS_BEATS_SHORT, backend, protocol, "recognition_p_mean or lost_frames_percent",

@@ -248,8 +248,15 @@ def run_world_model(
     else:
         correction = PlantGimbal(episodes, cfg)
     wm = WorldModel(
-        episodes, cfg, scenario, srm=srm, correction=correction, detection=detection, early_termination=False,
-        seed=protocol.seed, layout=layout,
+        episodes,
+        cfg,
+        scenario,
+        srm=srm,
+        correction=correction,
+        detection=detection,
+        early_termination=False,
+        seed=protocol.seed,
+        layout=layout,
     )
     act: Act
     if policy is not None:

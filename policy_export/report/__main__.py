@@ -1,6 +1,6 @@
 """Rebuild the report of `just eval` from its results.json, without rerunning the experiments.
 
-    python -m policy_export.report [reports/results.json] [--out reports/] [--rederive]
+python -m policy_export.report [reports/results.json] [--out reports/] [--rederive]
 """
 
 from __future__ import annotations

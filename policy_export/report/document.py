@@ -33,8 +33,10 @@ def _rederived(meta: dict[str, Any]) -> str:
     rederived = meta.get("statistics_rederived")
     if not rederived:
         return ""
-    return (f" The statistics (tests, gap, checks) were worked out again from these runs at revision "
-            f"{rederived['revision']} (`python -m policy_export.report --rederive`); the runs are the evaluation's.")
+    return (
+        f" The statistics (tests, gap, checks) were worked out again from these runs at revision "
+        f"{rederived['revision']} (`python -m policy_export.report --rederive`); the runs are the evaluation's."
+    )
 
 
 def write_markdown(results: dict[str, Any], path: Path) -> Path:

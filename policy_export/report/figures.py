@@ -292,4 +292,3 @@ def plot_training_speed(results: dict[str, Any], path: Path) -> Path | None:
         "(shaded: ±1 std within each time bin)"
     )
     return _save(plt, fig, path, title)
-

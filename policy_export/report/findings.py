@@ -28,7 +28,9 @@ def _wilcoxon_tally(results: dict[str, Any]) -> dict[tuple[str, str, str], list[
 def _tally_lines(results: dict[str, Any], worse: bool) -> list[str]:
     """A bullet per (backend, other method, metric) where KURL is significantly worse (or better), most first."""
     column = 0 if worse else 1
-    tally = sorted(((k, v) for k, v in _wilcoxon_tally(results).items() if v[column] > 0), key=lambda kv: -kv[1][column])
+    tally = sorted(
+        ((k, v) for k, v in _wilcoxon_tally(results).items() if v[column] > 0), key=lambda kv: -kv[1][column]
+    )
     lines = []
     for (backend, other, metric), (w, b, n) in tally:
         head = f"* {short_backend(backend)}: {'worse' if worse else 'better'} than {METHOD_LABELS[other]} on "

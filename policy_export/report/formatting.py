@@ -6,10 +6,22 @@ import math
 
 # the limit is the truth-fed bound (sim_bridge.bound), never a method: its label says so wherever it is shown
 LIMIT_LABEL = "limit (truth-fed bound)"
-METHOD_LABELS = {"kurl": "KURL", "kurl_nosrm": "KURL w/o SRM", "kurl_plus": "KURL+", "pid": "PID (50x)",
-                 "kalman": "Kalman-PID", "limit": LIMIT_LABEL}
-METHOD_COLORS = {"kurl": "#d62728", "kurl_nosrm": "#ff9896", "kurl_plus": "#9467bd", "pid": "#1f77b4",
-                 "kalman": "#2ca02c", "limit": "#555555"}
+METHOD_LABELS = {
+    "kurl": "KURL",
+    "kurl_nosrm": "KURL w/o SRM",
+    "kurl_plus": "KURL+",
+    "pid": "PID (50x)",
+    "kalman": "Kalman-PID",
+    "limit": LIMIT_LABEL,
+}
+METHOD_COLORS = {
+    "kurl": "#d62728",
+    "kurl_nosrm": "#ff9896",
+    "kurl_plus": "#9467bd",
+    "pid": "#1f77b4",
+    "kalman": "#2ca02c",
+    "limit": "#555555",
+}
 # what each of kurl_plus's ablations (`just train --ablations`) leaves out
 ABLATION_REMOVES = {
     "kurl_plus-no_prior": "no Kalman-PID prior: the same levels as steps from the measured gimbal",

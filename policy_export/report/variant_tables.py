@@ -77,6 +77,7 @@ def seeds_section(results: dict[str, Any]) -> list[str]:
 def _figures(results: dict[str, Any], backend: str, name: str, stability: list[str]) -> list[str]:
     """An ablation's (or kurl_plus's) cells: stability mean p and lost frames, Ro on loss/paper and loss/long60, the
     first step with mean p ≥ RECOGNISED_P on stability/random/none."""
+
     def run(protocol: str) -> dict[str, Any] | None:
         if name.startswith(ABLATION_PREFIX):
             return results.get("variants", {}).get(backend, {}).get(protocol, {}).get(name)
@@ -120,9 +121,14 @@ def ablations_section(results: dict[str, Any]) -> list[str]:
             continue
         rows = [[METHOD_LABELS.get(n, n.removeprefix(ABLATION_PREFIX)), *_figures(results, backend, n, stability)]
                 for n in rows_of]  # fmt: skip
-        header = ["policy", f"mean p ({len(stability)} stability scenario{'s' if len(stability) != 1 else ''})",
-                  "lost frames (%, the same)",
-                  "Ro loss/paper (%)", "Ro loss/long60 (%)", f"first step mean p ≥ {RECOGNISED_P}, random/none"]
+        header = [
+            "policy",
+            f"mean p ({len(stability)} stability scenario{'s' if len(stability) != 1 else ''})",
+            "lost frames (%, the same)",
+            "Ro loss/paper (%)",
+            "Ro loss/long60 (%)",
+            f"first step mean p ≥ {RECOGNISED_P}, random/none",
+        ]
         lines += [f"**{BACKEND_LABELS[backend]}**", ""]
         lines += markdown_table(header, rows)
     return lines
