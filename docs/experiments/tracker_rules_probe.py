@@ -1,6 +1,7 @@
 """A probe, not product code: rules of the camera tracker (sim_bridge.tracker.TrackerConfig: its association, how long
 it carries its rate through a miss, where it searches) in closed loop, on validation seeds, per scenario and pointing: mean p, lost
-frames and the episodes that lose more than a fifth of their frames (collapses).
+frames and the episodes that lose more than a fifth of their frames (collapses); each rule after the first, paired
+with the first on the same episodes: the collapses it mends and makes.
 
     .venv/bin/python docs/experiments/tracker_rules_probe.py [--episodes 30] [--pointing kalman,pid,bound]
         [--rules prediction,alternate] [--protocols s_curve/both,random/none+3,random/none@100:20]
@@ -263,6 +264,20 @@ def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float]
     return protocol, pointing, rule, lost, mean_p
 
 
+def paired_outcome(
+    base: str, base_lost: np.ndarray, base_p: np.ndarray, lost: np.ndarray, mean_p: np.ndarray, first: int
+) -> str:
+    """A rule against `base` on the same episodes: the collapses (> 20 % of frames lost) it mends and makes, and the
+    episodes whose mean p moves by more than 0.02 either way."""
+    mended = first + np.flatnonzero((base_lost > 20) & (lost <= 20))
+    made = first + np.flatnonzero((base_lost <= 20) & (lost > 20))
+    better, worse = int((mean_p - base_p > 0.02).sum()), int((base_p - mean_p > 0.02).sum())
+    return (
+        f"against {base}: mends {mended.tolist()}, makes {made.tolist()}; mean p better by > 0.02 in {better} "
+        f"episodes, worse in {worse}"
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=30)
@@ -275,9 +290,11 @@ def main() -> None:
     first = args.first_episode
     jobs = [(protocol, pointing, rule, args.episodes, first) for protocol in args.protocols.split(",")
             for pointing in args.pointing.split(",") for rule in args.rules.split(",")]  # fmt: skip
+    first_rule = {}  # (protocol, pointing): the first rule's per-episode figures, which the others are paired with
     with Pool(2, maxtasksperchild=1) as pool:
         for protocol, pointing, rule, lost, mean_p in pool.imap(fly, jobs):
             lost_a = np.array(lost)
+            paired = first_rule.setdefault((protocol, pointing), (rule, lost_a, np.array(mean_p)))
             print(
                 f"{protocol:18s} {pointing:12s} {rule:16s} mean p {np.mean(mean_p):.4f}  lost {lost_a.mean():5.2f} %"
                 f"  collapses {int((lost_a > 20).sum())} (worst {lost_a.max():.1f} %)",
@@ -287,6 +304,11 @@ def main() -> None:
                 print(
                     f"    collapsed: {(first + np.flatnonzero(lost_a > 20)).tolist()}; lost % > 5: "
                     f"{ {first + i: round(float(v), 1) for i, v in enumerate(lost_a) if v > 5} }",
+                    flush=True,
+                )
+            if paired[0] != rule:
+                print(
+                    "    " + paired_outcome(paired[0], paired[1], paired[2], lost_a, np.array(mean_p), first),
                     flush=True,
                 )
 
