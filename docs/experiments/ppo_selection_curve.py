@@ -4,6 +4,10 @@ the training scenario, the run's own seeds), with its greedy actor scored by the
 every `--every` iterations from the first, where `just train` scores every second one from 40 % of the run on.
 
     .venv/bin/python docs/experiments/ppo_selection_curve.py [--seed 0] [--lr-actor 1e-3] [--every 2] [--out curve.csv]
+        [--export-at 10 --export runs/iterate10.onnx]
+
+`--export-at N` also writes iterate N's actor as an ONNX policy (policy_export.export.export_policy, its parity checks
+included), for the simulator to fly (docs/experiments/tracker_rules_probe.py flies a policy by path).
 
 Measured (2026-12-25, on the committed models/, seed 0, 100 validation episodes per scenario, 10 min each, two at a
 time on two cores). For most of the run the greedy actor flies one of two behaviours on those episodes, each with
@@ -41,13 +45,15 @@ def main() -> None:
     p.add_argument("--lr-actor", type=float, default=None, help="the actor's learning rate (default: the preset's)")
     p.add_argument("--every", type=int, default=2, help="iterations between scores")
     p.add_argument("--out", type=Path, default=Path("ppo_selection_curve.csv"))
+    p.add_argument("--export-at", type=int, default=None, help="write this iteration's actor as an ONNX policy")
+    p.add_argument("--export", type=Path, default=Path("runs/ppo_selection_curve.onnx"), help="... to this file")
     args = p.parse_args()
 
     from benchmarks.learning import training_models
     from kurl_msgs.config import load_config
     from kurl_msgs.layout import LAYOUTS
-    from policy_export.export import torch_step
-    from policy_export.ppo import PPO
+    from policy_export.export import export_policy, torch_step
+    from policy_export.ppo import PPO, IterationStats
     from policy_export.train import POLICIES, PRESETS, SEED_STRIDE, TRAIN_SEED, VALIDATION_SEED
     from policy_export.validation import evaluate, selection_score, single_torch_thread
     from policy_export.world_model import WorldModel, training_scenario
@@ -88,9 +94,18 @@ def main() -> None:
             out.flush()
             print(row, flush=True)
 
+        def on_iteration(stats: IterationStats) -> None:
+            if stats.iteration % args.every == 0 or stats.iteration == 1:
+                score(stats.iteration)
+            if stats.iteration == args.export_at:
+                train_config = {"run": "kurl_plus", "seed": args.seed, "probe_iteration": stats.iteration,
+                                "ppo": dataclasses.asdict(ppo_cfg)}  # fmt: skip
+                report = export_policy(ppo.model, args.export, cfg, train_config, srm=srm, correction=correction,
+                                       detection=detection)  # fmt: skip
+                print(f"iteration {stats.iteration} written to {args.export} ({report})", flush=True)
+
         score(0)
-        ppo.train(progress=False, on_iteration=lambda s: score(s.iteration) if s.iteration % args.every == 0
-                  or s.iteration == 1 else None)  # fmt: skip
+        ppo.train(progress=False, on_iteration=on_iteration)
 
 
 if __name__ == "__main__":

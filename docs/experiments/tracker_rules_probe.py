@@ -8,8 +8,8 @@ with the first on the same episodes: the collapses it mends and makes.
         [--first-episode 0] [--episode-list]
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
-controller), `bound` (the truth-fed bound, sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not
-know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
+controller) or an ONNX policy by path (ending in .onnx), `bound` (the truth-fed bound,
+sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
 `boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre), `ratio:R`
 (the default, with the size gate at a factor R), `merge:R[:S]` (merges recognised: TrackerConfig.merge_area_ratio R,
 merge_neighbour_share S, default 0.5) or `designation:N` (TrackerConfig.designation_half_px N, the operator's box at
@@ -243,7 +243,8 @@ def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float]
         elif pointing in ("kalman", "pid"):
             controller = make_controller(pointing, cfg)
         else:
-            controller = make_controller("onnx", cfg, ROOT / "models" / f"{pointing}.onnx")
+            policy = Path(pointing) if pointing.endswith(".onnx") else ROOT / "models" / f"{pointing}.onnx"
+            controller = make_controller("onnx", cfg, policy)
         tracked, p = [], []
         for k in range(cfg.time.episode_steps):
             camera, uav = sim.camera_state(), sim.uav_state()
