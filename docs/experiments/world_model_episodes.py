@@ -4,7 +4,10 @@ frames, the episodes that lose more than a fifth of their frames, and the first 
 paired by episode.
 
     .venv/bin/python docs/experiments/world_model_episodes.py runs/kurl_plus_iterate1.onnx runs/kurl_plus_iterate10.onnx
-        [--episodes 400] [--seed 2000001]
+        [--episodes 400] [--seed 2000001] [--trace 182]
+
+`--trace E` prints episode E's steps around its first lost frame for each policy (tracked, the target in the image,
+zoom, the tracker's state, CLE, p).
 
 The default seed is the selection's normal-scenario episodes of training seed 0 (policy_export.validation.evaluate:
 VALIDATION_SEED + 1). Measured (2026-12-25): docs/world_model_fidelity.md, "The faster zoom in the simulator".
@@ -22,11 +25,25 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
+def _trace(truth: dict[str, np.ndarray], episode: int, before: int = 4, after: int = 30) -> None:
+    tracked = truth["tracked"][:, episode] > 0.5
+    if tracked.all():
+        print(f"  episode {episode}: no frame lost")
+        return
+    first = int(np.argmax(~tracked))
+    print(f"  episode {episode}: {100 * (1 - tracked.mean()):.1f} % lost, the first at step {first}")
+    for k in range(max(0, first - before), min(len(tracked), first + after)):
+        print(f"  {k:3d} tracked {int(tracked[k])} in image {int(truth['visible'][k, episode])} "
+              f"zoom {truth['zoom'][k, episode]:6.1f} tracker state {int(truth['tracker_state'][k, episode])} "
+              f"cle {truth['cle_px'][k, episode]:6.1f} px p {truth['p'][k, episode]:.3f}")  # fmt: skip
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("policies", nargs="+", type=Path)
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--seed", type=int, default=2_000_001)
+    p.add_argument("--trace", type=int, default=None, help="an episode to print step by step around its first loss")
     args = p.parse_args()
 
     from benchmarks.learning import training_models
@@ -34,8 +51,8 @@ def main() -> None:
     from kurl_msgs.config import load_config
     from kurl_msgs.layout import KALMAN_RESIDUAL
     from policy_export.export import onnx_hidden_shape
-    from policy_export.rollout import onnx_step
-    from policy_export.validation import greedy_truth
+    from policy_export.rollout import GreedyPolicy, fly, onnx_step
+    from policy_export.validation import InfoRecorder
     from policy_export.world_model import WorldModel, evaluation_scenario
 
     cfg = load_config()
@@ -47,11 +64,21 @@ def main() -> None:
         session = open_session(path)
         env = WorldModel(args.episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
                          detection=detection, early_termination=False, seed=args.seed, layout=KALMAN_RESIDUAL)  # fmt: skip
-        truth = greedy_truth(onnx_step(session), onnx_hidden_shape(session), env, cfg.time.episode_steps)
+        steps = cfg.time.episode_steps
+        recorder = InfoRecorder(("p", "tracked", "visible", "zoom", "tracker_state", "cle_px"), steps, args.episodes)
+        fly(
+            env,
+            GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), args.episodes, env.layout),
+            steps,
+            recorder,
+        )
+        truth = recorder.arrays
         lost, mean_p = 100.0 * (1.0 - truth["tracked"].mean(axis=0)), truth["p"].mean(axis=0)
         runs.append((lost, mean_p))
         worst = sorted(np.round(lost[lost > 20], 1).tolist(), reverse=True)
         print(f"{path}: mean p {mean_p.mean():.4f}, lost {lost.mean():.2f} %, episodes > 20 % lost: {worst}")
+        if args.trace is not None:
+            _trace(truth, args.trace)
     base_lost, base_p = runs[0]
     for path, (lost, mean_p) in zip(args.policies[1:], runs[1:]):
         print(f"{path} against {args.policies[0]}: mean p higher in {(mean_p > base_p).sum()} of {args.episodes} "
