@@ -5,6 +5,10 @@ ppo_selection_curve.py being the prior exactly). Of the frames that follow a TRA
 
     .venv/bin/python docs/experiments/miss_runs_probe.py sim --episodes 100
     .venv/bin/python docs/experiments/miss_runs_probe.py world_model --episodes 400 --policy runs/kurl_plus_iterate1.onnx
+        [--persistence 0.3] [--scene-time 0.3]
+
+`--persistence` replaces the detection model's fitted ρ, `--scene-time` policy_export.camera_report.SCENE_TIME_S (the
+scene latent's time constant, 2 s, an assumption): what the world model's runs of misses would be with either.
 
 The simulator runs in process on validation seeds 2,010,000 + i; the world model on the selection's normal-scenario
 episodes of training seed 0 (seed 2,000,001), both random/none. Measured (2026-12-25), per 100 episodes at ≥ 350x:
@@ -16,6 +20,9 @@ episodes of training seed 0 (seed 2,000,001), both random/none. Measured (2026-1
 The world model misses a steady track at high zoom a quarter as often as the simulator's tracker, but in runs: 39 % of
 its runs last three frames or more, 3 % of the simulator's. Its misses persist (policy_export.detection's persistence,
 ρ = 0.8, fitted on the next frame of the same scene); the simulator's are single frames in a scene that moves.
+With `--persistence 0.3` the prior's runs come near the simulator's (per 100 episodes 7.5 of ≥ 3 frames, 0 of ≥ 10),
+with `--scene-time 0.3` too (11, 0); the faster zoom still loses more than 20 % of the frames in 2 of 400 episodes
+under either (3 as fitted).
 """
 
 from __future__ import annotations
@@ -78,7 +85,9 @@ def simulator_episodes(episodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return a[..., 0] > 0.5, a[..., 1], a[..., 2].astype(int)
 
 
-def world_model_episodes(episodes: int, policy: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def world_model_episodes(
+    episodes: int, policy: Path, persistence: float | None = None, scene_time_s: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from benchmarks.learning import training_models
     from firmware_sim.controllers.onnx_policy import open_session
     from kurl_msgs.config import load_config
@@ -92,6 +101,12 @@ def world_model_episodes(episodes: int, policy: Path) -> tuple[np.ndarray, np.nd
     srm, correction, detection, missing = training_models(cfg)
     if missing:
         raise SystemExit(f"the probe needs `just train`'s models{missing}")
+    if persistence is not None:
+        detection.persistence_rho = persistence
+    if scene_time_s is not None:
+        from policy_export import camera_report
+
+        camera_report.SCENE_TIME_S = scene_time_s  # read when the world model builds its reports
     session = open_session(policy)
     env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
                      detection=detection, early_termination=False, seed=2_000_001, layout=KALMAN_RESIDUAL)  # fmt: skip
@@ -108,11 +123,17 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--policy", type=Path, default=Path("runs/kurl_plus_iterate1.onnx"), help="(world_model)")
     p.add_argument("--zoom", default="300,350,390", help="the zooms Z, comma-separated")
+    p.add_argument("--persistence", type=float, default=None, help="(world_model) ρ instead of the fitted one")
+    p.add_argument("--scene-time", type=float, default=None, help="(world_model) the scene latent's time constant, s")
     args = p.parse_args()
     if args.backend == "sim":
         arrays = simulator_episodes(args.episodes)
     else:
-        arrays = world_model_episodes(args.episodes, args.policy)
+        arrays = world_model_episodes(args.episodes, args.policy, args.persistence, args.scene_time)
+    lost = 100.0 * (1.0 - arrays[0].mean(axis=0))
+    print(
+        f"{args.backend}, {args.episodes} episodes: lost {lost.mean():.2f} %, {(lost > 20).sum()} lose more than 20 %"
+    )
     for zoom_min in (float(z) for z in args.zoom.split(",")):
         print(f"{args.backend}, {args.episodes} episodes, {miss_figures(*arrays, zoom_min)}", flush=True)
 

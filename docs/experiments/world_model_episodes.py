@@ -4,7 +4,7 @@ frames, the episodes that lose more than a fifth of their frames, and the first 
 paired by episode.
 
     .venv/bin/python docs/experiments/world_model_episodes.py runs/kurl_plus_iterate1.onnx runs/kurl_plus_iterate10.onnx
-        [--episodes 400] [--seed 2000001] [--trace 182]
+        [--episodes 400] [--seed 2000001] [--trace 182] [--persistence 0.3]
 
 `--trace E` prints episode E's steps around its first lost frame for each policy (tracked, the target in the image,
 zoom, the tracker's state, CLE, p).
@@ -44,6 +44,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--seed", type=int, default=2_000_001)
     p.add_argument("--trace", type=int, default=None, help="an episode to print step by step around its first loss")
+    p.add_argument("--persistence", type=float, default=None, help="the detection model's ρ instead of the fitted one")
     args = p.parse_args()
 
     from benchmarks.learning import training_models
@@ -59,6 +60,8 @@ def main() -> None:
     srm, correction, detection, missing = training_models(cfg)
     if missing:
         raise SystemExit(f"the probe needs `just train`'s models{missing}")
+    if args.persistence is not None:
+        detection.persistence_rho = args.persistence
     runs = []
     for path in args.policies:
         session = open_session(path)
