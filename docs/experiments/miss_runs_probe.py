@@ -35,8 +35,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "docs" / "experiments"))  # its sibling probes
 TRACKING = 1  # kurl_msgs.wire.TrackerState.TRACKING
-SEED = 2_010_000
 
 
 def miss_figures(on_target: np.ndarray, zoom: np.ndarray, state: np.ndarray, zoom_min: float) -> str:
@@ -60,61 +60,21 @@ def miss_figures(on_target: np.ndarray, zoom: np.ndarray, state: np.ndarray, zoo
 
 
 def simulator_episodes(episodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from firmware_sim.controllers import make_controller
-    from kurl_msgs.config import load_config
-    from sim_bridge.flight import JsbsimUav
-    from sim_bridge.simulator import Simulator
+    """[steps, episodes] on-target, zoom and tracker state of the Kalman-PID in the simulator (tracker_rules_probe)."""
+    from tracker_rules_probe import episode_frames
 
-    cfg = load_config()
-    sim = Simulator(cfg, uav=JsbsimUav(cfg))
-    rows = []
-    for episode in range(episodes):
-        sim.reset(seed=SEED + episode, episode=episode)
-        controller = make_controller("kalman", cfg)
-        row = []
-        for k in range(cfg.time.episode_steps):
-            camera, uav = sim.camera_state(), sim.uav_state()
-            if k == 0:
-                controller.reset(camera, uav)
-            sim.prefetch()
-            row.append((bool(sim.truth.tracked), camera.zoom, int(camera.tracker_state)))  # truth scores only
-            sim.step(controller.step(camera, uav).setpoint)
-        rows.append(row)
-    sim.uav.close()
-    a = np.array(rows, dtype=float).transpose(1, 0, 2)  # [steps, episodes, 3]
-    return a[..., 0] > 0.5, a[..., 1], a[..., 2].astype(int)
+    frames = np.stack(episode_frames(("random/none", "kalman", "prediction", episodes, 0)), axis=1)
+    return frames[..., 0] > 0.5, frames[..., 2], frames[..., 3].astype(int)
 
 
 def world_model_episodes(
     episodes: int, policy: Path, persistence: float | None = None, scene_time_s: float | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from benchmarks.learning import training_models
-    from firmware_sim.controllers.onnx_policy import open_session
-    from kurl_msgs.config import load_config
-    from kurl_msgs.layout import KALMAN_RESIDUAL
-    from policy_export.export import onnx_hidden_shape
-    from policy_export.rollout import GreedyPolicy, fly, onnx_step
-    from policy_export.validation import InfoRecorder
-    from policy_export.world_model import WorldModel, evaluation_scenario
+    """The same of a policy in the world model (world_model_episodes.world_model_truth)."""
+    from world_model_episodes import world_model_truth
 
-    cfg = load_config()
-    srm, correction, detection, missing = training_models(cfg)
-    if missing:
-        raise SystemExit(f"the probe needs `just train`'s models{missing}")
-    if persistence is not None:
-        detection.persistence_rho = persistence
-    if scene_time_s is not None:
-        from policy_export import camera_report
-
-        camera_report.SCENE_TIME_S = scene_time_s  # read when the world model builds its reports
-    session = open_session(policy)
-    env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                     detection=detection, early_termination=False, seed=2_000_001, layout=KALMAN_RESIDUAL)  # fmt: skip
-    steps = cfg.time.episode_steps
-    recorder = InfoRecorder(("tracked", "zoom", "tracker_state"), steps, episodes)
-    fly(env, GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), episodes, env.layout), steps, recorder)
-    a = recorder.arrays
-    return a["tracked"].astype(bool), a["zoom"], a["tracker_state"].astype(int)
+    truth = world_model_truth(policy, episodes, persistence=persistence, scene_time_s=scene_time_s)
+    return truth["tracked"], truth["zoom"], truth["tracker_state"].astype(int)
 
 
 def main() -> None:

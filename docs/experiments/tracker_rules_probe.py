@@ -9,7 +9,8 @@ with the first on the same episodes: the collapses it mends and makes.
 
 Pointing: `kalman`, `pid`, a policy of models/ by name (`kurl_plus` flies models/kurl_plus.onnx through the onnx
 controller) or an ONNX policy by path (ending in .onnx), `bound` (the truth-fed bound,
-sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not know the vibration the encoders miss). Rules: `prediction` (the search's gate around the α-β prediction, the default),
+sim_bridge.bound.truth_pointing) or `bound_novib` (the bound that does not know the vibration the encoders miss).
+Rules: `prediction` (the search's gate around the α-β prediction, the default),
 `boresight` (at the image centre), `alternate` (the two frame by frame; TrackerConfig.search_centre), `ratio:R`
 (the default, with the size gate at a factor R), `merge:R[:S]` (merges recognised: TrackerConfig.merge_area_ratio R,
 merge_neighbour_share S, default 0.5) or `designation:N` (TrackerConfig.designation_half_px N, the operator's box at
@@ -208,13 +209,23 @@ def tracker_config(rule: str):
 
 def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float], list[float]]:
     """Lost frames % and mean p of each episode of one (protocol, pointing, rule, episodes, first episode)."""
+    from sim_bridge.metrics import lost_frames_percent
+
+    protocol, pointing, rule, _, _ = job
+    frames = episode_frames(job)
+    lost = [lost_frames_percent(f[:, 0] > 0.5) for f in frames]
+    return protocol, pointing, rule, lost, [float(np.mean(f[:, 1])) for f in frames]
+
+
+def episode_frames(job: tuple[str, str, str, int, int]) -> list[np.ndarray]:
+    """Each episode's frames [steps, 4] of one (protocol, pointing, rule, episodes, first episode): whether the report
+    is the target and p (the simulator's truth, to score), the camera state's zoom and tracker state."""
     protocol, pointing, rule, episodes, first = job
     from firmware_sim.controllers import make_controller
     from kurl_msgs.config import load_config
     from sim_bridge import tracker
     from sim_bridge.bound import truth_pointing
     from sim_bridge.flight import JsbsimUav
-    from sim_bridge.metrics import lost_frames_percent
     from sim_bridge.simulator import Simulator
 
     chosen = tracker_config(rule)
@@ -235,7 +246,7 @@ def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float]
         overrides["loss"] = {"start_step": int(start), "steps": int(steps)}
     cfg = load_config().with_overrides(**overrides)
     sim = Simulator(cfg, uav=JsbsimUav(cfg))
-    lost, mean_p = [], []
+    out = []
     for episode in range(first, first + episodes):
         sim.reset(seed=SEED + episode, episode=episode)
         if pointing.startswith("bound"):
@@ -245,24 +256,22 @@ def fly(job: tuple[str, str, str, int, int]) -> tuple[str, str, str, list[float]
         else:
             policy = Path(pointing) if pointing.endswith(".onnx") else ROOT / "models" / f"{pointing}.onnx"
             controller = make_controller("onnx", cfg, policy)
-        tracked, p = [], []
+        rows = []
         for k in range(cfg.time.episode_steps):
             camera, uav = sim.camera_state(), sim.uav_state()
             if controller is not None and k == 0:
                 controller.reset(camera, uav)
             sim.prefetch()
-            p.append(sim.truth.recognition_prob)
-            tracked.append(bool(sim.truth.tracked))
+            rows.append((float(sim.truth.tracked), sim.truth.recognition_prob, camera.zoom, int(camera.tracker_state)))
             if controller is None:
                 setpoint = truth_pointing(sim, knows_vibration=pointing == "bound")
             else:
                 setpoint = controller.step(camera, uav).setpoint
                 getattr(controller, "after_command", lambda: None)()
             sim.step(setpoint)
-        lost.append(lost_frames_percent(np.array(tracked)))
-        mean_p.append(float(np.mean(p)))
+        out.append(np.array(rows, dtype=float))
     sim.uav.close()  # JSBSim's scratch folder
-    return protocol, pointing, rule, lost, mean_p
+    return out
 
 
 def paired_outcome(

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def _trace(truth: dict[str, np.ndarray], episode: int, before: int = 4, after: int = 30) -> None:
-    tracked = truth["tracked"][:, episode] > 0.5
+    tracked = truth["tracked"][:, episode]
     if tracked.all():
         print(f"  episode {episode}: no frame lost")
         return
@@ -38,19 +38,25 @@ def _trace(truth: dict[str, np.ndarray], episode: int, before: int = 4, after: i
               f"cle {truth['cle_px'][k, episode]:6.1f} px p {truth['p'][k, episode]:.3f}")  # fmt: skip
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("policies", nargs="+", type=Path)
-    p.add_argument("--episodes", type=int, default=400)
-    p.add_argument("--seed", type=int, default=2_000_001)
-    p.add_argument("--trace", type=int, default=None, help="an episode to print step by step around its first loss")
-    p.add_argument("--persistence", type=float, default=None, help="the detection model's ρ instead of the fitted one")
-    args = p.parse_args()
+TRUTH_KEYS = ("p", "tracked", "visible", "zoom", "tracker_state", "cle_px")
 
+
+def world_model_truth(
+    policy: Path,
+    episodes: int,
+    seed: int = 2_000_001,
+    persistence: float | None = None,
+    scene_time_s: float | None = None,
+) -> dict[str, np.ndarray]:
+    """Per-step truth [steps, episodes] (TRUTH_KEYS) of an ONNX policy of the residual layout flown greedily in the
+    world model (models/'s learnt parts) on `episodes` of random/none from `seed`. `persistence` replaces the
+    detection model's fitted ρ, `scene_time_s` policy_export.camera_report.SCENE_TIME_S (the scene latent's time
+    constant, an assumption)."""
     from benchmarks.learning import training_models
     from firmware_sim.controllers.onnx_policy import open_session
     from kurl_msgs.config import load_config
     from kurl_msgs.layout import KALMAN_RESIDUAL
+    from policy_export import camera_report
     from policy_export.export import onnx_hidden_shape
     from policy_export.rollout import GreedyPolicy, fly, onnx_step
     from policy_export.validation import InfoRecorder
@@ -60,22 +66,32 @@ def main() -> None:
     srm, correction, detection, missing = training_models(cfg)
     if missing:
         raise SystemExit(f"the probe needs `just train`'s models{missing}")
-    if args.persistence is not None:
-        detection.persistence_rho = args.persistence
+    if persistence is not None:
+        detection.persistence_rho = persistence
+    if scene_time_s is not None:
+        camera_report.SCENE_TIME_S = scene_time_s  # read when the world model builds its reports
+    session = open_session(policy)
+    env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
+                     detection=detection, early_termination=False, seed=seed, layout=KALMAN_RESIDUAL)  # fmt: skip
+    steps = cfg.time.episode_steps
+    recorder = InfoRecorder(TRUTH_KEYS, steps, episodes)
+    fly(env, GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), episodes, env.layout), steps, recorder)
+    truth = recorder.arrays
+    truth["tracked"] = truth["tracked"].astype(bool)
+    return truth
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("policies", nargs="+", type=Path)
+    p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--seed", type=int, default=2_000_001)
+    p.add_argument("--trace", type=int, default=None, help="an episode to print step by step around its first loss")
+    p.add_argument("--persistence", type=float, default=None, help="the detection model's ρ instead of the fitted one")
+    args = p.parse_args()
     runs = []
     for path in args.policies:
-        session = open_session(path)
-        env = WorldModel(args.episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                         detection=detection, early_termination=False, seed=args.seed, layout=KALMAN_RESIDUAL)  # fmt: skip
-        steps = cfg.time.episode_steps
-        recorder = InfoRecorder(("p", "tracked", "visible", "zoom", "tracker_state", "cle_px"), steps, args.episodes)
-        fly(
-            env,
-            GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), args.episodes, env.layout),
-            steps,
-            recorder,
-        )
-        truth = recorder.arrays
+        truth = world_model_truth(path, args.episodes, args.seed, args.persistence)
         lost, mean_p = 100.0 * (1.0 - truth["tracked"].mean(axis=0)), truth["p"].mean(axis=0)
         runs.append((lost, mean_p))
         worst = sorted(np.round(lost[lost > 20], 1).tolist(), reverse=True)
