@@ -21,6 +21,12 @@ def zenoh_config(endpoint: str, *, listen: bool, mode: str = "peer", extra: dict
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # Zenoh's low-latency unicast transport: no batching between a put and the socket, a shorter lockstep round
+    # trip. Its messages must fit in one batch (64 KiB; ours are a few hundred bytes) and it has no QoS priorities
+    # (it requires them off; nothing here sets one). A peer that does not ask for it still connects: the transport
+    # is negotiated per link.
+    cfg.insert_json5("transport/unicast/lowlatency", "true")
+    cfg.insert_json5("transport/unicast/qos/enabled", "false")
     cfg.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
     if not listen:
         # retry quickly: the listener may come up a moment after us; a peer waits for it as long as it takes (the
