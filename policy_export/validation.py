@@ -150,6 +150,24 @@ def selection_score(result: EvalResult) -> float:
     return result.ro_percent + result.lost_frames_percent + 100.0 * (1.0 - result.p_mean) + 0.05 * reach
 
 
+def validate_actor(
+    model: Any,
+    cfg: KurlConfig,
+    srm: Any,
+    correction: Any,
+    detection: Any,
+    episodes: int,
+    seed: int = VALIDATION_SEED,
+) -> EvalResult:
+    """The greedy actor of a PPO `model` (policy_export.ppo) on `episodes` world-model episodes of the validation
+    seeds, on one torch thread: what the best-iterate selection scores (selection_score)."""
+    from policy_export.export import torch_step
+
+    with single_torch_thread():
+        return evaluate(torch_step(model), (model.layers, model.hidden), cfg, srm, correction, detection, episodes, seed,
+                        model.layout)  # fmt: skip
+
+
 class BestPolicy:
     """Keeps the actor that scores best (`selection_score`) in the world model during the second part of a run.
 
@@ -183,21 +201,8 @@ class BestPolicy:
         final = stats.steps >= self.ppo.cfg.total_steps
         if stats.iteration < self.start_iteration or (stats.iteration % self.every and not final):
             return
-        from policy_export.export import torch_step
-
         model = self.ppo.model
-        with single_torch_thread():
-            result = evaluate(
-                torch_step(model),
-                (model.layers, model.hidden),
-                self.cfg,
-                self.srm,
-                self.correction,
-                self.detection,
-                self.episodes,
-                self.seed,
-                model.layout,
-            )
+        result = validate_actor(model, self.cfg, self.srm, self.correction, self.detection, self.episodes, self.seed)
         score = selection_score(result)
         if score < self.score:
             self.score, self.iteration = score, stats.iteration

@@ -52,10 +52,10 @@ def main() -> None:
     from benchmarks.learning import training_models
     from kurl_msgs.config import load_config
     from kurl_msgs.layout import LAYOUTS
-    from policy_export.export import export_policy, torch_step
+    from policy_export.export import export_policy
     from policy_export.ppo import PPO, IterationStats
     from policy_export.train import POLICIES, PRESETS, SEED_STRIDE, TRAIN_SEED, VALIDATION_SEED
-    from policy_export.validation import evaluate, selection_score, single_torch_thread
+    from policy_export.validation import selection_score, validate_actor
     from policy_export.world_model import WorldModel, training_scenario
 
     cfg = load_config()
@@ -84,10 +84,7 @@ def main() -> None:
         out.write("iteration,score,ro_percent,lost_frames_percent,p_mean,p_step_reaching_0_9\n")
 
         def score(iteration: int) -> None:
-            model = ppo.model
-            with single_torch_thread():
-                r = evaluate(torch_step(model), (model.layers, model.hidden), cfg, srm, correction, detection,
-                             preset.select_episodes, validation_seed, model.layout)  # fmt: skip
+            r = validate_actor(ppo.model, cfg, srm, correction, detection, preset.select_episodes, validation_seed)
             row = (f"{iteration},{selection_score(r):.4f},{r.ro_percent:.3f},{r.lost_frames_percent:.3f},"
                    f"{r.p_mean:.5f},{r.p_step_reaching_0_9}")  # fmt: skip
             out.write(row + "\n")
