@@ -18,6 +18,7 @@ zoom ranges; yaw wrapped, or clipped at end stops when the gimbal has them).
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 import time
 from collections import deque
@@ -167,7 +168,6 @@ class OnboardController:
         )
 
     def _decide(self, camera: CameraState, uav: UavState | None, new_episode: bool) -> tuple[np.ndarray, TrackingState]:
-        measured = camera.gimbal
         # A flight loop must outlive a controller bug: whatever a controller raises or returns that is not a finite
         # setpoint, the gimbal holds where it is for this step, and the fault is counted and reported.
         try:
@@ -176,15 +176,18 @@ class OnboardController:
                 self.controller.reset(camera, uav)
             if self.mode != GimbalMode.TRACK:
                 self.cle_px = None
-                return (self.manual_setpoint if self.manual_setpoint is not None else measured), TrackingState.IDLE
+                manual = self.manual_setpoint
+                return (manual if manual is not None else camera.gimbal), TrackingState.IDLE
             decision = self.controller.step(camera, uav)
             setpoint = np.asarray(decision.setpoint, dtype=np.float64)
-            if setpoint.shape != (4,) or not np.isfinite(setpoint).all():
+            # four floats through math.isfinite: a third of np.isfinite(...).all()'s cost on an array this small
+            if setpoint.shape != (4,) or not all(map(math.isfinite, setpoint.tolist())):
                 raise ValueError(f"non-finite or misshapen setpoint {setpoint!r}")
         except Exception as exc:  # see above: counted, reported, and the gimbal holds
             self._controller_fault("controller fault, holding", exc, camera, uav)
             self.cle_px = None
-            return (self.last_setpoint if self.last_setpoint is not None else measured), TrackingState.COASTING
+            held = self.last_setpoint
+            return (held if held is not None else camera.gimbal), TrackingState.COASTING
         self.cle_px = decision.cle_px
         return setpoint, decision.tracking
 

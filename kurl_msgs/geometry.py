@@ -22,6 +22,7 @@ UAV attitude (as JSBSim and MAVLink ATTITUDE give it).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -71,9 +72,16 @@ def hfov_deg(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:
 
 
 def hfov_deg_of_one(zoom: float, cam: CameraConfig) -> float:
-    """hfov_deg of one zoom, as a float: the same numpy functions on a 0-d value, not math's (libm's atan is not
-    numpy's to the last bit), without the array conversions."""
-    return float(np.degrees(2.0 * np.arctan(np.tan(np.radians(cam.half_fov_ref_deg)) * cam.zoom_ref / zoom)))
+    """hfov_deg of one zoom, as a float: numpy's arctan on a 0-d value, not math's (libm's atan is not numpy's to the
+    last bit), without the array conversions. tan(10°)·50 is worked out once per camera (the same float64 product), and
+    the conversion to degrees is math's: numpy's is the same one multiplication by 180/π."""
+    return math.degrees(2.0 * float(np.arctan(_tan_half_fov_ref(cam.half_fov_ref_deg, cam.zoom_ref) / zoom)))
+
+
+@functools.cache
+def _tan_half_fov_ref(half_fov_ref_deg: float, zoom_ref: float) -> float:
+    """hfov_deg's tan(half_fov_ref)·zoom_ref, on numpy's tan."""
+    return float(np.tan(np.radians(half_fov_ref_deg)) * zoom_ref)
 
 
 def focal_px(zoom: np.ndarray, cam: CameraConfig) -> np.ndarray:

@@ -22,8 +22,11 @@ An observation is its named columns (`OBS_COLUMNS` says what each is), so a layo
 
 from __future__ import annotations
 
+import functools
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
+from operator import itemgetter
 from typing import NamedTuple
 
 import numpy as np
@@ -252,6 +255,23 @@ LAYOUTS = {
     for layout in (PAPER, KALMAN_RESIDUAL, KALMAN_RESIDUAL_TRACKING, FOV_STEPS, KALMAN_RESIDUAL_PAPER_OBS)
 }
 _TRACKER_SET, _PRIOR_SET = frozenset(_TRACKER_COLUMNS), frozenset(_PRIOR_COLUMNS)  # build_observation_of_one asks often
+# build_observation_of_one works out every column it can in this order, then picks the layout's by position
+_OF_ONE_COLUMNS = (*OBS_NAMES, *_TRACKER_COLUMNS, *_PRIOR_COLUMNS)
+_UNUSED_COLUMNS = (0.0,) * 4  # stands in for a group of columns the layout does not observe (never picked)
+_OF_ONE_PICKERS: dict[tuple[str, ...], Callable[[tuple[float, ...]], tuple[float, ...]]] = {}
+
+
+def _of_one_picker(names: tuple[str, ...]) -> Callable[[tuple[float, ...]], tuple[float, ...]]:
+    """The function that picks columns `names` (in that order) out of a row of _OF_ONE_COLUMNS."""
+    picker = _OF_ONE_PICKERS.get(names)
+    if picker is None:
+        unknown = [name for name in names if name not in _OF_ONE_COLUMNS]
+        if unknown:
+            raise KeyError(unknown[0])
+        picker = _OF_ONE_PICKERS[names] = itemgetter(*map(_OF_ONE_COLUMNS.index, names))
+        if len(names) == 1:  # itemgetter of one index returns the item, not a 1-tuple
+            picker = _OF_ONE_PICKERS[names] = lambda row, pick=picker: (pick(row),)
+    return picker
 
 
 def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraConfig) -> np.ndarray:
@@ -290,19 +310,17 @@ def build_observation_of_one(layout: PolicyLayout, inputs: PolicyInputsOfOne, ca
     names = layout.obs_names
     if names == OBS_NAMES:
         return paper
-    columns = dict(zip(OBS_NAMES, paper))
+    tracker = prior = _UNUSED_COLUMNS
     if not _TRACKER_SET.isdisjoint(names):
-        for value, name in enumerate(_TRACKER_COLUMNS[:3], start=1):  # TRACKING, COASTING, SEARCHING
-            columns[name] = float(x.tracker_state == value)
-        columns["frames_since_detection"] = min(x.frames_since_detection / FRAMES_SCALE, 1.0)
+        state = x.tracker_state  # _TRACKER_COLUMNS: TRACKING (1), COASTING (2), SEARCHING (3), then the frames
+        tracker = (float(state == 1), float(state == 2), float(state == 3),
+                   min(x.frames_since_detection / FRAMES_SCALE, 1.0))  # fmt: skip
     if not _PRIOR_SET.isdisjoint(names):
         prior_pitch, prior_yaw, _, prior_zoom = x.prior_setpoint
         fov = hfov_deg_of_one(zoom, cam)
-        columns["prior_pitch_over_hfov"] = (prior_pitch - pitch) / fov
-        columns["prior_yaw_over_hfov"] = wrap_180(prior_yaw - yaw) / fov
-        columns["prior_log_zoom_ratio"] = float(np.log(prior_zoom / zoom))
-        columns["prior_tracking"] = float(x.prior_tracking)
-    return tuple(map(columns.__getitem__, names))
+        prior = ((prior_pitch - pitch) / fov, wrap_180(prior_yaw - yaw) / fov, float(np.log(prior_zoom / zoom)),
+                 float(x.prior_tracking))  # fmt: skip
+    return _of_one_picker(names)(paper + tracker + prior)
 
 
 def action_setpoint(
@@ -354,7 +372,13 @@ def action_setpoint_of_one(
     (pitch_levels, yaw_levels, zoom_levels), (i_pitch, i_yaw, i_zoom) = layout.levels, action_idx
     pitch, yaw, roll, zoom = prior if layout.prior == "kalman" else gimbal
     return (pitch + pitch_levels[i_pitch] * fov, yaw + yaw_levels[i_yaw] * fov, roll,
-            zoom * float(np.exp(zoom_levels[i_zoom])))  # fmt: skip
+            zoom * _exp_of_level(zoom_levels[i_zoom]))  # fmt: skip
+
+
+@functools.cache
+def _exp_of_level(level: float) -> float:
+    """numpy's exp of a zoom level, as a float (the levels are a handful of constants)."""
+    return float(np.exp(level))
 
 
 def layout_of(metadata: dict[str, str]) -> PolicyLayout:

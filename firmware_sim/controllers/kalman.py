@@ -30,7 +30,6 @@ controller over a batch of environments.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
 from typing import NamedTuple
@@ -48,6 +47,7 @@ from firmware_sim.controllers.base import (
 from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2, Num, manoeuvre_allowance
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import wrap_180
+from kurl_msgs.layout import Setpoint
 from kurl_msgs.wire import CameraState, ControllerId, UavState
 
 GROUND_DIFF_STEP_M = 0.5  # step of the image Jacobian's central differences on the ground filter
@@ -144,6 +144,7 @@ class FrameView(NamedTuple):
 
     axes: sg.Axes  # the camera's right, down and optical axes
     focal_px: float
+    ray: sg.Vec3  # unit direction of the reported target's pixel
     seen_deg: tuple[float, float]  # (pitch, yaw) of the line of sight to the reported target
 
 
@@ -166,13 +167,16 @@ def uav_pose(uav_state: UavState, cfg: KurlConfig) -> UavPose:
 Jacobian = tuple[Num, Num, Num, Num, Num, Num]  # (tx, ty, j00, j01, j10, j11), see central_differences
 
 
-def central_differences(tangent: Callable[[float, float], tuple[Num, Num]], step: float) -> Jacobian:
-    """Where a filter position appears in the image, and how it moves there: from `tangent(da, db)`, the image
-    tangents (x/z, y/z) of the position moved by (da, db). Returns the tangent and its Jacobian by central
+Tangent = tuple[Num, Num]  # image-plane tangents (x/z, y/z)
+
+
+def central_differences(
+    centre: Tangent, a_plus: Tangent, a_minus: Tangent, b_plus: Tangent, b_minus: Tangent, step: float
+) -> Jacobian:
+    """Where a filter position appears in the image, and how it moves there: from the image tangents of the position
+    and of it moved by ±step along each of its coordinates (a, b). Returns the tangent and its Jacobian by central
     differences (row: image axis, column: filter coordinate)."""
-    tx, ty = tangent(0.0, 0.0)
-    (ax, ay), (bx, by) = tangent(step, 0.0), tangent(-step, 0.0)
-    (cx, cy), (dx, dy) = tangent(0.0, step), tangent(0.0, -step)
+    (tx, ty), (ax, ay), (bx, by), (cx, cy), (dx, dy) = centre, a_plus, a_minus, b_plus, b_minus
     h = 2 * step
     return tx, ty, (ax - bx) / h, (cx - dx) / h, (ay - by) / h, (cy - dy) / h
 
@@ -187,25 +191,32 @@ def ground_jacobian(
     """
     right, down, axis = axes
     dx, dy, dz = position[0] - camera_pos[0], position[1] - camera_pos[1], ground_z - camera_pos[2]
-    centre = (right[0] * dx + right[1] * dy + right[2] * dz, down[0] * dx + down[1] * dy + down[2] * dz,
-              axis[0] * dx + axis[1] * dy + axis[2] * dz)  # fmt: skip
-    north, east = (right[0], down[0], axis[0]), (right[1], down[1], axis[1])
+    x, y, z = (right[0] * dx + right[1] * dy + right[2] * dz, down[0] * dx + down[1] * dy + down[2] * dz,
+               axis[0] * dx + axis[1] * dy + axis[2] * dz)  # fmt: skip
 
-    def tangent(da: float, db: float) -> tuple[Num, Num]:
-        x, y, z = centre
-        d, column = (da, north) if da else (db, east)
-        if d:
-            x, y, z = x + d * column[0], y + d * column[1], z + d * column[2]
-        return sg.tangent_of(x, y, z, xp)
+    def probe(d: float, c: int) -> Tangent:  # moved by d metres along north (c = 0) or east (c = 1)
+        return sg.tangent_of(x + d * right[c], y + d * down[c], z + d * axis[c], xp)
 
-    return central_differences(tangent, GROUND_DIFF_STEP_M)
+    step = GROUND_DIFF_STEP_M
+    return central_differences(sg.tangent_of(x, y, z, xp), probe(step, 0), probe(-step, 0), probe(step, 1),
+                               probe(-step, 1), step)  # fmt: skip
 
 
 def sight_jacobian(position: tuple[Num, Num], axes: sg.Axes, xp: ModuleType = math) -> Jacobian:
     """central_differences of a line-of-sight filter's position (pitch/yaw deg of a direction from the camera)."""
     a, b = position
-    return central_differences(lambda da, db: sg.image_tangent(*sg.look_direction(a + da, b + db, xp), axes, xp),
-                               LOS_DIFF_STEP_DEG)  # fmt: skip
+
+    def tangent(da: float, db: float) -> Tangent:  # of the position moved by (da, db)
+        return sg.image_tangent(*sg.look_direction(a + da, b + db, xp), axes, xp)
+
+    step = LOS_DIFF_STEP_DEG
+    return central_differences(tangent(0.0, 0.0), tangent(step, 0.0), tangent(-step, 0.0), tangent(0.0, step),
+                               tangent(0.0, -step), step)  # fmt: skip
+
+
+def integrated(acc: float, error: float, zone: float, bound: float) -> float:
+    """One axis of the PI loop's integral: the error added only within `zone` of the target, the sum held to ±bound."""
+    return min(max(acc + (error if abs(error) < zone else 0.0), -bound), bound)
 
 
 class KalmanController(WithoutFallback):
@@ -284,10 +295,11 @@ class KalmanController(WithoutFallback):
         self.coast_s += dt
         self._ground_blind_s += dt
         if target_seen(camera_state):
-            sigma_px = self._sigma_px(camera_state.zoom)
-            accepted = self._fuse_line_of_sight(camera_state, sigma_px)
+            view = self._frame_view(camera_state)
+            sigma_px = self._sigma_px(view.focal_px)
+            accepted = self._fuse_line_of_sight(view, sigma_px)
             if uav_state is not None:
-                accepted = self._fuse_ground(camera_state, uav_state, sigma_px) and accepted
+                accepted = self._fuse_ground(camera_state, view, uav_state, sigma_px) and accepted
             else:
                 self._ground_missed = True
             if accepted:
@@ -300,20 +312,23 @@ class KalmanController(WithoutFallback):
 
     def command(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         """The setpoint from the current estimate (call after `observe` for the same frame)."""
+        setpoint = self.command_setpoint(camera_state, uav_state)
+        return Decision(np.array(setpoint), tracking_state(camera_state), centre_location_error(camera_state))
+
+    def command_setpoint(self, camera_state: CameraState, uav_state: UavState | None) -> Setpoint:
+        """`command`'s setpoint as Python floats, without the Decision around it (what kurl_plus's prior reads)."""
         t = self.tuning
         c = camera_state
-        valid = target_seen(c)
-        tracking, cle = tracking_state(c), centre_location_error(c)
         aim = self._aim(uav_state)
         if aim is None:
             # No track: hold where we look and widen the view to search, as far as the tracker can still see.
             self.mode = "none"
             h = self._hold
             self._hold = (h[0], h[1], h[2], self._slew_zoom(self.cfg.camera.search_zoom, c.zoom))
-            return Decision(np.array(self._hold), tracking, cle)
+            return self._hold
         (now_pitch, now_yaw), (lead_pitch, lead_yaw) = aim.now_deg, aim.lead_deg
         error = (now_pitch - c.pitch_deg, wrap_180(now_yaw - c.yaw_deg))
-        if valid and t.ki > 0:
+        if t.ki > 0 and target_seen(c):
             self._integrate(c)
         feed_forward = (lead_pitch - now_pitch, wrap_180(lead_yaw - now_yaw))
         self._los_rate = (feed_forward[0] / self.lead_s, feed_forward[1] / self.lead_s)
@@ -323,23 +338,23 @@ class KalmanController(WithoutFallback):
         yaw = wrap_180(c.yaw_deg + t.kp * error[1] + t.ki * i1 + feed_forward[1])
         zoom = self._slew_zoom(self._zoom_goal(c, pitch, yaw, aim), c.zoom)
         self._hold = (pitch, yaw, 0.0, zoom)
-        return Decision(np.array(self._hold), tracking, cle)
+        return self._hold
 
     # -- estimation -----------------------------------------------------------------------------------------
 
     def _focal_px(self, zoom: float) -> float:
         return self._k.half_w * zoom / self._k.tan_ref
 
-    def _sigma_px(self, zoom: float) -> float:
-        """The report's 1σ in pixels: the tracker's noise and the pointing knowledge at this zoom."""
-        return math.hypot(self.tuning.pixel_sigma_px, self._k.pointing_sigma_rad * self._focal_px(zoom))
+    def _sigma_px(self, focal_px: float) -> float:
+        """The report's 1σ in pixels: the tracker's noise and the pointing knowledge at this focal length."""
+        return math.hypot(self.tuning.pixel_sigma_px, self._k.pointing_sigma_rad * focal_px)
 
     def _frame_view(self, c: CameraState) -> FrameView:
         if self._view_of is not c:
             axes = sg.camera_axes(c.pitch_deg, c.yaw_deg, c.roll_deg)
             focal = self._focal_px(c.zoom)
-            seen = sg.look_angles(*sg.pixel_ray(c.target_x_px, c.target_y_px, focal, axes))
-            self._view_of, self._view = c, FrameView(axes, focal, seen)
+            ray = sg.pixel_ray(c.target_x_px, c.target_y_px, focal, axes)
+            self._view_of, self._view = c, FrameView(axes, focal, ray, sg.look_angles(*ray))
         return self._view
 
     def _uav_pose(self, uav_state: UavState) -> UavPose:
@@ -347,24 +362,22 @@ class KalmanController(WithoutFallback):
             self._pose_of, self._pose = uav_state, uav_pose(uav_state, self.cfg)
         return self._pose
 
-    def _fuse_line_of_sight(self, camera_state: CameraState, sigma_px: float) -> bool:
+    def _fuse_line_of_sight(self, view: FrameView, sigma_px: float) -> bool:
         t = self.tuning
-        view = self._frame_view(camera_state)
-        pitch, yaw = view.seen_deg
+        seen = view.seen_deg
         sigma_deg = math.degrees(sigma_px / view.focal_px)
         # A yaw step of δ turns the line of sight by δ·cos(pitch): yaw is less certain looking steeply down.
-        sigma_yaw = sigma_deg / max(math.cos(math.radians(pitch)), 0.05)
+        sigma_yaw = sigma_deg / max(math.cos(math.radians(seen[0])), 0.05)
         R = (sigma_deg**2, 0.0, sigma_yaw**2)
-        return self.los.update((pitch, yaw), R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections)
+        return self.los.update(seen, R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections)
 
-    def _fuse_ground(self, camera_state: CameraState, uav_state: UavState, sigma_px: float) -> bool:
+    def _fuse_ground(self, camera_state: CameraState, view: FrameView, uav_state: UavState, sigma_px: float) -> bool:
         """Intersect the report's pixel ray with the ground; its covariance from the pixel and height noise."""
         t = self.tuning
         c = camera_state
         cam_pos, _, ground_z = self._uav_pose(uav_state)
-        axes, focal, _ = self._frame_view(c)
+        axes, focal, ray, _ = view
         x, y, step = c.target_x_px, c.target_y_px, RAY_DIFF_STEP_PX
-        ray = sg.pixel_ray(x, y, focal, axes)
         fix = sg.ground_intersection(cam_pos, ray, ground_z)
         fix_x = sg.ground_intersection(cam_pos, sg.pixel_ray(x + step, y, focal, axes), ground_z)
         fix_y = sg.ground_intersection(cam_pos, sg.pixel_ray(x, y + step, focal, axes), ground_z)
@@ -394,12 +407,11 @@ class KalmanController(WithoutFallback):
         (conditional integration), so an acquisition does not wind it up."""
         t = self.tuning
         pitch, yaw = self._frame_view(c).seen_deg
-        seen = (pitch - c.pitch_deg, wrap_180(yaw - c.yaw_deg))
         zone = t.integral_zone_fov * math.degrees(2.0 * math.atan(self._k.tan_ref / c.zoom))  # of the HFOV
         bound = t.integral_limit_deg / t.ki
-        self._integral = tuple(
-            min(max(acc + (e if abs(e) < zone else 0.0), -bound), bound) for acc, e in zip(self._integral, seen)
-        )
+        i0, i1 = self._integral
+        self._integral = (integrated(i0, pitch - c.pitch_deg, zone, bound),
+                          integrated(i1, wrap_180(yaw - c.yaw_deg), zone, bound))  # fmt: skip
 
     def _aim(self, uav_state: UavState | None) -> Aim | None:
         """The line of sight from the best filter available: ground (with a UAV state), else image; None: no track."""

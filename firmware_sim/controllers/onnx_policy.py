@@ -252,6 +252,8 @@ class OnnxPolicyController:
         self._prev_action = np.zeros((1, heads), dtype=np.float32)
         self._outputs = np.zeros((2, self._n_logits + math.prod(self.hidden_shape)), dtype=np.float32)
         self._bindings = [self._bind(row) for row in (0, 1)]
+        self._logits = [self._outputs[row, : self._n_logits].reshape(heads, levels) for row in (0, 1)]  # views
+        self._zeros = np.zeros(self._outputs.shape[1], dtype=np.float32)  # the finiteness check's other operand
         self._state_row = 0  # the row that holds the recurrent state
 
     @property
@@ -323,20 +325,21 @@ class OnnxPolicyController:
         c = camera_state
         # the fallback fuses the frame after the command has gone (after_command), where the policy does not read it
         frame = self.view.see(c, uav_state, fuse_later=True)
-        prior = frame.prior
         try:
             outputs = self._run(frame.observation)
-            finite = bool(np.isfinite(outputs).all())
+            # 0·x is 0 for every finite x and NaN for an infinity or a NaN: this dot product is finite exactly when
+            # every output is (one call, where isfinite(...).all() takes two and an array)
+            finite = math.isfinite(outputs @ self._zeros)
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
             finite, reason = False, f"policy run failed: {exc}"
         if finite:
             self.fallback_active = False
-            self._state_row = 1 - self._state_row  # its h_out is the next run's h_in
-            self.last_logits = outputs[: self._n_logits].reshape(self.layout.heads, self.layout.n_levels).copy()
+            self._state_row = row = 1 - self._state_row  # its h_out is the next run's h_in
+            self.last_logits = self._logits[row].copy()
             self.last_action = self.last_logits.argmax(axis=1)  # per head, the first of equal maxima
             action = tuple(self.last_action.tolist())
-            self._prev_action[0] = self.last_action - self._hold
+            np.subtract(self.last_action, self._hold, out=self._prev_action[0], casting="unsafe")  # small ints: exact
             setpoint = self.view.setpoint(action, frame)
             return Decision(np.array(setpoint), tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is
@@ -347,9 +350,9 @@ class OnnxPolicyController:
         if not self.fallback_active:
             self.fallback.reset_pointing(c)
         self.fallback_active = True
-        if prior is not None:  # the prior is the fallback's own command: the policy's memory is told "no residual"
+        if frame.prior_setpoint is not None:  # the prior is the fallback's own command: the memory hears "no residual"
             self._prev_action[...] = 0.0
-            return prior
+            return Decision(np.array(frame.prior_setpoint), tracking_state(c), centre_location_error(c))
         decision = self.fallback.command(c, uav_state)
         if self.layout.steps == "paper":
             self._prev_action[0] = increments_as_actions(c.gimbal, decision.setpoint, self.cfg)

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
-
-from firmware_sim.controllers.base import Decision, target_seen
+from firmware_sim.controllers.base import target_seen
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import PolicyInputsOfOne, PolicyLayout, Setpoint, action_setpoint_of_one, build_observation_of_one
 from kurl_msgs.wire import CameraState, TrackerState, UavState
+
+_TRACKING = int(TrackerState.TRACKING)  # compared with every frame's tracker state (the enum's lookup costs more)
 
 
 class PolicyFrame(NamedTuple):
@@ -26,15 +26,8 @@ class PolicyFrame(NamedTuple):
 
     observation: tuple[float, ...]  # the layout's observation row
     gimbal: Setpoint  # the measured gimbal
-    prior: Decision | None  # the Kalman-PID's decision on this frame (layouts with the Kalman prior)
-    prior_setpoint: Setpoint | None  # ... its setpoint as Python floats
+    prior_setpoint: Setpoint | None  # the Kalman-PID's setpoint on this frame (layouts with the Kalman prior)
     tracking: bool = False  # the camera tracker's state on this frame is TRACKING
-
-
-def setpoint_floats(setpoint: np.ndarray) -> Setpoint:
-    """A decision's setpoint [4] as Python floats (the float64 values the batched layout functions would read)."""
-    pitch, yaw, roll, zoom = np.asarray(setpoint, dtype=np.float64).tolist()
-    return pitch, yaw, roll, zoom
 
 
 class PolicyView:
@@ -65,15 +58,10 @@ class PolicyView:
             self.estimator.observe(c, uav_state)
         self.frames_since_detection = 0 if target_seen(c) else self.frames_since_detection + 1
         # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
-        prior = self.estimator.command(c, uav_state) if self.layout.prior == "kalman" else None
+        prior_setpoint = self.estimator.command_setpoint(c, uav_state) if self.layout.prior == "kalman" else None
         gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
-        prior_setpoint = None if prior is None else setpoint_floats(prior.setpoint)
         return PolicyFrame(
-            self.observation_row(c, gimbal, prior_setpoint),
-            gimbal,
-            prior,
-            prior_setpoint,
-            c.tracker_state == TrackerState.TRACKING,
+            self.observation_row(c, gimbal, prior_setpoint), gimbal, prior_setpoint, c.tracker_state == _TRACKING
         )
 
     def catch_up(self) -> None:
