@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from kurl_msgs.config import KurlConfig
-from kurl_msgs.geometry import camera_to_world, look_angles, pixel_ray, wrap_deg
+from kurl_msgs.geometry import camera_to_world_of_one, focal_px_of_one, look_angles_of_one, pixel_ray_of_one, wrap_180
 from kurl_msgs.wire import CameraFlags, CameraState, ControllerId, TrackingState, UavState
 
 _TARGET_VALID = int(CameraFlags.TARGET_VALID)
@@ -95,27 +95,24 @@ def centre_location_error(camera_state: CameraState) -> float | None:
     return math.hypot(camera_state.target_x_px, camera_state.target_y_px)
 
 
-def camera_rotation(gimbal_state: np.ndarray) -> np.ndarray:
-    """Camera → level-frame rotation [3, 3] for a gimbal state [4]."""
-    g = np.asarray(gimbal_state, dtype=np.float64)
-    return camera_to_world(g[None, 0], g[None, 1], g[None, 2])[0]
-
-
-def line_of_sight(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray:
-    """Unit level-frame direction [3] (NED) from the camera to the target the tracker reports."""
-    gimbal = camera_state.gimbal
-    rotation = camera_rotation(gimbal)[None]
-    return pixel_ray(camera_state.target_offset_px[None], gimbal[None, 3], rotation, cfg.camera)[0]
-
-
-def pointing_error_deg(camera_state: CameraState, cfg: KurlConfig) -> np.ndarray:
-    """(pitch, yaw) [2] the gimbal must turn, in degrees, to put the reported target on the optical axis.
+def pointing_error_deg(camera_state: CameraState, cfg: KurlConfig) -> tuple[float, float]:
+    """(pitch, yaw) the gimbal must turn, in degrees, to put the reported target on the optical axis.
 
     Exact through the camera model rather than pixels × a gain, so the loop gain does not change with zoom or
-    with the roll of the image.
+    with the roll of the image. On kurl_msgs.geometry's forms for one camera, bit for bit its batched ones: on one
+    camera numpy's cost per call would be many times the arithmetic.
     """
-    pitch, yaw = look_angles(line_of_sight(camera_state, cfg)[None])
-    return np.array([pitch[0] - camera_state.pitch_deg, wrap_deg(yaw[0] - camera_state.yaw_deg)])
+    c = camera_state
+    rows = camera_to_world_of_one(c.pitch_deg, c.yaw_deg, c.roll_deg)
+    pitch, yaw = look_angles_of_one(*pixel_ray_of_one(c.target_x_px, c.target_y_px, focal_px_of_one(c.zoom, cfg.camera),
+                                                      rows))  # fmt: skip
+    return pitch - c.pitch_deg, wrap_180(yaw - c.yaw_deg)
+
+
+def integrated(acc: float, error: float, zone: float, bound: float) -> float:
+    """One axis of a PI loop's integral (conditional integration): the error added only within `zone` of the target,
+    the sum held to ±bound."""
+    return min(max(acc + (error if abs(error) < zone else 0.0), -bound), bound)
 
 
 def tracking_state(camera_state: CameraState) -> TrackingState:

@@ -154,6 +154,10 @@ class ConstantVelocityFilter:
 
     `wrap_axis` names a position coordinate that is an angle in degrees (yaw): its innovations and its state
     wrap to [-180, 180). `x` and `covariance` give the state and covariance as arrays.
+
+    `update(..., defer=True)` gates the report at once but leaves its correction (gain, state, covariance) to `settle`:
+    for a filter that this frame's command does not read, the work can wait until the command is out. Every method
+    settles first; code that reads `state` or `cov` directly calls `settle` before.
     """
 
     def __init__(self, accel_sigma: float, wrap_axis: int | None = None) -> None:
@@ -165,45 +169,66 @@ class ConstantVelocityFilter:
         self.cov: Cov4 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0)
         self.initialised = False
         self.rejections = 0  # consecutive gated-out reports
+        self._deferred: tuple[Cov2, tuple[float, float], Cov2] | None = None  # (S⁻¹, innovation, R) left to settle
 
     @property
     def x(self) -> np.ndarray:
         """The state [4] as an array (a copy)."""
+        self.settle()
         return np.array(self.state)
 
     @property
     def covariance(self) -> np.ndarray:
         """The covariance [4, 4] as an array (a copy)."""
+        self.settle()
         p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self.cov
         return np.array([[p00, p01, p02, p03], [p01, p11, p12, p13], [p02, p12, p22, p23], [p03, p13, p23, p33]])
 
     def initialise(self, position: tuple[float, float], position_cov: Cov2, velocity_sigma: float) -> None:
+        self._deferred = None  # a new track replaces the state it would have corrected
         self.state, self.cov = initial_moments((float(position[0]), float(position[1])), position_cov, velocity_sigma)
         self.initialised = True
         self.rejections = 0
 
     def clear(self) -> None:
+        self.settle()
         self.initialised = False
         self.rejections = 0
 
+    def settle(self) -> None:
+        """Apply the correction of a deferred update, if one waits."""
+        if self._deferred is not None:
+            (inverse, innovation, R), self._deferred = self._deferred, None
+            self._correct(inverse, innovation, R)
+
     def predicted_position(self, dt: float) -> tuple[tuple[float, float], Cov2]:
         """The position dt seconds ahead and its covariance, without changing the filter."""
+        self.settle()
         position, cov = predicted_position(self.state, self.cov, dt, self.accel_sigma**2)
         return wrapped(position, self.wrap_axis), cov
 
     def predict(self, dt: float) -> None:
+        self.settle()
         if not (self.initialised and dt > 0):
             return
         (x0, x1, x2, x3), self.cov = predict_moments(self.state, self.cov, dt, self.accel_sigma**2)
         self.state = (*wrapped((x0, x1), self.wrap_axis), x2, x3)
 
     def update(
-        self, z: tuple[float, float], R: Cov2, velocity_sigma: float, gate_chi2: float, max_rejections: int
+        self,
+        z: tuple[float, float],
+        R: Cov2,
+        velocity_sigma: float,
+        gate_chi2: float,
+        max_rejections: int,
+        defer: bool = False,
     ) -> bool:
         """Fuse a position measurement z with covariance R; start the track if there is none.
 
-        Returns False when the report was gated out as an outlier.
+        Returns False when the report was gated out as an outlier. `defer`: an accepted report's correction waits for
+        `settle` (see the class).
         """
+        self.settle()
         if not self.initialised:
             self.initialise(z, R, velocity_sigma)
             return True
@@ -220,8 +245,15 @@ class ConstantVelocityFilter:
                 return True
             return False
         self.rejections = 0
+        if defer:
+            self._deferred = (inverse, innovation, R)
+        else:
+            self._correct(inverse, innovation, R)
+        return True
+
+    def _correct(self, inverse: Cov2, innovation: tuple[float, float], R: Cov2) -> None:
+        """The accepted report's correction of the state and covariance."""
         gain = kalman_gain(self.cov, inverse)
-        x0, x1, x2, x3 = corrected_state(x, gain, *innovation)
+        x0, x1, x2, x3 = corrected_state(self.state, gain, *innovation)
         self.state = (*wrapped((x0, x1), self.wrap_axis), x2, x3)
         self.cov = joseph_update(self.cov, gain, R)
-        return True

@@ -23,8 +23,10 @@ It reads nothing but camera_state and uav_state (and the configuration: camera, 
 
 Cost. Everything here is 2- and 4-element algebra on one camera, written out on Python floats (closed-form 2×2
 inverses, the 4×4 covariance as its 10 distinct entries, the camera model of firmware_sim.controllers.camera_geometry):
-numpy would spend far more on its per-call overhead than on the arithmetic. policy_export.kalman_batch is the same
-controller over a batch of environments.
+numpy would spend far more on its per-call overhead than on the arithmetic. A step whose command aims with the ground
+filter leaves the line-of-sight filter's correction, which that command does not read, until the command is out
+(`observe(..., defer=True)`, `after_command`). policy_export.kalman_batch is the same controller over a batch of
+environments.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from firmware_sim.controllers.base import (
     Decision,
     WithoutFallback,
     centre_location_error,
+    integrated,
     target_seen,
     tracking_state,
 )
@@ -214,11 +217,6 @@ def sight_jacobian(position: tuple[Num, Num], axes: sg.Axes, xp: ModuleType = ma
                                tangent(0.0, -step), step)  # fmt: skip
 
 
-def integrated(acc: float, error: float, zone: float, bound: float) -> float:
-    """One axis of the PI loop's integral: the error added only within `zone` of the target, the sum held to ±bound."""
-    return min(max(acc + (error if abs(error) < zone else 0.0), -bound), bound)
-
-
 class KalmanController(WithoutFallback):
     """Kalman-predictive PI pointing with zoom scheduling (the strong classical baseline)."""
 
@@ -272,8 +270,13 @@ class KalmanController(WithoutFallback):
         self.reset_pointing(camera_state)
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
-        self.observe(camera_state, uav_state)
+        self.observe(camera_state, uav_state, defer=True)
         return self.command(camera_state, uav_state)
+
+    def after_command(self) -> None:
+        """Once the command is out: the line-of-sight filter's correction that `observe(..., defer=True)` left (the
+        filter also applies it itself whenever it is read first)."""
+        self.los.settle()
 
     # -- the two halves of a step (the ONNX controller runs `observe` every step, `command` on fallback) -----
 
@@ -284,8 +287,12 @@ class KalmanController(WithoutFallback):
         self._integral = (0.0, 0.0)
         self._zoom_cmd = c.zoom
 
-    def observe(self, camera_state: CameraState, uav_state: UavState | None) -> None:
-        """Predict both filters to this frame and fuse the tracker's report, if any."""
+    def observe(self, camera_state: CameraState, uav_state: UavState | None, *, defer: bool = False) -> None:
+        """Predict both filters to this frame and fuse the tracker's report, if any.
+
+        `defer`: when the ground filter will aim this frame's command, the line-of-sight filter only gates the report,
+        and its correction waits for `after_command` (the same numbers, after the command has gone out).
+        """
         t = self.tuning
         now_us = camera_state.sim_time_us
         dt = 0.0 if self._last_time_us is None else max(now_us - self._last_time_us, 0) * 1e-6
@@ -297,11 +304,14 @@ class KalmanController(WithoutFallback):
         if target_seen(camera_state):
             view = self._frame_view(camera_state)
             sigma_px = self._sigma_px(view.focal_px)
-            accepted = self._fuse_line_of_sight(view, sigma_px)
+            accepted = True
             if uav_state is not None:
-                accepted = self._fuse_ground(camera_state, view, uav_state, sigma_px) and accepted
+                accepted = self._fuse_ground(camera_state, view, uav_state, sigma_px)
             else:
                 self._ground_missed = True
+            # with a ground track, this frame's command aims with it and does not read the line-of-sight filter
+            defer_los = defer and uav_state is not None and self.ground.initialised
+            accepted = self._fuse_line_of_sight(view, sigma_px, defer_los) and accepted
             if accepted:
                 self.coast_s = 0.0
             else:
@@ -362,14 +372,14 @@ class KalmanController(WithoutFallback):
             self._pose_of, self._pose = uav_state, uav_pose(uav_state, self.cfg)
         return self._pose
 
-    def _fuse_line_of_sight(self, view: FrameView, sigma_px: float) -> bool:
+    def _fuse_line_of_sight(self, view: FrameView, sigma_px: float, defer: bool) -> bool:
         t = self.tuning
         seen = view.seen_deg
         sigma_deg = math.degrees(sigma_px / view.focal_px)
         # A yaw step of δ turns the line of sight by δ·cos(pitch): yaw is less certain looking steeply down.
         sigma_yaw = sigma_deg / max(math.cos(math.radians(seen[0])), 0.05)
         R = (sigma_deg**2, 0.0, sigma_yaw**2)
-        return self.los.update(seen, R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections)
+        return self.los.update(seen, R, t.init_los_rate_sigma_deg_s, t.gate_chi2, t.max_rejections, defer)
 
     def _fuse_ground(self, camera_state: CameraState, view: FrameView, uav_state: UavState, sigma_px: float) -> bool:
         """Intersect the report's pixel ray with the ground; its covariance from the pixel and height noise."""

@@ -328,8 +328,8 @@ class OnnxPolicyController:
         try:
             outputs = self._run(frame.observation)
             # 0·x is 0 for every finite x and NaN for an infinity or a NaN: this dot product is finite exactly when
-            # every output is (one call, where isfinite(...).all() takes two and an array)
-            finite = math.isfinite(outputs @ self._zeros)
+            # every output is (one call, a third of isfinite(...).all()'s cost; the @ operator's costs twice this)
+            finite = math.isfinite(outputs.dot(self._zeros))
             reason = "" if finite else "non-finite policy output"
         except Exception as exc:  # a validated model should not fail at run time; if it does, keep pointing
             finite, reason = False, f"policy run failed: {exc}"
@@ -339,7 +339,7 @@ class OnnxPolicyController:
             self.last_logits = self._logits[row].copy()
             self.last_action = self.last_logits.argmax(axis=1)  # per head, the first of equal maxima
             action = tuple(self.last_action.tolist())
-            np.subtract(self.last_action, self._hold, out=self._prev_action[0], casting="unsafe")  # small ints: exact
+            self._prev_action[0] = self.last_action - self._hold
             setpoint = self.view.setpoint(action, frame)
             return Decision(np.array(setpoint), tracking_state(c), centre_location_error(c))
         # Fallback: the Kalman controller commands this step. The memory keeps its last finite state, and is

@@ -16,7 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.controllers.base import Decision, WithoutFallback, centre_location_error, pointing_error_deg
+from firmware_sim.controllers.base import (
+    Decision,
+    WithoutFallback,
+    centre_location_error,
+    integrated,
+    pointing_error_deg,
+    target_seen,
+)
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
 
@@ -51,30 +58,31 @@ class PidController(WithoutFallback):
         self.cfg = cfg
         self.gains = gains or PidGains()
         self.zoom = cfg.camera.zoom_start if zoom is None else float(zoom)
-        self._setpoint = np.array([0.0, 0.0, 0.0, self.zoom])
-        self._integral = np.zeros(2)
-        self._prev_error: np.ndarray | None = None
+        # (pitch, yaw) pairs and the setpoint as Python floats: on one camera numpy's cost per call would be many
+        # times the arithmetic
+        self._setpoint = (0.0, 0.0, 0.0, self.zoom)
+        self._integral = (0.0, 0.0)
+        self._prev_error: tuple[float, float] | None = None
 
     def reset(self, camera_state: CameraState, uav_state: UavState | None) -> None:
-        self._setpoint = np.array([camera_state.pitch_deg, camera_state.yaw_deg, 0.0, self.zoom])
-        self._integral = np.zeros(2)
+        self._setpoint = (camera_state.pitch_deg, camera_state.yaw_deg, 0.0, self.zoom)
+        self._integral = (0.0, 0.0)
         self._prev_error = None
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
-        if not camera_state.target_valid:
+        c = camera_state
+        if not target_seen(c):
             # No memory: hold. The derivative restarts on re-acquisition instead of kicking on a stale error.
             self._prev_error = None
-            return Decision(self._setpoint.copy(), TrackingState.COASTING, None)
+            return Decision(np.array(self._setpoint), TrackingState.COASTING, None)
         g = self.gains
-        error = pointing_error_deg(camera_state, self.cfg)
+        error = pointing_error_deg(c, self.cfg)
         if g.ki > 0:
             bound = g.integral_limit_deg / g.ki
-            near = np.abs(error) < g.integral_zone_deg
-            self._integral = np.clip(self._integral + np.where(near, error, 0.0), -bound, bound)
-        derivative = np.zeros(2) if self._prev_error is None else error - self._prev_error
+            self._integral = tuple(integrated(i, e, g.integral_zone_deg, bound) for i, e in zip(self._integral, error))
+        derivative = (0.0, 0.0) if self._prev_error is None else (error[0] - self._prev_error[0],
+                                                                  error[1] - self._prev_error[1])  # fmt: skip
         self._prev_error = error
-        increment = g.kp * error + g.ki * self._integral + g.kd * derivative
-        self._setpoint = np.array(
-            [camera_state.pitch_deg + increment[0], camera_state.yaw_deg + increment[1], 0.0, self.zoom]
-        )
-        return Decision(self._setpoint.copy(), TrackingState.TRACKING, centre_location_error(camera_state))
+        pitch, yaw = (g.kp * e + g.ki * i + g.kd * d for e, i, d in zip(error, self._integral, derivative))
+        self._setpoint = (c.pitch_deg + pitch, c.yaw_deg + yaw, 0.0, self.zoom)
+        return Decision(np.array(self._setpoint), TrackingState.TRACKING, centre_location_error(c))

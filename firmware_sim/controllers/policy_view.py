@@ -54,8 +54,8 @@ class PolicyView:
         # the estimator must know the target's track the moment it is needed (the fallback), so it watches every frame
         if fuse_later and self.layout.prior != "kalman":
             self._unfused = (c, uav_state)
-        else:
-            self.estimator.observe(c, uav_state)
+        else:  # what its command does not read waits for catch_up (after_command)
+            self.estimator.observe(c, uav_state, defer=True)
         self.frames_since_detection = 0 if target_seen(c) else self.frames_since_detection + 1
         # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
         prior_setpoint = self.estimator.command_setpoint(c, uav_state) if self.layout.prior == "kalman" else None
@@ -65,10 +65,11 @@ class PolicyView:
         )
 
     def catch_up(self) -> None:
-        """The estimator fuses the frame `see` left to it, if any."""
+        """The estimator fuses the frame `see` left to it, if any, and does the work its command did not wait for."""
         if self._unfused is not None:
             (c, uav_state), self._unfused = self._unfused, None
             self.estimator.observe(c, uav_state)
+        self.estimator.after_command()
 
     def observation_row(
         self,
