@@ -39,6 +39,13 @@ class CameraFlags(enum.IntFlag):
     RECOGNITION_VALID = 8  # recognition_prob holds the image-based recognizer's p̄
 
 
+# the bits as plain ints for the per-message tests: an int & IntFlag builds an enum member (~1 µs a test, several a
+# camera state on both sides of the bus)
+_TARGET_VALID = int(CameraFlags.TARGET_VALID)
+_EPISODE_START = int(CameraFlags.EPISODE_START)
+_EPISODE_END = int(CameraFlags.EPISODE_END)
+
+
 class GimbalMode(enum.IntEnum):
     TRACK = 0  # closed-loop tracking by the active controller
     HOLD = 1  # hold the given setpoint (tracking stopped)
@@ -191,15 +198,15 @@ class CameraState(Message):
 
     @property
     def target_valid(self) -> bool:
-        return bool(self.flags & CameraFlags.TARGET_VALID)
+        return bool(self.flags & _TARGET_VALID)
 
     @property
     def episode_start(self) -> bool:
-        return bool(self.flags & CameraFlags.EPISODE_START)
+        return bool(self.flags & _EPISODE_START)
 
     @property
     def episode_end(self) -> bool:
-        return bool(self.flags & CameraFlags.EPISODE_END)
+        return bool(self.flags & _EPISODE_END)
 
 
 @dataclass(frozen=True)
