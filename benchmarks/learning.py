@@ -63,13 +63,14 @@ def training_models(cfg: Any) -> tuple[Any, Any, Any, str]:
 
 def bench_world_model(seconds: float) -> list[Row]:
     """The world model as PPO trains in it (policy_export.train: the training scenario, SRM, correction model and the
-    camera tracker's detection model, early termination), random actions (a fresh policy's), against the full
-    simulator's gymnasium environment."""
+    camera tracker's detection model, early termination) in each policy's layout, random actions (a fresh policy's),
+    against the full simulator's gymnasium environment."""
     try:
         from policy_export.world_model import WorldModel, training_scenario
     except ImportError as exc:
         return [Row("world model", "world model", None, "", note=f"not available: {exc}")]
     from kurl_msgs.config import load_config
+    from kurl_msgs.layout import KALMAN_RESIDUAL, PAPER
     from sim_bridge.env import TrackingEnv
 
     cfg = load_config()
@@ -107,33 +108,36 @@ def bench_world_model(seconds: float) -> list[Row]:
                 note="no models/detection.npz (run `just train`)",
             ),
         ]
-    for n in (1, 256, 4096):
-        wm = WorldModel(n, cfg, training_scenario(), srm=srm, correction=correction, detection=detection, seed=0)
-        wm.reset(seed=0)
-        actions = rng.integers(0, 5, (n, 4))
-        wm_rate = rate(lambda wm=wm, actions=actions: wm.step(actions), n)
-        target = ">= 2000000" if n == 4096 else ""
-        rows.append(
-            Row(
-                "world model",
-                f"world model steps/s (N = {n}), training configuration",
-                wm_rate,
-                "steps/s",
-                target,
-                "training scenario, SRM, correction and detection models, random actions" + note,
-            )
-        )
-        if n == 4096:
+    # each policy's own training configuration: kurl's paper layout, and kurl_plus's residual on the batched Kalman-PID
+    # (policy_export.train's runs), whose prior the world model steps with every env
+    for policy, layout in (("kurl", PAPER), ("kurl_plus", KALMAN_RESIDUAL)):
+        for n in (1, 256, 4096):
+            wm = WorldModel(n, cfg, training_scenario(), srm=srm, correction=correction, detection=detection, seed=0,
+                            layout=layout)  # fmt: skip
+            wm.reset(seed=0)
+            actions = rng.integers(0, layout.n_levels, (n, layout.heads))
+            wm_rate = rate(lambda wm=wm, actions=actions: wm.step(actions), n)
             rows.append(
                 Row(
                     "world model",
-                    "world model / full simulator, per env step",
-                    wm_rate / full,
-                    "x",
-                    ">= 1000",
-                    "the paper's world model: ~10x its simulator",
+                    f"world model steps/s (N = {n}), {policy}'s training configuration",
+                    wm_rate,
+                    "steps/s",
+                    ">= 2000000" if n == 4096 else "",
+                    f"training scenario, SRM, correction and detection models, {layout.name}, random actions" + note,
                 )
             )
+            if n == 4096:
+                rows.append(
+                    Row(
+                        "world model",
+                        f"world model / full simulator, per env step ({policy})",
+                        wm_rate / full,
+                        "x",
+                        ">= 1000",
+                        "the paper's world model: ~10x its simulator",
+                    )
+                )
     return [*rows, *bench_srm(repeats=50 if seconds < 1.0 else 500)]
 
 
