@@ -15,9 +15,7 @@ import numpy as np
 
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.geometry import camera_to_world_of_one, focal_px_of_one, look_angles_of_one, pixel_ray_of_one, wrap_180
-from kurl_msgs.wire import CameraFlags, CameraState, ControllerId, TrackingState, UavState
-
-_TARGET_VALID = int(CameraFlags.TARGET_VALID)
+from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
 
 
 @dataclass(frozen=True)
@@ -82,15 +80,9 @@ class WithoutFallback:
         """Nothing waits: the controller's step did all of its work."""
 
 
-def target_seen(camera_state: CameraState) -> bool:
-    """CameraState.target_valid, read off the flags as an int: the IntFlag arithmetic of the property costs ~1 µs,
-    and the onboard loop asks several times a period."""
-    return bool(camera_state.flags & _TARGET_VALID)
-
-
 def centre_location_error(camera_state: CameraState) -> float | None:
     """CLE in pixels, or None when the tracker has no target this frame."""
-    if not target_seen(camera_state):
+    if not camera_state.target_valid:
         return None
     return math.hypot(camera_state.target_x_px, camera_state.target_y_px)
 
@@ -116,4 +108,4 @@ def integrated(acc: float, error: float, zone: float, bound: float) -> float:
 
 
 def tracking_state(camera_state: CameraState) -> TrackingState:
-    return TrackingState.TRACKING if target_seen(camera_state) else TrackingState.COASTING
+    return TrackingState.TRACKING if camera_state.target_valid else TrackingState.COASTING

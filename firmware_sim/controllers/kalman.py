@@ -44,7 +44,6 @@ from firmware_sim.controllers.base import (
     WithoutFallback,
     centre_location_error,
     integrated,
-    target_seen,
     tracking_state,
 )
 from firmware_sim.controllers.constant_velocity import ConstantVelocityFilter, Cov2, Num, manoeuvre_allowance
@@ -301,7 +300,7 @@ class KalmanController(WithoutFallback):
         self.los.predict(dt)
         self.coast_s += dt
         self._ground_blind_s += dt
-        if target_seen(camera_state):
+        if camera_state.target_valid:
             view = self._frame_view(camera_state)
             sigma_px = self._sigma_px(view.focal_px)
             accepted = True
@@ -338,7 +337,7 @@ class KalmanController(WithoutFallback):
             return self._hold
         (now_pitch, now_yaw), (lead_pitch, lead_yaw) = aim.now_deg, aim.lead_deg
         error = (now_pitch - c.pitch_deg, wrap_180(now_yaw - c.yaw_deg))
-        if t.ki > 0 and target_seen(c):
+        if t.ki > 0 and c.target_valid:
             self._integrate(c)
         feed_forward = (lead_pitch - now_pitch, wrap_180(lead_yaw - now_yaw))
         self._los_rate = (feed_forward[0] / self.lead_s, feed_forward[1] / self.lead_s)
@@ -468,7 +467,7 @@ class KalmanController(WithoutFallback):
         drift = 0.5 * aim.manoeuvre_accel * (self.coast_s + self.lead_s) ** 2
         reach_x, reach_y = drift * math.hypot(j00, j01), drift * math.hypot(j10, j11)
         offset_x, offset_y = abs(tx), abs(ty)
-        if target_seen(camera_state):
+        if camera_state.target_valid:
             # What the camera sees now also bounds how far off the target can be (a manoeuvre the filter lags).
             focal = self._frame_view(camera_state).focal_px
             offset_x = max(offset_x, abs(camera_state.target_x_px) / focal)

@@ -22,7 +22,6 @@ from firmware_sim.controllers.base import (
     centre_location_error,
     integrated,
     pointing_error_deg,
-    target_seen,
 )
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.wire import CameraState, ControllerId, TrackingState, UavState
@@ -71,7 +70,7 @@ class PidController(WithoutFallback):
 
     def step(self, camera_state: CameraState, uav_state: UavState | None) -> Decision:
         c = camera_state
-        if not target_seen(c):
+        if not c.target_valid:
             # No memory: hold. The derivative restarts on re-acquisition instead of kicking on a stale error.
             self._prev_error = None
             return Decision(np.array(self._setpoint), TrackingState.COASTING, None)

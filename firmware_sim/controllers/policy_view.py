@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from firmware_sim.controllers.base import target_seen
 from firmware_sim.controllers.kalman import KalmanController
 from kurl_msgs.config import KurlConfig
 from kurl_msgs.layout import PolicyInputsOfOne, PolicyLayout, Setpoint, action_setpoint_of_one, build_observation_of_one
@@ -56,7 +55,7 @@ class PolicyView:
             self._unfused = (c, uav_state)
         else:  # what its command does not read waits for catch_up (after_command)
             self.estimator.observe(c, uav_state, defer=True)
-        self.frames_since_detection = 0 if target_seen(c) else self.frames_since_detection + 1
+        self.frames_since_detection = 0 if c.target_valid else self.frames_since_detection + 1
         # the residual layout's prior: the Kalman-PID's own command of this frame (what the policy adds to)
         prior_setpoint = self.estimator.command_setpoint(c, uav_state) if self.layout.prior == "kalman" else None
         gimbal = (c.pitch_deg, c.yaw_deg, c.roll_deg, c.zoom)
@@ -81,7 +80,7 @@ class PolicyView:
         """build_observation's row, through its twin on Python floats: on a batch of one, numpy's cost per call is many
         times the arithmetic. `report` (x_px, y_px, area_px, seen) replaces the tracker's (training's privileged
         critic observes the true image so)."""
-        x, y, area, seen = report or (c.target_x_px, c.target_y_px, c.target_area_px, target_seen(c))
+        x, y, area, seen = report or (c.target_x_px, c.target_y_px, c.target_area_px, c.target_valid)
         inputs = PolicyInputsOfOne(x, y, area, seen, gimbal, c.tracker_state, self.frames_since_detection,
                                    prior_setpoint, self.estimator.mode != "none")  # fmt: skip
         return build_observation_of_one(self.layout, inputs, self.cfg.camera)
