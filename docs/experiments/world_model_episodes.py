@@ -52,7 +52,7 @@ def world_model_truth(
     world model (models/'s learnt parts) on `episodes` of random/none from `seed`. `persistence` replaces the
     detection model's fitted ρ, `scene_time_s` policy_export.camera_report.SCENE_TIME_S (the scene latent's time
     constant, an assumption)."""
-    from benchmarks.learning import training_models
+    from benchmarks.learning import trained_models
     from firmware_sim.controllers.onnx_policy import open_session
     from kurl_msgs.config import load_config
     from kurl_msgs.layout import KALMAN_RESIDUAL
@@ -63,19 +63,21 @@ def world_model_truth(
     from policy_export.world_model import WorldModel, evaluation_scenario
 
     cfg = load_config()
-    srm, correction, detection, missing = training_models(cfg)
-    if missing:
-        raise SystemExit(f"the probe needs `just train`'s models{missing}")
+    srm, correction, detection = trained_models(cfg)  # exits with the reason when one is missing
     if persistence is not None:
         detection.persistence_rho = persistence
-    if scene_time_s is not None:
-        camera_report.SCENE_TIME_S = scene_time_s  # read when the world model builds its reports
     session = open_session(policy)
-    env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
-                     detection=detection, early_termination=False, seed=seed, layout=KALMAN_RESIDUAL)  # fmt: skip
     steps = cfg.time.episode_steps
     recorder = InfoRecorder(TRUTH_KEYS, steps, episodes)
-    fly(env, GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), episodes, env.layout), steps, recorder)
+    assumed_scene_time = camera_report.SCENE_TIME_S
+    if scene_time_s is not None:
+        camera_report.SCENE_TIME_S = scene_time_s  # read when the world model builds its reports
+    try:
+        env = WorldModel(episodes, cfg, evaluation_scenario("random", "none"), srm=srm, correction=correction,
+                         detection=detection, early_termination=False, seed=seed, layout=KALMAN_RESIDUAL)  # fmt: skip
+        fly(env, GreedyPolicy(onnx_step(session), onnx_hidden_shape(session), episodes, env.layout), steps, recorder)
+    finally:  # the next rollout in this process gets the assumed constant again
+        camera_report.SCENE_TIME_S = assumed_scene_time
     truth = recorder.arrays
     truth["tracked"] = truth["tracked"].astype(bool)
     return truth
