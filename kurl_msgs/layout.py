@@ -258,20 +258,18 @@ _TRACKER_SET, _PRIOR_SET = frozenset(_TRACKER_COLUMNS), frozenset(_PRIOR_COLUMNS
 # build_observation_of_one works out every column it can in this order, then picks the layout's by position
 _OF_ONE_COLUMNS = (*OBS_NAMES, *_TRACKER_COLUMNS, *_PRIOR_COLUMNS)
 _UNUSED_COLUMNS = (0.0,) * 4  # stands in for a group of columns the layout does not observe (never picked)
-_OF_ONE_PICKERS: dict[tuple[str, ...], Callable[[tuple[float, ...]], tuple[float, ...]]] = {}
 
 
+@functools.cache
 def _of_one_picker(names: tuple[str, ...]) -> Callable[[tuple[float, ...]], tuple[float, ...]]:
     """The function that picks columns `names` (in that order) out of a row of _OF_ONE_COLUMNS."""
-    picker = _OF_ONE_PICKERS.get(names)
-    if picker is None:
-        unknown = [name for name in names if name not in _OF_ONE_COLUMNS]
-        if unknown:
-            raise KeyError(unknown[0])
-        picker = _OF_ONE_PICKERS[names] = itemgetter(*map(_OF_ONE_COLUMNS.index, names))
-        if len(names) == 1:  # itemgetter of one index returns the item, not a 1-tuple
-            picker = _OF_ONE_PICKERS[names] = lambda row, pick=picker: (pick(row),)
-    return picker
+    unknown = [name for name in names if name not in _OF_ONE_COLUMNS]
+    if unknown:
+        raise KeyError(unknown[0])
+    pick = itemgetter(*map(_OF_ONE_COLUMNS.index, names))
+    if len(names) == 1:  # itemgetter of one index returns the item, not a 1-tuple
+        return lambda row: (pick(row),)
+    return pick
 
 
 def build_observation(layout: PolicyLayout, inputs: PolicyInputs, cam: CameraConfig) -> np.ndarray:
