@@ -681,6 +681,36 @@ def test_the_fallback_fuses_each_frame_once_the_command_is_out_and_flies_the_sam
     assert deferred >= 30  # the frames the policy commanded were fused after their command
 
 
+def test_a_kalman_step_leaves_the_line_of_sight_correction_until_after_its_command_and_flies_the_same(
+    cfg: KurlConfig,
+) -> None:
+    # With a ground track the command aims with the ground filter, so step() only gates the line-of-sight report and
+    # after_command() corrects that filter. A controller fusing at once (observe without defer, then command) and one
+    # whose after_command is never called (its filter settles when it is next read) command the same on every frame,
+    # and after after_command all three hold the same state; the last loses the target for a while, so the
+    # line-of-sight filter is read (image aiming, the coast) while a correction may wait.
+    deferring, at_once, never = KalmanController(cfg), KalmanController(cfg), KalmanController(cfg)
+    world = OrbitWorld(cfg, seed=6)
+    for controller in (deferring, at_once, never):
+        controller.reset(world.camera_state(), world.uav_state())
+    waited = 0
+    for k in range(80):
+        lost, with_uav = 40 <= k < 55, not 20 <= k < 30  # a loss, and a gap in the UAV states (image aiming)
+        state, uav = world.camera_state(lost=lost), world.uav_state() if with_uav else None
+        decision = deferring.step(state, uav)
+        waited += deferring.los._deferred is not None
+        at_once.observe(state, uav)
+        reference = at_once.command(state, uav)
+        np.testing.assert_array_equal(decision.setpoint, reference.setpoint)
+        np.testing.assert_array_equal(never.step(state, uav).setpoint, reference.setpoint)
+        deferring.after_command()
+        assert _fused(deferring) == _fused(at_once), k
+        world.advance(decision.setpoint)
+    assert waited >= 40  # the frames with a ground track and a report deferred their correction
+    never.los.settle()
+    assert _fused(never) == _fused(at_once)
+
+
 def test_a_residual_layout_policy_flies_the_kalman_pid_plus_its_residual(cfg: KurlConfig, tmp_path: Path) -> None:
     # One controller runs any layout it knows: a kurl_plus policy pinned at its middle levels commands exactly what the
     # Kalman-PID commands on the same frames; pinned at its outer levels, that plus the levels' residuals.
