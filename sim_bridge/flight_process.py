@@ -8,8 +8,10 @@ same code as the in-process aircraft on the same inputs, so an episode is the sa
 world's random stream stays in the simulator (the start bearing is drawn there and sent).
 
 The protocol is a pipe of small pickled tuples: ("reset", bearing, target_pos, target_vel, wind_kt, wind_from_deg)
-and ("step", target_pos, target_vel) are each answered by ("ok", UavKinematics) or ("error", message); ("close",)
-ends the child. A child that dies is a `FlightProcessError`, never a hang: every reply is read with a timeout. The
+is answered by ("ok", UavKinematics) or ("error", message), and ("close",) ends the child. A period's step goes as
+raw float64s instead (`STEP_REQUEST`, `KINEMATICS`: pickling numpy arrays cost ~75 µs a period on each side): the
+target's position and velocity, answered by the aircraft's kinematics, or by a pickled ("error", message). Each
+message's first byte says which it is. A child that dies is a `FlightProcessError`, never a hang: every reply is read with a timeout. The
 child is spawned (not forked: the simulator's process runs Zenoh's threads), so a script that starts one needs the
 usual `if __name__ == "__main__":` guard.
 """
@@ -20,7 +22,9 @@ import contextlib
 import math
 import multiprocessing
 import os
+import pickle
 import signal
+import struct
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -31,19 +35,46 @@ from sim_bridge.flight import JsbsimUav, UavKinematics
 
 FLIGHT_NICENESS = 10
 REPLY_TIMEOUT_S = 30.0  # a reset loads and trims the aircraft (~15 ms); the child's start imports JSBSim (~1 s)
+STEP_REQUEST = struct.Struct("<c6d")  # b"S", the target's position and velocity, NED
+KINEMATICS = struct.Struct("<c17d")  # b"K", UavKinematics: position, velocity and its 11 numbers, in field order
+PICKLED = b"P"  # a pickled tuple follows
 
 
 class FlightProcessError(RuntimeError):
     """The flight process stopped, or did not answer."""
 
 
-def _answer(conn: Connection, kind: str, value: object) -> bool:
+def pack_kinematics(k: UavKinematics) -> bytes:
+    """A period's answer: KINEMATICS, exactly the floats of `k`."""
+    return KINEMATICS.pack(b"K", *k.pos_ned.tolist(), *k.vel_ned.tolist(), k.roll_rad, k.pitch_rad, k.yaw_rad,
+                           k.airspeed_mps, k.alt_agl_m, k.lat_deg, k.lon_deg, k.alt_msl_m, k.throttle, k.heading_deg,
+                           k.climb_mps)  # fmt: skip
+
+
+def unpack_kinematics(data: bytes) -> UavKinematics:
+    """The kinematics `pack_kinematics` sent: the same floats, read-only arrays and field types."""
+    v = KINEMATICS.unpack(data)
+    pos_ned, vel_ned = np.array(v[1:4]), np.array(v[4:7])
+    pos_ned.flags.writeable = vel_ned.flags.writeable = False
+    climb = np.float64(v[17])  # JsbsimUav gives it as a numpy scalar (an element of its velocity)
+    return UavKinematics(pos_ned, vel_ned, *v[7:17], climb_mps=climb)
+
+
+def _pickled(message: tuple) -> bytes:
+    return PICKLED + pickle.dumps(message)
+
+
+def _send(conn: Connection, data: bytes) -> bool:
     """Send a reply; False when the simulator is gone."""
     try:
-        conn.send((kind, value))
+        conn.send_bytes(data)
     except OSError:
         return False
     return True
+
+
+def _answer(conn: Connection, kind: str, value: object) -> bool:
+    return _send(conn, _pickled((kind, value)))
 
 
 def serve(conn: Connection, cfg: KurlConfig, output_dir: str | None, mavlink: bool) -> None:
@@ -69,26 +100,28 @@ def serve(conn: Connection, cfg: KurlConfig, output_dir: str | None, mavlink: bo
     try:
         while True:
             try:
-                request = conn.recv()
+                data = conn.recv_bytes()
             except (EOFError, OSError):  # the simulator is gone (closed its end, with or without replies unread)
                 return
+            is_step = data[:1] == b"S"
+            request = ("step",) if is_step else pickle.loads(data[1:])
             if request[0] == "close":
                 return
             try:
-                if request[0] == "reset":
+                if is_step:
+                    v = STEP_REQUEST.unpack(data)
+                    flown_from = uav.kinematics
+                    reply = uav.step(np.array(v[1:4]), np.array(v[4:7]))
+                else:
                     _, bearing, target_pos, target_vel, wind_kt, wind_from_deg = request
                     reply = uav.reset_on_bearing(bearing, target_pos, target_vel, wind_kt, wind_from_deg)
-                else:
-                    _, target_pos, target_vel = request
-                    flown_from = uav.kinematics
-                    reply = uav.step(target_pos, target_vel)
             except Exception as exc:
                 if not _answer(conn, "error", f"{type(exc).__name__}: {exc}"):
                     return
                 continue
-            if not _answer(conn, "ok", reply):
+            if not (_send(conn, pack_kinematics(reply)) if is_step else _answer(conn, "ok", reply)):
                 return
-            if request[0] == "reset":
+            if not is_step:
                 step = 0
                 continue
             if autopilot is not None:  # after the answer: the telemetry is off the simulator's critical path
@@ -125,20 +158,26 @@ class FlightProcess:
         if not self._conn.poll(REPLY_TIMEOUT_S):
             raise FlightProcessError(f"the flight process did not answer within {REPLY_TIMEOUT_S:.0f} s")
         try:
-            kind, value = self._conn.recv()
+            data = self._conn.recv_bytes()
         except (EOFError, OSError):
             self._proc.join(1.0)
             raise FlightProcessError(f"the flight process stopped (exit code {self._proc.exitcode})") from None
+        if data[:1] == b"K":
+            return unpack_kinematics(data)
+        kind, value = pickle.loads(data[1:])
         if kind == "error":
             raise FlightProcessError(f"the flight process: {value}")
         return value
 
     def _request(self, *request: object) -> None:
+        self._send(_pickled(request))
+
+    def _send(self, data: bytes) -> None:
         if not self._started:
             self._started = True
             self._reply()
         try:
-            self._conn.send(request)
+            self._conn.send_bytes(data)
         except (BrokenPipeError, OSError):
             raise FlightProcessError(f"the flight process stopped (exit code {self._proc.exitcode})") from None
 
@@ -155,7 +194,8 @@ class FlightProcess:
     def start_step(self, target_pos: np.ndarray, target_vel: np.ndarray) -> None:
         """Fly the next control period in the child (after the ones already asked for); `finish_step` collects the
         oldest."""
-        self._request("step", np.asarray(target_pos, np.float64), np.asarray(target_vel, np.float64))
+        self._send(STEP_REQUEST.pack(b"S", *np.asarray(target_pos, np.float64).tolist(),
+                                     *np.asarray(target_vel, np.float64).tolist()))  # fmt: skip
         self._in_flight += 1
 
     def finish_step(self) -> UavKinematics:
@@ -169,7 +209,7 @@ class FlightProcess:
         """Stop the child (its autopilot link and JSBSim's files closed)."""
         if self._proc.is_alive():
             with contextlib.suppress(OSError):  # it is going anyway
-                self._conn.send(("close",))
+                self._conn.send_bytes(_pickled(("close",)))
             self._proc.join(5.0)
             if self._proc.is_alive():
                 self._proc.kill()
