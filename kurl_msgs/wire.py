@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import enum
 import math
+import operator
 import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
-from typing import ClassVar, TypeVar
+from typing import ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -95,60 +97,75 @@ class Message:
 
     @classmethod
     def body_fields(cls) -> tuple[str, ...]:
-        return _layout(cls)[0]
+        return _layout(cls).names
 
     @classmethod
     def size(cls) -> int:
-        return HEADER.size + cls.BODY.size
+        return _layout(cls).wire.size
 
     def encode(self) -> bytes:
-        self._check()
-        header = HEADER.pack(WIRE_VERSION, self.MSG_TYPE, self.flags, self.step_id, self.episode, self.sim_time_us)
-        body = tuple(getattr(self, name) for name in self.body_fields())
-        return header + self.BODY.pack(*body)
+        layout = _layout(type(self))
+        body = layout.body(self)
+        self._check(body)
+        return layout.wire.pack(
+            WIRE_VERSION, self.MSG_TYPE, self.flags, self.step_id, self.episode, self.sim_time_us, *body
+        )
 
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         data = bytes(payload)
-        if len(data) != cls.size():
-            raise WireError(f"{cls.__name__}: expected {cls.size()} bytes, got {len(data)}")
-        version, msg_type, flags, step_id, episode, sim_time_us = HEADER.unpack_from(data)
+        wire = _layout(cls).wire
+        if len(data) != wire.size:
+            raise WireError(f"{cls.__name__}: expected {wire.size} bytes, got {len(data)}")
+        version, msg_type, flags, step_id, episode, sim_time_us, *body = wire.unpack(data)
         if version != WIRE_VERSION:
             raise WireError(f"{cls.__name__}: unknown wire version {version} (this build speaks {WIRE_VERSION})")
         if msg_type != cls.MSG_TYPE:
             raise WireError(f"{cls.__name__}: message type {msg_type}, expected {int(cls.MSG_TYPE)}")
-        body = cls.BODY.unpack_from(data, HEADER.size)
         msg = cls(step_id, sim_time_us, episode, flags, *body)
-        msg._check()
+        msg._check(body)
         return msg
 
-    def _check(self) -> None:
-        name = type(self).__name__
-        for key, low, high in _layout(type(self))[1]:
-            value = getattr(self, key)
+    def _check(self, body: Sequence[float] | None = None) -> None:
+        """Finiteness and ranges of the body's fields (`body`: their values in wire order, when at hand) and of the
+        header's."""
+        layout = _layout(type(self))
+        for (key, low, high), value in zip(layout.checks, layout.body(self) if body is None else body):
             if value != value or value in (math.inf, -math.inf):  # NaN or inf, without a call per field
-                raise WireError(f"{name}.{key} is not finite ({value})")
+                raise WireError(f"{type(self).__name__}.{key} is not finite ({value})")
             if not low <= value <= high:
-                raise WireError(f"{name}.{key} = {value} is outside [{low}, {high}]")
+                raise WireError(f"{type(self).__name__}.{key} = {value} is outside [{low}, {high}]")
         for key in ("step_id", "episode"):
             if not 0 <= getattr(self, key) < 2**32:
-                raise WireError(f"{name}.{key} out of range")
+                raise WireError(f"{type(self).__name__}.{key} out of range")
         if not 0 <= self.sim_time_us < 2**63:
-            raise WireError(f"{name}.sim_time_us out of range")
+            raise WireError(f"{type(self).__name__}.sim_time_us out of range")
         if not 0 <= self.flags < 2**16:
-            raise WireError(f"{name}.flags out of range")
+            raise WireError(f"{type(self).__name__}.flags out of range")
 
 
-_LAYOUTS: dict[type, tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]] = {}
+class _Layout(NamedTuple):
+    """A message class's wire layout, worked out once (this is the hot path)."""
+
+    names: tuple[str, ...]  # the body's fields, in wire order
+    checks: tuple[tuple[str, float, float], ...]  # (name, low, high) of each
+    body: Callable[[Message], tuple]  # a message's body values, in wire order
+    wire: struct.Struct  # header and body as one struct: the same bytes as HEADER's followed by BODY's
 
 
-def _layout(cls: type[Message]) -> tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]:
-    """Body field names and (name, low, high) checks of a message class, computed once (this is the hot path)."""
+_LAYOUTS: dict[type, _Layout] = {}
+
+
+def _layout(cls: type[Message]) -> _Layout:
     found = _LAYOUTS.get(cls)
     if found is None:
         names = tuple(f.name for f in fields(cls) if f.name not in cls._HEADER_FIELDS)
+        if len(names) < 2:  # attrgetter of one name returns the value, not a tuple
+            raise TypeError(f"{cls.__name__}: a message body has at least two fields")
         checks = tuple((n, *cls.RANGES.get(n, (-math.inf, math.inf))) for n in names)
-        found = _LAYOUTS[cls] = (names, checks)
+        # both formats are little-endian with standard sizes ("<"): no alignment padding between them
+        wire = struct.Struct(HEADER.format + cls.BODY.format.removeprefix("<"))
+        found = _LAYOUTS[cls] = _Layout(names, checks, operator.attrgetter(*names), wire)
     return found
 
 
