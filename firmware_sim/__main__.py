@@ -22,6 +22,7 @@ from kurl_msgs import cli, keys
 from kurl_msgs.bus import Inbox, zenoh_config
 from kurl_msgs.config import ConfigError
 from kurl_msgs.parent_watch import end_with_parent
+from kurl_msgs.profiling import add_profile_arg, profiled
 from kurl_msgs.security import SecurityError
 from kurl_msgs.wire import HEADER
 
@@ -166,13 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
         ca_help="CA certificate (PEM) that signed the simulator's certificate",
         cert_help="this controller's certificate (PEM)",
     )
+    add_profile_arg(p)
     return p  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     end_with_parent()  # started by `just hil` or an evaluation: ends with it (its SIGTERM, when that one is killed)
-    return run(args)
+    return profiled(args.profile_out, run, args)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import numpy as np
 from kurl_msgs import cli
 from kurl_msgs.config import ConfigError, KurlConfig
 from kurl_msgs.parent_watch import end_with_parent
+from kurl_msgs.profiling import add_profile_arg, profiled
 from kurl_msgs.security import SecurityError, check_mavlink_url, security_config
 from sim_bridge.bound import truth_pointing
 from sim_bridge.cli import add_scenario_args, config_from_args
@@ -256,13 +257,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="access control: only a peer whose certificate has this common name may publish gimbal "
         "commands or declare the controller's liveliness (repeatable)",
     )
+    add_profile_arg(p)
     return p  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     end_with_parent()  # started by `just hil` or an evaluation: ends with it (its SIGTERM, when that one is killed)
-    return run(args)
+    return profiled(args.profile_out, run, args)
 
 
 if __name__ == "__main__":

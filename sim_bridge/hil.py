@@ -106,6 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--video", action="store_true", help="write the camera's video, camera.mp4, in the run folder")
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="run the simulator and the controller under cProfile: simulator.prof and controller.prof in the run "
+        "folder (python -m pstats FILE)",
+    )
+    p.add_argument(
         "--video-binning",
         type=int,
         choices=(1, 2, 4),
@@ -181,6 +187,9 @@ def vehicle_commands(args: argparse.Namespace, controller: str, vehicle: Vehicle
            "--out", str(vehicle.out), "--label", controller, "--mavlink-out", mavlink_out]  # fmt: skip
     if args.video:
         sim += ["--video", str(vehicle.out / "camera.mp4")]
+    if args.profile:
+        fw += ["--profile-out", str(vehicle.out / "controller.prof")]
+        sim += ["--profile-out", str(vehicle.out / "simulator.prof")]
     if args.flight_in_process or args.vehicles is not None:
         sim.append("--flight-in-process")
     return fw, sim
