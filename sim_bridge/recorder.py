@@ -77,26 +77,30 @@ class RunRecorder:
         if self._csv is None:
             return
         u = truth.uav
-        c = cmd if cmd is not None else np.full(4, math.nan)
+        # the arrays' elements as Python floats in one call each (the same floats as float(a[i]))
+        north, east, _ = u.pos_ned.tolist()
+        target_north, target_east, _ = truth.target_pos.tolist()
+        offset_x, offset_y = truth.offset_px.tolist()
+        command = [math.nan] * 4 if cmd is None else np.asarray(cmd, dtype=np.float64).tolist()
         self._rows.append(
             (
                 episode,
                 truth.step,
                 round(truth.sim_time_us / 1e6, 3),
-                _r(u.pos_ned[0]),
-                _r(u.pos_ned[1]),
+                _r(north),
+                _r(east),
                 _r(u.alt_agl_m),
                 _r(u.airspeed_mps),
                 _r(math.degrees(u.roll_rad)),
-                _r(truth.target_pos[0]),
-                _r(truth.target_pos[1]),
+                _r(target_north),
+                _r(target_east),
                 _r(math.degrees(truth.target_heading_rad)),
-                *(_r(v, 4) for v in truth.gimbal_state),
-                *(_r(v, 4) for v in c),
+                *(round(v, 4) for v in truth.gimbal_state.tolist()),
+                *(round(v, 4) for v in command),
                 mode,
                 int(missed),
-                _r(truth.offset_px[0]),
-                _r(truth.offset_px[1]),
+                _r(offset_x),
+                _r(offset_y),
                 _r(truth.area_px),
                 int(truth.in_image),
                 int(truth.signal_lost),

@@ -446,7 +446,7 @@ def vehicle_image_at(
 
 def _ground_homography(view: CameraView, cam: CameraConfig, region: PixelRegion) -> np.ndarray:
     """H [3, 3]: region pixel (col, row, 1) → ground (north, east, 1) up to scale (rays above the horizon: w ≤ 0)."""
-    f = float(geo.focal_px(view.zoom, cam))
+    f = geo.focal_px_of_one(view.zoom, cam)
     # pixel centre (i + 0.5) relative to the image centre, divided by f: the camera ray (x, y, 1)
     k_inv = np.array(
         [
@@ -491,7 +491,7 @@ class PointSpreadFunction:
 
 def psf(view: CameraView, cam: CameraConfig, rc: RenderConfig = DEFAULT_RENDER) -> PointSpreadFunction:
     """The PSF of this frame: the streak is angular_rate · exposure · focal_px long, along blur_direction_deg."""
-    streak_px = abs(math.radians(view.angular_rate_deg_s)) * rc.exposure_s * float(geo.focal_px(view.zoom, cam))
+    streak_px = abs(math.radians(view.angular_rate_deg_s)) * rc.exposure_s * geo.focal_px_of_one(view.zoom, cam)
     return _psf(
         round(streak_px * 4) / 4,
         float(round(view.blur_direction_deg % 180.0)),
@@ -712,7 +712,7 @@ def render_radiance(
     """Noise-free, blur-free scene radiance after the atmosphere, [H, W] float32, for a region of the image.
 
     `vehicles`: vehicle_images(view, cam, rc), when the caller has them already."""
-    f = float(geo.focal_px(view.zoom, cam))
+    f = geo.focal_px_of_one(view.zoom, cam)
     h_ground = _ground_homography(view, cam, region)
     # per-pixel ray (x, y, 1) in camera axes: its world z component and its length give range and footprint
     xs = (np.arange(region.x0, region.x1, dtype=np.float32) + np.float32(0.5 - cam.image_width_px / 2.0)) / f

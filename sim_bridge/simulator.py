@@ -26,6 +26,7 @@ distractors each have their own, so the scene an episode flies is the same whate
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,10 +87,11 @@ class Truth:
     tracked: bool  # its report is the true target
     recognition_prob: float | None  # p̄ on the tracker's window when it is the target, else 0; None until run
 
-    @property
+    @functools.cached_property  # the recorder reads it per step and again at the episode's end
     def cle_px(self) -> float:
         """Centre location error: the target's image centre from the image centre."""
-        return float(np.hypot(*self.box_offset_px))
+        x, y = self.box_offset_px.tolist()
+        return float(np.hypot(x, y))
 
     @property
     def target_reported(self) -> bool:
@@ -257,15 +259,14 @@ class Simulator:
         los = target_pos - cam_pos
         axis = cam_to_world[0] @ _OPTICAL_AXIS
         slant_range = np.linalg.norm(los)  # once: the pointing error and the slant range share it
-        pointing_error = math.degrees(math.acos(np.clip(axis @ los / slant_range, -1.0, 1.0)))
+        pointing_error = math.degrees(math.acos(min(max(axis @ los / slant_range, -1.0), 1.0)))  # np.clip's value
         # image motion of the target during the exposure, for motion blur
         if self._last_offset is None:
             image_rate_deg_s = 0.0
         else:
             shift_px = float(np.hypot(*(offset - self._last_offset)))
-            image_rate_deg_s = (
-                math.degrees(math.atan(shift_px / geo.focal_px(state[3], cam))) / self.cfg.time.control_period_s
-            )
+            focal = geo.focal_px_of_one(float(state[3]), cam)
+            image_rate_deg_s = math.degrees(math.atan(shift_px / focal)) / self.cfg.time.control_period_s
         self._last_offset = offset
         view = CameraView(
             camera_pos=cam_pos, cam_to_world=cam_to_world[0], zoom=float(state[3]),
