@@ -162,6 +162,8 @@ def _layout(cls: type[Message]) -> _Layout:
         names = tuple(f.name for f in fields(cls) if f.name not in cls._HEADER_FIELDS)
         if len(names) < 2:  # attrgetter of one name returns the value, not a tuple
             raise TypeError(f"{cls.__name__}: a message body has at least two fields")
+        if not cls.BODY.format.startswith("<"):
+            raise TypeError(f"{cls.__name__}: BODY must be little-endian with standard sizes ('<'), as HEADER is")
         checks = tuple((n, *cls.RANGES.get(n, (-math.inf, math.inf))) for n in names)
         # both formats are little-endian with standard sizes ("<"): no alignment padding between them
         wire = struct.Struct(HEADER.format + cls.BODY.format.removeprefix("<"))
