@@ -79,6 +79,10 @@ eval *ARGS: setup-dev
 bench *ARGS: setup-dev
     {{python}} -m benchmarks {{ARGS}}
 
+# hashes of what the code does (lockstep runs, replayed decisions, the world model, tiny-trained weights); --against REV
+fingerprint *ARGS: setup-dev
+    {{python}} -m benchmarks.fingerprint {{ARGS}}
+
 # fast test suite (CI)
 test *ARGS: setup-dev
     {{python}} -m ruff check .

@@ -8,8 +8,10 @@ processes start their children from their own tree); its committed models fly wi
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 from benchmarks.runtime import lockstep_summary, real_time_factor
@@ -33,6 +35,22 @@ def resolve_revision(revision: str) -> str:
     return found.stdout.strip()
 
 
+@contextlib.contextmanager
+def revision_worktree(revision: str) -> Iterator[Path]:
+    """`revision` checked out in a temporary git worktree of this checkout (removed afterwards)."""
+    with tempfile.TemporaryDirectory(prefix="kurl-against-") as tmp:
+        tree = Path(tmp) / "tree"
+        added = subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "add", "--detach", str(tree), revision],
+                               capture_output=True, text=True)  # fmt: skip
+        if added.returncode != 0:
+            raise RevisionError(f"cannot check out {revision!r}: {added.stderr.strip() or added.stdout.strip()}")
+        try:
+            yield tree
+        finally:
+            subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "remove", "--force", str(tree)],
+                           capture_output=True)  # fmt: skip
+
+
 def bench_against(
     revision: str,
     controllers: tuple[str, ...] = ("kalman", "kurl_plus"),
@@ -43,22 +61,13 @@ def bench_against(
     """Per controller, the medians of `repeats` lockstep runs at `revision` and at this tree, the two alternating, and
     their ratio (this tree's real-time factor over the revision's)."""
     revision = resolve_revision(revision)
-    with tempfile.TemporaryDirectory(prefix="kurl-against-") as tmp:
-        base = Path(tmp) / "tree"
-        added = subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "add", "--detach", str(base), revision],
-                               capture_output=True, text=True)  # fmt: skip
-        if added.returncode != 0:
-            raise RevisionError(f"cannot check out {revision!r}: {added.stderr.strip() or added.stdout.strip()}")
-        try:
-            rtf: dict[tuple[str, str], list[float]] = {}
-            for _ in range(repeats):
-                for controller in controllers:
-                    for side, tree in (("base", base), ("here", REPO_ROOT)):
-                        summary = lockstep_summary(controller, episodes, tree=tree, steps=steps)
-                        rtf.setdefault((controller, side), []).append(real_time_factor(summary))
-        finally:
-            subprocess.run(["git", "-C", str(REPO_ROOT), "worktree", "remove", "--force", str(base)],
-                           capture_output=True)  # fmt: skip
+    rtf: dict[tuple[str, str], list[float]] = {}
+    with revision_worktree(revision) as base:
+        for _ in range(repeats):
+            for controller in controllers:
+                for side, tree in (("base", base), ("here", REPO_ROOT)):
+                    summary = lockstep_summary(controller, episodes, tree=tree, steps=steps)
+                    rtf.setdefault((controller, side), []).append(real_time_factor(summary))
     rows = []
     for controller in controllers:
         before, after = median(rtf[(controller, "base")]), median(rtf[(controller, "here")])
