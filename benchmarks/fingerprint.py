@@ -245,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from benchmarks.against import RevisionError, resolve_revision, revision_worktree
     from kurl_msgs.paths import REPO_ROOT
+    from kurl_msgs.provenance import machine_description
 
     there, revision = None, None
     if args.against:
@@ -256,11 +257,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"fingerprint: --against: {exc}", file=sys.stderr)
             return 2
     here = fingerprint_tree(REPO_ROOT, parts, args.quick)
+    machine = machine_description()
+    simd = "; ".join(f"{library} {levels}" for library, levels in machine["simd"].items())
+    print(f"{machine['cpu']} ({simd}): the hashes hold on machines that agree on these")
     print(_table(here, there, revision))
     if args.out is not None:
-        args.out.write_text(
-            json.dumps({"here": here, "against": {revision: there} if there else None}, indent=1) + "\n"
-        )
+        result = {"machine": machine, "here": here, "against": {revision: there} if there else None}
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
     return 1 if there is not None and there != here else 0
 
 

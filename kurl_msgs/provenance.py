@@ -35,7 +35,30 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def simd_levels() -> dict[str, str]:
+    """The instruction sets numpy's and OpenCV's kernels run on here, which each picks at run time from the CPU: their
+    results round by them, so hashes of runs (and a figure's last digits) compare only between machines where these
+    agree (README, "Time")."""
+    levels = {}
+    try:
+        from numpy._core import _multiarray_umath as umath  # where numpy.show_runtime reads them
+
+        dispatched = [name for name in umath.__cpu_dispatch__ if umath.__cpu_features__.get(name)]
+        levels["numpy"] = " ".join([*umath.__cpu_baseline__, *dispatched])
+    except (ImportError, AttributeError):
+        levels["numpy"] = "unknown"
+    try:
+        import cv2  # the simulator's; this package does not need it
+
+        # "*AVX2" is dispatched at run time, "AVX2?" is not available (or switched off) here
+        levels["opencv"] = " ".join(f.lstrip("*") for f in cv2.getCPUFeaturesLine().split() if not f.endswith("?"))
+    except (ImportError, AttributeError):
+        levels["opencv"] = "unknown"
+    return levels
+
+
 def machine_description() -> dict[str, object]:
-    """The machine a run measured: platform, processor, CPU count, Python version."""
+    """The machine a run measured: platform, processor, CPU count, Python version, and the SIMD levels its numeric
+    libraries run on."""
     return {"platform": platform.platform(), "cpu": cpu_model(), "cpus": os.cpu_count(),
-            "python": platform.python_version()}  # fmt: skip
+            "python": platform.python_version(), "simd": simd_levels()}  # fmt: skip

@@ -4,6 +4,7 @@ revision, and a change of behaviour changes them."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -12,6 +13,7 @@ import pytest
 from benchmarks import fingerprint
 from firmware_sim.onboard import OnboardController
 from kurl_msgs.paths import REPO_ROOT
+from kurl_msgs.provenance import simd_levels
 
 
 def _uncommitted() -> str:
@@ -51,3 +53,13 @@ def test_the_replay_hash_is_the_same_twice_and_changes_with_a_decision(monkeypat
     monkeypatch.setattr(OnboardController, "safe_setpoint", nudged)
     after = fingerprint.replay_fingerprint(quick=True)
     assert all(after[name] != before[name] for name in before)
+
+
+def test_the_machine_record_names_the_simd_levels_numpy_and_opencv_run_on():
+    """What decides whether two machines' hashes can agree; a level switched off is not listed."""
+    levels = simd_levels()
+    assert set(levels) == {"numpy", "opencv"} and "unknown" not in levels.values()
+    code = "from kurl_msgs.provenance import simd_levels; print(simd_levels()['opencv'])"
+    env = {**os.environ, "OPENCV_CPU_DISABLE": "AVX2,AVX_VNNI,AVX512_SKX,AVX512_CLX"}
+    off = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert "AVX2" not in off.stdout.split() and "SSE2" in off.stdout.split()
