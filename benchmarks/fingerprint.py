@@ -7,7 +7,8 @@ speed-up) keeps it, here and at another revision side by side.
 Each part is a sha256 (its first 16 hex digits) over everything its runs put out, item by item:
 
 * lockstep: seven lockstep runs over Zenoh (`python -m sim_bridge.hil`: every controller, the disturbances and
-  motions, a 60-step loss, wind), the bytes of each run's episodes.csv;
+  motions, a 60-step loss, wind) and a run of the truth-fed bound (`python -m sim_bridge --bound`), the bytes of each
+  run's episodes.csv;
 * replay: 1,600 recorded full-simulator states through each controller, with and without a 20-step gap in the UAV
   states: every command's bytes, the clamped setpoint, the Kalman filters' state and covariance after each step and
   the policies' logits;
@@ -34,15 +35,26 @@ from pathlib import Path
 
 PARTS = ("lockstep", "replay", "world_model", "weights")
 QUICK_PARTS = ("lockstep", "replay", "world_model")
-# (label, hil flags): the controllers, disturbances, motions, a long loss and wind
+# (label, module, flags): lockstep runs of the controllers, disturbances, motions, a long loss and wind, and the
+# truth-fed bound (the simulator alone: the limit of the evaluation's tables)
+_HIL = "sim_bridge.hil"
 LOCKSTEP_RUNS = (
-    ("k1", ("--controller", "kalman", "--seed", "1")),
-    ("kp2", ("--controller", "kurl_plus", "--seed", "2", "--disturbance", "both")),
-    ("p3", ("--controller", "pid", "--seed", "3", "--motion", "s_curve")),
-    ("ku4", ("--controller", "kurl", "--seed", "4", "--disturbance", "vehicle")),
-    ("b5", ("--controller", "kurl_nosrm", "--seed", "5", "--loss-start", "100", "--loss-steps", "60")),
-    ("k6", ("--controller", "kalman", "--seed", "6", "--disturbance", "both", "--motion", "random")),
-    ("kp7", ("--controller", "kurl_plus", "--seed", "7", "--loss-start", "100", "--loss-steps", "60", "--wind", "15")),
+    ("k1", _HIL, ("--controller", "kalman", "--seed", "1")),
+    ("kp2", _HIL, ("--controller", "kurl_plus", "--seed", "2", "--disturbance", "both")),
+    ("p3", _HIL, ("--controller", "pid", "--seed", "3", "--motion", "s_curve")),
+    ("ku4", _HIL, ("--controller", "kurl", "--seed", "4", "--disturbance", "vehicle")),
+    ("b5", _HIL, ("--controller", "kurl_nosrm", "--seed", "5", "--loss-start", "100", "--loss-steps", "60")),
+    ("k6", _HIL, ("--controller", "kalman", "--seed", "6", "--disturbance", "both", "--motion", "random")),
+    (
+        "kp7",
+        _HIL,
+        ("--controller", "kurl_plus", "--seed", "7", "--loss-start", "100", "--loss-steps", "60", "--wind", "15"),
+    ),
+    (
+        "bound8",
+        "sim_bridge",
+        ("--bound", "--seed", "8", "--disturbance", "both", "--loss-start", "100", "--loss-steps", "20"),
+    ),
 )
 REPLAY_CONTROLLERS = ("pid", "kalman", "kurl", "kurl_nosrm", "kurl_plus")
 WORLD_MODEL_LAYOUTS = ("kurl-paper-v1", "kurl_plus-kalman-residual-v1")
@@ -55,14 +67,14 @@ def _digest(h: hashlib._Hash) -> str:
 
 
 def lockstep_fingerprint(quick: bool) -> dict[str, str]:
-    """episodes.csv of each of LOCKSTEP_RUNS, flown from the working directory's tree."""
+    """episodes.csv of each of LOCKSTEP_RUNS, flown from the working directory's tree (`python -m` imports it first)."""
     episodes, steps = (1, 120) if quick else (3, None)
     out = {}
     with tempfile.TemporaryDirectory(prefix="kurl-fingerprint-") as tmp:
-        for label, flags in LOCKSTEP_RUNS:
+        for label, module, flags in LOCKSTEP_RUNS:
             run_dir = Path(tmp) / label
-            cmd = [sys.executable, "-m", "sim_bridge.hil", *flags, "--episodes", str(episodes), "--quiet", "--no-tlog",
-                   "--gcs", "none", "--out", str(run_dir)]  # fmt: skip
+            cmd = [sys.executable, "-m", module, *flags, "--episodes", str(episodes), "--out", str(run_dir)]
+            cmd += ["--quiet", "--no-tlog", "--gcs", "none"] if module == _HIL else ["--mavlink-out", "none"]
             if steps is not None:
                 cmd += ["--steps", str(steps)]
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
