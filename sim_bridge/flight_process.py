@@ -11,9 +11,9 @@ The protocol is a pipe of small pickled tuples: ("reset", bearing, target_pos, t
 is answered by ("ok", UavKinematics) or ("error", message), and ("close",) ends the child. A period's step goes as
 raw float64s instead (`STEP_REQUEST`, `KINEMATICS`: pickling numpy arrays cost ~75 µs a period on each side): the
 target's position and velocity, answered by the aircraft's kinematics, or by a pickled ("error", message). Each
-message's first byte says which it is. A child that dies is a `FlightProcessError`, never a hang: every reply is read with a timeout. The
-child is spawned (not forked: the simulator's process runs Zenoh's threads), so a script that starts one needs the
-usual `if __name__ == "__main__":` guard.
+message's first byte says which it is. A child that dies is a `FlightProcessError`, never a hang: every reply is read
+with a timeout. The child is spawned (not forked: the simulator's process runs Zenoh's threads), so a script that
+starts one needs the usual `if __name__ == "__main__":` guard.
 """
 
 from __future__ import annotations
