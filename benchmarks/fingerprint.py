@@ -91,8 +91,8 @@ def replay_fingerprint(quick: bool) -> dict[str, str]:
     from benchmarks.runtime import recorded_payloads
     from firmware_sim.controllers import make_controller
     from firmware_sim.onboard import OnboardController
+    from firmware_sim.settings import resolve_controller
     from kurl_msgs.config import load_config
-    from kurl_msgs.paths import DEFAULT_POLICIES
 
     cfg = load_config()
     steps = 120 if quick else 400
@@ -101,8 +101,8 @@ def replay_fingerprint(quick: bool) -> dict[str, str]:
     out = {}
     for name in REPLAY_CONTROLLERS:
         for with_gap in (False, True):
-            policy = DEFAULT_POLICIES.get(name)
-            controller = make_controller("onnx", cfg, policy) if policy else make_controller(name, cfg)
+            kind, model = resolve_controller(name, None)  # kurl, kurl_nosrm, kurl_plus: the onnx controller
+            controller = make_controller(kind, cfg, model)
             onboard, h, now = OnboardController(cfg, controller), hashlib.sha256(), 0.0
             for i, (camera, uav) in enumerate(payloads):
                 now += cfg.time.control_period_s

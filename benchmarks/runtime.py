@@ -198,11 +198,12 @@ def replay_decisions(name: str, payloads: list[tuple[bytes, bytes]], repeats: in
     observing every frame as it does in flight; kurl_plus's prior is that same filter's command)."""
     from firmware_sim.controllers import make_controller
     from firmware_sim.onboard import OnboardController
+    from firmware_sim.settings import resolve_controller
     from kurl_msgs.config import load_config
 
     cfg = load_config()
-    policy = DEFAULT_POLICIES.get(name)
-    controller = make_controller("onnx", cfg, policy) if policy else make_controller(name, cfg)
+    kind, policy = resolve_controller(name, None)  # the policies: the onnx controller with their committed file
+    controller = make_controller(kind, cfg, policy)
     note = f"Kalman fallback warm; ONNX Runtime {controller.session_description}" if policy else ""
     onboard = OnboardController(cfg, controller)
     decision, whole, after = [], [], []

@@ -80,7 +80,7 @@ def hfov_deg_of_one(zoom: float, cam: CameraConfig) -> float:
 
 @functools.cache
 def _tan_half_fov_ref(half_fov_ref_deg: float, zoom_ref: float) -> float:
-    """hfov_deg's tan(half_fov_ref)·zoom_ref, on numpy's tan."""
+    """hfov_deg's and focal_px's tan(half_fov_ref)·zoom_ref, on numpy's tan."""
     return float(np.tan(np.radians(half_fov_ref_deg)) * zoom_ref)
 
 
@@ -292,8 +292,8 @@ Rows = tuple[Vec3, Vec3, Vec3]
 
 
 def focal_px_of_one(zoom: float, cam: CameraConfig) -> float:
-    """focal_px of one zoom."""
-    return (cam.image_width_px / 2.0) * zoom / (float(np.tan(math.radians(cam.half_fov_ref_deg))) * cam.zoom_ref)
+    """focal_px of one zoom (its denominator, tan(10°)·50, worked out once per camera)."""
+    return (cam.image_width_px / 2.0) * zoom / _tan_half_fov_ref(cam.half_fov_ref_deg, cam.zoom_ref)
 
 
 def camera_to_world_of_one(pitch_deg: float, yaw_deg: float, roll_deg: float) -> Rows:

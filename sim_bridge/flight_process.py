@@ -44,11 +44,14 @@ class FlightProcessError(RuntimeError):
     """The flight process stopped, or did not answer."""
 
 
+# UavKinematics' floats after its position and velocity, in KINEMATICS' order
+_KINEMATICS_FLOATS = ("roll_rad", "pitch_rad", "yaw_rad", "airspeed_mps", "alt_agl_m", "lat_deg", "lon_deg",
+                      "alt_msl_m", "throttle", "heading_deg", "climb_mps")  # fmt: skip
+
+
 def pack_kinematics(k: UavKinematics) -> bytes:
     """A period's answer: KINEMATICS, exactly the floats of `k`."""
-    return KINEMATICS.pack(b"K", *k.pos_ned.tolist(), *k.vel_ned.tolist(), k.roll_rad, k.pitch_rad, k.yaw_rad,
-                           k.airspeed_mps, k.alt_agl_m, k.lat_deg, k.lon_deg, k.alt_msl_m, k.throttle, k.heading_deg,
-                           k.climb_mps)  # fmt: skip
+    return KINEMATICS.pack(b"K", *k.pos_ned.tolist(), *k.vel_ned.tolist(), *map(k.__getattribute__, _KINEMATICS_FLOATS))
 
 
 def unpack_kinematics(data: bytes) -> UavKinematics:
@@ -56,8 +59,9 @@ def unpack_kinematics(data: bytes) -> UavKinematics:
     v = KINEMATICS.unpack(data)
     pos_ned, vel_ned = np.array(v[1:4]), np.array(v[4:7])
     pos_ned.flags.writeable = vel_ned.flags.writeable = False
-    climb = np.float64(v[17])  # JsbsimUav gives it as a numpy scalar (an element of its velocity)
-    return UavKinematics(pos_ned, vel_ned, *v[7:17], climb_mps=climb)
+    floats = dict(zip(_KINEMATICS_FLOATS, v[7:]))
+    floats["climb_mps"] = np.float64(floats["climb_mps"])  # JsbsimUav gives it as a numpy scalar (of its velocity)
+    return UavKinematics(pos_ned=pos_ned, vel_ned=vel_ned, **floats)
 
 
 def _pickled(message: tuple) -> bytes:
