@@ -112,9 +112,9 @@ def replay_fingerprint(quick: bool) -> dict[str, str]:
                 h.update(command.encode())
                 h.update(repr(onboard.last_setpoint.tolist()).encode())
                 onboard.after_command()
-                estimator = controller.view.estimator if hasattr(controller, "view") else controller
-                for track in (getattr(estimator, "ground", None), getattr(estimator, "los", None)):
-                    if track is not None and track.initialised:
+                estimator = controller.estimator  # the Kalman filters (a policy's fallback), None for pid
+                for track in (estimator.ground, estimator.los) if estimator is not None else ():
+                    if track.initialised:
                         h.update(np.asarray(track.state, float).tobytes())
                         h.update(np.asarray(track.cov, float).tobytes())
                 logits = getattr(controller, "last_logits", None)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import math
 import multiprocessing
+import operator
 import os
 import pickle
 import signal
@@ -47,11 +48,12 @@ class FlightProcessError(RuntimeError):
 # UavKinematics' floats after its position and velocity, in KINEMATICS' order
 _KINEMATICS_FLOATS = ("roll_rad", "pitch_rad", "yaw_rad", "airspeed_mps", "alt_agl_m", "lat_deg", "lon_deg",
                       "alt_msl_m", "throttle", "heading_deg", "climb_mps")  # fmt: skip
+_kinematics_floats = operator.attrgetter(*_KINEMATICS_FLOATS)
 
 
 def pack_kinematics(k: UavKinematics) -> bytes:
     """A period's answer: KINEMATICS, exactly the floats of `k`."""
-    return KINEMATICS.pack(b"K", *k.pos_ned.tolist(), *k.vel_ned.tolist(), *map(k.__getattribute__, _KINEMATICS_FLOATS))
+    return KINEMATICS.pack(b"K", *k.pos_ned.tolist(), *k.vel_ned.tolist(), *_kinematics_floats(k))
 
 
 def unpack_kinematics(data: bytes) -> UavKinematics:
