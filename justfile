@@ -5,6 +5,16 @@ set shell := ["bash", "-euo", "pipefail", "-c"]
 
 python := ".venv/bin/python"
 
+# numpy picks its SIMD kernels at run time, and its AVX-512 ones round differently from its AVX2 ones: held to AVX2
+# (x86-64-v3), a machine with AVX-512 flies, evaluates and hashes what one without does, bit for bit (OpenCV's and ONNX
+# Runtime's AVX-512 kernels change nothing here; docs/reproducibility.md). An empty value lets numpy use them all.
+export NPY_DISABLE_CPU_FEATURES := env_var_or_default("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
+
+# PyTorch likewise, on a CPU with AVX-512 (its AVX-512 kernels train other weights; elsewhere it picks AVX2 itself, or
+# all the CPU has): the recipes that may import it run {{python_torch}}. An ATEN_CPU_CAPABILITY set by hand wins.
+avx512 := `grep -qw avx512f /proc/cpuinfo 2>/dev/null && echo yes || echo no`
+python_torch := if avx512 == "yes" { if env_var_or_default("ATEN_CPU_CAPABILITY", "") == "" { "ATEN_CPU_CAPABILITY=avx2 " + python } else { python } } else { python }
+
 # list the recipes
 default:
     @just --list
@@ -65,33 +75,33 @@ gs *ARGS: setup
 
 # the whole training chain: data -> SRM -> correction model -> PPO -> ONNX export -> quick evaluation
 train *ARGS: setup-dev
-    {{python}} -m policy_export.train {{ARGS}}
+    {{python_torch}} -m policy_export.train {{ARGS}}
 
 # export a checkpoint to ONNX (with parity checks)
 export *ARGS: setup-dev
-    {{python}} -m policy_export.export {{ARGS}}
+    {{python_torch}} -m policy_export.export {{ARGS}}
 
 # the paper's experiments, in the world model and in the full simulator
 eval *ARGS: setup-dev
-    {{python}} -m policy_export.evaluation {{ARGS}}
+    {{python_torch}} -m policy_export.evaluation {{ARGS}}
 
 # benchmarks: one table, reports/bench.json
 bench *ARGS: setup-dev
-    {{python}} -m benchmarks {{ARGS}}
+    {{python_torch}} -m benchmarks {{ARGS}}
 
 # hashes of what the code does (lockstep runs, replayed decisions, the world model, tiny-trained weights); --against REV
 fingerprint *ARGS: setup-dev
-    {{python}} -m benchmarks.fingerprint {{ARGS}}
+    {{python_torch}} -m benchmarks.fingerprint {{ARGS}}
 
 # fast test suite (CI)
 test *ARGS: setup-dev
     {{python}} -m ruff check .
     {{python}} -m ruff format --check .
-    {{python}} -m pytest -q {{ARGS}}
+    {{python_torch}} -m pytest -q {{ARGS}}
 
 # long tests: soak, 100k-case fuzzing, full-size runs
 test-slow *ARGS: setup-dev
-    {{python}} -m pytest -q -m slow {{ARGS}}
+    {{python_torch}} -m pytest -q -m slow {{ARGS}}
 
 # lint and format check
 lint: setup-dev

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 from kurl_msgs.paths import REPO_ROOT
@@ -36,9 +37,9 @@ def cpu_model() -> str:
 
 
 def simd_levels() -> dict[str, str]:
-    """The instruction sets numpy's and OpenCV's kernels run on here, which each picks at run time from the CPU: their
-    results round by them, so hashes of runs (and a figure's last digits) compare only between machines where these
-    agree (README, "Time")."""
+    """The instruction sets numpy's and OpenCV's kernels run on here, and PyTorch's where this process imported it,
+    which each picks at run time from the CPU (and `just` holds to AVX2): their results round by them, so hashes of
+    runs (and a figure's last digits) compare only between machines where these agree (docs/reproducibility.md)."""
     levels = {}
     try:
         from numpy._core import _multiarray_umath as umath  # where numpy.show_runtime reads them
@@ -54,6 +55,9 @@ def simd_levels() -> dict[str, str]:
         levels["opencv"] = " ".join(f.lstrip("*") for f in cv2.getCPUFeaturesLine().split() if not f.endswith("?"))
     except (ImportError, AttributeError):
         levels["opencv"] = "unknown"
+    torch = sys.modules.get("torch")  # not imported for this: the simulator and the controller never load it
+    if torch is not None:
+        levels["torch"] = torch.backends.cpu.get_cpu_capability()
     return levels
 
 
