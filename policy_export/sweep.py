@@ -41,6 +41,10 @@ REPORT_WAIT_S = 30.0  # a finished task's last reports are in flight for millise
 _FIT = 1e-9  # CPU requests such as 3 × 2/3 must fit in 2 cores despite rounding
 
 
+# the environment that picks numpy's and PyTorch's SIMD kernels, which round differently (docs/reproducibility.md)
+KERNEL_SETTINGS = ("NPY_DISABLE_CPU_FEATURES", "ATEN_CPU_CAPABILITY")
+
+
 @dataclass(frozen=True)
 class Task:
     """One unit of a sweep: `fn(*args)`, where `fn` is a module-level function (it is sent by reference)."""
@@ -298,10 +302,15 @@ class _RayRunner:
         except ImportError:
             raise RuntimeError(RAY_MISSING) from None
         self.ray = ray
+        # the numeric libraries' kernels as this process has them held (the justfile's settings): a cluster's nodes
+        # need not have been started with them, and their tasks must round as the pool's here do
+        kernels = {key: os.environ[key] for key in KERNEL_SETTINGS if key in os.environ}
+        runtime_env = {"env_vars": kernels} if kernels else None
         if pool.address is None:
-            ray.init(address="local", num_cpus=int(pool.cpus or os.cpu_count() or 1), include_dashboard=False)
+            ray.init(address="local", num_cpus=int(pool.cpus or os.cpu_count() or 1), include_dashboard=False,
+                     runtime_env=runtime_env)  # fmt: skip
         else:
-            ray.init(address=pool.address)
+            ray.init(address=pool.address, runtime_env=runtime_env)
         self.remote = ray.remote(_run_remote)
         self.channel = Queue(actor_options={"num_cpus": 0})
 

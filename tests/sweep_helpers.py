@@ -7,7 +7,7 @@ import os
 import time
 from pathlib import Path
 
-from policy_export.sweep import report_progress
+from policy_export.sweep import KERNEL_SETTINGS, report_progress
 
 
 def square(x: int) -> int:
@@ -71,3 +71,8 @@ def write_pid_and_wait(path: str, wait_s: float) -> int:
     os.replace(path + ".tmp", path)
     time.sleep(wait_s)
     return os.getpid()
+
+
+def kernel_settings_at_meeting(folder: str, name: str, count: int) -> tuple[str, dict[str, str | None]]:
+    """`node_at_meeting`, and this worker's settings of the numeric libraries' kernels."""
+    return node_at_meeting(folder, name, count), {key: os.environ.get(key) for key in KERNEL_SETTINGS}

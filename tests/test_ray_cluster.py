@@ -26,7 +26,7 @@ import pytest
 
 from kurl_msgs.paths import REPO_ROOT
 from policy_export.evaluation.records import EpisodeRecords
-from policy_export.sweep import SweepPool, Task, run_tasks
+from policy_export.sweep import KERNEL_SETTINGS, SweepPool, Task, run_tasks
 from sim_bridge.hil import free_port
 from tests import sweep_helpers as helpers
 from tests.test_evaluate import cfg, policies  # noqa: F401 - fixtures
@@ -70,7 +70,9 @@ class TwoNodeCluster:
 
     def _start(self, name: str, args: list[str]) -> None:
         log = (self.folder / f"{name}.log").open("w")
-        self.nodes.append(subprocess.Popen([RAY, "start", *args], cwd=REPO_ROOT, env=self.env, stdout=log,
+        # the nodes without the kernel settings `just` gives this process: the drivers' reach the tasks through Ray
+        node_env = {key: value for key, value in self.env.items() if key not in KERNEL_SETTINGS}
+        self.nodes.append(subprocess.Popen([RAY, "start", *args], cwd=REPO_ROOT, env=node_env, stdout=log,
                                            stderr=subprocess.STDOUT, start_new_session=True))  # fmt: skip
 
     def wait_for_nodes(self, count: int) -> None:
@@ -158,6 +160,16 @@ def test_a_sweep_spreads_over_both_nodes_and_reports_progress(cluster, tmp_path)
 def run_eval(argv: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "policy_export.evaluation", *argv], cwd=REPO_ROOT, env=env,
                           capture_output=True, text=True, timeout=280)  # fmt: skip
+
+
+def test_the_tasks_get_the_drivers_kernel_settings_on_nodes_started_without_them(cluster, tmp_path, monkeypatch):
+    settings = {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR", "ATEN_CPU_CAPABILITY": "default"}
+    for key, value in settings.items():
+        monkeypatch.setenv(key, value)
+    meeting = [Task(f"meet {i}", helpers.kernel_settings_at_meeting, (str(tmp_path), f"t{i}", 2)) for i in range(2)]
+    answers = run_tasks(meeting, SweepPool.ray(cluster.address))
+    assert len({node for node, _ in answers}) == 2  # both nodes
+    assert all(found == settings for _, found in answers)
 
 
 def test_an_evaluation_on_the_cluster_gives_the_local_pools_records(cluster, tmp_path, policies):  # noqa: F811
