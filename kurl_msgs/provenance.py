@@ -36,6 +36,10 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+# the environment that picks numpy's and PyTorch's SIMD kernels (the justfile sets both; docs/reproducibility.md)
+KERNEL_SETTINGS = ("NPY_DISABLE_CPU_FEATURES", "ATEN_CPU_CAPABILITY")
+
+
 def simd_levels() -> dict[str, str]:
     """The instruction sets numpy's and OpenCV's kernels run on here, and PyTorch's where this process imported it,
     which each picks at run time from the CPU (and `just` holds to AVX2): their results round by them, so hashes of

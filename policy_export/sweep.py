@@ -34,15 +34,12 @@ from multiprocessing import get_context
 from typing import Any
 
 from kurl_msgs.parent_watch import watch_parent
+from kurl_msgs.provenance import KERNEL_SETTINGS
 
 RAY_MISSING = "Ray is not installed here: pip install -c constraints.txt -e '.[ray]' (or just setup-dev)"
 POLL_S = 0.25  # how often progress reports are read while tasks run
 REPORT_WAIT_S = 30.0  # a finished task's last reports are in flight for milliseconds; this only bounds a hang
 _FIT = 1e-9  # CPU requests such as 3 × 2/3 must fit in 2 cores despite rounding
-
-
-# the environment that picks numpy's and PyTorch's SIMD kernels, which round differently (docs/reproducibility.md)
-KERNEL_SETTINGS = ("NPY_DISABLE_CPU_FEATURES", "ATEN_CPU_CAPABILITY")
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import os
 import time
 from pathlib import Path
 
-from policy_export.sweep import KERNEL_SETTINGS, report_progress
+from kurl_msgs.provenance import KERNEL_SETTINGS
+from policy_export.sweep import report_progress
 
 
 def square(x: int) -> int:

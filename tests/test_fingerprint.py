@@ -15,7 +15,7 @@ import pytest
 from benchmarks import fingerprint
 from firmware_sim.onboard import OnboardController
 from kurl_msgs.paths import REPO_ROOT
-from kurl_msgs.provenance import simd_levels
+from kurl_msgs.provenance import KERNEL_SETTINGS, simd_levels
 
 
 def _uncommitted() -> str:
@@ -77,7 +77,7 @@ def test_just_runs_numpy_and_pytorch_on_their_avx2_kernels():
         return subprocess.run(["just", "--justfile", str(REPO_ROOT / "justfile"), "--evaluate", name], cwd=REPO_ROOT,
                               env=clean, capture_output=True, text=True, check=True).stdout  # fmt: skip
 
-    clean = {k: v for k, v in os.environ.items() if k not in ("NPY_DISABLE_CPU_FEATURES", "ATEN_CPU_CAPABILITY")}
+    clean = {k: v for k, v in os.environ.items() if k not in KERNEL_SETTINGS}
     env = {**clean, "NPY_DISABLE_CPU_FEATURES": evaluate("NPY_DISABLE_CPU_FEATURES")}
     for assignment in evaluate("python_torch").split()[:-1]:  # "ATEN_CPU_CAPABILITY=avx2 .venv/bin/python" or none
         key, value = assignment.split("=", 1)

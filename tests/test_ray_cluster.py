@@ -25,8 +25,9 @@ import numpy as np
 import pytest
 
 from kurl_msgs.paths import REPO_ROOT
+from kurl_msgs.provenance import KERNEL_SETTINGS
 from policy_export.evaluation.records import EpisodeRecords
-from policy_export.sweep import KERNEL_SETTINGS, SweepPool, Task, run_tasks
+from policy_export.sweep import SweepPool, Task, run_tasks
 from sim_bridge.hil import free_port
 from tests import sweep_helpers as helpers
 from tests.test_evaluate import cfg, policies  # noqa: F401 - fixtures
